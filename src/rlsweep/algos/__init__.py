@@ -1,0 +1,1 @@
+"""Pure agents: ``init``, ``act``, ``update`` over explicit state (see docs/algorithms.md)."""

@@ -1,0 +1,141 @@
+"""Dueling DQN as pure functions (SPEC section 1).
+
+State is explicit (``DQNState``, ``Replay``); hyperparameters that may differ across the
+members of one vmapped population are traced arrays in ``DQNHyper``; shape-setting ones
+live in ``DQNStatic``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from rlsweep.algos.common import ADAM, adam_step, crossed, tree_select
+from rlsweep.networks import DuelingQNetwork
+
+
+@dataclass(frozen=True)
+class DQNStatic:
+    obs_dim: int
+    n_actions: int
+    hidden_dim: int
+    aggregation: str
+    batch_size: int
+    buffer_size: int
+
+    @property
+    def network(self) -> DuelingQNetwork:
+        return DuelingQNetwork(self.hidden_dim, self.n_actions, self.aggregation)
+
+
+class DQNHyper(NamedTuple):
+    """Traced hyperparameters (scalars per member)."""
+
+    lr: jax.Array
+    gamma: jax.Array
+    epsilon_start: jax.Array
+    epsilon_min: jax.Array
+    epsilon_decay: jax.Array
+    target_update: jax.Array  # int32
+    train_freq: jax.Array  # int32
+
+
+class DQNState(struct.PyTreeNode):
+    params: dict
+    target_params: dict
+    opt_state: tuple
+    epsilon: jax.Array  # current exploration rate
+    n_updates: jax.Array  # gradient updates done (int32)
+
+
+class Transition(NamedTuple):
+    obs: jax.Array  # [..., obs_dim]
+    action: jax.Array  # [...] int32
+    reward: jax.Array  # [...]
+    next_obs: jax.Array  # [..., obs_dim] the TRUE next observation (never a reset one)
+    terminated: jax.Array  # [...] float32, 1.0 only for a real terminal state
+
+
+class Replay(struct.PyTreeNode):
+    """Uniform circular replay buffer of fixed capacity."""
+
+    data: Transition  # each field [capacity, ...]
+    size: jax.Array  # number of valid rows (int32)
+    ptr: jax.Array  # next row to write (int32)
+
+
+def init(key: jax.Array, static: DQNStatic, hp: DQNHyper) -> DQNState:
+    params = static.network.init(key, jnp.zeros((1, static.obs_dim), jnp.float32))
+    return DQNState(params=params, target_params=params, opt_state=ADAM.init(params),
+                    epsilon=jnp.asarray(hp.epsilon_start, jnp.float32),
+                    n_updates=jnp.int32(0))
+
+
+def replay_init(static: DQNStatic) -> Replay:
+    n, d = static.buffer_size, static.obs_dim
+    data = Transition(jnp.zeros((n, d), jnp.float32), jnp.zeros((n,), jnp.int32),
+                      jnp.zeros((n,), jnp.float32), jnp.zeros((n, d), jnp.float32),
+                      jnp.zeros((n,), jnp.float32))
+    return Replay(data=data, size=jnp.int32(0), ptr=jnp.int32(0))
+
+
+def replay_add(buf: Replay, t: Transition) -> Replay:
+    capacity = buf.data.reward.shape[0]
+    data = jax.tree.map(lambda arr, x: arr.at[buf.ptr].set(x), buf.data, t)
+    return Replay(data=data, size=jnp.minimum(buf.size + 1, capacity),
+                  ptr=(buf.ptr + 1) % capacity)
+
+
+def replay_sample(buf: Replay, key: jax.Array, batch_size: int) -> Transition:
+    """Uniform sample of ``batch_size`` rows (with replacement) from the valid rows."""
+    idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(buf.size, 1))
+    return jax.tree.map(lambda arr: arr[idx], buf.data)
+
+
+def q_values(static: DQNStatic, params, obs: jax.Array) -> jax.Array:
+    return static.network.apply(params, obs)
+
+
+def act(static: DQNStatic, state: DQNState, obs: jax.Array, key: jax.Array) -> jax.Array:
+    """Epsilon-greedy action for one observation [obs_dim] -> int32."""
+    k_explore, k_action = jax.random.split(key)
+    greedy = jnp.argmax(q_values(static, state.params, obs[None])[0]).astype(jnp.int32)
+    random_action = jax.random.randint(k_action, (), 0, static.n_actions, jnp.int32)
+    explore = jax.random.uniform(k_explore) < state.epsilon
+    return jnp.where(explore, random_action, greedy)
+
+
+def greedy_action(static: DQNStatic, params, obs: jax.Array) -> jax.Array:
+    """Greedy actions for a batch of observations [..., obs_dim]."""
+    return jnp.argmax(q_values(static, params, obs), axis=-1).astype(jnp.int32)
+
+
+def td_loss(static: DQNStatic, params, target_params, batch: Transition, gamma):
+    """Mean squared TD error, target ``r + gamma (1 - terminated) max_a' Q_target(s', a')``.
+
+    The target network uses the same aggregation as the online one.
+    """
+    q = q_values(static, params, batch.obs)  # [B, A]
+    q_taken = jnp.take_along_axis(q, batch.action[:, None], axis=1)[:, 0]
+    q_next = q_values(static, target_params, batch.next_obs).max(axis=-1)
+    target = batch.reward + gamma * (1.0 - batch.terminated) * q_next
+    target = jax.lax.stop_gradient(target)
+    return jnp.mean((q_taken - target) ** 2)
+
+
+def update(static: DQNStatic, state: DQNState, batch: Transition, hp: DQNHyper):
+    """One gradient step, then the hard target copy (every ``target_update`` updates),
+    then ``epsilon <- max(epsilon * decay, epsilon_min)``. Returns (state, td_loss)."""
+    loss, grads = jax.value_and_grad(td_loss, argnums=1)(
+        static, state.params, state.target_params, batch, hp.gamma)
+    params, opt_state = adam_step(state.params, state.opt_state, grads, hp.lr)
+    n_updates = state.n_updates + 1
+    copy = crossed(state.n_updates, n_updates, hp.target_update)
+    target_params = tree_select(copy, params, state.target_params)
+    epsilon = jnp.maximum(state.epsilon * hp.epsilon_decay, hp.epsilon_min)
+    return DQNState(params=params, target_params=target_params, opt_state=opt_state,
+                    epsilon=epsilon, n_updates=n_updates), loss

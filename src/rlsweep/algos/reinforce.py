@@ -1,0 +1,150 @@
+"""Monte-Carlo REINFORCE with an optional TD(0) value baseline, as pure functions.
+
+Per SPEC section 1: one policy update per finished episode from the whole trajectory,
+advantage ``G_t`` or ``G_t - V(s_t)`` (V held fixed), standardised with the unbiased std
+when the episode has more than one step, loss ``-sum_t log pi(a_t|s_t) adv_t``; the value
+network is trained after EVERY environment step by TD(0) on that single transition.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from rlsweep.algos.common import ADAM, adam_step
+from rlsweep.networks import policy_network, value_network
+
+ADV_EPS = 1e-8
+
+
+@dataclass(frozen=True)
+class ReinforceStatic:
+    obs_dim: int
+    n_actions: int
+    hidden_dim: int
+    baseline: bool  # True: TD(0) value baseline
+
+    @property
+    def policy(self):
+        return policy_network(self.hidden_dim, self.n_actions)
+
+    @property
+    def value(self):
+        return value_network(self.hidden_dim)
+
+
+class ReinforceHyper(NamedTuple):
+    lr_policy: jax.Array
+    lr_value: jax.Array
+    gamma: jax.Array
+
+
+class ReinforceState(struct.PyTreeNode):
+    policy_params: dict
+    policy_opt: tuple
+    value_params: dict | None  # None without a baseline
+    value_opt: tuple | None
+
+
+class Trajectory(NamedTuple):
+    """One episode padded to a fixed length T; ``mask`` is 1 on the real steps."""
+
+    obs: jax.Array  # [T, obs_dim]
+    action: jax.Array  # [T] int32
+    reward: jax.Array  # [T]
+    mask: jax.Array  # [T] float32
+
+
+def init(key: jax.Array, static: ReinforceStatic) -> ReinforceState:
+    k_pi, k_v = jax.random.split(key)
+    dummy = jnp.zeros((1, static.obs_dim), jnp.float32)
+    pi = static.policy.init(k_pi, dummy)
+    if not static.baseline:
+        return ReinforceState(pi, ADAM.init(pi), None, None)
+    v = static.value.init(k_v, dummy)
+    return ReinforceState(pi, ADAM.init(pi), v, ADAM.init(v))
+
+
+def logits(static: ReinforceStatic, params, obs: jax.Array) -> jax.Array:
+    return static.policy.apply(params, obs)
+
+
+def act(static: ReinforceStatic, state: ReinforceState, obs: jax.Array, key) -> jax.Array:
+    """Sample a ~ pi(.|obs) for one observation [obs_dim]."""
+    return jax.random.categorical(key, logits(static, state.policy_params, obs)).astype(
+        jnp.int32)
+
+
+def greedy_action(static: ReinforceStatic, params, obs: jax.Array) -> jax.Array:
+    return jnp.argmax(logits(static, params, obs), axis=-1).astype(jnp.int32)
+
+
+def value(static: ReinforceStatic, params, obs: jax.Array) -> jax.Array:
+    return static.value.apply(params, obs)[..., 0]
+
+
+def td0_update(static: ReinforceStatic, state: ReinforceState, obs, reward, next_obs,
+               terminated, hp: ReinforceHyper):
+    """TD(0) on one transition: target ``r + gamma V(s') (1 - terminated)``, squared error.
+
+    ``next_obs`` is the true next observation; truncation is not termination, so it
+    bootstraps (the seed's listing zeroes it there; see docs/algorithms.md).
+    """
+    v_next = value(static, state.value_params, next_obs)
+    target = jax.lax.stop_gradient(reward + hp.gamma * v_next * (1.0 - terminated))
+
+    def loss_fn(p):
+        return (value(static, p, obs) - target) ** 2
+
+    loss, grads = jax.value_and_grad(loss_fn)(state.value_params)
+    v_params, v_opt = adam_step(state.value_params, state.value_opt, grads, hp.lr_value)
+    return state.replace(value_params=v_params, value_opt=v_opt), loss
+
+
+def discounted_returns(rewards: jax.Array, gamma) -> jax.Array:
+    """``G_t = r_t + gamma G_{t+1}``, computed backwards; rewards past the end must be 0."""
+
+    def body(g_next, r):
+        g = r + gamma * g_next
+        return g, g
+
+    _, returns = jax.lax.scan(body, jnp.zeros((), rewards.dtype), rewards, reverse=True)
+    return returns
+
+
+def standardise(adv: jax.Array, mask: jax.Array) -> jax.Array:
+    """``(adv - mean) / (std + 1e-8)`` over the masked steps, unbiased std (ddof=1),
+    applied only when the episode has more than one step."""
+    n = mask.sum()
+    mean = (adv * mask).sum() / jnp.maximum(n, 1.0)
+    var = (((adv - mean) * mask) ** 2).sum() / jnp.maximum(n - 1.0, 1.0)
+    normed = (adv - mean) / (jnp.sqrt(var) + ADV_EPS)
+    return jnp.where(n > 1, normed, adv) * mask
+
+
+def advantages(static: ReinforceStatic, state: ReinforceState, traj: Trajectory, gamma):
+    returns = discounted_returns(traj.reward * traj.mask, gamma)
+    adv = returns
+    if static.baseline:
+        adv = returns - jax.lax.stop_gradient(value(static, state.value_params, traj.obs))
+    return standardise(adv, traj.mask), returns
+
+
+def policy_loss(static: ReinforceStatic, params, traj: Trajectory, adv: jax.Array):
+    logp = jax.nn.log_softmax(logits(static, params, traj.obs))
+    logp_taken = jnp.take_along_axis(logp, traj.action[:, None], axis=1)[:, 0]
+    return -(logp_taken * adv * traj.mask).sum()
+
+
+def policy_update(static: ReinforceStatic, state: ReinforceState, traj: Trajectory,
+                  hp: ReinforceHyper):
+    """One Adam step on ``-sum_t log pi(a_t|s_t) adv_t``. Returns (state, loss)."""
+    adv, _ = advantages(static, state, traj, hp.gamma)
+    loss, grads = jax.value_and_grad(policy_loss, argnums=1)(
+        static, state.policy_params, traj, adv)
+    pi, pi_opt = adam_step(state.policy_params, state.policy_opt, grads, hp.lr_policy)
+    return state.replace(policy_params=pi, policy_opt=pi_opt), loss

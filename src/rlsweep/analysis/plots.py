@@ -1,0 +1,74 @@
+"""Figures. Plain Matplotlib on plain arrays (no JAX, no trace)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+# One colour per variant, the same in every figure.
+VARIANT_COLOURS = {
+    "DQN (mean)": "#1f77b4",
+    "DQN (max)": "#d62728",
+    "REINFORCE": "#2ca02c",
+    "REINFORCE + TD(0) baseline": "#9467bd",
+}
+_FALLBACK = ["#ff7f0e", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f"]
+
+
+def colour_for(variant: str, index: int) -> str:
+    return VARIANT_COLOURS.get(variant, _FALLBACK[index % len(_FALLBACK)])
+
+
+def _valid_returns(run) -> np.ndarray:
+    """[S, E'] returns of the non-diverged seeds, over the episodes all of them finished."""
+    done = [int(p["episodes_done"]) for p in run.summary.get("per_seed", [])] or \
+        [run.returns.shape[1]] * run.returns.shape[0]
+    keep = [i for i in range(run.returns.shape[0])
+            if not (len(run.diverged) and run.diverged[i])]
+    if not keep:
+        return np.zeros((0, 0))
+    n = min(done[i] for i in keep)
+    return np.asarray(run.returns)[keep, :n]
+
+
+def plot_runs(runs: Sequence, out: str | Path, *, title: str | None = None,
+              labels: Sequence[str] | None = None, smooth: int = 1) -> Path:
+    """Return against episode: mean across seeds, shaded +/- 1 std band, one line per run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=120)
+    for k, run in enumerate(runs):
+        r = _valid_returns(run)
+        if r.size == 0:
+            continue
+        if smooth > 1:
+            kernel = np.ones(smooth) / smooth
+            r = np.stack([np.convolve(x, kernel, mode="valid") for x in r])
+        mean, std = r.mean(axis=0), r.std(axis=0)
+        x = np.arange(1, len(mean) + 1) + (smooth - 1)
+        label = labels[k] if labels else (run.config.label if len(
+            {rr.config.env for rr in runs}) > 1 else run.config.variant)
+        n_div = int(np.sum(run.diverged)) if len(run.diverged) else 0
+        label += f" (n={r.shape[0]} seeds" + (f", {n_div} diverged)" if n_div else ")")
+        colour = colour_for(run.config.variant, k)
+        ax.plot(x, mean, color=colour, lw=1.6, label=label)
+        ax.fill_between(x, mean - std, mean + std, color=colour, alpha=0.2, lw=0)
+    ax.set_xlabel("episode")
+    ax.set_ylabel("episodic return")
+    envs = sorted({run.config.env for run in runs})
+    ax.set_title(title or " / ".join(envs))
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", frameon=False, title="mean ± 1 std across seeds")
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    tmp.replace(out)
+    return out

@@ -1,0 +1,190 @@
+"""Command line: ``rlsweep train | plot``.
+
+Every configuration field is an option (``--batch-size``, ``--lr-policy``...). Precedence:
+defaults < ``--config FILE.toml`` < options given on the command line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+from rlsweep.config import CONFIG_CLASSES, ConfigError, from_dict, load_toml
+
+
+def _opt(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _config_fields() -> dict[str, tuple[dataclasses.Field, list[str]]]:
+    """Every config field of every algorithm -> (field, algos it belongs to)."""
+    out: dict[str, tuple[dataclasses.Field, list[str]]] = {}
+    for algo, cls in CONFIG_CLASSES.items():
+        for f in dataclasses.fields(cls):
+            if f.name in out:
+                out[f.name][1].append(algo)
+            else:
+                out[f.name] = (f, [algo])
+    return out
+
+
+def _add_config_options(p: argparse.ArgumentParser) -> None:
+    common = p.add_argument_group("run")
+    hyper = p.add_argument_group("hyperparameters (SPEC section 1)")
+    for name, (f, algos) in _config_fields().items():
+        group = common if name in ("env", "seeds", "seed", "episodes", "eval_episodes") \
+            else hyper
+        kind = {"int": int, "float": float, "str": str}[f.type]
+        only = "" if len(algos) == len(CONFIG_CLASSES) else f" [{'/'.join(algos)}]"
+        md = f.metadata
+        group.add_argument(_opt(name), dest=name, type=kind, default=None,
+                           choices=md.get("choices"), metavar=None if md.get("choices")
+                           else name.upper(),
+                           help=f"{md['help']} (default: {f.default}){only}")
+
+
+def _config_from_args(args: argparse.Namespace):
+    base: dict[str, Any] = {}
+    source = "options"
+    if getattr(args, "preset", None):
+        from rlsweep.presets import load_preset
+
+        base.update(load_preset(args.preset))
+        source = f"preset {args.preset!r}"
+    if args.config:
+        base.update(load_toml(args.config))
+        source = f"config file {args.config!r}"
+    algo = args.algo or base.get("algo")
+    if algo is None:
+        raise ConfigError("choose an algorithm with --algo dqn|reinforce (or give --config)")
+    if args.algo and base.get("algo") and args.algo != base["algo"]:
+        raise ConfigError(f"--algo {args.algo} contradicts algo={base['algo']!r} in {source}")
+    cls = CONFIG_CLASSES.get(algo)
+    if cls is None:
+        raise ConfigError(f"algo={algo!r} is not allowed; choose one of: dqn, reinforce")
+    names = cls.field_names()
+    given = {}
+    for name, (_, algos) in _config_fields().items():
+        value = getattr(args, name)
+        if value is None:
+            continue
+        if name not in names:
+            raise ConfigError(f"{_opt(name)} does not apply to algo {algo!r} "
+                              f"(it is a {'/'.join(algos)} option)")
+        given[name] = value
+    return from_dict({**base, "algo": algo, **given}, source=source)
+
+
+class _StopFlag:
+    """First Ctrl-C / SIGTERM: stop at the next chunk boundary. Second: abort now."""
+
+    def __init__(self) -> None:
+        self.requested = False
+
+    def install(self) -> None:
+        def handler(signum, frame):
+            if self.requested:
+                raise KeyboardInterrupt
+            self.requested = True
+            print("\nrlsweep: stopping after the current chunk (press Ctrl-C again to abort)",
+                  file=sys.stderr)
+
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+
+    def __call__(self) -> bool:
+        return self.requested
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from rlsweep.experiment import default_run_name, run_experiment
+
+    cfg = _config_from_args(args)
+    out = Path(args.out) if args.out else Path("runs") / default_run_name(cfg)
+    stop = _StopFlag()
+    stop.install()
+    result = run_experiment(cfg, out, overwrite=args.overwrite, progress=not args.quiet,
+                            tensorboard=args.tensorboard, should_stop=stop)
+    s = result.summary
+    n = s["last_n"]
+    status = "finished" if result.complete else "STOPPED before the end (partial results)"
+    print(f"{cfg.label}: {status}; run folder {out}")
+    if s.get(f"mean_return_last{n}") is not None:
+        print(f"  mean return, last {n} episodes: {s[f'mean_return_last{n}']:.2f} "
+              f"± {s[f'std_return_last{n}']:.2f} (std across {len(result.seeds)} seeds)")
+    if s.get("mean_regret") is not None:
+        print(f"  regret: {s['mean_regret']:.0f} ± {s['std_regret']:.0f}")
+    if s.get("eval"):
+        e = s["eval"]
+        print(f"  greedy evaluation in Gymnasium ({e['episodes_per_seed']} episodes x seed): "
+              f"{e['mean_return']:.2f} ± {e['std_return']:.2f}")
+    if s.get("diverged_seeds"):
+        print(f"  diverged seeds (left out of the statistics): {s['diverged_seeds']}")
+    if s.get("env_steps_per_s"):
+        print(f"  {s['env_steps']:,} env steps in {s['train_time_s']:.1f} s "
+              f"({s['env_steps_per_s']:,.0f} steps/s; compile {s['compile_time_s']:.1f} s)")
+    return 0 if result.complete else 130
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from rlsweep.analysis.plots import plot_runs
+    from rlsweep.experiment import load_run
+
+    runs = [load_run(p) for p in args.runs]
+    out = Path(args.out)
+    plot_runs(runs, out, title=args.title, smooth=args.smooth)
+    print(f"wrote {out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rlsweep", description=(
+        "Train, compare and tune RL agents on many seeds at once (one compiled JAX "
+        "program per population)."))
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    t = sub.add_parser("train", help="train one configuration on N seeds",
+                       description="Train one agent variant on N seeds at once and write a "
+                                   "run folder (config, per-episode CSV, summary, "
+                                   "parameters, curve).")
+    t.add_argument("--algo", choices=sorted(CONFIG_CLASSES), help="dqn or reinforce")
+    t.add_argument("--config", metavar="FILE.toml", help="configuration file (keys as the "
+                   "options, e.g. lr = 0.003); options given here override it")
+    t.add_argument("--out", metavar="DIR", help="run folder (default runs/<env>_<variant>_"
+                   "<config hash>)")
+    t.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
+    t.add_argument("--tensorboard", metavar="DIR", help="also write TensorBoard event files")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_config_options(t)
+    t.set_defaults(func=cmd_train)
+
+    pl = sub.add_parser("plot", help="plot return against episode for runs",
+                        description="Mean across seeds with a shaded ±1 std band, one line "
+                                    "per run, saved as PNG.")
+    pl.add_argument("runs", nargs="+", metavar="RUN", help="run folders")
+    pl.add_argument("--out", default="curves.png", help="PNG file (default curves.png)")
+    pl.add_argument("--title", default=None)
+    pl.add_argument("--smooth", type=int, default=1, help="moving-average window (episodes)")
+    pl.set_defaults(func=cmd_plot)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as e:
+        print(f"rlsweep: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("rlsweep: aborted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,252 @@
+"""Run configuration: one typed dataclass per algorithm, validated before any work starts.
+
+Every field is declared either *static* (it sets array shapes or loop structure, so members
+that differ in it need separate compiled programs) or *traced* (a number fed to the compiled
+program as data, so members of one vmapped population may differ in it). See
+``static_key`` and ``traced_values``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import hashlib
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+import tomli_w
+
+
+class ConfigError(ValueError):
+    """A configuration value that cannot be used. The message is one line for the user."""
+
+
+def _f(default: Any, kind: str, help: str, *, choices: tuple | None = None,
+       low: float | None = None, high: float | None = None,
+       low_open: bool = False, high_open: bool = False) -> Any:
+    return field(default=default, metadata=dict(kind=kind, help=help, choices=choices,
+                                                 low=low, high=high, low_open=low_open,
+                                                 high_open=high_open))
+
+
+@dataclass(frozen=True)
+class BaseConfig:
+    """Fields shared by every algorithm."""
+
+    algo: ClassVar[str] = ""
+
+    env: str = _f("CartPole-v1", "static", "Gymnasium environment id")
+    seeds: int = _f(5, "static", "number of seeds (independent members)", low=1)
+    seed: int = _f(0, "static", "first seed; the run uses seeds seed, seed+1, ...", low=0)
+    episodes: int = _f(500, "static", "training episodes per seed", low=1)
+    max_steps: int = _f(500, "static", "step limit per episode (truncation)", low=1)
+    hidden_dim: int = _f(128, "static", "hidden layer width H", low=2)
+    gamma: float = _f(0.99, "traced", "discount factor", low=0.0, high=1.0, low_open=True)
+    eval_episodes: int = _f(20, "static", "greedy evaluation episodes per seed in Gymnasium "
+                            "after training (0 disables)", low=0)
+
+    # ----------------------------------------------------------------------------------
+    @classmethod
+    def fields(cls) -> list[dataclasses.Field]:
+        return [f for f in dataclasses.fields(cls)]
+
+    @classmethod
+    def field_names(cls) -> list[str]:
+        return [f.name for f in dataclasses.fields(cls)]
+
+    def validate(self) -> BaseConfig:
+        """Check every field's type and range; raise ConfigError with a one-line message."""
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            _check_field(f, value)
+        self._validate_extra()
+        return self
+
+    def _validate_extra(self) -> None:
+        pass
+
+    def static_key(self) -> tuple:
+        """Fields that fix the compiled program; members sharing it can share one program."""
+        return (self.algo,) + tuple(
+            (f.name, getattr(self, f.name)) for f in dataclasses.fields(self)
+            if f.metadata["kind"] == "static" and f.name not in ("seeds", "seed",
+                                                                  "eval_episodes")
+        )
+
+    def traced_values(self) -> dict[str, float]:
+        return {f.name: float(getattr(self, f.name)) for f in dataclasses.fields(self)
+                if f.metadata["kind"] == "traced"}
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"algo": self.algo}
+        d.update(dataclasses.asdict(self))
+        return d
+
+    def to_toml(self) -> str:
+        return tomli_w.dumps(self.to_dict())
+
+    def config_hash(self) -> str:
+        """Stable hash of the resolved configuration (used to key finished runs)."""
+        blob = json.dumps(self.to_dict(), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:12]
+
+    def replace(self, **changes: Any) -> BaseConfig:
+        return from_dict({**self.to_dict(), **changes})
+
+    @property
+    def variant(self) -> str:
+        raise NotImplementedError
+
+    @property
+    def label(self) -> str:
+        return f"{self.variant} · {self.env}"
+
+
+@dataclass(frozen=True)
+class DQNConfig(BaseConfig):
+    """Dueling DQN (SPEC section 1). The report's tuned values are shipped as presets."""
+
+    algo: ClassVar[str] = "dqn"
+
+    aggregation: str = _f("mean", "static", "advantage aggregation: mean (Type-1) or max "
+                          "(Type-2)", choices=("mean", "max"))
+    lr: float = _f(1e-3, "traced", "Adam learning rate", low=0.0, low_open=True)
+    batch_size: int = _f(64, "static", "minibatch size", low=1)
+    buffer_size: int = _f(10_000, "static", "replay buffer capacity", low=1)
+    epsilon_start: float = _f(1.0, "traced", "initial exploration rate", low=0.0, high=1.0)
+    epsilon_min: float = _f(0.01, "traced", "exploration floor", low=0.0, high=1.0)
+    epsilon_decay: float = _f(0.995, "traced", "epsilon multiplier after every gradient "
+                              "update", low=0.0, high=1.0, low_open=True)
+    target_update: int = _f(10, "traced", "hard target copy every this many gradient "
+                            "updates", low=1)
+    train_freq: int = _f(1, "traced", "one gradient update every this many environment "
+                         "steps (the report: 1)", low=1)
+
+    def _validate_extra(self) -> None:
+        if self.batch_size > self.buffer_size:
+            raise ConfigError(f"batch_size={self.batch_size} is larger than buffer_size="
+                              f"{self.buffer_size}; batch_size must be <= buffer_size")
+        if self.epsilon_min > self.epsilon_start:
+            raise ConfigError(f"epsilon_min={self.epsilon_min} is above epsilon_start="
+                              f"{self.epsilon_start}; need epsilon_min <= epsilon_start")
+
+    @property
+    def variant(self) -> str:
+        return f"DQN ({self.aggregation})"
+
+
+@dataclass(frozen=True)
+class ReinforceConfig(BaseConfig):
+    """Monte-Carlo REINFORCE, optionally with a TD(0)-trained value baseline."""
+
+    algo: ClassVar[str] = "reinforce"
+
+    baseline: str = _f("none", "static", "value baseline: none or td0 (V trained by TD(0) "
+                       "after every step)", choices=("none", "td0"))
+    lr_policy: float = _f(1e-3, "traced", "Adam learning rate of the policy", low=0.0,
+                          low_open=True)
+    lr_value: float = _f(1e-3, "traced", "Adam learning rate of the value baseline",
+                         low=0.0, low_open=True)
+
+    @property
+    def variant(self) -> str:
+        return "REINFORCE + TD(0) baseline" if self.baseline == "td0" else "REINFORCE"
+
+
+CONFIG_CLASSES: dict[str, type[BaseConfig]] = {"dqn": DQNConfig, "reinforce": ReinforceConfig}
+
+
+def _type_name(t: Any) -> str:
+    return {"int": "an integer", "float": "a number", "str": "a string"}.get(str(t), str(t))
+
+
+def _check_field(f: dataclasses.Field, value: Any) -> None:
+    name, md = f.name, f.metadata
+    ftype = f.type if isinstance(f.type, str) else f.type.__name__
+    if ftype == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{name}={value!r} is not an integer")
+    elif ftype == "float":
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{name}={value!r} is not a number")
+        if not math.isfinite(value):
+            raise ConfigError(f"{name}={value!r} must be a finite number")
+    elif ftype == "str" and not isinstance(value, str):
+        raise ConfigError(f"{name}={value!r} is not a string")
+    if md.get("choices") and value not in md["choices"]:
+        allowed = ", ".join(md["choices"])
+        raise ConfigError(f"{name}={value!r} is not allowed; choose one of: {allowed}")
+    low, high = md.get("low"), md.get("high")
+    if low is not None and (value < low or (md.get("low_open") and value == low)):
+        op = ">" if md.get("low_open") else ">="
+        rng = f"{op} {low}" if high is None else _range_text(md)
+        raise ConfigError(f"{name}={value!r} is out of range; must be {rng}")
+    if high is not None and (value > high or (md.get("high_open") and value == high)):
+        raise ConfigError(f"{name}={value!r} is out of range; must be {_range_text(md)}")
+
+
+def _range_text(md: dict) -> str:
+    lo = "<" if md.get("low_open") else "<="
+    hi = "<" if md.get("high_open") else "<="
+    return f"{md['low']} {lo} value {hi} {md['high']}"
+
+
+def from_dict(data: dict[str, Any], *, source: str = "configuration") -> BaseConfig:
+    """Build and validate a config from a flat mapping with an ``algo`` key."""
+    data = dict(data)
+    algo = data.pop("algo", None)
+    if algo is None:
+        raise ConfigError(f"{source}: missing 'algo'; choose one of: dqn, reinforce")
+    if algo not in CONFIG_CLASSES:
+        raise ConfigError(f"algo={algo!r} is not allowed; choose one of: dqn, reinforce")
+    cls = CONFIG_CLASSES[algo]
+    names = cls.field_names()
+    for key in data:
+        if key not in names:
+            hint = difflib.get_close_matches(key, names, n=1)
+            other = [a for a, c in CONFIG_CLASSES.items() if key in c.field_names()]
+            msg = f"{source}: unknown key {key!r} for algo {algo!r}"
+            if hint:
+                msg += f"; did you mean {hint[0]!r}?"
+            elif other:
+                msg += f" (it belongs to algo {other[0]!r})"
+            raise ConfigError(msg)
+    # TOML and JSON give ints where a float is meant (lr = 1): accept them as floats.
+    for f in dataclasses.fields(cls):
+        if f.name in data and f.type == "float" and isinstance(data[f.name], int) \
+                and not isinstance(data[f.name], bool):
+            data[f.name] = float(data[f.name])
+    return cls(**data).validate()
+
+
+def load_toml(path: str | Path) -> dict[str, Any]:
+    """Read a TOML config file into a flat dict (a ``[config]`` table is also accepted)."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"config file {str(path)!r} does not exist") from None
+    except OSError as e:
+        raise ConfigError(f"cannot read config file {str(path)!r}: {e.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"config file {str(path)!r} is not valid TOML: {e}") from None
+    if "config" in data and isinstance(data["config"], dict):
+        data = data["config"]
+    for key, value in data.items():
+        if isinstance(value, dict):
+            raise ConfigError(f"config file {str(path)!r}: unexpected table [{key}]; "
+                              "write keys at the top level")
+    return data
+
+
+def make_config(algo: str | None = None, **kwargs: Any) -> BaseConfig:
+    """Python API: ``make_config("dqn", aggregation="max", lr=3e-3)``."""
+    if algo is not None:
+        kwargs["algo"] = algo
+    return from_dict(kwargs)

@@ -1,0 +1,179 @@
+"""Host driver of the fused engine: build a population, compile once, run it in chunks.
+
+A *member* is one (configuration, seed). Members that share every static field (see
+``BaseConfig.static_key``) train in one compiled program, vmapped over the member axis,
+each with its own traced hyperparameters and its own random stream
+``fold_in(root, seed)``: a seed's results do not depend on what else is batched with it.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rlsweep.algos import dqn, reinforce
+from rlsweep.config import BaseConfig, ConfigError, DQNConfig, ReinforceConfig
+from rlsweep.engine.programs import DQNProgram, ReinforceProgram
+from rlsweep.envs import check_env, make_jax_env
+
+ROOT_SEED = 0x5EED
+
+
+def member_key(seed: int) -> jax.Array:
+    """The random stream of seed ``seed``: the same whatever else trains beside it."""
+    return jax.random.fold_in(jax.random.PRNGKey(ROOT_SEED), seed)
+
+
+def build_program(cfg: BaseConfig):
+    env = make_jax_env(cfg.env)
+    max_steps = min(cfg.max_steps, env.time_limit)
+    if isinstance(cfg, DQNConfig):
+        static = dqn.DQNStatic(env.obs_dim, env.n_actions, cfg.hidden_dim, cfg.aggregation,
+                               cfg.batch_size, cfg.buffer_size)
+        return DQNProgram(env, static, cfg.episodes, max_steps)
+    if isinstance(cfg, ReinforceConfig):
+        static = reinforce.ReinforceStatic(env.obs_dim, env.n_actions, cfg.hidden_dim,
+                                           cfg.baseline == "td0")
+        return ReinforceProgram(env, static, cfg.episodes, max_steps)
+    raise TypeError(f"unknown config type {type(cfg).__name__}")
+
+
+@dataclass
+class ChunkInfo:
+    """What the host sees between chunks (NumPy arrays, one row per member)."""
+
+    episodes_done: np.ndarray  # [M]
+    total_steps: np.ndarray  # [M]
+    returns: np.ndarray  # [M, E] (valid up to episodes_done)
+    lengths: np.ndarray
+    end_steps: np.ndarray
+    metrics: dict[str, np.ndarray]
+    diverged: np.ndarray  # [M] bool
+    elapsed_s: float  # training wall time so far (compilation excluded)
+
+
+@dataclass
+class PopulationResult:
+    configs: list[BaseConfig]
+    seeds: list[int]
+    returns: np.ndarray  # [M, E]
+    lengths: np.ndarray  # [M, E]
+    end_steps: np.ndarray  # [M, E]
+    metrics: dict[str, np.ndarray]  # name -> [M, E]
+    episodes_done: np.ndarray  # [M]
+    total_steps: np.ndarray  # [M]
+    diverged: np.ndarray  # [M]
+    params: Any  # policy parameters, leaves [M, ...] (NumPy)
+    compile_time_s: float
+    train_time_s: float
+    complete: bool
+    chunks: int = 0
+    extra: dict = field(default_factory=dict)
+
+    def member_params(self, i: int):
+        return jax.tree.map(lambda x: x[i], self.params)
+
+
+class Population:
+    """Members sharing one compiled program. ``configs[i]`` trains with seed ``seeds[i]``."""
+
+    def __init__(self, configs: Sequence[BaseConfig], seeds: Sequence[int]):
+        if len(configs) != len(seeds) or not configs:
+            raise ValueError("need one seed per config, and at least one member")
+        key0 = configs[0].static_key()
+        for c in configs[1:]:
+            if c.static_key() != key0:
+                raise ConfigError("members of one population must share every static field "
+                                  "(hidden_dim, batch_size, buffer_size, episodes, env, ...)")
+        for c in configs:
+            c.validate()
+        check_env(configs[0].env)
+        self.configs, self.seeds = list(configs), [int(s) for s in seeds]
+        self.program = build_program(self.configs[0])
+        hps = [self.program.hyper(c) for c in self.configs]
+        self.hp = jax.tree.map(lambda *xs: jnp.stack(xs), *hps)
+        self.keys = jnp.stack([member_key(s) for s in self.seeds])
+        self._init = jax.jit(jax.vmap(self.program.init))
+        self._chunk = None
+        self.compile_time_s = 0.0
+
+    @property
+    def size(self) -> int:
+        return len(self.configs)
+
+    def init(self):
+        return self._init(self.keys, self.hp)
+
+    def compile(self, carry) -> float:
+        """Compile the chunk program ahead of time; returns the seconds it took."""
+        if self._chunk is None:
+            t0 = time.perf_counter()
+            lowered = jax.jit(self.program.chunk, donate_argnums=(0,)).lower(
+                carry, self.hp, jnp.int32(1))
+            self._chunk = lowered.compile()
+            self.compile_time_s = time.perf_counter() - t0
+        return self.compile_time_s
+
+    def advance(self, carry, budget: int):
+        """One chunk: up to ``budget`` steps (DQN) or rounds (REINFORCE). Consumes carry."""
+        self.compile(carry)
+        return self._chunk(carry, self.hp, jnp.int32(budget))
+
+    def view(self, carry, elapsed: float) -> ChunkInfo:
+        c = jax.device_get(carry)
+        return ChunkInfo(np.asarray(c.episode), np.asarray(c.total_steps),
+                         np.asarray(c.log.ret), np.asarray(c.log.length),
+                         np.asarray(c.log.end_step),
+                         {k: np.asarray(v) for k, v in c.log.metrics.items()},
+                         np.asarray(c.diverged), elapsed)
+
+    def run(self, *, on_chunk: Callable[[ChunkInfo], None] | None = None,
+            should_stop: Callable[[], bool] | None = None, chunk_seconds: float = 1.0,
+            initial_budget: int | None = None, carry=None) -> PopulationResult:
+        """Train until every member has spent its episode budget (or ``should_stop``)."""
+        if carry is None:
+            carry = self.init()
+        self.compile(carry)
+        is_dqn = isinstance(self.program, DQNProgram)
+        budget = initial_budget or (256 if is_dqn else 4)
+        max_budget = 1_000_000 if is_dqn else 10_000
+        elapsed, chunks, complete = 0.0, 0, False
+        while True:
+            t0 = time.perf_counter()
+            carry = self.advance(carry, budget)
+            info_active = jax.device_get(
+                jnp.any(jax.vmap(self.program.active)(carry)))
+            dt = time.perf_counter() - t0
+            elapsed += dt
+            chunks += 1
+            if on_chunk is not None:
+                on_chunk(self.view(carry, elapsed))
+            if not info_active:
+                complete = True
+                break
+            if should_stop is not None and should_stop():
+                break
+            # Aim each chunk at ~chunk_seconds; chunk boundaries never change results.
+            scale = chunk_seconds / max(dt, 1e-3)
+            budget = int(np.clip(budget * min(max(scale, 0.25), 4.0), 1, max_budget))
+        return self.result(carry, elapsed, complete, chunks)
+
+    def result(self, carry, elapsed: float, complete: bool, chunks: int) -> PopulationResult:
+        info = self.view(carry, elapsed)
+        params = jax.device_get(self.program.policy_params(carry))
+        return PopulationResult(
+            configs=self.configs, seeds=self.seeds, returns=info.returns,
+            lengths=info.lengths, end_steps=info.end_steps, metrics=info.metrics,
+            episodes_done=info.episodes_done, total_steps=info.total_steps,
+            diverged=info.diverged, params=params, compile_time_s=self.compile_time_s,
+            train_time_s=elapsed, complete=complete, chunks=chunks)
+
+    def greedy_fn(self):
+        """``(params [M,...], obs [M, N, obs_dim]) -> actions [M, N]``, jitted."""
+        greedy = self.program.greedy(self.program.static)
+        return jax.jit(jax.vmap(greedy))

@@ -1,0 +1,46 @@
+"""Environments: JAX ports for the fused engine, facts about tasks, Gymnasium checks."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from rlsweep.config import ConfigError
+from rlsweep.envs.jax_envs import GYMNAX_PORTS, PROBES, JaxEnv, has_jax_env, make_jax_env
+
+
+@dataclass(frozen=True)
+class TaskInfo:
+    """What the statistics need to know about a task."""
+
+    g_max: float | None  # best return the task allows (regret = sum_e g_max - G_e)
+    threshold: float | None  # "solved" level of the 100-episode moving average
+
+
+TASKS: dict[str, TaskInfo] = {
+    "CartPole-v1": TaskInfo(g_max=500.0, threshold=475.0),
+    "Acrobot-v1": TaskInfo(g_max=0.0, threshold=-100.0),
+}
+
+
+def task_info(env_id: str) -> TaskInfo:
+    return TASKS.get(env_id, TaskInfo(None, None))
+
+
+def check_env(env_id: str) -> None:
+    """Refuse, with a one-line ConfigError, an environment the engine cannot train."""
+    if has_jax_env(env_id):
+        return
+    import gymnasium
+
+    ported = ", ".join(sorted(GYMNAX_PORTS))
+    if env_id not in gymnasium.registry:
+        import difflib
+
+        hint = difflib.get_close_matches(env_id, list(gymnasium.registry), n=1)
+        extra = f"; did you mean {hint[0]!r}?" if hint else ""
+        raise ConfigError(f"env={env_id!r} is not a registered Gymnasium environment{extra}")
+    raise ConfigError(f"env={env_id!r} has no JAX port; the fused engine trains: {ported}")
+
+
+__all__ = ["GYMNAX_PORTS", "PROBES", "JaxEnv", "TaskInfo", "TASKS", "check_env",
+           "has_jax_env", "make_jax_env", "task_info"]

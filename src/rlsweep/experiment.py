@@ -1,0 +1,365 @@
+"""Runs: train a configuration on N seeds, evaluate it in Gymnasium, write/read a run folder.
+
+A run folder holds::
+
+    config.toml         the resolved configuration (``rlsweep train --config`` reruns it)
+    episodes.csv        seed, episode, return, length, env_step (+ per-episode metrics)
+    summary.json        per-seed and across-seed statistics, evaluation, timings, versions
+    params/seed_S.npz   final policy parameters of seed S (flattened Flax param tree)
+    curve.png           return against episode, mean +/- std across seeds
+
+Every file is written atomically (temporary file in the same folder, then rename);
+``summary.json`` is written last, so its presence marks a finished run.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import platform
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from rlsweep.analysis import stats
+from rlsweep.config import BaseConfig, ConfigError, from_dict, load_toml
+from rlsweep.envs import check_env, task_info
+
+
+@dataclass
+class RunResult:
+    """A finished (or stopped) run, in memory. Arrays are [seeds, episodes]."""
+
+    config: BaseConfig
+    seeds: list[int]
+    returns: np.ndarray
+    lengths: np.ndarray
+    end_steps: np.ndarray
+    metrics: dict[str, np.ndarray]
+    params: list[Any]  # one Flax param tree (NumPy leaves) per seed
+    eval_returns: np.ndarray | None  # [seeds, eval_episodes] from gymnasium.make
+    summary: dict[str, Any]
+    path: Path | None = None
+    diverged: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.summary.get("complete", False))
+
+    def policy(self, seed: int | None = None) -> Callable[[np.ndarray], int]:
+        """Greedy policy of one seed as a plain callable: observation -> action."""
+        from rlsweep.policy import greedy_policy
+
+        i = 0 if seed is None else self.seeds.index(seed)
+        return greedy_policy(self.config, self.params[i])
+
+
+def package_versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": platform.python_version()}
+    for name in ("rlsweep", "jax", "jaxlib", "flax", "optax", "gymnax", "gymnasium", "numpy"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def machine_info() -> dict[str, Any]:
+    import jax
+
+    dev = jax.devices()[0]
+    return {"backend": jax.default_backend(), "device": dev.device_kind,
+            "device_count": jax.device_count(), "cpu_count": os.cpu_count(),
+            "platform": platform.platform(), "processor": platform.processor()}
+
+
+def train(config: BaseConfig, *, progress: bool = False, tensorboard: str | Path | None = None,
+          should_stop: Callable[[], bool] | None = None, evaluate: bool = True,
+          chunk_seconds: float = 1.0) -> RunResult:
+    """Train ``config`` on seeds ``config.seed .. config.seed + config.seeds - 1`` at once.
+
+    One compiled program trains every seed (vmapped); the final greedy policies are then
+    evaluated in ``gymnasium.make(config.env)`` for ``config.eval_episodes`` episodes each.
+    """
+    from rlsweep.engine.population import Population
+
+    config.validate()
+    check_env(config.env)
+    t_start = time.perf_counter()
+    seeds = list(range(config.seed, config.seed + config.seeds))
+    pop = Population([config] * len(seeds), seeds)
+    callbacks: list[Callable] = []
+    bar = tb = None
+    if progress:
+        from rlsweep.monitor import ProgressBar
+
+        bar = ProgressBar(config.episodes * len(seeds), config.label)
+        callbacks.append(bar)
+    if tensorboard is not None:
+        from rlsweep.monitor import TensorBoardLogger
+
+        tb = TensorBoardLogger(tensorboard, seeds, default_run_name(config))
+        callbacks.append(tb)
+    try:
+        res = pop.run(on_chunk=(lambda info: [cb(info) for cb in callbacks]),
+                      should_stop=should_stop, chunk_seconds=chunk_seconds)
+    finally:
+        if bar is not None:
+            bar.close()
+        if tb is not None:
+            tb.close()
+    params = [res.member_params(i) for i in range(len(seeds))]
+    eval_returns, eval_time = None, 0.0
+    if evaluate and config.eval_episodes > 0 and res.complete:
+        eval_returns, eval_time = _evaluate(pop, res, config)
+    result = RunResult(config=config, seeds=seeds, returns=res.returns, lengths=res.lengths,
+                       end_steps=res.end_steps, metrics=res.metrics, params=params,
+                       eval_returns=eval_returns, summary={}, diverged=res.diverged)
+    result.summary = summarise(result, episodes_done=res.episodes_done,
+                               total_steps=res.total_steps, compile_time=res.compile_time_s,
+                               train_time=res.train_time_s, eval_time=eval_time,
+                               wall_time=time.perf_counter() - t_start, complete=res.complete)
+    return result
+
+
+def _evaluate(pop, res, config: BaseConfig) -> tuple[np.ndarray | None, float]:
+    import gymnasium
+
+    from rlsweep.envs.gym_eval import evaluate_gymnasium
+
+    if config.env not in gymnasium.registry:  # probe environments have no Gymnasium twin
+        return None, 0.0
+    t0 = time.perf_counter()
+    greedy = pop.greedy_fn()
+    params = res.params
+    returns = evaluate_gymnasium(config.env, lambda obs: greedy(params, obs),
+                                 pop.seeds, config.eval_episodes)
+    return returns, time.perf_counter() - t0
+
+
+def summarise(r: RunResult, *, episodes_done, total_steps, compile_time: float,
+              train_time: float, eval_time: float, wall_time: float,
+              complete: bool) -> dict[str, Any]:
+    cfg = r.config
+    info = task_info(cfg.env)
+    n_last = min(100, cfg.episodes)
+    last = stats.last_mean(r.returns, n_last)
+    reg = stats.regret(r.returns, info.g_max) if info.g_max is not None else None
+    per_seed = []
+    for i, s in enumerate(r.seeds):
+        row = {"seed": s, "episodes_done": int(episodes_done[i]),
+               "env_steps": int(total_steps[i]), "diverged": bool(r.diverged[i]),
+               f"mean_return_last{n_last}": float(last[i]),
+               "regret": None if reg is None else float(reg[i])}
+        if r.diverged[i]:
+            row["diverged_at_episode"] = int(episodes_done[i]) + 1
+        if r.eval_returns is not None:
+            row["eval_mean_return"] = float(r.eval_returns[i].mean())
+            row["eval_std_return"] = float(r.eval_returns[i].std())
+        per_seed.append(row)
+    ok = ~r.diverged  # statistics across seeds leave diverged seeds out, and say so
+    env_steps = int(np.sum(total_steps))
+    summary: dict[str, Any] = {
+        "rlsweep_summary_version": 1,
+        "config_hash": cfg.config_hash(), "algo": cfg.algo, "env": cfg.env,
+        "variant": cfg.variant, "label": cfg.label, "seeds": r.seeds,
+        "episodes": cfg.episodes, "complete": complete,
+        "diverged_seeds": [s for s, d in zip(r.seeds, r.diverged) if d],
+        "last_n": n_last,
+        f"mean_return_last{n_last}": _mean(last[ok]),
+        f"std_return_last{n_last}": _std(last[ok]),
+        "g_max": info.g_max,
+        "mean_regret": None if reg is None else _mean(reg[ok]),
+        "std_regret": None if reg is None else _std(reg[ok]),
+        "per_seed": per_seed,
+        "eval": None if r.eval_returns is None else {
+            "episodes_per_seed": int(r.eval_returns.shape[1]), "env": "gymnasium.make",
+            "mean_return": float(r.eval_returns[ok].mean()) if ok.any() else None,
+            "std_return": float(r.eval_returns[ok].std()) if ok.any() else None},
+        "env_steps": env_steps,
+        "wall_time_s": wall_time, "compile_time_s": compile_time,
+        "train_time_s": train_time, "eval_time_s": eval_time,
+        "env_steps_per_s": env_steps / train_time if train_time > 0 else None,
+        "versions": package_versions(), "machine": machine_info(),
+    }
+    return summary
+
+
+def _mean(x: np.ndarray) -> float | None:
+    return float(np.mean(x)) if len(x) else None
+
+
+def _std(x: np.ndarray) -> float | None:
+    return float(np.std(x)) if len(x) else None
+
+
+# ------------------------------------------------------------------------------------------
+# Files
+# ------------------------------------------------------------------------------------------
+
+
+def atomic_write(path: Path, data: bytes | str) -> None:
+    """Write ``data`` to ``path`` via a temporary file in the same folder and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def default_run_name(config: BaseConfig) -> str:
+    variant = {"dqn": f"dqn-{getattr(config, 'aggregation', '')}",
+               "reinforce": f"reinforce-{getattr(config, 'baseline', '')}"}[config.algo]
+    env = config.env.replace("/", "_")
+    return f"{env}_{variant}_{config.config_hash()}"
+
+
+def episodes_csv(r: RunResult) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    names = sorted(r.metrics)
+    w.writerow(["seed", "episode", "return", "length", "env_step", *names])
+    for i, s in enumerate(r.seeds):
+        n = int(r.summary["per_seed"][i]["episodes_done"])
+        for e in range(n):
+            w.writerow([s, e + 1, repr(float(r.returns[i, e])), int(r.lengths[i, e]),
+                        int(r.end_steps[i, e]),
+                        *[repr(float(r.metrics[k][i, e])) for k in names]])
+    return buf.getvalue()
+
+
+def _flatten(params) -> dict[str, np.ndarray]:
+    from flax.traverse_util import flatten_dict
+
+    return {"/".join(k): np.asarray(v) for k, v in flatten_dict(params).items()}
+
+
+def _unflatten(arrays: dict[str, np.ndarray]):
+    from flax.traverse_util import unflatten_dict
+
+    return unflatten_dict({tuple(k.split("/")): v for k, v in arrays.items()})
+
+
+def save_run(r: RunResult, out: str | Path, *, plot: bool = True) -> Path:
+    """Write the run folder (atomically, summary last). Returns its path."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write(out / "config.toml", r.config.to_toml())
+    atomic_write(out / "episodes.csv", episodes_csv(r))
+    for s, p in zip(r.seeds, r.params):
+        buf = io.BytesIO()
+        np.savez(buf, **_flatten(p))
+        atomic_write(out / "params" / f"seed_{s}.npz", buf.getvalue())
+    if r.eval_returns is not None:
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(["seed", "episode", "return"])
+        for i, s in enumerate(r.seeds):
+            for j, g in enumerate(r.eval_returns[i]):
+                w.writerow([s, j + 1, repr(float(g))])
+        atomic_write(out / "eval.csv", buf.getvalue())
+    if plot:
+        from rlsweep.analysis.plots import plot_runs
+
+        plot_runs([r], out / "curve.png", title=r.config.label)
+    atomic_write(out / "summary.json", json.dumps(r.summary, indent=2) + "\n")
+    r.path = out
+    return out
+
+
+def load_run(path: str | Path) -> RunResult:
+    """Read a run folder written by ``save_run`` back into a ``RunResult``."""
+    path = Path(path)
+    if not (path / "config.toml").is_file():
+        raise ConfigError(f"{str(path)!r} is not a run folder (no config.toml)")
+    config = from_dict(load_toml(path / "config.toml"), source=str(path / "config.toml"))
+    summary = json.loads((path / "summary.json").read_text()) \
+        if (path / "summary.json").is_file() else {"complete": False}
+    seeds = list(range(config.seed, config.seed + config.seeds))
+    n_s, n_e = len(seeds), config.episodes
+    returns = np.full((n_s, n_e), np.nan, np.float32)
+    lengths = np.zeros((n_s, n_e), np.int32)
+    end_steps = np.zeros((n_s, n_e), np.int32)
+    metrics: dict[str, np.ndarray] = {}
+    with open(path / "episodes.csv", newline="") as f:
+        reader = csv.DictReader(f)
+        names = [k for k in reader.fieldnames or []
+                 if k not in ("seed", "episode", "return", "length", "env_step")]
+        metrics = {k: np.full((n_s, n_e), np.nan, np.float32) for k in names}
+        for row in reader:
+            i, e = seeds.index(int(row["seed"])), int(row["episode"]) - 1
+            returns[i, e] = float(row["return"])
+            lengths[i, e] = int(row["length"])
+            end_steps[i, e] = int(row["env_step"])
+            for k in names:
+                metrics[k][i, e] = float(row[k])
+    params = []
+    for s in seeds:
+        with np.load(path / "params" / f"seed_{s}.npz") as z:
+            params.append(_unflatten({k: z[k] for k in z.files}))
+    eval_returns = None
+    if (path / "eval.csv").is_file():
+        eval_returns = np.zeros((n_s, config.eval_episodes))
+        with open(path / "eval.csv", newline="") as f:
+            for row in csv.DictReader(f):
+                eval_returns[seeds.index(int(row["seed"])), int(row["episode"]) - 1] = \
+                    float(row["return"])
+    diverged = np.array([bool(p.get("diverged", False)) for p in summary.get("per_seed", [])]
+                        or [False] * n_s)
+    return RunResult(config=config, seeds=seeds, returns=returns, lengths=lengths,
+                     end_steps=end_steps, metrics=metrics, params=params,
+                     eval_returns=eval_returns, summary=summary, path=path, diverged=diverged)
+
+
+def is_finished_run(path: str | Path) -> bool:
+    summary = _read_summary(Path(path))
+    return bool(summary and summary.get("complete"))
+
+
+def run_experiment(config: BaseConfig, out: str | Path | None = None, *,
+                   overwrite: bool = False, **train_kwargs: Any) -> RunResult:
+    """Train and save. ``out`` defaults to ``runs/<env>_<variant>_<config hash>``.
+
+    A folder that already holds a finished run of the same configuration is reused (nothing
+    is retrained); one that holds anything else is refused unless ``overwrite``.
+    """
+    config.validate()
+    check_env(config.env)
+    out = Path(out) if out is not None else Path("runs") / default_run_name(config)
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        prev = _read_summary(out)
+        if prev is not None and prev.get("config_hash") == config.config_hash():
+            if prev.get("complete"):
+                return load_run(out)  # finished already: nothing to train
+            overwrite = True  # a stopped run of this same configuration: train it again
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        if (out / "config.toml").is_file() or (out / "summary.json").is_file():
+            raise ConfigError(f"--out {str(out)!r} already holds another run; choose another "
+                              "folder or pass --overwrite")
+        raise ConfigError(f"--out {str(out)!r} exists and is not empty; choose another folder")
+    result = train(config, **train_kwargs)
+    save_run(result, out, plot=result.complete)
+    return result
+
+
+def _read_summary(path: Path) -> dict | None:
+    try:
+        return json.loads((path / "summary.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return None

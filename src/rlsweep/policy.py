@@ -1,0 +1,41 @@
+"""Trained agents as plain callables for any Gymnasium loop."""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import numpy as np
+
+from rlsweep.config import BaseConfig, DQNConfig
+
+
+def greedy_policy(config: BaseConfig, params: Any) -> Callable[[np.ndarray], int]:
+    """``policy(obs) -> action``: the greedy action of one seed's trained network.
+
+    Works on a single observation [obs_dim] (returns an int) or a batch [N, obs_dim]
+    (returns an int array). Knows nothing about the population used in training.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from rlsweep.algos import dqn, reinforce
+    from rlsweep.envs import make_jax_env
+
+    env = make_jax_env(config.env)
+    if isinstance(config, DQNConfig):
+        static = dqn.DQNStatic(env.obs_dim, env.n_actions, config.hidden_dim,
+                               config.aggregation, config.batch_size, config.buffer_size)
+        fn = jax.jit(lambda p, o: dqn.greedy_action(static, p, o))
+    else:
+        static = reinforce.ReinforceStatic(env.obs_dim, env.n_actions, config.hidden_dim,
+                                           config.baseline == "td0")
+        fn = jax.jit(lambda p, o: reinforce.greedy_action(static, p, o))
+    params = jax.tree.map(jnp.asarray, params)
+
+    def policy(obs: np.ndarray):
+        obs = np.asarray(obs, np.float32)
+        if obs.ndim == 1:
+            return int(fn(params, obs[None])[0])
+        return np.asarray(fn(params, obs))
+
+    return policy

@@ -1,0 +1,142 @@
+"""Rule-by-rule checks of Dueling DQN (SPEC section 1) and probe environments."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rlsweep.algos import dqn
+from rlsweep.config import make_config
+from rlsweep.engine.population import Population
+
+STATIC = dqn.DQNStatic(obs_dim=3, n_actions=2, hidden_dim=16, aggregation="mean",
+                       batch_size=5, buffer_size=20)
+
+
+def _hp(**kw):
+    base = dict(lr=1e-2, gamma=0.9, epsilon_start=1.0, epsilon_min=0.3, epsilon_decay=0.8,
+                target_update=3, train_freq=1)
+    base.update(kw)
+    return dqn.DQNHyper(*[jnp.asarray(base[k], jnp.int32 if k in ("target_update",
+                                                                  "train_freq")
+                                      else jnp.float32) for k in dqn.DQNHyper._fields])
+
+
+def _batch(key):
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    return dqn.Transition(jax.random.normal(k1, (5, 3)), jax.random.randint(k2, (5,), 0, 2),
+                          jax.random.normal(k3, (5,)), jax.random.normal(k4, (5, 3)),
+                          jnp.array([0.0, 1.0, 0.0, 0.0, 1.0]))
+
+
+def test_td_loss_matches_hand_computation():
+    hp = _hp()
+    state = dqn.init(jax.random.PRNGKey(0), STATIC, hp)
+    target_params = jax.tree.map(lambda x: x * 1.3, state.params)  # a different target net
+    b = _batch(jax.random.PRNGKey(1))
+    q = np.asarray(STATIC.network.apply(state.params, b.obs))
+    q_next = np.asarray(STATIC.network.apply(target_params, b.next_obs))
+    target = np.asarray(b.reward) + 0.9 * (1 - np.asarray(b.terminated)) * q_next.max(1)
+    expected = np.mean((q[np.arange(5), np.asarray(b.action)] - target) ** 2)
+    got = dqn.td_loss(STATIC, state.params, target_params, b, jnp.float32(0.9))
+    np.testing.assert_allclose(float(got), expected, rtol=1e-5)
+
+
+def test_epsilon_decays_per_update_and_target_copies_every_k_updates():
+    hp = _hp()
+    state = dqn.init(jax.random.PRNGKey(0), STATIC, hp)
+    update = jax.jit(lambda s, b: dqn.update(STATIC, s, b, hp))
+    eps, history = 1.0, []
+    for i in range(1, 8):
+        prev_params = state.params
+        state, _ = update(state, _batch(jax.random.PRNGKey(i)))
+        eps = max(eps * 0.8, 0.3)  # multiplied after every update, floored at epsilon_min
+        np.testing.assert_allclose(float(state.epsilon), eps, rtol=1e-6)
+        same_as_online = all(jax.tree.leaves(jax.tree.map(
+            lambda a, b: bool(jnp.array_equal(a, b)), state.target_params, state.params)))
+        history.append(same_as_online)
+        assert int(state.n_updates) == i
+        assert not all(jax.tree.leaves(jax.tree.map(
+            lambda a, b: bool(jnp.array_equal(a, b)), prev_params, state.params)))
+    # hard copy after updates 3 and 6 only (target_update = 3)
+    assert history == [False, False, True, False, False, True, False]
+    assert float(state.epsilon) == pytest.approx(0.3)
+
+
+def _population(env, **kw):
+    cfg = make_config("dqn", env=env, hidden_dim=16, seeds=1, eval_episodes=0, **kw)
+    pop = Population([cfg], [0])
+    return pop, pop.init()
+
+
+def test_first_update_once_buffer_holds_batch_size():
+    pop, carry = _population("probe/Counter-v0", batch_size=8, buffer_size=50, max_steps=5,
+                             episodes=100)
+    seen = []
+    for _ in range(12):
+        carry = pop.advance(carry, 1)
+        seen.append((int(carry.total_steps[0]), int(carry.agent.n_updates[0]),
+                     int(carry.replay.size[0])))
+    for steps, n_updates, size in seen:
+        assert size == steps
+        assert n_updates == max(0, steps - 8 + 1)  # first update at the 8th transition
+
+
+def test_train_freq_gates_updates():
+    pop, carry = _population("probe/Counter-v0", batch_size=4, buffer_size=50, max_steps=5,
+                             episodes=100, train_freq=3)
+    carry = pop.advance(carry, 30)
+    # updates at steps 6, 9, ..., 30 (multiples of 3 once the buffer holds 4)
+    assert int(carry.agent.n_updates[0]) == len([t for t in range(4, 31) if t % 3 == 0])
+
+
+def test_truncation_stores_true_final_observation_and_is_not_terminal():
+    pop, carry = _population("probe/Counter-v0", batch_size=4, buffer_size=50, max_steps=5,
+                             episodes=100)
+    carry = pop.advance(carry, 12)
+    data = jax.device_get(carry.replay.data)
+    obs, nxt, term = data.obs[0, :12, 0], data.next_obs[0, :12, 0], data.terminated[0, :12]
+    # Counter observations are the step index: episodes of 5 steps, truncated.
+    np.testing.assert_array_equal(obs, [0, 1, 2, 3, 4, 0, 1, 2, 3, 4, 0, 1])
+    np.testing.assert_array_equal(nxt, [1, 2, 3, 4, 5, 1, 2, 3, 4, 5, 1, 2])  # 5, not 0
+    np.testing.assert_array_equal(term, np.zeros(12))  # truncation is not termination
+    assert int(carry.episode[0]) == 2
+    np.testing.assert_array_equal(np.asarray(carry.log.length[0, :2]), [5, 5])
+    np.testing.assert_array_equal(np.asarray(carry.log.end_step[0, :2]), [5, 10])
+
+
+def test_termination_is_stored():
+    pop, carry = _population("probe/OneStepConstant-v0", batch_size=4, buffer_size=50,
+                             episodes=100)
+    carry = pop.advance(carry, 6)
+    assert np.all(np.asarray(carry.replay.data.terminated[0, :6]) == 1.0)
+    assert int(carry.episode[0]) == 6
+
+
+def _train_probe(env, aggregation="mean", episodes=600, **kw):
+    cfg = make_config("dqn", env=env, aggregation=aggregation, hidden_dim=32, batch_size=32,
+                      buffer_size=1000, lr=3e-3, epsilon_decay=0.99, target_update=10,
+                      episodes=episodes, seeds=2, eval_episodes=0, gamma=0.9, **kw)
+    pop = Population([cfg] * 2, [0, 1])
+    res = pop.run()
+    net = pop.program.static.network
+    return lambda obs: np.asarray(jax.vmap(net.apply, in_axes=(0, None))(
+        res.params, jnp.asarray(obs, jnp.float32)))
+
+
+def test_probe_one_step_constant_reward():
+    q = _train_probe("probe/OneStepConstant-v0")([[0.0]])
+    np.testing.assert_allclose(q, 1.0, atol=0.05)  # Q(s, a) = r = 1
+
+
+def test_probe_two_step_discounting():
+    q = _train_probe("probe/TwoStepDiscount-v0", episodes=800)([[0.0], [1.0]])
+    np.testing.assert_allclose(q[:, 0], 0.9, atol=0.05)  # Q(0, a) = gamma * 1
+    np.testing.assert_allclose(q[:, 1], 1.0, atol=0.05)  # Q(1, a) = 1
+
+
+@pytest.mark.parametrize("aggregation", ["mean", "max"])
+def test_probe_action_dependent_reward(aggregation):
+    q = _train_probe("probe/ActionReward-v0", aggregation)([[0.0]])
+    np.testing.assert_allclose(q[:, 0, 0], 0.0, atol=0.05)  # Q(0, a=0) = 0
+    np.testing.assert_allclose(q[:, 0, 1], 1.0, atol=0.05)  # Q(0, a=1) = 1

@@ -1,0 +1,47 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rlsweep.networks import DuelingQNetwork, aggregate, policy_network, value_network
+
+
+@pytest.mark.parametrize("aggregation", ["mean", "max"])
+def test_dueling_aggregation_formula(aggregation):
+    net = DuelingQNetwork(hidden_dim=32, n_actions=3, aggregation=aggregation)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (7, 4))
+    params = net.init(jax.random.PRNGKey(0), obs)
+    q, v, a = net.apply(params, obs, return_streams=True)
+    q, v, a = map(np.asarray, (q, v, a))
+    ref = a.mean(1, keepdims=True) if aggregation == "mean" else a.max(1, keepdims=True)
+    np.testing.assert_allclose(q, v + a - ref, rtol=1e-6, atol=1e-6)
+    if aggregation == "mean":  # mean-aggregated advantages average to 0: mean_a Q = V
+        np.testing.assert_allclose(q.mean(1), v[:, 0], atol=1e-5)
+    else:  # max-aggregated advantages peak at 0: max_a Q = V
+        np.testing.assert_allclose(q.max(1), v[:, 0], atol=1e-5)
+    # the aggregations really differ on the same streams
+    other = aggregate(jnp.asarray(v), jnp.asarray(a), "max" if aggregation == "mean" else
+                      "mean")
+    assert np.abs(np.asarray(other) - q).max() > 1e-4
+
+
+def test_dueling_shapes_follow_spec():
+    net = DuelingQNetwork(hidden_dim=64, n_actions=2, aggregation="mean")
+    p = net.init(jax.random.PRNGKey(0), jnp.zeros((1, 4)))["params"]
+    shapes = {k: v["kernel"].shape for k, v in p.items()}
+    assert shapes == {"torso1": (4, 64), "torso2": (64, 64), "value1": (64, 32),
+                      "value_out": (32, 1), "adv1": (64, 32), "adv_out": (32, 2)}
+
+
+def test_policy_and_value_shapes_and_torch_init():
+    pi = policy_network(128, 3).init(jax.random.PRNGKey(0), jnp.zeros((1, 6)))["params"]
+    assert [pi[k]["kernel"].shape for k in ("fc1", "fc2", "out")] == [(6, 128), (128, 128),
+                                                                      (128, 3)]
+    v = value_network(128).init(jax.random.PRNGKey(0), jnp.zeros((1, 6)))["params"]
+    assert v["out"]["kernel"].shape == (128, 1)
+    # PyTorch nn.Linear init: U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weights and biases.
+    w, b = np.asarray(pi["fc2"]["kernel"]), np.asarray(pi["fc2"]["bias"])
+    bound = 1 / np.sqrt(128)
+    assert np.abs(w).max() <= bound and np.abs(w).max() > 0.95 * bound
+    assert np.abs(b).max() <= bound and np.abs(b).std() > 0
+    assert abs(w.std() - bound / np.sqrt(3)) < 0.05 * bound

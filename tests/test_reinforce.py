@@ -1,0 +1,127 @@
+"""Rule-by-rule checks of Monte-Carlo REINFORCE and its TD(0) baseline (SPEC section 1)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rlsweep.algos import reinforce
+from rlsweep.config import make_config
+from rlsweep.engine.population import Population
+
+STATIC = reinforce.ReinforceStatic(obs_dim=3, n_actions=2, hidden_dim=16, baseline=True)
+
+
+def test_returns_computed_backwards_match_numpy_loop():
+    rng = np.random.default_rng(0)
+    rewards = rng.normal(size=12).astype(np.float32)
+    mask = np.ones(12, np.float32)
+    mask[9:] = 0  # a 9-step episode padded to 12
+    got = np.asarray(reinforce.discounted_returns(jnp.asarray(rewards * mask), 0.95))
+    expected, g = [], 0.0
+    for r in reversed(rewards[:9].tolist()):
+        g = r + 0.95 * g
+        expected.insert(0, g)
+    np.testing.assert_allclose(got[:9], expected, rtol=1e-5)
+
+
+def test_standardise_uses_unbiased_std_and_skips_single_step():
+    adv = np.array([1.0, 2.0, 4.0, 7.0, 0.0, 0.0], np.float32)
+    mask = np.array([1, 1, 1, 1, 0, 0], np.float32)
+    got = np.asarray(reinforce.standardise(jnp.asarray(adv), jnp.asarray(mask)))
+    a = adv[:4]
+    np.testing.assert_allclose(got[:4], (a - a.mean()) / (a.std(ddof=1) + 1e-8), rtol=1e-5)
+    assert np.all(got[4:] == 0)
+    one = np.asarray(reinforce.standardise(jnp.array([3.0, 0.0]), jnp.array([1.0, 0.0])))
+    np.testing.assert_allclose(one, [3.0, 0.0])  # one step: left as it is
+
+
+def _traj(key, T=6, n=4):
+    k1, k2, k3 = jax.random.split(key, 3)
+    mask = (jnp.arange(T) < n).astype(jnp.float32)
+    return reinforce.Trajectory(jax.random.normal(k1, (T, 3)),
+                                jax.random.randint(k2, (T,), 0, 2),
+                                jax.random.normal(k3, (T,)) * mask, mask)
+
+
+def test_policy_loss_and_advantage_with_fixed_baseline():
+    state = reinforce.init(jax.random.PRNGKey(0), STATIC)
+    traj = _traj(jax.random.PRNGKey(1))
+    adv, returns = reinforce.advantages(STATIC, state, traj, 0.9)
+    n = 4
+    obs, act, rew = (np.asarray(x)[:n] for x in (traj.obs, traj.action, traj.reward))
+    g = np.zeros(n)
+    acc = 0.0
+    for t in reversed(range(n)):
+        acc = rew[t] + 0.9 * acc
+        g[t] = acc
+    v = np.asarray(STATIC.value.apply(state.value_params, obs))[:, 0]
+    a = g - v
+    a = (a - a.mean()) / (a.std(ddof=1) + 1e-8)
+    np.testing.assert_allclose(np.asarray(adv)[:n], a, rtol=1e-4, atol=1e-5)
+    logits = np.asarray(STATIC.policy.apply(state.policy_params, obs))
+    logp = logits - np.log(np.exp(logits).sum(1, keepdims=True))
+    loss = -(logp[np.arange(n), act] * a).sum()
+    got = reinforce.policy_loss(STATIC, state.policy_params, traj, adv)
+    np.testing.assert_allclose(float(got), loss, rtol=1e-4)
+    # V is held fixed: the policy gradient does not reach the value network.
+    hp = reinforce.ReinforceHyper(jnp.float32(1e-2), jnp.float32(1e-2), jnp.float32(0.9))
+    new, _ = reinforce.policy_update(STATIC, state, traj, hp)
+    assert all(jax.tree.leaves(jax.tree.map(lambda x, y: bool(jnp.array_equal(x, y)),
+                                            new.value_params, state.value_params)))
+
+
+def test_td0_target_and_truncation_bootstrap():
+    state = reinforce.init(jax.random.PRNGKey(0), STATIC)
+    hp = reinforce.ReinforceHyper(jnp.float32(1e-2), jnp.float32(1e-2), jnp.float32(0.9))
+    s, s2 = jnp.ones(3), -jnp.ones(3)
+    v = lambda p, x: float(STATIC.value.apply(p, x[None])[0, 0])  # noqa: E731
+    for terminated, target in [(0.0, 0.5 + 0.9 * v(state.value_params, s2)), (1.0, 0.5)]:
+        _, loss = reinforce.td0_update(STATIC, state, s, jnp.float32(0.5), s2,
+                                       jnp.float32(terminated), hp)
+        np.testing.assert_allclose(float(loss), (v(state.value_params, s) - target) ** 2,
+                                   rtol=1e-5)
+
+
+def _run(env, baseline, episodes, seeds=(0, 1), **kw):
+    cfg = make_config("reinforce", env=env, baseline=baseline, hidden_dim=16,
+                      episodes=episodes, seeds=len(seeds), eval_episodes=0, **kw)
+    pop = Population([cfg] * len(seeds), list(seeds))
+    carry = pop.init()
+    while bool(jnp.any(jax.vmap(pop.program.active)(carry))):
+        carry = pop.advance(carry, 50)
+    return pop, carry
+
+
+def test_value_updated_every_step_policy_once_per_episode():
+    pop, carry = _run("CartPole-v1", "td0", episodes=7, max_steps=30)
+    steps = np.asarray(carry.total_steps)
+    assert np.all(np.asarray(carry.episode) == 7)
+    # Adam's step counters: one value step per environment step, one policy step per episode
+    np.testing.assert_array_equal(np.asarray(carry.agent.value_opt.count), steps)
+    np.testing.assert_array_equal(np.asarray(carry.agent.policy_opt.count), [7, 7])
+    lengths = np.asarray(carry.log.length)
+    np.testing.assert_array_equal(lengths.sum(1), steps)
+    assert lengths.max() <= 30
+
+
+@pytest.mark.parametrize("baseline", ["none", "td0"])
+def test_probe_prefers_rewarded_action(baseline):
+    pop, carry = _run("probe/ActionReward-v0", baseline, episodes=300, lr_policy=1e-2,
+                      lr_value=1e-2)
+    logits = jax.vmap(lambda p: pop.program.static.policy.apply(p, jnp.zeros((1, 1))))(
+        carry.agent.policy_params)
+    p_rewarded = np.asarray(jax.nn.softmax(logits, -1))[:, 0, 1]
+    assert np.all(p_rewarded > 0.9), p_rewarded
+    if baseline == "td0":  # V(0) -> E[r] under the (mostly rewarded) policy, between 0 and 1
+        v = jax.vmap(lambda p: pop.program.static.value.apply(p, jnp.zeros((1, 1))))(
+            carry.agent.value_params)
+        assert np.all((np.asarray(v) > 0.5) & (np.asarray(v) < 1.05))
+
+
+def test_probe_two_step_value_learns_discounting():
+    pop, carry = _run("probe/TwoStepDiscount-v0", "td0", episodes=400, lr_value=1e-2,
+                      gamma=0.9)
+    v = jax.vmap(lambda p: pop.program.static.value.apply(p, jnp.array([[0.0], [1.0]])))(
+        carry.agent.value_params)
+    np.testing.assert_allclose(np.asarray(v)[:, :, 0], [[0.9, 1.0]] * 2, atol=0.05)
