@@ -1,13 +1,27 @@
 import pytest
 
-from rlsweep.config import (ConfigError, DQNConfig, ReinforceConfig, from_dict, load_toml,
-                            make_config)
+from rlsweep.config import (
+    ConfigError,
+    DQNConfig,
+    ReinforceConfig,
+    from_dict,
+    load_toml,
+    make_config,
+)
 
 
 def test_defaults_follow_spec():
     c = make_config("dqn")
-    assert (c.gamma, c.epsilon_start, c.epsilon_min, c.buffer_size, c.episodes,
-            c.max_steps, c.seeds, c.train_freq) == (0.99, 1.0, 0.01, 10_000, 500, 500, 5, 1)
+    assert (
+        c.gamma,
+        c.epsilon_start,
+        c.epsilon_min,
+        c.buffer_size,
+        c.episodes,
+        c.max_steps,
+        c.seeds,
+        c.train_freq,
+    ) == (0.99, 1.0, 0.01, 10_000, 500, 500, 5, 1)
     r = make_config("reinforce")
     assert r.baseline == "none" and r.gamma == 0.99
 
@@ -15,11 +29,17 @@ def test_defaults_follow_spec():
 def test_static_and_traced_split():
     c = make_config("dqn")
     traced = set(c.traced_values())
-    assert traced == {"lr", "gamma", "epsilon_start", "epsilon_min", "epsilon_decay",
-                      "target_update", "train_freq"}
+    assert traced == {
+        "lr",
+        "gamma",
+        "epsilon_start",
+        "epsilon_min",
+        "epsilon_decay",
+        "target_update",
+        "train_freq",
+    }
     static = {k for k, _ in c.static_key()[1:]}
-    assert {"hidden_dim", "batch_size", "buffer_size", "aggregation", "episodes",
-            "env"} <= static
+    assert {"hidden_dim", "batch_size", "buffer_size", "aggregation", "episodes", "env"} <= static
     assert not static & traced
     # Traced changes keep the program; static changes do not.
     assert c.replace(lr=0.5).static_key() == c.static_key()
@@ -41,23 +61,29 @@ def test_int_given_for_float_is_accepted():
     assert from_dict({"algo": "dqn", "lr": 1}).lr == 1.0
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(algo="dqn", lr=-1e-3), r"^lr=-0.001 is out of range; must be > 0.0$"),
-    (dict(algo="dqn", gamma=0.0), r"gamma=0.0 is out of range"),
-    (dict(algo="dqn", gamma=1.5), r"gamma=1.5 is out of range"),
-    (dict(algo="dqn", epsilon_decay=0.0), r"epsilon_decay=0.0 is out of range"),
-    (dict(algo="dqn", batch_size=128, buffer_size=100), r"batch_size=128 is larger"),
-    (dict(algo="dqn", aggregation="sum"), r"aggregation='sum' is not allowed; choose one of: "
-                                         r"mean, max"),
-    (dict(algo="reinforce", baseline="critic"), r"baseline='critic' is not allowed"),
-    (dict(algo="dqn", seeds=0), r"seeds=0 is out of range"),
-    (dict(algo="dqn", episodes="10"), r"episodes='10' is not an integer"),
-    (dict(algo="dqn", lr=float("nan")), r"lr=nan must be a finite number"),
-    (dict(algo="dqn", lrr=0.1), r"unknown key 'lrr' for algo 'dqn'; did you mean 'lr'\?"),
-    (dict(algo="dqn", lr_policy=0.1), r"unknown key 'lr_policy'"),
-    (dict(algo="ppo"), r"algo='ppo' is not allowed"),
-    (dict(lr=0.1), r"missing 'algo'"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(algo="dqn", lr=-1e-3), r"^lr=-0.001 is out of range; must be > 0.0$"),
+        (dict(algo="dqn", gamma=0.0), r"gamma=0.0 is out of range"),
+        (dict(algo="dqn", gamma=1.5), r"gamma=1.5 is out of range"),
+        (dict(algo="dqn", epsilon_decay=0.0), r"epsilon_decay=0.0 is out of range"),
+        (dict(algo="dqn", batch_size=128, buffer_size=100), r"batch_size=128 is larger"),
+        (
+            dict(algo="dqn", aggregation="sum"),
+            r"aggregation='sum' is not allowed; choose one of: "
+            r"mean, max",
+        ),
+        (dict(algo="reinforce", baseline="critic"), r"baseline='critic' is not allowed"),
+        (dict(algo="dqn", seeds=0), r"seeds=0 is out of range"),
+        (dict(algo="dqn", episodes="10"), r"episodes='10' is not an integer"),
+        (dict(algo="dqn", lr=float("nan")), r"lr=nan must be a finite number"),
+        (dict(algo="dqn", lrr=0.1), r"unknown key 'lrr' for algo 'dqn'; did you mean 'lr'\?"),
+        (dict(algo="dqn", lr_policy=0.1), r"unknown key 'lr_policy'"),
+        (dict(algo="ppo"), r"algo='ppo' is not allowed"),
+        (dict(lr=0.1), r"missing 'algo'"),
+    ],
+)
 def test_validation_messages(kwargs, match):
     with pytest.raises(ConfigError, match=match) as e:
         from_dict(kwargs)

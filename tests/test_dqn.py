@@ -9,24 +9,39 @@ from rlsweep.algos import dqn
 from rlsweep.config import make_config
 from rlsweep.engine.population import Population
 
-STATIC = dqn.DQNStatic(obs_dim=3, n_actions=2, hidden_dim=16, aggregation="mean",
-                       batch_size=5, buffer_size=20)
+STATIC = dqn.DQNStatic(
+    obs_dim=3, n_actions=2, hidden_dim=16, aggregation="mean", batch_size=5, buffer_size=20
+)
 
 
 def _hp(**kw):
-    base = dict(lr=1e-2, gamma=0.9, epsilon_start=1.0, epsilon_min=0.3, epsilon_decay=0.8,
-                target_update=3, train_freq=1)
+    base = dict(
+        lr=1e-2,
+        gamma=0.9,
+        epsilon_start=1.0,
+        epsilon_min=0.3,
+        epsilon_decay=0.8,
+        target_update=3,
+        train_freq=1,
+    )
     base.update(kw)
-    return dqn.DQNHyper(*[jnp.asarray(base[k], jnp.int32 if k in ("target_update",
-                                                                  "train_freq")
-                                      else jnp.float32) for k in dqn.DQNHyper._fields])
+    return dqn.DQNHyper(
+        *[
+            jnp.asarray(base[k], jnp.int32 if k in ("target_update", "train_freq") else jnp.float32)
+            for k in dqn.DQNHyper._fields
+        ]
+    )
 
 
 def _batch(key):
     k1, k2, k3, k4 = jax.random.split(key, 4)
-    return dqn.Transition(jax.random.normal(k1, (5, 3)), jax.random.randint(k2, (5,), 0, 2),
-                          jax.random.normal(k3, (5,)), jax.random.normal(k4, (5, 3)),
-                          jnp.array([0.0, 1.0, 0.0, 0.0, 1.0]))
+    return dqn.Transition(
+        jax.random.normal(k1, (5, 3)),
+        jax.random.randint(k2, (5,), 0, 2),
+        jax.random.normal(k3, (5,)),
+        jax.random.normal(k4, (5, 3)),
+        jnp.array([0.0, 1.0, 0.0, 0.0, 1.0]),
+    )
 
 
 def test_td_loss_matches_hand_computation():
@@ -52,12 +67,20 @@ def test_epsilon_decays_per_update_and_target_copies_every_k_updates():
         state, _ = update(state, _batch(jax.random.PRNGKey(i)))
         eps = max(eps * 0.8, 0.3)  # multiplied after every update, floored at epsilon_min
         np.testing.assert_allclose(float(state.epsilon), eps, rtol=1e-6)
-        same_as_online = all(jax.tree.leaves(jax.tree.map(
-            lambda a, b: bool(jnp.array_equal(a, b)), state.target_params, state.params)))
+        same_as_online = all(
+            jax.tree.leaves(
+                jax.tree.map(
+                    lambda a, b: bool(jnp.array_equal(a, b)), state.target_params, state.params
+                )
+            )
+        )
         history.append(same_as_online)
         assert int(state.n_updates) == i
-        assert not all(jax.tree.leaves(jax.tree.map(
-            lambda a, b: bool(jnp.array_equal(a, b)), prev_params, state.params)))
+        assert not all(
+            jax.tree.leaves(
+                jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), prev_params, state.params)
+            )
+        )
     # hard copy after updates 3 and 6 only (target_update = 3)
     assert history == [False, False, True, False, False, True, False]
     assert float(state.epsilon) == pytest.approx(0.3)
@@ -70,29 +93,33 @@ def _population(env, **kw):
 
 
 def test_first_update_once_buffer_holds_batch_size():
-    pop, carry = _population("probe/Counter-v0", batch_size=8, buffer_size=50, max_steps=5,
-                             episodes=100)
+    pop, carry = _population(
+        "probe/Counter-v0", batch_size=8, buffer_size=50, max_steps=5, episodes=100
+    )
     seen = []
     for _ in range(12):
         carry = pop.advance(carry, 1)
-        seen.append((int(carry.total_steps[0]), int(carry.agent.n_updates[0]),
-                     int(carry.replay.size[0])))
+        seen.append(
+            (int(carry.total_steps[0]), int(carry.agent.n_updates[0]), int(carry.replay.size[0]))
+        )
     for steps, n_updates, size in seen:
         assert size == steps
         assert n_updates == max(0, steps - 8 + 1)  # first update at the 8th transition
 
 
 def test_train_freq_gates_updates():
-    pop, carry = _population("probe/Counter-v0", batch_size=4, buffer_size=50, max_steps=5,
-                             episodes=100, train_freq=3)
+    pop, carry = _population(
+        "probe/Counter-v0", batch_size=4, buffer_size=50, max_steps=5, episodes=100, train_freq=3
+    )
     carry = pop.advance(carry, 30)
     # updates at steps 6, 9, ..., 30 (multiples of 3 once the buffer holds 4)
     assert int(carry.agent.n_updates[0]) == len([t for t in range(4, 31) if t % 3 == 0])
 
 
 def test_truncation_stores_true_final_observation_and_is_not_terminal():
-    pop, carry = _population("probe/Counter-v0", batch_size=4, buffer_size=50, max_steps=5,
-                             episodes=100)
+    pop, carry = _population(
+        "probe/Counter-v0", batch_size=4, buffer_size=50, max_steps=5, episodes=100
+    )
     carry = pop.advance(carry, 12)
     data = jax.device_get(carry.replay.data)
     obs, nxt, term = data.obs[0, :12, 0], data.next_obs[0, :12, 0], data.terminated[0, :12]
@@ -106,22 +133,35 @@ def test_truncation_stores_true_final_observation_and_is_not_terminal():
 
 
 def test_termination_is_stored():
-    pop, carry = _population("probe/OneStepConstant-v0", batch_size=4, buffer_size=50,
-                             episodes=100)
+    pop, carry = _population("probe/OneStepConstant-v0", batch_size=4, buffer_size=50, episodes=100)
     carry = pop.advance(carry, 6)
     assert np.all(np.asarray(carry.replay.data.terminated[0, :6]) == 1.0)
     assert int(carry.episode[0]) == 6
 
 
 def _train_probe(env, aggregation="mean", episodes=600, **kw):
-    cfg = make_config("dqn", env=env, aggregation=aggregation, hidden_dim=32, batch_size=32,
-                      buffer_size=1000, lr=3e-3, epsilon_decay=0.99, target_update=10,
-                      episodes=episodes, seeds=2, eval_episodes=0, gamma=0.9, **kw)
+    cfg = make_config(
+        "dqn",
+        env=env,
+        aggregation=aggregation,
+        hidden_dim=32,
+        batch_size=32,
+        buffer_size=1000,
+        lr=3e-3,
+        epsilon_decay=0.99,
+        target_update=10,
+        episodes=episodes,
+        seeds=2,
+        eval_episodes=0,
+        gamma=0.9,
+        **kw,
+    )
     pop = Population([cfg] * 2, [0, 1])
     res = pop.run()
     net = pop.program.static.network
-    return lambda obs: np.asarray(jax.vmap(net.apply, in_axes=(0, None))(
-        res.params, jnp.asarray(obs, jnp.float32)))
+    return lambda obs: np.asarray(
+        jax.vmap(net.apply, in_axes=(0, None))(res.params, jnp.asarray(obs, jnp.float32))
+    )
 
 
 def test_probe_one_step_constant_reward():

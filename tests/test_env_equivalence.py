@@ -8,7 +8,12 @@ What is checked, per task:
   all of them). Observations must agree within 1e-5 (absolute), rewards and termination
   exactly, except for transitions whose next state lies within 1e-6 of a termination
   threshold (float32 vs float64 may legitimately disagree there): those are counted,
-  excluded from the reward/termination comparison only, and must be < 1% of the total;
+  excluded from the reward/termination comparison only, and must be < 1% of the total.
+  Besides random-action rollouts, each task gets rollouts of a simple seeded policy (CartPole:
+  drive the cart off the track; Acrobot: energy pumping) so that the x threshold and the
+  Acrobot goal, which random actions never reach, are in the comparison too;
+* the same port code under ``jax.enable_x64`` reproduces Gymnasium to ~1e-9 on states drawn
+  over the whole state box (including Acrobot's velocity clipping and angle wrapping);
 * time limit: Gymnasium truncates at exactly step 500 (never terminating under a policy that
   cannot fail), ``JaxEnv.time_limit == 500``, and the port run from the same start state
   under the same policy does not terminate (nor reset) before or after step 500, so the
@@ -35,8 +40,8 @@ import pytest
 
 from rlsweep.envs.jax_envs import make_jax_env
 
-OBS_ATOL = 1e-5          # one-step observations, float32 port vs float64 reference
-THRESHOLD_EPS = 1e-6     # "near a termination threshold"
+OBS_ATOL = 1e-5  # one-step observations, float32 port vs float64 reference
+THRESHOLD_EPS = 1e-6  # "near a termination threshold"
 MAX_NEAR_FRACTION = 0.01
 TIME_LIMIT = 500
 
@@ -142,28 +147,31 @@ def _make_port_state(jenv, env_id: str, states32: np.ndarray, times: np.ndarray)
 def _port_step_all(jenv, env_id: str, states32: np.ndarray, times: np.ndarray):
     """Step the port from every state with every action, in one jit(vmap) call."""
     n, n_act = len(states32), jenv.n_actions
-    batch = _make_port_state(jenv, env_id, np.repeat(states32, n_act, axis=0),
-                             np.repeat(times, n_act))
+    batch = _make_port_state(
+        jenv, env_id, np.repeat(states32, n_act, axis=0), np.repeat(times, n_act)
+    )
     for f in FIELDS[env_id]:
         assert getattr(batch, f).dtype == jnp.float32
     actions = jnp.asarray(np.tile(np.arange(n_act), n), jnp.int32)
     keys = jax.random.split(jax.random.PRNGKey(1), n * n_act)
     obs, ns, rew, term = jax.jit(jax.vmap(jenv.step))(keys, batch, actions)
-    next_state = np.stack([np.asarray(getattr(ns, f), np.float64) for f in FIELDS[env_id]],
-                          axis=-1)
-    return (np.asarray(obs).reshape(n, n_act, -1),
-            np.asarray(rew).reshape(n, n_act),
-            np.asarray(term).reshape(n, n_act),
-            next_state.reshape(n, n_act, 4),
-            np.asarray(ns.time).reshape(n, n_act))
+    next_state = np.stack([np.asarray(getattr(ns, f), np.float64) for f in FIELDS[env_id]], axis=-1)
+    return (
+        np.asarray(obs).reshape(n, n_act, -1),
+        np.asarray(rew).reshape(n, n_act),
+        np.asarray(term).reshape(n, n_act),
+        next_state.reshape(n, n_act, 4),
+        np.asarray(ns.time).reshape(n, n_act),
+    )
 
 
 def _near_threshold(env_id: str, next_state: np.ndarray) -> np.ndarray:
     """Next states within THRESHOLD_EPS of a termination threshold."""
     if env_id == "CartPole-v1":
         x, theta = next_state[..., 0], next_state[..., 2]
-        return ((np.abs(np.abs(x) - CARTPOLE_X_THRESHOLD) < THRESHOLD_EPS)
-                | (np.abs(np.abs(theta) - CARTPOLE_THETA_THRESHOLD) < THRESHOLD_EPS))
+        return (np.abs(np.abs(x) - CARTPOLE_X_THRESHOLD) < THRESHOLD_EPS) | (
+            np.abs(np.abs(theta) - CARTPOLE_THETA_THRESHOLD) < THRESHOLD_EPS
+        )
     a1, a2 = next_state[..., 0], next_state[..., 1]
     height = -np.cos(a1) - np.cos(a1 + a2)
     return np.abs(height - 1.0) < THRESHOLD_EPS
@@ -178,8 +186,9 @@ DYNAMICS_CASES = [
 ]
 
 
-@pytest.mark.parametrize("env_id,rollouts,min_terminal", DYNAMICS_CASES,
-                         ids=[c[0] for c in DYNAMICS_CASES])
+@pytest.mark.parametrize(
+    "env_id,rollouts,min_terminal", DYNAMICS_CASES, ids=[c[0] for c in DYNAMICS_CASES]
+)
 def test_one_step_dynamics_match_gymnasium(env_id, rollouts, min_terminal):
     jenv = make_jax_env(env_id)
     gym_env = gym.make(env_id)
@@ -208,7 +217,8 @@ def test_one_step_dynamics_match_gymnasium(env_id, rollouts, min_terminal):
     worst = np.unravel_index(int(obs_err.argmax()), obs_err.shape)
     assert max_err < OBS_ATOL, (
         f"{env_id}: max |obs_port - obs_gym| = {max_err:.3g} at state {states32[worst[0]]!r}, "
-        f"action {worst[1]}, obs component {worst[2]}")
+        f"action {worst[1]}, obs component {worst[2]}"
+    )
 
     # rewards and termination: exactly, away from the thresholds
     near = _near_threshold(env_id, g_next) | _near_threshold(env_id, p_next)
@@ -221,12 +231,14 @@ def test_one_step_dynamics_match_gymnasium(env_id, rollouts, min_terminal):
     bad_term = np.argwhere((p_term != g_term) & keep)
     assert len(bad_term) == 0, (
         f"{env_id}: termination differs on {len(bad_term)} transitions, first: state "
-        f"{states32[bad_term[0][0]]!r}, action {bad_term[0][1]}, gym {g_term[tuple(bad_term[0])]}")
+        f"{states32[bad_term[0][0]]!r}, action {bad_term[0][1]}, gym {g_term[tuple(bad_term[0])]}"
+    )
     bad_rew = np.argwhere((p_rew.astype(np.float64) != g_rew) & keep)
     assert len(bad_rew) == 0, (
         f"{env_id}: reward differs on {len(bad_rew)} transitions, first: state "
         f"{states32[bad_rew[0][0]]!r}, action {bad_rew[0][1]}: port "
-        f"{p_rew[tuple(bad_rew[0])]} vs gym {g_rew[tuple(bad_rew[0])]}")
+        f"{p_rew[tuple(bad_rew[0])]} vs gym {g_rew[tuple(bad_rew[0])]}"
+    )
 
     # the comparison must have seen both outcomes, or "termination agrees" says little
     n_term = int((g_term & keep).sum())
@@ -241,10 +253,12 @@ def test_one_step_dynamics_match_gymnasium(env_id, rollouts, min_terminal):
             assert int((keep & (side * x > CARTPOLE_X_THRESHOLD)).sum()) >= 10
             assert int((keep & (side * theta > CARTPOLE_THETA_THRESHOLD)).sum()) >= 10
 
-    print(f"\n{env_id}: {len(states)} states x {n_actions} actions = {n_total} transitions, "
-          f"{sum(c[2] for c in collected)} episode ends by termination in the rollouts, "
-          f"{n_term} terminating transitions compared, max obs err {max_err:.3g} "
-          f"(per component {obs_err.max(axis=(0, 1))}), {n_near} near-threshold excluded")
+    print(
+        f"\n{env_id}: {len(states)} states x {n_actions} actions = {n_total} transitions, "
+        f"{sum(c[2] for c in collected)} episode ends by termination in the rollouts, "
+        f"{n_term} terminating transitions compared, max obs err {max_err:.3g} "
+        f"(per component {obs_err.max(axis=(0, 1))}), {n_near} near-threshold excluded"
+    )
 
 
 # Uniform boxes over (and for CartPole's velocities, beyond) everything an episode visits;
@@ -274,9 +288,10 @@ def test_dynamics_formulas_match_gymnasium_in_float64_on_the_whole_state_box(env
     with jax.enable_x64(True):
         cls = _state_class(jenv)
         S = np.repeat(states, n_act, axis=0)
-        batch = cls(**{f: jnp.asarray(S[:, j], jnp.float64)
-                       for j, f in enumerate(FIELDS[env_id])},
-                    time=jnp.zeros(n * n_act, jnp.int32))
+        batch = cls(
+            **{f: jnp.asarray(S[:, j], jnp.float64) for j, f in enumerate(FIELDS[env_id])},
+            time=jnp.zeros(n * n_act, jnp.int32),
+        )
         actions = jnp.asarray(np.tile(np.arange(n_act), n), jnp.int32)
         keys = jax.random.split(jax.random.PRNGKey(1), n * n_act)
         _, ns, p_rew, p_term = jax.jit(jax.vmap(jenv.step))(keys, batch, actions)
@@ -290,15 +305,20 @@ def test_dynamics_formulas_match_gymnasium_in_float64_on_the_whole_state_box(env
         # angles are wrapped to [-pi, pi]; exactly at the edge gymnasium keeps +pi where
         # gymnax maps it to -pi (the same angle): only there compare modulo 2 pi
         edge = np.abs(g_next[..., :2]) > math.pi - 1e-9
-        diff[..., :2] = np.where(edge, (diff[..., :2] + math.pi) % (2 * math.pi) - math.pi,
-                                 diff[..., :2])
-        speed_clipped = np.isclose(np.abs(g_next[..., 2:]), [4 * math.pi, 9 * math.pi],
-                                   rtol=0, atol=1e-12)
+        diff[..., :2] = np.where(
+            edge, (diff[..., :2] + math.pi) % (2 * math.pi) - math.pi, diff[..., :2]
+        )
+        speed_clipped = np.isclose(
+            np.abs(g_next[..., 2:]), [4 * math.pi, 9 * math.pi], rtol=0, atol=1e-12
+        )
         assert speed_clipped[..., 0].sum() > 100 and speed_clipped[..., 1].sum() > 100
         # angles that crossed +-pi during the step (so were wrapped)
         before, after = states[:, None, :2], g_next[..., :2]
-        crossed = (np.abs(before) > math.pi / 2) & (np.abs(after) > math.pi / 2) & (
-            np.sign(before) != np.sign(after))
+        crossed = (
+            (np.abs(before) > math.pi / 2)
+            & (np.abs(after) > math.pi / 2)
+            & (np.sign(before) != np.sign(after))
+        )
         assert crossed.sum() > 100
     max_diff = float(np.abs(diff).max())
     assert max_diff < 1e-9, f"{env_id}: float64 port vs gymnasium next state differ by {max_diff}"
@@ -308,8 +328,10 @@ def test_dynamics_formulas_match_gymnasium_in_float64_on_the_whole_state_box(env
     np.testing.assert_array_equal(p_term[~near], g_term[~near])
     np.testing.assert_array_equal(p_rew[~near], g_rew[~near])
     assert 0 < g_term.sum() < g_term.size
-    print(f"\n{env_id}: float64 port vs gymnasium on {n} x {n_act} box states: "
-          f"max next-state diff {max_diff:.3g}, {int(g_term.sum())} terminating")
+    print(
+        f"\n{env_id}: float64 port vs gymnasium on {n} x {n_act} box states: "
+        f"max next-state diff {max_diff:.3g}, {int(g_term.sum())} terminating"
+    )
 
 
 # --- time limit / truncation --------------------------------------------------------------
@@ -330,8 +352,9 @@ def _cartpole_upright_np(s):
 
 
 def _cartpole_upright_jax(state):
-    return (state.theta + 0.5 * state.theta_dot + 0.05 * state.x + 0.1 * state.x_dot
-            > 0).astype(jnp.int32)
+    return (state.theta + 0.5 * state.theta_dot + 0.05 * state.x + 0.1 * state.x_dot > 0).astype(
+        jnp.int32
+    )
 
 
 # (env_id, gymnasium policy(state) -> action, port policy(state) -> action, reset seed)
@@ -342,8 +365,9 @@ TRUNCATION_CASES = [
 ]
 
 
-@pytest.mark.parametrize("env_id,gym_policy,port_policy,seed", TRUNCATION_CASES,
-                         ids=[c[0] for c in TRUNCATION_CASES])
+@pytest.mark.parametrize(
+    "env_id,gym_policy,port_policy,seed", TRUNCATION_CASES, ids=[c[0] for c in TRUNCATION_CASES]
+)
 def test_truncation_at_500_and_port_does_not_terminate(env_id, gym_policy, port_policy, seed):
     env = gym.make(env_id)
     env.reset(seed=seed)
@@ -373,7 +397,8 @@ def test_truncation_at_500_and_port_does_not_terminate(env_id, gym_policy, port_
     final, (p_obs, p_rew, p_term) = jax.jit(lambda s, k: jax.lax.scan(body, s, k))(start, keys)
     p_term = np.asarray(p_term)
     assert not p_term[:TIME_LIMIT].any(), (
-        f"{env_id}: port terminated at step {int(np.argmax(p_term)) + 1}, within {TIME_LIMIT}")
+        f"{env_id}: port terminated at step {int(np.argmax(p_term)) + 1}, within {TIME_LIMIT}"
+    )
     # the adapter neither truncates nor resets: still running, counter past the limit
     assert not p_term.any()
     assert int(final.time) == n_steps
@@ -395,8 +420,10 @@ def _gym_obs_formula(env_id: str, s: np.ndarray) -> np.ndarray:
     """Gymnasium's observation of state s (cartpole.py: the state; acrobot.py: _get_ob)."""
     if env_id == "CartPole-v1":
         return np.array(s, dtype=np.float32)
-    return np.array([math.cos(s[0]), math.sin(s[0]), math.cos(s[1]), math.sin(s[1]),
-                     s[2], s[3]], dtype=np.float32)
+    return np.array(
+        [math.cos(s[0]), math.sin(s[0]), math.cos(s[1]), math.sin(s[1]), s[2], s[3]],
+        dtype=np.float32,
+    )
 
 
 @pytest.mark.parametrize("env_id", ["CartPole-v1", "Acrobot-v1"])

@@ -20,8 +20,7 @@ def test_dueling_aggregation_formula(aggregation):
     else:  # max-aggregated advantages peak at 0: max_a Q = V
         np.testing.assert_allclose(q.max(1), v[:, 0], atol=1e-5)
     # the aggregations really differ on the same streams
-    other = aggregate(jnp.asarray(v), jnp.asarray(a), "max" if aggregation == "mean" else
-                      "mean")
+    other = aggregate(jnp.asarray(v), jnp.asarray(a), "max" if aggregation == "mean" else "mean")
     assert np.abs(np.asarray(other) - q).max() > 1e-4
 
 
@@ -29,14 +28,23 @@ def test_dueling_shapes_follow_spec():
     net = DuelingQNetwork(hidden_dim=64, n_actions=2, aggregation="mean")
     p = net.init(jax.random.PRNGKey(0), jnp.zeros((1, 4)))["params"]
     shapes = {k: v["kernel"].shape for k, v in p.items()}
-    assert shapes == {"torso1": (4, 64), "torso2": (64, 64), "value1": (64, 32),
-                      "value_out": (32, 1), "adv1": (64, 32), "adv_out": (32, 2)}
+    assert shapes == {
+        "torso1": (4, 64),
+        "torso2": (64, 64),
+        "value1": (64, 32),
+        "value_out": (32, 1),
+        "adv1": (64, 32),
+        "adv_out": (32, 2),
+    }
 
 
 def test_policy_and_value_shapes_and_torch_init():
     pi = policy_network(128, 3).init(jax.random.PRNGKey(0), jnp.zeros((1, 6)))["params"]
-    assert [pi[k]["kernel"].shape for k in ("fc1", "fc2", "out")] == [(6, 128), (128, 128),
-                                                                      (128, 3)]
+    assert [pi[k]["kernel"].shape for k in ("fc1", "fc2", "out")] == [
+        (6, 128),
+        (128, 128),
+        (128, 3),
+    ]
     v = value_network(128).init(jax.random.PRNGKey(0), jnp.zeros((1, 6)))["params"]
     assert v["out"]["kernel"].shape == (128, 1)
     # PyTorch nn.Linear init: U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weights and biases.

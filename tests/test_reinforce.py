@@ -39,9 +39,12 @@ def test_standardise_uses_unbiased_std_and_skips_single_step():
 def _traj(key, T=6, n=4):
     k1, k2, k3 = jax.random.split(key, 3)
     mask = (jnp.arange(T) < n).astype(jnp.float32)
-    return reinforce.Trajectory(jax.random.normal(k1, (T, 3)),
-                                jax.random.randint(k2, (T,), 0, 2),
-                                jax.random.normal(k3, (T,)) * mask, mask)
+    return reinforce.Trajectory(
+        jax.random.normal(k1, (T, 3)),
+        jax.random.randint(k2, (T,), 0, 2),
+        jax.random.normal(k3, (T,)) * mask,
+        mask,
+    )
 
 
 def test_policy_loss_and_advantage_with_fixed_baseline():
@@ -67,8 +70,13 @@ def test_policy_loss_and_advantage_with_fixed_baseline():
     # V is held fixed: the policy gradient does not reach the value network.
     hp = reinforce.ReinforceHyper(jnp.float32(1e-2), jnp.float32(1e-2), jnp.float32(0.9))
     new, _ = reinforce.policy_update(STATIC, state, traj, hp)
-    assert all(jax.tree.leaves(jax.tree.map(lambda x, y: bool(jnp.array_equal(x, y)),
-                                            new.value_params, state.value_params)))
+    assert all(
+        jax.tree.leaves(
+            jax.tree.map(
+                lambda x, y: bool(jnp.array_equal(x, y)), new.value_params, state.value_params
+            )
+        )
+    )
 
 
 def test_td0_target_and_truncation_bootstrap():
@@ -77,15 +85,23 @@ def test_td0_target_and_truncation_bootstrap():
     s, s2 = jnp.ones(3), -jnp.ones(3)
     v = lambda p, x: float(STATIC.value.apply(p, x[None])[0, 0])  # noqa: E731
     for terminated, target in [(0.0, 0.5 + 0.9 * v(state.value_params, s2)), (1.0, 0.5)]:
-        _, loss = reinforce.td0_update(STATIC, state, s, jnp.float32(0.5), s2,
-                                       jnp.float32(terminated), hp)
-        np.testing.assert_allclose(float(loss), (v(state.value_params, s) - target) ** 2,
-                                   rtol=1e-5)
+        _, loss = reinforce.td0_update(
+            STATIC, state, s, jnp.float32(0.5), s2, jnp.float32(terminated), hp
+        )
+        np.testing.assert_allclose(float(loss), (v(state.value_params, s) - target) ** 2, rtol=1e-5)
 
 
 def _run(env, baseline, episodes, seeds=(0, 1), **kw):
-    cfg = make_config("reinforce", env=env, baseline=baseline, hidden_dim=16,
-                      episodes=episodes, seeds=len(seeds), eval_episodes=0, **kw)
+    cfg = make_config(
+        "reinforce",
+        env=env,
+        baseline=baseline,
+        hidden_dim=16,
+        episodes=episodes,
+        seeds=len(seeds),
+        eval_episodes=0,
+        **kw,
+    )
     pop = Population([cfg] * len(seeds), list(seeds))
     carry = pop.init()
     while bool(jnp.any(jax.vmap(pop.program.active)(carry))):
@@ -107,21 +123,24 @@ def test_value_updated_every_step_policy_once_per_episode():
 
 @pytest.mark.parametrize("baseline", ["none", "td0"])
 def test_probe_prefers_rewarded_action(baseline):
-    pop, carry = _run("probe/ActionReward-v0", baseline, episodes=300, lr_policy=1e-2,
-                      lr_value=1e-2)
+    pop, carry = _run(
+        "probe/ActionReward-v0", baseline, episodes=300, lr_policy=1e-2, lr_value=1e-2
+    )
     logits = jax.vmap(lambda p: pop.program.static.policy.apply(p, jnp.zeros((1, 1))))(
-        carry.agent.policy_params)
+        carry.agent.policy_params
+    )
     p_rewarded = np.asarray(jax.nn.softmax(logits, -1))[:, 0, 1]
     assert np.all(p_rewarded > 0.9), p_rewarded
     if baseline == "td0":  # V(0) -> E[r] under the (mostly rewarded) policy, between 0 and 1
         v = jax.vmap(lambda p: pop.program.static.value.apply(p, jnp.zeros((1, 1))))(
-            carry.agent.value_params)
+            carry.agent.value_params
+        )
         assert np.all((np.asarray(v) > 0.5) & (np.asarray(v) < 1.05))
 
 
 def test_probe_two_step_value_learns_discounting():
-    pop, carry = _run("probe/TwoStepDiscount-v0", "td0", episodes=400, lr_value=1e-2,
-                      gamma=0.9)
+    pop, carry = _run("probe/TwoStepDiscount-v0", "td0", episodes=400, lr_value=1e-2, gamma=0.9)
     v = jax.vmap(lambda p: pop.program.static.value.apply(p, jnp.array([[0.0], [1.0]])))(
-        carry.agent.value_params)
+        carry.agent.value_params
+    )
     np.testing.assert_allclose(np.asarray(v)[:, :, 0], [[0.9, 1.0]] * 2, atol=0.05)

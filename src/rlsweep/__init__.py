@@ -24,6 +24,16 @@ from rlsweep.experiment import RunResult, load_run, run_experiment, save_run, tr
 __version__ = "0.1.0"
 
 __all__ = [
-    "BaseConfig", "ConfigError", "DQNConfig", "ReinforceConfig", "RunResult", "from_dict",
-    "load_run", "load_toml", "make_config", "run_experiment", "save_run", "train",
+    "BaseConfig",
+    "ConfigError",
+    "DQNConfig",
+    "ReinforceConfig",
+    "RunResult",
+    "from_dict",
+    "load_run",
+    "load_toml",
+    "make_config",
+    "run_experiment",
+    "save_run",
+    "train",
 ]

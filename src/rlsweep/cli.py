@@ -36,15 +36,19 @@ def _add_config_options(p: argparse.ArgumentParser) -> None:
     common = p.add_argument_group("run")
     hyper = p.add_argument_group("hyperparameters (SPEC section 1)")
     for name, (f, algos) in _config_fields().items():
-        group = common if name in ("env", "seeds", "seed", "episodes", "eval_episodes") \
-            else hyper
+        group = common if name in ("env", "seeds", "seed", "episodes", "eval_episodes") else hyper
         kind = {"int": int, "float": float, "str": str}[f.type]
         only = "" if len(algos) == len(CONFIG_CLASSES) else f" [{'/'.join(algos)}]"
         md = f.metadata
-        group.add_argument(_opt(name), dest=name, type=kind, default=None,
-                           choices=md.get("choices"), metavar=None if md.get("choices")
-                           else name.upper(),
-                           help=f"{md['help']} (default: {f.default}){only}")
+        group.add_argument(
+            _opt(name),
+            dest=name,
+            type=kind,
+            default=None,
+            choices=md.get("choices"),
+            metavar=None if md.get("choices") else name.upper(),
+            help=f"{md['help']} (default: {f.default}){only}",
+        )
 
 
 def _config_from_args(args: argparse.Namespace):
@@ -73,8 +77,9 @@ def _config_from_args(args: argparse.Namespace):
         if value is None:
             continue
         if name not in names:
-            raise ConfigError(f"{_opt(name)} does not apply to algo {algo!r} "
-                              f"(it is a {'/'.join(algos)} option)")
+            raise ConfigError(
+                f"{_opt(name)} does not apply to algo {algo!r} (it is a {'/'.join(algos)} option)"
+            )
         given[name] = value
     return from_dict({**base, "algo": algo, **given}, source=source)
 
@@ -90,8 +95,10 @@ class _StopFlag:
             if self.requested:
                 raise KeyboardInterrupt
             self.requested = True
-            print("\nrlsweep: stopping after the current chunk (press Ctrl-C again to abort)",
-                  file=sys.stderr)
+            print(
+                "\nrlsweep: stopping after the current chunk (press Ctrl-C again to abort)",
+                file=sys.stderr,
+            )
 
         signal.signal(signal.SIGINT, handler)
         signal.signal(signal.SIGTERM, handler)
@@ -107,26 +114,38 @@ def cmd_train(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs") / default_run_name(cfg)
     stop = _StopFlag()
     stop.install()
-    result = run_experiment(cfg, out, overwrite=args.overwrite, progress=not args.quiet,
-                            tensorboard=args.tensorboard, should_stop=stop)
+    result = run_experiment(
+        cfg,
+        out,
+        overwrite=args.overwrite,
+        progress=not args.quiet,
+        tensorboard=args.tensorboard,
+        should_stop=stop,
+    )
     s = result.summary
     n = s["last_n"]
     status = "finished" if result.complete else "STOPPED before the end (partial results)"
     print(f"{cfg.label}: {status}; run folder {out}")
     if s.get(f"mean_return_last{n}") is not None:
-        print(f"  mean return, last {n} episodes: {s[f'mean_return_last{n}']:.2f} "
-              f"± {s[f'std_return_last{n}']:.2f} (std across {len(result.seeds)} seeds)")
+        print(
+            f"  mean return, last {n} episodes: {s[f'mean_return_last{n}']:.2f} "
+            f"± {s[f'std_return_last{n}']:.2f} (std across {len(result.seeds)} seeds)"
+        )
     if s.get("mean_regret") is not None:
         print(f"  regret: {s['mean_regret']:.0f} ± {s['std_regret']:.0f}")
     if s.get("eval"):
         e = s["eval"]
-        print(f"  greedy evaluation in Gymnasium ({e['episodes_per_seed']} episodes x seed): "
-              f"{e['mean_return']:.2f} ± {e['std_return']:.2f}")
+        print(
+            f"  greedy evaluation in Gymnasium ({e['episodes_per_seed']} episodes x seed): "
+            f"{e['mean_return']:.2f} ± {e['std_return']:.2f}"
+        )
     if s.get("diverged_seeds"):
         print(f"  diverged seeds (left out of the statistics): {s['diverged_seeds']}")
     if s.get("env_steps_per_s"):
-        print(f"  {s['env_steps']:,} env steps in {s['train_time_s']:.1f} s "
-              f"({s['env_steps_per_s']:,.0f} steps/s; compile {s['compile_time_s']:.1f} s)")
+        print(
+            f"  {s['env_steps']:,} env steps in {s['train_time_s']:.1f} s "
+            f"({s['env_steps_per_s']:,.0f} steps/s; compile {s['compile_time_s']:.1f} s)"
+        )
     return 0 if result.complete else 130
 
 
@@ -142,29 +161,43 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="rlsweep", description=(
-        "Train, compare and tune RL agents on many seeds at once (one compiled JAX "
-        "program per population)."))
+    p = argparse.ArgumentParser(
+        prog="rlsweep",
+        description=(
+            "Train, compare and tune RL agents on many seeds at once (one compiled JAX "
+            "program per population)."
+        ),
+    )
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    t = sub.add_parser("train", help="train one configuration on N seeds",
-                       description="Train one agent variant on N seeds at once and write a "
-                                   "run folder (config, per-episode CSV, summary, "
-                                   "parameters, curve).")
+    t = sub.add_parser(
+        "train",
+        help="train one configuration on N seeds",
+        description="Train one agent variant on N seeds at once and write a "
+        "run folder (config, per-episode CSV, summary, "
+        "parameters, curve).",
+    )
     t.add_argument("--algo", choices=sorted(CONFIG_CLASSES), help="dqn or reinforce")
-    t.add_argument("--config", metavar="FILE.toml", help="configuration file (keys as the "
-                   "options, e.g. lr = 0.003); options given here override it")
-    t.add_argument("--out", metavar="DIR", help="run folder (default runs/<env>_<variant>_"
-                   "<config hash>)")
+    t.add_argument(
+        "--config",
+        metavar="FILE.toml",
+        help="configuration file (keys as the "
+        "options, e.g. lr = 0.003); options given here override it",
+    )
+    t.add_argument(
+        "--out", metavar="DIR", help="run folder (default runs/<env>_<variant>_<config hash>)"
+    )
     t.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
     t.add_argument("--tensorboard", metavar="DIR", help="also write TensorBoard event files")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_config_options(t)
     t.set_defaults(func=cmd_train)
 
-    pl = sub.add_parser("plot", help="plot return against episode for runs",
-                        description="Mean across seeds with a shaded ±1 std band, one line "
-                                    "per run, saved as PNG.")
+    pl = sub.add_parser(
+        "plot",
+        help="plot return against episode for runs",
+        description="Mean across seeds with a shaded ±1 std band, one line per run, saved as PNG.",
+    )
     pl.add_argument("runs", nargs="+", metavar="RUN", help="run folders")
     pl.add_argument("--out", default="curves.png", help="PNG file (default curves.png)")
     pl.add_argument("--title", default=None)

@@ -13,24 +13,41 @@ import difflib
 import hashlib
 import json
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
 import tomli_w
+import tomllib
 
 
 class ConfigError(ValueError):
     """A configuration value that cannot be used. The message is one line for the user."""
 
 
-def _f(default: Any, kind: str, help: str, *, choices: tuple | None = None,
-       low: float | None = None, high: float | None = None,
-       low_open: bool = False, high_open: bool = False) -> Any:
-    return field(default=default, metadata=dict(kind=kind, help=help, choices=choices,
-                                                 low=low, high=high, low_open=low_open,
-                                                 high_open=high_open))
+def _f(
+    default: Any,
+    kind: str,
+    help: str,
+    *,
+    choices: tuple | None = None,
+    low: float | None = None,
+    high: float | None = None,
+    low_open: bool = False,
+    high_open: bool = False,
+) -> Any:
+    return field(
+        default=default,
+        metadata=dict(
+            kind=kind,
+            help=help,
+            choices=choices,
+            low=low,
+            high=high,
+            low_open=low_open,
+            high_open=high_open,
+        ),
+    )
 
 
 @dataclass(frozen=True)
@@ -46,8 +63,12 @@ class BaseConfig:
     max_steps: int = _f(500, "static", "step limit per episode (truncation)", low=1)
     hidden_dim: int = _f(128, "static", "hidden layer width H", low=2)
     gamma: float = _f(0.99, "traced", "discount factor", low=0.0, high=1.0, low_open=True)
-    eval_episodes: int = _f(20, "static", "greedy evaluation episodes per seed in Gymnasium "
-                            "after training (0 disables)", low=0)
+    eval_episodes: int = _f(
+        20,
+        "static",
+        "greedy evaluation episodes per seed in Gymnasium after training (0 disables)",
+        low=0,
+    )
 
     # ----------------------------------------------------------------------------------
     @classmethod
@@ -72,14 +93,17 @@ class BaseConfig:
     def static_key(self) -> tuple:
         """Fields that fix the compiled program; members sharing it can share one program."""
         return (self.algo,) + tuple(
-            (f.name, getattr(self, f.name)) for f in dataclasses.fields(self)
-            if f.metadata["kind"] == "static" and f.name not in ("seeds", "seed",
-                                                                  "eval_episodes")
+            (f.name, getattr(self, f.name))
+            for f in dataclasses.fields(self)
+            if f.metadata["kind"] == "static" and f.name not in ("seeds", "seed", "eval_episodes")
         )
 
     def traced_values(self) -> dict[str, float]:
-        return {f.name: float(getattr(self, f.name)) for f in dataclasses.fields(self)
-                if f.metadata["kind"] == "traced"}
+        return {
+            f.name: float(getattr(self, f.name))
+            for f in dataclasses.fields(self)
+            if f.metadata["kind"] == "traced"
+        }
 
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {"algo": self.algo}
@@ -112,27 +136,43 @@ class DQNConfig(BaseConfig):
 
     algo: ClassVar[str] = "dqn"
 
-    aggregation: str = _f("mean", "static", "advantage aggregation: mean (Type-1) or max "
-                          "(Type-2)", choices=("mean", "max"))
+    aggregation: str = _f(
+        "mean",
+        "static",
+        "advantage aggregation: mean (Type-1) or max (Type-2)",
+        choices=("mean", "max"),
+    )
     lr: float = _f(1e-3, "traced", "Adam learning rate", low=0.0, low_open=True)
     batch_size: int = _f(64, "static", "minibatch size", low=1)
     buffer_size: int = _f(10_000, "static", "replay buffer capacity", low=1)
     epsilon_start: float = _f(1.0, "traced", "initial exploration rate", low=0.0, high=1.0)
     epsilon_min: float = _f(0.01, "traced", "exploration floor", low=0.0, high=1.0)
-    epsilon_decay: float = _f(0.995, "traced", "epsilon multiplier after every gradient "
-                              "update", low=0.0, high=1.0, low_open=True)
-    target_update: int = _f(10, "traced", "hard target copy every this many gradient "
-                            "updates", low=1)
-    train_freq: int = _f(1, "traced", "one gradient update every this many environment "
-                         "steps (the report: 1)", low=1)
+    epsilon_decay: float = _f(
+        0.995,
+        "traced",
+        "epsilon multiplier after every gradient update",
+        low=0.0,
+        high=1.0,
+        low_open=True,
+    )
+    target_update: int = _f(
+        10, "traced", "hard target copy every this many gradient updates", low=1
+    )
+    train_freq: int = _f(
+        1, "traced", "one gradient update every this many environment steps (the report: 1)", low=1
+    )
 
     def _validate_extra(self) -> None:
         if self.batch_size > self.buffer_size:
-            raise ConfigError(f"batch_size={self.batch_size} is larger than buffer_size="
-                              f"{self.buffer_size}; batch_size must be <= buffer_size")
+            raise ConfigError(
+                f"batch_size={self.batch_size} is larger than buffer_size="
+                f"{self.buffer_size}; batch_size must be <= buffer_size"
+            )
         if self.epsilon_min > self.epsilon_start:
-            raise ConfigError(f"epsilon_min={self.epsilon_min} is above epsilon_start="
-                              f"{self.epsilon_start}; need epsilon_min <= epsilon_start")
+            raise ConfigError(
+                f"epsilon_min={self.epsilon_min} is above epsilon_start="
+                f"{self.epsilon_start}; need epsilon_min <= epsilon_start"
+            )
 
     @property
     def variant(self) -> str:
@@ -145,12 +185,18 @@ class ReinforceConfig(BaseConfig):
 
     algo: ClassVar[str] = "reinforce"
 
-    baseline: str = _f("none", "static", "value baseline: none or td0 (V trained by TD(0) "
-                       "after every step)", choices=("none", "td0"))
-    lr_policy: float = _f(1e-3, "traced", "Adam learning rate of the policy", low=0.0,
-                          low_open=True)
-    lr_value: float = _f(1e-3, "traced", "Adam learning rate of the value baseline",
-                         low=0.0, low_open=True)
+    baseline: str = _f(
+        "none",
+        "static",
+        "value baseline: none or td0 (V trained by TD(0) after every step)",
+        choices=("none", "td0"),
+    )
+    lr_policy: float = _f(
+        1e-3, "traced", "Adam learning rate of the policy", low=0.0, low_open=True
+    )
+    lr_value: float = _f(
+        1e-3, "traced", "Adam learning rate of the value baseline", low=0.0, low_open=True
+    )
 
     @property
     def variant(self) -> str:
@@ -217,8 +263,12 @@ def from_dict(data: dict[str, Any], *, source: str = "configuration") -> BaseCon
             raise ConfigError(msg)
     # TOML and JSON give ints where a float is meant (lr = 1): accept them as floats.
     for f in dataclasses.fields(cls):
-        if f.name in data and f.type == "float" and isinstance(data[f.name], int) \
-                and not isinstance(data[f.name], bool):
+        if (
+            f.name in data
+            and f.type == "float"
+            and isinstance(data[f.name], int)
+            and not isinstance(data[f.name], bool)
+        ):
             data[f.name] = float(data[f.name])
     return cls(**data).validate()
 
@@ -240,8 +290,9 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         data = data["config"]
     for key, value in data.items():
         if isinstance(value, dict):
-            raise ConfigError(f"config file {str(path)!r}: unexpected table [{key}]; "
-                              "write keys at the top level")
+            raise ConfigError(
+                f"config file {str(path)!r}: unexpected table [{key}]; write keys at the top level"
+            )
     return data
 
 

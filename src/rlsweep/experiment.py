@@ -21,9 +21,10 @@ import os
 import platform
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -76,14 +77,25 @@ def machine_info() -> dict[str, Any]:
     import jax
 
     dev = jax.devices()[0]
-    return {"backend": jax.default_backend(), "device": dev.device_kind,
-            "device_count": jax.device_count(), "cpu_count": os.cpu_count(),
-            "platform": platform.platform(), "processor": platform.processor()}
+    return {
+        "backend": jax.default_backend(),
+        "device": dev.device_kind,
+        "device_count": jax.device_count(),
+        "cpu_count": os.cpu_count(),
+        "platform": platform.platform(),
+        "processor": platform.processor(),
+    }
 
 
-def train(config: BaseConfig, *, progress: bool = False, tensorboard: str | Path | None = None,
-          should_stop: Callable[[], bool] | None = None, evaluate: bool = True,
-          chunk_seconds: float = 1.0) -> RunResult:
+def train(
+    config: BaseConfig,
+    *,
+    progress: bool = False,
+    tensorboard: str | Path | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    evaluate: bool = True,
+    chunk_seconds: float = 1.0,
+) -> RunResult:
     """Train ``config`` on seeds ``config.seed .. config.seed + config.seeds - 1`` at once.
 
     One compiled program trains every seed (vmapped); the final greedy policies are then
@@ -109,8 +121,11 @@ def train(config: BaseConfig, *, progress: bool = False, tensorboard: str | Path
         tb = TensorBoardLogger(tensorboard, seeds, default_run_name(config))
         callbacks.append(tb)
     try:
-        res = pop.run(on_chunk=(lambda info: [cb(info) for cb in callbacks]),
-                      should_stop=should_stop, chunk_seconds=chunk_seconds)
+        res = pop.run(
+            on_chunk=(lambda info: [cb(info) for cb in callbacks]),
+            should_stop=should_stop,
+            chunk_seconds=chunk_seconds,
+        )
     finally:
         if bar is not None:
             bar.close()
@@ -120,13 +135,28 @@ def train(config: BaseConfig, *, progress: bool = False, tensorboard: str | Path
     eval_returns, eval_time = None, 0.0
     if evaluate and config.eval_episodes > 0 and res.complete:
         eval_returns, eval_time = _evaluate(pop, res, config)
-    result = RunResult(config=config, seeds=seeds, returns=res.returns, lengths=res.lengths,
-                       end_steps=res.end_steps, metrics=res.metrics, params=params,
-                       eval_returns=eval_returns, summary={}, diverged=res.diverged)
-    result.summary = summarise(result, episodes_done=res.episodes_done,
-                               total_steps=res.total_steps, compile_time=res.compile_time_s,
-                               train_time=res.train_time_s, eval_time=eval_time,
-                               wall_time=time.perf_counter() - t_start, complete=res.complete)
+    result = RunResult(
+        config=config,
+        seeds=seeds,
+        returns=res.returns,
+        lengths=res.lengths,
+        end_steps=res.end_steps,
+        metrics=res.metrics,
+        params=params,
+        eval_returns=eval_returns,
+        summary={},
+        diverged=res.diverged,
+    )
+    result.summary = summarise(
+        result,
+        episodes_done=res.episodes_done,
+        total_steps=res.total_steps,
+        compile_time=res.compile_time_s,
+        train_time=res.train_time_s,
+        eval_time=eval_time,
+        wall_time=time.perf_counter() - t_start,
+        complete=res.complete,
+    )
     return result
 
 
@@ -140,14 +170,23 @@ def _evaluate(pop, res, config: BaseConfig) -> tuple[np.ndarray | None, float]:
     t0 = time.perf_counter()
     greedy = pop.greedy_fn()
     params = res.params
-    returns = evaluate_gymnasium(config.env, lambda obs: greedy(params, obs),
-                                 pop.seeds, config.eval_episodes)
+    returns = evaluate_gymnasium(
+        config.env, lambda obs: greedy(params, obs), pop.seeds, config.eval_episodes
+    )
     return returns, time.perf_counter() - t0
 
 
-def summarise(r: RunResult, *, episodes_done, total_steps, compile_time: float,
-              train_time: float, eval_time: float, wall_time: float,
-              complete: bool) -> dict[str, Any]:
+def summarise(
+    r: RunResult,
+    *,
+    episodes_done,
+    total_steps,
+    compile_time: float,
+    train_time: float,
+    eval_time: float,
+    wall_time: float,
+    complete: bool,
+) -> dict[str, Any]:
     cfg = r.config
     info = task_info(cfg.env)
     n_last = min(100, cfg.episodes)
@@ -155,10 +194,14 @@ def summarise(r: RunResult, *, episodes_done, total_steps, compile_time: float,
     reg = stats.regret(r.returns, info.g_max) if info.g_max is not None else None
     per_seed = []
     for i, s in enumerate(r.seeds):
-        row = {"seed": s, "episodes_done": int(episodes_done[i]),
-               "env_steps": int(total_steps[i]), "diverged": bool(r.diverged[i]),
-               f"mean_return_last{n_last}": float(last[i]),
-               "regret": None if reg is None else float(reg[i])}
+        row = {
+            "seed": s,
+            "episodes_done": int(episodes_done[i]),
+            "env_steps": int(total_steps[i]),
+            "diverged": bool(r.diverged[i]),
+            f"mean_return_last{n_last}": float(last[i]),
+            "regret": None if reg is None else float(reg[i]),
+        }
         if r.diverged[i]:
             row["diverged_at_episode"] = int(episodes_done[i]) + 1
         if r.eval_returns is not None:
@@ -169,9 +212,14 @@ def summarise(r: RunResult, *, episodes_done, total_steps, compile_time: float,
     env_steps = int(np.sum(total_steps))
     summary: dict[str, Any] = {
         "rlsweep_summary_version": 1,
-        "config_hash": cfg.config_hash(), "algo": cfg.algo, "env": cfg.env,
-        "variant": cfg.variant, "label": cfg.label, "seeds": r.seeds,
-        "episodes": cfg.episodes, "complete": complete,
+        "config_hash": cfg.config_hash(),
+        "algo": cfg.algo,
+        "env": cfg.env,
+        "variant": cfg.variant,
+        "label": cfg.label,
+        "seeds": r.seeds,
+        "episodes": cfg.episodes,
+        "complete": complete,
         "diverged_seeds": [s for s, d in zip(r.seeds, r.diverged) if d],
         "last_n": n_last,
         f"mean_return_last{n_last}": _mean(last[ok]),
@@ -180,15 +228,22 @@ def summarise(r: RunResult, *, episodes_done, total_steps, compile_time: float,
         "mean_regret": None if reg is None else _mean(reg[ok]),
         "std_regret": None if reg is None else _std(reg[ok]),
         "per_seed": per_seed,
-        "eval": None if r.eval_returns is None else {
-            "episodes_per_seed": int(r.eval_returns.shape[1]), "env": "gymnasium.make",
+        "eval": None
+        if r.eval_returns is None
+        else {
+            "episodes_per_seed": int(r.eval_returns.shape[1]),
+            "env": "gymnasium.make",
             "mean_return": float(r.eval_returns[ok].mean()) if ok.any() else None,
-            "std_return": float(r.eval_returns[ok].std()) if ok.any() else None},
+            "std_return": float(r.eval_returns[ok].std()) if ok.any() else None,
+        },
         "env_steps": env_steps,
-        "wall_time_s": wall_time, "compile_time_s": compile_time,
-        "train_time_s": train_time, "eval_time_s": eval_time,
+        "wall_time_s": wall_time,
+        "compile_time_s": compile_time,
+        "train_time_s": train_time,
+        "eval_time_s": eval_time,
         "env_steps_per_s": env_steps / train_time if train_time > 0 else None,
-        "versions": package_versions(), "machine": machine_info(),
+        "versions": package_versions(),
+        "machine": machine_info(),
     }
     return summary
 
@@ -224,8 +279,10 @@ def atomic_write(path: Path, data: bytes | str) -> None:
 
 
 def default_run_name(config: BaseConfig) -> str:
-    variant = {"dqn": f"dqn-{getattr(config, 'aggregation', '')}",
-               "reinforce": f"reinforce-{getattr(config, 'baseline', '')}"}[config.algo]
+    variant = {
+        "dqn": f"dqn-{getattr(config, 'aggregation', '')}",
+        "reinforce": f"reinforce-{getattr(config, 'baseline', '')}",
+    }[config.algo]
     env = config.env.replace("/", "_")
     return f"{env}_{variant}_{config.config_hash()}"
 
@@ -238,9 +295,16 @@ def episodes_csv(r: RunResult) -> str:
     for i, s in enumerate(r.seeds):
         n = int(r.summary["per_seed"][i]["episodes_done"])
         for e in range(n):
-            w.writerow([s, e + 1, repr(float(r.returns[i, e])), int(r.lengths[i, e]),
-                        int(r.end_steps[i, e]),
-                        *[repr(float(r.metrics[k][i, e])) for k in names]])
+            w.writerow(
+                [
+                    s,
+                    e + 1,
+                    repr(float(r.returns[i, e])),
+                    int(r.lengths[i, e]),
+                    int(r.end_steps[i, e]),
+                    *[repr(float(r.metrics[k][i, e])) for k in names],
+                ]
+            )
     return buf.getvalue()
 
 
@@ -289,8 +353,11 @@ def load_run(path: str | Path) -> RunResult:
     if not (path / "config.toml").is_file():
         raise ConfigError(f"{str(path)!r} is not a run folder (no config.toml)")
     config = from_dict(load_toml(path / "config.toml"), source=str(path / "config.toml"))
-    summary = json.loads((path / "summary.json").read_text()) \
-        if (path / "summary.json").is_file() else {"complete": False}
+    summary = (
+        json.loads((path / "summary.json").read_text())
+        if (path / "summary.json").is_file()
+        else {"complete": False}
+    )
     seeds = list(range(config.seed, config.seed + config.seeds))
     n_s, n_e = len(seeds), config.episodes
     returns = np.full((n_s, n_e), np.nan, np.float32)
@@ -299,8 +366,11 @@ def load_run(path: str | Path) -> RunResult:
     metrics: dict[str, np.ndarray] = {}
     with open(path / "episodes.csv", newline="") as f:
         reader = csv.DictReader(f)
-        names = [k for k in reader.fieldnames or []
-                 if k not in ("seed", "episode", "return", "length", "env_step")]
+        names = [
+            k
+            for k in reader.fieldnames or []
+            if k not in ("seed", "episode", "return", "length", "env_step")
+        ]
         metrics = {k: np.full((n_s, n_e), np.nan, np.float32) for k in names}
         for row in reader:
             i, e = seeds.index(int(row["seed"])), int(row["episode"]) - 1
@@ -318,13 +388,25 @@ def load_run(path: str | Path) -> RunResult:
         eval_returns = np.zeros((n_s, config.eval_episodes))
         with open(path / "eval.csv", newline="") as f:
             for row in csv.DictReader(f):
-                eval_returns[seeds.index(int(row["seed"])), int(row["episode"]) - 1] = \
-                    float(row["return"])
-    diverged = np.array([bool(p.get("diverged", False)) for p in summary.get("per_seed", [])]
-                        or [False] * n_s)
-    return RunResult(config=config, seeds=seeds, returns=returns, lengths=lengths,
-                     end_steps=end_steps, metrics=metrics, params=params,
-                     eval_returns=eval_returns, summary=summary, path=path, diverged=diverged)
+                eval_returns[seeds.index(int(row["seed"])), int(row["episode"]) - 1] = float(
+                    row["return"]
+                )
+    diverged = np.array(
+        [bool(p.get("diverged", False)) for p in summary.get("per_seed", [])] or [False] * n_s
+    )
+    return RunResult(
+        config=config,
+        seeds=seeds,
+        returns=returns,
+        lengths=lengths,
+        end_steps=end_steps,
+        metrics=metrics,
+        params=params,
+        eval_returns=eval_returns,
+        summary=summary,
+        path=path,
+        diverged=diverged,
+    )
 
 
 def is_finished_run(path: str | Path) -> bool:
@@ -332,8 +414,13 @@ def is_finished_run(path: str | Path) -> bool:
     return bool(summary and summary.get("complete"))
 
 
-def run_experiment(config: BaseConfig, out: str | Path | None = None, *,
-                   overwrite: bool = False, **train_kwargs: Any) -> RunResult:
+def run_experiment(
+    config: BaseConfig,
+    out: str | Path | None = None,
+    *,
+    overwrite: bool = False,
+    **train_kwargs: Any,
+) -> RunResult:
     """Train and save. ``out`` defaults to ``runs/<env>_<variant>_<config hash>``.
 
     A folder that already holds a finished run of the same configuration is reused (nothing
@@ -350,8 +437,10 @@ def run_experiment(config: BaseConfig, out: str | Path | None = None, *,
             overwrite = True  # a stopped run of this same configuration: train it again
     if out.exists() and any(out.iterdir()) and not overwrite:
         if (out / "config.toml").is_file() or (out / "summary.json").is_file():
-            raise ConfigError(f"--out {str(out)!r} already holds another run; choose another "
-                              "folder or pass --overwrite")
+            raise ConfigError(
+                f"--out {str(out)!r} already holds another run; choose another "
+                "folder or pass --overwrite"
+            )
         raise ConfigError(f"--out {str(out)!r} exists and is not empty; choose another folder")
     result = train(config, **train_kwargs)
     save_run(result, out, plot=result.complete)

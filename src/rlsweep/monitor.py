@@ -13,20 +13,30 @@ from rlsweep.engine.population import ChunkInfo
 class ProgressBar:
     """Episodes done (all seeds), mean recent return and environment steps per second."""
 
-    def __init__(self, total_episodes: int, description: str, enabled: bool = True,
-                 recent: int = 10):
+    def __init__(
+        self, total_episodes: int, description: str, enabled: bool = True, recent: int = 10
+    ):
         from tqdm.auto import tqdm
 
         self.recent = recent
-        self.bar = tqdm(total=total_episodes, desc=description, unit="ep",
-                        disable=not enabled, dynamic_ncols=True, file=sys.stderr,
-                        bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} ep "
-                                   "[{elapsed}<{remaining}{postfix}]")
+        self.bar = tqdm(
+            total=total_episodes,
+            desc=description,
+            unit="ep",
+            disable=not enabled,
+            dynamic_ncols=True,
+            file=sys.stderr,
+            bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} ep "
+            "[{elapsed}<{remaining}{postfix}]",
+        )
 
     def __call__(self, info: ChunkInfo) -> None:
         done = int(info.episodes_done.sum())
-        recent = [info.returns[m, max(0, k - self.recent):k].mean()
-                  for m, k in enumerate(info.episodes_done) if k > 0]
+        recent = [
+            info.returns[m, max(0, k - self.recent) : k].mean()
+            for m, k in enumerate(info.episodes_done)
+            if k > 0
+        ]
         sps = info.total_steps.sum() / max(info.elapsed_s, 1e-9)
         post = f"return={np.mean(recent):.1f}" if recent else "return=–"
         self.bar.set_postfix_str(f"{post}, {sps:,.0f} steps/s", refresh=False)
@@ -76,8 +86,8 @@ def read_tensorboard_scalars(path: str | Path) -> dict[str, list[tuple[int, floa
         data = f.read_bytes()
         pos = 0
         while pos + 12 <= len(data):
-            (length,) = struct.unpack("<Q", data[pos:pos + 8])
-            record = data[pos + 12:pos + 12 + length]
+            (length,) = struct.unpack("<Q", data[pos : pos + 8])
+            record = data[pos + 12 : pos + 12 + length]
             pos += 12 + length + 4
             event = event_pb2.Event()
             event.ParseFromString(record)

@@ -7,9 +7,9 @@ transfer to the same starting point.
 
 from __future__ import annotations
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import flax.linen as nn
 
 
 def _torch_uniform(fan_in: int):

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -23,12 +24,19 @@ def greedy_policy(config: BaseConfig, params: Any) -> Callable[[np.ndarray], int
 
     env = make_jax_env(config.env)
     if isinstance(config, DQNConfig):
-        static = dqn.DQNStatic(env.obs_dim, env.n_actions, config.hidden_dim,
-                               config.aggregation, config.batch_size, config.buffer_size)
+        static = dqn.DQNStatic(
+            env.obs_dim,
+            env.n_actions,
+            config.hidden_dim,
+            config.aggregation,
+            config.batch_size,
+            config.buffer_size,
+        )
         fn = jax.jit(lambda p, o: dqn.greedy_action(static, p, o))
     else:
-        static = reinforce.ReinforceStatic(env.obs_dim, env.n_actions, config.hidden_dim,
-                                           config.baseline == "td0")
+        static = reinforce.ReinforceStatic(
+            env.obs_dim, env.n_actions, config.hidden_dim, config.baseline == "td0"
+        )
         fn = jax.jit(lambda p, o: reinforce.greedy_action(static, p, o))
     params = jax.tree.map(jnp.asarray, params)
 

@@ -70,24 +70,31 @@ class Replay(struct.PyTreeNode):
 
 def init(key: jax.Array, static: DQNStatic, hp: DQNHyper) -> DQNState:
     params = static.network.init(key, jnp.zeros((1, static.obs_dim), jnp.float32))
-    return DQNState(params=params, target_params=params, opt_state=ADAM.init(params),
-                    epsilon=jnp.asarray(hp.epsilon_start, jnp.float32),
-                    n_updates=jnp.int32(0))
+    return DQNState(
+        params=params,
+        target_params=params,
+        opt_state=ADAM.init(params),
+        epsilon=jnp.asarray(hp.epsilon_start, jnp.float32),
+        n_updates=jnp.int32(0),
+    )
 
 
 def replay_init(static: DQNStatic) -> Replay:
     n, d = static.buffer_size, static.obs_dim
-    data = Transition(jnp.zeros((n, d), jnp.float32), jnp.zeros((n,), jnp.int32),
-                      jnp.zeros((n,), jnp.float32), jnp.zeros((n, d), jnp.float32),
-                      jnp.zeros((n,), jnp.float32))
+    data = Transition(
+        jnp.zeros((n, d), jnp.float32),
+        jnp.zeros((n,), jnp.int32),
+        jnp.zeros((n,), jnp.float32),
+        jnp.zeros((n, d), jnp.float32),
+        jnp.zeros((n,), jnp.float32),
+    )
     return Replay(data=data, size=jnp.int32(0), ptr=jnp.int32(0))
 
 
 def replay_add(buf: Replay, t: Transition) -> Replay:
     capacity = buf.data.reward.shape[0]
     data = jax.tree.map(lambda arr, x: arr.at[buf.ptr].set(x), buf.data, t)
-    return Replay(data=data, size=jnp.minimum(buf.size + 1, capacity),
-                  ptr=(buf.ptr + 1) % capacity)
+    return Replay(data=data, size=jnp.minimum(buf.size + 1, capacity), ptr=(buf.ptr + 1) % capacity)
 
 
 def replay_sample(buf: Replay, key: jax.Array, batch_size: int) -> Transition:
@@ -131,11 +138,17 @@ def update(static: DQNStatic, state: DQNState, batch: Transition, hp: DQNHyper):
     """One gradient step, then the hard target copy (every ``target_update`` updates),
     then ``epsilon <- max(epsilon * decay, epsilon_min)``. Returns (state, td_loss)."""
     loss, grads = jax.value_and_grad(td_loss, argnums=1)(
-        static, state.params, state.target_params, batch, hp.gamma)
+        static, state.params, state.target_params, batch, hp.gamma
+    )
     params, opt_state = adam_step(state.params, state.opt_state, grads, hp.lr)
     n_updates = state.n_updates + 1
     copy = crossed(state.n_updates, n_updates, hp.target_update)
     target_params = tree_select(copy, params, state.target_params)
     epsilon = jnp.maximum(state.epsilon * hp.epsilon_decay, hp.epsilon_min)
-    return DQNState(params=params, target_params=target_params, opt_state=opt_state,
-                    epsilon=epsilon, n_updates=n_updates), loss
+    return DQNState(
+        params=params,
+        target_params=target_params,
+        opt_state=opt_state,
+        epsilon=epsilon,
+        n_updates=n_updates,
+    ), loss

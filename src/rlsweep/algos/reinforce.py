@@ -75,8 +75,7 @@ def logits(static: ReinforceStatic, params, obs: jax.Array) -> jax.Array:
 
 def act(static: ReinforceStatic, state: ReinforceState, obs: jax.Array, key) -> jax.Array:
     """Sample a ~ pi(.|obs) for one observation [obs_dim]."""
-    return jax.random.categorical(key, logits(static, state.policy_params, obs)).astype(
-        jnp.int32)
+    return jax.random.categorical(key, logits(static, state.policy_params, obs)).astype(jnp.int32)
 
 
 def greedy_action(static: ReinforceStatic, params, obs: jax.Array) -> jax.Array:
@@ -87,8 +86,15 @@ def value(static: ReinforceStatic, params, obs: jax.Array) -> jax.Array:
     return static.value.apply(params, obs)[..., 0]
 
 
-def td0_update(static: ReinforceStatic, state: ReinforceState, obs, reward, next_obs,
-               terminated, hp: ReinforceHyper):
+def td0_update(
+    static: ReinforceStatic,
+    state: ReinforceState,
+    obs,
+    reward,
+    next_obs,
+    terminated,
+    hp: ReinforceHyper,
+):
     """TD(0) on one transition: target ``r + gamma V(s') (1 - terminated)``, squared error.
 
     ``next_obs`` is the true next observation; truncation is not termination, so it
@@ -140,11 +146,11 @@ def policy_loss(static: ReinforceStatic, params, traj: Trajectory, adv: jax.Arra
     return -(logp_taken * adv * traj.mask).sum()
 
 
-def policy_update(static: ReinforceStatic, state: ReinforceState, traj: Trajectory,
-                  hp: ReinforceHyper):
+def policy_update(
+    static: ReinforceStatic, state: ReinforceState, traj: Trajectory, hp: ReinforceHyper
+):
     """One Adam step on ``-sum_t log pi(a_t|s_t) adv_t``. Returns (state, loss)."""
     adv, _ = advantages(static, state, traj, hp.gamma)
-    loss, grads = jax.value_and_grad(policy_loss, argnums=1)(
-        static, state.policy_params, traj, adv)
+    loss, grads = jax.value_and_grad(policy_loss, argnums=1)(static, state.policy_params, traj, adv)
     pi, pi_opt = adam_step(state.policy_params, state.policy_opt, grads, hp.lr_policy)
     return state.replace(policy_params=pi, policy_opt=pi_opt), loss

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -23,18 +23,24 @@ def colour_for(variant: str, index: int) -> str:
 
 def _valid_returns(run) -> np.ndarray:
     """[S, E'] returns of the non-diverged seeds, over the episodes all of them finished."""
-    done = [int(p["episodes_done"]) for p in run.summary.get("per_seed", [])] or \
-        [run.returns.shape[1]] * run.returns.shape[0]
-    keep = [i for i in range(run.returns.shape[0])
-            if not (len(run.diverged) and run.diverged[i])]
+    done = [int(p["episodes_done"]) for p in run.summary.get("per_seed", [])] or [
+        run.returns.shape[1]
+    ] * run.returns.shape[0]
+    keep = [i for i in range(run.returns.shape[0]) if not (len(run.diverged) and run.diverged[i])]
     if not keep:
         return np.zeros((0, 0))
     n = min(done[i] for i in keep)
     return np.asarray(run.returns)[keep, :n]
 
 
-def plot_runs(runs: Sequence, out: str | Path, *, title: str | None = None,
-              labels: Sequence[str] | None = None, smooth: int = 1) -> Path:
+def plot_runs(
+    runs: Sequence,
+    out: str | Path,
+    *,
+    title: str | None = None,
+    labels: Sequence[str] | None = None,
+    smooth: int = 1,
+) -> Path:
     """Return against episode: mean across seeds, shaded +/- 1 std band, one line per run."""
     import matplotlib
 
@@ -51,8 +57,13 @@ def plot_runs(runs: Sequence, out: str | Path, *, title: str | None = None,
             r = np.stack([np.convolve(x, kernel, mode="valid") for x in r])
         mean, std = r.mean(axis=0), r.std(axis=0)
         x = np.arange(1, len(mean) + 1) + (smooth - 1)
-        label = labels[k] if labels else (run.config.label if len(
-            {rr.config.env for rr in runs}) > 1 else run.config.variant)
+        label = (
+            labels[k]
+            if labels
+            else (
+                run.config.label if len({rr.config.env for rr in runs}) > 1 else run.config.variant
+            )
+        )
         n_div = int(np.sum(run.diverged)) if len(run.diverged) else 0
         label += f" (n={r.shape[0]} seeds" + (f", {n_div} diverged)" if n_div else ")")
         colour = colour_for(run.config.variant, k)

@@ -9,8 +9,9 @@ each with its own traced hyperparameters and its own random stream
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -33,12 +34,19 @@ def build_program(cfg: BaseConfig):
     env = make_jax_env(cfg.env)
     max_steps = min(cfg.max_steps, env.time_limit)
     if isinstance(cfg, DQNConfig):
-        static = dqn.DQNStatic(env.obs_dim, env.n_actions, cfg.hidden_dim, cfg.aggregation,
-                               cfg.batch_size, cfg.buffer_size)
+        static = dqn.DQNStatic(
+            env.obs_dim,
+            env.n_actions,
+            cfg.hidden_dim,
+            cfg.aggregation,
+            cfg.batch_size,
+            cfg.buffer_size,
+        )
         return DQNProgram(env, static, cfg.episodes, max_steps)
     if isinstance(cfg, ReinforceConfig):
-        static = reinforce.ReinforceStatic(env.obs_dim, env.n_actions, cfg.hidden_dim,
-                                           cfg.baseline == "td0")
+        static = reinforce.ReinforceStatic(
+            env.obs_dim, env.n_actions, cfg.hidden_dim, cfg.baseline == "td0"
+        )
         return ReinforceProgram(env, static, cfg.episodes, max_steps)
     raise TypeError(f"unknown config type {type(cfg).__name__}")
 
@@ -88,8 +96,10 @@ class Population:
         key0 = configs[0].static_key()
         for c in configs[1:]:
             if c.static_key() != key0:
-                raise ConfigError("members of one population must share every static field "
-                                  "(hidden_dim, batch_size, buffer_size, episodes, env, ...)")
+                raise ConfigError(
+                    "members of one population must share every static field "
+                    "(hidden_dim, batch_size, buffer_size, episodes, env, ...)"
+                )
         for c in configs:
             c.validate()
         check_env(configs[0].env)
@@ -114,7 +124,8 @@ class Population:
         if self._chunk is None:
             t0 = time.perf_counter()
             lowered = jax.jit(self.program.chunk, donate_argnums=(0,)).lower(
-                carry, self.hp, jnp.int32(1))
+                carry, self.hp, jnp.int32(1)
+            )
             self._chunk = lowered.compile()
             self.compile_time_s = time.perf_counter() - t0
         return self.compile_time_s
@@ -126,15 +137,26 @@ class Population:
 
     def view(self, carry, elapsed: float) -> ChunkInfo:
         c = jax.device_get(carry)
-        return ChunkInfo(np.asarray(c.episode), np.asarray(c.total_steps),
-                         np.asarray(c.log.ret), np.asarray(c.log.length),
-                         np.asarray(c.log.end_step),
-                         {k: np.asarray(v) for k, v in c.log.metrics.items()},
-                         np.asarray(c.diverged), elapsed)
+        return ChunkInfo(
+            np.asarray(c.episode),
+            np.asarray(c.total_steps),
+            np.asarray(c.log.ret),
+            np.asarray(c.log.length),
+            np.asarray(c.log.end_step),
+            {k: np.asarray(v) for k, v in c.log.metrics.items()},
+            np.asarray(c.diverged),
+            elapsed,
+        )
 
-    def run(self, *, on_chunk: Callable[[ChunkInfo], None] | None = None,
-            should_stop: Callable[[], bool] | None = None, chunk_seconds: float = 1.0,
-            initial_budget: int | None = None, carry=None) -> PopulationResult:
+    def run(
+        self,
+        *,
+        on_chunk: Callable[[ChunkInfo], None] | None = None,
+        should_stop: Callable[[], bool] | None = None,
+        chunk_seconds: float = 1.0,
+        initial_budget: int | None = None,
+        carry=None,
+    ) -> PopulationResult:
         """Train until every member has spent its episode budget (or ``should_stop``)."""
         if carry is None:
             carry = self.init()
@@ -146,8 +168,7 @@ class Population:
         while True:
             t0 = time.perf_counter()
             carry = self.advance(carry, budget)
-            info_active = jax.device_get(
-                jnp.any(jax.vmap(self.program.active)(carry)))
+            info_active = jax.device_get(jnp.any(jax.vmap(self.program.active)(carry)))
             dt = time.perf_counter() - t0
             elapsed += dt
             chunks += 1
@@ -167,11 +188,21 @@ class Population:
         info = self.view(carry, elapsed)
         params = jax.device_get(self.program.policy_params(carry))
         return PopulationResult(
-            configs=self.configs, seeds=self.seeds, returns=info.returns,
-            lengths=info.lengths, end_steps=info.end_steps, metrics=info.metrics,
-            episodes_done=info.episodes_done, total_steps=info.total_steps,
-            diverged=info.diverged, params=params, compile_time_s=self.compile_time_s,
-            train_time_s=elapsed, complete=complete, chunks=chunks)
+            configs=self.configs,
+            seeds=self.seeds,
+            returns=info.returns,
+            lengths=info.lengths,
+            end_steps=info.end_steps,
+            metrics=info.metrics,
+            episodes_done=info.episodes_done,
+            total_steps=info.total_steps,
+            diverged=info.diverged,
+            params=params,
+            compile_time_s=self.compile_time_s,
+            train_time_s=elapsed,
+            complete=complete,
+            chunks=chunks,
+        )
 
     def greedy_fn(self):
         """``(params [M,...], obs [M, N, obs_dim]) -> actions [M, N]``, jitted."""

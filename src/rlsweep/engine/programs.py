@@ -32,10 +32,12 @@ class EpisodeLog(NamedTuple):
 
 
 def _log_init(n_episodes: int, metric_names: tuple[str, ...]) -> EpisodeLog:
-    return EpisodeLog(jnp.zeros((n_episodes,), jnp.float32),
-                      jnp.zeros((n_episodes,), jnp.int32),
-                      jnp.zeros((n_episodes,), jnp.int32),
-                      {k: jnp.zeros((n_episodes,), jnp.float32) for k in metric_names})
+    return EpisodeLog(
+        jnp.zeros((n_episodes,), jnp.float32),
+        jnp.zeros((n_episodes,), jnp.int32),
+        jnp.zeros((n_episodes,), jnp.int32),
+        {k: jnp.zeros((n_episodes,), jnp.float32) for k in metric_names},
+    )
 
 
 def _log_write(log: EpisodeLog, index, record, ret, length, end_step, metrics) -> EpisodeLog:
@@ -46,15 +48,21 @@ def _log_write(log: EpisodeLog, index, record, ret, length, end_step, metrics) -
     def put(arr, value):
         return arr.at[i].set(jnp.where(record, value.astype(arr.dtype), arr[i]))
 
-    return EpisodeLog(put(log.ret, ret), put(log.length, length),
-                      put(log.end_step, end_step),
-                      {k: put(log.metrics[k], metrics[k]) for k in log.metrics})
+    return EpisodeLog(
+        put(log.ret, ret),
+        put(log.length, length),
+        put(log.end_step, end_step),
+        {k: put(log.metrics[k], metrics[k]) for k in log.metrics},
+    )
 
 
 def _keys(member_key):
     """Independent streams of one member: parameters, per-step randomness, resets."""
-    return (jax.random.fold_in(member_key, 0), jax.random.fold_in(member_key, 1),
-            jax.random.fold_in(member_key, 2))
+    return (
+        jax.random.fold_in(member_key, 0),
+        jax.random.fold_in(member_key, 1),
+        jax.random.fold_in(member_key, 2),
+    )
 
 
 # ------------------------------------------------------------------------------------------
@@ -89,22 +97,34 @@ class DQNProgram:
     @staticmethod
     def hyper(cfg) -> dqn.DQNHyper:
         return dqn.DQNHyper(
-            lr=jnp.float32(cfg.lr), gamma=jnp.float32(cfg.gamma),
+            lr=jnp.float32(cfg.lr),
+            gamma=jnp.float32(cfg.gamma),
             epsilon_start=jnp.float32(cfg.epsilon_start),
             epsilon_min=jnp.float32(cfg.epsilon_min),
             epsilon_decay=jnp.float32(cfg.epsilon_decay),
             target_update=jnp.int32(cfg.target_update),
-            train_freq=jnp.int32(cfg.train_freq))
+            train_freq=jnp.int32(cfg.train_freq),
+        )
 
     def init(self, member_key, hp: dqn.DQNHyper) -> DQNCarry:
         k_params, k_step, k_reset = _keys(member_key)
         obs, env_state = self.env.reset(jax.random.fold_in(k_reset, 0))
         return DQNCarry(
-            agent=dqn.init(k_params, self.static, hp), replay=dqn.replay_init(self.static),
-            env_state=env_state, obs=obs, ep_return=jnp.float32(0), ep_length=jnp.int32(0),
-            loss_sum=jnp.float32(0), loss_count=jnp.int32(0), episode=jnp.int32(0),
-            total_steps=jnp.int32(0), diverged=jnp.bool_(False), step_key=k_step,
-            reset_key=k_reset, log=_log_init(self.n_episodes, self.metric_names))
+            agent=dqn.init(k_params, self.static, hp),
+            replay=dqn.replay_init(self.static),
+            env_state=env_state,
+            obs=obs,
+            ep_return=jnp.float32(0),
+            ep_length=jnp.int32(0),
+            loss_sum=jnp.float32(0),
+            loss_count=jnp.int32(0),
+            episode=jnp.int32(0),
+            total_steps=jnp.int32(0),
+            diverged=jnp.bool_(False),
+            step_key=k_step,
+            reset_key=k_reset,
+            log=_log_init(self.n_episodes, self.metric_names),
+        )
 
     def active(self, c: DQNCarry) -> jax.Array:
         return (c.episode < self.n_episodes) & ~c.diverged
@@ -112,18 +132,23 @@ class DQNProgram:
     def member_step(self, c: DQNCarry, hp: dqn.DQNHyper) -> DQNCarry:
         static, env = self.static, self.env
         active = self.active(c)
-        k_act, k_env, k_sample = jax.random.split(jax.random.fold_in(c.step_key,
-                                                                     c.total_steps), 3)
+        k_act, k_env, k_sample = jax.random.split(jax.random.fold_in(c.step_key, c.total_steps), 3)
         action = dqn.act(static, c.agent, c.obs, k_act)
         next_obs, env_state, reward, terminated = env.step(k_env, c.env_state, action)
         ep_length = c.ep_length + 1
         done = terminated | (ep_length >= self.max_steps)  # truncation is not termination
-        replay = _masked_add(c.replay, dqn.Transition(
-            c.obs, action, reward, next_obs, terminated.astype(jnp.float32)), active)
+        replay = _masked_add(
+            c.replay,
+            dqn.Transition(c.obs, action, reward, next_obs, terminated.astype(jnp.float32)),
+            active,
+        )
         total_steps = c.total_steps + 1
         # One gradient step per train_freq environment steps, once the buffer holds a batch.
-        do_update = active & (replay.size >= static.batch_size) & crossed(
-            c.total_steps, total_steps, hp.train_freq)
+        do_update = (
+            active
+            & (replay.size >= static.batch_size)
+            & crossed(c.total_steps, total_steps, hp.train_freq)
+        )
         batch = dqn.replay_sample(replay, k_sample, static.batch_size)
         agent_new, loss = dqn.update(static, c.agent, batch, hp)
         finite = jnp.isfinite(loss) & all_finite(agent_new.params)
@@ -134,20 +159,35 @@ class DQNProgram:
         ep_return = c.ep_return + reward
 
         record = done & active
-        log = _log_write(c.log, c.episode, record, ep_return, ep_length, total_steps, {
-            "losses/td_loss": loss_sum / jnp.maximum(loss_count, 1),
-            "charts/epsilon": agent.epsilon})
+        log = _log_write(
+            c.log,
+            c.episode,
+            record,
+            ep_return,
+            ep_length,
+            total_steps,
+            {
+                "losses/td_loss": loss_sum / jnp.maximum(loss_count, 1),
+                "charts/epsilon": agent.epsilon,
+            },
+        )
         reset_obs, reset_state = env.reset(jax.random.fold_in(c.reset_key, c.episode + 1))
         new = DQNCarry(
-            agent=agent, replay=replay,
+            agent=agent,
+            replay=replay,
             env_state=tree_select(done, reset_state, env_state),
             obs=jnp.where(done, reset_obs, next_obs),
             ep_return=jnp.where(done, 0.0, ep_return),
             ep_length=jnp.where(done, 0, ep_length),
             loss_sum=jnp.where(done, 0.0, loss_sum),
             loss_count=jnp.where(done, 0, loss_count),
-            episode=c.episode + record.astype(jnp.int32), total_steps=total_steps,
-            diverged=diverged, step_key=c.step_key, reset_key=c.reset_key, log=log)
+            episode=c.episode + record.astype(jnp.int32),
+            total_steps=total_steps,
+            diverged=diverged,
+            step_key=c.step_key,
+            reset_key=c.reset_key,
+            log=log,
+        )
         # Frozen members keep their carry (the replay write above was already masked).
         frozen = c.replace(replay=replay, diverged=diverged)
         return tree_select(active, new, frozen)
@@ -177,11 +217,13 @@ class DQNProgram:
 def _masked_add(buf: dqn.Replay, t: dqn.Transition, valid) -> dqn.Replay:
     """``replay_add`` that writes nothing when ``valid`` is False (frozen members)."""
     capacity = buf.data.reward.shape[0]
-    data = jax.tree.map(lambda arr, x: arr.at[buf.ptr].set(jnp.where(valid, x, arr[buf.ptr])),
-                        buf.data, t)
+    data = jax.tree.map(
+        lambda arr, x: arr.at[buf.ptr].set(jnp.where(valid, x, arr[buf.ptr])), buf.data, t
+    )
     inc = valid.astype(jnp.int32)
-    return dqn.Replay(data=data, size=jnp.minimum(buf.size + inc, capacity),
-                      ptr=(buf.ptr + inc) % capacity)
+    return dqn.Replay(
+        data=data, size=jnp.minimum(buf.size + inc, capacity), ptr=(buf.ptr + inc) % capacity
+    )
 
 
 # ------------------------------------------------------------------------------------------
@@ -207,12 +249,14 @@ class ReinforceCarry(struct.PyTreeNode):
 
 
 class ReinforceProgram:
-    def __init__(self, env: JaxEnv, static: reinforce.ReinforceStatic, n_episodes: int,
-                 max_steps: int):
+    def __init__(
+        self, env: JaxEnv, static: reinforce.ReinforceStatic, n_episodes: int, max_steps: int
+    ):
         self.env, self.static = env, static
         self.n_episodes, self.max_steps = n_episodes, max_steps
         self.metric_names = ("losses/policy_loss",) + (
-            ("losses/value_loss",) if static.baseline else ())
+            ("losses/value_loss",) if static.baseline else ()
+        )
         buckets, b = [], 16
         while b < max_steps:
             buckets.append(b)
@@ -221,17 +265,24 @@ class ReinforceProgram:
 
     @staticmethod
     def hyper(cfg) -> reinforce.ReinforceHyper:
-        return reinforce.ReinforceHyper(lr_policy=jnp.float32(cfg.lr_policy),
-                                        lr_value=jnp.float32(cfg.lr_value),
-                                        gamma=jnp.float32(cfg.gamma))
+        return reinforce.ReinforceHyper(
+            lr_policy=jnp.float32(cfg.lr_policy),
+            lr_value=jnp.float32(cfg.lr_value),
+            gamma=jnp.float32(cfg.gamma),
+        )
 
     def init(self, member_key, hp) -> ReinforceCarry:
         del hp
         k_params, k_step, k_reset = _keys(member_key)
-        return ReinforceCarry(agent=reinforce.init(k_params, self.static),
-                              episode=jnp.int32(0), total_steps=jnp.int32(0),
-                              diverged=jnp.bool_(False), step_key=k_step, reset_key=k_reset,
-                              log=_log_init(self.n_episodes, self.metric_names))
+        return ReinforceCarry(
+            agent=reinforce.init(k_params, self.static),
+            episode=jnp.int32(0),
+            total_steps=jnp.int32(0),
+            diverged=jnp.bool_(False),
+            step_key=k_step,
+            reset_key=k_reset,
+            log=_log_init(self.n_episodes, self.metric_names),
+        )
 
     def active(self, c: ReinforceCarry) -> jax.Array:
         return (c.episode < self.n_episodes) & ~c.diverged
@@ -241,9 +292,12 @@ class ReinforceProgram:
         static, env, T = self.static, self.env, self.max_steps
         active = self.active(c)
         obs0, env_state = env.reset(jax.random.fold_in(c.reset_key, c.episode))
-        traj = reinforce.Trajectory(jnp.zeros((T, static.obs_dim), jnp.float32),
-                                    jnp.zeros((T,), jnp.int32), jnp.zeros((T,), jnp.float32),
-                                    jnp.zeros((T,), jnp.float32))
+        traj = reinforce.Trajectory(
+            jnp.zeros((T, static.obs_dim), jnp.float32),
+            jnp.zeros((T,), jnp.int32),
+            jnp.zeros((T,), jnp.float32),
+            jnp.zeros((T,), jnp.float32),
+        )
 
         def cond(s):
             t, done = s[0], s[1]
@@ -254,17 +308,30 @@ class ReinforceProgram:
             k_act, k_env = jax.random.split(jax.random.fold_in(c.step_key, total))
             action = reinforce.act(static, agent, obs, k_act)
             next_obs, env_state, reward, terminated = env.step(k_env, env_state, action)
-            traj = reinforce.Trajectory(traj.obs.at[t].set(obs), traj.action.at[t].set(action),
-                                        traj.reward.at[t].set(reward), traj.mask.at[t].set(1.0))
+            traj = reinforce.Trajectory(
+                traj.obs.at[t].set(obs),
+                traj.action.at[t].set(action),
+                traj.reward.at[t].set(reward),
+                traj.mask.at[t].set(1.0),
+            )
             if static.baseline:  # TD(0) on this single transition, after every step
-                agent, v_loss = reinforce.td0_update(static, agent, obs, reward, next_obs,
-                                                     terminated.astype(jnp.float32), hp)
+                agent, v_loss = reinforce.td0_update(
+                    static, agent, obs, reward, next_obs, terminated.astype(jnp.float32), hp
+                )
                 v_loss_sum = v_loss_sum + v_loss
             done = terminated | (t + 1 >= T)
             return t + 1, done, next_obs, env_state, agent, traj, total + 1, v_loss_sum
 
-        init = (jnp.int32(0), jnp.bool_(False), obs0, env_state, c.agent, traj,
-                c.total_steps, jnp.float32(0))
+        init = (
+            jnp.int32(0),
+            jnp.bool_(False),
+            obs0,
+            env_state,
+            c.agent,
+            traj,
+            c.total_steps,
+            jnp.float32(0),
+        )
         length, _, _, _, agent, traj, total, v_loss_sum = jax.lax.while_loop(cond, body, init)
         return c.replace(agent=agent, total_steps=total), traj, length, v_loss_sum
 
@@ -272,7 +339,8 @@ class ReinforceProgram:
         """Policy update of every member on the first ``n`` (static) steps."""
         short = jax.tree.map(lambda x: x[:, :n], trajs)
         return jax.vmap(lambda a, t, h: reinforce.policy_update(self.static, a, t, h))(
-            agents, short, hp)
+            agents, short, hp
+        )
 
     def round(self, carry: ReinforceCarry, hp) -> ReinforceCarry:
         active = jax.vmap(self.active)(carry)
@@ -290,17 +358,29 @@ class ReinforceProgram:
             metrics = {"losses/policy_loss": p_loss}
             if self.static.baseline:
                 metrics["losses/value_loss"] = v_loss_sum / jnp.maximum(length, 1)
-            log = _log_write(c.log, c.episode, ok, (traj.reward * traj.mask).sum(), length,
-                             c.total_steps, metrics)
-            new = c.replace(agent=a_new, episode=c.episode + ok.astype(jnp.int32), log=log,
-                            diverged=c.diverged | (active & ~finite))
+            log = _log_write(
+                c.log,
+                c.episode,
+                ok,
+                (traj.reward * traj.mask).sum(),
+                length,
+                c.total_steps,
+                metrics,
+            )
+            new = c.replace(
+                agent=a_new,
+                episode=c.episode + ok.astype(jnp.int32),
+                log=log,
+                diverged=c.diverged | (active & ~finite),
+            )
             return new
 
         done = jax.vmap(finish)(after, agent_new, p_loss, length, v_loss_sum, trajs, active)
         # A diverged member keeps the state it had before the bad episode.
         newly_diverged = done.diverged & ~carry.diverged
-        return tree_select_members(active & ~newly_diverged, done,
-                                   carry.replace(diverged=done.diverged))
+        return tree_select_members(
+            active & ~newly_diverged, done, carry.replace(diverged=done.diverged)
+        )
 
     def chunk(self, carry: ReinforceCarry, hp, budget: jax.Array) -> ReinforceCarry:
         """Advance by up to ``budget`` rounds (one episode per active member each)."""

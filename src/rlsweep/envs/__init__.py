@@ -42,5 +42,14 @@ def check_env(env_id: str) -> None:
     raise ConfigError(f"env={env_id!r} has no JAX port; the fused engine trains: {ported}")
 
 
-__all__ = ["GYMNAX_PORTS", "PROBES", "JaxEnv", "TaskInfo", "TASKS", "check_env",
-           "has_jax_env", "make_jax_env", "task_info"]
+__all__ = [
+    "GYMNAX_PORTS",
+    "PROBES",
+    "JaxEnv",
+    "TaskInfo",
+    "TASKS",
+    "check_env",
+    "has_jax_env",
+    "make_jax_env",
+    "task_info",
+]

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -13,9 +13,13 @@ def eval_seed(member_seed: int, episode: int) -> int:
     return EVAL_SEED_BASE + 1000 * member_seed + episode
 
 
-def evaluate_gymnasium(env_id: str, policy: Callable[[np.ndarray], np.ndarray],
-                       member_seeds: list[int], episodes: int,
-                       max_steps: int | None = None) -> np.ndarray:
+def evaluate_gymnasium(
+    env_id: str,
+    policy: Callable[[np.ndarray], np.ndarray],
+    member_seeds: list[int],
+    episodes: int,
+    max_steps: int | None = None,
+) -> np.ndarray:
     """Run ``episodes`` greedy episodes per member in ``gymnasium.make(env_id)``.
 
     ``policy(obs [M, N, obs_dim]) -> actions [M, N]`` acts for every member and episode at

@@ -11,8 +11,9 @@ The engine needs three things from an environment, all pure and jittable:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -48,16 +49,16 @@ def _gymnax_env(env_id: str, cls_path: str) -> JaxEnv:
         obs, state, reward, terminated, _ = env.step_env(key, state, action, params)
         return obs.astype(jnp.float32), state, reward.astype(jnp.float32), terminated
 
-    return JaxEnv(env_id, int(env.obs_shape[0]), int(env.num_actions), reset, step,
-                  time_limit)
+    return JaxEnv(env_id, int(env.obs_shape[0]), int(env.num_actions), reset, step, time_limit)
 
 
 # --- probe environments (analytic answers, for tests) -------------------------------------
 # Each has obs_dim 1 and observation = the step index within the episode.
 
 
-def _probe(env_id: str, n_actions: int, length: int,
-           reward_fn: Callable[[jax.Array, jax.Array], jax.Array]) -> JaxEnv:
+def _probe(
+    env_id: str, n_actions: int, length: int, reward_fn: Callable[[jax.Array, jax.Array], jax.Array]
+) -> JaxEnv:
     """An episode of exactly ``length`` steps; reward_fn(t, action) gives the reward."""
 
     def reset(key):
@@ -76,16 +77,18 @@ def _probe(env_id: str, n_actions: int, length: int,
 PROBES: dict[str, Callable[[], JaxEnv]] = {
     # one step, reward 1, terminates: Q(0, a) = 1 for all a, V(0) = 1.
     "probe/OneStepConstant-v0": lambda: _probe(
-        "probe/OneStepConstant-v0", 2, 1, lambda t, a: jnp.ones(())),
+        "probe/OneStepConstant-v0", 2, 1, lambda t, a: jnp.ones(())
+    ),
     # two steps, reward only on the last: Q(0, a) = gamma, Q(1, a) = 1.
     "probe/TwoStepDiscount-v0": lambda: _probe(
-        "probe/TwoStepDiscount-v0", 2, 2, lambda t, a: (t == 1).astype(jnp.float32)),
+        "probe/TwoStepDiscount-v0", 2, 2, lambda t, a: (t == 1).astype(jnp.float32)
+    ),
     # one step, reward 1 for action 1 and 0 for action 0: Q(0, a) = a.
     "probe/ActionReward-v0": lambda: _probe(
-        "probe/ActionReward-v0", 2, 1, lambda t, a: (a == 1).astype(jnp.float32)),
+        "probe/ActionReward-v0", 2, 1, lambda t, a: (a == 1).astype(jnp.float32)
+    ),
     # never terminates, obs = t: used to check truncation and bootstrapping.
-    "probe/Counter-v0": lambda: _probe(
-        "probe/Counter-v0", 2, 1_000_000, lambda t, a: jnp.ones(())),
+    "probe/Counter-v0": lambda: _probe("probe/Counter-v0", 2, 1_000_000, lambda t, a: jnp.ones(())),
 }
 
 GYMNAX_PORTS: dict[str, str] = {

@@ -1,0 +1,80 @@
+"""Seeds are independent streams; populations do not change what a member computes."""
+
+import jax
+import numpy as np
+import pytest
+
+from rlsweep.config import make_config
+from rlsweep.engine.population import Population
+
+
+def _leaves(tree):
+    return [np.asarray(x) for x in jax.tree.leaves(tree)]
+
+
+def _train(cfgs, seeds):
+    pop = Population(cfgs, seeds)
+    return pop, pop.run(chunk_seconds=0.2)
+
+
+CASES = {
+    "dqn": make_config(
+        "dqn",
+        hidden_dim=32,
+        batch_size=16,
+        episodes=12,
+        eval_episodes=0,
+        lr=3e-3,
+        epsilon_decay=0.98,
+    ),
+    "reinforce": make_config(
+        "reinforce", baseline="td0", hidden_dim=32, episodes=15, eval_episodes=0, lr_policy=3e-3
+    ),
+}
+
+
+@pytest.mark.parametrize("algo", ["dqn", "reinforce"])
+def test_seeds_population_and_determinism(algo):
+    cfg = CASES[algo]
+    other = cfg.replace(**({"lr": 1e-3} if algo == "dqn" else {"lr_policy": 1e-2}))
+    # a population of three members: two seeds of cfg, and seed 1 of another traced config
+    pop, res = _train([cfg, cfg, other], [0, 1, 1])
+    init = pop.init()
+    p0, p1 = (
+        _leaves(jax.tree.map(lambda x, i=i: x[i], pop.program.policy_params(init))) for i in (0, 1)
+    )
+    # different seeds: different initial parameters and different returns
+    assert any(not np.array_equal(a, b) for a, b in zip(p0, p1))
+    assert not np.array_equal(res.returns[0], res.returns[1])
+    # the same member trained alone equals the member trained inside the population
+    for i, (c, s) in enumerate([(cfg, 1), (other, 1)], start=1):
+        _, alone = _train([c], [s])
+        np.testing.assert_array_equal(alone.returns[0], res.returns[i])
+        np.testing.assert_array_equal(alone.lengths[0], res.lengths[i])
+        for a, b in zip(_leaves(alone.member_params(0)), _leaves(res.member_params(i))):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    # same seed, same config: identical results (bit for bit), whatever the chunking
+    pop2 = Population([cfg, cfg, other], [0, 1, 1])
+    again = pop2.run(chunk_seconds=5.0, initial_budget=3)
+    np.testing.assert_array_equal(again.returns, res.returns)
+    for a, b in zip(_leaves(again.params), _leaves(res.params)):
+        np.testing.assert_array_equal(a, b)
+    # members with the same seed but other traced values really train differently
+    assert not np.array_equal(res.returns[1], res.returns[2]) or any(
+        not np.array_equal(a, b)
+        for a, b in zip(_leaves(res.member_params(1)), _leaves(res.member_params(2)))
+    )
+
+
+def test_frozen_members_stop_while_others_finish():
+    short = CASES["reinforce"].replace(episodes=15)
+    pop = Population([short, short], [0, 1])
+    carry = pop.init()
+    carry = pop.advance(carry, 1000)
+    assert np.all(np.asarray(carry.episode) == 15)
+    before = _leaves(pop.program.policy_params(carry))
+    steps = np.asarray(carry.total_steps).copy()
+    carry = pop.advance(carry, 5)  # nothing left to do: members stay frozen
+    np.testing.assert_array_equal(np.asarray(carry.total_steps), steps)
+    for a, b in zip(before, _leaves(pop.program.policy_params(carry))):
+        np.testing.assert_array_equal(a, b)
