@@ -64,7 +64,8 @@ def test_epsilon_decays_per_update_and_target_copies_every_k_updates():
     eps, history = 1.0, []
     for i in range(1, 8):
         prev_params = state.params
-        state, _ = update(state, _batch(jax.random.PRNGKey(i)))
+        state, _, applied = update(state, _batch(jax.random.PRNGKey(i)))
+        assert bool(applied)
         eps = max(eps * 0.8, 0.3)  # multiplied after every update, floored at epsilon_min
         np.testing.assert_allclose(float(state.epsilon), eps, rtol=1e-6)
         same_as_online = all(

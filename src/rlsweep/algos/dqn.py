@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from rlsweep.algos.common import ADAM, adam_step, crossed, tree_select
+from rlsweep.algos.common import ADAM, all_finite, crossed, tree_select
 from rlsweep.networks import DuelingQNetwork
 
 
@@ -134,21 +134,40 @@ def td_loss(static: DQNStatic, params, target_params, batch: Transition, gamma):
     return jnp.mean((q_taken - target) ** 2)
 
 
-def update(static: DQNStatic, state: DQNState, batch: Transition, hp: DQNHyper):
+def update(
+    static: DQNStatic,
+    state: DQNState,
+    batch: Transition,
+    hp: DQNHyper,
+    apply: jax.Array | bool = True,
+):
     """One gradient step, then the hard target copy (every ``target_update`` updates),
-    then ``epsilon <- max(epsilon * decay, epsilon_min)``. Returns (state, td_loss)."""
+    then ``epsilon <- max(epsilon * decay, epsilon_min)``.
+
+    The step is applied only where ``apply`` holds and the loss and gradients are finite
+    (the select is fused into the Adam pass rather than a second pass over the state).
+    Returns ``(state, td_loss, applied)``.
+    """
     loss, grads = jax.value_and_grad(td_loss, argnums=1)(
         static, state.params, state.target_params, batch, hp.gamma
     )
-    params, opt_state = adam_step(state.params, state.opt_state, grads, hp.lr)
-    n_updates = state.n_updates + 1
+    applied = apply & jnp.isfinite(loss) & all_finite(grads)
+    direction, opt_state = ADAM.update(grads, state.opt_state, state.params)
+    params = jax.tree.map(
+        lambda p, d: jnp.where(applied, p - hp.lr * d, p), state.params, direction
+    )
+    opt_state = tree_select(applied, opt_state, state.opt_state)
+    n_updates = state.n_updates + applied.astype(jnp.int32)
     copy = crossed(state.n_updates, n_updates, hp.target_update)
     target_params = tree_select(copy, params, state.target_params)
-    epsilon = jnp.maximum(state.epsilon * hp.epsilon_decay, hp.epsilon_min)
-    return DQNState(
+    epsilon = jnp.where(
+        applied, jnp.maximum(state.epsilon * hp.epsilon_decay, hp.epsilon_min), state.epsilon
+    )
+    new = DQNState(
         params=params,
         target_params=target_params,
         opt_state=opt_state,
         epsilon=epsilon,
         n_updates=n_updates,
-    ), loss
+    )
+    return new, loss, applied

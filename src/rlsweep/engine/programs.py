@@ -150,12 +150,10 @@ class DQNProgram:
             & crossed(c.total_steps, total_steps, hp.train_freq)
         )
         batch = dqn.replay_sample(replay, k_sample, static.batch_size)
-        agent_new, loss = dqn.update(static, c.agent, batch, hp)
-        finite = jnp.isfinite(loss) & all_finite(agent_new.params)
-        agent = tree_select(do_update & finite, agent_new, c.agent)
-        diverged = c.diverged | (do_update & ~finite)
-        loss_sum = c.loss_sum + jnp.where(do_update & finite, loss, 0.0)
-        loss_count = c.loss_count + (do_update & finite).astype(jnp.int32)
+        agent, loss, applied = dqn.update(static, c.agent, batch, hp, apply=do_update)
+        diverged = c.diverged | (do_update & ~applied)
+        loss_sum = c.loss_sum + jnp.where(applied, loss, 0.0)
+        loss_count = c.loss_count + applied.astype(jnp.int32)
         ep_return = c.ep_return + reward
 
         record = done & active
@@ -172,9 +170,10 @@ class DQNProgram:
             },
         )
         reset_obs, reset_state = env.reset(jax.random.fold_in(c.reset_key, c.episode + 1))
-        new = DQNCarry(
-            agent=agent,
-            replay=replay,
+        # Frozen members keep their carry. The agent, replay and log writes above are
+        # already masked (do_update and record include `active`), so only the small
+        # per-episode fields are selected here: no extra pass over parameters or buffers.
+        small = dict(
             env_state=tree_select(done, reset_state, env_state),
             obs=jnp.where(done, reset_obs, next_obs),
             ep_return=jnp.where(done, 0.0, ep_return),
@@ -183,14 +182,9 @@ class DQNProgram:
             loss_count=jnp.where(done, 0, loss_count),
             episode=c.episode + record.astype(jnp.int32),
             total_steps=total_steps,
-            diverged=diverged,
-            step_key=c.step_key,
-            reset_key=c.reset_key,
-            log=log,
         )
-        # Frozen members keep their carry (the replay write above was already masked).
-        frozen = c.replace(replay=replay, diverged=diverged)
-        return tree_select(active, new, frozen)
+        small = tree_select(active, small, {k: getattr(c, k) for k in small})
+        return c.replace(agent=agent, replay=replay, diverged=diverged, log=log, **small)
 
     def chunk(self, carry: DQNCarry, hp: dqn.DQNHyper, budget: jax.Array) -> DQNCarry:
         """Advance every member by up to ``budget`` environment steps (traced)."""

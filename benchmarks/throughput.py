@@ -1,0 +1,157 @@
+"""Throughput of the fused engine on CartPole-v1, populations of 1, 5 and 20 members.
+
+    python benchmarks/throughput.py [--populations 1 5 20] [--seconds 4]
+
+Prints one table: environment steps per second (all members together) for Dueling DQN
+(hidden 256, batch 64, one update per environment step) and REINFORCE with the TD(0)
+baseline (hidden 128, the report's CartPole preset); for DQN also the FLOP rate of the
+training step's matrix products beside the rate this machine reaches on the bare matrix
+products of the same shapes (the ceiling), measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rlsweep.config import make_config
+from rlsweep.engine.population import Population
+
+DQN = dict(hidden_dim=256, batch_size=64, lr=0.003181, epsilon_decay=0.9962, target_update=10)
+REINFORCE = dict(baseline="td0", hidden_dim=128, lr_policy=0.00228, lr_value=0.002119)
+
+
+def dqn_gemms(obs_dim: int, n_actions: int, hidden: int, batch: int):
+    """(m, k, n) of every matrix product of one DQN member's environment step:
+    acting (1 row), online forward, target forward, backward (weights and inputs)."""
+    half = hidden // 2
+    layers = [
+        (obs_dim, hidden),
+        (hidden, hidden),
+        (hidden, half),
+        (half, 1),
+        (hidden, half),
+        (half, n_actions),
+    ]
+    out = [(1, i, o) for i, o in layers]  # act: forward of one observation
+    out += [(batch, i, o) for i, o in layers] * 2  # online on s, target on s'
+    for j, (i, o) in enumerate(layers):
+        out.append((i, batch, o))  # dW = x^T dy
+        if j > 0:
+            out.append((batch, o, i))  # dx = dy W^T (not needed for the input layer)
+    return out
+
+
+def gemm_flops(gemms) -> int:
+    return sum(2 * m * k * n for m, k, n in gemms)
+
+
+def bare_gemm_rate(gemms, members: int, iters: int) -> float:
+    """FLOP/s of exactly these products, batched over members, in one compiled loop."""
+    key = jax.random.PRNGKey(0)
+    a = [jax.random.normal(key, (members, m, k)) for m, k, n in gemms]
+    b = [jax.random.normal(key, (members, k, n)) * 0.01 for m, k, n in gemms]
+
+    def body(_, acc):
+        total = acc
+        for x, w in zip(a, b):
+            total = total + jnp.sum(jnp.matmul(x + acc * 1e-30, w)) * 1e-30
+        return total
+
+    f = jax.jit(lambda: jax.lax.fori_loop(0, iters, body, jnp.float32(0)))
+    f().block_until_ready()
+    t0 = time.perf_counter()
+    f().block_until_ready()
+    return gemm_flops(gemms) * members * iters / (time.perf_counter() - t0)
+
+
+def measure(algo: str, members: int, seconds: float) -> dict:
+    kw = DQN if algo == "dqn" else REINFORCE
+    cfg = make_config(algo, episodes=100_000, eval_episodes=0, **kw)
+    pop = Population([cfg] * members, list(range(members)))
+    carry = pop.init()
+    compile_s = pop.compile(carry)
+    warm = 200 if algo == "dqn" else 5  # DQN: past batch_size, so updates really happen
+    carry = pop.advance(carry, warm)
+    jax.block_until_ready(carry)
+    probe = 50 if algo == "dqn" else 5
+    t0 = time.perf_counter()
+    carry = pop.advance(carry, probe)
+    jax.block_until_ready(carry)
+    per = (time.perf_counter() - t0) / probe
+    budget = max(probe, int(seconds / max(per, 1e-6)))
+    steps0 = int(np.sum(jax.device_get(carry.total_steps)))
+    t0 = time.perf_counter()
+    carry = pop.advance(carry, budget)
+    jax.block_until_ready(carry)
+    dt = time.perf_counter() - t0
+    steps = int(np.sum(jax.device_get(carry.total_steps))) - steps0
+    return dict(
+        algo=algo,
+        members=members,
+        compile_s=compile_s,
+        steps=steps,
+        seconds=dt,
+        steps_per_s=steps / dt,
+        program=pop.program,
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--populations", type=int, nargs="+", default=[1, 5, 20])
+    ap.add_argument("--seconds", type=float, default=4.0, help="timed seconds per row")
+    args = ap.parse_args()
+
+    dev = jax.devices()[0]
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"JAX {jax.__version__} on {jax.default_backend()} ({dev.device_kind})"
+    )
+    rows = []
+    for algo in ("dqn", "reinforce"):
+        for m in args.populations:
+            r = measure(algo, m, args.seconds)
+            if algo == "dqn":
+                st = r["program"].static
+                gemms = dqn_gemms(st.obs_dim, st.n_actions, st.hidden_dim, st.batch_size)
+                per_step = gemm_flops(gemms)
+                r["gflops"] = per_step * r["steps_per_s"] / 1e9
+                iters = max(20, int(r["steps"] / m))
+                r["ceiling"] = bare_gemm_rate(gemms, m, iters) / 1e9
+            rows.append(r)
+
+    head = (
+        f"{'workload':<34}{'members':>8}{'compile s':>10}{'env steps/s':>13}"
+        f"{'per member':>11}{'GFLOP/s':>9}{'ceiling':>9}{'of ceil.':>9}"
+    )
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        name = (
+            "Dueling DQN H256 B64, 1 upd/step" if r["algo"] == "dqn" else "REINFORCE + TD(0) H128"
+        )
+        extra = (
+            f"{r['gflops']:9.1f}{r['ceiling']:9.1f}{r['gflops'] / r['ceiling']:9.0%}"
+            if "gflops" in r
+            else f"{'':>9}{'':>9}{'':>9}"
+        )
+        print(
+            f"{name:<34}{r['members']:>8}{r['compile_s']:>10.1f}{r['steps_per_s']:>13,.0f}"
+            f"{r['steps_per_s'] / r['members']:>11,.0f}{extra}"
+        )
+    print(
+        "\nGFLOP/s counts the matrix products of acting, the online and target forward "
+        "passes and the backward pass;\nceiling = the same products alone, batched over "
+        "the same members, in one compiled loop on this machine."
+    )
+
+
+if __name__ == "__main__":
+    main()
