@@ -33,13 +33,13 @@ def _hp(**kw):
     )
 
 
-def _batch(key):
+def _batch(key, obs_dim=3):
     k1, k2, k3, k4 = jax.random.split(key, 4)
     return dqn.Transition(
-        jax.random.normal(k1, (5, 3)),
+        jax.random.normal(k1, (5, obs_dim)),
         jax.random.randint(k2, (5,), 0, 2),
         jax.random.normal(k3, (5,)),
-        jax.random.normal(k4, (5, 3)),
+        jax.random.normal(k4, (5, obs_dim)),
         jnp.array([0.0, 1.0, 0.0, 0.0, 1.0]),
     )
 
@@ -181,3 +181,28 @@ def test_probe_action_dependent_reward(aggregation):
     q = _train_probe("probe/ActionReward-v0", aggregation)([[0.0]])
     np.testing.assert_allclose(q[:, 0, 0], 0.0, atol=0.05)  # Q(0, a=0) = 0
     np.testing.assert_allclose(q[:, 0, 1], 1.0, atol=0.05)  # Q(0, a=1) = 1
+
+
+@pytest.mark.parametrize("do_update", [[True, True, True], [True, False, True]])
+def test_population_update_equals_per_member_update(do_update):
+    """The engine's population-level update (scalar conds) == vmap of dqn.update."""
+    cfgs = [
+        make_config("dqn", hidden_dim=16, batch_size=5, target_update=k, eval_episodes=0)
+        for k in (1, 2, 3)
+    ]
+    pop = Population(cfgs, [0, 1, 2])
+    prog = pop.program
+    agents = pop.init().agent
+    batches = jax.vmap(lambda k: _batch(k, 4))(jax.random.split(jax.random.PRNGKey(4), 3))
+    mask = jnp.array(do_update)
+    pop_update = jax.jit(prog.population_update)
+    ref_update = jax.jit(jax.vmap(lambda a, b, h, m: dqn.update(prog.static, a, b, h, apply=m)))
+    for _ in range(3):  # n_updates 0 -> 3: copies at different steps for k = 1, 2, 3
+        got, loss, applied = pop_update(agents, batches, pop.hp, mask)
+        ref, ref_loss, ref_applied = ref_update(agents, batches, pop.hp, mask)
+        np.testing.assert_array_equal(np.asarray(applied), np.asarray(ref_applied))
+        np.testing.assert_allclose(np.asarray(loss), np.asarray(ref_loss), rtol=1e-6)
+        for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
+        agents = got
+    assert np.asarray(agents.n_updates).tolist() == [3 * int(m) for m in do_update]

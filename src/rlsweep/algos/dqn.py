@@ -134,6 +134,42 @@ def td_loss(static: DQNStatic, params, target_params, batch: Transition, gamma):
     return jnp.mean((q_taken - target) ** 2)
 
 
+def loss_and_grads(static: DQNStatic, state: DQNState, batch: Transition, hp: DQNHyper):
+    """TD loss of the online network and its gradient."""
+    return jax.value_and_grad(td_loss, argnums=1)(
+        static, state.params, state.target_params, batch, hp.gamma
+    )
+
+
+def apply_gradients(
+    state: DQNState, grads, hp: DQNHyper, applied: jax.Array, masked: bool = True
+) -> DQNState:
+    """Adam step and epsilon decay where ``applied``; the target network is left alone.
+
+    ``masked=False`` is the fast path for callers that know ``applied`` is True: no select.
+    """
+    direction, opt_state = ADAM.update(grads, state.opt_state, state.params)
+    if masked:
+        params = jax.tree.map(
+            lambda p, d: jnp.where(applied, p - hp.lr * d, p), state.params, direction
+        )
+        opt_state = tree_select(applied, opt_state, state.opt_state)
+    else:
+        params = jax.tree.map(lambda p, d: p - hp.lr * d, state.params, direction)
+    decayed = jnp.maximum(state.epsilon * hp.epsilon_decay, hp.epsilon_min)
+    return state.replace(
+        params=params,
+        opt_state=opt_state,
+        epsilon=jnp.where(applied, decayed, state.epsilon),
+        n_updates=state.n_updates + applied.astype(jnp.int32),
+    )
+
+
+def copy_due(before: DQNState, after: DQNState, hp: DQNHyper) -> jax.Array:
+    """Hard target copy every ``target_update`` gradient updates (fires on crossing)."""
+    return crossed(before.n_updates, after.n_updates, hp.target_update)
+
+
 def update(
     static: DQNStatic,
     state: DQNState,
@@ -144,30 +180,12 @@ def update(
     """One gradient step, then the hard target copy (every ``target_update`` updates),
     then ``epsilon <- max(epsilon * decay, epsilon_min)``.
 
-    The step is applied only where ``apply`` holds and the loss and gradients are finite
-    (the select is fused into the Adam pass rather than a second pass over the state).
-    Returns ``(state, td_loss, applied)``.
+    The step is applied only where ``apply`` holds and the loss and gradients are finite.
+    Returns ``(state, td_loss, applied)``. (The fused engine runs the same pieces at
+    population level: see ``rlsweep.engine.programs.DQNProgram.population_update``.)
     """
-    loss, grads = jax.value_and_grad(td_loss, argnums=1)(
-        static, state.params, state.target_params, batch, hp.gamma
-    )
+    loss, grads = loss_and_grads(static, state, batch, hp)
     applied = apply & jnp.isfinite(loss) & all_finite(grads)
-    direction, opt_state = ADAM.update(grads, state.opt_state, state.params)
-    params = jax.tree.map(
-        lambda p, d: jnp.where(applied, p - hp.lr * d, p), state.params, direction
-    )
-    opt_state = tree_select(applied, opt_state, state.opt_state)
-    n_updates = state.n_updates + applied.astype(jnp.int32)
-    copy = crossed(state.n_updates, n_updates, hp.target_update)
-    target_params = tree_select(copy, params, state.target_params)
-    epsilon = jnp.where(
-        applied, jnp.maximum(state.epsilon * hp.epsilon_decay, hp.epsilon_min), state.epsilon
-    )
-    new = DQNState(
-        params=params,
-        target_params=target_params,
-        opt_state=opt_state,
-        epsilon=epsilon,
-        n_updates=n_updates,
-    )
-    return new, loss, applied
+    new = apply_gradients(state, grads, hp, applied)
+    target = tree_select(copy_due(state, new, hp), new.params, new.target_params)
+    return new.replace(target_params=target), loss, applied

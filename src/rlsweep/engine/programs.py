@@ -129,19 +129,15 @@ class DQNProgram:
     def active(self, c: DQNCarry) -> jax.Array:
         return (c.episode < self.n_episodes) & ~c.diverged
 
-    def member_step(self, c: DQNCarry, hp: dqn.DQNHyper) -> DQNCarry:
+    def member_act(self, c: DQNCarry, hp: dqn.DQNHyper):
+        """Act, step the environment, store the transition, sample a minibatch."""
         static, env = self.static, self.env
         active = self.active(c)
         k_act, k_env, k_sample = jax.random.split(jax.random.fold_in(c.step_key, c.total_steps), 3)
         action = dqn.act(static, c.agent, c.obs, k_act)
         next_obs, env_state, reward, terminated = env.step(k_env, c.env_state, action)
-        ep_length = c.ep_length + 1
-        done = terminated | (ep_length >= self.max_steps)  # truncation is not termination
-        replay = _masked_add(
-            c.replay,
-            dqn.Transition(c.obs, action, reward, next_obs, terminated.astype(jnp.float32)),
-            active,
-        )
+        transition = dqn.Transition(c.obs, action, reward, next_obs, terminated.astype(jnp.float32))
+        replay = _masked_add(c.replay, transition, active)
         total_steps = c.total_steps + 1
         # One gradient step per train_freq environment steps, once the buffer holds a batch.
         do_update = (
@@ -150,13 +146,43 @@ class DQNProgram:
             & crossed(c.total_steps, total_steps, hp.train_freq)
         )
         batch = dqn.replay_sample(replay, k_sample, static.batch_size)
-        agent, loss, applied = dqn.update(static, c.agent, batch, hp, apply=do_update)
-        diverged = c.diverged | (do_update & ~applied)
+        step = _Step(active, next_obs, env_state, reward, terminated, do_update)
+        return c.replace(replay=replay), batch, step
+
+    def population_update(self, agents: dqn.DQNState, batches, hp, do_update):
+        """``dqn.update`` for the whole population, with two scalar (not per-member) conds:
+        the Adam step skips its select when every member updates (the usual case), and the
+        target copy, which is due only every ``target_update`` updates, costs nothing on
+        the other steps. A per-member cond under vmap would run both branches every step."""
+        loss, grads = jax.vmap(lambda a, b, h: dqn.loss_and_grads(self.static, a, b, h))(
+            agents, batches, hp
+        )
+        applied = do_update & jnp.isfinite(loss) & jax.vmap(all_finite)(grads)
+
+        def step(masked):
+            fn = lambda a, g, h, ok: dqn.apply_gradients(a, g, h, ok, masked=masked)
+            return lambda: jax.vmap(fn)(agents, grads, hp, applied)
+
+        new = jax.lax.cond(jnp.all(applied), step(False), step(True))
+        copy = jax.vmap(dqn.copy_due)(agents, new, hp)
+        target = jax.lax.cond(
+            jnp.any(copy),
+            lambda: tree_select_members(copy, new.params, new.target_params),
+            lambda: new.target_params,
+        )
+        return new.replace(target_params=target), loss, applied
+
+    def member_finish(self, c: DQNCarry, s: _Step, agent, loss, applied) -> DQNCarry:
+        """Bookkeeping after the update: episode records, auto-reset, frozen members."""
+        env = self.env
+        ep_length = c.ep_length + 1
+        done = s.terminated | (ep_length >= self.max_steps)  # truncation is not termination
+        total_steps = c.total_steps + 1
+        diverged = c.diverged | (s.do_update & ~applied)
         loss_sum = c.loss_sum + jnp.where(applied, loss, 0.0)
         loss_count = c.loss_count + applied.astype(jnp.int32)
-        ep_return = c.ep_return + reward
-
-        record = done & active
+        ep_return = c.ep_return + s.reward
+        record = done & s.active
         log = _log_write(
             c.log,
             c.episode,
@@ -170,12 +196,12 @@ class DQNProgram:
             },
         )
         reset_obs, reset_state = env.reset(jax.random.fold_in(c.reset_key, c.episode + 1))
-        # Frozen members keep their carry. The agent, replay and log writes above are
-        # already masked (do_update and record include `active`), so only the small
-        # per-episode fields are selected here: no extra pass over parameters or buffers.
+        # Frozen members keep their carry. The agent, replay and log writes are already
+        # masked (do_update and record include `active`), so only the small per-episode
+        # fields are selected here: no extra pass over parameters or buffers.
         small = dict(
-            env_state=tree_select(done, reset_state, env_state),
-            obs=jnp.where(done, reset_obs, next_obs),
+            env_state=tree_select(done, reset_state, s.env_state),
+            obs=jnp.where(done, reset_obs, s.next_obs),
             ep_return=jnp.where(done, 0.0, ep_return),
             ep_length=jnp.where(done, 0, ep_length),
             loss_sum=jnp.where(done, 0.0, loss_sum),
@@ -183,12 +209,16 @@ class DQNProgram:
             episode=c.episode + record.astype(jnp.int32),
             total_steps=total_steps,
         )
-        small = tree_select(active, small, {k: getattr(c, k) for k in small})
-        return c.replace(agent=agent, replay=replay, diverged=diverged, log=log, **small)
+        small = tree_select(s.active, small, {k: getattr(c, k) for k in small})
+        return c.replace(agent=agent, diverged=diverged, log=log, **small)
+
+    def population_step(self, c: DQNCarry, hp: dqn.DQNHyper) -> DQNCarry:
+        c, batches, s = jax.vmap(self.member_act)(c, hp)
+        agent, loss, applied = self.population_update(c.agent, batches, hp, s.do_update)
+        return jax.vmap(self.member_finish)(c, s, agent, loss, applied)
 
     def chunk(self, carry: DQNCarry, hp: dqn.DQNHyper, budget: jax.Array) -> DQNCarry:
         """Advance every member by up to ``budget`` environment steps (traced)."""
-        step = jax.vmap(self.member_step)
 
         def cond(state):
             i, c = state
@@ -196,7 +226,7 @@ class DQNProgram:
 
         def body(state):
             i, c = state
-            return i + 1, step(c, hp)
+            return i + 1, self.population_step(c, hp)
 
         return jax.lax.while_loop(cond, body, (jnp.int32(0), carry))[1]
 
@@ -206,6 +236,17 @@ class DQNProgram:
     @staticmethod
     def greedy(static: dqn.DQNStatic):
         return lambda params, obs: dqn.greedy_action(static, params, obs)
+
+
+class _Step(NamedTuple):
+    """What one DQN member's environment step hands to the update and the bookkeeping."""
+
+    active: jax.Array
+    next_obs: jax.Array
+    env_state: Any
+    reward: jax.Array
+    terminated: jax.Array
+    do_update: jax.Array
 
 
 def _masked_add(buf: dqn.Replay, t: dqn.Transition, valid) -> dqn.Replay:
