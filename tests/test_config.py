@@ -30,6 +30,7 @@ def test_static_and_traced_split():
     c = make_config("dqn")
     traced = set(c.traced_values())
     assert traced == {
+        "aggregation",
         "lr",
         "gamma",
         "epsilon_start",
@@ -39,11 +40,13 @@ def test_static_and_traced_split():
         "train_freq",
     }
     static = {k for k, _ in c.static_key()[1:]}
-    assert {"hidden_dim", "batch_size", "buffer_size", "aggregation", "episodes", "env"} <= static
+    assert {"hidden_dim", "batch_size", "buffer_size", "episodes", "env"} <= static
     assert not static & traced
     # Traced changes keep the program; static changes do not.
     assert c.replace(lr=0.5).static_key() == c.static_key()
     assert c.replace(hidden_dim=64).static_key() != c.static_key()
+    # Mean and max aggregation share one program (aggregation is traced).
+    assert c.replace(aggregation="max").static_key() == c.static_key()
     # Seeds do not change the program either (more members, same program).
     assert c.replace(seeds=3, seed=7).static_key() == c.static_key()
 

@@ -9,9 +9,7 @@ from rlsweep.algos import dqn
 from rlsweep.config import make_config
 from rlsweep.engine.population import Population
 
-STATIC = dqn.DQNStatic(
-    obs_dim=3, n_actions=2, hidden_dim=16, aggregation="mean", batch_size=5, buffer_size=20
-)
+STATIC = dqn.DQNStatic(obs_dim=3, n_actions=2, hidden_dim=16, batch_size=5, buffer_size=20)
 
 
 def _hp(**kw):
@@ -23,11 +21,15 @@ def _hp(**kw):
         epsilon_decay=0.8,
         target_update=3,
         train_freq=1,
+        aggregation=0,
     )
     base.update(kw)
     return dqn.DQNHyper(
         *[
-            jnp.asarray(base[k], jnp.int32 if k in ("target_update", "train_freq") else jnp.float32)
+            jnp.asarray(
+                base[k],
+                jnp.int32 if k in ("target_update", "train_freq", "aggregation") else jnp.float32,
+            )
             for k in dqn.DQNHyper._fields
         ]
     )
@@ -44,16 +46,19 @@ def _batch(key, obs_dim=3):
     )
 
 
-def test_td_loss_matches_hand_computation():
-    hp = _hp()
+@pytest.mark.parametrize("aggregation", ["mean", "max"])
+def test_td_loss_matches_hand_computation(aggregation):
+    code = ["mean", "max"].index(aggregation)
+    hp = _hp(aggregation=code)
     state = dqn.init(jax.random.PRNGKey(0), STATIC, hp)
     target_params = jax.tree.map(lambda x: x * 1.3, state.params)  # a different target net
     b = _batch(jax.random.PRNGKey(1))
-    q = np.asarray(STATIC.network.apply(state.params, b.obs))
-    q_next = np.asarray(STATIC.network.apply(target_params, b.next_obs))
+    # the target network uses the same aggregation as the online one
+    q = np.asarray(STATIC.network.apply(state.params, b.obs, aggregation))
+    q_next = np.asarray(STATIC.network.apply(target_params, b.next_obs, aggregation))
     target = np.asarray(b.reward) + 0.9 * (1 - np.asarray(b.terminated)) * q_next.max(1)
     expected = np.mean((q[np.arange(5), np.asarray(b.action)] - target) ** 2)
-    got = dqn.td_loss(STATIC, state.params, target_params, b, jnp.float32(0.9))
+    got = dqn.td_loss(STATIC, state.params, target_params, b, jnp.float32(0.9), jnp.int32(code))
     np.testing.assert_allclose(float(got), expected, rtol=1e-5)
 
 
@@ -161,7 +166,7 @@ def _train_probe(env, aggregation="mean", episodes=600, **kw):
     res = pop.run()
     net = pop.program.static.network
     return lambda obs: np.asarray(
-        jax.vmap(net.apply, in_axes=(0, None))(res.params, jnp.asarray(obs, jnp.float32))
+        jax.vmap(lambda p: net.apply(p, jnp.asarray(obs, jnp.float32), aggregation))(res.params)
     )
 
 

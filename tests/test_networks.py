@@ -24,6 +24,17 @@ def test_dueling_aggregation_formula(aggregation):
     assert np.abs(np.asarray(other) - q).max() > 1e-4
 
 
+def test_traced_aggregation_code_matches_static_choice():
+    net = DuelingQNetwork(hidden_dim=32, n_actions=3)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (7, 4))
+    params = net.init(jax.random.PRNGKey(0), obs)
+    traced = jax.jit(lambda code: net.apply(params, obs, code))
+    for code, name in enumerate(["mean", "max"]):
+        np.testing.assert_allclose(
+            np.asarray(traced(jnp.int32(code))), np.asarray(net.apply(params, obs, name)), atol=1e-6
+        )
+
+
 def test_dueling_shapes_follow_spec():
     net = DuelingQNetwork(hidden_dim=64, n_actions=2, aggregation="mean")
     p = net.init(jax.random.PRNGKey(0), jnp.zeros((1, 4)))["params"]

@@ -99,11 +99,15 @@ class BaseConfig:
         )
 
     def traced_values(self) -> dict[str, float]:
-        return {
-            f.name: float(getattr(self, f.name))
-            for f in dataclasses.fields(self)
-            if f.metadata["kind"] == "traced"
-        }
+        """Traced fields as numbers (a choice field gives the index of its value)."""
+        out = {}
+        for f in dataclasses.fields(self):
+            if f.metadata["kind"] != "traced":
+                continue
+            value = getattr(self, f.name)
+            choices = f.metadata.get("choices")
+            out[f.name] = float(choices.index(value) if choices else value)
+        return out
 
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {"algo": self.algo}
@@ -138,7 +142,7 @@ class DQNConfig(BaseConfig):
 
     aggregation: str = _f(
         "mean",
-        "static",
+        "traced",
         "advantage aggregation: mean (Type-1) or max (Type-2)",
         choices=("mean", "max"),
     )

@@ -47,16 +47,29 @@ class MLP(nn.Module):
         return Linear(self.out_dim, name="out")(x)
 
 
-def aggregate(value: jax.Array, advantages: jax.Array, aggregation: str) -> jax.Array:
+AGGREGATIONS = ("mean", "max")  # codes 0 and 1 when the aggregation is a traced value
+
+
+def aggregate(value: jax.Array, advantages: jax.Array, aggregation) -> jax.Array:
     """Dueling aggregation. value [..., 1], advantages [..., |A|] -> Q [..., |A|].
 
     mean (Type-1): Q = V + (A - mean_a A);  max (Type-2): Q = V + (A - max_a A).
+    ``aggregation`` is "mean" / "max", or a traced code (0 = mean, 1 = max) so that members
+    with different aggregations can share one compiled program.
     """
-    if aggregation == "mean":
-        return value + (advantages - advantages.mean(axis=-1, keepdims=True))
-    if aggregation == "max":
+    if isinstance(aggregation, str):
+        if aggregation not in AGGREGATIONS:
+            raise ValueError(f"unknown aggregation {aggregation!r}")
+        aggregation = AGGREGATIONS.index(aggregation)
+        if aggregation == 0:
+            return value + (advantages - advantages.mean(axis=-1, keepdims=True))
         return value + (advantages - advantages.max(axis=-1, keepdims=True))
-    raise ValueError(f"unknown aggregation {aggregation!r}")
+    centre = jnp.where(
+        aggregation == 1,
+        advantages.max(axis=-1, keepdims=True),
+        advantages.mean(axis=-1, keepdims=True),
+    )
+    return value + (advantages - centre)
 
 
 class DuelingQNetwork(nn.Module):
@@ -65,16 +78,16 @@ class DuelingQNetwork(nn.Module):
 
     hidden_dim: int
     n_actions: int
-    aggregation: str
+    aggregation: str = "mean"  # used when the call does not give one
 
     @nn.compact
-    def __call__(self, obs: jax.Array, return_streams: bool = False):
+    def __call__(self, obs: jax.Array, aggregation=None, return_streams: bool = False):
         h = nn.relu(Linear(self.hidden_dim, name="torso1")(obs))
         h = nn.relu(Linear(self.hidden_dim, name="torso2")(h))
         half = self.hidden_dim // 2
         value = Linear(1, name="value_out")(nn.relu(Linear(half, name="value1")(h)))
         adv = Linear(self.n_actions, name="adv_out")(nn.relu(Linear(half, name="adv1")(h)))
-        q = aggregate(value, adv, self.aggregation)
+        q = aggregate(value, adv, self.aggregation if aggregation is None else aggregation)
         if return_streams:
             return q, value, adv
         return q

@@ -21,18 +21,15 @@ def greedy_policy(config: BaseConfig, params: Any) -> Callable[[np.ndarray], int
 
     from rlsweep.algos import dqn, reinforce
     from rlsweep.envs import make_jax_env
+    from rlsweep.networks import AGGREGATIONS
 
     env = make_jax_env(config.env)
     if isinstance(config, DQNConfig):
         static = dqn.DQNStatic(
-            env.obs_dim,
-            env.n_actions,
-            config.hidden_dim,
-            config.aggregation,
-            config.batch_size,
-            config.buffer_size,
+            env.obs_dim, env.n_actions, config.hidden_dim, config.batch_size, config.buffer_size
         )
-        fn = jax.jit(lambda p, o: dqn.greedy_action(static, p, o))
+        code = AGGREGATIONS.index(config.aggregation)
+        fn = jax.jit(lambda p, o: dqn.greedy_action(static, p, o, code))
     else:
         static = reinforce.ReinforceStatic(
             env.obs_dim, env.n_actions, config.hidden_dim, config.baseline == "td0"

@@ -23,13 +23,12 @@ class DQNStatic:
     obs_dim: int
     n_actions: int
     hidden_dim: int
-    aggregation: str
     batch_size: int
     buffer_size: int
 
     @property
     def network(self) -> DuelingQNetwork:
-        return DuelingQNetwork(self.hidden_dim, self.n_actions, self.aggregation)
+        return DuelingQNetwork(self.hidden_dim, self.n_actions)
 
 
 class DQNHyper(NamedTuple):
@@ -42,6 +41,7 @@ class DQNHyper(NamedTuple):
     epsilon_decay: jax.Array
     target_update: jax.Array  # int32
     train_freq: jax.Array  # int32
+    aggregation: jax.Array  # int32 code: 0 = mean (Type-1), 1 = max (Type-2)
 
 
 class DQNState(struct.PyTreeNode):
@@ -103,32 +103,35 @@ def replay_sample(buf: Replay, key: jax.Array, batch_size: int) -> Transition:
     return jax.tree.map(lambda arr: arr[idx], buf.data)
 
 
-def q_values(static: DQNStatic, params, obs: jax.Array) -> jax.Array:
-    return static.network.apply(params, obs)
+def q_values(static: DQNStatic, params, obs: jax.Array, aggregation) -> jax.Array:
+    return static.network.apply(params, obs, aggregation)
 
 
-def act(static: DQNStatic, state: DQNState, obs: jax.Array, key: jax.Array) -> jax.Array:
+def act(
+    static: DQNStatic, state: DQNState, obs: jax.Array, key: jax.Array, hp: DQNHyper
+) -> jax.Array:
     """Epsilon-greedy action for one observation [obs_dim] -> int32."""
     k_explore, k_action = jax.random.split(key)
-    greedy = jnp.argmax(q_values(static, state.params, obs[None])[0]).astype(jnp.int32)
+    q = q_values(static, state.params, obs[None], hp.aggregation)[0]
+    greedy = jnp.argmax(q).astype(jnp.int32)
     random_action = jax.random.randint(k_action, (), 0, static.n_actions, jnp.int32)
     explore = jax.random.uniform(k_explore) < state.epsilon
     return jnp.where(explore, random_action, greedy)
 
 
-def greedy_action(static: DQNStatic, params, obs: jax.Array) -> jax.Array:
+def greedy_action(static: DQNStatic, params, obs: jax.Array, aggregation) -> jax.Array:
     """Greedy actions for a batch of observations [..., obs_dim]."""
-    return jnp.argmax(q_values(static, params, obs), axis=-1).astype(jnp.int32)
+    return jnp.argmax(q_values(static, params, obs, aggregation), axis=-1).astype(jnp.int32)
 
 
-def td_loss(static: DQNStatic, params, target_params, batch: Transition, gamma):
+def td_loss(static: DQNStatic, params, target_params, batch: Transition, gamma, aggregation):
     """Mean squared TD error, target ``r + gamma (1 - terminated) max_a' Q_target(s', a')``.
 
     The target network uses the same aggregation as the online one.
     """
-    q = q_values(static, params, batch.obs)  # [B, A]
+    q = q_values(static, params, batch.obs, aggregation)  # [B, A]
     q_taken = jnp.take_along_axis(q, batch.action[:, None], axis=1)[:, 0]
-    q_next = q_values(static, target_params, batch.next_obs).max(axis=-1)
+    q_next = q_values(static, target_params, batch.next_obs, aggregation).max(axis=-1)
     target = batch.reward + gamma * (1.0 - batch.terminated) * q_next
     target = jax.lax.stop_gradient(target)
     return jnp.mean((q_taken - target) ** 2)
@@ -137,7 +140,7 @@ def td_loss(static: DQNStatic, params, target_params, batch: Transition, gamma):
 def loss_and_grads(static: DQNStatic, state: DQNState, batch: Transition, hp: DQNHyper):
     """TD loss of the online network and its gradient."""
     return jax.value_and_grad(td_loss, argnums=1)(
-        static, state.params, state.target_params, batch, hp.gamma
+        static, state.params, state.target_params, batch, hp.gamma, hp.aggregation
     )
 
 

@@ -35,12 +35,7 @@ def build_program(cfg: BaseConfig):
     max_steps = min(cfg.max_steps, env.time_limit)
     if isinstance(cfg, DQNConfig):
         static = dqn.DQNStatic(
-            env.obs_dim,
-            env.n_actions,
-            cfg.hidden_dim,
-            cfg.aggregation,
-            cfg.batch_size,
-            cfg.buffer_size,
+            env.obs_dim, env.n_actions, cfg.hidden_dim, cfg.batch_size, cfg.buffer_size
         )
         return DQNProgram(env, static, cfg.episodes, max_steps)
     if isinstance(cfg, ReinforceConfig):
@@ -206,5 +201,6 @@ class Population:
 
     def greedy_fn(self):
         """``(params [M,...], obs [M, N, obs_dim]) -> actions [M, N]``, jitted."""
-        greedy = self.program.greedy(self.program.static)
-        return jax.jit(jax.vmap(greedy))
+        greedy = jax.vmap(self.program.greedy(self.program.static))
+        hp = self.hp
+        return jax.jit(lambda params, obs: greedy(params, obs, hp))

@@ -20,6 +20,7 @@ from flax import struct
 from rlsweep.algos import dqn, reinforce
 from rlsweep.algos.common import all_finite, crossed, tree_select
 from rlsweep.envs.jax_envs import JaxEnv
+from rlsweep.networks import AGGREGATIONS
 
 
 class EpisodeLog(NamedTuple):
@@ -104,6 +105,7 @@ class DQNProgram:
             epsilon_decay=jnp.float32(cfg.epsilon_decay),
             target_update=jnp.int32(cfg.target_update),
             train_freq=jnp.int32(cfg.train_freq),
+            aggregation=jnp.int32(AGGREGATIONS.index(cfg.aggregation)),
         )
 
     def init(self, member_key, hp: dqn.DQNHyper) -> DQNCarry:
@@ -134,7 +136,7 @@ class DQNProgram:
         static, env = self.static, self.env
         active = self.active(c)
         k_act, k_env, k_sample = jax.random.split(jax.random.fold_in(c.step_key, c.total_steps), 3)
-        action = dqn.act(static, c.agent, c.obs, k_act)
+        action = dqn.act(static, c.agent, c.obs, k_act, hp)
         next_obs, env_state, reward, terminated = env.step(k_env, c.env_state, action)
         transition = dqn.Transition(c.obs, action, reward, next_obs, terminated.astype(jnp.float32))
         replay = _masked_add(c.replay, transition, active)
@@ -235,7 +237,7 @@ class DQNProgram:
 
     @staticmethod
     def greedy(static: dqn.DQNStatic):
-        return lambda params, obs: dqn.greedy_action(static, params, obs)
+        return lambda params, obs, hp: dqn.greedy_action(static, params, obs, hp.aggregation)
 
 
 class _Step(NamedTuple):
@@ -435,7 +437,7 @@ class ReinforceProgram:
 
     @staticmethod
     def greedy(static: reinforce.ReinforceStatic):
-        return lambda params, obs: reinforce.greedy_action(static, params, obs)
+        return lambda params, obs, hp: reinforce.greedy_action(static, params, obs)
 
 
 def tree_select_members(pred: jax.Array, on_true, on_false):
