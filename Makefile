@@ -3,15 +3,15 @@ PY ?= python3.11
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: all install report test test-slow lint bench clean
+.PHONY: all install report-full test test-slow lint bench clean
 
-# Install into a virtual environment and run the main job.
+# Install into a virtual environment and run the main job: the seed report's grid on a
+# quick budget, written to reports/quick/index.html (`make report-full` for the real budget).
 all: install
-	$(BIN)/rlsweep train --algo dqn --aggregation max --episodes 150 --seeds 5 \
-	    --hidden-dim 64 --lr 0.001 --epsilon-decay 0.99 --out runs/quickstart-dqn-max
-	$(BIN)/rlsweep train --algo reinforce --baseline td0 --episodes 300 --seeds 5 \
-	    --hidden-dim 128 --lr-policy 0.00228 --lr-value 0.002119 --out runs/quickstart-reinforce-td0
-	$(BIN)/rlsweep plot runs/quickstart-dqn-max runs/quickstart-reinforce-td0 --out runs/quickstart.png
+	$(BIN)/rlsweep report --quick
+
+report-full: install
+	$(BIN)/rlsweep report
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -36,4 +36,4 @@ bench: install
 	$(BIN)/python benchmarks/throughput.py
 
 clean:
-	rm -rf $(VENV) runs build dist src/*.egg-info .pytest_cache
+	rm -rf $(VENV) runs reports build dist src/*.egg-info .pytest_cache

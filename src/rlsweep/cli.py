@@ -149,6 +149,50 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0 if result.complete else 130
 
 
+def cmd_presets(args: argparse.Namespace) -> int:
+    from rlsweep.presets import load_preset, preset_description, preset_names
+
+    for name in preset_names():
+        values = load_preset(name)
+        print(f"{name}")
+        print(f"    {preset_description(name)}")
+        print("    " + ", ".join(f"{k}={v}" for k, v in values.items()))
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from rlsweep.analysis.report import QUICK, report_experiments, run_report
+
+    for name in ("episodes", "seeds"):
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            raise ConfigError(f"--{name} {v} is out of range; must be >= 1")
+    experiments = report_experiments(
+        args.envs, args.episodes, args.seeds, args.quick, args.eval_episodes
+    )
+    out = Path(args.out or ("reports/quick" if args.quick else "reports/seed"))
+    stop = _StopFlag()
+    stop.install()
+    note = (
+        f"quick: {QUICK['episodes']} episodes, {QUICK['seeds']} seeds, networks capped at "
+        f"{QUICK['hidden_cap']} units"
+        if args.quick
+        else ""
+    )
+    page = run_report(
+        out, experiments, band=args.band, progress=not args.quiet, should_stop=stop, title_note=note
+    )
+    if page is None:
+        print(
+            f"rlsweep: report stopped; finished runs are kept in {out / 'runs'}; rerun the "
+            "same command to resume",
+            file=sys.stderr,
+        )
+        return 130
+    print(f"wrote {page}")
+    return 0
+
+
 def cmd_plot(args: argparse.Namespace) -> int:
     from rlsweep.analysis.plots import plot_runs
     from rlsweep.experiment import load_run
@@ -179,6 +223,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument("--algo", choices=sorted(CONFIG_CLASSES), help="dqn or reinforce")
     t.add_argument(
+        "--preset",
+        metavar="NAME",
+        help="start from a preset (rlsweep presets lists them); options given here override it",
+    )
+    t.add_argument(
         "--config",
         metavar="FILE.toml",
         help="configuration file (keys as the "
@@ -192,6 +241,39 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_config_options(t)
     t.set_defaults(func=cmd_train)
+
+    pr = sub.add_parser("presets", help="list the shipped presets with their values")
+    pr.set_defaults(func=cmd_presets)
+
+    rp = sub.add_parser(
+        "report",
+        help="rerun the seed report's grid and write an HTML report",
+        description="Train the eight presets (DQN mean/max, REINFORCE with and without the "
+        "TD(0) baseline, on CartPole-v1 and Acrobot-v1), reusing finished runs, and write "
+        "OUT/index.html with the figures as PNG.",
+    )
+    rp.add_argument(
+        "--out",
+        metavar="DIR",
+        help="report folder (default reports/seed, or reports/quick with --quick)",
+    )
+    rp.add_argument("--episodes", type=int, help="episodes per run (default: the presets' 500)")
+    rp.add_argument("--seeds", type=int, help="seeds per run (default 5)")
+    rp.add_argument("--eval-episodes", type=int, help="Gymnasium evaluation episodes per seed")
+    rp.add_argument("--envs", nargs="+", metavar="ENV", help="subset of CartPole-v1 Acrobot-v1")
+    rp.add_argument(
+        "--quick",
+        action="store_true",
+        help="a first look in a few minutes: 100 episodes, 3 seeds, networks capped at 64 units",
+    )
+    rp.add_argument(
+        "--band",
+        choices=("std", "ci"),
+        default="std",
+        help="curve band: +/- 1 std (default) or 95%% bootstrap CI of the mean",
+    )
+    rp.add_argument("--quiet", action="store_true", help="no progress bars")
+    rp.set_defaults(func=cmd_report)
 
     pl = sub.add_parser(
         "plot",
@@ -207,6 +289,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    if hasattr(signal, "SIGPIPE"):  # `rlsweep presets | head` ends quietly
+        signal.signal(signal.SIGPIPE, signal.SIG_DFL)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

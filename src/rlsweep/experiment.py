@@ -101,78 +101,149 @@ def train(
     One compiled program trains every seed (vmapped); the final greedy policies are then
     evaluated in ``gymnasium.make(config.env)`` for ``config.eval_episodes`` episodes each.
     """
+    return train_together(
+        [config],
+        progress=progress,
+        tensorboard=tensorboard,
+        should_stop=should_stop,
+        evaluate=evaluate,
+        chunk_seconds=chunk_seconds,
+    )[0]
+
+
+def group_by_program(configs: list[BaseConfig]) -> list[list[int]]:
+    """Indices of ``configs`` grouped by static key: each group trains as one program."""
+    groups: dict[tuple, list[int]] = {}
+    for i, c in enumerate(configs):
+        groups.setdefault(c.static_key(), []).append(i)
+    return list(groups.values())
+
+
+def _slice_info(info, idx: list[int]):
+    from rlsweep.engine.population import ChunkInfo
+
+    return ChunkInfo(
+        info.episodes_done[idx],
+        info.total_steps[idx],
+        info.returns[idx],
+        info.lengths[idx],
+        info.end_steps[idx],
+        {k: v[idx] for k, v in info.metrics.items()},
+        info.diverged[idx],
+        info.elapsed_s,
+    )
+
+
+def train_together(
+    configs: list[BaseConfig],
+    *,
+    progress: bool = False,
+    tensorboard: str | Path | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    evaluate: bool = True,
+    chunk_seconds: float = 1.0,
+    description: str | None = None,
+) -> list[RunResult]:
+    """Train several configurations that share their static fields in ONE compiled program
+    (members = configurations x seeds) and split the results into one run each."""
     from rlsweep.engine.population import Population
 
-    config.validate()
-    check_env(config.env)
+    for c in configs:
+        c.validate()
+        check_env(c.env)
     t_start = time.perf_counter()
-    seeds = list(range(config.seed, config.seed + config.seeds))
-    pop = Population([config] * len(seeds), seeds)
+    member_cfgs, member_seeds, slices = [], [], []
+    for c in configs:
+        seeds = list(range(c.seed, c.seed + c.seeds))
+        slices.append(list(range(len(member_seeds), len(member_seeds) + len(seeds))))
+        member_cfgs += [c] * len(seeds)
+        member_seeds += seeds
+    pop = Population(member_cfgs, member_seeds)
     callbacks: list[Callable] = []
-    bar = tb = None
+    closers: list[Callable] = []
     if progress:
         from rlsweep.monitor import ProgressBar
 
-        bar = ProgressBar(config.episodes * len(seeds), config.label)
+        label = description or (
+            configs[0].label
+            if len(configs) == 1
+            else " + ".join(c.variant for c in configs) + f" · {configs[0].env}"
+        )
+        bar = ProgressBar(sum(c.episodes * c.seeds for c in configs), label)
         callbacks.append(bar)
+        closers.append(bar.close)
     if tensorboard is not None:
         from rlsweep.monitor import TensorBoardLogger
 
-        tb = TensorBoardLogger(tensorboard, seeds, default_run_name(config))
-        callbacks.append(tb)
+        for c, idx in zip(configs, slices):
+            tb = TensorBoardLogger(tensorboard, [member_seeds[i] for i in idx], default_run_name(c))
+            callbacks.append(lambda info, tb=tb, idx=idx: tb(_slice_info(info, idx)))
+            closers.append(tb.close)
     try:
         res = pop.run(
-            on_chunk=(lambda info: [cb(info) for cb in callbacks]),
+            on_chunk=lambda info: [cb(info) for cb in callbacks],
             should_stop=should_stop,
             chunk_seconds=chunk_seconds,
         )
     finally:
-        if bar is not None:
-            bar.close()
-        if tb is not None:
-            tb.close()
-    params = [res.member_params(i) for i in range(len(seeds))]
-    eval_returns, eval_time = None, 0.0
-    if evaluate and config.eval_episodes > 0 and res.complete:
-        eval_returns, eval_time = _evaluate(pop, res, config)
-    result = RunResult(
-        config=config,
-        seeds=seeds,
-        returns=res.returns,
-        lengths=res.lengths,
-        end_steps=res.end_steps,
-        metrics=res.metrics,
-        params=params,
-        eval_returns=eval_returns,
-        summary={},
-        diverged=res.diverged,
-    )
-    result.summary = summarise(
-        result,
-        episodes_done=res.episodes_done,
-        total_steps=res.total_steps,
-        compile_time=res.compile_time_s,
-        train_time=res.train_time_s,
-        eval_time=eval_time,
-        wall_time=time.perf_counter() - t_start,
-        complete=res.complete,
-    )
-    return result
+        for close in closers:
+            close()
+    eval_all, eval_time = None, 0.0
+    if evaluate and res.complete and max(c.eval_episodes for c in configs) > 0:
+        eval_all, eval_time = _evaluate(pop, res, max(c.eval_episodes for c in configs))
+    wall = time.perf_counter() - t_start
+    names = [default_run_name(c) for c in configs]
+    results = []
+    for k, (c, idx) in enumerate(zip(configs, slices)):
+        ev = None
+        if eval_all is not None and c.eval_episodes > 0:
+            ev = eval_all[idx, : c.eval_episodes]
+        r = RunResult(
+            config=c,
+            seeds=[member_seeds[i] for i in idx],
+            returns=res.returns[idx],
+            lengths=res.lengths[idx],
+            end_steps=res.end_steps[idx],
+            metrics={m: v[idx] for m, v in res.metrics.items()},
+            params=[res.member_params(i) for i in idx],
+            eval_returns=ev,
+            summary={},
+            diverged=res.diverged[idx],
+        )
+        r.summary = summarise(
+            r,
+            episodes_done=res.episodes_done[idx],
+            total_steps=res.total_steps[idx],
+            compile_time=res.compile_time_s,
+            train_time=res.train_time_s,
+            eval_time=eval_time,
+            wall_time=wall,
+            complete=res.complete,
+        )
+        program_steps = int(res.total_steps.sum())
+        r.summary["program"] = {
+            "members": pop.size,
+            "runs": names,
+            "shared_with": [n for j, n in enumerate(names) if j != k],
+            "env_steps": program_steps,
+            "env_steps_per_s": program_steps / res.train_time_s if res.train_time_s else None,
+        }
+        results.append(r)
+    return results
 
 
-def _evaluate(pop, res, config: BaseConfig) -> tuple[np.ndarray | None, float]:
+def _evaluate(pop, res, episodes: int) -> tuple[np.ndarray | None, float]:
     import gymnasium
 
     from rlsweep.envs.gym_eval import evaluate_gymnasium
 
-    if config.env not in gymnasium.registry:  # probe environments have no Gymnasium twin
+    env_id = pop.configs[0].env
+    if env_id not in gymnasium.registry:  # probe environments have no Gymnasium twin
         return None, 0.0
     t0 = time.perf_counter()
     greedy = pop.greedy_fn()
     params = res.params
-    returns = evaluate_gymnasium(
-        config.env, lambda obs: greedy(params, obs), pop.seeds, config.eval_episodes
-    )
+    returns = evaluate_gymnasium(env_id, lambda obs: greedy(params, obs), pop.seeds, episodes)
     return returns, time.perf_counter() - t0
 
 

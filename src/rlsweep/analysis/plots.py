@@ -40,12 +40,20 @@ def plot_runs(
     title: str | None = None,
     labels: Sequence[str] | None = None,
     smooth: int = 1,
+    band: str = "std",
+    threshold: float | None = None,
 ) -> Path:
-    """Return against episode: mean across seeds, shaded +/- 1 std band, one line per run."""
+    """Return against episode: mean across seeds with a shaded band, one line per run.
+
+    ``band="std"``: +/- 1 std across seeds; ``band="ci"``: 95% bootstrap CI of the mean
+    (resampling seeds). ``threshold`` draws the task's "solved" level as a dashed line.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from rlsweep.analysis.stats import bootstrap_band
 
     fig, ax = plt.subplots(figsize=(8, 4.5), dpi=120)
     for k, run in enumerate(runs):
@@ -55,31 +63,54 @@ def plot_runs(
         if smooth > 1:
             kernel = np.ones(smooth) / smooth
             r = np.stack([np.convolve(x, kernel, mode="valid") for x in r])
-        mean, std = r.mean(axis=0), r.std(axis=0)
+        mean = r.mean(axis=0)
+        if band == "ci":
+            lo, hi = bootstrap_band(r)
+        else:
+            std = r.std(axis=0)
+            lo, hi = mean - std, mean + std
         x = np.arange(1, len(mean) + 1) + (smooth - 1)
-        label = (
-            labels[k]
-            if labels
-            else (
-                run.config.label if len({rr.config.env for rr in runs}) > 1 else run.config.variant
-            )
-        )
+        multi_env = len({rr.config.env for rr in runs}) > 1
+        label = labels[k] if labels else (run.config.label if multi_env else run.config.variant)
         n_div = int(np.sum(run.diverged)) if len(run.diverged) else 0
         label += f" (n={r.shape[0]} seeds" + (f", {n_div} diverged)" if n_div else ")")
         colour = colour_for(run.config.variant, k)
         ax.plot(x, mean, color=colour, lw=1.6, label=label)
-        ax.fill_between(x, mean - std, mean + std, color=colour, alpha=0.2, lw=0)
+        ax.fill_between(x, lo, hi, color=colour, alpha=0.2, lw=0)
+    if threshold is not None:
+        ax.axhline(threshold, color="#555555", lw=1, ls="--", alpha=0.7)
+        ax.annotate(
+            f"threshold {threshold:g}",
+            xy=(1, threshold),
+            xycoords=("axes fraction", "data"),
+            xytext=(-4, 4),
+            textcoords="offset points",
+            ha="right",
+            fontsize=8,
+            color="#555555",
+        )
+    from rlsweep.envs import task_info
+
+    info = task_info(runs[0].config.env) if runs else None
+    if info is not None and info.g_min is not None and info.g_max is not None:
+        pad = 0.04 * (info.g_max - info.g_min)  # the band may not leave the possible range
+        ax.set_ylim(info.g_min - pad, info.g_max + pad)
     ax.set_xlabel("episode")
     ax.set_ylabel("episodic return")
     envs = sorted({run.config.env for run in runs})
     ax.set_title(title or " / ".join(envs))
     ax.grid(alpha=0.3)
-    ax.legend(loc="best", frameon=False, title="mean ± 1 std across seeds")
+    spread = "95% bootstrap CI of the mean" if band == "ci" else "mean ± 1 std across seeds"
+    ax.legend(loc="best", frameon=False, title=spread)
+    ax.spines[["top", "right"]].set_visible(False)
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp.png")
-    fig.savefig(tmp)
+    # The PNG says what it shows (read back by the tests and by any PNG viewer).
+    meta = {"Title": ax.get_title(), "Description": " | ".join(
+        f"{r.config.label} ({len(r.seeds)} seeds)" for r in runs), "Software": "rlsweep"}
+    fig.savefig(tmp, metadata=meta)
     plt.close(fig)
     tmp.replace(out)
     return out

@@ -14,11 +14,12 @@ class TaskInfo:
 
     g_max: float | None  # best return the task allows (regret = sum_e g_max - G_e)
     threshold: float | None  # "solved" level of the 100-episode moving average
+    g_min: float | None = None  # worst return of a full-length episode (for plot limits)
 
 
 TASKS: dict[str, TaskInfo] = {
-    "CartPole-v1": TaskInfo(g_max=500.0, threshold=475.0),
-    "Acrobot-v1": TaskInfo(g_max=0.0, threshold=-100.0),
+    "CartPole-v1": TaskInfo(g_max=500.0, threshold=475.0, g_min=0.0),
+    "Acrobot-v1": TaskInfo(g_max=0.0, threshold=-100.0, g_min=-500.0),
 }
 
 

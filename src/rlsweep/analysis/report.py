@@ -1,0 +1,590 @@
+"""``rlsweep report``: rerun the seed report's grid and write a self-contained HTML report.
+
+The grid is the eight presets of SPEC section 5 (DQN mean / max, REINFORCE with and without
+the TD(0) baseline, on CartPole-v1 and Acrobot-v1). Runs live in ``OUT/runs/`` keyed by
+their configuration hash: a finished run is reused, so an interrupted report resumes and a
+rerun trains only what is missing. Configurations that share their static fields train
+together in one compiled program.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rlsweep.analysis import stats
+from rlsweep.config import BaseConfig, ConfigError, from_dict
+from rlsweep.envs import task_info
+from rlsweep.presets import REPORT_GRID, load_preset
+
+ENV_PREFIX = {"CartPole-v1": "cartpole", "Acrobot-v1": "acrobot"}
+QUICK = dict(episodes=100, seeds=3, hidden_cap=64, eval_episodes=5)
+
+
+@dataclass
+class Experiment:
+    name: str  # preset name, e.g. "cartpole-dqn-mean"
+    config: BaseConfig
+
+    @property
+    def family(self) -> str:
+        return "dqn" if self.config.algo == "dqn" else "reinforce"
+
+
+def report_experiments(
+    envs: list[str] | None = None,
+    episodes: int | None = None,
+    seeds: int | None = None,
+    quick: bool = False,
+    eval_episodes: int | None = None,
+) -> list[Experiment]:
+    """The grid's configurations: presets, with the budget overrides applied."""
+    envs = envs or list(ENV_PREFIX)
+    for e in envs:
+        if e not in ENV_PREFIX:
+            raise ConfigError(
+                f"--envs: {e!r} is not in the report's grid; choose from: {', '.join(ENV_PREFIX)}"
+            )
+    out = []
+    for name in REPORT_GRID:
+        fields = load_preset(name)
+        if fields["env"] not in envs:
+            continue
+        if quick:
+            fields.update(
+                episodes=QUICK["episodes"],
+                seeds=QUICK["seeds"],
+                eval_episodes=QUICK["eval_episodes"],
+                hidden_dim=min(fields.get("hidden_dim", 128), QUICK["hidden_cap"]),
+            )
+        if episodes is not None:
+            fields["episodes"] = episodes
+        if seeds is not None:
+            fields["seeds"] = seeds
+        if eval_episodes is not None:
+            fields["eval_episodes"] = eval_episodes
+        out.append(Experiment(name, from_dict(fields, source=f"preset {name!r}")))
+    return out
+
+
+def run_report(
+    out: str | Path,
+    experiments: list[Experiment],
+    *,
+    band: str = "std",
+    progress: bool = True,
+    should_stop: Callable[[], bool] | None = None,
+    title_note: str = "",
+    log: Callable[[str], None] = print,
+) -> Path | None:
+    """Train what is missing, then write ``OUT/index.html``. Returns its path, or None if
+    stopped before every run finished (finished runs are kept; rerun to resume)."""
+    from rlsweep.experiment import (
+        default_run_name,
+        group_by_program,
+        is_finished_run,
+        load_run,
+        save_run,
+        train_together,
+    )
+
+    out = Path(out)
+    runs_dir = out / "runs"
+    runs: dict[str, Any] = {}
+    todo: list[Experiment] = []
+    for ex in experiments:
+        path = runs_dir / default_run_name(ex.config)
+        if is_finished_run(path):
+            runs[ex.name] = load_run(path)
+        else:
+            todo.append(ex)
+    if runs:
+        log(f"reusing {len(runs)} finished run(s) from {runs_dir}")
+    groups = group_by_program([ex.config for ex in todo])
+    if todo:
+        log(f"training {len(todo)} run(s) in {len(groups)} compiled program(s)")
+    t0 = time.perf_counter()
+    for g in groups:
+        exs = [todo[i] for i in g]
+        results = train_together(
+            [ex.config for ex in exs], progress=progress, should_stop=should_stop
+        )
+        for ex, r in zip(exs, results):
+            save_run(r, runs_dir / default_run_name(ex.config), plot=r.complete)
+            if r.complete:
+                runs[ex.name] = r
+        if not all(r.complete for r in results):
+            return None
+        if should_stop is not None and should_stop():
+            return None
+    meta = {
+        "training_time_s": time.perf_counter() - t0,
+        "note": title_note,
+        "reused": len(experiments) - len(todo),
+    }
+    return write_report(out, experiments, runs, band=band, meta=meta)
+
+
+# ------------------------------------------------------------------------------------------
+# Analysis
+# ------------------------------------------------------------------------------------------
+
+
+def threshold_episodes(run) -> tuple[list[int | None], int]:
+    """Per seed: first episode whose 100-episode moving average reaches the threshold."""
+    info = task_info(run.config.env)
+    window = min(100, run.config.episodes)
+    return [stats.threshold_episode(r, info.threshold, window) for r in run.returns], window
+
+
+def experiment_row(name: str, run) -> dict[str, Any]:
+    """The numbers of one results-table row."""
+    info = task_info(run.config.env)
+    ok = ~np.asarray(run.diverged, bool) if len(run.diverged) else np.ones(len(run.seeds), bool)
+    returns = run.returns[ok]
+    n_last = min(100, run.config.episodes)
+    last = stats.last_mean(returns, n_last) if len(returns) else np.zeros(0)
+    reg = stats.regret(returns, info.g_max) if info.g_max is not None and len(returns) else None
+    thr, window = threshold_episodes(run)
+    reached = [t for t, k in zip(thr, ok) if k and t is not None]
+    s = run.summary
+    row = {
+        "name": name,
+        "variant": run.config.variant,
+        "env": run.config.env,
+        "seeds": int(ok.sum()),
+        "diverged": [sd for sd, k in zip(run.seeds, ok) if not k],
+        "n_last": n_last,
+        "last_mean": float(last.mean()) if len(last) else math.nan,
+        "last_std": float(last.std()) if len(last) else math.nan,
+        "iqm": stats.iqm(last) if len(last) else math.nan,
+        "iqm_ci": stats.bootstrap_ci(last, stats.iqm) if len(last) > 1 else (math.nan,) * 2,
+        "regret_mean": float(reg.mean()) if reg is not None else math.nan,
+        "regret_std": float(reg.std()) if reg is not None else math.nan,
+        "threshold": info.threshold,
+        "window": window,
+        "threshold_episodes": thr,
+        "reached": len(reached),
+        "threshold_median": float(np.median(reached)) if reached else None,
+        "eval_mean": (s.get("eval") or {}).get("mean_return"),
+        "eval_std": (s.get("eval") or {}).get("std_return"),
+        "eval_episodes": (s.get("eval") or {}).get("episodes_per_seed"),
+        "wall_time_s": s.get("wall_time_s"),
+        "train_time_s": s.get("train_time_s"),
+        "steps_per_s": (s.get("program") or {}).get("env_steps_per_s", s.get("env_steps_per_s")),
+        "program_runs": len((s.get("program") or {}).get("runs", [name])),
+    }
+    return row
+
+
+def _verdict(lo: float, hi: float, null: float, better_below: bool) -> str:
+    """Supported if the CI lies wholly on the claimed side of ``null``; not supported if it
+    lies wholly on the other side; inconclusive otherwise."""
+    if any(map(math.isnan, (lo, hi))):
+        return "inconclusive"
+    if better_below:
+        lo, hi, null = -hi, -lo, -null
+    if lo > null:
+        return "supported"
+    if hi < null:
+        return "not supported"
+    return "inconclusive"
+
+
+def check_claims(runs: dict[str, Any]) -> list[dict[str, Any]]:
+    """The seed's conclusions (SPEC section 6), each with the statistic that bears on it."""
+    claims = []
+    for env, prefix in ENV_PREFIX.items():
+        mean, mx = runs.get(f"{prefix}-dqn-mean"), runs.get(f"{prefix}-dqn-max")
+        if mean is None or mx is None:
+            continue
+        t_mean, _ = threshold_episodes(mean)
+        t_max, _ = threshold_episodes(mx)
+        budget = mean.config.episodes
+        # Not reached = censored at budget + 1: later than any episode that reached it.
+        a = np.array([t if t is not None else budget + 1 for t in t_max], float)
+        b = np.array([t if t is not None else budget + 1 for t in t_mean], float)
+        p = stats.probability_of_improvement(a, b)
+        lo, hi = stats.bootstrap_two_sample(a, b, stats.probability_of_improvement)
+        verdict = _verdict(lo, hi, 0.5, better_below=False)
+        note = ""
+        if all(t is None for t in t_mean + t_max):
+            verdict, note = "inconclusive", "neither variant reached the threshold in any seed"
+        claims.append(
+            {
+                "claim": "Max aggregation converges earlier than mean aggregation",
+                "env": env,
+                "statistic": "P(max reaches the threshold earlier than mean), over seed pairs",
+                "value": p,
+                "ci": (lo, hi),
+                "verdict": verdict,
+                "detail": (
+                    f"threshold episodes (moving average of {min(100, budget)} episodes "
+                    f">= {task_info(env).threshold:g}): max {_fmt_eps(t_max)}, "
+                    f"mean {_fmt_eps(t_mean)}. {note}"
+                ).strip(),
+            }
+        )
+    mean = runs.get("acrobot-dqn-mean")
+    if mean is not None:
+        t_mean, window = threshold_episodes(mean)
+        k, n = sum(t is not None for t in t_mean), len(t_mean)
+        budget = mean.config.episodes
+        verdict = "supported" if k > n / 2 else ("not supported" if k == 0 else "inconclusive")
+        if verdict == "not supported" and budget < 500:
+            verdict = "inconclusive"  # a shorter run cannot contradict "within 500 episodes"
+        claims.append(
+            {
+                "claim": "Mean aggregation also converges within 500 episodes on Acrobot-v1",
+                "env": "Acrobot-v1",
+                "statistic": f"seeds whose {window}-episode moving average reaches -100 "
+                f"within {budget} episodes",
+                "value": k / n,
+                "ci": None,
+                "verdict": verdict,
+                "detail": f"{k} of {n} seeds (episodes {_fmt_eps(t_mean)})"
+                + (
+                    ""
+                    if budget >= 500
+                    else f"; this run's budget is {budget} episodes, the claim is about 500"
+                ),
+            }
+        )
+    ratios = {}
+    for env, prefix in ENV_PREFIX.items():
+        none, td0 = runs.get(f"{prefix}-reinforce"), runs.get(f"{prefix}-reinforce-td0")
+        if none is None or td0 is None:
+            continue
+        r = stats.variance_ratio(td0.returns, none.returns)
+        lo, hi = stats.bootstrap_two_sample(td0.returns, none.returns, stats.variance_ratio)
+        flat = stats.across_seed_variance(none.returns) == 0
+        n_last = min(100, none.config.episodes)
+        within = td0.returns[:, -n_last:].std(axis=1).mean() / max(
+            none.returns[:, -n_last:].std(axis=1).mean(), 1e-12
+        )
+        ratios[env] = (r, lo, hi)
+        claims.append(
+            {
+                "claim": "The TD(0) baseline reduces variance and learns more stably",
+                "env": env,
+                "statistic": "variance across seeds, averaged over episodes: with / without "
+                "baseline",
+                "value": r,
+                "ci": (lo, hi),
+                "verdict": "inconclusive" if flat else _verdict(lo, hi, 1.0, better_below=True),
+                "detail": (
+                    "without the baseline every seed scored the same in every episode (no "
+                    "variance to reduce); "
+                    if flat
+                    else ""
+                )
+                + f"episode-to-episode std over the last {n_last} episodes, with / without: "
+                f"{_num(float(within), '{:.2f}')}",
+            }
+        )
+    if len(ratios) == 2:
+        (rc, lc, hc), (ra, la, ha) = ratios["CartPole-v1"], ratios["Acrobot-v1"]
+        if ha < lc:
+            verdict = "supported"
+        elif la > hc:
+            verdict = "not supported"
+        else:
+            verdict = "inconclusive"
+        claims.append(
+            {
+                "claim": "... most clearly on Acrobot-v1",
+                "env": "both",
+                "statistic": "variance ratio on Acrobot-v1 vs on CartPole-v1 (95% CIs must not "
+                "overlap)",
+                "value": ra,
+                "ci": (la, ha),
+                "verdict": verdict,
+                "detail": f"Acrobot-v1 {ra:.2f} [{la:.2f}, {ha:.2f}] vs CartPole-v1 {rc:.2f} "
+                f"[{lc:.2f}, {hc:.2f}]",
+            }
+        )
+    return claims
+
+
+def _fmt_eps(ts: list[int | None]) -> str:
+    return "[" + ", ".join("–" if t is None else str(t) for t in ts) + "]"
+
+
+# ------------------------------------------------------------------------------------------
+# Writing
+# ------------------------------------------------------------------------------------------
+
+FIGURES = [
+    (
+        "cartpole-dqn",
+        "Figure 1: Dueling DQN, mean (Type-1) vs max (Type-2), CartPole-v1",
+        ["cartpole-dqn-mean", "cartpole-dqn-max"],
+    ),
+    (
+        "acrobot-dqn",
+        "Figure 2: Dueling DQN, mean (Type-1) vs max (Type-2), Acrobot-v1",
+        ["acrobot-dqn-mean", "acrobot-dqn-max"],
+    ),
+    (
+        "cartpole-reinforce",
+        "Figure 3: REINFORCE with and without the TD(0) baseline, CartPole-v1",
+        ["cartpole-reinforce", "cartpole-reinforce-td0"],
+    ),
+    (
+        "acrobot-reinforce",
+        "Figure 4: REINFORCE with and without the TD(0) baseline, Acrobot-v1",
+        ["acrobot-reinforce", "acrobot-reinforce-td0"],
+    ),
+]
+
+
+def write_report(
+    out: Path,
+    experiments: list[Experiment],
+    runs: dict[str, Any],
+    *,
+    band: str = "std",
+    meta: dict | None = None,
+) -> Path:
+    """Figures (PNG) and ``index.html`` from finished runs."""
+    from rlsweep.analysis.plots import plot_runs
+    from rlsweep.experiment import atomic_write, machine_info, package_versions
+
+    out = Path(out)
+    fig_dir = out / "figures"
+    figures = []
+    for slug, caption, names in FIGURES:
+        chosen = [runs[n] for n in names if n in runs]
+        if not chosen:
+            continue
+        path = fig_dir / f"{slug}.png"
+        env = chosen[0].config.env
+        plot_runs(
+            chosen,
+            path,
+            title=caption.split(": ", 1)[1],
+            band=band,
+            threshold=task_info(env).threshold,
+        )
+        figures.append({"file": f"figures/{slug}.png", "caption": caption, "runs": names})
+    rows = [experiment_row(ex.name, runs[ex.name]) for ex in experiments if ex.name in runs]
+    claims = check_claims(runs)
+    page = render_html(
+        experiments,
+        runs,
+        rows,
+        claims,
+        figures,
+        band=band,
+        meta=meta or {},
+        versions=package_versions(),
+        machine=machine_info(),
+    )
+    data = {"rows": rows, "claims": claims, "figures": figures, "band": band, "meta": meta or {}}
+    atomic_write(out / "report.json", json.dumps(data, indent=2, default=_json_default) + "\n")
+    atomic_write(out / "index.html", page)
+    return out / "index.html"
+
+
+def _json_default(x):
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, tuple):
+        return list(x)
+    raise TypeError(type(x).__name__)
+
+
+def _num(x, fmt="{:.1f}") -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "–"
+    if isinstance(x, float) and math.isinf(x):
+        return "∞" if x > 0 else "−∞"
+    return fmt.format(x)
+
+
+CSS = """
+:root { --ink:#1d2330; --muted:#5b6475; --line:#dde1e8; --bg:#f7f8fa; --accent:#2c5cc5; }
+* { box-sizing: border-box; }
+body { font: 15px/1.5 system-ui, -apple-system, "Segoe UI", Roboto, sans-serif; color: var(--ink);
+       margin: 0; background: var(--bg); }
+main { max-width: 1100px; margin: 0 auto; padding: 32px 24px 64px; }
+h1 { font-size: 28px; margin: 0 0 4px; } h2 { font-size: 20px; margin: 36px 0 12px; }
+.sub { color: var(--muted); margin: 0 0 24px; }
+.card { background: #fff; border: 1px solid var(--line); border-radius: 10px; padding: 16px 20px;
+        margin: 12px 0; }
+table { border-collapse: collapse; width: 100%; font-variant-numeric: tabular-nums; }
+.scroll { overflow-x: auto; }
+#results td:first-child { min-width: 230px; }
+#results { font-size: 14px; }
+th, td { text-align: left; padding: 7px 10px; border-bottom: 1px solid var(--line); vertical-align: top; }
+th { font-size: 12px; text-transform: uppercase; letter-spacing: .03em; color: var(--muted); }
+td.n { text-align: right; white-space: nowrap; }
+.badge { display: inline-block; padding: 2px 9px; border-radius: 999px; font-size: 12px; font-weight: 600; }
+.supported { background: #e3f4e8; color: #17643a; }
+.not-supported { background: #fbe5e5; color: #9c1f1f; }
+.inconclusive { background: #fff3d6; color: #7a5500; }
+.grid { display: grid; grid-template-columns: repeat(auto-fit, minmax(480px, 1fr)); gap: 16px; }
+figure { margin: 0; } figure img { width: 100%; height: auto; border-radius: 6px; }
+figcaption { color: var(--muted); font-size: 13px; margin-top: 6px; }
+.swatch { display:inline-block; width: 10px; height: 10px; border-radius: 2px; margin-right: 6px; }
+code { background: #eef1f6; padding: 1px 5px; border-radius: 4px; font-size: 13px; }
+details summary { cursor: pointer; color: var(--accent); }
+.small { font-size: 13px; color: var(--muted); }
+"""
+
+LOADED_JS = """
+window.addEventListener('load', function () {
+  var imgs = Array.prototype.slice.call(document.images);
+  var ok = imgs.filter(function (i) { return i.complete && i.naturalWidth > 0; });
+  imgs.forEach(function (i) { i.setAttribute('data-natural-width', i.naturalWidth); });
+  document.body.setAttribute('data-images-loaded', ok.length + '/' + imgs.length);
+});
+"""
+
+
+def render_html(experiments, runs, rows, claims, figures, *, band, meta, versions, machine) -> str:
+    from rlsweep.analysis.plots import colour_for
+
+    e = html.escape
+    now = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    first = next(iter(runs.values())) if runs else None
+    budget = (
+        f"{first.config.episodes} episodes x {first.config.seeds} seeds"
+        if first is not None
+        else ""
+    )
+    parts = [
+        f"<!doctype html><html lang='en'><head><meta charset='utf-8'>"
+        f"<meta name='viewport' content='width=device-width, initial-scale=1'>"
+        f"<title>rlsweep report</title><style>{CSS}</style></head><body><main>"
+    ]
+    parts.append("<h1>Dueling DQN and REINFORCE on CartPole-v1 and Acrobot-v1</h1>")
+    parts.append(
+        f"<p class='sub'>A reproduction of the seed report by rlsweep · {e(budget)}"
+        f" · generated {now}{' · ' + e(meta['note']) if meta.get('note') else ''}"
+        "</p>"
+    )
+
+    parts.append(
+        "<h2>The seed's conclusions, checked</h2><div class='card'><table>"
+        "<tr><th>claim</th><th>environment</th><th>statistic</th>"
+        "<th class='n'>value [95% CI]</th><th>verdict</th></tr>"
+    )
+    for c in claims:
+        ci = c["ci"]
+        val = _num(c["value"], "{:.2f}") + (
+            f" [{_num(ci[0], '{:.2f}')}, {_num(ci[1], '{:.2f}')}]" if ci else ""
+        )
+        cls = c["verdict"].replace(" ", "-")
+        parts.append(
+            f"<tr><td>{e(c['claim'])}</td><td>{e(c['env'])}</td>"
+            f"<td>{e(c['statistic'])}<div class='small'>{e(c['detail'])}</div></td>"
+            f"<td class='n'>{val}</td><td><span class='badge {cls}'>{e(c['verdict'])}"
+            "</span></td></tr>"
+        )
+    if not claims:
+        parts.append(
+            "<tr><td colspan='5'>No claim can be checked with the runs selected.</td></tr>"
+        )
+    parts.append(
+        "</table><p class='small'>Verdicts: <b>supported</b> when the 95% bootstrap "
+        "confidence interval (resampling seeds) lies wholly on the side the claim "
+        "states, <b>not supported</b> when it lies wholly on the other side, "
+        "<b>inconclusive</b> otherwise. With few seeds most intervals are wide.</p>"
+        "</div>"
+    )
+
+    spread = "95% bootstrap CI of the mean" if band == "ci" else "± 1 std"
+    parts.append(
+        f"<h2>Learning curves</h2><p class='small'>Return of every training episode,"
+        f" mean across seeds with a shaded band ({spread} across seeds); the dashed "
+        "line is the task's threshold.</p><div class='grid'>"
+    )
+    for f in figures:
+        parts.append(
+            f"<figure class='card'><img src='{e(f['file'])}' alt='{e(f['caption'])}'>"
+            f"<figcaption>{e(f['caption'])}</figcaption></figure>"
+        )
+    parts.append("</div>")
+
+    parts.append(
+        "<h2>Results</h2><div class='card'><div class='scroll'><table id='results'><tr>"
+        "<th>experiment</th><th class='n'>last-100 mean ± std</th>"
+        "<th class='n'>IQM [95% CI]</th><th class='n'>regret</th>"
+        "<th class='n'>threshold episode</th><th class='n'>Gymnasium eval</th>"
+        "<th class='n'>wall time</th><th class='n'>steps/s</th></tr>"
+    )
+    for k, r in enumerate(rows):
+        sw = colour_for(r["variant"], k)
+        thr = (
+            f"{_num(r['threshold_median'], '{:.0f}')} ({r['reached']}/{r['seeds']} reached)"
+            if r["reached"]
+            else f"not reached (0/{r['seeds']})"
+        )
+        evalc = (
+            f"{_num(r['eval_mean'])} ± {_num(r['eval_std'])}" if r["eval_mean"] is not None else "–"
+        )
+        div = f"<div class='small'>diverged seeds: {r['diverged']}</div>" if r["diverged"] else ""
+        shared = (
+            f"<div class='small'>one program for {r['program_runs']} runs</div>"
+            if r["program_runs"] > 1
+            else ""
+        )
+        parts.append(
+            f"<tr><td><span class='swatch' style='background:{sw}'></span>{e(r['variant'])}"
+            f" · {e(r['env'])}<div class='small'><code>{e(r['name'])}</code></div>{div}</td>"
+            f"<td class='n'>{_num(r['last_mean'])} ± {_num(r['last_std'])}</td>"
+            f"<td class='n'>{_num(r['iqm'])} [{_num(r['iqm_ci'][0])}, {_num(r['iqm_ci'][1])}]"
+            f"</td><td class='n'>{_num(r['regret_mean'], '{:,.0f}')} ± "
+            f"{_num(r['regret_std'], '{:,.0f}')}</td><td class='n'>{thr}</td>"
+            f"<td class='n'>{evalc}</td><td class='n'>{_num(r['wall_time_s'], '{:.0f} s')}"
+            f"{shared}</td><td class='n'>{_num(r['steps_per_s'], '{:,.0f}')}</td></tr>"
+        )
+    parts.append(
+        "</table></div><p class='small'>Last-100 mean: mean return of each seed's last "
+        "100 training episodes (or all, if fewer), then mean ± std across seeds. "
+        "IQM: interquartile mean of those per-seed values, with a 95% percentile "
+        "bootstrap CI over seeds. Regret: Σ<sub>e</sub> (G<sub>max</sub> − "
+        "G<sub>e</sub>) over the training episodes (G<sub>max</sub> = 500 on "
+        "CartPole-v1, 0 on Acrobot-v1), mean ± std across seeds. Threshold episode: "
+        "first episode at which the 100-episode moving average reaches 475 "
+        "(CartPole-v1) or −100 (Acrobot-v1); median over the seeds that reach it. "
+        "Gymnasium eval: greedy policy of each seed's final network in "
+        "<code>gymnasium.make</code>. Runs that share a program share its wall time "
+        "and steps/s.</p></div>"
+    )
+
+    parts.append(
+        "<h2>Hyperparameters</h2><div class='card'><table><tr><th>experiment</th>"
+        "<th>configuration</th></tr>"
+    )
+    for ex in experiments:
+        d = ex.config.to_dict()
+        txt = ", ".join(f"{k} = {v}" for k, v in d.items() if k not in ("algo", "env"))
+        parts.append(
+            f"<tr><td>{e(ex.config.label)}<div class='small'><code>{e(ex.name)}"
+            f"</code></div></td><td class='small'>{e(txt)}</td></tr>"
+        )
+    parts.append("</table></div>")
+
+    parts.append("<h2>Software and machine</h2><div class='card'><table>")
+    for k, v in {**versions, **machine}.items():
+        parts.append(f"<tr><td>{e(str(k))}</td><td>{e(str(v))}</td></tr>")
+    if meta.get("training_time_s") is not None:
+        parts.append(
+            f"<tr><td>training time of this report</td><td>"
+            f"{meta['training_time_s']:.0f} s ({meta.get('reused', 0)} runs reused)"
+            "</td></tr>"
+        )
+    parts.append("</table></div>")
+    parts.append(f"<script>{LOADED_JS}</script></main></body></html>")
+    return "\n".join(parts)

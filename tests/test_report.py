@@ -1,0 +1,178 @@
+"""``rlsweep report`` end to end: a tiny grid, its files, reuse, resume, and the page as a
+browser shows it (Debian's chromium, headless; .ci/run installs it)."""
+
+import json
+import re
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from rlsweep.analysis.report import report_experiments, run_report
+from rlsweep.cli import main
+
+PNG = b"\x89PNG\r\n\x1a\n"
+ARGS = ["--quick", "--episodes", "4", "--seeds", "2", "--eval-episodes", "2", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("report")
+    assert main(["report", *ARGS, "--out", str(out)]) == 0
+    return out
+
+
+def test_report_files_and_figures(report):
+    assert (report / "index.html").is_file()
+    data = json.loads((report / "report.json").read_text())
+    figs = data["figures"]
+    assert [f["file"] for f in figs] == [
+        "figures/cartpole-dqn.png",
+        "figures/acrobot-dqn.png",
+        "figures/cartpole-reinforce.png",
+        "figures/acrobot-reinforce.png",
+    ]
+    expected = {
+        "cartpole-dqn": ["DQN (mean) · CartPole-v1", "DQN (max) · CartPole-v1"],
+        "acrobot-dqn": ["DQN (mean) · Acrobot-v1", "DQN (max) · Acrobot-v1"],
+        "cartpole-reinforce": [
+            "REINFORCE · CartPole-v1",
+            "REINFORCE + TD(0) baseline · CartPole-v1",
+        ],
+        "acrobot-reinforce": ["REINFORCE · Acrobot-v1", "REINFORCE + TD(0) baseline · Acrobot-v1"],
+    }
+    for f in figs:
+        path = report / f["file"]
+        assert path.read_bytes()[:8] == PNG
+        img = Image.open(path)
+        assert img.size[0] >= 800 and img.size[1] >= 450
+        # the panel shows exactly the two runs of the comparison
+        shown = img.text["Description"].split(" | ")
+        slug = path.stem
+        assert [s.rsplit(" (", 1)[0] for s in shown] == expected[slug]
+        pixels = np.asarray(img.convert("L"), float)
+        assert pixels.std() > 5  # not blank
+
+
+def test_report_table_rows_are_finite(report):
+    rows = json.loads((report / "report.json").read_text())["rows"]
+    assert [r["name"] for r in rows] == [
+        "cartpole-dqn-mean",
+        "cartpole-dqn-max",
+        "cartpole-reinforce",
+        "cartpole-reinforce-td0",
+        "acrobot-dqn-mean",
+        "acrobot-dqn-max",
+        "acrobot-reinforce",
+        "acrobot-reinforce-td0",
+    ]
+    for r in rows:
+        for key in (
+            "last_mean",
+            "last_std",
+            "iqm",
+            "regret_mean",
+            "wall_time_s",
+            "steps_per_s",
+            "eval_mean",
+        ):
+            assert np.isfinite(r[key]), (r["name"], key)
+        assert r["seeds"] == 2 and len(r["threshold_episodes"]) == 2
+    page = (report / "index.html").read_text()
+    assert page.count("<tr><td><span class='swatch'") == 8
+    claims = json.loads((report / "report.json").read_text())["claims"]
+    assert {c["verdict"] for c in claims} <= {"supported", "not supported", "inconclusive"}
+    assert len(claims) == 6
+
+
+def test_rerun_reuses_finished_runs(report, capsys):
+    before = {p: p.stat().st_mtime_ns for p in (report / "runs").rglob("summary.json")}
+    assert len(before) == 8
+    assert main(["report", *ARGS, "--out", str(report)]) == 0
+    assert "reusing 8 finished run(s)" in capsys.readouterr().out
+    after = {p: p.stat().st_mtime_ns for p in (report / "runs").rglob("summary.json")}
+    assert after == before
+
+
+def test_interrupted_report_resumes(tmp_path):
+    exps = report_experiments(["CartPole-v1"], episodes=3, seeds=2, quick=True, eval_episodes=1)
+
+    def stop_after_first_program():
+        # True once a program's runs are saved: the report must stop between programs
+        return any((tmp_path / "runs").rglob("summary.json"))
+
+    assert (
+        run_report(
+            tmp_path, exps, progress=False, should_stop=stop_after_first_program, log=lambda s: None
+        )
+        is None
+    )
+    finished = sorted(
+        p.parent.name
+        for p in (tmp_path / "runs").rglob("summary.json")
+        if json.loads(p.read_text())["complete"]
+    )
+    assert 0 < len(finished) < 4
+    assert not (tmp_path / "index.html").exists()
+    lines = []
+    assert run_report(tmp_path, exps, progress=False, log=lines.append) is not None
+    assert f"reusing {len(finished)} finished run(s)" in lines[0]
+    assert (tmp_path / "index.html").is_file()
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--allow-file-access-from-files",
+]
+
+
+@pytest.mark.skipif(
+    CHROMIUM is None,
+    reason="chromium is not installed (.ci/run installs Debian's chromium package)",
+)
+def test_page_in_headless_browser(report, tmp_path):
+    url = (report / "index.html").as_uri()
+    dom = subprocess.run(
+        [
+            CHROMIUM,
+            *FLAGS,
+            f"--user-data-dir={tmp_path / 'u1'}",
+            "--virtual-time-budget=10000",
+            "--dump-dom",
+            url,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    ).stdout
+    m = re.search(r'data-images-loaded="(\d+)/(\d+)"', dom)
+    assert m, "the page's load handler did not run"
+    assert m.group(1) == m.group(2) == "4"  # every figure loaded
+    assert all(int(w) > 0 for w in re.findall(r'data-natural-width="(\d+)"', dom))
+    assert 'id="results"' in dom and dom.count('class="swatch"') == 8
+    shot = report / "screenshot.png"
+    subprocess.run(
+        [
+            CHROMIUM,
+            *FLAGS,
+            f"--user-data-dir={tmp_path / 'u2'}",
+            "--window-size=1200,2400",
+            "--virtual-time-budget=10000",
+            f"--screenshot={shot}",
+            url,
+        ],
+        capture_output=True,
+        timeout=120,
+    )
+    assert shot.read_bytes()[:8] == PNG
+    assert np.asarray(Image.open(shot).convert("L"), float).std() > 5
