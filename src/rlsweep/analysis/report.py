@@ -423,8 +423,8 @@ h1 { font-size: 28px; margin: 0 0 4px; } h2 { font-size: 20px; margin: 36px 0 12
         margin: 12px 0; }
 table { border-collapse: collapse; width: 100%; font-variant-numeric: tabular-nums; }
 .scroll { overflow-x: auto; }
-#results td:first-child { min-width: 230px; }
-#results { font-size: 14px; }
+#results { font-size: 13px; } #results th { font-size: 11px; }
+#results td:first-child { min-width: 190px; }
 th, td { text-align: left; padding: 7px 10px; border-bottom: 1px solid var(--line); vertical-align: top; }
 th { font-size: 12px; text-transform: uppercase; letter-spacing: .03em; color: var(--muted); }
 td.n { text-align: right; white-space: nowrap; }
