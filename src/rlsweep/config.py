@@ -69,6 +69,14 @@ class BaseConfig:
         "greedy evaluation episodes per seed in Gymnasium after training (0 disables)",
         low=0,
     )
+    backend: str = _f(
+        "auto",
+        "static",
+        "engine: fused (the whole run compiled, JAX port of the env needed), host (a "
+        "Gymnasium vector env stepped from Python around the same agent functions), or auto "
+        "(fused where a port exists)",
+        choices=("auto", "fused", "host"),
+    )
 
     # ----------------------------------------------------------------------------------
     @classmethod
