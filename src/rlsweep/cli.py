@@ -149,6 +149,91 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0 if result.complete else 130
 
 
+def cmd_tune(args: argparse.Namespace) -> int:
+    from rlsweep import tune
+
+    cfg = _config_from_args(args)
+    if args.seed is None:  # tuning seeds are kept apart from the report's seeds 0, 1, ...
+        cfg = cfg.replace(seed=tune.TUNING_SEED_BASE)
+    overrides = tune.load_toml_tables(args.space) if args.space else {}
+    fixed = {k: v for k, v in overrides.items() if not isinstance(v, dict)}
+    if fixed:
+        cfg = cfg.replace(**fixed)
+    space = tune.search_space(cfg, overrides)
+    name = args.study or tune.default_study_name(cfg)
+    out = Path(args.out) if args.out else Path("tunes") / name.replace("/", "_")
+    out.mkdir(parents=True, exist_ok=True)
+    storage = args.storage or f"sqlite:///{(out / 'study.db').resolve()}"
+    stop = _StopFlag()
+    stop.install()
+    study = tune.run_study(
+        cfg,
+        trials=args.trials,
+        batch=args.batch,
+        storage=storage,
+        study_name=name,
+        space=space,
+        sampler_seed=args.sampler_seed,
+        progress=not args.quiet,
+        should_stop=stop,
+        log=(lambda s: None) if args.quiet else print,
+    )
+    from optuna.trial import TrialState
+
+    complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+    if not complete:
+        print("rlsweep: no complete trial yet", file=sys.stderr)
+        return 130 if stop() else 1
+    best = tune.best_config(study, cfg)
+    note = (
+        f"best of {len(complete)} trials of study {name!r}: regret "
+        f"{study.best_value:,.1f} (trial {study.best_trial.number})"
+    )
+    tune.export_preset(best, out / "best.toml", note)
+    if args.export_best:
+        tune.export_preset(best, args.export_best, note)
+    print(note)
+    for k, v in study.best_trial.params.items():
+        print(f"  {k} = {v}")
+    print(f"study: {storage} (name {name!r}); best configuration: {out / 'best.toml'}")
+    return 130 if stop() and len(complete) < args.trials else 0
+
+
+def cmd_tune_plot(args: argparse.Namespace) -> int:
+    import optuna
+
+    from rlsweep import tune
+    from rlsweep.analysis.plots import plot_parallel_coordinates
+
+    target = args.study
+    if "://" in target:
+        storage, folder = target, Path(".")
+    else:
+        folder = Path(target)
+        if not (folder / "study.db").is_file():
+            raise ConfigError(
+                f"{target!r} is neither a storage URL nor a tune folder with study.db"
+            )
+        storage = f"sqlite:///{(folder / 'study.db').resolve()}"
+    names = optuna.get_all_study_names(storage)
+    name = args.study_name or (names[0] if len(names) == 1 else None)
+    if name is None or name not in names:
+        raise ConfigError(f"choose a study with --study-name; the storage holds: {names}")
+    study = optuna.load_study(study_name=name, storage=storage)
+    base = study.user_attrs.get("base_config")
+    space = tune.search_space(from_dict(base)) if base else None
+    if space is not None:
+        seen = {k for t in study.trials for k in t.params}
+        space = [p for p in space if p.name in seen]
+    out = Path(args.out) if args.out else folder / "parallel_coordinates.png"
+    try:
+        plot_parallel_coordinates(study, out, space)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    print(f"wrote {out}")
+    return 0
+
+
 def cmd_presets(args: argparse.Namespace) -> int:
     from rlsweep.presets import load_preset, preset_description, preset_names
 
@@ -241,6 +326,53 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_config_options(t)
     t.set_defaults(func=cmd_train)
+
+    tn = sub.add_parser(
+        "tune",
+        help="tune hyperparameters with Optuna (regret objective, batched trials)",
+        description="Run, resume or join an Optuna study over SPEC section 4's search space "
+        "(TPE, seeded). The objective is the regret averaged over seeds. --batch K trains K "
+        "trials at a time, grouped by shape into one compiled program each.",
+    )
+    tn.add_argument("--algo", choices=sorted(CONFIG_CLASSES), help="dqn or reinforce")
+    tn.add_argument("--preset", metavar="NAME", help="base configuration from a preset")
+    tn.add_argument("--config", metavar="FILE.toml", help="base configuration file")
+    tn.add_argument(
+        "--trials",
+        type=int,
+        default=32,
+        help="complete trials the study should hold (default 32); workers stop when it does",
+    )
+    tn.add_argument(
+        "--batch", type=int, default=1, help="trials asked and trained at once (default 1)"
+    )
+    tn.add_argument(
+        "--storage",
+        help="Optuna storage URL (default: sqlite file OUT/study.db; "
+        "postgresql://user:pw@host/db lets many workers join)",
+    )
+    tn.add_argument("--study", help="study name (default <algo>-<variant>-<env>)")
+    tn.add_argument("--out", metavar="DIR", help="output folder (default tunes/<study>)")
+    tn.add_argument(
+        "--space",
+        metavar="FILE.toml",
+        help="search-space overrides: name = {low, high, log} | {choices = [...]} | a fixed value",
+    )
+    tn.add_argument("--sampler-seed", type=int, default=0, help="TPE sampler seed")
+    tn.add_argument(
+        "--export-best",
+        metavar="FILE.toml",
+        help="write the best configuration as a preset for `train --config` / `report`",
+    )
+    tn.add_argument("--quiet", action="store_true")
+    _add_config_options(tn)
+    tn.set_defaults(func=cmd_tune)
+
+    tp = sub.add_parser("tune-plot", help="parallel-coordinates plot of a study")
+    tp.add_argument("study", metavar="STUDY", help="a tune output folder, or a storage URL")
+    tp.add_argument("--study-name", help="which study, if the storage holds several")
+    tp.add_argument("--out", help="PNG file (default STUDY/parallel_coordinates.png)")
+    tp.set_defaults(func=cmd_tune_plot)
 
     pr = sub.add_parser("presets", help="list the shipped presets with their values")
     pr.set_defaults(func=cmd_presets)

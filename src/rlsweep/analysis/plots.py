@@ -108,9 +108,113 @@ def plot_runs(
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp.png")
     # The PNG says what it shows (read back by the tests and by any PNG viewer).
-    meta = {"Title": ax.get_title(), "Description": " | ".join(
-        f"{r.config.label} ({len(r.seeds)} seeds)" for r in runs), "Software": "rlsweep"}
+    meta = {
+        "Title": ax.get_title(),
+        "Description": " | ".join(f"{r.config.label} ({len(r.seeds)} seeds)" for r in runs),
+        "Software": "rlsweep",
+    }
     fig.savefig(tmp, metadata=meta)
+    plt.close(fig)
+    tmp.replace(out)
+    return out
+
+
+def plot_parallel_coordinates(
+    study, out: str | Path, space=None, *, title: str | None = None
+) -> Path:
+    """One axis per hyperparameter (log axis for log-scaled ones) and one for the objective;
+    one line per complete trial, coloured by the objective; the best trial highlighted."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from optuna.trial import TrialState
+
+    trials = [t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))]
+    if not trials:
+        raise ValueError("the study has no complete trial to plot")
+    names = [p.name for p in space] if space else sorted({k for t in trials for k in t.params})
+    specs = {p.name: p for p in (space or [])}
+    axes_vals, ticks = [], []
+    for name in names:
+        vals = [t.params.get(name) for t in trials]
+        spec = specs.get(name)
+        choices = spec.choices if spec is not None and spec.choices is not None else None
+        if choices is None and any(isinstance(v, str) for v in vals):
+            choices = tuple(sorted({v for v in vals if v is not None}))
+        if choices is not None:
+            pos = [
+                choices.index(v) / max(len(choices) - 1, 1) if v in choices else np.nan
+                for v in vals
+            ]
+            ticks.append([(i / max(len(choices) - 1, 1), str(c)) for i, c in enumerate(choices)])
+        else:
+            log = bool(spec.log) if spec is not None else False
+            lo = spec.low if spec is not None else min(vals)
+            hi = spec.high if spec is not None else max(vals)
+            f = np.log10 if log else (lambda x: x)
+            span = (f(hi) - f(lo)) or 1.0
+            pos = [(f(v) - f(lo)) / span if v is not None else np.nan for v in vals]
+            grid = np.linspace(f(lo), f(hi), 4)
+            fmt = (lambda g: f"{10**g:.0e}") if log else (lambda g: f"{g:.3g}")
+            ticks.append([((g - f(lo)) / span, fmt(g)) for g in grid])
+        axes_vals.append(pos)
+    obj = np.array([t.value for t in trials], float)
+    lo, hi = obj.min(), obj.max()
+    span = (hi - lo) or 1.0
+    axes_vals.append(list((obj - lo) / span))
+    grid = np.linspace(lo, hi, 4)
+    ticks.append([((g - lo) / span, f"{g:,.0f}") for g in grid])
+    labels = names + ["regret (objective)"]
+    data = np.array(axes_vals).T  # [trials, axes]
+    x = np.arange(len(labels))
+    fig, ax = plt.subplots(figsize=(max(7, 1.9 * len(labels)), 4.8), dpi=120)
+    cmap = plt.get_cmap("viridis_r")
+    order = np.argsort(-obj)  # draw the best last, on top
+    for i in order:
+        ax.plot(x, data[i], color=cmap((obj[i] - lo) / span), lw=1.0, alpha=0.75)
+    best = int(np.argmin(obj))
+    ax.plot(
+        x,
+        data[best],
+        color="#d62728",
+        lw=3.0,
+        label=f"best: trial {trials[best].number} (regret {obj[best]:,.0f})",
+    )
+    for k, tk in enumerate(ticks):
+        ax.axvline(k, color="#333333", lw=0.8)
+        for pos, text in tk:
+            ax.annotate(
+                text,
+                (k, pos),
+                xytext=(4, 0),
+                textcoords="offset points",
+                fontsize=7,
+                va="center",
+                color="#333333",
+            )
+    ax.set_xticks(x, labels)
+    ax.set_yticks([])
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_xlim(-0.2, len(labels) - 0.6)
+    for side in ("top", "right", "left"):
+        ax.spines[side].set_visible(False)
+    sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(lo, hi))
+    fig.colorbar(sm, ax=ax, pad=0.02, label="regret (lower is better)")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), frameon=False)
+    ax.set_title(title or f"{study.study_name}: {len(trials)} trials")
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp.png")
+    fig.savefig(
+        tmp,
+        metadata={
+            "Title": ax.get_title(),
+            "Software": "rlsweep",
+            "Description": " | ".join(labels),
+        },
+    )
     plt.close(fig)
     tmp.replace(out)
     return out

@@ -30,6 +30,9 @@ def member_key(seed: int) -> jax.Array:
     return jax.random.fold_in(jax.random.PRNGKey(ROOT_SEED), seed)
 
 
+_PROGRAMS: dict[tuple, tuple] = {}  # compiled programs, oldest first
+
+
 def build_program(cfg: BaseConfig):
     env = make_jax_env(cfg.env)
     max_steps = min(cfg.max_steps, env.time_limit)
@@ -103,8 +106,15 @@ class Population:
         hps = [self.program.hyper(c) for c in self.configs]
         self.hp = jax.tree.map(lambda *xs: jnp.stack(xs), *hps)
         self.keys = jnp.stack([member_key(s) for s in self.seeds])
-        self._init = jax.jit(jax.vmap(self.program.init))
-        self._chunk = None
+        # Programs are cached by (static key, members, backend): a sweep that trains batch
+        # after batch of the same shapes compiles once.
+        self._cache_key = (self.configs[0].static_key(), self.size, jax.default_backend())
+        cached = _PROGRAMS.get(self._cache_key)
+        if cached is not None:
+            self.program, self._init, self._chunk = cached
+        else:
+            self._init = jax.jit(jax.vmap(self.program.init))
+            self._chunk = None
         self.compile_time_s = 0.0
 
     @property
@@ -123,6 +133,9 @@ class Population:
             )
             self._chunk = lowered.compile()
             self.compile_time_s = time.perf_counter() - t0
+            _PROGRAMS[self._cache_key] = (self.program, self._init, self._chunk)
+            while len(_PROGRAMS) > 16:
+                _PROGRAMS.pop(next(iter(_PROGRAMS)))
         return self.compile_time_s
 
     def advance(self, carry, budget: int):

@@ -1,0 +1,330 @@
+"""Hyperparameter sweeps with Optuna: regret objective, batched trials, many workers.
+
+A *batch* of K trials is asked from Optuna at once (ask-and-tell), grouped by their
+shape-setting hyperparameters (hidden_dim, batch_size), and every group trains in ONE
+compiled, vmapped program whose members are trials x seeds; each trial is then told its
+objective: the regret ``sum_e (G_max - G_e)`` averaged over seeds (SPEC section 4).
+
+Storage is an Optuna RDB URL: an SQLite file by default (nothing to set up), or
+``postgresql://...`` so that any number of workers on any number of machines run the same
+study. Every worker stops once the study holds the number of complete trials asked for.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rlsweep.analysis import stats
+from rlsweep.config import BaseConfig, ConfigError, from_dict
+from rlsweep.envs import task_info
+
+TUNING_SEED_BASE = 10_000  # tuning seeds 10000, 10001, ... never overlap report seeds 0..
+
+
+@dataclass(frozen=True)
+class Param:
+    """One axis of a search space: ``choices`` (categorical) or ``low``/``high``."""
+
+    name: str
+    low: float | None = None
+    high: float | None = None
+    log: bool = False
+    choices: tuple | None = None
+
+    def suggest(self, trial):
+        if self.choices is not None:
+            return trial.suggest_categorical(self.name, list(self.choices))
+        if all(float(v).is_integer() for v in (self.low, self.high)) and self.name in (
+            "hidden_dim",
+            "batch_size",
+            "target_update",
+            "train_freq",
+            "buffer_size",
+        ):
+            return trial.suggest_int(self.name, int(self.low), int(self.high), log=self.log)
+        return trial.suggest_float(self.name, float(self.low), float(self.high), log=self.log)
+
+
+SPACES: dict[str, list[Param]] = {
+    "dqn": [
+        Param("batch_size", choices=(32, 64, 128)),
+        Param("epsilon_decay", 0.98, 0.999),
+        Param("hidden_dim", choices=(64, 128, 256, 512)),
+        Param("lr", 1e-5, 1e-2, log=True),
+        Param("target_update", choices=(10, 50, 100)),
+    ],
+    "reinforce": [
+        Param("hidden_dim", choices=(64, 128, 256, 512)),
+        Param("lr_policy", 1e-4, 1e-2, log=True),
+        Param("lr_value", 1e-4, 1e-2, log=True),  # dropped without a baseline
+    ],
+}
+
+
+def search_space(base: BaseConfig, overrides: dict[str, Any] | None = None) -> list[Param]:
+    """SPEC section 4's space for ``base``'s algorithm, with overrides from a TOML table:
+    ``name = {low = .., high = .., log = true}``, ``name = {choices = [..]}``, or
+    ``name = value`` to fix a value (then it is not searched)."""
+    space = {p.name: p for p in SPACES[base.algo]}
+    if base.algo == "reinforce" and getattr(base, "baseline", "none") == "none":
+        space.pop("lr_value")
+    for name, spec in (overrides or {}).items():
+        if name not in base.field_names() or name in ("algo", "env", "seeds", "seed"):
+            raise ConfigError(f"search space: {name!r} is not a hyperparameter of {base.algo!r}")
+        if not isinstance(spec, dict):
+            space.pop(name, None)  # fixed: set on the base config instead
+            continue
+        unknown = set(spec) - {"low", "high", "log", "choices"}
+        if unknown:
+            raise ConfigError(
+                f"search space: {name}: unknown key(s) {sorted(unknown)}; use "
+                "low/high/log or choices"
+            )
+        if "choices" in spec:
+            if not isinstance(spec["choices"], list) or not spec["choices"]:
+                raise ConfigError(f"search space: {name}.choices must be a non-empty list")
+            space[name] = Param(name, choices=tuple(spec["choices"]))
+        else:
+            try:
+                low, high = float(spec["low"]), float(spec["high"])
+            except (KeyError, TypeError, ValueError):
+                raise ConfigError(f"search space: {name} needs numeric low and high") from None
+            if not low < high or (spec.get("log") and low <= 0):
+                raise ConfigError(
+                    f"search space: {name}: need 0 < low < high for a log axis, "
+                    f"low < high otherwise (got {low}, {high})"
+                )
+            space[name] = Param(name, low, high, bool(spec.get("log", False)))
+    return list(space.values())
+
+
+def load_space_file(path: str | Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """A TOML file: top-level keys fix values of the base config; tables are axes."""
+    data = load_toml_tables(path)
+    fixed = {k: v for k, v in data.items() if not isinstance(v, dict)}
+    return fixed, data
+
+
+def load_toml_tables(path: str | Path) -> dict[str, Any]:
+    import tomllib
+
+    try:
+        return tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"search-space file {str(path)!r} does not exist") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"search-space file {str(path)!r} is not valid TOML: {e}") from None
+
+
+def trial_config(base: BaseConfig, params: dict[str, Any]) -> BaseConfig:
+    return base.replace(**params)
+
+
+def objective_of(run) -> tuple[float | None, dict[str, Any], str | None]:
+    """(objective, user attributes, failure reason) of a finished trial run."""
+    info = task_info(run.config.env)
+    if info.g_max is None:
+        raise ConfigError(
+            f"env={run.config.env!r}: no known best return G_max, so regret is undefined for it"
+        )
+    reg = stats.regret(run.returns, info.g_max)
+    n_last = min(100, run.config.episodes)
+    last = stats.last_mean(run.returns, n_last)
+    attrs = {
+        "seeds": run.seeds,
+        "regret_per_seed": [float(x) for x in reg],
+        f"mean_return_last{n_last}": float(np.mean(last)),
+        "mean_return_last_per_seed": [float(x) for x in last],
+        "env_steps": int(run.summary.get("env_steps", 0)),
+        "wall_time_s": float(run.summary.get("wall_time_s", 0.0)),
+        "program_members": int((run.summary.get("program") or {}).get("members", 0)),
+    }
+    if np.any(run.diverged):
+        bad = [s for s, d in zip(run.seeds, run.diverged) if d]
+        per = {p["seed"]: p.get("diverged_at_episode") for p in run.summary["per_seed"]}
+        where = ", ".join(f"seed {s} at episode {per.get(s)}" for s in bad)
+        return None, attrs, f"training diverged (non-finite loss or parameters): {where}"
+    value = float(np.mean(reg))
+    if not math.isfinite(value):
+        return None, attrs, "non-finite regret"
+    return value, attrs, None
+
+
+def default_study_name(base: BaseConfig) -> str:
+    variant = getattr(base, "aggregation", None) or getattr(base, "baseline", "")
+    return f"{base.algo}-{variant}-{base.env}"
+
+
+def open_study(storage: str, name: str, sampler_seed: int, batch: int):
+    import warnings
+
+    import optuna
+
+    with warnings.catch_warnings():  # constant_liar is "experimental" in Optuna 4
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        # constant_liar: trials asked together (a batch, or other workers' running trials)
+        # are spread out instead of all landing on the same promising point.
+        sampler = optuna.samplers.TPESampler(
+            seed=sampler_seed, constant_liar=batch > 1, n_startup_trials=10
+        )
+    try:
+        return optuna.create_study(
+            study_name=name,
+            storage=storage,
+            sampler=sampler,
+            direction="minimize",
+            load_if_exists=True,
+        )
+    except ImportError as e:
+        raise ConfigError(f"storage {storage.split(':')[0]!r} needs a driver: {e}") from None
+    except Exception as e:  # sqlalchemy errors: unreachable server, bad URL
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise ConfigError(f"cannot open study storage {storage!r}: {msg}") from None
+
+
+def _counts(study) -> tuple[int, list[int]]:
+    from optuna.trial import TrialState
+
+    trials = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.RUNNING))
+    done = sum(t.state == TrialState.COMPLETE for t in trials)
+    return done, sorted(t.number for t in trials)
+
+
+def run_study(
+    base: BaseConfig,
+    *,
+    trials: int,
+    batch: int = 1,
+    storage: str,
+    study_name: str | None = None,
+    space: list[Param] | None = None,
+    sampler_seed: int = 0,
+    enqueue: list[dict[str, Any]] | None = None,
+    progress: bool = False,
+    should_stop: Callable[[], bool] | None = None,
+    log: Callable[[str], None] = print,
+    max_failures: int | None = None,
+):
+    """Run (or resume, or join) a study until it holds ``trials`` complete trials.
+
+    Gives up (returns) after ``max_failures`` failed trials in this call (default
+    ``max(10, trials)``): a search space where everything diverges is reported, not looped.
+    """
+    import optuna
+    from optuna.trial import TrialState
+
+    from rlsweep.experiment import group_by_program, train_together
+
+    if trials < 1 or batch < 1:
+        raise ConfigError("--trials and --batch must be >= 1")
+    base.validate()
+    space = space if space is not None else search_space(base)
+    name = study_name or default_study_name(base)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = open_study(storage, name, sampler_seed, batch)
+    study.set_user_attr("base_config", base.to_dict())
+    for params in enqueue or []:
+        study.enqueue_trial(params, skip_if_exists=True)
+    max_failures = max(10, trials) if max_failures is None else max_failures
+    failures = 0
+    while True:
+        if should_stop is not None and should_stop():
+            break
+        if failures >= max_failures:
+            log(f"giving up after {failures} failed trial(s)")
+            break
+        done, _ = _counts(study)
+        if done >= trials:
+            break
+        asked = [study.ask() for _ in range(batch)]
+        wanted = []
+        for t in asked:
+            # A trial is wanted if fewer than `trials` complete-or-running trials precede it
+            # (numbers are assigned atomically by the storage, so workers agree).
+            _, live = _counts(study)
+            ahead = sum(n < t.number for n in live)
+            if ahead < trials and len(wanted) < trials - done:
+                wanted.append(t)
+            else:
+                t.set_user_attr("surplus", True)
+                study.tell(t, state=TrialState.PRUNED)
+        if not wanted:
+            time.sleep(1.0)  # other workers hold the remaining trials; wait for them
+            continue
+        configs = []
+        for t in wanted:
+            params = {p.name: p.suggest(t) for p in space}
+            cfg = trial_config(base, params)
+            configs.append(cfg)
+        t0 = time.perf_counter()
+        for group in group_by_program(configs):
+            results = train_together(
+                [configs[i] for i in group],
+                progress=progress,
+                evaluate=False,
+                should_stop=should_stop,
+            )
+            for i, run in zip(group, results):
+                t = wanted[i]
+                if not run.complete:
+                    t.set_user_attr("fail_reason", "stopped before the end")
+                    study.tell(t, state=TrialState.FAIL)
+                    continue
+                value, attrs, reason = objective_of(run)
+                for k, v in attrs.items():
+                    t.set_user_attr(k, v)
+                t.set_user_attr("group_size", len(group))
+                if reason is not None:
+                    t.set_user_attr("fail_reason", reason)
+                    study.tell(t, state=TrialState.FAIL)
+                    failures += 1
+                    log(f"trial {t.number}: FAILED: {reason}")
+                else:
+                    study.tell(t, value)
+                    log(f"trial {t.number}: regret {value:,.0f}  {t.params}")
+        log(f"batch of {len(wanted)} trial(s) in {time.perf_counter() - t0:.1f} s")
+    return study
+
+
+def best_config(study, base: BaseConfig) -> BaseConfig:
+    return trial_config(base, study.best_trial.params)
+
+
+def export_preset(cfg: BaseConfig, path: str | Path, note: str = "") -> None:
+    """Write ``cfg`` as a preset TOML that ``rlsweep train --config`` accepts."""
+    from rlsweep.experiment import atomic_write
+
+    d = cfg.to_dict()
+    for k in ("seeds", "seed"):  # a preset describes the configuration, not the seeds
+        d.pop(k, None)
+    header = f"# {note}\n" if note else ""
+    import tomli_w
+
+    atomic_write(Path(path), header + tomli_w.dumps(d))
+
+
+def load_base(args_config: dict[str, Any]) -> BaseConfig:
+    """The base configuration of a study, with tuning seeds by default."""
+    data = dict(args_config)
+    data.setdefault("seed", TUNING_SEED_BASE)
+    return from_dict(data)
+
+
+__all__ = [
+    "Param",
+    "SPACES",
+    "TUNING_SEED_BASE",
+    "best_config",
+    "export_preset",
+    "load_base",
+    "load_space_file",
+    "run_study",
+    "search_space",
+]

@@ -1,0 +1,226 @@
+"""Optuna sweeps: regret objective, batched trials, export, and many workers."""
+
+import os
+import subprocess
+import sys
+import uuid
+
+import numpy as np
+import pytest
+from optuna.trial import TrialState
+
+from rlsweep import tune
+from rlsweep.cli import main
+from rlsweep.config import from_dict, load_toml, make_config
+
+BASE = dict(baseline="td0", episodes=6, seeds=2, eval_episodes=0, seed=tune.TUNING_SEED_BASE)
+
+
+def _space(base):
+    # hidden_dim fixed so every trial shares one program shape (fast to compile)
+    return tune.search_space(base, {"hidden_dim": 32})
+
+
+def test_small_batched_study_best_and_export(tmp_path):
+    base = make_config("reinforce", hidden_dim=32, **BASE)
+    storage = f"sqlite:///{tmp_path / 's.db'}"
+    study = tune.run_study(
+        base, trials=8, batch=4, storage=storage, space=_space(base), log=lambda s: None
+    )
+    complete = study.get_trials(states=(TrialState.COMPLETE,))
+    assert len(complete) == 8
+    values = [t.value for t in complete]
+    assert study.best_value == min(values)
+    best = tune.best_config(study, base)
+    assert best.lr_policy == study.best_trial.params["lr_policy"]
+    # objective = regret averaged over seeds, recorded per seed too
+    for t in complete:
+        per_seed = t.user_attrs["regret_per_seed"]
+        assert len(per_seed) == 2 and t.value == pytest.approx(np.mean(per_seed))
+        assert t.user_attrs["seeds"] == [10_000, 10_001]  # tuning seeds, not report seeds
+        assert t.user_attrs["program_members"] == 8  # 4 trials x 2 seeds, one program
+    # re-running the same study resumes it: nothing more to do
+    again = tune.run_study(
+        base, trials=8, batch=4, storage=storage, space=_space(base), log=lambda s: None
+    )
+    assert len(again.trials) == len(study.trials)
+    # the exported preset trains
+    path = tmp_path / "best.toml"
+    tune.export_preset(best, path, "note")
+    exported = from_dict(load_toml(path))
+    assert exported.lr_policy == best.lr_policy and exported.baseline == "td0"
+    assert (
+        main(
+            [
+                "train",
+                "--config",
+                str(path),
+                "--episodes",
+                "3",
+                "--seeds",
+                "1",
+                "--out",
+                str(tmp_path / "run"),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+
+
+def test_batched_and_sequential_trials_agree(tmp_path):
+    base = make_config("reinforce", hidden_dim=32, **BASE)
+    points = [
+        {"lr_policy": lp, "lr_value": lv} for lp, lv in [(1e-3, 1e-3), (3e-3, 2e-4), (5e-4, 5e-3)]
+    ]
+    out = {}
+    for batch in (1, 3):
+        study = tune.run_study(
+            base,
+            trials=3,
+            batch=batch,
+            storage=f"sqlite:///{tmp_path}/b{batch}.db",
+            space=_space(base),
+            enqueue=points,
+            log=lambda s: None,
+        )
+        out[batch] = {
+            (t.params["lr_policy"], t.params["lr_value"]): t.value
+            for t in study.get_trials(states=(TrialState.COMPLETE,))
+        }
+    assert set(out[1]) == set(out[3]) and len(out[1]) == 3
+    for k in out[1]:
+        assert out[1][k] == pytest.approx(out[3][k], rel=1e-6)
+
+
+def test_diverging_trial_is_failed_with_reason(tmp_path):
+    base = make_config("dqn", hidden_dim=16, batch_size=8, episodes=5, seeds=1, eval_episodes=0)
+    space = tune.search_space(base, {"hidden_dim": 16, "batch_size": 8, "lr": {"choices": [1e8]}})
+    study = tune.run_study(
+        base,
+        trials=1,
+        batch=1,
+        storage=f"sqlite:///{tmp_path}/d.db",
+        space=space,
+        log=lambda s: None,
+        max_failures=2,
+    )
+    failed = study.get_trials(states=(TrialState.FAIL,))
+    # every trial diverges, so the study cannot complete; it gives up after failing
+    assert failed and "diverged" in failed[0].user_attrs["fail_reason"]
+    assert "seed 0 at episode" in failed[0].user_attrs["fail_reason"]
+    assert len(failed) == 2  # gave up after max_failures
+
+
+def test_tune_cli_and_plot(tmp_path):
+    space = tmp_path / "space.toml"
+    space.write_text("hidden_dim = 32\n[lr_policy]\nlow = 1e-4\nhigh = 1e-2\nlog = true\n")
+    out = tmp_path / "t"
+    assert (
+        main(
+            [
+                "tune",
+                "--algo",
+                "reinforce",
+                "--baseline",
+                "td0",
+                "--trials",
+                "4",
+                "--batch",
+                "2",
+                "--seeds",
+                "1",
+                "--episodes",
+                "4",
+                "--space",
+                str(space),
+                "--out",
+                str(out),
+                "--export-best",
+                str(tmp_path / "b.toml"),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    assert (out / "study.db").is_file() and (out / "best.toml").is_file()
+    assert from_dict(load_toml(tmp_path / "b.toml")).hidden_dim == 32
+    assert main(["tune-plot", str(out)]) == 0
+    assert (out / "parallel_coordinates.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_bad_search_space(tmp_path):
+    base = make_config("dqn")
+    with pytest.raises(Exception, match="not a hyperparameter"):
+        tune.search_space(base, {"lr_policy": {"low": 1, "high": 2}})
+    with pytest.raises(Exception, match="need 0 < low < high"):
+        tune.search_space(base, {"lr": {"low": 0.0, "high": 1e-2, "log": True}})
+
+
+POSTGRES = os.environ.get(
+    "RLSWEEP_TEST_POSTGRES", "postgresql://postgres:rlsweep@127.0.0.1:5432/rlsweep_test"
+)
+
+
+def _postgres_ok() -> str | None:
+    try:
+        import sqlalchemy
+
+        sqlalchemy.create_engine(POSTGRES).connect().close()
+        return None
+    except Exception as e:  # noqa: BLE001
+        return f"PostgreSQL not reachable at {POSTGRES} ({type(e).__name__}); .ci/run starts one"
+
+
+@pytest.mark.skipif(_postgres_ok() is not None, reason=str(_postgres_ok()))
+def test_two_workers_share_a_postgres_study(tmp_path):
+    import optuna
+
+    name = f"test-{uuid.uuid4().hex[:8]}"
+    space = tmp_path / "space.toml"
+    space.write_text("hidden_dim = 32\n")
+    cmd = [
+        sys.executable,
+        "-m",
+        "rlsweep.cli",
+        "tune",
+        "--algo",
+        "reinforce",
+        "--baseline",
+        "td0",
+        "--trials",
+        "6",
+        "--batch",
+        "2",
+        "--seeds",
+        "1",
+        "--episodes",
+        "4",
+        "--space",
+        str(space),
+        "--storage",
+        POSTGRES,
+        "--study",
+        name,
+        "--quiet",
+    ]
+    procs = [
+        subprocess.Popen(
+            [*cmd, "--out", str(tmp_path / f"w{k}")],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for k in range(2)
+    ]
+    outs = [p.communicate(timeout=300) for p in procs]
+    for p, (_, e) in zip(procs, outs):
+        assert p.returncode == 0, e
+    study = optuna.load_study(study_name=name, storage=POSTGRES)
+    complete = study.get_trials(states=(TrialState.COMPLETE,))
+    assert len(complete) == 6  # exactly the number asked for
+    numbers = [t.number for t in study.trials]
+    assert len(numbers) == len(set(numbers))  # no duplicates
+    assert not study.get_trials(states=(TrialState.RUNNING, TrialState.WAITING))  # none lost
+    # both workers did some of the work
+    assert all("best of" in o for o, _ in outs)
