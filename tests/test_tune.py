@@ -224,3 +224,58 @@ def test_two_workers_share_a_postgres_study(tmp_path):
     assert not study.get_trials(states=(TrialState.RUNNING, TrialState.WAITING))  # none lost
     # both workers did some of the work
     assert all("best of" in o for o, _ in outs)
+
+
+def test_report_with_sweeps(tmp_path):
+    import json
+
+    out = tmp_path / "t"
+    assert (
+        main(
+            [
+                "tune",
+                "--algo",
+                "reinforce",
+                "--trials",
+                "3",
+                "--batch",
+                "3",
+                "--seeds",
+                "1",
+                "--episodes",
+                "3",
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    rep = tmp_path / "rep"
+    assert (
+        main(
+            [
+                "report",
+                "--quick",
+                "--envs",
+                "CartPole-v1",
+                "--episodes",
+                "3",
+                "--seeds",
+                "1",
+                "--eval-episodes",
+                "1",
+                "--with-sweeps",
+                str(out),
+                "--out",
+                str(rep),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    data = json.loads((rep / "report.json").read_text())
+    (study,) = data["sweeps"][0]["studies"]
+    assert study["trials"] == 3 and (rep / study["file"]).read_bytes()[:4] == b"\x89PNG"
+    assert "Hyperparameter sweeps" in (rep / "index.html").read_text()
+    assert main(["report", "--with-sweeps", str(tmp_path / "nope"), "--out", str(rep)]) == 2

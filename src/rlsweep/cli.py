@@ -252,6 +252,9 @@ def cmd_report(args: argparse.Namespace) -> int:
         v = getattr(args, name)
         if v is not None and v < 1:
             raise ConfigError(f"--{name} {v} is out of range; must be >= 1")
+    for d in args.with_sweeps or []:
+        if not (Path(d) / "study.db").is_file():
+            raise ConfigError(f"--with-sweeps: {d!r} is not a tune folder (no study.db)")
     experiments = report_experiments(
         args.envs, args.episodes, args.seeds, args.quick, args.eval_episodes
     )
@@ -265,7 +268,13 @@ def cmd_report(args: argparse.Namespace) -> int:
         else ""
     )
     page = run_report(
-        out, experiments, band=args.band, progress=not args.quiet, should_stop=stop, title_note=note
+        out,
+        experiments,
+        band=args.band,
+        progress=not args.quiet,
+        should_stop=stop,
+        title_note=note,
+        sweeps=args.with_sweeps,
     )
     if page is None:
         print(
@@ -405,6 +414,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="curve band: +/- 1 std (default) or 95%% bootstrap CI of the mean",
     )
     rp.add_argument("--quiet", action="store_true", help="no progress bars")
+    rp.add_argument(
+        "--with-sweeps",
+        nargs="+",
+        metavar="TUNE_DIR",
+        help="add the parallel-coordinates plots and best configurations of these tune folders",
+    )
     rp.set_defaults(func=cmd_report)
 
     pl = sub.add_parser(

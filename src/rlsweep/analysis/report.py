@@ -85,6 +85,7 @@ def run_report(
     should_stop: Callable[[], bool] | None = None,
     title_note: str = "",
     log: Callable[[str], None] = print,
+    sweeps: list[str | Path] | None = None,
 ) -> Path | None:
     """Train what is missing, then write ``OUT/index.html``. Returns its path, or None if
     stopped before every run finished (finished runs are kept; rerun to resume)."""
@@ -131,7 +132,7 @@ def run_report(
         "note": title_note,
         "reused": len(experiments) - len(todo),
     }
-    return write_report(out, experiments, runs, band=band, meta=meta)
+    return write_report(out, experiments, runs, band=band, meta=meta, sweeps=sweeps)
 
 
 # ------------------------------------------------------------------------------------------
@@ -354,8 +355,9 @@ def write_report(
     *,
     band: str = "std",
     meta: dict | None = None,
+    sweeps: list[str | Path] | None = None,
 ) -> Path:
-    """Figures (PNG) and ``index.html`` from finished runs."""
+    """Figures (PNG) and ``index.html`` from finished runs (and tune folders, if given)."""
     from rlsweep.analysis.plots import plot_runs
     from rlsweep.experiment import atomic_write, machine_info, package_versions
 
@@ -378,7 +380,9 @@ def write_report(
         figures.append({"file": f"figures/{slug}.png", "caption": caption, "runs": names})
     rows = [experiment_row(ex.name, runs[ex.name]) for ex in experiments if ex.name in runs]
     claims = check_claims(runs)
+    sweep_info = [sweep_section(Path(d), fig_dir) for d in sweeps or []]
     page = render_html(
+        sweep_info,
         experiments,
         runs,
         rows,
@@ -389,7 +393,14 @@ def write_report(
         versions=package_versions(),
         machine=machine_info(),
     )
-    data = {"rows": rows, "claims": claims, "figures": figures, "band": band, "meta": meta or {}}
+    data = {
+        "rows": rows,
+        "claims": claims,
+        "figures": figures,
+        "band": band,
+        "sweeps": sweep_info,
+        "meta": meta or {},
+    }
     atomic_write(out / "report.json", json.dumps(data, indent=2, default=_json_default) + "\n")
     atomic_write(out / "index.html", page)
     return out / "index.html"
@@ -451,7 +462,45 @@ window.addEventListener('load', function () {
 """
 
 
-def render_html(experiments, runs, rows, claims, figures, *, band, meta, versions, machine) -> str:
+def sweep_section(folder: Path, fig_dir: Path) -> dict[str, Any]:
+    """Parallel-coordinates plot and best configuration of one tune folder (``study.db``)."""
+    import optuna
+    from optuna.trial import TrialState
+
+    from rlsweep import tune
+    from rlsweep.analysis.plots import plot_parallel_coordinates
+
+    if not (folder / "study.db").is_file():
+        raise ConfigError(f"--with-sweeps: {str(folder)!r} is not a tune folder (no study.db)")
+    storage = f"sqlite:///{(folder / 'study.db').resolve()}"
+    out = []
+    for name in optuna.get_all_study_names(storage):
+        study = optuna.load_study(study_name=name, storage=storage)
+        complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+        if not complete:
+            continue
+        base = study.user_attrs.get("base_config")
+        space = tune.search_space(from_dict(base)) if base else None
+        if space is not None:
+            seen = {k for t in complete for k in t.params}
+            space = [p for p in space if p.name in seen]
+        slug = "sweep-" + "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
+        plot_parallel_coordinates(study, fig_dir / f"{slug}.png", space)
+        out.append(
+            {
+                "study": name,
+                "file": f"figures/{slug}.png",
+                "trials": len(complete),
+                "best_value": study.best_value,
+                "best_params": study.best_trial.params,
+            }
+        )
+    return {"folder": str(folder), "studies": out}
+
+
+def render_html(
+    sweeps, experiments, runs, rows, claims, figures, *, band, meta, versions, machine
+) -> str:
     from rlsweep.analysis.plots import colour_for
 
     e = html.escape
@@ -562,6 +611,26 @@ def render_html(experiments, runs, rows, claims, figures, *, band, meta, version
         "<code>gymnasium.make</code>. Runs that share a program share its wall time "
         "and steps/s.</p></div>"
     )
+
+    if sweeps:
+        parts.append(
+            "<h2>Hyperparameter sweeps</h2><p class='small'>One line per trial, "
+            "coloured by its regret (averaged over the tuning seeds); the best trial "
+            "in red.</p><div class='grid'>"
+        )
+        for sw in sweeps:
+            for st in sw["studies"]:
+                best = ", ".join(
+                    f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}"
+                    for k, v in st["best_params"].items()
+                )
+                parts.append(
+                    f"<figure class='card'><img src='{e(st['file'])}' "
+                    f"alt='{e(st['study'])}'><figcaption>{e(st['study'])}: "
+                    f"{st['trials']} trials; best regret {st['best_value']:,.0f} "
+                    f"with {e(best)}</figcaption></figure>"
+                )
+        parts.append("</div>")
 
     parts.append(
         "<h2>Hyperparameters</h2><div class='card'><table><tr><th>experiment</th>"
