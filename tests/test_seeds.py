@@ -78,3 +78,14 @@ def test_frozen_members_stop_while_others_finish():
     np.testing.assert_array_equal(np.asarray(carry.total_steps), steps)
     for a, b in zip(before, _leaves(pop.program.policy_params(carry))):
         np.testing.assert_array_equal(a, b)
+
+
+def test_phantom_padding_changes_nothing():
+    cfg = CASES["reinforce"].replace(episodes=6)
+    _, plain = _train([cfg, cfg], [3, 4])
+    pop = Population([cfg, cfg], [3, 4], pad_to=4)
+    padded = pop.run()
+    assert pop.padded_size == 4 and padded.returns.shape[0] == 2
+    np.testing.assert_array_equal(padded.returns, plain.returns)
+    np.testing.assert_array_equal(padded.total_steps, plain.total_steps)
+    assert not padded.diverged.any()

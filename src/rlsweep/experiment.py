@@ -143,6 +143,7 @@ def train_together(
     evaluate: bool = True,
     chunk_seconds: float = 1.0,
     description: str | None = None,
+    pad_to: int | None = None,
 ) -> list[RunResult]:
     """Train several configurations that share their static fields in ONE compiled program
     (members = configurations x seeds) and split the results into one run each."""
@@ -158,7 +159,7 @@ def train_together(
         slices.append(list(range(len(member_seeds), len(member_seeds) + len(seeds))))
         member_cfgs += [c] * len(seeds)
         member_seeds += seeds
-    pop = Population(member_cfgs, member_seeds)
+    pop = Population(member_cfgs, member_seeds, pad_to=pad_to)
     callbacks: list[Callable] = []
     closers: list[Callable] = []
     if progress:

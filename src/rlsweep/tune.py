@@ -265,11 +265,15 @@ def run_study(
             configs.append(cfg)
         t0 = time.perf_counter()
         for group in group_by_program(configs):
+            # Pad every group to a power of two of members: groups of varying size reuse
+            # a handful of compiled programs over the study instead of one per size.
+            members = sum(configs[i].seeds for i in group)
             results = train_together(
                 [configs[i] for i in group],
                 progress=progress,
                 evaluate=False,
                 should_stop=should_stop,
+                pad_to=1 << (members - 1).bit_length(),
             )
             for i, run in zip(group, results):
                 t = wanted[i]

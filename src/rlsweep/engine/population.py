@@ -88,7 +88,11 @@ class PopulationResult:
 class Population:
     """Members sharing one compiled program. ``configs[i]`` trains with seed ``seeds[i]``."""
 
-    def __init__(self, configs: Sequence[BaseConfig], seeds: Sequence[int]):
+    def __init__(
+        self, configs: Sequence[BaseConfig], seeds: Sequence[int], pad_to: int | None = None
+    ):
+        """``pad_to``: add frozen phantom members up to this many, so that populations of
+        varying size (a sweep's shape groups) reuse one compiled program."""
         if len(configs) != len(seeds) or not configs:
             raise ValueError("need one seed per config, and at least one member")
         key0 = configs[0].static_key()
@@ -103,12 +107,17 @@ class Population:
         check_env(configs[0].env)
         self.configs, self.seeds = list(configs), [int(s) for s in seeds]
         self.program = build_program(self.configs[0])
-        hps = [self.program.hyper(c) for c in self.configs]
+        n_phantom = max(0, (pad_to or 0) - len(self.configs))
+        all_cfgs = self.configs + [self.configs[-1]] * n_phantom
+        all_seeds = self.seeds + [self.seeds[-1]] * n_phantom
+        self.padded_size = len(all_cfgs)
+        hps = [self.program.hyper(c) for c in all_cfgs]
         self.hp = jax.tree.map(lambda *xs: jnp.stack(xs), *hps)
-        self.keys = jnp.stack([member_key(s) for s in self.seeds])
+        self.keys = jnp.stack([member_key(s) for s in all_seeds])
+        self._phantom = jnp.arange(self.padded_size) >= len(self.configs)
         # Programs are cached by (static key, members, backend): a sweep that trains batch
         # after batch of the same shapes compiles once.
-        self._cache_key = (self.configs[0].static_key(), self.size, jax.default_backend())
+        self._cache_key = (self.configs[0].static_key(), self.padded_size, jax.default_backend())
         cached = _PROGRAMS.get(self._cache_key)
         if cached is not None:
             self.program, self._init, self._chunk = cached
@@ -122,7 +131,9 @@ class Population:
         return len(self.configs)
 
     def init(self):
-        return self._init(self.keys, self.hp)
+        carry = self._init(self.keys, self.hp)
+        # phantom members are frozen from the start (never active) and never reported
+        return carry.replace(diverged=carry.diverged | self._phantom)
 
     def compile(self, carry) -> float:
         """Compile the chunk program ahead of time; returns the seconds it took."""
@@ -144,15 +155,17 @@ class Population:
         return self._chunk(carry, self.hp, jnp.int32(budget))
 
     def view(self, carry, elapsed: float) -> ChunkInfo:
-        c = jax.device_get(carry)
+        n = self.size
+        c = jax.device_get((carry.episode, carry.total_steps, carry.log, carry.diverged))
+        episode, total_steps, log, diverged = c
         return ChunkInfo(
-            np.asarray(c.episode),
-            np.asarray(c.total_steps),
-            np.asarray(c.log.ret),
-            np.asarray(c.log.length),
-            np.asarray(c.log.end_step),
-            {k: np.asarray(v) for k, v in c.log.metrics.items()},
-            np.asarray(c.diverged),
+            np.asarray(episode)[:n],
+            np.asarray(total_steps)[:n],
+            np.asarray(log.ret)[:n],
+            np.asarray(log.length)[:n],
+            np.asarray(log.end_step)[:n],
+            {k: np.asarray(v)[:n] for k, v in log.metrics.items()},
+            np.asarray(diverged)[:n],
             elapsed,
         )
 
@@ -194,7 +207,9 @@ class Population:
 
     def result(self, carry, elapsed: float, complete: bool, chunks: int) -> PopulationResult:
         info = self.view(carry, elapsed)
-        params = jax.device_get(self.program.policy_params(carry))
+        params = jax.tree.map(
+            lambda x: np.asarray(x)[: self.size], jax.device_get(self.program.policy_params(carry))
+        )
         return PopulationResult(
             configs=self.configs,
             seeds=self.seeds,
@@ -215,5 +230,5 @@ class Population:
     def greedy_fn(self):
         """``(params [M,...], obs [M, N, obs_dim]) -> actions [M, N]``, jitted."""
         greedy = jax.vmap(self.program.greedy(self.program.static))
-        hp = self.hp
+        hp = jax.tree.map(lambda x: x[: self.size], self.hp)
         return jax.jit(lambda params, obs: greedy(params, obs, hp))
