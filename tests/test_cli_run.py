@@ -149,7 +149,8 @@ def test_plot_command(run_dir, tmp_path):
     [
         (["--algo", "dqn", "--lr", "-0.1"], "lr=-0.1 is out of range"),
         (["--algo", "dqn", "--env", "NoSuchEnv-v0"], "env='NoSuchEnv-v0' is not a registered"),
-        (["--algo", "dqn", "--env", "Pendulum-v1"], "has no JAX port"),
+        (["--algo", "dqn", "--env", "Pendulum-v1"], "has a continuous (Box) action space"),
+        (["--algo", "dqn", "--env", "MountainCar-v0", "--backend", "fused"], "has no JAX port"),
         (["--algo", "dqn", "--lr-policy", "0.1"], "--lr-policy does not apply to algo 'dqn'"),
         (["--algo", "reinforce", "--batch-size", "32"], "--batch-size does not apply"),
         (["--algo", "dqn", "--batch-size", "64", "--buffer-size", "10"], "batch_size=64 is larger"),

@@ -13,6 +13,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from rlsweep.config import CONFIG_CLASSES, ConfigError, from_dict, load_toml
 
 
@@ -287,6 +289,36 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    from rlsweep.evaluate import check_video_path, evaluate_run, record_video
+    from rlsweep.experiment import load_run
+
+    if args.episodes < 0:
+        raise ConfigError(f"--episodes {args.episodes} is out of range; must be >= 0")
+    if args.video:
+        check_video_path(args.video)  # before any work
+    run = load_run(args.run)
+    if args.episodes > 0:
+        returns = evaluate_run(
+            run, seed=args.seed, episodes=args.episodes, max_steps=args.max_steps
+        )
+        rows = np.atleast_2d(returns)
+        seeds = run.seeds if args.seed is None else [args.seed]
+        print(
+            f"{run.config.label}: greedy return over {args.episodes} episodes per seed in "
+            f"gymnasium.make({run.config.env!r})"
+        )
+        for s, r in zip(seeds, rows):
+            print(f"  seed {s}: {r.mean():.2f} ± {r.std():.2f}")
+        if len(seeds) > 1:
+            print(f"  all seeds: {rows.mean():.2f} ± {rows.std():.2f}")
+    if args.video:
+        seed = run.seeds[0] if args.seed is None else args.seed
+        frames = record_video(run, seed, args.video, max_steps=args.max_steps)
+        print(f"wrote {args.video} ({frames} frames: seed {seed}'s first evaluation episode)")
+    return 0
+
+
 def cmd_plot(args: argparse.Namespace) -> int:
     from rlsweep.analysis.plots import plot_runs
     from rlsweep.experiment import load_run
@@ -422,6 +454,30 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rp.set_defaults(func=cmd_report)
 
+    ev = sub.add_parser(
+        "eval",
+        help="evaluate a run's greedy policies in Gymnasium; record a video",
+        description="Replay each seed's greedy policy in gymnasium.make(env) (the evaluation "
+        "seeds of training's own evaluation) and print the returns; --video renders one "
+        "episode to a GIF, or an MP4 with pip install 'rlsweep[video]'.",
+    )
+    ev.add_argument("run", metavar="RUN", help="run folder")
+    ev.add_argument("--seed", type=int, help="one seed of the run (default: all; video: first)")
+    ev.add_argument(
+        "--episodes", type=int, default=20, help="episodes per seed (default 20; 0: none)"
+    )
+    ev.add_argument("--max-steps", type=int, help="cut episodes at this many steps")
+    ev.add_argument("--video", metavar="OUT.gif|OUT.mp4", help="record one greedy episode")
+    ev.set_defaults(func=cmd_eval)
+
+    for parser in (t, tn, ev):
+        parser.add_argument(
+            "--env-module",
+            action="append",
+            metavar="MODULE",
+            help="import MODULE first, to register its Gymnasium environments (repeatable)",
+        )
+
     pl = sub.add_parser(
         "plot",
         help="plot return against episode for runs",
@@ -441,6 +497,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        if getattr(args, "env_module", None):
+            from rlsweep.envs.gym_host import import_env_modules
+
+            import_env_modules(args.env_module)
         return args.func(args)
     except ConfigError as e:
         print(f"rlsweep: error: {e}", file=sys.stderr)

@@ -111,6 +111,27 @@ def train(
     )[0]
 
 
+def engine_for(config: BaseConfig) -> str:
+    """The engine that trains ``config``: ``"fused"`` (the whole run compiled around a JAX
+    port of the environment) or ``"host"`` (Gymnasium stepped from Python around the same
+    agent functions). ``backend = "auto"`` picks fused where a JAX port exists."""
+    from rlsweep.envs import has_jax_env
+
+    if config.backend == "fused" or (config.backend == "auto" and has_jax_env(config.env)):
+        return "fused"
+    return "host"
+
+
+def check_trainable(config: BaseConfig) -> None:
+    """Refuse, with a one-line ConfigError, an environment the chosen engine cannot train."""
+    if engine_for(config) == "fused":
+        check_env(config.env)
+    else:
+        from rlsweep.envs.gym_host import check_gym_env
+
+        check_gym_env(config.env, config.algo)
+
+
 def group_by_program(configs: list[BaseConfig]) -> list[list[int]]:
     """Indices of ``configs`` grouped by static key: each group trains as one program."""
     groups: dict[tuple, list[int]] = {}
@@ -151,7 +172,11 @@ def train_together(
 
     for c in configs:
         c.validate()
-        check_env(c.env)
+        check_trainable(c)
+    engines = {engine_for(c) for c in configs}
+    if len(engines) > 1:
+        raise ConfigError("configurations trained together must use one engine (backend)")
+    engine = engines.pop()
     t_start = time.perf_counter()
     member_cfgs, member_seeds, slices = [], [], []
     for c in configs:
@@ -159,7 +184,12 @@ def train_together(
         slices.append(list(range(len(member_seeds), len(member_seeds) + len(seeds))))
         member_cfgs += [c] * len(seeds)
         member_seeds += seeds
-    pop = Population(member_cfgs, member_seeds, pad_to=pad_to)
+    if engine == "host":
+        from rlsweep.engine.host import HostPopulation
+
+        pop = HostPopulation(member_cfgs, member_seeds, pad_to=pad_to)
+    else:
+        pop = Population(member_cfgs, member_seeds, pad_to=pad_to)
     callbacks: list[Callable] = []
     closers: list[Callable] = []
     if progress:
@@ -224,6 +254,7 @@ def train_together(
         program_steps = int(res.total_steps.sum())
         r.summary["program"] = {
             "members": pop.size,
+            "engine": engine,
             "runs": names,
             "shared_with": [n for j, n in enumerate(names) if j != k],
             "env_steps": program_steps,
@@ -239,7 +270,8 @@ def _evaluate(pop, res, episodes: int) -> tuple[np.ndarray | None, float]:
     from rlsweep.envs.gym_eval import evaluate_gymnasium
 
     env_id = pop.configs[0].env
-    if env_id not in gymnasium.registry:  # probe environments have no Gymnasium twin
+    # probe environments have no Gymnasium twin ("module:Env-v0" ids: the id after the colon)
+    if env_id.rpartition(":")[2] not in gymnasium.registry:
         return None, 0.0
     t0 = time.perf_counter()
     greedy = pop.greedy_fn()
@@ -499,7 +531,7 @@ def run_experiment(
     is retrained); one that holds anything else is refused unless ``overwrite``.
     """
     config.validate()
-    check_env(config.env)
+    check_trainable(config)
     out = Path(out) if out is not None else Path("runs") / default_run_name(config)
     if out.exists() and any(out.iterdir()) and not overwrite:
         prev = _read_summary(out)

@@ -20,19 +20,19 @@ def greedy_policy(config: BaseConfig, params: Any) -> Callable[[np.ndarray], int
     import jax.numpy as jnp
 
     from rlsweep.algos import dqn, reinforce
-    from rlsweep.envs import make_jax_env
+    from rlsweep.envs.gym_host import env_dims
     from rlsweep.networks import AGGREGATIONS
 
-    env = make_jax_env(config.env)
+    obs_dim, n_actions = env_dims(config.env)  # the JAX port's, or Gymnasium's spaces
     if isinstance(config, DQNConfig):
         static = dqn.DQNStatic(
-            env.obs_dim, env.n_actions, config.hidden_dim, config.batch_size, config.buffer_size
+            obs_dim, n_actions, config.hidden_dim, config.batch_size, config.buffer_size
         )
         code = AGGREGATIONS.index(config.aggregation)
         fn = jax.jit(lambda p, o: dqn.greedy_action(static, p, o, code))
     else:
         static = reinforce.ReinforceStatic(
-            env.obs_dim, env.n_actions, config.hidden_dim, config.baseline == "td0"
+            obs_dim, n_actions, config.hidden_dim, config.baseline == "td0"
         )
         fn = jax.jit(lambda p, o: reinforce.greedy_action(static, p, o))
     params = jax.tree.map(jnp.asarray, params)
