@@ -156,9 +156,44 @@ def test_plot_command(run_dir, tmp_path):
         (["--algo", "dqn", "--batch-size", "64", "--buffer-size", "10"], "batch_size=64 is larger"),
         (["--config", "MISSING.toml"], "does not exist"),
         ([], "choose an algorithm"),
+        (["--algo", "dqn", "--gamma", "0"], "gamma=0.0 is out of range"),
+        (["--algo", "dqn", "--gamma", "1.01"], "gamma=1.01 is out of range"),
+        (["--algo", "dqn", "--epsilon-decay", "1.5"], "epsilon_decay=1.5 is out of range"),
+        (
+            ["--algo", "dqn", "--epsilon-min", "0.5", "--epsilon-start", "0.1"],
+            "epsilon_min=0.5 is above epsilon_start=0.1",
+        ),
+        (["--algo", "dqn", "--episodes", "0"], "episodes=0 is out of range"),
+        (["--algo", "dqn", "--seeds", "0"], "seeds=0 is out of range"),
+        (["--algo", "dqn", "--target-update", "0"], "target_update=0 is out of range"),
+        (["--algo", "dqn", "--train-freq", "0"], "train_freq=0 is out of range"),
+        (["--algo", "dqn", "--max-steps", "0"], "max_steps=0 is out of range"),
+        (["--algo", "dqn", "--hidden-dim", "1"], "hidden_dim=1 is out of range"),
+        (["--algo", "dqn", "--eval-episodes", "-1"], "eval_episodes=-1 is out of range"),
+        (["--algo", "reinforce", "--lr-value", "0"], "lr_value=0.0 is out of range"),
+        (["--algo", "reinforce", "--lr-policy", "nan"], "lr_policy=nan must be a finite"),
+        (["--algo", "dqn", "--env", "CartPol-v1"], "did you mean 'CartPole-v1'?"),
+        (["--algo", "dqn", "--env-module", "no_such_module_xyz"], "no_such_module_xyz"),
+        (["--preset", "cartpole-dqn-mena"], "unknown preset 'cartpole-dqn-mena'; did you mean"),
+        (["--preset", "cartpole-dqn-mean", "--algo", "reinforce"], "contradicts algo='dqn'"),
+        (["--config", "@BAD_TOML"], "is not valid TOML"),
+        (["--config", "@UNKNOWN_KEY"], "unknown key 'learning_rate' for algo 'dqn'"),
+        (["--config", "@TABLE"], "unexpected table [dqn]"),
+        (["--config", "@WRONG_TYPE"], "batch_size='64' is not an integer"),
     ],
 )
 def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, argv, message):
+    files = {
+        "@BAD_TOML": "algo = 'dqn'\nlr = = 1\n",
+        "@UNKNOWN_KEY": "algo = 'dqn'\nlearning_rate = 0.1\n",
+        "@TABLE": "algo = 'dqn'\n[dqn]\nlr = 0.1\n",
+        "@WRONG_TYPE": "algo = 'dqn'\nbatch_size = '64'\n",
+    }
+    for i, a in enumerate(argv):
+        if a in files:
+            path = tmp_path / f"{a[1:]}.toml"
+            path.write_text(files[a])
+            argv = [*argv[:i], str(path), *argv[i + 1 :]]
     out = tmp_path / "out"
     code = main(["train", *argv, "--out", str(out), "--quiet"])
     err = capsys.readouterr().err.strip()
