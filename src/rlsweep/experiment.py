@@ -428,6 +428,8 @@ def save_run(r: RunResult, out: str | Path, *, plot: bool = True) -> Path:
     """Write the run folder (atomically, summary last). Returns its path."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    for stale in out.rglob(".*.tmp*"):  # temporaries of a process killed mid-write
+        stale.unlink(missing_ok=True)
     atomic_write(out / "config.toml", r.config.to_toml())
     atomic_write(out / "episodes.csv", episodes_csv(r))
     for s, p in zip(r.seeds, r.params):
@@ -539,6 +541,8 @@ def run_experiment(
             if prev.get("complete"):
                 return load_run(out)  # finished already: nothing to train
             overwrite = True  # a stopped run of this same configuration: train it again
+        elif prev is None and _same_config_file(out, config):
+            overwrite = True  # killed before its summary was written: train it again
     if out.exists() and any(out.iterdir()) and not overwrite:
         if (out / "config.toml").is_file() or (out / "summary.json").is_file():
             raise ConfigError(
@@ -549,6 +553,13 @@ def run_experiment(
     result = train(config, **train_kwargs)
     save_run(result, out, plot=result.complete)
     return result
+
+
+def _same_config_file(path: Path, config: BaseConfig) -> bool:
+    try:
+        return from_dict(load_toml(path / "config.toml")).config_hash() == config.config_hash()
+    except (ConfigError, OSError):
+        return False
 
 
 def _read_summary(path: Path) -> dict | None:
