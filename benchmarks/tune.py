@@ -30,18 +30,31 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 4, 16])
     args = ap.parse_args()
-    base = make_config("reinforce", baseline="td0", episodes=args.episodes, seeds=args.seeds,
-                       eval_episodes=0, seed=tune.TUNING_SEED_BASE)
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"JAX {jax.__version__} on {jax.default_backend()}; study: {args.trials} trials of "
-          f"{base.label}, {args.episodes} episodes x {args.seeds} seeds")
+    base = make_config(
+        "reinforce",
+        baseline="td0",
+        episodes=args.episodes,
+        seeds=args.seeds,
+        eval_episodes=0,
+        seed=tune.TUNING_SEED_BASE,
+    )
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"JAX {jax.__version__} on {jax.default_backend()}; study: {args.trials} trials of "
+        f"{base.label}, {args.episodes} episodes x {args.seeds} seeds"
+    )
     rows = []
     for batch in args.batches:
         population._PROGRAMS.clear()  # every batch size pays its own compilations
         with tempfile.TemporaryDirectory() as d:
             t0 = time.perf_counter()
-            study = tune.run_study(base, trials=args.trials, batch=batch,
-                                   storage=f"sqlite:///{d}/s.db", log=lambda s: None)
+            study = tune.run_study(
+                base,
+                trials=args.trials,
+                batch=batch,
+                storage=f"sqlite:///{d}/s.db",
+                log=lambda s: None,
+            )
             dt = time.perf_counter() - t0
         n = len([t for t in study.trials if t.state.name == "COMPLETE"])
         rows.append((batch, n, dt, n / dt * 3600))
