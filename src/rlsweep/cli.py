@@ -222,11 +222,7 @@ def cmd_tune_plot(args: argparse.Namespace) -> int:
     if name is None or name not in names:
         raise ConfigError(f"choose a study with --study-name; the storage holds: {names}")
     study = optuna.load_study(study_name=name, storage=storage)
-    base = study.user_attrs.get("base_config")
-    space = tune.search_space(from_dict(base)) if base else None
-    if space is not None:
-        seen = {k for t in study.trials for k in t.params}
-        space = [p for p in space if p.name in seen]
+    space = tune.study_space(study)
     out = Path(args.out) if args.out else folder / "parallel_coordinates.png"
     try:
         plot_parallel_coordinates(study, out, space)

@@ -297,6 +297,16 @@ def run_study(
     return study
 
 
+def study_space(study) -> list[Param] | None:
+    """The axes a stored study searched: its base configuration's space, restricted to the
+    parameters its trials carry (None when the study was not made by rlsweep)."""
+    base = study.user_attrs.get("base_config")
+    if not base:
+        return None
+    seen = {k for t in study.get_trials(deepcopy=False) for k in t.params}
+    return [p for p in search_space(from_dict(base)) if p.name in seen]
+
+
 def best_config(study, base: BaseConfig) -> BaseConfig:
     return trial_config(base, study.best_trial.params)
 

@@ -479,11 +479,7 @@ def sweep_section(folder: Path, fig_dir: Path) -> dict[str, Any]:
         complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
         if not complete:
             continue
-        base = study.user_attrs.get("base_config")
-        space = tune.search_space(from_dict(base)) if base else None
-        if space is not None:
-            seen = {k for t in complete for k in t.params}
-            space = [p for p in space if p.name in seen]
+        space = tune.study_space(study)
         slug = "sweep-" + "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
         plot_parallel_coordinates(study, fig_dir / f"{slug}.png", space)
         out.append(

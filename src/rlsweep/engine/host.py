@@ -50,11 +50,10 @@ import numpy as np
 
 from rlsweep.algos import dqn, reinforce
 from rlsweep.algos.common import all_finite, crossed
-from rlsweep.config import BaseConfig, ConfigError, DQNConfig, ReinforceConfig
-from rlsweep.engine.population import ChunkInfo, PopulationResult, member_key
+from rlsweep.config import BaseConfig, ConfigError
+from rlsweep.engine.population import ChunkInfo, PopulationResult, member_key, program_for
 from rlsweep.engine.programs import (
     DQNProgram,
-    ReinforceProgram,
     _keys,
     _masked_add,
     tree_select_members,
@@ -99,18 +98,7 @@ def build_host_program(cfg: BaseConfig, info: GymEnvInfo):
     The host engine uses its ``static``, ``hyper``, ``greedy``, ``metric_names`` (and for
     DQN ``population_update``, for REINFORCE ``buckets``); it never calls ``chunk``.
     """
-    max_steps = min(cfg.max_steps, info.time_limit or cfg.max_steps)
-    if isinstance(cfg, DQNConfig):
-        static = dqn.DQNStatic(
-            info.obs_dim, info.n_actions, cfg.hidden_dim, cfg.batch_size, cfg.buffer_size
-        )
-        return DQNProgram(None, static, cfg.episodes, max_steps)
-    if isinstance(cfg, ReinforceConfig):
-        static = reinforce.ReinforceStatic(
-            info.obs_dim, info.n_actions, cfg.hidden_dim, cfg.baseline == "td0"
-        )
-        return ReinforceProgram(None, static, cfg.episodes, max_steps)
-    raise TypeError(f"unknown config type {type(cfg).__name__}")
+    return program_for(cfg, None, info.obs_dim, info.n_actions, info.time_limit)
 
 
 @dataclass

@@ -33,20 +33,24 @@ def member_key(seed: int) -> jax.Array:
 _PROGRAMS: dict[tuple, tuple] = {}  # compiled programs, oldest first
 
 
-def build_program(cfg: BaseConfig):
-    env = make_jax_env(cfg.env)
-    max_steps = min(cfg.max_steps, env.time_limit)
+def program_for(cfg: BaseConfig, env, obs_dim: int, n_actions: int, time_limit: int | None):
+    """The program object of ``cfg``. ``env`` is the JAX environment (None for the host
+    engine, which uses the program's static facts and update functions, never ``chunk``)."""
+    max_steps = min(cfg.max_steps, time_limit or cfg.max_steps)
     if isinstance(cfg, DQNConfig):
-        static = dqn.DQNStatic(
-            env.obs_dim, env.n_actions, cfg.hidden_dim, cfg.batch_size, cfg.buffer_size
-        )
+        static = dqn.DQNStatic(obs_dim, n_actions, cfg.hidden_dim, cfg.batch_size, cfg.buffer_size)
         return DQNProgram(env, static, cfg.episodes, max_steps)
     if isinstance(cfg, ReinforceConfig):
         static = reinforce.ReinforceStatic(
-            env.obs_dim, env.n_actions, cfg.hidden_dim, cfg.baseline == "td0"
+            obs_dim, n_actions, cfg.hidden_dim, cfg.baseline == "td0"
         )
         return ReinforceProgram(env, static, cfg.episodes, max_steps)
     raise TypeError(f"unknown config type {type(cfg).__name__}")
+
+
+def build_program(cfg: BaseConfig):
+    env = make_jax_env(cfg.env)
+    return program_for(cfg, env, env.obs_dim, env.n_actions, env.time_limit)
 
 
 @dataclass
