@@ -101,7 +101,18 @@ def plot_runs(
     ax.set_title(title or " / ".join(envs))
     ax.grid(alpha=0.3)
     spread = "95% bootstrap CI of the mean" if band == "ci" else "mean ± 1 std across seeds"
-    ax.legend(loc="best", frameon=False, title=spread)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="best", frameon=False, title=spread)
+    else:  # every seed of every run diverged: say so rather than draw an empty legend
+        ax.text(
+            0.5,
+            0.5,
+            "no curve: every seed diverged",
+            transform=ax.transAxes,
+            ha="center",
+            va="center",
+            color="#9c1f1f",
+        )
     ax.spines[["top", "right"]].set_visible(False)
     fig.tight_layout()
     out = Path(out)
