@@ -483,19 +483,12 @@ class HostPopulation:
         agents = state.agents
         params = jax.device_get(agents.params if self.is_dqn else agents.policy_params)
         params = jax.tree.map(lambda x: np.asarray(x)[: self.size], params)
-        return PopulationResult(
-            configs=self.configs,
-            seeds=self.seeds,
-            returns=info.returns,
-            lengths=info.lengths,
-            end_steps=info.end_steps,
-            metrics=info.metrics,
-            episodes_done=info.episodes_done,
-            total_steps=info.total_steps,
-            diverged=info.diverged,
-            params=params,
+        return PopulationResult.from_info(
+            info,
+            self.configs,
+            self.seeds,
+            params,
             compile_time_s=self.compile_time_s,
-            train_time_s=elapsed,
             complete=complete,
             chunks=chunks,
             extra={

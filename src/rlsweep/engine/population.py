@@ -85,6 +85,38 @@ class PopulationResult:
     chunks: int = 0
     extra: dict = field(default_factory=dict)
 
+    @classmethod
+    def from_info(
+        cls,
+        info: ChunkInfo,
+        configs,
+        seeds,
+        params,
+        *,
+        compile_time_s: float,
+        complete: bool,
+        chunks: int,
+        extra: dict | None = None,
+    ) -> PopulationResult:
+        """The result of a population from its last ``ChunkInfo`` (either engine)."""
+        return cls(
+            configs=configs,
+            seeds=seeds,
+            returns=info.returns,
+            lengths=info.lengths,
+            end_steps=info.end_steps,
+            metrics=info.metrics,
+            episodes_done=info.episodes_done,
+            total_steps=info.total_steps,
+            diverged=info.diverged,
+            params=params,
+            compile_time_s=compile_time_s,
+            train_time_s=info.elapsed_s,
+            complete=complete,
+            chunks=chunks,
+            extra=extra or {},
+        )
+
     def member_params(self, i: int):
         return jax.tree.map(lambda x: x[i], self.params)
 
@@ -214,19 +246,12 @@ class Population:
         params = jax.tree.map(
             lambda x: np.asarray(x)[: self.size], jax.device_get(self.program.policy_params(carry))
         )
-        return PopulationResult(
-            configs=self.configs,
-            seeds=self.seeds,
-            returns=info.returns,
-            lengths=info.lengths,
-            end_steps=info.end_steps,
-            metrics=info.metrics,
-            episodes_done=info.episodes_done,
-            total_steps=info.total_steps,
-            diverged=info.diverged,
-            params=params,
+        return PopulationResult.from_info(
+            info,
+            self.configs,
+            self.seeds,
+            params,
             compile_time_s=self.compile_time_s,
-            train_time_s=elapsed,
             complete=complete,
             chunks=chunks,
         )
