@@ -11,11 +11,40 @@ import optax
 ADAM = optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8)
 
 
-def adam_step(params, opt_state, grads, lr: jax.Array):
-    """One Adam step with a traced learning rate: ``params - lr * adam_direction``."""
-    direction, opt_state = ADAM.update(grads, opt_state, params)
-    params = jax.tree.map(lambda p, d: p - lr * d, params, direction)
-    return params, opt_state
+B1, B2, EPS = 0.9, 0.999, 1e-8
+
+
+def adam_step(params, opt_state, grads, lr: jax.Array, applied: jax.Array | None = None):
+    """One Adam step with a traced learning rate: ``params - lr * adam_direction``.
+
+    The same arithmetic, in the same order, as ``optax.scale_by_adam`` (the tests hold
+    it to optax bit for bit); the state is optax's ``ScaleByAdamState``. Where
+    ``applied`` is False, parameters and state are left as they were.
+
+    Written out rather than calling optax for memory traffic, which is what an update
+    costs on a CPU: the new moments pass an optimisation barrier before the parameter
+    update reads them, so XLA writes each moment in place in one pass and reads it back
+    once, instead of recomputing it from the old moment in a second fusion (which forces
+    a copy of every moment buffer each step).
+    """
+    count = optax.safe_increment(opt_state.count)
+    if applied is not None:
+        count = jnp.where(applied, count, opt_state.count)
+
+    def keep(new, old):
+        return new if applied is None else jnp.where(applied, new, old)
+
+    mu = jax.tree.map(lambda g, m: keep((1 - B1) * (g**1) + B1 * m, m), grads, opt_state.mu)
+    nu = jax.tree.map(lambda g, v: keep((1 - B2) * (g**2) + B2 * v, v), grads, opt_state.nu)
+    mu, nu = jax.lax.optimization_barrier((mu, nu))
+    c1 = (1 - B1**count).astype(jnp.float32)
+    c2 = (1 - B2**count).astype(jnp.float32)
+
+    def step(p, m, v):
+        return keep(p - lr * ((m / c1) / (jnp.sqrt(v / c2 + 0.0) + EPS)), p)
+
+    params = jax.tree.map(step, params, mu, nu)
+    return params, optax.ScaleByAdamState(count=count, mu=mu, nu=nu)
 
 
 def crossed(count_before: jax.Array, count_after: jax.Array, period: jax.Array) -> jax.Array:

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from rlsweep.algos.common import ADAM, all_finite, crossed, tree_select
+from rlsweep.algos.common import ADAM, adam_step, all_finite, crossed, tree_select
 from rlsweep.networks import DuelingQNetwork
 
 
@@ -144,21 +144,9 @@ def loss_and_grads(static: DQNStatic, state: DQNState, batch: Transition, hp: DQ
     )
 
 
-def apply_gradients(
-    state: DQNState, grads, hp: DQNHyper, applied: jax.Array, masked: bool = True
-) -> DQNState:
-    """Adam step and epsilon decay where ``applied``; the target network is left alone.
-
-    ``masked=False`` is the fast path for callers that know ``applied`` is True: no select.
-    """
-    direction, opt_state = ADAM.update(grads, state.opt_state, state.params)
-    if masked:
-        params = jax.tree.map(
-            lambda p, d: jnp.where(applied, p - hp.lr * d, p), state.params, direction
-        )
-        opt_state = tree_select(applied, opt_state, state.opt_state)
-    else:
-        params = jax.tree.map(lambda p, d: p - hp.lr * d, state.params, direction)
+def apply_gradients(state: DQNState, grads, hp: DQNHyper, applied: jax.Array) -> DQNState:
+    """Adam step and epsilon decay where ``applied``; the target network is left alone."""
+    params, opt_state = adam_step(state.params, state.opt_state, grads, hp.lr, applied)
     decayed = jnp.maximum(state.epsilon * hp.epsilon_decay, hp.epsilon_min)
     return state.replace(
         params=params,

@@ -152,20 +152,15 @@ class DQNProgram:
         return c.replace(replay=replay), batch, step
 
     def population_update(self, agents: dqn.DQNState, batches, hp, do_update):
-        """``dqn.update`` for the whole population, with two scalar (not per-member) conds:
-        the Adam step skips its select when every member updates (the usual case), and the
-        target copy, which is due only every ``target_update`` updates, costs nothing on
-        the other steps. A per-member cond under vmap would run both branches every step."""
+        """``dqn.update`` for the whole population. The target copy, due only every
+        ``target_update`` updates, sits behind one scalar (not per-member) cond, so it
+        costs nothing on the other steps; a per-member cond under vmap would run both
+        branches every step."""
         loss, grads = jax.vmap(lambda a, b, h: dqn.loss_and_grads(self.static, a, b, h))(
             agents, batches, hp
         )
         applied = do_update & jnp.isfinite(loss) & jax.vmap(all_finite)(grads)
-
-        def step(masked):
-            fn = lambda a, g, h, ok: dqn.apply_gradients(a, g, h, ok, masked=masked)
-            return lambda: jax.vmap(fn)(agents, grads, hp, applied)
-
-        new = jax.lax.cond(jnp.all(applied), step(False), step(True))
+        new = jax.vmap(dqn.apply_gradients)(agents, grads, hp, applied)
         copy = jax.vmap(dqn.copy_due)(agents, new, hp)
         target = jax.lax.cond(
             jnp.any(copy),
