@@ -155,6 +155,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
     from rlsweep import tune
 
     cfg = _config_from_args(args)
+    if args.heartbeat < 1:
+        raise ConfigError(f"--heartbeat must be a positive number of seconds, got {args.heartbeat}")
     if args.seed is None:  # tuning seeds are kept apart from the report's seeds 0, 1, ...
         cfg = cfg.replace(seed=tune.TUNING_SEED_BASE)
     overrides = tune.load_toml_tables(args.space) if args.space else {}
@@ -179,6 +181,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         should_stop=stop,
         log=(lambda s: None) if args.quiet else print,
+        heartbeat=args.heartbeat,
     )
     from optuna.trial import TrialState
 
@@ -396,6 +399,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="search-space overrides: name = {low, high, log} | {choices = [...]} | a fixed value",
     )
     tn.add_argument("--sampler-seed", type=int, default=0, help="TPE sampler seed")
+    tn.add_argument(
+        "--heartbeat",
+        type=int,
+        default=10,
+        metavar="S",
+        help="heartbeat period of running trials (default 10 s); a trial silent for 3 periods "
+        "(its worker died) is failed and retried once by whichever worker sees it",
+    )
     tn.add_argument(
         "--export-best",
         metavar="FILE.toml",

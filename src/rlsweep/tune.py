@@ -8,11 +8,21 @@ objective: the regret ``sum_e (G_max - G_e)`` averaged over seeds (SPEC section 
 Storage is an Optuna RDB URL: an SQLite file by default (nothing to set up), or
 ``postgresql://...`` so that any number of workers on any number of machines run the same
 study. Every worker stops once the study holds the number of complete trials asked for.
+
+Workers that die: every running trial carries a heartbeat (Optuna's RDB heartbeat, written
+by a thread of the worker every ``heartbeat`` seconds). Any worker that finds a running
+trial whose heartbeat is older than the grace period marks it FAIL ("worker lost") and
+enqueues it once more with the same parameters, so a killed worker neither leaves the
+study waiting for a trial nobody runs nor loses that trial's configuration. A trial
+stopped by Ctrl-C / SIGTERM is likewise failed and enqueued again, to restart cleanly on
+the next run.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,6 +36,7 @@ from rlsweep.config import BaseConfig, ConfigError, from_dict
 from rlsweep.envs import task_info
 
 TUNING_SEED_BASE = 10_000  # tuning seeds 10000, 10001, ... never overlap report seeds 0..
+HEARTBEAT_S = 10  # a running trial's heartbeat period; stale after 3 missed beats
 
 
 @dataclass(frozen=True)
@@ -162,7 +173,9 @@ def default_study_name(base: BaseConfig) -> str:
     return f"{base.algo}-{variant}-{base.env}"
 
 
-def open_study(storage: str, name: str, sampler_seed: int, batch: int):
+def open_study(
+    storage: str, name: str, sampler_seed: int, batch: int, heartbeat: int = HEARTBEAT_S
+):
     import warnings
 
     import optuna
@@ -175,9 +188,15 @@ def open_study(storage: str, name: str, sampler_seed: int, batch: int):
             seed=sampler_seed, constant_liar=batch > 1, n_startup_trials=10
         )
     try:
+        rdb = optuna.storages.RDBStorage(
+            storage,
+            heartbeat_interval=heartbeat,
+            grace_period=3 * heartbeat,
+            failed_trial_callback=_retry_once,
+        )
         return optuna.create_study(
             study_name=name,
-            storage=storage,
+            storage=rdb,
             sampler=sampler,
             direction="minimize",
             load_if_exists=True,
@@ -187,6 +206,73 @@ def open_study(storage: str, name: str, sampler_seed: int, batch: int):
     except Exception as e:  # sqlalchemy errors: unreachable server, bad URL
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise ConfigError(f"cannot open study storage {storage!r}: {msg}") from None
+
+
+def _retry_once(study, trial) -> None:
+    """Failed-trial callback of the storage, for a trial whose worker stopped beating
+    (a finished trial takes no more attributes: the retry says why)."""
+    _requeue(study, trial, "worker lost (no heartbeat)")
+
+
+def _requeue(study, trial, reason: str) -> None:
+    """Enqueue a failed trial's parameters once more; never a retry of a retry."""
+    if "retry_of" in trial.user_attrs:
+        return
+    study.enqueue_trial(trial.params, user_attrs={"retry_of": trial.number, "retry_reason": reason})
+
+
+def _tell(study, trial, log, *args, **kwargs) -> bool:
+    """``study.tell`` that survives the trial having been failed meanwhile by another
+    worker (this one stopped beating for longer than the grace period)."""
+    import optuna
+
+    try:
+        study.tell(trial, *args, **kwargs)
+        return True
+    except optuna.exceptions.UpdateFinishedTrialError:
+        log(f"trial {trial.number}: already failed by another worker; result dropped")
+        return False
+
+
+def _fail_stale(study) -> None:
+    import warnings
+
+    import optuna
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        optuna.storages.fail_stale_trials(study)
+
+
+class _Heartbeat:
+    """Beats for a batch of running trials from a background thread (JAX releases the
+    GIL while a chunk runs, so the beats go on during training and compilation)."""
+
+    def __init__(self, study, trials, interval: float):
+        self.storage, self.ids, self.interval = (
+            study._storage,
+            [t._trial_id for t in trials],
+            interval,
+        )
+        self.done = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while True:
+            for i in self.ids:
+                # a finished trial, or a storage hiccup: try again at the next beat
+                with contextlib.suppress(Exception):
+                    self.storage.record_heartbeat(i)
+            if self.done.wait(self.interval):
+                return
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.done.set()
+        self.thread.join()
 
 
 def _counts(study) -> tuple[int, list[int]]:
@@ -211,6 +297,7 @@ def run_study(
     should_stop: Callable[[], bool] | None = None,
     log: Callable[[str], None] = print,
     max_failures: int | None = None,
+    heartbeat: int = HEARTBEAT_S,
 ):
     """Run (or resume, or join) a study until it holds ``trials`` complete trials.
 
@@ -220,26 +307,25 @@ def run_study(
     import optuna
     from optuna.trial import TrialState
 
-    from rlsweep.experiment import group_by_program, train_together
-
     if trials < 1 or batch < 1:
         raise ConfigError("--trials and --batch must be >= 1")
     base.validate()
     space = space if space is not None else search_space(base)
     name = study_name or default_study_name(base)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    study = open_study(storage, name, sampler_seed, batch)
+    study = open_study(storage, name, sampler_seed, batch, heartbeat)
     study.set_user_attr("base_config", base.to_dict())
     for params in enqueue or []:
         study.enqueue_trial(params, skip_if_exists=True)
     max_failures = max(10, trials) if max_failures is None else max_failures
-    failures = 0
+    failures, waiting = 0, False
     while True:
         if should_stop is not None and should_stop():
             break
         if failures >= max_failures:
             log(f"giving up after {failures} failed trial(s)")
             break
+        _fail_stale(study)  # running trials of workers that died: FAIL, and enqueued again
         done, _ = _counts(study)
         if done >= trials:
             break
@@ -255,46 +341,66 @@ def run_study(
             else:
                 t.set_user_attr("surplus", True)
                 study.tell(t, state=TrialState.PRUNED)
-        if not wanted:
-            time.sleep(1.0)  # other workers hold the remaining trials; wait for them
+        if not wanted:  # other workers hold the remaining trials: wait for them
+            if not waiting:
+                log(
+                    f"waiting for trials running in other workers (a dead worker's trial is "
+                    f"retried after {3 * heartbeat} s without a heartbeat)"
+                )
+            waiting = True
+            time.sleep(min(1.0, heartbeat))
             continue
+        waiting = False
         configs = []
         for t in wanted:
             params = {p.name: p.suggest(t) for p in space}
             cfg = trial_config(base, params)
             configs.append(cfg)
         t0 = time.perf_counter()
-        for group in group_by_program(configs):
-            # Pad every group to a power of two of members: groups of varying size reuse
-            # a handful of compiled programs over the study instead of one per size.
-            members = sum(configs[i].seeds for i in group)
-            results = train_together(
-                [configs[i] for i in group],
-                progress=progress,
-                evaluate=False,
-                should_stop=should_stop,
-                pad_to=1 << (members - 1).bit_length(),
-            )
-            for i, run in zip(group, results):
-                t = wanted[i]
-                if not run.complete:
-                    t.set_user_attr("fail_reason", "stopped before the end")
-                    study.tell(t, state=TrialState.FAIL)
-                    continue
-                value, attrs, reason = objective_of(run)
-                for k, v in attrs.items():
-                    t.set_user_attr(k, v)
-                t.set_user_attr("group_size", len(group))
-                if reason is not None:
-                    t.set_user_attr("fail_reason", reason)
-                    study.tell(t, state=TrialState.FAIL)
-                    failures += 1
-                    log(f"trial {t.number}: FAILED: {reason}")
-                else:
-                    study.tell(t, value)
-                    log(f"trial {t.number}: regret {value:,.0f}  {t.params}")
+        with _Heartbeat(study, wanted, heartbeat):
+            failures += _train_and_tell(study, wanted, configs, progress, should_stop, log)
         log(f"batch of {len(wanted)} trial(s) in {time.perf_counter() - t0:.1f} s")
     return study
+
+
+def _train_and_tell(study, wanted, configs, progress, should_stop, log) -> int:
+    """Train the wanted trials (one program per shape group) and tell each its result;
+    returns how many failed."""
+    from optuna.trial import TrialState
+
+    from rlsweep.experiment import group_by_program, train_together
+
+    failures = 0
+    for group in group_by_program(configs):
+        # Pad every group to a power of two of members: groups of varying size reuse
+        # a handful of compiled programs over the study instead of one per size.
+        members = sum(configs[i].seeds for i in group)
+        results = train_together(
+            [configs[i] for i in group],
+            progress=progress,
+            evaluate=False,
+            should_stop=should_stop,
+            pad_to=1 << (members - 1).bit_length(),
+        )
+        for i, run in zip(group, results):
+            t = wanted[i]
+            if not run.complete:  # Ctrl-C / SIGTERM: restart it cleanly next time
+                t.set_user_attr("fail_reason", "stopped before the end")
+                if _tell(study, t, log, state=TrialState.FAIL):
+                    _requeue(study, study.get_trials(deepcopy=False)[t.number], "stopped")
+                continue
+            value, attrs, reason = objective_of(run)
+            for k, v in attrs.items():
+                t.set_user_attr(k, v)
+            t.set_user_attr("group_size", len(group))
+            if reason is not None:
+                t.set_user_attr("fail_reason", reason)
+                failures += 1
+                if _tell(study, t, log, state=TrialState.FAIL):
+                    log(f"trial {t.number}: FAILED: {reason}")
+            elif _tell(study, t, log, value):
+                log(f"trial {t.number}: regret {value:,.0f}  {t.params}")
+    return failures
 
 
 def study_space(study) -> list[Param] | None:
