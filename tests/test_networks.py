@@ -38,29 +38,45 @@ def test_traced_aggregation_code_matches_static_choice():
 def test_dueling_shapes_follow_spec():
     net = DuelingQNetwork(hidden_dim=64, n_actions=2, aggregation="mean")
     p = net.init(jax.random.PRNGKey(0), jnp.zeros((1, 4)))["params"]
-    shapes = {k: v["kernel"].shape for k, v in p.items()}
+    shapes = {k: v["weight"].shape for k, v in p.items()}  # [out, in], as torch.nn.Linear
     assert shapes == {
-        "torso1": (4, 64),
+        "torso1": (64, 4),
         "torso2": (64, 64),
-        "value1": (64, 32),
-        "value_out": (32, 1),
-        "adv1": (64, 32),
-        "adv_out": (32, 2),
+        "value1": (32, 64),
+        "value_out": (1, 32),
+        "adv1": (32, 64),
+        "adv_out": (2, 32),
     }
 
 
 def test_policy_and_value_shapes_and_torch_init():
     pi = policy_network(128, 3).init(jax.random.PRNGKey(0), jnp.zeros((1, 6)))["params"]
-    assert [pi[k]["kernel"].shape for k in ("fc1", "fc2", "out")] == [
-        (6, 128),
+    assert [pi[k]["weight"].shape for k in ("fc1", "fc2", "out")] == [
+        (128, 6),
         (128, 128),
-        (128, 3),
+        (3, 128),
     ]
     v = value_network(128).init(jax.random.PRNGKey(0), jnp.zeros((1, 6)))["params"]
-    assert v["out"]["kernel"].shape == (128, 1)
+    assert v["out"]["weight"].shape == (1, 128)
     # PyTorch nn.Linear init: U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weights and biases.
-    w, b = np.asarray(pi["fc2"]["kernel"]), np.asarray(pi["fc2"]["bias"])
+    w, b = np.asarray(pi["fc2"]["weight"]), np.asarray(pi["fc2"]["bias"])
     bound = 1 / np.sqrt(128)
     assert np.abs(w).max() <= bound and np.abs(w).max() > 0.95 * bound
     assert np.abs(b).max() <= bound and np.abs(b).std() > 0
     assert abs(w.std() - bound / np.sqrt(3)) < 0.05 * bound
+
+
+def test_linear_is_torch_linear():
+    """y = x W^T + b with W stored [out, in], on a batch and on one unbatched row."""
+    from rlsweep.networks import Linear
+
+    lin = Linear(5)
+    x = jax.random.normal(jax.random.PRNGKey(1), (3, 7))
+    p = lin.init(jax.random.PRNGKey(0), x)["params"]
+    w, b = np.asarray(p["weight"]), np.asarray(p["bias"])
+    np.testing.assert_allclose(
+        np.asarray(lin.apply({"params": p}, x)), np.asarray(x) @ w.T + b, rtol=1e-6, atol=1e-6
+    )
+    np.testing.assert_allclose(
+        np.asarray(lin.apply({"params": p}, x[0])), np.asarray(x[0]) @ w.T + b, rtol=1e-6, atol=1e-6
+    )

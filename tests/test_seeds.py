@@ -89,3 +89,19 @@ def test_phantom_padding_changes_nothing():
     np.testing.assert_array_equal(padded.returns, plain.returns)
     np.testing.assert_array_equal(padded.total_steps, plain.total_steps)
     assert not padded.diverged.any()
+
+
+def test_unrolled_and_vmapped_dqn_updates_agree(monkeypatch):
+    """The CPU path (members' updates written out one by one) and the vmapped path (GPUs,
+    large populations) train the same members: returns bit for bit, parameters to
+    float32 rounding, with different traced values side by side."""
+    cfg = CASES["dqn"]
+    cfgs = [cfg, cfg.replace(lr=1e-3, target_update=3), cfg.replace(aggregation="max")]
+    results = {}
+    for mode in ("1", "0"):
+        monkeypatch.setenv("RLSWEEP_UNROLL", mode)
+        _, results[mode] = _train(cfgs, [0, 1, 2])
+    np.testing.assert_array_equal(results["1"].returns, results["0"].returns)
+    np.testing.assert_array_equal(results["1"].lengths, results["0"].lengths)
+    for a, b in zip(_leaves(results["1"].params), _leaves(results["0"].params)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)

@@ -22,16 +22,23 @@ def _torch_uniform(fan_in: int):
 
 
 class Linear(nn.Module):
-    """Dense layer with PyTorch's default initialisation."""
+    """Dense layer with PyTorch's default initialisation and PyTorch's weight layout.
+
+    The weight is ``[out, in]`` and ``y = x W^T + b``, as ``torch.nn.Linear``. The layout
+    is for speed: the weight gradient ``dy^T x`` then comes out of its matrix product in
+    the weight's own row-major layout, so XLA's CPU backend neither transposes it nor
+    makes the optimiser read it with a stride (``[in, out]`` cost a transpose per layer
+    per update).
+    """
 
     features: int
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         fan_in = x.shape[-1]
-        kernel = self.param("kernel", _torch_uniform(fan_in), (fan_in, self.features))
+        weight = self.param("weight", _torch_uniform(fan_in), (self.features, fan_in))
         bias = self.param("bias", _torch_uniform(fan_in), (self.features,))
-        return x @ kernel + bias
+        return jax.lax.dot_general(x, weight, (((x.ndim - 1,), (1,)), ((), ()))) + bias
 
 
 class MLP(nn.Module):

@@ -62,5 +62,11 @@ def tree_select(pred: jax.Array, on_true, on_false):
 
 
 def all_finite(tree) -> jax.Array:
-    leaves = jax.tree.leaves(tree)
-    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+    """True iff every element of every leaf is finite.
+
+    ``sum(x * 0)`` is 0 for finite elements and NaN as soon as one is inf or NaN (and,
+    unlike ``sum(x)``, it cannot overflow): one fused reduction per leaf, where
+    ``all(isfinite(x))`` materialises a boolean array in the layout XLA chose for ``x``.
+    """
+    total = sum(jnp.sum(x * 0.0) for x in jax.tree.leaves(tree))
+    return jnp.isfinite(total)

@@ -19,7 +19,7 @@ import numpy as np
 
 from rlsweep.algos import dqn, reinforce
 from rlsweep.config import BaseConfig, ConfigError, DQNConfig, ReinforceConfig
-from rlsweep.engine.programs import DQNProgram, ReinforceProgram
+from rlsweep.engine.programs import DQNProgram, ReinforceProgram, unroll_members
 from rlsweep.envs import check_env, make_jax_env
 
 ROOT_SEED = 0x5EED
@@ -153,7 +153,12 @@ class Population:
         self._phantom = jnp.arange(self.padded_size) >= len(self.configs)
         # Programs are cached by (static key, members, backend): a sweep that trains batch
         # after batch of the same shapes compiles once.
-        self._cache_key = (self.configs[0].static_key(), self.padded_size, jax.default_backend())
+        self._cache_key = (
+            self.configs[0].static_key(),
+            self.padded_size,
+            jax.default_backend(),
+            unroll_members(self.padded_size),
+        )
         cached = _PROGRAMS.get(self._cache_key)
         if cached is not None:
             self.program, self._init, self._chunk = cached

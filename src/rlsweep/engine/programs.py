@@ -11,6 +11,7 @@ carry is selected unchanged while the others go on.
 
 from __future__ import annotations
 
+import os
 from typing import Any, NamedTuple
 
 import jax
@@ -21,6 +22,19 @@ from rlsweep.algos import dqn, reinforce
 from rlsweep.algos.common import all_finite, crossed, tree_select
 from rlsweep.envs.jax_envs import JaxEnv
 from rlsweep.networks import AGGREGATIONS
+
+UNROLL_MAX = 16  # members whose DQN update is written out one by one on a CPU
+
+
+def unroll_members(n: int) -> bool:
+    """Whether a DQN population of ``n`` members runs its update member by member
+    (``DQNProgram.unrolled_step``) rather than vmapped: on a CPU, up to ``UNROLL_MAX``
+    members (compile time grows with the count); on a GPU never, where one batched
+    kernel per layer is what fills the device. ``RLSWEEP_UNROLL=0|1`` overrides."""
+    forced = os.environ.get("RLSWEEP_UNROLL")
+    if forced is not None:
+        return forced == "1"
+    return jax.default_backend() == "cpu" and n <= UNROLL_MAX
 
 
 class EpisodeLog(NamedTuple):
@@ -131,12 +145,19 @@ class DQNProgram:
     def active(self, c: DQNCarry) -> jax.Array:
         return (c.episode < self.n_episodes) & ~c.diverged
 
-    def member_act(self, c: DQNCarry, hp: dqn.DQNHyper):
-        """Act, step the environment, store the transition, sample a minibatch."""
+    def member_keys(self, c: DQNCarry):
+        """This step's (act, env, sample) keys of one member."""
+        k = jax.random.split(jax.random.fold_in(c.step_key, c.total_steps), 3)
+        return k[0], k[1], k[2]
+
+    def member_act(self, c: DQNCarry, hp: dqn.DQNHyper, action=None, keys=None):
+        """Act (unless ``action`` is given), step the environment, store the transition,
+        sample a minibatch."""
         static, env = self.static, self.env
         active = self.active(c)
-        k_act, k_env, k_sample = jax.random.split(jax.random.fold_in(c.step_key, c.total_steps), 3)
-        action = dqn.act(static, c.agent, c.obs, k_act, hp)
+        k_act, k_env, k_sample = self.member_keys(c) if keys is None else keys
+        if action is None:
+            action = dqn.act(static, c.agent, c.obs, k_act, hp)
         next_obs, env_state, reward, terminated = env.step(k_env, c.env_state, action)
         transition = dqn.Transition(c.obs, action, reward, next_obs, terminated.astype(jnp.float32))
         replay = _masked_add(c.replay, transition, active)
@@ -169,7 +190,7 @@ class DQNProgram:
         )
         return new.replace(target_params=target), loss, applied
 
-    def member_finish(self, c: DQNCarry, s: _Step, agent, loss, applied) -> DQNCarry:
+    def member_finish(self, c: DQNCarry, s: _Step, epsilon, loss, applied) -> DQNCarry:
         """Bookkeeping after the update: episode records, auto-reset, frozen members."""
         env = self.env
         ep_length = c.ep_length + 1
@@ -189,7 +210,7 @@ class DQNProgram:
             total_steps,
             {
                 "losses/td_loss": loss_sum / jnp.maximum(loss_count, 1),
-                "charts/epsilon": agent.epsilon,
+                "charts/epsilon": epsilon,
             },
         )
         reset_obs, reset_state = env.reset(jax.random.fold_in(c.reset_key, c.episode + 1))
@@ -207,25 +228,78 @@ class DQNProgram:
             total_steps=total_steps,
         )
         small = tree_select(s.active, small, {k: getattr(c, k) for k in small})
-        return c.replace(agent=agent, diverged=diverged, log=log, **small)
+        return c.replace(diverged=diverged, log=log, **small)
 
     def population_step(self, c: DQNCarry, hp: dqn.DQNHyper) -> DQNCarry:
         c, batches, s = jax.vmap(self.member_act)(c, hp)
         agent, loss, applied = self.population_update(c.agent, batches, hp, s.do_update)
-        return jax.vmap(self.member_finish)(c, s, agent, loss, applied)
+        c = jax.vmap(self.member_finish)(c, s, agent.epsilon, loss, applied)
+        return c.replace(agent=agent)
+
+    def unrolled_step(self, c: DQNCarry, agents: list, hps: list, hp: dqn.DQNHyper):
+        """``population_step`` with the agents as a list, one per member, and acting and
+        the update written out member by member (``c.agent`` is None here).
+
+        Same arithmetic as the vmapped step. On a CPU it is faster: the members' matrix
+        products are independent operations that XLA's thunk executor runs on all cores
+        at once (a batched product runs on one), each at the shape the matmul kernels are
+        tuned for, and each member's target copy is a real branch, taken only when due.
+        """
+        static = self.static
+        k_act, k_env, k_sample = jax.vmap(self.member_keys)(c)
+        actions = jnp.stack(
+            [dqn.act(static, a, c.obs[i], k_act[i], h) for i, (a, h) in enumerate(zip(agents, hps))]
+        )
+        c, batches, s = jax.vmap(self.member_act)(c, hp, actions, (k_act, k_env, k_sample))
+        new, losses, oks = [], [], []
+        for i, (a, h) in enumerate(zip(agents, hps)):
+            batch = jax.tree.map(lambda x, i=i: x[i], batches)
+            loss, grads = dqn.loss_and_grads(static, a, batch, h)
+            applied = s.do_update[i] & jnp.isfinite(loss) & all_finite(grads)
+            b = dqn.apply_gradients(a, grads, h, applied)
+            target = jax.lax.cond(
+                dqn.copy_due(a, b, h), lambda b=b: b.params, lambda b=b: b.target_params
+            )
+            new.append(b.replace(target_params=target))
+            losses.append(loss)
+            oks.append(applied)
+        eps = jnp.stack([a.epsilon for a in new])
+        c = jax.vmap(self.member_finish)(c, s, eps, jnp.stack(losses), jnp.stack(oks))
+        return c, new
 
     def chunk(self, carry: DQNCarry, hp: dqn.DQNHyper, budget: jax.Array) -> DQNCarry:
         """Advance every member by up to ``budget`` environment steps (traced)."""
+        n = carry.episode.shape[0]
+        if not unroll_members(n):
 
-        def cond(state):
-            i, c = state
+            def cond(state):
+                i, c = state
+                return (i < budget) & jnp.any(jax.vmap(self.active)(c))
+
+            def body(state):
+                i, c = state
+                return i + 1, self.population_step(c, hp)
+
+            return jax.lax.while_loop(cond, body, (jnp.int32(0), carry))[1]
+
+        # The agents travel through the loop as a list (split once per chunk, stacked back
+        # at its end): slicing and stacking them every step would copy every parameter.
+        agents = [jax.tree.map(lambda x, i=i: x[i], carry.agent) for i in range(n)]
+        hps = [jax.tree.map(lambda x, i=i: x[i], hp) for i in range(n)]
+
+        def cond_u(state):
+            i, c, _ = state
             return (i < budget) & jnp.any(jax.vmap(self.active)(c))
 
-        def body(state):
-            i, c = state
-            return i + 1, self.population_step(c, hp)
+        def body_u(state):
+            i, c, a = state
+            c, a = self.unrolled_step(c, a, hps, hp)
+            return i + 1, c, a
 
-        return jax.lax.while_loop(cond, body, (jnp.int32(0), carry))[1]
+        _, rest, agents = jax.lax.while_loop(
+            cond_u, body_u, (jnp.int32(0), carry.replace(agent=None), agents)
+        )
+        return rest.replace(agent=jax.tree.map(lambda *xs: jnp.stack(xs), *agents))
 
     def policy_params(self, carry: DQNCarry):
         return carry.agent.params
