@@ -105,3 +105,24 @@ def test_unrolled_and_vmapped_dqn_updates_agree(monkeypatch):
     np.testing.assert_array_equal(results["1"].lengths, results["0"].lengths)
     for a, b in zip(_leaves(results["1"].params), _leaves(results["0"].params)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("algo", ["dqn", "reinforce"])
+def test_sharded_population_equals_one_program(algo):
+    """A population split into shards that run in threads (the multi-core CPU path)
+    trains every member exactly as one program does, with uneven shards and padding."""
+    from rlsweep.engine.population import ShardedPopulation
+
+    cfg = CASES[algo]
+    other = cfg.replace(**({"lr": 1e-3} if algo == "dqn" else {"lr_policy": 1e-2}))
+    cfgs, seeds = [cfg, other, cfg], [0, 1, 2]
+    one = Population(cfgs, seeds).run(chunk_seconds=0.2)
+    sharded = ShardedPopulation(cfgs, seeds, pad_to=4, shards=2)
+    assert [p.size for p in sharded.parts] == [2, 1] and sharded.padded_size == 4
+    res = sharded.run(chunk_seconds=0.2)
+    assert res.returns.shape == one.returns.shape and res.complete
+    np.testing.assert_array_equal(res.returns, one.returns)
+    np.testing.assert_array_equal(res.lengths, one.lengths)
+    np.testing.assert_array_equal(res.episodes_done, one.episodes_done)
+    for a, b in zip(_leaves(res.params), _leaves(one.params)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)

@@ -168,7 +168,7 @@ def train_together(
 ) -> list[RunResult]:
     """Train several configurations that share their static fields in ONE compiled program
     (members = configurations x seeds) and split the results into one run each."""
-    from rlsweep.engine.population import Population
+    from rlsweep.engine.population import make_population
 
     for c in configs:
         c.validate()
@@ -189,7 +189,7 @@ def train_together(
 
         pop = HostPopulation(member_cfgs, member_seeds, pad_to=pad_to)
     else:
-        pop = Population(member_cfgs, member_seeds, pad_to=pad_to)
+        pop = make_population(member_cfgs, member_seeds, pad_to=pad_to)
     callbacks: list[Callable] = []
     closers: list[Callable] = []
     if progress:

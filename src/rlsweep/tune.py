@@ -24,6 +24,7 @@ import contextlib
 import math
 import threading
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -329,7 +330,9 @@ def run_study(
         done, _ = _counts(study)
         if done >= trials:
             break
-        asked = [study.ask() for _ in range(batch)]
+        with warnings.catch_warnings():  # the heartbeat is ours (_Heartbeat), not optimize's
+            warnings.filterwarnings("ignore", message="Heartbeat of storage")
+            asked = [study.ask() for _ in range(batch)]
         wanted = []
         for t in asked:
             # A trial is wanted if fewer than `trials` complete-or-running trials precede it

@@ -8,8 +8,10 @@ each with its own traced hyperparameters and its own random stream
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -178,6 +180,8 @@ class Population:
 
     def compile(self, carry) -> float:
         """Compile the chunk program ahead of time; returns the seconds it took."""
+        if self._chunk is None and self._cache_key in _PROGRAMS:  # compiled meanwhile
+            self.program, self._init, self._chunk = _PROGRAMS[self._cache_key]
         if self._chunk is None:
             t0 = time.perf_counter()
             lowered = jax.jit(self.program.chunk, donate_argnums=(0,)).lower(
@@ -210,41 +214,12 @@ class Population:
             elapsed,
         )
 
-    def run(
-        self,
-        *,
-        on_chunk: Callable[[ChunkInfo], None] | None = None,
-        should_stop: Callable[[], bool] | None = None,
-        chunk_seconds: float = 1.0,
-        initial_budget: int | None = None,
-        carry=None,
-    ) -> PopulationResult:
+    def active(self, carry) -> bool:
+        return bool(jax.device_get(jnp.any(jax.vmap(self.program.active)(carry))))
+
+    def run(self, **kwargs) -> PopulationResult:
         """Train until every member has spent its episode budget (or ``should_stop``)."""
-        if carry is None:
-            carry = self.init()
-        self.compile(carry)
-        is_dqn = isinstance(self.program, DQNProgram)
-        budget = initial_budget or (256 if is_dqn else 4)
-        max_budget = 1_000_000 if is_dqn else 10_000
-        elapsed, chunks, complete = 0.0, 0, False
-        while True:
-            t0 = time.perf_counter()
-            carry = self.advance(carry, budget)
-            info_active = jax.device_get(jnp.any(jax.vmap(self.program.active)(carry)))
-            dt = time.perf_counter() - t0
-            elapsed += dt
-            chunks += 1
-            if on_chunk is not None:
-                on_chunk(self.view(carry, elapsed))
-            if not info_active:
-                complete = True
-                break
-            if should_stop is not None and should_stop():
-                break
-            # Aim each chunk at ~chunk_seconds; chunk boundaries never change results.
-            scale = chunk_seconds / max(dt, 1e-3)
-            budget = int(np.clip(budget * min(max(scale, 0.25), 4.0), 1, max_budget))
-        return self.result(carry, elapsed, complete, chunks)
+        return _run(self, **kwargs)
 
     def result(self, carry, elapsed: float, complete: bool, chunks: int) -> PopulationResult:
         info = self.view(carry, elapsed)
@@ -263,6 +238,174 @@ class Population:
 
     def greedy_fn(self):
         """``(params [M,...], obs [M, N, obs_dim]) -> actions [M, N]``, jitted."""
+        return self.greedy_fn_for(jax.tree.map(lambda x: x[: self.size], self.hp))
+
+    def greedy_fn_for(self, hp):
         greedy = jax.vmap(self.program.greedy(self.program.static))
-        hp = jax.tree.map(lambda x: x[: self.size], self.hp)
         return jax.jit(lambda params, obs: greedy(params, obs, hp))
+
+
+def _run(
+    pop,
+    *,
+    on_chunk: Callable[[ChunkInfo], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    chunk_seconds: float = 1.0,
+    initial_budget: int | None = None,
+    carry=None,
+) -> PopulationResult:
+    """The chunk loop of ``Population.run`` and ``ShardedPopulation.run``."""
+    if carry is None:
+        carry = pop.init()
+    pop.compile(carry)
+    is_dqn = isinstance(pop.program, DQNProgram)
+    budget = initial_budget or (256 if is_dqn else 4)
+    max_budget = 1_000_000 if is_dqn else 10_000
+    elapsed, chunks, complete = 0.0, 0, False
+    while True:
+        t0 = time.perf_counter()
+        carry = pop.advance(carry, budget)
+        info_active = pop.active(carry)
+        dt = time.perf_counter() - t0
+        elapsed += dt
+        chunks += 1
+        if on_chunk is not None:
+            on_chunk(pop.view(carry, elapsed))
+        if not info_active:
+            complete = True
+            break
+        if should_stop is not None and should_stop():
+            break
+        # Aim each chunk at ~chunk_seconds; chunk boundaries never change results.
+        scale = chunk_seconds / max(dt, 1e-3)
+        budget = int(np.clip(budget * min(max(scale, 0.25), 4.0), 1, max_budget))
+    return pop.result(carry, elapsed, complete, chunks)
+
+
+def cpu_shards(members: int) -> int:
+    """How many shards (threads) a population of ``members`` runs in: on a CPU, one per
+    core this process may use (at most one per member); elsewhere one.
+    ``RLSWEEP_SHARDS=K`` overrides."""
+    forced = os.environ.get("RLSWEEP_SHARDS")
+    if forced is not None:
+        return max(1, min(int(forced), members))
+    if jax.default_backend() != "cpu":
+        return 1
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, members))
+
+
+def make_population(configs, seeds, pad_to: int | None = None):
+    """The fused engine's population: one program, or on a multi-core CPU, shards."""
+    total = max(len(configs), pad_to or 0)
+    k = cpu_shards(total)
+    if k == 1:
+        return Population(configs, seeds, pad_to=pad_to)
+    return ShardedPopulation(configs, seeds, pad_to=pad_to, shards=k)
+
+
+class ShardedPopulation:
+    """A population split into ``shards`` sub-populations that run side by side, one
+    thread each, between the same chunk boundaries.
+
+    Why: XLA's CPU backend runs the small operations of an RL step one after another on
+    one core, so one program uses one core however many members it holds. Separate
+    executables called from separate threads (JAX releases the GIL while they run) use
+    them all. Members are independent, so a member's results do not depend on its shard
+    (tested). Every shard is padded to the same size, so they share one compiled program;
+    the padding costs no wall time, since the largest shard sets the pace anyway.
+    """
+
+    def __init__(self, configs, seeds, pad_to: int | None = None, shards: int = 2):
+        if len(configs) != len(seeds) or not configs:
+            raise ValueError("need one seed per config, and at least one member")
+        total = max(len(configs), pad_to or 0)
+        per = -(-total // shards)
+        self.configs, self.seeds = list(configs), [int(s) for s in seeds]
+        self.parts = [
+            Population(self.configs[i : i + per], self.seeds[i : i + per], pad_to=per)
+            for i in range(0, len(self.configs), per)
+        ]
+        self.program = self.parts[0].program
+        self.padded_size = per * len(self.parts)
+        self.hp = jax.tree.map(lambda *xs: jnp.concatenate(xs), *(p.hp for p in self.parts))
+        self._pool = ThreadPoolExecutor(len(self.parts), thread_name_prefix="rlsweep-shard")
+
+    @property
+    def size(self) -> int:
+        return len(self.configs)
+
+    @property
+    def compile_time_s(self) -> float:
+        return sum(p.compile_time_s for p in self.parts)
+
+    def init(self):
+        return [p.init() for p in self.parts]
+
+    def compile(self, carry) -> float:
+        for p, c in zip(self.parts, carry):  # the first compiles, the others reuse it
+            p.compile(c)
+        return self.compile_time_s
+
+    def advance(self, carry, budget: int):
+        self.compile(carry)
+
+        def one(p, c):
+            out = p.advance(c, budget)
+            jax.block_until_ready(out)
+            return out
+
+        return list(self._pool.map(one, self.parts, carry))
+
+    def view(self, carry, elapsed: float) -> ChunkInfo:
+        views = [p.view(c, elapsed) for p, c in zip(self.parts, carry)]
+        cat = lambda xs: np.concatenate(xs)  # noqa: E731
+        return ChunkInfo(
+            cat([v.episodes_done for v in views]),
+            cat([v.total_steps for v in views]),
+            cat([v.returns for v in views]),
+            cat([v.lengths for v in views]),
+            cat([v.end_steps for v in views]),
+            {k: cat([v.metrics[k] for v in views]) for k in views[0].metrics},
+            cat([v.diverged for v in views]),
+            elapsed,
+        )
+
+    def active(self, carry) -> bool:
+        return bool(any(jax.device_get(jnp.any(jax.vmap(self.program.active)(c))) for c in carry))
+
+    def run(self, **kwargs) -> PopulationResult:
+        return _run(self, **kwargs)
+
+    def result(self, carry, elapsed: float, complete: bool, chunks: int) -> PopulationResult:
+        info = self.view(carry, elapsed)
+        params = [
+            jax.tree.map(
+                lambda x, p=p: np.asarray(x)[: p.size],
+                jax.device_get(p.program.policy_params(c)),
+            )
+            for p, c in zip(self.parts, carry)
+        ]
+        params = jax.tree.map(lambda *xs: np.concatenate(xs), *params)
+        return PopulationResult.from_info(
+            info,
+            self.configs,
+            self.seeds,
+            params,
+            compile_time_s=self.compile_time_s,
+            complete=complete,
+            chunks=chunks,
+            extra={"shards": len(self.parts)},
+        )
+
+    def greedy_fn(self):
+        return self.parts[0].greedy_fn_for(self._real_hp())
+
+    def _real_hp(self):
+        return jax.tree.map(
+            lambda *xs: jnp.concatenate(xs),
+            *(jax.tree.map(lambda x, p=p: x[: p.size], p.hp) for p in self.parts),
+        )
