@@ -15,13 +15,14 @@ import argparse
 import os
 import platform
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from rlsweep.config import make_config
-from rlsweep.engine.population import Population
+from rlsweep.engine.population import make_population
 
 DQN = dict(hidden_dim=256, batch_size=64, lr=0.003181, epsilon_decay=0.9962, target_update=10)
 REINFORCE = dict(baseline="td0", hidden_dim=128, lr_policy=0.00228, lr_value=0.002119)
@@ -52,29 +53,41 @@ def gemm_flops(gemms) -> int:
     return sum(2 * m * k * n for m, k, n in gemms)
 
 
-def bare_gemm_rate(gemms, members: int, iters: int) -> float:
-    """FLOP/s of exactly these products, batched over members, in one compiled loop."""
-    key = jax.random.PRNGKey(0)
-    a = [jax.random.normal(key, (members, m, k)) for m, k, n in gemms]
-    b = [jax.random.normal(key, (members, k, n)) * 0.01 for m, k, n in gemms]
+def bare_gemm_rate(gemms, members: int, shards: int, iters: int) -> float:
+    """FLOP/s of exactly these products for ``members`` members, run the way the engine
+    runs them: the members spread over ``shards`` threads (one compiled loop each, as
+    the engine's shards), each member's products written out one by one (as the CPU
+    engine's unrolled update). A scalar carried through every product keeps XLA from
+    hoisting or skipping any of them."""
+    per = [len(r) for r in np.array_split(np.arange(members), shards) if len(r)]
 
-    def body(_, acc):
-        total = acc
-        for x, w in zip(a, b):
-            total = total + jnp.sum(jnp.matmul(x + acc * 1e-30, w)) * 1e-30
-        return total
+    def loop(n_members):
+        keys = jax.random.split(jax.random.PRNGKey(0), len(gemms))
+        a = [jax.random.normal(k, (n_members, m, kk)) for k, (m, kk, n) in zip(keys, gemms)]
+        b = [jax.random.normal(k, (n_members, kk, n)) * 0.01 for k, (m, kk, n) in zip(keys, gemms)]
 
-    f = jax.jit(lambda: jax.lax.fori_loop(0, iters, body, jnp.float32(0)))
-    f().block_until_ready()
-    t0 = time.perf_counter()
-    f().block_until_ready()
-    return gemm_flops(gemms) * members * iters / (time.perf_counter() - t0)
+        def body(_, acc):
+            for i in range(n_members):
+                for x, w in zip(a, b):
+                    acc = acc + jnp.sum(jnp.matmul(x[i] + acc * 1e-30, w[i])) * 1e-30
+            return acc
+
+        f = jax.jit(lambda: jax.lax.fori_loop(0, iters, body, jnp.float32(0)))
+        f().block_until_ready()
+        return f
+
+    fns = [loop(n) for n in per]
+    with ThreadPoolExecutor(len(fns)) as pool:
+        t0 = time.perf_counter()
+        list(pool.map(lambda f: f().block_until_ready(), fns))
+        dt = time.perf_counter() - t0
+    return gemm_flops(gemms) * members * iters / dt
 
 
 def measure(algo: str, members: int, seconds: float) -> dict:
     kw = DQN if algo == "dqn" else REINFORCE
     cfg = make_config(algo, episodes=100_000, eval_episodes=0, **kw)
-    pop = Population([cfg] * members, list(range(members)))
+    pop = make_population([cfg] * members, list(range(members)))
     carry = pop.init()
     compile_s = pop.compile(carry)
     warm = 200 if algo == "dqn" else 5  # DQN: past batch_size, so updates really happen
@@ -86,15 +99,16 @@ def measure(algo: str, members: int, seconds: float) -> dict:
     jax.block_until_ready(carry)
     per = (time.perf_counter() - t0) / probe
     budget = max(probe, int(seconds / max(per, 1e-6)))
-    steps0 = int(np.sum(jax.device_get(carry.total_steps)))
+    steps0 = int(np.sum(pop.view(carry, 0.0).total_steps))
     t0 = time.perf_counter()
     carry = pop.advance(carry, budget)
     jax.block_until_ready(carry)
     dt = time.perf_counter() - t0
-    steps = int(np.sum(jax.device_get(carry.total_steps))) - steps0
+    steps = int(np.sum(pop.view(carry, 0.0).total_steps)) - steps0
     return dict(
         algo=algo,
         members=members,
+        shards=len(getattr(pop, "parts", [pop])),
         compile_s=compile_s,
         steps=steps,
         seconds=dt,
@@ -124,11 +138,11 @@ def main() -> None:
                 per_step = gemm_flops(gemms)
                 r["gflops"] = per_step * r["steps_per_s"] / 1e9
                 iters = max(20, int(r["steps"] / m))
-                r["ceiling"] = bare_gemm_rate(gemms, m, iters) / 1e9
+                r["ceiling"] = bare_gemm_rate(gemms, m, r["shards"], iters) / 1e9
             rows.append(r)
 
     head = (
-        f"{'workload':<34}{'members':>8}{'compile s':>10}{'env steps/s':>13}"
+        f"{'workload':<34}{'members':>8}{'shards':>7}{'compile s':>10}{'env steps/s':>13}"
         f"{'per member':>11}{'GFLOP/s':>9}{'ceiling':>9}{'of ceil.':>9}"
     )
     print(head)
@@ -143,13 +157,13 @@ def main() -> None:
             else f"{'':>9}{'':>9}{'':>9}"
         )
         print(
-            f"{name:<34}{r['members']:>8}{r['compile_s']:>10.1f}{r['steps_per_s']:>13,.0f}"
+            f"{name:<34}{r['members']:>8}{r['shards']:>7}{r['compile_s']:>10.1f}{r['steps_per_s']:>13,.0f}"
             f"{r['steps_per_s'] / r['members']:>11,.0f}{extra}"
         )
     print(
         "\nGFLOP/s counts the matrix products of acting, the online and target forward "
-        "passes and the backward pass;\nceiling = the same products alone, batched over "
-        "the same members, in one compiled loop on this machine."
+        "passes and the backward pass;\nceiling = the same products alone, for the same "
+        "members over the same shard threads, each product on its own, on this machine."
     )
 
 

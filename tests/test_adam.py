@@ -13,7 +13,9 @@ def _tree(key):
     return {"w": jax.random.normal(k1, (7, 5)), "b": jax.random.normal(k2, (5,))}
 
 
-def test_adam_step_equals_optax_bit_for_bit_over_many_steps():
+def test_adam_step_equals_optax_over_many_steps():
+    """Moments and count bit for bit; parameters to float32 rounding (torch's arrangement
+    of the step, one division instead of three)."""
     params = _tree(jax.random.PRNGKey(0))
     ref_params, ref_state = params, ADAM.init(params)
     ours_params, ours_state = params, ADAM.init(params)
@@ -30,9 +32,12 @@ def test_adam_step_equals_optax_bit_for_bit_over_many_steps():
         grads = jax.tree.map(lambda x, s=scale: x * s, _tree(jax.random.PRNGKey(i + 1)))
         ref_params, ref_state = reference(ref_params, ref_state, grads, lr)
         ours_params, ours_state = step(ours_params, ours_state, grads, lr)
-    ours, ref = jax.tree.leaves((ours_params, ours_state)), jax.tree.leaves((ref_params, ref_state))
-    for a, b in zip(ours, ref):
+    for a, b in zip(jax.tree.leaves(ours_state), jax.tree.leaves(ref_state)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    leaves = zip(*(jax.tree.leaves(t) for t in (ours_params, ref_params, params)))
+    for a, b, start in leaves:
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+        assert np.abs(np.asarray(a) - np.asarray(start)).max() > 1e-2  # 25 steps moved it
     assert isinstance(ours_state, optax.ScaleByAdamState)
     assert int(ours_state.count) == 25
 

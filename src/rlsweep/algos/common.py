@@ -15,17 +15,21 @@ B1, B2, EPS = 0.9, 0.999, 1e-8
 
 
 def adam_step(params, opt_state, grads, lr: jax.Array, applied: jax.Array | None = None):
-    """One Adam step with a traced learning rate: ``params - lr * adam_direction``.
+    """One Adam step with a traced learning rate (betas 0.9/0.999, eps 1e-8); the state
+    is optax's ``ScaleByAdamState``. Where ``applied`` is False, parameters and state are
+    left as they were.
 
-    The same arithmetic, in the same order, as ``optax.scale_by_adam`` (the tests hold
-    it to optax bit for bit); the state is optax's ``ScaleByAdamState``. Where
-    ``applied`` is False, parameters and state are left as they were.
+    The moments are optax's / torch's, bit for bit; the parameter step is torch.optim.Adam's
+    arrangement of the same formula, ``p - (lr / c1) m / (sqrt(v) / sqrt(c2) + eps)`` with
+    the bias corrections ``c = 1 - beta^t`` folded into scalars, so that each element costs
+    one square root and one division (optax's ``(m / c1) / (sqrt(v / c2) + eps)`` costs
+    three divisions, which on a CPU is most of an update's time outside the matrix
+    products). The two agree to float32 rounding (tested).
 
-    Written out rather than calling optax for memory traffic, which is what an update
-    costs on a CPU: the new moments pass an optimisation barrier before the parameter
-    update reads them, so XLA writes each moment in place in one pass and reads it back
-    once, instead of recomputing it from the old moment in a second fusion (which forces
-    a copy of every moment buffer each step).
+    Written out rather than calling optax for memory traffic too: the new moments pass an
+    optimisation barrier before the parameter step reads them, so XLA writes each moment
+    in place in one pass and reads it back once, instead of recomputing it from the old
+    moment in a second fusion (which forces a copy of every moment buffer each step).
     """
     count = optax.safe_increment(opt_state.count)
     if applied is not None:
@@ -34,14 +38,14 @@ def adam_step(params, opt_state, grads, lr: jax.Array, applied: jax.Array | None
     def keep(new, old):
         return new if applied is None else jnp.where(applied, new, old)
 
-    mu = jax.tree.map(lambda g, m: keep((1 - B1) * (g**1) + B1 * m, m), grads, opt_state.mu)
-    nu = jax.tree.map(lambda g, v: keep((1 - B2) * (g**2) + B2 * v, v), grads, opt_state.nu)
+    mu = jax.tree.map(lambda g, m: keep((1 - B1) * g + B1 * m, m), grads, opt_state.mu)
+    nu = jax.tree.map(lambda g, v: keep((1 - B2) * (g * g) + B2 * v, v), grads, opt_state.nu)
     mu, nu = jax.lax.optimization_barrier((mu, nu))
-    c1 = (1 - B1**count).astype(jnp.float32)
-    c2 = (1 - B2**count).astype(jnp.float32)
+    step_size = lr / (1 - B1**count).astype(jnp.float32)
+    inv_sqrt_c2 = jax.lax.rsqrt((1 - B2**count).astype(jnp.float32))
 
     def step(p, m, v):
-        return keep(p - lr * ((m / c1) / (jnp.sqrt(v / c2 + 0.0) + EPS)), p)
+        return keep(p - step_size * m / (jnp.sqrt(v) * inv_sqrt_c2 + EPS), p)
 
     params = jax.tree.map(step, params, mu, nu)
     return params, optax.ScaleByAdamState(count=count, mu=mu, nu=nu)

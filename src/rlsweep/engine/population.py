@@ -329,6 +329,8 @@ class ShardedPopulation:
             Population(self.configs[i : i + per], self.seeds[i : i + per], pad_to=per)
             for i in range(0, len(self.configs), per)
         ]
+        for p in self.parts[1:]:  # same static fields and size: one program, one init
+            p.program, p._init = self.parts[0].program, self.parts[0]._init
         self.program = self.parts[0].program
         self.padded_size = per * len(self.parts)
         self.hp = jax.tree.map(lambda *xs: jnp.concatenate(xs), *(p.hp for p in self.parts))
