@@ -3,7 +3,7 @@ PY ?= python3.11
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: all install report-full test test-slow lint bench clean
+.PHONY: all install report-full test test-slow lint bench peers clean
 
 # Install into a virtual environment and run the main job: the seed report's grid on a
 # quick budget, written to reports/quick/index.html (`make report-full` for the real budget).
@@ -34,6 +34,16 @@ lint: install
 
 bench: install
 	$(BIN)/python benchmarks/throughput.py
+
+# rlsweep beside PyTorch, Stable-Baselines3 and rejax (their own environment; ~30 min).
+PEERS := benchmarks/peers/.venv
+$(PEERS)/bin/python:
+	$(PY) -m venv $(PEERS) || python3 -m venv $(PEERS)
+	$(PEERS)/bin/python -m pip install --quiet torch==2.13.0
+	$(PEERS)/bin/python -m pip install --quiet -e . -r benchmarks/peers/requirements.txt
+
+peers: $(PEERS)/bin/python
+	$(PEERS)/bin/python benchmarks/peers/run.py --json benchmarks/peers/last-run.json
 
 clean:
 	rm -rf $(VENV) runs reports build dist src/*.egg-info .pytest_cache

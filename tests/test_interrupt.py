@@ -115,6 +115,34 @@ def test_report_sigterm_stops_at_a_chunk_keeps_finished_runs_and_resumes(
         assert (out / "runs" / name / "summary.json").stat().st_mtime_ns == mtime
 
 
+def test_train_sigterm_stops_keeps_partial_results_and_rerun_completes(tmp_path):
+    args = ["train", "--algo", "reinforce", "--baseline", "td0", "--hidden-dim", "32"]
+    args += ["--episodes", "400", "--seeds", "2", "--eval-episodes", "0"]
+    ref, run = tmp_path / "ref", tmp_path / "run"
+    r = subprocess.run(_cli(*args, "--quiet", "--out", str(ref)), capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    # with the progress bar on, the first chunk has been reported once stderr shows it
+    p = subprocess.Popen(
+        _cli(*args, "--out", str(run)), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    time.sleep(random.Random().uniform(4.0, 8.0))
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=120)
+    assert _no_temporaries(run)
+    if p.returncode == 130:  # stopped at a chunk boundary: partial results, marked so
+        summary = json.loads((run / "summary.json").read_text())
+        assert summary["complete"] is False
+        assert "STOPPED before the end" in out
+        n_rows = len((run / "episodes.csv").read_text().splitlines()) - 1
+        assert 0 < n_rows < 800
+    else:  # the run finished before the signal landed
+        assert p.returncode == 0, err
+    r = subprocess.run(_cli(*args, "--quiet", "--out", str(run)), capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert (run / "episodes.csv").read_text() == (ref / "episodes.csv").read_text()
+    assert json.loads((run / "summary.json").read_text())["complete"] is True
+
+
 # ------------------------------------------------------------------------------------------
 # Sweeps
 # ------------------------------------------------------------------------------------------

@@ -255,6 +255,7 @@ def train_together(
         r.summary["program"] = {
             "members": pop.size,
             "engine": engine,
+            "shards": res.extra.get("shards", 1),  # threads it ran in (a multi-core CPU)
             "runs": names,
             "shared_with": [n for j, n in enumerate(names) if j != k],
             "env_steps": program_steps,
