@@ -55,6 +55,22 @@ def emit(row: dict) -> None:
     print("@@RESULT " + json.dumps(row), flush=True)
 
 
+def emit_seed(seed: int, steps: int, returns, wall: float, t_start: float, threads: int) -> None:
+    """The result line of one PyTorch/SB3 seed process."""
+    emit(
+        dict(
+            seed=seed,
+            steps=steps,
+            episodes=len(returns),
+            wall_s=wall,
+            t_start=t_start,
+            t_end=time.time(),
+            last20=last_mean(returns),
+            threads=threads,
+        )
+    )
+
+
 def parse_result(stdout: str) -> dict:
     for line in reversed(stdout.splitlines()):
         if line.startswith("@@RESULT "):

@@ -13,7 +13,7 @@ import time
 
 import gymnasium as gym
 import torch
-from common import DQN, emit, epsilon_decay_steps, last_mean
+from common import DQN, emit_seed, epsilon_decay_steps
 from stable_baselines3 import DQN as SB3DQN
 from stable_baselines3.common.monitor import Monitor
 
@@ -60,18 +60,7 @@ def main() -> None:
     model.learn(total_timesteps=args.steps, progress_bar=False)
     wall = time.perf_counter() - t0
     returns = monitor.get_episode_rewards()
-    emit(
-        dict(
-            seed=args.seed,
-            steps=int(model.num_timesteps),
-            episodes=len(returns),
-            wall_s=wall,
-            t_start=t_start,
-            t_end=time.time(),
-            last20=last_mean(returns),
-            threads=torch.get_num_threads(),
-        )
-    )
+    emit_seed(args.seed, int(model.num_timesteps), returns, wall, t_start, torch.get_num_threads())
 
 
 if __name__ == "__main__":

@@ -21,7 +21,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import torch.optim as optim
-from common import DQN, MAX_STEPS, REINFORCE, emit, last_mean
+from common import DQN, MAX_STEPS, REINFORCE, emit_seed
 
 
 # ---------------------------------------------------------------- Dueling DQN (Listings 1-2)
@@ -277,18 +277,7 @@ def main() -> None:
     else:
         returns, steps = REINFORCEAgent(obs_dim, n_actions).train(env, args.episodes, args.seed)
     wall = time.perf_counter() - t0
-    emit(
-        dict(
-            seed=args.seed,
-            steps=steps,
-            episodes=len(returns),
-            wall_s=wall,
-            t_start=t_start,
-            t_end=time.time(),
-            last20=last_mean(returns),
-            threads=torch.get_num_threads(),
-        )
-    )
+    emit_seed(args.seed, steps, returns, wall, t_start, torch.get_num_threads())
 
 
 if __name__ == "__main__":

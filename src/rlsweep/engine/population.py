@@ -221,20 +221,13 @@ class Population:
         """Train until every member has spent its episode budget (or ``should_stop``)."""
         return _run(self, **kwargs)
 
+    def policy_params(self, carry):
+        """The real members' policy parameters, as NumPy arrays [members, ...]."""
+        params = jax.device_get(self.program.policy_params(carry))
+        return jax.tree.map(lambda x: np.asarray(x)[: self.size], params)
+
     def result(self, carry, elapsed: float, complete: bool, chunks: int) -> PopulationResult:
-        info = self.view(carry, elapsed)
-        params = jax.tree.map(
-            lambda x: np.asarray(x)[: self.size], jax.device_get(self.program.policy_params(carry))
-        )
-        return PopulationResult.from_info(
-            info,
-            self.configs,
-            self.seeds,
-            params,
-            compile_time_s=self.compile_time_s,
-            complete=complete,
-            chunks=chunks,
-        )
+        return _result(self, self.view(carry, elapsed), self.policy_params(carry), complete, chunks)
 
     def greedy_fn(self):
         """``(params [M,...], obs [M, N, obs_dim]) -> actions [M, N]``, jitted."""
@@ -243,6 +236,19 @@ class Population:
     def greedy_fn_for(self, hp):
         greedy = jax.vmap(self.program.greedy(self.program.static))
         return jax.jit(lambda params, obs: greedy(params, obs, hp))
+
+
+def _result(pop, info, params, complete: bool, chunks: int, extra=None) -> PopulationResult:
+    return PopulationResult.from_info(
+        info,
+        pop.configs,
+        pop.seeds,
+        params,
+        compile_time_s=pop.compile_time_s,
+        complete=complete,
+        chunks=chunks,
+        extra=extra,
+    )
 
 
 def _run(
@@ -383,25 +389,10 @@ class ShardedPopulation:
         return _run(self, **kwargs)
 
     def result(self, carry, elapsed: float, complete: bool, chunks: int) -> PopulationResult:
+        parts = [p.policy_params(c) for p, c in zip(self.parts, carry)]
+        params = jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
         info = self.view(carry, elapsed)
-        params = [
-            jax.tree.map(
-                lambda x, p=p: np.asarray(x)[: p.size],
-                jax.device_get(p.program.policy_params(c)),
-            )
-            for p, c in zip(self.parts, carry)
-        ]
-        params = jax.tree.map(lambda *xs: np.concatenate(xs), *params)
-        return PopulationResult.from_info(
-            info,
-            self.configs,
-            self.seeds,
-            params,
-            compile_time_s=self.compile_time_s,
-            complete=complete,
-            chunks=chunks,
-            extra={"shards": len(self.parts)},
-        )
+        return _result(self, info, params, complete, chunks, {"shards": len(self.parts)})
 
     def greedy_fn(self):
         return self.parts[0].greedy_fn_for(self._real_hp())
