@@ -62,6 +62,7 @@ def _wait_for(predicate, timeout: float, proc=None) -> bool:
     return False
 
 
+@pytest.mark.slow  # about 1.5 min with its reference report; test_report covers a stop
 def test_report_sigkilled_at_random_resumes_to_identical_runs(reference_report, tmp_path):
     out = tmp_path / "report"
     p = subprocess.Popen(
@@ -78,6 +79,7 @@ def test_report_sigkilled_at_random_resumes_to_identical_runs(reference_report, 
     assert _no_temporaries(out)
 
 
+@pytest.mark.slow
 def test_report_sigterm_stops_at_a_chunk_keeps_finished_runs_and_resumes(
     reference_report, tmp_path
 ):

@@ -189,12 +189,7 @@ def open_study(
             seed=sampler_seed, constant_liar=batch > 1, n_startup_trials=10
         )
     try:
-        rdb = optuna.storages.RDBStorage(
-            storage,
-            heartbeat_interval=heartbeat,
-            grace_period=3 * heartbeat,
-            failed_trial_callback=_retry_once,
-        )
+        rdb = _rdb_storage(storage, heartbeat)
         return optuna.create_study(
             study_name=name,
             storage=rdb,
@@ -207,6 +202,21 @@ def open_study(
     except Exception as e:  # sqlalchemy errors: unreachable server, bad URL
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise ConfigError(f"cannot open study storage {storage!r}: {msg}") from None
+
+
+def _rdb_storage(url: str, heartbeat: int):
+    """An RDB storage whose running trials beat every ``heartbeat`` s and go stale after 3."""
+    import warnings
+
+    import optuna
+
+    kw = dict(heartbeat_interval=heartbeat, grace_period=3 * heartbeat)
+    with warnings.catch_warnings():  # the heartbeat is "experimental" in Optuna 4
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        try:  # Optuna >= 4.9 names the callback so; older 4.x call it failed_trial_callback
+            return optuna.storages.RDBStorage(url, heartbeat_stale_trial_callback=_retry_once, **kw)
+        except TypeError:
+            return optuna.storages.RDBStorage(url, failed_trial_callback=_retry_once, **kw)
 
 
 def _retry_once(study, trial) -> None:
