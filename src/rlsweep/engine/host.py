@@ -50,8 +50,15 @@ import numpy as np
 
 from rlsweep.algos import dqn, reinforce
 from rlsweep.algos.common import all_finite, crossed
-from rlsweep.config import BaseConfig, ConfigError
-from rlsweep.engine.population import ChunkInfo, PopulationResult, member_key, program_for
+from rlsweep.config import BaseConfig
+from rlsweep.engine.population import (
+    ChunkInfo,
+    PopulationResult,
+    check_members,
+    member_key,
+    padded_members,
+    program_for,
+)
 from rlsweep.engine.programs import (
     DQNProgram,
     _keys,
@@ -148,30 +155,14 @@ class HostPopulation:
         """``pad_to``: add frozen phantom members up to this many (as ``Population``), so
         that populations of varying size reuse the same compiled functions. Phantoms never
         step an environment (none is made for them) and are never reported."""
-        if len(configs) != len(seeds) or not configs:
-            raise ValueError("need one seed per config, and at least one member")
-        key0 = configs[0].static_key()
-        for c in configs[1:]:
-            if c.static_key() != key0:
-                raise ConfigError(
-                    "members of one population must share every static field "
-                    "(hidden_dim, batch_size, buffer_size, episodes, env, ...)"
-                )
-        for c in configs:
-            c.validate()
+        check_members(configs, seeds)
         self.env_info = check_gym_env(configs[0].env, configs[0].algo)
         self.configs, self.seeds = list(configs), [int(s) for s in seeds]
         self.program = build_host_program(self.configs[0], self.env_info)
         self.is_dqn = isinstance(self.program, DQNProgram)
         self.max_steps = self.program.max_steps
         self.n_episodes = self.program.n_episodes
-        n_phantom = max(0, (pad_to or 0) - len(self.configs))
-        all_cfgs = self.configs + [self.configs[-1]] * n_phantom
-        all_seeds = self.seeds + [self.seeds[-1]] * n_phantom
-        self.padded_size = len(all_cfgs)
-        hps = [self.program.hyper(c) for c in all_cfgs]
-        self.hp = jax.tree.map(lambda *xs: jnp.stack(xs), *hps)
-        self.keys = jnp.stack([member_key(s) for s in all_seeds])
+        self.padded_size, self.hp, self.keys = padded_members(self.program, configs, seeds, pad_to)
         self.env_seeds = [int(s) for s in _env_seeds(self.keys)][: self.size]
         self.buckets = policy_buckets(self.max_steps)
         self.compile_time_s = 0.0

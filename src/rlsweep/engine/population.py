@@ -123,6 +123,32 @@ class PopulationResult:
         return jax.tree.map(lambda x: x[i], self.params)
 
 
+def check_members(configs: Sequence[BaseConfig], seeds: Sequence[int]) -> None:
+    """What every population asks of its members: one seed each, at least one member, the
+    same static fields, each configuration valid."""
+    if len(configs) != len(seeds) or not configs:
+        raise ValueError("need one seed per config, and at least one member")
+    key0 = configs[0].static_key()
+    for c in configs[1:]:
+        if c.static_key() != key0:
+            raise ConfigError(
+                "members of one population must share every static field "
+                "(hidden_dim, batch_size, buffer_size, episodes, env, ...)"
+            )
+    for c in configs:
+        c.validate()
+
+
+def padded_members(program, configs, seeds, pad_to: int | None):
+    """``(padded_size, hp, keys)``: the members' stacked traced hyperparameters and random
+    keys, with frozen phantom copies of the last member up to ``pad_to``."""
+    n_phantom = max(0, (pad_to or 0) - len(configs))
+    all_cfgs = list(configs) + [configs[-1]] * n_phantom
+    all_seeds = [int(s) for s in seeds] + [int(seeds[-1])] * n_phantom
+    hp = jax.tree.map(lambda *xs: jnp.stack(xs), *(program.hyper(c) for c in all_cfgs))
+    return len(all_cfgs), hp, jnp.stack([member_key(s) for s in all_seeds])
+
+
 class Population:
     """Members sharing one compiled program. ``configs[i]`` trains with seed ``seeds[i]``."""
 
@@ -131,27 +157,11 @@ class Population:
     ):
         """``pad_to``: add frozen phantom members up to this many, so that populations of
         varying size (a sweep's shape groups) reuse one compiled program."""
-        if len(configs) != len(seeds) or not configs:
-            raise ValueError("need one seed per config, and at least one member")
-        key0 = configs[0].static_key()
-        for c in configs[1:]:
-            if c.static_key() != key0:
-                raise ConfigError(
-                    "members of one population must share every static field "
-                    "(hidden_dim, batch_size, buffer_size, episodes, env, ...)"
-                )
-        for c in configs:
-            c.validate()
+        check_members(configs, seeds)
         check_env(configs[0].env)
         self.configs, self.seeds = list(configs), [int(s) for s in seeds]
         self.program = build_program(self.configs[0])
-        n_phantom = max(0, (pad_to or 0) - len(self.configs))
-        all_cfgs = self.configs + [self.configs[-1]] * n_phantom
-        all_seeds = self.seeds + [self.seeds[-1]] * n_phantom
-        self.padded_size = len(all_cfgs)
-        hps = [self.program.hyper(c) for c in all_cfgs]
-        self.hp = jax.tree.map(lambda *xs: jnp.stack(xs), *hps)
-        self.keys = jnp.stack([member_key(s) for s in all_seeds])
+        self.padded_size, self.hp, self.keys = padded_members(self.program, configs, seeds, pad_to)
         self._phantom = jnp.arange(self.padded_size) >= len(self.configs)
         # Programs are cached by (static key, members, backend): a sweep that trains batch
         # after batch of the same shapes compiles once.
@@ -326,8 +336,7 @@ class ShardedPopulation:
     """
 
     def __init__(self, configs, seeds, pad_to: int | None = None, shards: int = 2):
-        if len(configs) != len(seeds) or not configs:
-            raise ValueError("need one seed per config, and at least one member")
+        check_members(configs, seeds)
         total = max(len(configs), pad_to or 0)
         per = -(-total // shards)
         self.configs, self.seeds = list(configs), [int(s) for s in seeds]
