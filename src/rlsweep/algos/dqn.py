@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from rlsweep.algos.common import ADAM, adam_step, all_finite, crossed, tree_select
+from rlsweep.algos.common import ADAM, adam_step, all_finite, crossed
 from rlsweep.networks import DuelingQNetwork
 
 
@@ -178,5 +178,7 @@ def update(
     loss, grads = loss_and_grads(static, state, batch, hp)
     applied = apply & jnp.isfinite(loss) & all_finite(grads)
     new = apply_gradients(state, grads, hp, applied)
-    target = tree_select(copy_due(state, new, hp), new.params, new.target_params)
+    # A real branch for one member (the copy costs nothing on the other steps); under vmap
+    # JAX turns it into the per-member select.
+    target = jax.lax.cond(copy_due(state, new, hp), lambda: new.params, lambda: new.target_params)
     return new.replace(target_params=target), loss, applied

@@ -392,7 +392,7 @@ class ShardedPopulation:
         )
 
     def active(self, carry) -> bool:
-        return bool(any(jax.device_get(jnp.any(jax.vmap(self.program.active)(c))) for c in carry))
+        return any(p.active(c) for p, c in zip(self.parts, carry))
 
     def run(self, **kwargs) -> PopulationResult:
         return _run(self, **kwargs)

@@ -237,13 +237,12 @@ class DQNProgram:
         return c.replace(agent=agent)
 
     def unrolled_step(self, c: DQNCarry, agents: list, hps: list, hp: dqn.DQNHyper):
-        """``population_step`` with the agents as a list, one per member, and acting and
-        the update written out member by member (``c.agent`` is None here).
+        """``population_step`` with the agents as a list, one per member, acting and the
+        update (``dqn.update``) written out member by member (``c.agent`` is None here).
 
-        Same arithmetic as the vmapped step. On a CPU it is faster: the members' matrix
-        products are independent operations that XLA's thunk executor runs on all cores
-        at once (a batched product runs on one), each at the shape the matmul kernels are
-        tuned for, and each member's target copy is a real branch, taken only when due.
+        Same arithmetic as the vmapped step. On a CPU it is faster: XLA runs the batched
+        products of a vmapped update at about half the rate of the same products one by
+        one, and each member's target copy is a real branch, taken only when due.
         """
         static = self.static
         k_act, k_env, k_sample = jax.vmap(self.member_keys)(c)
@@ -254,13 +253,8 @@ class DQNProgram:
         new, losses, oks = [], [], []
         for i, (a, h) in enumerate(zip(agents, hps)):
             batch = jax.tree.map(lambda x, i=i: x[i], batches)
-            loss, grads = dqn.loss_and_grads(static, a, batch, h)
-            applied = s.do_update[i] & jnp.isfinite(loss) & all_finite(grads)
-            b = dqn.apply_gradients(a, grads, h, applied)
-            target = jax.lax.cond(
-                dqn.copy_due(a, b, h), lambda b=b: b.params, lambda b=b: b.target_params
-            )
-            new.append(b.replace(target_params=target))
+            b, loss, applied = dqn.update(static, a, batch, h, s.do_update[i])
+            new.append(b)
             losses.append(loss)
             oks.append(applied)
         eps = jnp.stack([a.epsilon for a in new])
