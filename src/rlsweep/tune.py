@@ -174,15 +174,22 @@ def default_study_name(base: BaseConfig) -> str:
     return f"{base.algo}-{variant}-{base.env}"
 
 
+@contextlib.contextmanager
+def _experimental_ok():
+    """Optuna 4 warns that constant_liar and the RDB heartbeat are experimental: we know."""
+    import optuna
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        yield
+
+
 def open_study(
     storage: str, name: str, sampler_seed: int, batch: int, heartbeat: int = HEARTBEAT_S
 ):
-    import warnings
-
     import optuna
 
-    with warnings.catch_warnings():  # constant_liar is "experimental" in Optuna 4
-        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+    with _experimental_ok():
         # constant_liar: trials asked together (a batch, or other workers' running trials)
         # are spread out instead of all landing on the same promising point.
         sampler = optuna.samplers.TPESampler(
@@ -206,13 +213,10 @@ def open_study(
 
 def _rdb_storage(url: str, heartbeat: int):
     """An RDB storage whose running trials beat every ``heartbeat`` s and go stale after 3."""
-    import warnings
-
     import optuna
 
     kw = dict(heartbeat_interval=heartbeat, grace_period=3 * heartbeat)
-    with warnings.catch_warnings():  # the heartbeat is "experimental" in Optuna 4
-        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+    with _experimental_ok():
         try:  # Optuna >= 4.9 names the callback so; older 4.x call it failed_trial_callback
             return optuna.storages.RDBStorage(url, heartbeat_stale_trial_callback=_retry_once, **kw)
         except TypeError:
@@ -246,12 +250,9 @@ def _tell(study, trial, log, *args, **kwargs) -> bool:
 
 
 def _fail_stale(study) -> None:
-    import warnings
-
     import optuna
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+    with _experimental_ok():
         optuna.storages.fail_stale_trials(study)
 
 
