@@ -92,7 +92,11 @@ def test_validation_and_engine_agree():
     ran = []
 
     @settings(
-        max_examples=30, deadline=None, suppress_health_check=list(HealthCheck), database=None
+        max_examples=60,
+        deadline=None,
+        suppress_health_check=list(HealthCheck),
+        database=None,
+        derandomize=True,  # the same draws every run: CI never flakes on a short streak
     )
     @given(configs())
     def check(d):
