@@ -1,11 +1,13 @@
-"""The hand-written Adam step (``rlsweep.algos.common.adam_step``) against optax."""
+"""The hand-written Adam step (``rlsweep.algos.common.adam_step``) against optax, and its
+finite-gradient guard (``adam_step_if_finite``)."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import pytest
 
-from rlsweep.algos.common import ADAM, adam_step
+from rlsweep.algos.common import ADAM, adam_step, adam_step_if_finite
 
 
 def _tree(key):
@@ -53,3 +55,49 @@ def test_adam_step_not_applied_leaves_everything_unchanged():
     # and applied=True really moved every leaf
     for a, b in zip(jax.tree.leaves(params1), jax.tree.leaves(params)):
         assert np.all(np.asarray(a) != np.asarray(b))
+
+
+def _started(key=0):
+    """Parameters and an Adam state a few steps in (non-zero moments, count 3)."""
+    params = _tree(jax.random.PRNGKey(key))
+    state = ADAM.init(params)
+    for i in range(3):
+        params, state = adam_step(params, state, _tree(jax.random.PRNGKey(10 + i)), 1e-2)
+    return params, state
+
+
+def test_adam_step_if_finite_equals_adam_step_on_finite_gradients():
+    params, state = _started()
+    grads = _tree(jax.random.PRNGKey(20))
+    lr = jnp.float32(3e-3)
+    ref = jax.jit(adam_step)(params, state, grads, lr, jnp.bool_(True))
+    p, s, applied = jax.jit(adam_step_if_finite)(params, state, grads, lr, jnp.bool_(True))
+    assert bool(applied)
+    for a, b in zip(jax.tree.leaves((p, s)), jax.tree.leaves(ref)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf, 1e20])
+def test_adam_step_if_finite_refuses_a_non_finite_gradient(bad):
+    """One bad element in one leaf: the step is not applied, the parameters and the count
+    stay; 1e20 is finite but its square overflows float32 (divergence all the same)."""
+    params, state = _started()
+    grads = _tree(jax.random.PRNGKey(20))
+    grads["b"] = grads["b"].at[2].set(bad)
+    p, s, applied = jax.jit(adam_step_if_finite)(params, state, grads, 1e-2, jnp.bool_(True))
+    assert not bool(applied)
+    for a, b in zip(jax.tree.leaves(p), jax.tree.leaves(params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert int(s.count) == int(state.count) == 3
+    # the same gradients without the bad element are applied
+    grads["b"] = grads["b"].at[2].set(0.5)
+    assert bool(adam_step_if_finite(params, state, grads, 1e-2, jnp.bool_(True))[2])
+
+
+def test_adam_step_if_finite_not_asked_leaves_everything_unchanged():
+    params, state = _started()
+    grads = _tree(jax.random.PRNGKey(20))
+    p, s, applied = jax.jit(adam_step_if_finite)(params, state, grads, 1e-2, jnp.bool_(False))
+    assert not bool(applied)
+    for a, b in zip(jax.tree.leaves((p, s)), jax.tree.leaves((params, state))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -31,21 +31,55 @@ def adam_step(params, opt_state, grads, lr: jax.Array, applied: jax.Array | None
     in place in one pass and reads it back once, instead of recomputing it from the old
     moment in a second fusion (which forces a copy of every moment buffer each step).
     """
-    count = optax.safe_increment(opt_state.count)
-    if applied is not None:
-        count = jnp.where(applied, count, opt_state.count)
+    mu, nu = _adam_moments(opt_state, grads, applied)
+    mu, nu = jax.lax.optimization_barrier((mu, nu))
+    return _adam_params(params, opt_state, mu, nu, lr, applied)
 
+
+def adam_step_if_finite(params, opt_state, grads, lr: jax.Array, apply: jax.Array):
+    """``adam_step`` applied where ``apply`` holds and every gradient is finite.
+
+    Returns ``(params, state, applied)``. The gradients' finiteness is read off the new
+    second moments, ``all_finite(nu)`` with ``nu = (1 - b2) g^2 + b2 nu``, which is not
+    finite exactly when a gradient is not (or when its square overflows float32, past
+    1.8e19: divergence too). Each leaf of ``nu`` is checked right after it is written,
+    while it is still in cache, and each moment is written right after its gradient is
+    computed, without waiting for a check of every gradient first. Measured on the
+    2-core CPU with 5 DQN members (H=256): 5% more steps per second than checking the
+    gradients before the step.
+
+    The price: where the check fails, the parameters and the step count are kept, but the
+    moments are not restored (they hold the non-finite gradient). Callers treat such a
+    member as diverged and never step it again (the engine freezes it; ``dqn.update``
+    reports ``applied`` False).
+    """
+    mu, nu = _adam_moments(opt_state, grads, apply)
+    mu, nu, finite = jax.lax.optimization_barrier((mu, nu, all_finite(nu)))
+    applied = apply & finite
+    params, state = _adam_params(params, opt_state, mu, nu, lr, applied)
+    return params, state, applied
+
+
+def _adam_moments(opt_state, grads, applied):
     def keep(new, old):
         return new if applied is None else jnp.where(applied, new, old)
 
     mu = jax.tree.map(lambda g, m: keep((1 - B1) * g + B1 * m, m), grads, opt_state.mu)
     nu = jax.tree.map(lambda g, v: keep((1 - B2) * (g * g) + B2 * v, v), grads, opt_state.nu)
-    mu, nu = jax.lax.optimization_barrier((mu, nu))
+    return mu, nu
+
+
+def _adam_params(params, opt_state, mu, nu, lr, applied):
+    """The parameter step from the new moments ``mu``, ``nu``; the new state."""
+    count = optax.safe_increment(opt_state.count)
+    if applied is not None:
+        count = jnp.where(applied, count, opt_state.count)
     step_size = lr / (1 - B1**count).astype(jnp.float32)
     inv_sqrt_c2 = jax.lax.rsqrt((1 - B2**count).astype(jnp.float32))
 
     def step(p, m, v):
-        return keep(p - step_size * m / (jnp.sqrt(v) * inv_sqrt_c2 + EPS), p)
+        new = p - step_size * m / (jnp.sqrt(v) * inv_sqrt_c2 + EPS)
+        return new if applied is None else jnp.where(applied, new, p)
 
     params = jax.tree.map(step, params, mu, nu)
     return params, optax.ScaleByAdamState(count=count, mu=mu, nu=nu)

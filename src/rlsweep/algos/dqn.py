@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from rlsweep.algos.common import ADAM, adam_step, all_finite, crossed
+from rlsweep.algos.common import ADAM, adam_step_if_finite, crossed
 from rlsweep.networks import DuelingQNetwork
 
 
@@ -159,16 +159,21 @@ def loss_and_grads(static: DQNStatic, state: DQNState, batch: Transition, hp: DQ
     )
 
 
-def apply_gradients(state: DQNState, grads, hp: DQNHyper, applied: jax.Array) -> DQNState:
-    """Adam step and epsilon decay where ``applied``; the target network is left alone."""
-    params, opt_state = adam_step(state.params, state.opt_state, grads, hp.lr, applied)
+def apply_gradients(state: DQNState, grads, hp: DQNHyper, apply: jax.Array):
+    """Adam step and epsilon decay where ``apply`` holds and the gradients are finite
+    (``adam_step_if_finite``); the target network is left alone. Returns
+    ``(state, applied)``."""
+    params, opt_state, applied = adam_step_if_finite(
+        state.params, state.opt_state, grads, hp.lr, apply
+    )
     decayed = jnp.maximum(state.epsilon * hp.epsilon_decay, hp.epsilon_min)
-    return state.replace(
+    new = state.replace(
         params=params,
         opt_state=opt_state,
         epsilon=jnp.where(applied, decayed, state.epsilon),
         n_updates=state.n_updates + applied.astype(jnp.int32),
     )
+    return new, applied
 
 
 def copy_due(before: DQNState, after: DQNState, hp: DQNHyper) -> jax.Array:
@@ -186,13 +191,13 @@ def update(
     """One gradient step, then the hard target copy (every ``target_update`` updates),
     then ``epsilon <- max(epsilon * decay, epsilon_min)``.
 
-    The step is applied only where ``apply`` holds and the loss and gradients are finite.
-    Returns ``(state, td_loss, applied)``. (The fused engine runs the same pieces at
+    The step is applied only where ``apply`` holds and the loss and gradients are finite
+    (where they are not, the Adam moments are left holding them: the member has
+    diverged and is not stepped again; see ``adam_step_if_finite``). Returns ``(state, td_loss, applied)``. (The fused engine runs the same pieces at
     population level: see ``rlsweep.engine.programs.DQNProgram.population_update``.)
     """
     loss, grads = loss_and_grads(static, state, batch, hp)
-    applied = apply & jnp.isfinite(loss) & all_finite(grads)
-    new = apply_gradients(state, grads, hp, applied)
+    new, applied = apply_gradients(state, grads, hp, apply & jnp.isfinite(loss))
     # A real branch for one member (the copy costs nothing on the other steps); under vmap
     # JAX turns it into the per-member select.
     target = jax.lax.cond(copy_due(state, new, hp), lambda: new.params, lambda: new.target_params)

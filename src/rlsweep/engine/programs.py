@@ -180,8 +180,9 @@ class DQNProgram:
         loss, grads = jax.vmap(lambda a, b, h: dqn.loss_and_grads(self.static, a, b, h))(
             agents, batches, hp
         )
-        applied = do_update & jnp.isfinite(loss) & jax.vmap(all_finite)(grads)
-        new = jax.vmap(dqn.apply_gradients)(agents, grads, hp, applied)
+        new, applied = jax.vmap(dqn.apply_gradients)(
+            agents, grads, hp, do_update & jnp.isfinite(loss)
+        )
         copy = jax.vmap(dqn.copy_due)(agents, new, hp)
         target = jax.lax.cond(
             jnp.any(copy),
