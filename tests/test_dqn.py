@@ -211,3 +211,73 @@ def test_population_update_equals_per_member_update(do_update):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
         agents = got
     assert np.asarray(agents.n_updates).tolist() == [3 * int(m) for m in do_update]
+
+
+@pytest.mark.parametrize("unroll", ["0", "1"])
+def test_engine_steps_as_the_plain_loop_of_the_algorithm_functions(unroll, monkeypatch):
+    """The fused engine (which chooses each action at the end of the previous step, right
+    after the update, and carries it) against the textbook loop written here from the
+    algorithm's functions: act, step, store, sample, update, reset on episode end. Same
+    actions, observations and rewards in the buffer; same parameters."""
+    from rlsweep.algos.common import crossed
+    from rlsweep.engine.population import member_key
+    from rlsweep.engine.programs import _keys
+
+    monkeypatch.setenv("RLSWEEP_UNROLL", unroll)
+    cfg = make_config(
+        "dqn",
+        hidden_dim=16,
+        batch_size=8,
+        buffer_size=400,
+        epsilon_decay=0.97,  # greedy actions from about step 60 on
+        target_update=5,
+        lr=1e-2,
+        seeds=1,
+        eval_episodes=0,
+    )
+    n_steps = 300
+    pop = Population([cfg], [3])
+    carry = pop.advance(pop.init(), n_steps)
+    prog, static = pop.program, pop.program.static
+    env = prog.env
+    hp = jax.tree.map(lambda x: x[0], pop.hp)
+
+    act = jax.jit(lambda a, o, k: dqn.act(static, a, o, k, hp))
+    update = jax.jit(lambda a, b, m: dqn.update(static, a, b, hp, m))
+    step = jax.jit(env.step)
+    reset = jax.jit(env.reset)
+    k_params, k_step, k_reset = _keys(member_key(3))
+    agent = dqn.init(k_params, static, hp)
+    replay = dqn.replay_init(static)
+    obs, env_state = reset(jax.random.fold_in(k_reset, 0))
+    episode, ep_length, ends = 0, 0, 0
+    for t in range(n_steps):
+        k_act, k_env, k_sample = jax.random.split(jax.random.fold_in(k_step, t), 3)
+        action = act(agent, obs, k_act)
+        next_obs, env_state, reward, terminated = step(k_env, env_state, action)
+        replay = dqn.replay_add(
+            replay,
+            dqn.Transition(obs, action, reward, next_obs, terminated.astype(jnp.float32)),
+        )
+        do_update = (int(replay.size) >= static.batch_size) & bool(crossed(t, t + 1, hp.train_freq))
+        batch = dqn.replay_sample(replay, k_sample, static.batch_size)
+        agent, _, _ = update(agent, batch, jnp.bool_(do_update))
+        ep_length += 1
+        if bool(terminated) or ep_length >= prog.max_steps:
+            episode, ep_length, ends = episode + 1, 0, ends + 1
+            obs, env_state = reset(jax.random.fold_in(k_reset, episode))
+        else:
+            obs = next_obs
+
+    assert ends >= 5 and int(agent.n_updates) == n_steps - static.batch_size + 1
+    got = jax.tree.map(lambda x: np.asarray(x[0]), carry.replay.data)
+    ref = jax.tree.map(np.asarray, replay.data)
+    np.testing.assert_array_equal(got.action[:n_steps], ref.action[:n_steps])
+    np.testing.assert_allclose(got.obs, ref.obs, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(got.reward, ref.reward)
+    assert int(carry.episode[0]) == episode
+    for x, y in zip(jax.tree.leaves(carry.agent.params), jax.tree.leaves(agent.params)):
+        np.testing.assert_allclose(np.asarray(x)[0], np.asarray(y), rtol=1e-4, atol=1e-5)
+    # and the carried action is the one the plain loop takes next
+    k_act = jax.random.split(jax.random.fold_in(k_step, n_steps), 3)[0]
+    assert int(carry.action[0]) == int(act(agent, obs, k_act))

@@ -90,6 +90,7 @@ class DQNCarry(struct.PyTreeNode):
     replay: dqn.Replay
     env_state: Any
     obs: jax.Array
+    action: jax.Array  # int32: the action for `obs`, chosen at the end of the previous step
     ep_return: jax.Array
     ep_length: jax.Array
     loss_sum: jax.Array
@@ -125,11 +126,14 @@ class DQNProgram:
     def init(self, member_key, hp: dqn.DQNHyper) -> DQNCarry:
         k_params, k_step, k_reset = _keys(member_key)
         obs, env_state = self.env.reset(jax.random.fold_in(k_reset, 0))
+        agent = dqn.init(k_params, self.static, hp)
+        k_act = self.member_keys(k_step, jnp.int32(0))[0]
         return DQNCarry(
-            agent=dqn.init(k_params, self.static, hp),
+            agent=agent,
             replay=dqn.replay_init(self.static),
             env_state=env_state,
             obs=obs,
+            action=dqn.act(self.static, agent, obs, k_act, hp),
             ep_return=jnp.float32(0),
             ep_length=jnp.int32(0),
             loss_sum=jnp.float32(0),
@@ -145,21 +149,22 @@ class DQNProgram:
     def active(self, c: DQNCarry) -> jax.Array:
         return (c.episode < self.n_episodes) & ~c.diverged
 
-    def member_keys(self, c: DQNCarry):
-        """This step's (act, env, sample) keys of one member."""
-        k = jax.random.split(jax.random.fold_in(c.step_key, c.total_steps), 3)
+    @staticmethod
+    def member_keys(step_key, total_steps):
+        """The (act, env, sample) keys of one member's environment step ``total_steps``."""
+        k = jax.random.split(jax.random.fold_in(step_key, total_steps), 3)
         return k[0], k[1], k[2]
 
-    def member_act(self, c: DQNCarry, hp: dqn.DQNHyper, action=None, keys=None):
-        """Act (unless ``action`` is given), step the environment, store the transition,
-        sample a minibatch."""
+    def member_act(self, c: DQNCarry, hp: dqn.DQNHyper):
+        """Take the carried action, step the environment, store the transition, sample a
+        minibatch."""
         static, env = self.static, self.env
         active = self.active(c)
-        k_act, k_env, k_sample = self.member_keys(c) if keys is None else keys
-        if action is None:
-            action = dqn.act(static, c.agent, c.obs, k_act, hp)
-        next_obs, env_state, reward, terminated = env.step(k_env, c.env_state, action)
-        transition = dqn.Transition(c.obs, action, reward, next_obs, terminated.astype(jnp.float32))
+        _, k_env, k_sample = self.member_keys(c.step_key, c.total_steps)
+        next_obs, env_state, reward, terminated = env.step(k_env, c.env_state, c.action)
+        transition = dqn.Transition(
+            c.obs, c.action, reward, next_obs, terminated.astype(jnp.float32)
+        )
         replay = _masked_add(c.replay, transition, active)
         total_steps = c.total_steps + 1
         # One gradient step per train_freq environment steps, once the buffer holds a batch.
@@ -191,11 +196,26 @@ class DQNProgram:
         )
         return new.replace(target_params=target), loss, applied
 
-    def member_finish(self, c: DQNCarry, s: _Step, epsilon, loss, applied) -> DQNCarry:
+    def episode_end(self, c: DQNCarry, s: _Step):
+        """Whether this step ends the episode (truncation is not termination), and the
+        first observation and state of the next one."""
+        done = s.terminated | (c.ep_length + 1 >= self.max_steps)
+        reset_obs, reset_state = self.env.reset(jax.random.fold_in(c.reset_key, c.episode + 1))
+        return done, reset_obs, reset_state
+
+    def next_act_inputs(self, c: DQNCarry, s: _Step):
+        """The observation and the act key of this member's next environment step (what
+        ``member_finish`` will put in the carry), known before the update: the next action
+        can be chosen as soon as the member's new parameters exist."""
+        done, reset_obs, _ = self.episode_end(c, s)
+        obs = jnp.where(s.active, jnp.where(done, reset_obs, s.next_obs), c.obs)
+        k_act = self.member_keys(c.step_key, c.total_steps + s.active.astype(jnp.int32))[0]
+        return obs, k_act
+
+    def member_finish(self, c: DQNCarry, s: _Step, epsilon, loss, applied, next_action) -> DQNCarry:
         """Bookkeeping after the update: episode records, auto-reset, frozen members."""
-        env = self.env
         ep_length = c.ep_length + 1
-        done = s.terminated | (ep_length >= self.max_steps)  # truncation is not termination
+        done, reset_obs, reset_state = self.episode_end(c, s)
         total_steps = c.total_steps + 1
         diverged = c.diverged | (s.do_update & ~applied)
         loss_sum = c.loss_sum + jnp.where(applied, loss, 0.0)
@@ -214,7 +234,6 @@ class DQNProgram:
                 "charts/epsilon": epsilon,
             },
         )
-        reset_obs, reset_state = env.reset(jax.random.fold_in(c.reset_key, c.episode + 1))
         # Frozen members keep their carry. The agent, replay and log writes are already
         # masked (do_update and record include `active`), so only the small per-episode
         # fields are selected here: no extra pass over parameters or buffers.
@@ -227,19 +246,27 @@ class DQNProgram:
             loss_count=jnp.where(done, 0, loss_count),
             episode=c.episode + record.astype(jnp.int32),
             total_steps=total_steps,
+            action=next_action,
         )
         small = tree_select(s.active, small, {k: getattr(c, k) for k in small})
         return c.replace(diverged=diverged, log=log, **small)
 
     def population_step(self, c: DQNCarry, hp: dqn.DQNHyper) -> DQNCarry:
+        """One environment step of every member: act (the carried action), update, choose
+        the next action with the new parameters, bookkeeping."""
         c, batches, s = jax.vmap(self.member_act)(c, hp)
         agent, loss, applied = self.population_update(c.agent, batches, hp, s.do_update)
-        c = jax.vmap(self.member_finish)(c, s, agent.epsilon, loss, applied)
+        obs, k_act = jax.vmap(self.next_act_inputs)(c, s)
+        action = jax.vmap(lambda a, o, k, h: dqn.act(self.static, a, o, k, h))(
+            agent, obs, k_act, hp
+        )
+        c = jax.vmap(self.member_finish)(c, s, agent.epsilon, loss, applied, action)
         return c.replace(agent=agent)
 
     def unrolled_step(self, c: DQNCarry, agents: list, hps: list, hp: dqn.DQNHyper):
-        """``population_step`` with the agents as a list, one per member, acting and the
-        update (``dqn.update``) written out member by member (``c.agent`` is None here).
+        """``population_step`` with the agents as a list, one per member, the update
+        (``dqn.update``) and the choice of the next action written out member by member
+        (``c.agent`` is None here).
 
         Same arithmetic as the vmapped step. On a CPU it is faster: XLA runs the batched
         products of a vmapped update at about half the rate of the same products one by
@@ -253,24 +280,33 @@ class DQNProgram:
         being evicted and fetched again, and with several shards the threads fight over
         them: chained, each update runs start to finish on one core. Measured with 5
         members over 2 shards, 8-10% more steps per second; with 20, 15%.
+
+        Acting is software-pipelined: a member's next action (a forward pass of one
+        observation, which reads every parameter for a few thousand FLOPs) is chosen right
+        after its update, while the new parameters are still in cache, and waits in the
+        carry for the next step. Same values as acting at the start of the next step: the
+        same parameters, epsilon, observation and key (tested against the plain loop).
+        Measured with 5 members over 2 shards: 2% more steps per second.
         """
         static = self.static
-        k_act, k_env, k_sample = jax.vmap(self.member_keys)(c)
-        actions = jnp.stack(
-            [dqn.act(static, a, c.obs[i], k_act[i], h) for i, (a, h) in enumerate(zip(agents, hps))]
-        )
-        c, batches, s = jax.vmap(self.member_act)(c, hp, actions, (k_act, k_env, k_sample))
-        new, losses, oks = [], [], []
+        c, batches, s = jax.vmap(self.member_act)(c, hp)
+        next_obs, next_k_act = jax.vmap(self.next_act_inputs)(c, s)
+        new, losses, oks, actions = [], [], [], []
         for i, (a, h) in enumerate(zip(agents, hps)):
             batch = jax.tree.map(lambda x, i=i: x[i], batches)
-            if new:  # wait for the previous member's update (see the docstring)
-                _, a, batch = jax.lax.optimization_barrier((new[-1].params, a, batch))
+            if new:  # wait for the previous member's update and action (see the docstring)
+                _, _, a, batch = jax.lax.optimization_barrier(
+                    (new[-1].params, actions[-1], a, batch)
+                )
             b, loss, applied = dqn.update(static, a, batch, h, s.do_update[i])
             new.append(b)
             losses.append(loss)
             oks.append(applied)
+            actions.append(dqn.act(static, b, next_obs[i], next_k_act[i], h))
         eps = jnp.stack([a.epsilon for a in new])
-        c = jax.vmap(self.member_finish)(c, s, eps, jnp.stack(losses), jnp.stack(oks))
+        c = jax.vmap(self.member_finish)(
+            c, s, eps, jnp.stack(losses), jnp.stack(oks), jnp.stack(actions)
+        )
         return c, new
 
     def chunk(self, carry: DQNCarry, hp: dqn.DQNHyper, budget: jax.Array) -> DQNCarry:
