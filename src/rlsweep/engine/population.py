@@ -21,6 +21,7 @@ import numpy as np
 
 from rlsweep.algos import dqn, reinforce
 from rlsweep.config import BaseConfig, ConfigError, DQNConfig, ReinforceConfig
+from rlsweep.engine.lowering import unrolled_threefry
 from rlsweep.engine.programs import DQNProgram, ReinforceProgram, unroll_members
 from rlsweep.envs import check_env, make_jax_env
 
@@ -194,9 +195,10 @@ class Population:
             self.program, self._init, self._chunk = _PROGRAMS[self._cache_key]
         if self._chunk is None:
             t0 = time.perf_counter()
-            lowered = jax.jit(self.program.chunk, donate_argnums=(0,)).lower(
-                carry, self.hp, jnp.int32(1)
-            )
+            with unrolled_threefry():
+                lowered = jax.jit(self.program.chunk, donate_argnums=(0,)).lower(
+                    carry, self.hp, jnp.int32(1)
+                )
             self._chunk = lowered.compile()
             self.compile_time_s = time.perf_counter() - t0
             _PROGRAMS[self._cache_key] = (self.program, self._init, self._chunk)

@@ -1,0 +1,74 @@
+"""How the engine's programs are lowered to XLA: one choice that differs from JAX's.
+
+JAX lowers the Threefry hash behind every ``jax.random`` call (``fold_in``, ``split``,
+``uniform``, ``randint``) to a rolled five-iteration ``while`` loop on a CPU, where every
+other backend gets the same twenty rounds written out. The rolled loop compiles a little
+faster, but XLA's CPU runtime pays for each iteration: a condition and a handful of tiny
+operations, each dispatched on its own. A DQN member draws from about seven Threefry
+calls per environment step (its step keys, epsilon-greedy, the minibatch indices), so
+with 3 members in a program the loops were about 900 of the 2,000 operations the
+runtime dispatched per step. Lowered unrolled, as on a GPU: measured with 5 DQN members
+on a 2-core CPU, 4.5 to 5.6% more environment steps per second (two runs of 40 and 20
+alternating rounds), and compilation no slower.
+
+The values are the same, bit for bit: the same rounds in the same order (tested against
+JAX's own lowering). The choice is scoped: ``unrolled_threefry()`` swaps JAX's CPU rule
+for its generic one only while a program of the engine is being lowered, and puts it
+back after, so code around rlsweep in the same process lowers as JAX chose. If a JAX
+version moves the internals this relies on, the engine falls back to JAX's lowering
+(slower, same values). ``RLSWEEP_ROLLED_THREEFRY=1`` keeps JAX's lowering.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import threading
+
+_lock = threading.Lock()
+_depth = 0  # programs being lowered right now (the shards lower side by side)
+_saved = None  # JAX's CPU rule while ours is in place
+
+
+def _threefry_cpu_rule():
+    """(table, primitive, generic rule entry), or None if JAX's internals moved."""
+    try:
+        from jax._src.interpreters import mlir
+        from jax._src.random import threefry2x32 as tf
+
+        entry = mlir.LoweringRuleEntry(tf._threefry2x32_lowering_rule, False)
+        return mlir._platform_specific_lowerings["cpu"], tf.threefry2x32_p, entry
+    except (ImportError, AttributeError, KeyError, TypeError):
+        return None
+
+
+def available() -> bool:
+    """Whether ``unrolled_threefry`` will change anything in this process."""
+    return os.environ.get("RLSWEEP_ROLLED_THREEFRY") != "1" and _threefry_cpu_rule() is not None
+
+
+@contextlib.contextmanager
+def unrolled_threefry():
+    """Lower Threefry unrolled on the CPU inside this block (see the module docstring)."""
+    global _depth, _saved
+    found = _threefry_cpu_rule() if available() else None
+    if found is None:
+        yield
+        return
+    table, prim, entry = found
+    with _lock:
+        if _depth == 0:
+            _saved = table.get(prim)
+            table[prim] = entry
+        _depth += 1
+    try:
+        yield
+    finally:
+        with _lock:
+            _depth -= 1
+            if _depth == 0:
+                if _saved is None:
+                    table.pop(prim, None)
+                else:
+                    table[prim] = _saved
+                _saved = None

@@ -1,0 +1,61 @@
+"""The engine lowers Threefry unrolled on a CPU (``rlsweep.engine.lowering``): same
+numbers as JAX's rolled loop, no loop left in the program, JAX's rule back afterwards."""
+
+import re
+
+import jax
+import numpy as np
+import pytest
+
+from rlsweep.config import make_config
+from rlsweep.engine import lowering
+from rlsweep.engine import population as P
+
+
+def _split_is_rolled() -> bool:
+    text = jax.jit(lambda k: jax.random.split(k, 3)).lower(jax.random.PRNGKey(0)).as_text()
+    return "stablehlo.while" in text
+
+
+def _threefry_loops(pop) -> int:
+    text = pop._chunk.as_text()
+    return len(
+        [
+            line
+            for line in text.splitlines()
+            if re.search(r"= .* while\(", line) and "threefry" in line
+        ]
+    )
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the CPU lowering only")
+def test_the_rule_is_swapped_only_inside_the_block_and_nests():
+    assert lowering.available()
+    assert _split_is_rolled()  # JAX's own CPU rule
+    with lowering.unrolled_threefry():
+        assert not _split_is_rolled()
+        with lowering.unrolled_threefry():  # a second shard lowering at the same time
+            assert not _split_is_rolled()
+        assert not _split_is_rolled()
+    assert _split_is_rolled()
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the CPU lowering only")
+@pytest.mark.parametrize("algo", ["dqn", "reinforce"])
+def test_unrolled_program_has_no_threefry_loop_and_the_same_numbers(algo, monkeypatch):
+    kw = dict(hidden_dim=16, batch_size=8) if algo == "dqn" else dict(hidden_dim=16)
+    cfg = make_config(algo, episodes=40, eval_episodes=0, **kw)
+    budget = 300 if algo == "dqn" else 8
+    carries, loops = [], []
+    for rolled in ("1", "0"):
+        monkeypatch.setenv("RLSWEEP_ROLLED_THREEFRY", rolled)
+        P._PROGRAMS.clear()  # compile afresh under each lowering
+        pop = P.Population([cfg] * 2, [0, 1])
+        carry = pop.advance(pop.init(), budget)
+        loops.append(_threefry_loops(pop))
+        carries.append(jax.tree.map(np.asarray, carry))
+    P._PROGRAMS.clear()
+    assert loops[0] > 0 and loops[1] == 0
+    assert int(carries[0].total_steps.min()) > 100  # it really ran
+    for a, b in zip(jax.tree.leaves(carries[0]), jax.tree.leaves(carries[1])):
+        np.testing.assert_array_equal(a, b)
