@@ -144,3 +144,76 @@ def test_probe_two_step_value_learns_discounting():
         carry.agent.value_params
     )
     np.testing.assert_allclose(np.asarray(v)[:, :, 0], [[0.9, 1.0]] * 2, atol=0.05)
+
+
+def test_engine_runs_episodes_as_the_plain_loop_of_the_algorithm_functions():
+    """The engine's population-level episode loop (one loop over the step index for every
+    member, a running mask fused into the TD(0) Adam step) against the textbook loop of
+    each member alone, written here from the algorithm's functions: reset, then act, step,
+    record, TD(0) on the transition until the episode ends, then one policy update on the
+    whole trajectory. Members with different hyperparameters, whose episodes end at
+    different steps of a round; the same returns and lengths, the same parameters."""
+    from rlsweep.engine.population import member_key
+    from rlsweep.engine.programs import _keys
+
+    T, E = 40, 6
+    cfgs = [
+        make_config(
+            "reinforce",
+            baseline="td0",
+            hidden_dim=16,
+            episodes=E,
+            max_steps=T,
+            eval_episodes=0,
+            lr_policy=lr_p,
+            lr_value=lr_v,
+            gamma=g,
+        )
+        for lr_p, lr_v, g in [(1e-2, 1e-2, 0.99), (3e-3, 1e-3, 0.9), (2e-2, 5e-3, 0.95)]
+    ]
+    seeds = [0, 4, 7]
+    pop = Population(cfgs, seeds)
+    carry = pop.advance(pop.init(), E)
+    static, env = pop.program.static, pop.program.env
+    assert np.all(np.asarray(carry.episode) == E)
+
+    act = jax.jit(lambda a, o, k: reinforce.act(static, a, o, k))
+    td0 = jax.jit(lambda a, o, r, n, d, h: reinforce.td0_update(static, a, o, r, n, d, h))
+    update = jax.jit(lambda a, t, h: reinforce.policy_update(static, a, t, h))
+    step, reset = jax.jit(env.step), jax.jit(env.reset)
+    for i, seed in enumerate(seeds):
+        hp = jax.tree.map(lambda x, i=i: x[i], pop.hp)
+        k_params, k_step, k_reset = _keys(member_key(seed))
+        agent, total, returns, lengths = reinforce.init(k_params, static), 0, [], []
+        for e in range(E):
+            obs, env_state = reset(jax.random.fold_in(k_reset, e))
+            rows = []
+            for _ in range(T):
+                k_act, k_env = jax.random.split(jax.random.fold_in(k_step, total))
+                action = act(agent, obs, k_act)
+                next_obs, env_state, reward, terminated = step(k_env, env_state, action)
+                rows.append((obs, action, reward))
+                agent, _ = td0(agent, obs, reward, next_obs, terminated.astype(jnp.float32), hp)
+                total += 1
+                if bool(terminated):
+                    break
+                obs = next_obs
+            n = len(rows)
+            pad = [(np.zeros(static.obs_dim, np.float32), 0, 0.0)] * (T - n)
+            o, a, r = (np.asarray(x) for x in zip(*(rows + pad)))
+            mask = (np.arange(T) < n).astype(np.float32)
+            traj = reinforce.Trajectory(
+                jnp.asarray(o, jnp.float32), jnp.asarray(a, jnp.int32), jnp.asarray(r), mask
+            )
+            agent, _ = update(agent, traj, hp)
+            returns.append(float(sum(x[2] for x in rows)))
+            lengths.append(n)
+
+        np.testing.assert_array_equal(np.asarray(carry.log.length[i]), lengths)
+        np.testing.assert_array_equal(np.asarray(carry.log.ret[i]), returns)
+        assert int(carry.total_steps[i]) == total
+        got = jax.tree.map(lambda x, i=i: np.asarray(x[i]), carry.agent)
+        for g_leaf, r_leaf in zip(jax.tree.leaves(got), jax.tree.leaves(agent)):
+            np.testing.assert_allclose(g_leaf, np.asarray(r_leaf), rtol=1e-5, atol=1e-6)
+    lengths = np.asarray(carry.log.length)
+    assert len(set(lengths[:, 0])) > 1 or len(set(lengths[:, 1])) > 1  # ends differ in a round

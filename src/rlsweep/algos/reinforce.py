@@ -94,11 +94,13 @@ def td0_update(
     next_obs,
     terminated,
     hp: ReinforceHyper,
+    applied: jax.Array | None = None,
 ):
     """TD(0) on one transition: target ``r + gamma V(s') (1 - terminated)``, squared error.
 
     ``next_obs`` is the true next observation; truncation is not termination, so it
-    bootstraps (the seed's listing zeroes it there; see docs/algorithms.md).
+    bootstraps (the seed's listing zeroes it there; see docs/algorithms.md). Where
+    ``applied`` is False the value network and its Adam state are left as they were.
     """
     v_next = value(static, state.value_params, next_obs)
     target = jax.lax.stop_gradient(reward + hp.gamma * v_next * (1.0 - terminated))
@@ -107,7 +109,7 @@ def td0_update(
         return (value(static, p, obs) - target) ** 2
 
     loss, grads = jax.value_and_grad(loss_fn)(state.value_params)
-    v_params, v_opt = adam_step(state.value_params, state.value_opt, grads, hp.lr_value)
+    v_params, v_opt = adam_step(state.value_params, state.value_opt, grads, hp.lr_value, applied)
     return state.replace(value_params=v_params, value_opt=v_opt), loss
 
 
