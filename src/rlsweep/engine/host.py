@@ -569,14 +569,11 @@ def _rf_functions(static: reinforce.ReinforceStatic):
 
     def td0_all(vstate, obs, reward, next_obs, terminated, valid, hp):
         """``vstate``: the agents with only their value network and its optimiser."""
+        # members that did not step keep their value network: the mask is fused into the
+        # Adam step (``applied``), not a select over the network afterwards
         new, loss = jax.vmap(
-            lambda a, o, r, n, d, h: reinforce.td0_update(static, a, o, r, n, d, h)
-        )(vstate, obs, reward, next_obs, terminated, hp)
-        # a scalar cond: the select over the value network runs only on steps where some
-        # member did not step (a per-member select would run every step)
-        new = jax.lax.cond(
-            jnp.all(valid), lambda: new, lambda: tree_select_members(valid, new, vstate)
-        )
+            lambda a, o, r, n, d, h, u: reinforce.td0_update(static, a, o, r, n, d, h, applied=u)
+        )(vstate, obs, reward, next_obs, terminated, hp, valid)
         return new, jnp.where(valid, loss, 0.0)
 
     def policy_all(agents, snapshot, obs, action, reward, mask, finished, v_loss_sum, hp):
