@@ -68,6 +68,8 @@ def test_small_batched_study_best_and_export(tmp_path):
     )
 
 
+# the test's own ask() stands for the dead worker (rlsweep's asks silence this warning)
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage")
 def test_trial_of_a_worker_dead_before_its_first_heartbeat_is_retried(tmp_path):
     """A worker killed between asking for a trial and its first heartbeat leaves a RUNNING
     trial with no heartbeat, which Optuna never counts as stale: the next worker must
