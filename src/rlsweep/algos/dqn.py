@@ -193,8 +193,9 @@ def update(
 
     The step is applied only where ``apply`` holds and the loss and gradients are finite
     (where they are not, the Adam moments are left holding them: the member has
-    diverged and is not stepped again; see ``adam_step_if_finite``). Returns ``(state, td_loss, applied)``. (The fused engine runs the same pieces at
-    population level: see ``rlsweep.engine.programs.DQNProgram.population_update``.)
+    diverged and is not stepped again; see ``adam_step_if_finite``). Returns
+    ``(state, td_loss, applied)``. (The fused engine runs the same pieces at population
+    level: see ``rlsweep.engine.programs.DQNProgram.population_update``.)
     """
     loss, grads = loss_and_grads(static, state, batch, hp)
     new, applied = apply_gradients(state, grads, hp, apply & jnp.isfinite(loss))

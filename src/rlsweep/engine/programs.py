@@ -379,10 +379,11 @@ def _masked_add(buf: dqn.Replay, t: dqn.Transition, valid) -> dqn.Replay:
 #
 # A round runs one episode of every active member (one while loop over the step index with
 # a per-member mask: it lasts as long as the longest episode, shorter ones idle), with the
-# TD(0) value update inside every step, then ONE policy update per member from the padded trajectory. The update is not under a
-# per-step cond (which vmap would turn into computing both branches every step); its cost
-# per round is one batched backward pass, at a padded length picked by a scalar
-# ``lax.switch`` over power-of-two buckets so short episodes do not pay for 500 steps.
+# TD(0) value update inside every step, then ONE policy update per member from the padded
+# trajectory. The update is not under a per-step cond (which vmap would turn into
+# computing both branches every step); its cost per round is one batched backward pass, at
+# a padded length picked by a scalar ``lax.switch`` over power-of-two buckets so short
+# episodes do not pay for 500 steps.
 # ------------------------------------------------------------------------------------------
 
 
