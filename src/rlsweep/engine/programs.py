@@ -470,7 +470,7 @@ class ReinforceProgram:
             return (t < T) & jnp.any(running)
 
         def body(s):
-            t, running, obs, env_state, agent, traj, total, length, v_loss_sum = s
+            t, running, obs, env_state, agent, traj, total, v_loss_sum = s
             keys = jax.vmap(lambda k, n: jax.random.split(jax.random.fold_in(k, n)))(
                 carry.step_key, total
             )
@@ -508,7 +508,6 @@ class ReinforceProgram:
                 agent,
                 traj,
                 total + step,
-                length + step,
                 v_loss_sum,
             )
 
@@ -520,11 +519,11 @@ class ReinforceProgram:
             carry.agent,
             traj0,
             carry.total_steps,
-            jnp.zeros((M,), jnp.int32),
             jnp.zeros((M,), jnp.float32),
         )
         out = jax.lax.while_loop(cond, body, init)
-        _, _, _, _, agent, traj, total, length, v_loss_sum = out
+        _, _, _, _, agent, traj, total, v_loss_sum = out
+        length = total - carry.total_steps  # the steps each member ran in this episode
         return carry.replace(agent=agent, total_steps=total), traj, length, v_loss_sum
 
     def _update_all(self, agents, trajs, hp, n: int):
