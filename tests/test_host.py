@@ -2,8 +2,8 @@
 
 - CartPole-v1, REINFORCE + TD(0) (hidden 64, the report's CartPole learning rates
   lr_policy 0.00228 / lr_value 0.002119), 150 episodes x 4 seeds, trained once with
-  ``HostPopulation`` and once with the fused ``Population``. Tolerance: the 95% bootstrap
-  CIs (``rlsweep.analysis.stats.bootstrap_ci``, over seeds) of the per-seed mean return of
+  ``HostPopulation`` and once with the fused ``Population``. Tolerance: the 95% t
+  intervals (``rlsweep.analysis.stats.mean_ci``, over seeds) of the per-seed mean return of
   the last 20 episodes overlap, and both means are above 100 (a random policy scores
   about 22). The two engines draw different environment randomness (Gymnasium's
   generator against the JAX port's), so only the distributions can agree.
@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 from gymnasium import spaces
 
-from rlsweep.analysis.stats import bootstrap_ci
+from rlsweep.analysis.stats import mean_ci
 from rlsweep.config import ConfigError, make_config
 from rlsweep.engine.host import HostPopulation, env_seed
 from rlsweep.engine.population import ChunkInfo, Population
@@ -103,8 +103,25 @@ def test_host_learns_cartpole_as_the_fused_engine_does(cartpole_host):
     for res in (host, fused):
         assert res.complete and not res.diverged.any()
         assert (res.episodes_done == cfg.episodes).all()
-    assert sorted(host.metrics) == sorted(fused.metrics)
-    assert sorted(host.metrics) == ["losses/policy_loss", "losses/value_loss"]
+    # the same per-episode metrics; the gradient-variance probe is the fused engine's only
+    probe = {"diagnostics/grad_var_baseline", "diagnostics/grad_var_no_baseline"}
+    assert sorted(host.metrics) == sorted(set(fused.metrics) - probe)
+    assert sorted(host.metrics) == [
+        "diagnostics/adv_mean", "diagnostics/adv_std", "diagnostics/entropy",
+        "diagnostics/grad_norm", "diagnostics/v_start", "losses/policy_loss",
+        "losses/value_loss",
+    ]  # fmt: skip
+    for k in host.metrics:
+        both = np.stack([host.metrics[k], fused.metrics[k]])
+        assert np.isfinite(both).all(), k
+    # the diagnostics read as they should: entropy within [0, log 2], norms positive
+    ent = fused.metrics["diagnostics/entropy"]
+    assert (ent > 0).all() and (ent <= np.log(2) + 1e-6).all()
+    assert (fused.metrics["diagnostics/grad_norm"] > 0).all()
+    # at episode 150 the probe has measured three times (every 50th episode)
+    assert (
+        np.isfinite(fused.metrics["diagnostics/grad_var_baseline"]).sum(axis=1).tolist() == [3] * 4
+    )
     for v in host.metrics.values():
         assert np.isfinite(v).all()
     # per-episode records are consistent: lengths add up to the end steps
@@ -113,7 +130,7 @@ def test_host_learns_cartpole_as_the_fused_engine_does(cartpole_host):
     np.testing.assert_array_equal(host.returns, host.lengths)  # CartPole: +1 per step
 
     h, f = host.returns[:, -20:].mean(axis=1), fused.returns[:, -20:].mean(axis=1)
-    h_ci, f_ci = bootstrap_ci(h), bootstrap_ci(f)
+    h_ci, f_ci = mean_ci(h), mean_ci(f)
     msg = f"host {h.mean():.1f} CI {h_ci}, fused {f.mean():.1f} CI {f_ci}"
     assert h.mean() > LEARNED and f.mean() > LEARNED, msg
     assert h_ci[0] <= f_ci[1] and f_ci[0] <= h_ci[1], msg  # the CIs overlap

@@ -67,9 +67,22 @@ def test_policy_loss_and_advantage_with_fixed_baseline():
     loss = -(logp[np.arange(n), act] * a).sum()
     got = reinforce.policy_loss(STATIC, state.policy_params, traj, adv)
     np.testing.assert_allclose(float(got), loss, rtol=1e-4)
+    # the diagnostics: advantages before standardisation, entropy, V(s_0), gradient norm
+    hp = reinforce.ReinforceHyper(jnp.float32(1e-2), jnp.float32(1e-2), jnp.float32(0.9))
+    _, _, diag = reinforce.policy_update(STATIC, state, traj, hp)
+    np.testing.assert_allclose(float(diag["diagnostics/adv_mean"]), (g - v).mean(), rtol=1e-5)
+    np.testing.assert_allclose(float(diag["diagnostics/adv_std"]), (g - v).std(ddof=1), rtol=1e-5)
+    np.testing.assert_allclose(float(diag["diagnostics/v_start"]), v[0], rtol=1e-6)
+    p = np.exp(logp)
+    np.testing.assert_allclose(
+        float(diag["diagnostics/entropy"]), -(p * logp).sum(1).mean(), rtol=1e-5
+    )
+    grads = jax.grad(reinforce.policy_loss, argnums=1)(STATIC, state.policy_params, traj, adv)
+    norm = np.sqrt(sum(float(jnp.sum(x * x)) for x in jax.tree.leaves(grads)))
+    np.testing.assert_allclose(float(diag["diagnostics/grad_norm"]), norm, rtol=1e-5)
     # V is held fixed: the policy gradient does not reach the value network.
     hp = reinforce.ReinforceHyper(jnp.float32(1e-2), jnp.float32(1e-2), jnp.float32(0.9))
-    new, _ = reinforce.policy_update(STATIC, state, traj, hp)
+    new, _, diag = reinforce.policy_update(STATIC, state, traj, hp)
     assert all(
         jax.tree.leaves(
             jax.tree.map(
@@ -205,7 +218,7 @@ def test_engine_runs_episodes_as_the_plain_loop_of_the_algorithm_functions():
             traj = reinforce.Trajectory(
                 jnp.asarray(o, jnp.float32), jnp.asarray(a, jnp.int32), jnp.asarray(r), mask
             )
-            agent, _ = update(agent, traj, hp)
+            agent, _, _ = update(agent, traj, hp)
             returns.append(float(sum(x[2] for x in rows)))
             lengths.append(n)
 
@@ -217,3 +230,47 @@ def test_engine_runs_episodes_as_the_plain_loop_of_the_algorithm_functions():
             np.testing.assert_allclose(g_leaf, np.asarray(r_leaf), rtol=1e-5, atol=1e-6)
     lengths = np.asarray(carry.log.length)
     assert len(set(lengths[:, 0])) > 1 or len(set(lengths[:, 1])) > 1  # ends differ in a round
+
+
+def test_gradient_variances_hand_computed():
+    """The variance of the per-episode gradient estimate, with and without the baseline,
+    against the same computed one episode at a time in NumPy terms."""
+    state = reinforce.init(jax.random.PRNGKey(0), STATIC)
+    trajs = jax.tree.map(
+        lambda *xs: jnp.stack(xs), *[_traj(jax.random.PRNGKey(k)) for k in range(4)]
+    )
+    with_b, without = reinforce.gradient_variances(STATIC, state, trajs, 0.9)
+
+    def grad(traj, baseline):
+        g = np.asarray(reinforce.discounted_returns(traj.reward * traj.mask, 0.9))
+        if baseline:
+            g = g - np.asarray(reinforce.value(STATIC, state.value_params, traj.obs))
+        adv = reinforce.standardise(jnp.asarray(g), traj.mask)
+        gr = jax.grad(reinforce.policy_loss, argnums=1)(STATIC, state.policy_params, traj, adv)
+        return np.concatenate([np.asarray(x).ravel() for x in jax.tree.leaves(gr)])
+
+    for got, baseline in ((with_b, True), (without, False)):
+        g = np.stack([grad(jax.tree.map(lambda x, k=k: x[k], trajs), baseline) for k in range(4)])
+        np.testing.assert_allclose(float(got), g.var(axis=0, ddof=1).sum(), rtol=1e-4)
+    assert float(with_b) != float(without)
+
+
+def test_gradient_variance_probe_changes_no_training_result():
+    """The probe rolls out on its own random stream: returns, lengths and parameters are
+    bit-identical with and without it, and it writes both variances every k-th episode."""
+    cfg = make_config(
+        "reinforce", baseline="td0", hidden_dim=16, episodes=12, eval_episodes=0,
+        grad_var_every=4, grad_var_episodes=3,
+    )  # fmt: skip
+    off = Population([cfg.replace(grad_var_every=0)] * 2, [0, 1]).run()
+    on = Population([cfg] * 2, [0, 1]).run()
+    np.testing.assert_array_equal(on.returns, off.returns)
+    np.testing.assert_array_equal(on.lengths, off.lengths)
+    for a, b in zip(jax.tree.leaves(on.params), jax.tree.leaves(off.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for k in ("diagnostics/grad_var_baseline", "diagnostics/grad_var_no_baseline"):
+        v = on.metrics[k]
+        measured = np.isfinite(v)
+        assert measured[:, [3, 7, 11]].all() and measured.sum() == 6, v
+        assert (v[measured] > 0).all()
+    assert "diagnostics/grad_var_baseline" not in off.metrics

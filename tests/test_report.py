@@ -83,8 +83,14 @@ def test_report_table_rows_are_finite(report):
     page = (report / "index.html").read_text()
     assert page.count("<tr><td><span class='swatch'") == 8
     claims = json.loads((report / "report.json").read_text())["claims"]
-    assert {c["verdict"] for c in claims} <= {"supported", "not supported", "inconclusive"}
-    assert len(claims) == 6
+    # 2 seeds: no two-run comparison can be decided, and the page says so; 4 episodes: no
+    # gradient-variance checkpoint (every 50th episode), so that claim is not tested
+    verdicts = {c["verdict"] for c in claims}
+    assert verdicts == {"too few seeds (n=2)", "not tested"}, verdicts
+    assert len(claims) == 9
+    assert all(c["metric"] and c["test"] is not None for c in claims)
+    page = (report / "index.html").read_text()
+    assert "cannot reach p &lt; 0.05" in page
 
 
 def test_rerun_reuses_finished_runs(report, capsys):

@@ -1,19 +1,22 @@
-"""Statistics against hand-computed values."""
+"""Statistics against hand-computed values, and the calibration of the tests and intervals
+on synthetic data with a known truth (NumPy only, no training)."""
 
 import math
 
 import numpy as np
 import pytest
+from scipy import stats as sps
 
 from rlsweep.analysis import stats
 
 
-def test_iqm_hand_computed():
+def test_iqm_is_rliables_pooled_trimmed_mean():
     # n=8: cut 2 at each end -> mean of 3, 4, 5, 6
     assert stats.iqm([10, 1, 3, 100, 4, 6, 5, -7]) == pytest.approx(4.5)
-    # n=5: cut 1 at each end -> mean of 2, 3, 4
-    assert stats.iqm([5, 1, 4, 2, 3]) == pytest.approx(3.0)
-    # n=3: nothing cut
+    # [seeds, episodes] is pooled: 3 seeds x 4 episodes = 12 values, 3 cut at each end
+    x = np.arange(12.0).reshape(3, 4)
+    assert stats.iqm(x) == pytest.approx(np.arange(3, 9).mean())
+    # with 3 values nothing is cut by floor(n/4): pooling over episodes is what trims
     assert stats.iqm([1, 2, 9]) == pytest.approx(4.0)
 
 
@@ -24,6 +27,13 @@ def test_regret_and_last_mean():
     np.testing.assert_allclose(stats.last_mean(r, 2), [250, 250])
 
 
+def test_mean_std_is_ddof1():
+    r = np.array([[0.0, 1.0], [2.0, 5.0]])
+    m, s = stats.mean_std(r)
+    np.testing.assert_allclose(m, [1.0, 3.0])
+    np.testing.assert_allclose(s, [math.sqrt(2.0), math.sqrt(8.0)])
+
+
 def test_moving_average_and_threshold_episode():
     x = [0, 10, 20, 30, 40]
     np.testing.assert_allclose(stats.moving_average(x, 2), [5, 15, 25, 35])
@@ -31,37 +41,172 @@ def test_moving_average_and_threshold_episode():
     assert stats.threshold_episode(x, 35, window=2) == 5
     assert stats.threshold_episode(x, 36, window=2) is None
     assert stats.threshold_episode(x, 0, window=6) is None  # no full window
-    # Acrobot-like: negative threshold
     assert stats.threshold_episode([-500, -200, -90, -80], -100, window=2) == 4
 
 
-def test_bootstrap_ci_brackets_and_is_repeatable():
-    x = np.array([1.0, 2.0, 3.0, 4.0, 10.0])
-    lo, hi = stats.bootstrap_ci(x, np.mean, n_boot=4000, rng=1)
-    assert (lo, hi) == stats.bootstrap_ci(x, np.mean, n_boot=4000, rng=1)
-    assert 1.0 <= lo < x.mean() < hi <= 10.0
-    # percentile bootstrap of a constant is that constant
-    assert stats.bootstrap_ci(np.full(4, 7.0)) == (7.0, 7.0)
-    # two values a, b: resampled means lie in {a, (a+b)/2, b}; 95% CI spans [a, b]
-    assert stats.bootstrap_ci(np.array([0.0, 2.0]), n_boot=4000) == (0.0, 2.0)
+def test_instability_measures_jumps_not_trend():
+    e = np.arange(200.0)
+    smooth = e  # a straight rising curve: no jumps around its own trend
+    jumpy = e + 50 * (np.arange(200) % 2)  # the same trend, alternating +-25 around it
+    inst = stats.instability(np.stack([smooth, jumpy]))
+    assert inst[0] < 1.0  # only the ends of the window (edge padding) deviate
+    assert 20 < inst[1] < 30
 
 
-def test_probability_of_improvement_hand_computed():
-    # A=[1, 3], B=[2, 3]: pairs (1<2) (1<3) (3>2) (3=3): (1 + 1 + 0 + 0.5) / 4
-    assert stats.probability_of_improvement([1, 3], [2, 3]) == pytest.approx(0.625)
-    assert stats.probability_of_improvement([1, 1], [5, 6]) == 1.0
+def test_exact_permutation_p_hand_computed():
+    # 3 vs 3 fully separated: the observed split is 1 of C(6,3) = 20; two-sided 2/20
+    t = stats.compare_means([1, 2, 3], [4, 5, 6], "x")
+    assert t.p is None and t.note == "too few seeds (n=3)" and t.ci is None
+    assert stats.smallest_p(3, 3) == pytest.approx(0.1)
+    # 5 vs 5 fully separated: 2 / C(10, 5) = 2/252
+    t = stats.compare_means([1, 2, 3, 4, 5], [6, 7, 8, 9, 10], "x")
+    assert t.p == pytest.approx(2 / 252)
+    assert t.estimate == -5.0 and t.direction == -1
+    # the permutation distribution is SciPy's
+    a, b = np.array([1.0, 2, 3, 4, 50]), np.array([0.0, 1, 2, 3, 4])
+    ref = sps.permutation_test(
+        (a, b), lambda x, y, axis: x.mean(axis) - y.mean(axis), vectorized=True,
+        n_resamples=np.inf,
+    )  # fmt: skip
+    t = stats.compare_means(a, b, "x")
+    assert t.p == pytest.approx(ref.pvalue) and t.direction == 0
 
 
-def test_variance_ratio():
-    a = np.array([[0.0, 0.0], [2.0, 4.0]])  # across-seed variances 1, 4 -> mean 2.5
-    b = np.array([[0.0, 0.0], [4.0, 8.0]])  # variances 4, 16 -> mean 10
-    assert stats.variance_ratio(a, b) == pytest.approx(0.25)
-    assert math.isinf(stats.variance_ratio(a, np.zeros((2, 2))))
+def test_interval_inverts_the_test():
+    """The interval holds exactly the shifts the test does not reject: its edges sit on the
+    5% boundary, and it excludes 0 exactly when the verdict is decided."""
+    rng = np.random.default_rng(5)
+    welch = stats._Welch(5, 5, 0)
+    for k in range(30):
+        a, b = rng.normal(1.0, 1.0, 5), rng.normal(0.0, 2.0, 5)
+        lo, hi = stats.shift_ci(a, b)
+        assert lo < a.mean() - b.mean() < hi
+        for edge, out in ((lo, -1e-6), (hi, 1e-6)):
+            assert welch.p(a, b, edge) > 0.05 >= welch.p(a, b, edge + out * (hi - lo))
+        t = stats.compare_means(a, b, "x", rng=k)
+        assert t.decided == (not lo <= 0.0 <= hi)
 
 
-def test_bootstrap_band_brackets_mean():
-    r = np.array([[0.0, 10.0], [2.0, 14.0], [4.0, 12.0]])
-    lo, hi = stats.bootstrap_band(r, n_boot=2000)
-    mean = r.mean(0)
-    assert np.all(lo <= mean) and np.all(mean <= hi)
-    assert np.all(lo >= r.min(0)) and np.all(hi <= r.max(0))
+def test_censored_threshold_times():
+    # A reaches the threshold in every seed, B in none: censored at the budget
+    t = stats.compare_censored([100, 120, 150, 90, 200], [None] * 5, budget=500)
+    assert t.estimate == 1.0 and t.p == pytest.approx(2 / 252) and t.direction == 1
+    # neither ever reaches it: no test, and it says why
+    t = stats.compare_censored([None] * 5, [None] * 5, budget=500)
+    assert t.direction == 0 and "no seed" in t.note
+    # a censored seed counts as later than any seed that reached it, not as missing
+    t = stats.compare_censored([100, 100, None], [200, 300, 400], budget=500)
+    assert t.estimate == pytest.approx((3 + 3 + 0) / 9)
+
+
+def test_proportion_is_clopper_pearson():
+    t = stats.proportion(5, 5, "x")
+    assert t.ci[0] == pytest.approx(0.025 ** (1 / 5))  # exact lower bound for 5/5
+    assert t.p == pytest.approx(1 / 32) and t.direction == 1
+    assert stats.proportion(0, 5, "x").direction == -1
+    assert stats.proportion(3, 5, "x").direction == 0
+    assert stats.proportion(3, 3, "x").note == "too few seeds (n=3)"
+
+
+def test_one_sample_t():
+    x = np.array([-0.5, -0.7, -0.2, -0.9, -0.4])
+    t = stats.one_sample(x, "log ratio")
+    ref = sps.ttest_1samp(x, 0.0)
+    assert t.p == pytest.approx(ref.pvalue) and t.direction == -1
+    assert stats.one_sample([1.0, 2.0], "x").note == "too few seeds (n=2)"
+
+
+# -- calibration on synthetic data with a known truth ---------------------------------------
+
+REPS = 400
+
+
+def _draws(rng, n, shift=0.0):
+    # skewed like regrets and final returns are: a lognormal, scaled
+    return 1000 * rng.lognormal(0.0, 0.5, size=n) + shift
+
+
+def test_null_comparisons_decide_at_most_about_5_percent():
+    """Two runs from one distribution, 5 seeds each: a verdict either way at most ~5%."""
+    rng = np.random.default_rng(0)
+    decided = sum(
+        stats.compare_means(_draws(rng, 5), _draws(rng, 5), "x", rng=k).decided for k in range(REPS)
+    )
+    # exact permutation test: P(decided) <= 0.05; allow for the Monte Carlo error of 400 reps
+    assert decided / REPS <= 0.05 + 2 * math.sqrt(0.05 * 0.95 / REPS), decided
+
+
+def test_null_censored_comparisons_decide_at_most_about_5_percent():
+    rng = np.random.default_rng(1)
+
+    def times(n):
+        t = rng.integers(100, 700, size=n).astype(float)
+        return [None if v > 500 else v for v in t]  # about a third censored
+
+    decided = sum(
+        stats.compare_censored(times(5), times(5), 500, rng=k).decided for k in range(REPS)
+    )
+    assert decided / REPS <= 0.05 + 2 * math.sqrt(0.05 * 0.95 / REPS), decided
+
+
+def test_a_real_effect_is_detected_at_the_stated_rate():
+    """An effect of 2.5 standard deviations at 5 vs 5 seeds: the exact permutation test
+    detects it in the right direction at least 85% of the time (the t test's power at that
+    effect is about 0.93), and never in the wrong one."""
+    rng = np.random.default_rng(2)
+    right = wrong = 0
+    for k in range(200):
+        a, b = rng.normal(2.5, 1.0, 5), rng.normal(0.0, 1.0, 5)
+        t = stats.compare_means(a, b, "x", rng=k)
+        right += t.direction == 1
+        wrong += t.direction == -1
+    assert right / 200 >= 0.85 and wrong == 0, (right, wrong)
+
+
+def _shifted(rng, kind, n):
+    """Two samples whose distributions differ by a shift of 30, of three shapes."""
+    if kind == "normal":
+        draw = lambda: rng.normal(0.0, 40.0, n)  # noqa: E731
+    elif kind == "lognormal":  # skewed, like regrets
+        draw = lambda: 40 * rng.lognormal(0.0, 1.0, n)  # noqa: E731
+    else:  # bimodal: 40% of the seeds stuck at -500, as on Acrobot-v1
+        draw = lambda: np.where(rng.random(n) < 0.4, -500.0, rng.normal(-100, 10, n))  # noqa: E731
+    return draw() + 30.0, draw()
+
+
+@pytest.mark.parametrize("n, reps", [(5, 400), (10, 100)])
+def test_intervals_cover_at_their_nominal_level(n, reps):
+    """Nominal 95% intervals cover the true value at least 93% of the time (less the Monte
+    Carlo error of ``reps`` repetitions): a difference of means (the inverted permutation
+    test) on normal, skewed and bimodal runs, the mean (Student t), and a fraction
+    (Clopper-Pearson)."""
+    rng = np.random.default_rng(3 + n)
+    slack = 2 * math.sqrt(0.05 * 0.95 / reps)
+    for kind in ("normal", "lognormal", "bimodal"):
+        cover = total = 0
+        for _ in range(reps):
+            ci = stats.shift_ci(*_shifted(rng, kind, n))
+            if ci is not None:  # None only if neither sample varies (bimodal, rarely)
+                cover += ci[0] <= 30.0 <= ci[1]
+                total += 1
+        assert cover / total >= 0.93 - slack, (kind, cover / total)
+    cover_mean = cover_prop = 0
+    for _ in range(1000):
+        lo, hi = stats.mean_ci(rng.normal(10.0, 3.0, n))
+        cover_mean += lo <= 10.0 <= hi
+        lo, hi = stats.proportion(int(rng.binomial(n, 0.7)), n, "x").ci
+        cover_prop += lo <= 0.7 <= hi
+    assert cover_mean / 1000 >= 0.93 and cover_prop / 1000 >= 0.93, (cover_mean, cover_prop)
+
+
+def test_percentile_bootstrap_would_not_cover():
+    """Why the intervals are not percentile bootstraps over seeds (rliable's default): at
+    n = 5 the percentile bootstrap of the mean covers about 85%, well under 95%."""
+    rng = np.random.default_rng(4)
+    reps, cover = 400, 0
+    for _ in range(reps):
+        x = rng.normal(0.0, 1.0, 5)
+        boot = x[rng.integers(0, 5, size=(2000, 5))].mean(axis=1)
+        lo, hi = np.quantile(boot, [0.025, 0.975])
+        cover += lo <= 0.0 <= hi
+    assert cover / reps < 0.90, cover / reps

@@ -3,17 +3,23 @@ program a student would run, one process per seed.
 
     python torch_reference.py --algo dqn --seed 0 --steps 50000 [--threads 1]
     python torch_reference.py --algo reinforce --seed 0 --episodes 300 [--threads 1]
+    python torch_reference.py --algo reinforce --env Acrobot-v1 --baseline none \
+        --hidden-dim 256 --lr-policy 0.001076 --episodes 500 --returns-out seed0.json
 
-Gymnasium's CartPole-v1 stepped from Python, torch.nn modules on the CPU, one update per
+Gymnasium's CartPole-v1 (or ``--env``) stepped from Python, torch.nn modules on the CPU, one update per
 environment step (DQN) / one TD(0) step per environment step and one policy step per
 episode (REINFORCE), a NumPy replay buffer. Same networks and hyperparameters as the
-rlsweep presets (see common.py). Prints one ``@@RESULT`` JSON line.
+rlsweep presets (see common.py); REINFORCE's baseline (``td0`` or ``none``: the bare
+discounted return), width and learning rates can be overridden. Prints one ``@@RESULT``
+JSON line; ``--returns-out`` also writes the per-episode returns and lengths (REINFORCE).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -182,13 +188,25 @@ class ValueNetwork(nn.Module):
 
 
 class REINFORCEAgent:
-    def __init__(self, state_dim: int, action_dim: int):
-        hp = REINFORCE
-        self.gamma = hp["gamma"]
-        self.policy_net = PolicyNetwork(state_dim, action_dim, hp["hidden_dim"])
-        self.policy_optimizer = optim.Adam(self.policy_net.parameters(), lr=hp["lr_policy"])
-        self.value_net = ValueNetwork(state_dim, hp["hidden_dim"])
-        self.value_optimizer = optim.Adam(self.value_net.parameters(), lr=hp["lr_value"])
+    def __init__(
+        self,
+        state_dim: int,
+        action_dim: int,
+        baseline: str = "td0",
+        hidden_dim: int = REINFORCE["hidden_dim"],
+        lr_policy: float = REINFORCE["lr_policy"],
+        lr_value: float = REINFORCE["lr_value"],
+    ):
+        if baseline not in ("td0", "none"):
+            raise ValueError(f"unknown baseline {baseline!r}")
+        self.gamma = REINFORCE["gamma"]
+        self.baseline = baseline
+        self.policy_net = PolicyNetwork(state_dim, action_dim, hidden_dim)
+        self.policy_optimizer = optim.Adam(self.policy_net.parameters(), lr=lr_policy)
+        self.value_net = self.value_optimizer = None
+        if baseline == "td0":
+            self.value_net = ValueNetwork(state_dim, hidden_dim)
+            self.value_optimizer = optim.Adam(self.value_net.parameters(), lr=lr_value)
 
     def _update_baseline_td0(self, state, reward, next_state, terminated):
         state_tensor = torch.FloatTensor(state).unsqueeze(0)
@@ -213,10 +231,13 @@ class REINFORCEAgent:
 
     def _update_policy(self, states, rewards, log_probs):
         returns = self.calculate_returns(rewards)
-        states = torch.FloatTensor(np.array(states))
-        with torch.no_grad():
-            state_values = self.value_net(states).squeeze(-1)
-        advantages = returns - state_values
+        if self.value_net is None:  # no baseline: the advantage is G_t itself
+            advantages = returns
+        else:
+            states = torch.FloatTensor(np.array(states))
+            with torch.no_grad():
+                state_values = self.value_net(states).squeeze(-1)
+            advantages = returns - state_values
         if len(advantages) > 1:
             advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
         policy_loss = 0
@@ -231,27 +252,32 @@ class REINFORCEAgent:
         action = dist.sample()
         return action.item(), dist.log_prob(action)
 
-    def train(self, env, num_episodes: int, seed: int) -> tuple[list[float], int]:
-        episode_returns, steps = [], 0
+    def train(self, env, num_episodes: int, seed: int) -> tuple[list[float], list[int], int]:
+        """Returns the episodes' returns, their lengths and the total environment steps."""
+        episode_returns, episode_lengths, steps = [], [], 0
         for episode in range(num_episodes):
             state, _ = env.reset(seed=seed if episode == 0 else None)
             states, rewards, log_probs = [], [], []
             episode_return = 0.0
+            length = 0
             for _ in range(MAX_STEPS):
                 action, log_prob = self.select_action(state)
                 next_state, reward, terminated, truncated, _ = env.step(action)
                 steps += 1
+                length += 1
                 states.append(state)
                 rewards.append(reward)
                 log_probs.append(log_prob)
-                self._update_baseline_td0(state, reward, next_state, terminated)
+                if self.value_net is not None:
+                    self._update_baseline_td0(state, reward, next_state, terminated)
                 state = next_state
                 episode_return += reward
                 if terminated or truncated:
                     break
             self._update_policy(states, rewards, log_probs)
             episode_returns.append(episode_return)
-        return episode_returns, steps
+            episode_lengths.append(length)
+        return episode_returns, episode_lengths, steps
 
 
 def main() -> None:
@@ -261,12 +287,23 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=50_000, help="DQN environment steps")
     ap.add_argument("--episodes", type=int, default=300, help="REINFORCE episodes")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--env", default="CartPole-v1", help="Gymnasium environment id")
+    rf = ap.add_argument_group("REINFORCE (defaults: common.REINFORCE)")
+    rf.add_argument("--baseline", choices=("td0", "none"), default="td0")
+    rf.add_argument("--hidden-dim", type=int, default=REINFORCE["hidden_dim"])
+    rf.add_argument("--lr-policy", type=float, default=REINFORCE["lr_policy"])
+    rf.add_argument("--lr-value", type=float, default=REINFORCE["lr_value"])
+    rf.add_argument(
+        "--returns-out", type=Path, help="write the per-episode returns and lengths as JSON"
+    )
     args = ap.parse_args()
+    if args.returns_out is not None and args.algo != "reinforce":
+        ap.error("--returns-out is only supported with --algo reinforce")
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
-    env = gym.make("CartPole-v1")
+    env = gym.make(args.env)
     env.action_space.seed(args.seed)
     obs_dim, n_actions = env.observation_space.shape[0], env.action_space.n
     t_start = time.time()
@@ -275,8 +312,34 @@ def main() -> None:
         returns = DuelingDQNAgent(obs_dim, n_actions).train_steps(env, args.steps, args.seed)
         steps = args.steps
     else:
-        returns, steps = REINFORCEAgent(obs_dim, n_actions).train(env, args.episodes, args.seed)
+        agent = REINFORCEAgent(
+            obs_dim,
+            n_actions,
+            baseline=args.baseline,
+            hidden_dim=args.hidden_dim,
+            lr_policy=args.lr_policy,
+            lr_value=args.lr_value,
+        )
+        returns, lengths, steps = agent.train(env, args.episodes, args.seed)
     wall = time.perf_counter() - t0
+    if args.returns_out is not None:
+        row = dict(
+            seed=args.seed,
+            env=args.env,
+            baseline=args.baseline,
+            hidden_dim=args.hidden_dim,
+            lr_policy=args.lr_policy,
+            lr_value=args.lr_value if args.baseline == "td0" else None,  # unused: none
+            episodes=len(returns),
+            returns=[float(r) for r in returns],
+            lengths=lengths,
+            steps=steps,
+            wall_s=wall,
+        )
+        args.returns_out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = args.returns_out.with_name(args.returns_out.name + ".tmp")
+        tmp.write_text(json.dumps(row))
+        tmp.replace(args.returns_out)  # atomic: a killed run leaves no partial JSON
     emit_seed(args.seed, steps, returns, wall, t_start, torch.get_num_threads())
 
 

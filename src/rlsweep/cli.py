@@ -329,6 +329,24 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_compare(args: argparse.Namespace) -> int:
+    import json
+
+    from rlsweep.analysis.compare import compare_runs, format_comparison
+    from rlsweep.experiment import is_finished_run, load_run
+
+    for p in args.runs:
+        if not is_finished_run(p):
+            raise ConfigError(f"{p!r} is not a finished run folder (no complete summary.json)")
+    if args.names and len(args.names) != len(args.runs):
+        raise ConfigError(
+            f"--names: give one name per run ({len(args.runs)}), not {len(args.names)}"
+        )
+    data = compare_runs([load_run(p) for p in args.runs], args.names)
+    print(json.dumps(data, indent=2, default=float) if args.json else format_comparison(data))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="rlsweep",
@@ -450,7 +468,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--band",
         choices=("std", "ci"),
         default="std",
-        help="curve band: +/- 1 std (default) or 95%% bootstrap CI of the mean",
+        help="curve band: +/- 1 std (default) or 95%% t interval of the mean",
     )
     rp.add_argument("--quiet", action="store_true", help="no progress bars")
     rp.add_argument(
@@ -484,6 +502,18 @@ def build_parser() -> argparse.ArgumentParser:
             metavar="MODULE",
             help="import MODULE first, to register its Gymnasium environments (repeatable)",
         )
+
+    cp = sub.add_parser(
+        "compare",
+        help="compare finished runs of one task: metrics and a test for every pair",
+        description="Per run: final performance, regret, episodes to the threshold and "
+        "stability over its seeds; for every pair, the estimate with a 95%% interval, the "
+        "p-value of an exact permutation test and a plain reading (docs/statistics.md).",
+    )
+    cp.add_argument("runs", nargs="+", help="run folders (at least two, one task)")
+    cp.add_argument("--names", nargs="+", help="names to print instead of the folder names")
+    cp.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    cp.set_defaults(func=cmd_compare)
 
     pl = sub.add_parser(
         "plot",

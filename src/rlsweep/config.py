@@ -209,6 +209,15 @@ class ReinforceConfig(BaseConfig):
     lr_value: float = _f(
         1e-3, "traced", "Adam learning rate of the value baseline", low=0.0, low_open=True
     )
+    grad_var_every: int = _f(
+        50,
+        "static",
+        "with the baseline: every this many episodes, measure the policy gradient's "
+        "variance with and without the baseline on frozen-policy rollouts (0: never; "
+        "fused engine only)",
+        low=0,
+    )
+    grad_var_episodes: int = _f(8, "static", "rollouts per gradient-variance measurement", low=2)
 
     @property
     def variant(self) -> str:

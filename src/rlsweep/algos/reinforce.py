@@ -151,8 +151,65 @@ def policy_loss(static: ReinforceStatic, params, traj: Trajectory, adv: jax.Arra
 def policy_update(
     static: ReinforceStatic, state: ReinforceState, traj: Trajectory, hp: ReinforceHyper
 ):
-    """One Adam step on ``-sum_t log pi(a_t|s_t) adv_t``. Returns (state, loss)."""
-    adv, _ = advantages(static, state, traj, hp.gamma)
+    """One Adam step on ``-sum_t log pi(a_t|s_t) adv_t``. Returns (state, loss, diagnostics):
+    the advantages' mean and std (ddof=1) before standardisation, the policy's mean
+    entropy over the episode, the gradient's global L2 norm and, with the baseline,
+    ``V(s_0)``."""
+    returns = discounted_returns(traj.reward * traj.mask, hp.gamma)
+    raw = returns
+    if static.baseline:
+        v = jax.lax.stop_gradient(value(static, state.value_params, traj.obs))
+        raw = returns - v
+    adv = standardise(raw, traj.mask)
     loss, grads = jax.value_and_grad(policy_loss, argnums=1)(static, state.policy_params, traj, adv)
     pi, pi_opt = adam_step(state.policy_params, state.policy_opt, grads, hp.lr_policy)
-    return state.replace(policy_params=pi, policy_opt=pi_opt), loss
+    diag = episode_diagnostics(static, state.policy_params, traj, raw, grads)
+    if static.baseline:
+        diag["diagnostics/v_start"] = v[0]
+    return state.replace(policy_params=pi, policy_opt=pi_opt), loss, diag
+
+
+DIAGNOSTICS = (
+    "diagnostics/adv_mean",
+    "diagnostics/adv_std",
+    "diagnostics/entropy",
+    "diagnostics/grad_norm",
+)
+
+
+def episode_diagnostics(static, params, traj: Trajectory, raw_adv, grads) -> dict:
+    n = traj.mask.sum()
+    mean = (raw_adv * traj.mask).sum() / jnp.maximum(n, 1.0)
+    var = (((raw_adv - mean) * traj.mask) ** 2).sum() / jnp.maximum(n - 1.0, 1.0)
+    logp = jax.nn.log_softmax(logits(static, params, traj.obs))
+    entropy = (-(jnp.exp(logp) * logp).sum(-1) * traj.mask).sum() / jnp.maximum(n, 1.0)
+    norm = jnp.sqrt(sum(jnp.sum(g * g) for g in jax.tree.leaves(grads)))
+    return {
+        "diagnostics/adv_mean": mean,
+        "diagnostics/adv_std": jnp.sqrt(var),
+        "diagnostics/entropy": entropy,
+        "diagnostics/grad_norm": norm,
+    }
+
+
+def gradient_variances(static: ReinforceStatic, state: ReinforceState, trajs: Trajectory, gamma):
+    """Variance of the per-episode policy-gradient estimate with the learned baseline and
+    without it, for the same frozen policy and the same K episodes ``trajs`` [K, T]: the
+    trace of each estimator's covariance over the episodes, ``sum_i Var_k(g_k,i)``
+    (ddof=1). Both estimators standardise their advantages as training does, so the
+    comparison isolates what subtracting ``V(s_t)`` changes."""
+
+    def grad_of(traj, with_baseline: bool):
+        returns = discounted_returns(traj.reward * traj.mask, gamma)
+        raw = returns
+        if with_baseline:
+            raw = returns - value(static, state.value_params, traj.obs)
+        adv = jax.lax.stop_gradient(standardise(raw, traj.mask))
+        g = jax.grad(policy_loss, argnums=1)(static, state.policy_params, traj, adv)
+        return jnp.concatenate([x.ravel() for x in jax.tree.leaves(g)])
+
+    def var_of(with_baseline: bool):
+        g = jax.vmap(lambda t: grad_of(t, with_baseline))(trajs)  # [K, P]
+        return g.var(axis=0, ddof=1).sum()
+
+    return var_of(True), var_of(False)

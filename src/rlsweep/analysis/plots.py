@@ -45,15 +45,15 @@ def plot_runs(
 ) -> Path:
     """Return against episode: mean across seeds with a shaded band, one line per run.
 
-    ``band="std"``: +/- 1 std across seeds; ``band="ci"``: 95% bootstrap CI of the mean
-    (resampling seeds). ``threshold`` draws the task's "solved" level as a dashed line.
+    ``band="std"``: +/- 1 std across seeds (ddof=1); ``band="ci"``: 95% Student t
+    interval of the mean over seeds, per episode. ``threshold`` draws the task's "solved" level as a dashed line.
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from rlsweep.analysis.stats import bootstrap_band
+    from rlsweep.analysis.stats import mean_std, t_band
 
     fig, ax = plt.subplots(figsize=(8, 4.5), dpi=120)
     for k, run in enumerate(runs):
@@ -63,12 +63,8 @@ def plot_runs(
         if smooth > 1:
             kernel = np.ones(smooth) / smooth
             r = np.stack([np.convolve(x, kernel, mode="valid") for x in r])
-        mean = r.mean(axis=0)
-        if band == "ci":
-            lo, hi = bootstrap_band(r)
-        else:
-            std = r.std(axis=0)
-            lo, hi = mean - std, mean + std
+        mean, std = mean_std(r)
+        lo, hi = t_band(r) if band == "ci" else (mean - std, mean + std)
         x = np.arange(1, len(mean) + 1) + (smooth - 1)
         multi_env = len({rr.config.env for rr in runs}) > 1
         label = labels[k] if labels else (run.config.label if multi_env else run.config.variant)
@@ -100,7 +96,7 @@ def plot_runs(
     envs = sorted({run.config.env for run in runs})
     ax.set_title(title or " / ".join(envs))
     ax.grid(alpha=0.3)
-    spread = "95% bootstrap CI of the mean" if band == "ci" else "mean ± 1 std across seeds"
+    spread = "95% t interval of the mean" if band == "ci" else "mean ± 1 std across seeds"
     if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="best", frameon=False, title=spread)
     else:  # every seed of every run diverged: say so rather than draw an empty legend

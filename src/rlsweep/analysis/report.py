@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from rlsweep.analysis import stats
+from rlsweep.analysis import compare, stats
 from rlsweep.config import BaseConfig, ConfigError, from_dict
 from rlsweep.envs import task_info
 from rlsweep.presets import REPORT_GRID, load_preset
@@ -148,32 +148,31 @@ def threshold_episodes(run) -> tuple[list[int | None], int]:
 
 
 def experiment_row(name: str, run) -> dict[str, Any]:
-    """The numbers of one results-table row."""
-    info = task_info(run.config.env)
-    ok = ~np.asarray(run.diverged, bool) if len(run.diverged) else np.ones(len(run.seeds), bool)
-    returns = run.returns[ok]
-    n_last = min(100, run.config.episodes)
-    last = stats.last_mean(returns, n_last) if len(returns) else np.zeros(0)
-    reg = stats.regret(returns, info.g_max) if info.g_max is not None and len(returns) else None
-    thr, window = threshold_episodes(run)
-    reached = [t for t, k in zip(thr, ok) if k and t is not None]
+    """The numbers of one results-table row (diverged seeds left out and named)."""
+    m = compare.run_metrics(run, name)
     s = run.summary
+    reached = [t for t in m.threshold_episodes if t is not None]
+    n = len(m.seeds)
+
+    def sd(x):
+        return float(np.std(x, ddof=1)) if x is not None and len(x) > 1 else math.nan
+
     row = {
         "name": name,
         "variant": run.config.variant,
         "env": run.config.env,
-        "seeds": int(ok.sum()),
-        "diverged": [sd for sd, k in zip(run.seeds, ok) if not k],
-        "n_last": n_last,
-        "last_mean": float(last.mean()) if len(last) else math.nan,
-        "last_std": float(last.std()) if len(last) else math.nan,
-        "iqm": stats.iqm(last) if len(last) else math.nan,
-        "iqm_ci": stats.bootstrap_ci(last, stats.iqm) if len(last) > 1 else (math.nan,) * 2,
-        "regret_mean": float(reg.mean()) if reg is not None else math.nan,
-        "regret_std": float(reg.std()) if reg is not None else math.nan,
-        "threshold": info.threshold,
-        "window": window,
-        "threshold_episodes": thr,
+        "seeds": n,
+        "diverged": m.diverged,
+        "n_last": m.n_last,
+        "last_mean": float(m.final.mean()) if n else math.nan,
+        "last_std": sd(m.final),
+        "last_ci": stats.mean_ci(m.final) or (math.nan, math.nan),
+        "iqm": m.iqm,
+        "regret_mean": float(m.regret.mean()) if m.regret is not None and n else math.nan,
+        "regret_std": sd(m.regret),
+        "threshold": m.threshold,
+        "window": m.window,
+        "threshold_episodes": m.threshold_episodes,
         "reached": len(reached),
         "threshold_median": float(np.median(reached)) if reached else None,
         "eval_mean": (s.get("eval") or {}).get("mean_return"),
@@ -183,136 +182,154 @@ def experiment_row(name: str, run) -> dict[str, Any]:
         "train_time_s": s.get("train_time_s"),
         "steps_per_s": (s.get("program") or {}).get("env_steps_per_s", s.get("env_steps_per_s")),
         "program_runs": len((s.get("program") or {}).get("runs", [name])),
+        "engine_path": s.get("engine_path"),
     }
     return row
 
 
-def _verdict(lo: float, hi: float, null: float, better_below: bool) -> str:
-    """Supported if the CI lies wholly on the claimed side of ``null``; not supported if it
-    lies wholly on the other side; inconclusive otherwise."""
-    if any(map(math.isnan, (lo, hi))):
+def verdict(test: stats.Test, claim_sign: int) -> str:
+    """``supported`` when the test decides in the claim's direction (``claim_sign`` is the
+    test direction the claim predicts), ``contradicted`` when it decides the other way,
+    ``inconclusive`` when it detects no difference; ``too few seeds (n=..)`` when the
+    test could not decide at any data, ``not tested`` when there is nothing to test."""
+    if test.note.startswith("too few"):
+        return test.note
+    if test.p is None:
+        return "not tested"
+    if test.direction == 0:
         return "inconclusive"
-    if better_below:
-        lo, hi, null = -hi, -lo, -null
-    if lo > null:
-        return "supported"
-    if hi < null:
-        return "not supported"
-    return "inconclusive"
+    return "supported" if test.direction == claim_sign else "contradicted"
+
+
+def _claim(claim, env, test: stats.Test, claim_sign: int, detail: str, **kw) -> dict[str, Any]:
+    return {
+        "claim": claim,
+        "env": env,
+        "metric": test.metric,
+        "test": test.test,
+        "n": list(test.n),
+        "estimate": test.estimate,
+        "ci": test.ci,
+        "p": test.p,
+        "verdict": kw.pop("verdict", None) or verdict(test, claim_sign),
+        "detail": " ".join(x for x in (detail, test.note) if x and not x.startswith("too few")),
+        **kw,
+    }
+
+
+def _left_out(*ms: compare.RunMetrics) -> str:
+    out = [f"{m.name}: seeds {m.diverged} diverged, left out" for m in ms if m.diverged]
+    return "; ".join(out)
 
 
 def check_claims(runs: dict[str, Any]) -> list[dict[str, Any]]:
-    """The seed's conclusions (SPEC section 6), each with the statistic that bears on it."""
+    """The seed's conclusions (SPEC section 6), each a row of the comparison machinery
+    (``analysis.compare``): which metric, which direction, which test."""
     claims = []
+    metrics = {name: compare.run_metrics(run, name) for name, run in runs.items()}
     for env, prefix in ENV_PREFIX.items():
-        mean, mx = runs.get(f"{prefix}-dqn-mean"), runs.get(f"{prefix}-dqn-max")
+        mean, mx = metrics.get(f"{prefix}-dqn-mean"), metrics.get(f"{prefix}-dqn-max")
         if mean is None or mx is None:
             continue
-        t_mean, _ = threshold_episodes(mean)
-        t_max, _ = threshold_episodes(mx)
-        budget = mean.config.episodes
-        # Not reached = censored at budget + 1: later than any episode that reached it.
-        a = np.array([t if t is not None else budget + 1 for t in t_max], float)
-        b = np.array([t if t is not None else budget + 1 for t in t_mean], float)
-        p = stats.probability_of_improvement(a, b)
-        lo, hi = stats.bootstrap_two_sample(a, b, stats.probability_of_improvement)
-        verdict = _verdict(lo, hi, 0.5, better_below=False)
-        note = ""
-        if all(t is None for t in t_mean + t_max):
-            verdict, note = "inconclusive", "neither variant reached the threshold in any seed"
+        claim = "Max aggregation converges earlier than mean aggregation"
+        t = compare.compare_pair(mx, mean, "threshold")
         claims.append(
-            {
-                "claim": "Max aggregation converges earlier than mean aggregation",
-                "env": env,
-                "statistic": "P(max reaches the threshold earlier than mean), over seed pairs",
-                "value": p,
-                "ci": (lo, hi),
-                "verdict": verdict,
-                "detail": (
-                    f"threshold episodes (moving average of {min(100, budget)} episodes "
-                    f">= {task_info(env).threshold:g}): max {_fmt_eps(t_max)}, "
-                    f"mean {_fmt_eps(t_mean)}. {note}"
-                ).strip(),
-            }
-        )
-    mean = runs.get("acrobot-dqn-mean")
+            _claim(
+                claim, env, t, +1,
+                f"threshold episodes (moving average of {mx.window} episodes >= "
+                f"{mx.threshold:g}; – never): max {_fmt_eps(mx.threshold_episodes)}, mean "
+                f"{_fmt_eps(mean.threshold_episodes)}. Estimate: P(a max seed reaches it "
+                f"before a mean seed). {_left_out(mx, mean)}",
+            )
+        )  # fmt: skip
+        t = compare.compare_pair(mx, mean, "regret")
+        claims.append(
+            _claim(
+                claim, env, t, +1,
+                "regret is the area between the learning curve and G_max, defined whether "
+                "or not a seed reaches the threshold. Estimate: max minus mean.",
+            )
+        )  # fmt: skip
+    mean = metrics.get("acrobot-dqn-mean")
     if mean is not None:
-        t_mean, window = threshold_episodes(mean)
-        k, n = sum(t is not None for t in t_mean), len(t_mean)
-        budget = mean.config.episodes
-        verdict = "supported" if k > n / 2 else ("not supported" if k == 0 else "inconclusive")
-        if verdict == "not supported" and budget < 500:
-            verdict = "inconclusive"  # a shorter run cannot contradict "within 500 episodes"
+        k, n = sum(t is not None for t in mean.threshold_episodes), len(mean.seeds)
+        t = stats.proportion(k, n, f"fraction of seeds reaching -100 within {mean.budget}")
+        kw = {}
+        if mean.budget < 500 and t.direction < 0:
+            kw["verdict"] = "inconclusive"  # a shorter run cannot contradict "within 500"
         claims.append(
-            {
-                "claim": "Mean aggregation also converges within 500 episodes on Acrobot-v1",
-                "env": "Acrobot-v1",
-                "statistic": f"seeds whose {window}-episode moving average reaches -100 "
-                f"within {budget} episodes",
-                "value": k / n,
-                "ci": None,
-                "verdict": verdict,
-                "detail": f"{k} of {n} seeds (episodes {_fmt_eps(t_mean)})"
-                + (
-                    ""
-                    if budget >= 500
-                    else f"; this run's budget is {budget} episodes, the claim is about 500"
-                ),
-            }
-        )
-    ratios = {}
+            _claim(
+                "Mean aggregation also converges within 500 episodes on Acrobot-v1",
+                "Acrobot-v1", t, +1,
+                f"{k} of {n} seeds (episodes {_fmt_eps(mean.threshold_episodes)}); "
+                "supported when significantly more than half of the seeds converge"
+                + ("" if mean.budget >= 500 else
+                   f"; this run's budget is {mean.budget} episodes, the claim is about 500"),
+                **kw,
+            )
+        )  # fmt: skip
+    log_ratios = {}
     for env, prefix in ENV_PREFIX.items():
-        none, td0 = runs.get(f"{prefix}-reinforce"), runs.get(f"{prefix}-reinforce-td0")
+        none, td0 = metrics.get(f"{prefix}-reinforce"), metrics.get(f"{prefix}-reinforce-td0")
+        if td0 is not None:
+            x = td0.grad_var_log_ratio
+            if x is None:
+                t = stats.Test(
+                    "log gradient-variance ratio",
+                    "",
+                    (0,),
+                    math.nan,
+                    None,
+                    None,
+                    0,
+                    "not measured (the run has no gradient-variance diagnostics)",
+                )
+            else:
+                t = stats.one_sample(
+                    x, "log(variance of the policy gradient with / without the baseline)"
+                )
+                log_ratios[env] = x
+            claims.append(
+                _claim(
+                    "The TD(0) baseline reduces the variance of the policy gradient", env, t,
+                    -1,
+                    "at every 50th episode the policy is frozen and a batch of episodes is "
+                    "rolled out; per-episode gradient estimates with the learned baseline and "
+                    "without it (same episodes) give two variances; per seed, the mean log "
+                    f"ratio over the checkpoints (< 0: less variance). Ratio "
+                    f"{_num(math.exp(t.estimate) if math.isfinite(t.estimate) else None, '{:.2f}')}"
+                    f". {_left_out(td0)}",
+                )
+            )  # fmt: skip
         if none is None or td0 is None:
             continue
-        r = stats.variance_ratio(td0.returns, none.returns)
-        lo, hi = stats.bootstrap_two_sample(td0.returns, none.returns, stats.variance_ratio)
-        flat = stats.across_seed_variance(none.returns) == 0
-        n_last = min(100, none.config.episodes)
-        within = td0.returns[:, -n_last:].std(axis=1).mean() / max(
-            none.returns[:, -n_last:].std(axis=1).mean(), 1e-12
-        )
-        ratios[env] = (r, lo, hi)
+        t = compare.compare_pair(td0, none, "instability")
         claims.append(
-            {
-                "claim": "The TD(0) baseline reduces variance and learns more stably",
-                "env": env,
-                "statistic": "variance across seeds, averaged over episodes: with / without "
-                "baseline",
-                "value": r,
-                "ci": (lo, hi),
-                "verdict": "inconclusive" if flat else _verdict(lo, hi, 1.0, better_below=True),
-                "detail": (
-                    "without the baseline every seed scored the same in every episode (no "
-                    "variance to reduce); "
-                    if flat
-                    else ""
-                )
-                + f"episode-to-episode std over the last {n_last} episodes, with / without: "
-                f"{_num(float(within), '{:.2f}')}",
-            }
-        )
-    if len(ratios) == 2:
-        (rc, lc, hc), (ra, la, ha) = ratios["CartPole-v1"], ratios["Acrobot-v1"]
-        if ha < lc:
-            verdict = "supported"
-        elif la > hc:
-            verdict = "not supported"
-        else:
-            verdict = "inconclusive"
+            _claim(
+                "... and learns more stably", env, t, +1,
+                "per seed, the RMS deviation of its returns from their "
+                f"{stats.STABILITY_WINDOW}-episode moving average; estimate: with minus "
+                f"without the baseline. {_left_out(td0, none)}",
+            )
+        )  # fmt: skip
+    if len(log_ratios) == 2:
+        t = stats.compare_means(
+            log_ratios["Acrobot-v1"], log_ratios["CartPole-v1"],
+            "log gradient-variance ratio, Acrobot-v1 minus CartPole-v1",
+        )  # fmt: skip
+        acrobot = stats.one_sample(log_ratios["Acrobot-v1"], "")
+        kw = {}
+        if verdict(acrobot, -1) == "contradicted":  # no reduction at all there: not "most"
+            kw["verdict"] = "contradicted"
         claims.append(
-            {
-                "claim": "... most clearly on Acrobot-v1",
-                "env": "both",
-                "statistic": "variance ratio on Acrobot-v1 vs on CartPole-v1 (95% CIs must not "
-                "overlap)",
-                "value": ra,
-                "ci": (la, ha),
-                "verdict": verdict,
-                "detail": f"Acrobot-v1 {ra:.2f} [{la:.2f}, {ha:.2f}] vs CartPole-v1 {rc:.2f} "
-                f"[{lc:.2f}, {hc:.2f}]",
-            }
-        )
+            _claim(
+                "... most clearly on Acrobot-v1", "both", t, -1,
+                "the difference between the two environments' effects (mean log ratios); "
+                "< 0: the baseline reduces the variance more on Acrobot-v1 (contradicted "
+                "wherever it increases the variance on Acrobot-v1)",
+                **kw,
+            )
+        )  # fmt: skip
     return claims
 
 
@@ -441,7 +458,8 @@ th { font-size: 12px; text-transform: uppercase; letter-spacing: .03em; color: v
 td.n { text-align: right; white-space: nowrap; }
 .badge { display: inline-block; padding: 2px 9px; border-radius: 999px; font-size: 12px; font-weight: 600; }
 .supported { background: #e3f4e8; color: #17643a; }
-.not-supported { background: #fbe5e5; color: #9c1f1f; }
+.contradicted { background: #fbe5e5; color: #9c1f1f; }
+.few, .not { background: #eef1f6; color: #5b6475; }
 .inconclusive { background: #fff3d6; color: #7a5500; }
 .grid { display: grid; grid-template-columns: repeat(auto-fit, minmax(480px, 1fr)); gap: 16px; }
 figure { margin: 0; } figure img { width: 100%; height: auto; border-radius: 6px; }
@@ -519,36 +537,51 @@ def render_html(
         "</p>"
     )
 
+    first_cfg = first.config if first is not None else None
     parts.append(
-        "<h2>The seed's conclusions, checked</h2><div class='card'><table>"
-        "<tr><th>claim</th><th>environment</th><th>statistic</th>"
-        "<th class='n'>value [95% CI]</th><th>verdict</th></tr>"
+        "<h2>The seed's conclusions, checked</h2><div class='card'><div class='scroll'>"
+        "<table id='claims'><tr><th>claim</th><th>environment</th><th>metric and test</th>"
+        "<th class='n'>seeds</th><th class='n'>estimate [95% CI]</th><th class='n'>p</th>"
+        "<th>verdict</th></tr>"
     )
     for c in claims:
         ci = c["ci"]
-        val = _num(c["value"], "{:.2f}") + (
-            f" [{_num(ci[0], '{:.2f}')}, {_num(ci[1], '{:.2f}')}]" if ci else ""
+        fmt = "{:.3f}" if abs(c["estimate"] or 0) < 10 else "{:,.0f}"
+        val = _num(c["estimate"], fmt) + (
+            f" [{_num(ci[0], fmt)}, {_num(ci[1], fmt)}]" if ci else ""
         )
-        cls = c["verdict"].replace(" ", "-")
+        cls = c["verdict"].split(" ")[0].replace("too", "few")
+        seeds = " vs ".join(str(k) for k in c["n"])
         parts.append(
             f"<tr><td>{e(c['claim'])}</td><td>{e(c['env'])}</td>"
-            f"<td>{e(c['statistic'])}<div class='small'>{e(c['detail'])}</div></td>"
-            f"<td class='n'>{val}</td><td><span class='badge {cls}'>{e(c['verdict'])}"
-            "</span></td></tr>"
+            f"<td>{e(c['metric'])}<div class='small'>{e(c['test'])}</div>"
+            f"<div class='small'>{e(c['detail'])}</div></td><td class='n'>{seeds}</td>"
+            f"<td class='n'>{val}</td><td class='n'>{_num(c['p'], '{:.3g}')}</td>"
+            f"<td><span class='badge {cls}'>{e(c['verdict'])}</span></td></tr>"
         )
     if not claims:
         parts.append(
-            "<tr><td colspan='5'>No claim can be checked with the runs selected.</td></tr>"
+            "<tr><td colspan='7'>No claim can be checked with the runs selected.</td></tr>"
         )
+    few = first_cfg is not None and first_cfg.seeds < 4
     parts.append(
-        "</table><p class='small'>Verdicts: <b>supported</b> when the 95% bootstrap "
-        "confidence interval (resampling seeds) lies wholly on the side the claim "
-        "states, <b>not supported</b> when it lies wholly on the other side, "
-        "<b>inconclusive</b> otherwise. With few seeds most intervals are wide.</p>"
-        "</div>"
+        "</table></div><p class='small'>How to read it: each row tests one claim on one "
+        "metric over seeds (the independent unit), with a two-sided test at the 5% level; "
+        "<b>supported</b> or <b>contradicted</b> means the test rejected &ldquo;no "
+        "difference&rdquo; in that direction, <b>inconclusive</b> that it did not. The "
+        "intervals are 95% Student or Welch t intervals (Clopper-Pearson for fractions), "
+        "and docs/statistics.md says what each metric and test means."
+        + (
+            f" <b>This run has {first_cfg.seeds} seeds: an exact permutation test of "
+            f"{first_cfg.seeds} against {first_cfg.seeds} seeds cannot reach p &lt; 0.05, "
+            "so the two-run comparisons cannot be decided; use 5 seeds or more.</b>"
+            if few
+            else ""
+        )
+        + "</p></div>"
     )
 
-    spread = "95% bootstrap CI of the mean" if band == "ci" else "± 1 std"
+    spread = "95% t interval of the mean" if band == "ci" else "± 1 std"
     parts.append(
         f"<h2>Learning curves</h2><p class='small'>Return of every training episode,"
         f" mean across seeds with a shaded band ({spread} across seeds); the dashed "
@@ -563,8 +596,8 @@ def render_html(
 
     parts.append(
         "<h2>Results</h2><div class='card'><div class='scroll'><table id='results'><tr>"
-        "<th>experiment</th><th class='n'>last-100 mean ± std</th>"
-        "<th class='n'>IQM [95% CI]</th><th class='n'>regret</th>"
+        "<th>experiment</th><th class='n'>last-100 mean ± std [95% CI]</th>"
+        "<th class='n'>IQM</th><th class='n'>regret ± std</th>"
         "<th class='n'>threshold episode</th><th class='n'>Gymnasium eval</th>"
         "<th class='n'>wall time</th><th class='n'>steps/s</th></tr>"
     )
@@ -587,8 +620,9 @@ def render_html(
         parts.append(
             f"<tr><td><span class='swatch' style='background:{sw}'></span>{e(r['variant'])}"
             f" · {e(r['env'])}<div class='small'><code>{e(r['name'])}</code></div>{div}</td>"
-            f"<td class='n'>{_num(r['last_mean'])} ± {_num(r['last_std'])}</td>"
-            f"<td class='n'>{_num(r['iqm'])} [{_num(r['iqm_ci'][0])}, {_num(r['iqm_ci'][1])}]"
+            f"<td class='n'>{_num(r['last_mean'])} ± {_num(r['last_std'])} "
+            f"[{_num(r['last_ci'][0])}, {_num(r['last_ci'][1])}]</td>"
+            f"<td class='n'>{_num(r['iqm'])}"
             f"</td><td class='n'>{_num(r['regret_mean'], '{:,.0f}')} ± "
             f"{_num(r['regret_std'], '{:,.0f}')}</td><td class='n'>{thr}</td>"
             f"<td class='n'>{evalc}</td><td class='n'>{_num(r['wall_time_s'], '{:.0f} s')}"
@@ -596,11 +630,11 @@ def render_html(
         )
     parts.append(
         "</table></div><p class='small'>Last-100 mean: mean return of each seed's last "
-        "100 training episodes (or all, if fewer), then mean ± std across seeds. "
-        "IQM: interquartile mean of those per-seed values, with a 95% percentile "
-        "bootstrap CI over seeds. Regret: Σ<sub>e</sub> (G<sub>max</sub> − "
+        "100 training episodes (or all, if fewer), then mean ± std (ddof=1) across seeds "
+        "and a 95% Student t interval. IQM: interquartile mean of the last-100 returns "
+        "pooled over seeds (rliable's definition, 25% trimmed at each end). Regret: Σ<sub>e</sub> (G<sub>max</sub> − "
         "G<sub>e</sub>) over the training episodes (G<sub>max</sub> = 500 on "
-        "CartPole-v1, 0 on Acrobot-v1), mean ± std across seeds. Threshold episode: "
+        "CartPole-v1, 0 on Acrobot-v1), mean ± std (ddof=1) across seeds. Threshold episode: "
         "first episode at which the 100-episode moving average reaches 475 "
         "(CartPole-v1) or −100 (Acrobot-v1); median over the seeds that reach it. "
         "Gymnasium eval: greedy policy of each seed's final network in "

@@ -373,13 +373,16 @@ class HostPopulation:
             state.agents, state.snapshot, state.traj_obs[:, :n], state.traj_action[:, :n], reward,
             mask, finished, state.v_loss_sum.astype(np.float32), self.hp,
         )  # fmt: skip
-        state.agents, state.snapshot, p_loss, ok = self._policy_update(n, args)
+        state.agents, state.snapshot, p_loss, diag, ok = self._policy_update(n, args)
         p_loss, ok = np.asarray(p_loss), np.asarray(ok)
+        diag = {k: np.asarray(v) for k, v in diag.items()}
         for i in np.flatnonzero(finished):
             if ok[i]:
                 e = state.episode[i]
                 self._log(state, i, e)
                 state.log_metrics["losses/policy_loss"][i, e] = p_loss[i]
+                for k, v in diag.items():
+                    state.log_metrics[k][i, e] = v[i]
                 if "losses/value_loss" in state.log_metrics:
                     state.log_metrics["losses/value_loss"][i, e] = state.v_loss_sum[i] / max(
                         state.ep_length[i], 1
@@ -578,7 +581,7 @@ def _rf_functions(static: reinforce.ReinforceStatic):
 
     def policy_all(agents, snapshot, obs, action, reward, mask, finished, v_loss_sum, hp):
         traj = reinforce.Trajectory(obs, action, reward, mask)
-        new, p_loss = jax.vmap(lambda a, t, h: reinforce.policy_update(static, a, t, h))(
+        new, p_loss, diag = jax.vmap(lambda a, t, h: reinforce.policy_update(static, a, t, h))(
             agents, traj, hp
         )
 
@@ -599,7 +602,7 @@ def _rf_functions(static: reinforce.ReinforceStatic):
         agents = tree_select_members(ok, new, agents)
         if snapshot is not None:
             snapshot = tree_select_members(ok, agents, snapshot)
-        return agents, snapshot, p_loss, ok
+        return agents, snapshot, p_loss, diag, ok
 
     return (
         jax.jit(act_all),

@@ -47,7 +47,9 @@ def program_for(cfg: BaseConfig, env, obs_dim: int, n_actions: int, time_limit: 
         static = reinforce.ReinforceStatic(
             obs_dim, n_actions, cfg.hidden_dim, cfg.baseline == "td0"
         )
-        return ReinforceProgram(env, static, cfg.episodes, max_steps)
+        return ReinforceProgram(
+            env, static, cfg.episodes, max_steps, cfg.grad_var_every, cfg.grad_var_episodes
+        )
     raise TypeError(f"unknown config type {type(cfg).__name__}")
 
 

@@ -46,12 +46,18 @@ class EpisodeLog(NamedTuple):
     metrics: dict  # name -> [E] float32, e.g. losses/td_loss (mean over the episode)
 
 
-def _log_init(n_episodes: int, metric_names: tuple[str, ...]) -> EpisodeLog:
+def _log_init(
+    n_episodes: int, metric_names: tuple[str, ...], sparse: tuple[str, ...] = ()
+) -> EpisodeLog:
+    """``sparse`` metrics are written at some episodes only and read NaN elsewhere."""
     return EpisodeLog(
         jnp.zeros((n_episodes,), jnp.float32),
         jnp.zeros((n_episodes,), jnp.int32),
         jnp.zeros((n_episodes,), jnp.int32),
-        {k: jnp.zeros((n_episodes,), jnp.float32) for k in metric_names},
+        {
+            k: jnp.full((n_episodes,), jnp.nan if k in sparse else 0.0, jnp.float32)
+            for k in metric_names + sparse
+        },
     )
 
 
@@ -67,7 +73,7 @@ def _log_write(log: EpisodeLog, index, record, ret, length, end_step, metrics) -
         put(log.ret, ret),
         put(log.length, length),
         put(log.end_step, end_step),
-        {k: put(log.metrics[k], metrics[k]) for k in log.metrics},
+        {k: put(v, metrics[k]) if k in metrics else v for k, v in log.metrics.items()},
     )
 
 
@@ -387,6 +393,9 @@ def _masked_add(buf: dqn.Replay, t: dqn.Transition, valid) -> dqn.Replay:
 # ------------------------------------------------------------------------------------------
 
 
+GRAD_VAR_METRICS = ("diagnostics/grad_var_baseline", "diagnostics/grad_var_no_baseline")
+
+
 class ReinforceCarry(struct.PyTreeNode):
     agent: reinforce.ReinforceState
     episode: jax.Array
@@ -399,13 +408,26 @@ class ReinforceCarry(struct.PyTreeNode):
 
 class ReinforceProgram:
     def __init__(
-        self, env: JaxEnv, static: reinforce.ReinforceStatic, n_episodes: int, max_steps: int
+        self,
+        env: JaxEnv,
+        static: reinforce.ReinforceStatic,
+        n_episodes: int,
+        max_steps: int,
+        grad_var_every: int = 0,
+        grad_var_episodes: int = 8,
     ):
         self.env, self.static = env, static
         self.n_episodes, self.max_steps = n_episodes, max_steps
-        self.metric_names = ("losses/policy_loss",) + (
-            ("losses/value_loss",) if static.baseline else ()
+        self.metric_names = (
+            ("losses/policy_loss",)
+            + (("losses/value_loss",) if static.baseline else ())
+            + reinforce.DIAGNOSTICS
+            + (("diagnostics/v_start",) if static.baseline else ())
         )
+        # the gradient-variance probe needs the baseline and a JAX environment
+        self.grad_var_every = grad_var_every if static.baseline and env is not None else 0
+        self.grad_var_episodes = grad_var_episodes
+        self.sparse_metrics = GRAD_VAR_METRICS if self.grad_var_every else ()
         buckets, b = [], 16
         while b < max_steps:
             buckets.append(b)
@@ -430,7 +452,7 @@ class ReinforceProgram:
             diverged=jnp.bool_(False),
             step_key=k_step,
             reset_key=k_reset,
-            log=_log_init(self.n_episodes, self.metric_names),
+            log=_log_init(self.n_episodes, self.metric_names, self.sparse_metrics),
         )
 
     def active(self, c: ReinforceCarry) -> jax.Array:
@@ -539,14 +561,14 @@ class ReinforceProgram:
         longest = jnp.max(jnp.where(active, length, 0))
         branch = jnp.searchsorted(jnp.asarray(self.buckets), longest)
         branches = [lambda a, t, h, n=n: self._update_all(a, t, h, n) for n in self.buckets]
-        agent_new, p_loss = jax.lax.switch(branch, branches, after.agent, trajs, hp)
+        agent_new, p_loss, diag = jax.lax.switch(branch, branches, after.agent, trajs, hp)
 
-        def finish(c, a_new, p_loss, length, v_loss_sum, traj, active):
+        def finish(c, a_new, p_loss, diag, length, v_loss_sum, traj, active):
             finite = jnp.isfinite(p_loss) & all_finite(a_new.policy_params)
             if self.static.baseline:
                 finite &= jnp.isfinite(v_loss_sum) & all_finite(a_new.value_params)
             ok = active & finite
-            metrics = {"losses/policy_loss": p_loss}
+            metrics = {"losses/policy_loss": p_loss, **diag}
             if self.static.baseline:
                 metrics["losses/value_loss"] = v_loss_sum / jnp.maximum(length, 1)
             log = _log_write(
@@ -566,12 +588,75 @@ class ReinforceProgram:
             )
             return new
 
-        done = jax.vmap(finish)(after, agent_new, p_loss, length, v_loss_sum, trajs, active)
+        done = jax.vmap(finish)(after, agent_new, p_loss, diag, length, v_loss_sum, trajs, active)
         # A diverged member keeps the state it had before the bad episode.
         newly_diverged = done.diverged & ~carry.diverged
-        return tree_select_members(
+        out = tree_select_members(
             active & ~newly_diverged, done, carry.replace(diverged=done.diverged)
         )
+        if not self.grad_var_every:
+            return out
+        # Members' rounds are synchronous, so one scalar predicate serves them all: a real
+        # branch, not a select of both, under the population-level loop.
+        k = self.grad_var_every
+        due = active & (out.episode > carry.episode) & (out.episode % k == 0)
+        return jax.lax.cond(jnp.any(due), lambda c: self.probe(c, due, hp), lambda c: c, out)
+
+    def probe(self, carry: ReinforceCarry, due: jax.Array, hp) -> ReinforceCarry:
+        """The gradient-variance measurement of ``reinforce.gradient_variances`` for the
+        members in ``due``: ``grad_var_episodes`` rollouts of each member's frozen policy
+        (their own random stream, so training draws exactly what it would without them),
+        written to the log at the episode just finished. Training state is untouched."""
+        static, env, T, K = self.static, self.env, self.max_steps, self.grad_var_episodes
+        M = carry.episode.shape[0]
+        keys = jax.vmap(lambda k, e: jax.random.split(jax.random.fold_in(k, 2**30 + e), K))(
+            carry.reset_key, carry.episode
+        )  # [M, K]
+        obs, env_state = jax.vmap(jax.vmap(env.reset))(keys)
+        traj0 = reinforce.Trajectory(
+            jnp.zeros((M, K, T, static.obs_dim), jnp.float32),
+            jnp.zeros((M, K, T), jnp.int32),
+            jnp.zeros((M, K, T), jnp.float32),
+            jnp.zeros((M, K, T), jnp.float32),
+        )
+        running0 = jnp.broadcast_to(due[:, None], (M, K))
+
+        def cond(s):
+            return (s[0] < T) & jnp.any(s[1])
+
+        def body(s):
+            t, running, obs, env_state, traj = s
+            ks = jax.vmap(jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, t))))(keys)
+            action = jax.vmap(
+                lambda a, o, k: jax.vmap(lambda o1, k1: reinforce.act(static, a, o1, k1))(o, k)
+            )(carry.agent, obs, ks[:, :, 0])
+            next_obs, env_state, reward, terminated = jax.vmap(jax.vmap(env.step))(
+                ks[:, :, 1], env_state, action
+            )
+            r = running.astype(jnp.float32)
+            traj = reinforce.Trajectory(
+                traj.obs.at[:, :, t].set(obs * r[..., None]),
+                traj.action.at[:, :, t].set(action * running),
+                traj.reward.at[:, :, t].set(reward * r),
+                traj.mask.at[:, :, t].set(r),
+            )
+            return t + 1, running & ~terminated, next_obs, env_state, traj
+
+        traj = jax.lax.while_loop(cond, body, (jnp.int32(0), running0, obs, env_state, traj0))[-1]
+        with_b, without = jax.vmap(lambda a, tr, g: reinforce.gradient_variances(static, a, tr, g))(
+            carry.agent, traj, hp.gamma
+        )
+        log = carry.log
+        i = jnp.maximum(carry.episode - 1, 0)
+
+        def put(arr, v):
+            rows = jnp.arange(M)
+            return arr.at[rows, i].set(jnp.where(due, v, arr[rows, i]))
+
+        metrics = dict(log.metrics)
+        metrics[GRAD_VAR_METRICS[0]] = put(metrics[GRAD_VAR_METRICS[0]], with_b)
+        metrics[GRAD_VAR_METRICS[1]] = put(metrics[GRAD_VAR_METRICS[1]], without)
+        return carry.replace(log=log._replace(metrics=metrics))
 
     def chunk(self, carry: ReinforceCarry, hp, budget: jax.Array) -> ReinforceCarry:
         """Advance by up to ``budget`` rounds (one episode per active member each)."""

@@ -1,0 +1,238 @@
+"""Compare finished runs of one task: the per-run metrics and, for every pair, a test.
+
+``rlsweep compare RUN_A RUN_B [...]`` and the report's verdicts on the seed's claims both
+use this module. It reads runs (``RunResult``, in memory or loaded from disk) and never
+trains. Seeds that diverged are left out of every statistic and named.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from itertools import combinations
+from typing import Any
+
+import numpy as np
+
+from rlsweep.analysis import stats
+from rlsweep.config import ConfigError
+from rlsweep.envs import task_info
+
+GRAD_VAR_KEYS = ("diagnostics/grad_var_baseline", "diagnostics/grad_var_no_baseline")
+
+
+@dataclass(frozen=True)
+class Metric:
+    key: str
+    title: str
+    higher_is_better: bool
+    word_better: str  # "higher", "lower", "earlier"
+    word_worse: str
+
+
+METRICS = {
+    "final": Metric("final", "final performance (mean return, last 100 episodes)", True,
+                    "higher final performance", "lower final performance"),
+    "regret": Metric("regret", "regret (sum of G_max - G_e over training)", False,
+                     "lower regret", "higher regret"),
+    "threshold": Metric("threshold", "episodes to the threshold (censored at the budget)",
+                        False, "reaches the threshold earlier", "reaches the threshold later"),
+    "instability": Metric("instability", "instability (RMS of returns around their "
+                          f"{stats.STABILITY_WINDOW}-episode moving average)", False,
+                          "learns more stably", "learns less stably"),
+}  # fmt: skip
+
+
+@dataclass
+class RunMetrics:
+    """Per-seed metrics of one run, over its non-diverged seeds."""
+
+    name: str
+    env: str
+    budget: int
+    seeds: list[int]  # the seeds the metrics are over
+    diverged: list[int]  # the seeds left out
+    n_last: int
+    window: int
+    threshold: float
+    final: np.ndarray
+    regret: np.ndarray | None
+    threshold_episodes: list[int | None]
+    instability: np.ndarray
+    iqm: float
+    grad_var_log_ratio: np.ndarray | None = None  # per seed, where the run measured it
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        n = len(self.seeds)
+        reached = [t for t in self.threshold_episodes if t is not None]
+
+        def ms(x):
+            if x is None or not len(x):
+                return None
+            return {
+                "mean": float(np.mean(x)),
+                "std_ddof1": float(np.std(x, ddof=1)) if len(x) > 1 else None,
+                "ci95_t": stats.mean_ci(x),
+            }
+
+        return {
+            "name": self.name,
+            "env": self.env,
+            "episodes": self.budget,
+            "seeds": self.seeds,
+            "diverged_seeds": self.diverged,
+            "final": ms(self.final),
+            "iqm_last": self.iqm,
+            "regret": ms(self.regret),
+            "threshold": {
+                "value": self.threshold,
+                "window": self.window,
+                "reached": len(reached),
+                "of": n,
+                "episodes": self.threshold_episodes,
+                "median_of_reached": float(np.median(reached)) if reached else None,
+            },
+            "instability": ms(self.instability),
+            "grad_var_log_ratio": ms(self.grad_var_log_ratio),
+        }
+
+
+def valid_seeds(run) -> np.ndarray:
+    """Seeds to use: not diverged, with every episode of the budget recorded."""
+    n = len(run.seeds)
+    ok = ~np.asarray(run.diverged, bool) if len(run.diverged) else np.ones(n, bool)
+    return ok & np.all(np.isfinite(run.returns), axis=1)
+
+
+def run_metrics(run, name: str | None = None) -> RunMetrics:
+    info = task_info(run.config.env)
+    ok = valid_seeds(run)
+    returns = np.asarray(run.returns, np.float64)[ok]
+    budget = run.config.episodes
+    n_last = min(100, budget)
+    window = min(100, budget)
+    gv = None
+    if all(k in run.metrics for k in GRAD_VAR_KEYS):
+        with_b, without = (np.asarray(run.metrics[k], np.float64)[ok] for k in GRAD_VAR_KEYS)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lr = np.log(with_b) - np.log(without)
+        lr = np.where(np.isfinite(lr), lr, np.nan)
+        if np.isfinite(lr).any(axis=1).all():
+            gv = np.nanmean(lr, axis=1)  # mean over the checkpoints of each seed
+    return RunMetrics(
+        name=name or (run.path.name if getattr(run, "path", None) else run.config.label),
+        env=run.config.env,
+        budget=budget,
+        seeds=[s for s, k in zip(run.seeds, ok) if k],
+        diverged=[s for s, k in zip(run.seeds, ok) if not k],
+        n_last=n_last,
+        window=window,
+        threshold=info.threshold,
+        final=stats.last_mean(returns, n_last) if len(returns) else np.zeros(0),
+        regret=stats.regret(returns, info.g_max) if info.g_max is not None else None,
+        threshold_episodes=[stats.threshold_episode(r, info.threshold, window) for r in returns],
+        instability=stats.instability(returns) if len(returns) else np.zeros(0),
+        iqm=stats.iqm(returns[:, -n_last:]) if len(returns) else math.nan,
+        grad_var_log_ratio=gv,
+    )
+
+
+def compare_pair(a: RunMetrics, b: RunMetrics, metric: str, *, rng: int = 0) -> stats.Test:
+    """The test of one metric between two runs. Positive direction: ``a`` is better."""
+    m = METRICS[metric]
+    if metric == "threshold":
+        t = stats.compare_censored(
+            a.threshold_episodes, b.threshold_episodes, a.budget, m.title, rng=rng
+        )
+        return t  # its estimate is P(a earlier): positive direction is already "a better"
+    x, y = getattr(a, metric), getattr(b, metric)
+    if x is None or y is None:
+        return stats.Test(m.title, "", (0, 0), math.nan, None, None, 0, "not defined here")
+    t = stats.compare_means(x, y, m.title, rng=rng)
+    if not m.higher_is_better:
+        t.direction = -t.direction
+    return t
+
+
+def reading(test: stats.Test, a: str, b: str, metric: str) -> str:
+    """The plain sentence for one test."""
+    m = METRICS[metric]
+    if test.note.startswith("too few") or test.p is None:
+        return test.note or "no test"
+    n = "/".join(str(k) for k in test.n)
+    if test.direction > 0:
+        return f"{a} {_verb(m.word_better)} than {b} (p = {test.p:.3g})"
+    if test.direction < 0:
+        return f"{a} {_verb(m.word_worse)} than {b} (p = {test.p:.3g})"
+    return f"no difference detected at {n} seeds (p = {test.p:.3g})"
+
+
+def _verb(phrase: str) -> str:
+    return phrase if phrase.startswith(("reaches", "learns")) else "has " + phrase
+
+
+def compare_runs(runs: list, names: list[str] | None = None) -> dict[str, Any]:
+    """Per-run metrics and every pairwise test of ``runs`` (one task). JSON-ready."""
+    if len(runs) < 2:
+        raise ConfigError("compare: give at least two runs")
+    envs = {r.config.env for r in runs}
+    if len(envs) > 1:
+        raise ConfigError(f"compare: runs of different tasks ({', '.join(sorted(envs))})")
+    names = names or [r.path.name if r.path else r.config.label for r in runs]
+    ms = [run_metrics(r, n) for r, n in zip(runs, names)]
+    budgets = {m.budget for m in ms}
+    if len(budgets) > 1:
+        raise ConfigError(
+            f"compare: runs of different episode budgets ({sorted(budgets)}); regret and "
+            "time to threshold are only comparable on the same budget"
+        )
+    pairs = []
+    for a, b in combinations(ms, 2):
+        tests = {}
+        for key in METRICS:
+            if key == "regret" and a.regret is None:
+                continue
+            t = compare_pair(a, b, key)
+            tests[key] = {**t.to_dict(), "reading": reading(t, a.name, b.name, key)}
+        pairs.append({"a": a.name, "b": b.name, "tests": tests})
+    return {"env": ms[0].env, "alpha": stats.ALPHA, "runs": [m.summary() for m in ms],
+            "pairs": pairs}  # fmt: skip
+
+
+def format_comparison(data: dict[str, Any]) -> str:
+    """The table ``rlsweep compare`` prints."""
+    lines = [f"task {data['env']}; intervals 95%, tests two-sided at {data['alpha']:g}", ""]
+
+    def f(x, fmt="{:.1f}"):
+        return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else fmt.format(x)
+
+    def ci(c, fmt="{:.1f}"):
+        return "" if not c else f" [{f(c[0], fmt)}, {f(c[1], fmt)}]"
+
+    head = f"{'run':<34} {'seeds':>5} {'final ± std':>16} {'regret ± std':>20} {'threshold':>12}"
+    lines += [head, "-" * len(head)]
+    for r in data["runs"]:
+        fin, reg, thr = r["final"] or {}, r["regret"] or {}, r["threshold"]
+        lines.append(
+            f"{r['name'][:34]:<34} {len(r['seeds']):>5} "
+            f"{f(fin.get('mean')) + ' ± ' + f(fin.get('std_ddof1')):>16} "
+            f"{f(reg.get('mean'), '{:,.0f}') + ' ± ' + f(reg.get('std_ddof1'), '{:,.0f}'):>20} "
+            f"{str(thr['reached']) + '/' + str(thr['of']) + ' reached':>12}"
+        )
+        if r["diverged_seeds"]:
+            lines.append(f"{'':<4}diverged seeds left out: {r['diverged_seeds']}")
+    for p in data["pairs"]:
+        lines += ["", f"{p['a']}  vs  {p['b']}"]
+        for key, t in p["tests"].items():
+            fmt = "{:.3f}" if key == "threshold" else "{:,.1f}"
+            est = f(t["estimate"], fmt) + ci(t["ci"], fmt)
+            lines.append(f"  {key:<12} {est:>28}  {t['reading']}")
+    lines += [
+        "",
+        "final, regret, instability: difference of means (first run minus second) with "
+        "Welch's t interval, p from an exact permutation test; threshold: P(first run "
+        "reaches it earlier), Gehan-Wilcoxon permutation test with unreached seeds "
+        "censored at the budget.",
+    ]
+    return "\n".join(lines)

@@ -1,0 +1,159 @@
+"""The report's verdicts on the seed's claims, on synthetic runs with a known truth: one
+case for each verdict, a diverged seed left out and named, and the same verdicts for a run
+in memory and the same run reloaded from disk."""
+
+import numpy as np
+import pytest
+
+from rlsweep.analysis.compare import compare_runs, format_comparison
+from rlsweep.analysis.report import check_claims
+from rlsweep.config import make_config
+from rlsweep.experiment import RunResult, load_run, save_run
+
+E = 500
+
+
+def _curve(rng, centre, g_min, g_max, n_seeds, noise=5.0):
+    e = np.arange(E)[None, :]
+    c = centre + rng.normal(0, 10, size=(n_seeds, 1))
+    g = g_min + (g_max - g_min) / (1 + np.exp(-(e - c) / 15))
+    return np.clip(g + rng.normal(0, noise, size=g.shape), g_min, g_max).round()
+
+
+def _run(config, returns, diverged_at=None, metrics=None):
+    n = returns.shape[0]
+    returns = returns.astype(np.float32).copy()
+    done = np.full(n, E)
+    diverged = np.zeros(n, bool)
+    for i, e in (diverged_at or {}).items():
+        returns[i, e:] = 0.0  # what the engine's log holds past a diverged member's end
+        done[i], diverged[i] = e, True
+    summary = {
+        "complete": True,
+        "per_seed": [
+            {"seed": s, "episodes_done": int(d), "diverged": bool(v)}
+            for s, d, v in zip(range(n), done, diverged)
+        ],
+    }
+    lengths = np.abs(returns).astype(np.int32)
+    return RunResult(
+        config=config.replace(seeds=n),
+        seeds=list(range(n)),
+        returns=returns,
+        lengths=lengths,
+        end_steps=np.cumsum(lengths, axis=1).astype(np.int32),
+        metrics=metrics or {},
+        params=[{} for _ in range(n)],
+        eval_returns=None,
+        summary=summary,
+        diverged=diverged,
+    )
+
+
+def _dqn_pair(rng, centre_max, centre_mean, n=5, env="CartPole-v1"):
+    lo, hi = (0, 500) if env == "CartPole-v1" else (-500, -80)
+    mk = lambda agg: make_config("dqn", aggregation=agg, env=env, episodes=E)  # noqa: E731
+    return {
+        "cartpole-dqn-max": _run(mk("max"), _curve(rng, centre_max, lo, hi, n)),
+        "cartpole-dqn-mean": _run(mk("mean"), _curve(rng, centre_mean, lo, hi, n)),
+    }
+
+
+def _verdicts(claims, claim_start):
+    return [c["verdict"] for c in claims if c["claim"].startswith(claim_start)]
+
+
+@pytest.mark.parametrize(
+    "centres, expected",
+    [
+        ((100, 400), ["supported", "supported"]),  # max learns 300 episodes sooner
+        ((400, 100), ["contradicted", "contradicted"]),  # mean learns sooner
+        ((200, 200), ["inconclusive", "inconclusive"]),  # the same distribution
+    ],
+)
+def test_each_verdict_of_the_convergence_claim(centres, expected):
+    rng = np.random.default_rng(0)
+    claims = check_claims(_dqn_pair(rng, *centres))
+    got = _verdicts(claims, "Max aggregation")
+    assert got == expected, [(c["metric"], c["p"], c["verdict"]) for c in claims]
+    assert [c["metric"].split(" ")[0] for c in claims] == ["episodes", "regret"]
+
+
+def test_too_few_seeds_is_said_not_a_degenerate_interval():
+    claims = check_claims(_dqn_pair(np.random.default_rng(1), 100, 400, n=3))
+    assert _verdicts(claims, "Max") == ["too few seeds (n=3)"] * 2
+    assert all(c["ci"] is None and c["p"] is None for c in claims)
+
+
+def test_diverged_seed_is_left_out_named_and_reload_gives_the_same_verdicts(tmp_path):
+    rng = np.random.default_rng(2)
+    runs = _dqn_pair(rng, 150, 350, n=6)
+    # seed 4 of mean diverged at episode 200: zeros in memory (0 would count as reaching
+    # any Acrobot threshold), NaN after reloading
+    mean = runs["cartpole-dqn-mean"]
+    runs["cartpole-dqn-mean"] = _run(mean.config, mean.returns, diverged_at={4: 200})
+    in_memory = check_claims(runs)
+    reloaded = {k: load_run(save_run(r, tmp_path / k, plot=False)) for k, r in runs.items()}
+    assert np.isnan(reloaded["cartpole-dqn-mean"].returns[4, 200:]).all()
+    from_disk = check_claims(reloaded)
+    for a, b in zip(in_memory, from_disk):
+        assert a["verdict"] == b["verdict"] and a["p"] == b["p"]
+        assert a["estimate"] == pytest.approx(b["estimate"])
+    assert in_memory[0]["n"] == [6, 5]
+    assert "seeds [4] diverged, left out" in in_memory[0]["detail"]
+
+
+def _reinforce_runs(rng, log_ratio, jumpy_none, n=5):
+    out = {}
+    for env, prefix, lo, hi in (("CartPole-v1", "cartpole", 0, 500),
+                                ("Acrobot-v1", "acrobot", -500, -80)):  # fmt: skip
+        cfg = make_config("reinforce", env=env, episodes=E)
+        none = _curve(rng, 250, lo, hi, n, noise=60.0 if jumpy_none else 5.0)
+        td0 = _curve(rng, 250, lo, hi, n, noise=5.0)
+        gv_with = np.full((n, E), np.nan, np.float32)
+        gv_without = np.full((n, E), np.nan, np.float32)
+        every = slice(49, E, 50)
+        base = rng.lognormal(3, 1, size=(n, 10))
+        r = log_ratio[env] + rng.normal(0, 0.1, size=(n, 10))
+        gv_without[:, every], gv_with[:, every] = base, base * np.exp(r)
+        metrics = {
+            "diagnostics/grad_var_baseline": gv_with,
+            "diagnostics/grad_var_no_baseline": gv_without,
+        }
+        out[f"{prefix}-reinforce"] = _run(cfg, none)
+        out[f"{prefix}-reinforce-td0"] = _run(cfg.replace(baseline="td0"), td0, metrics=metrics)
+    return out
+
+
+def test_baseline_claims_measure_gradient_variance_and_stability():
+    rng = np.random.default_rng(3)
+    runs = _reinforce_runs(rng, {"CartPole-v1": -0.2, "Acrobot-v1": -1.5}, jumpy_none=True)
+    claims = check_claims(runs)
+    assert _verdicts(claims, "The TD(0) baseline reduces") == ["supported", "supported"]
+    assert _verdicts(claims, "... and learns more stably") == ["supported", "supported"]
+    assert _verdicts(claims, "... most clearly") == ["supported"]
+    gv = [c for c in claims if c["claim"].startswith("The TD(0)")]
+    assert gv[1]["estimate"] == pytest.approx(-1.5, abs=0.1)  # the mean log ratio
+    # the baseline increases the variance, on CartPole-v1 more: contradicted, every row
+    runs = _reinforce_runs(rng, {"CartPole-v1": 1.0, "Acrobot-v1": 0.3}, jumpy_none=False)
+    claims = check_claims(runs)
+    assert _verdicts(claims, "The TD(0) baseline reduces") == ["contradicted"] * 2
+    assert _verdicts(claims, "... most clearly") == ["contradicted"]
+    assert _verdicts(claims, "... and learns more stably") == ["inconclusive"] * 2
+
+
+def test_compare_any_runs_and_its_readings():
+    rng = np.random.default_rng(4)
+    runs = _dqn_pair(rng, 100, 400)
+    data = compare_runs(list(runs.values()), ["max", "mean"])
+    tests = data["pairs"][0]["tests"]
+    assert tests["regret"]["reading"].startswith("max has lower regret than mean (p = ")
+    assert tests["threshold"]["reading"].startswith("max reaches the threshold earlier")
+    assert tests["final"]["ci"][0] > 0  # the difference max - mean lies above 0
+    assert data["runs"][0]["final"]["std_ddof1"] == pytest.approx(
+        np.std(runs["cartpole-dqn-max"].returns[:, -100:].mean(1), ddof=1), rel=1e-4
+    )
+    text = format_comparison(data)
+    assert "max has lower regret than mean" in text
+    same = compare_runs([runs["cartpole-dqn-max"], runs["cartpole-dqn-max"]], ["a", "b"])
+    assert "no difference detected at 5/5 seeds" in same["pairs"][0]["tests"]["regret"]["reading"]
