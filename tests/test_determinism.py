@@ -59,6 +59,13 @@ def test_same_config_and_seeds_give_bit_identical_runs_in_fresh_processes(case, 
     assert {"jax", "jaxlib", "flax", "optax", "gymnasium"} <= set(sa["versions"])
     assert sa["machine"]["backend"] == "cpu"
     assert sa["program"]["engine"] == ("host" if case.startswith("host") else "fused")
+    # which engine path produced it, and whether it promises population independence
+    host = case.startswith("host")
+    assert sa["program"]["engine_path"] == {
+        "path": "host" if host else "fused, members written out one by one",
+        "backend": "cpu",
+        "independent_of_population": not host,
+    }
     cfg = from_dict(load_toml(a / "config.toml"))
     assert cfg.config_hash() == sa["config_hash"]
     # and the returns are not trivially equal: the seeds differ from one another

@@ -131,3 +131,54 @@ def test_sharded_population_equals_one_program(algo, pad_to):
     np.testing.assert_array_equal(res.episodes_done, one.episodes_done)
     for a, b in zip(_leaves(res.params), _leaves(one.params)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+FULL = {
+    # the full 500-episode budget on small networks: long enough for the last-bit
+    # differences of a population-dependent computation to change actions (they did from
+    # episode ~110 for REINFORCE at H64 before members' samples and updates were
+    # written out one by one)
+    "reinforce": make_config(
+        "reinforce", hidden_dim=16, episodes=500, eval_episodes=0, lr_policy=3e-3
+    ),
+    "reinforce-td0": make_config(
+        "reinforce", baseline="td0", hidden_dim=16, episodes=500, eval_episodes=0,
+        lr_policy=3e-3, lr_value=3e-3, grad_var_every=0,
+    ),
+    "dqn": make_config(
+        "dqn", hidden_dim=16, batch_size=16, buffer_size=2000, episodes=500, max_steps=40,
+        eval_episodes=0, lr=3e-3, epsilon_decay=0.98,
+    ),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "name", ["reinforce", "reinforce-td0", pytest.param("dqn", marks=pytest.mark.slow)]
+)
+def test_a_seed_does_not_depend_on_its_population_over_the_full_budget(name):
+    """Seed 1 trained alone, as one of 3 members (one program), and as one of 12 members
+    over two shards (the CPU's threads): the same returns and lengths in every one of its
+    500 episodes, and the same final parameters (bit for bit for REINFORCE, whose members
+    are written out one by one; DQN's matching returns bound its parameters to float32
+    rounding)."""
+    from rlsweep.engine.population import ShardedPopulation
+
+    cfg = FULL[name]
+    other = cfg.replace(**({"lr": 1e-3} if name == "dqn" else {"lr_policy": 1e-2}))
+    alone = Population([cfg], [1]).run(chunk_seconds=2.0)
+    three = Population([cfg, cfg, other], [0, 1, 2]).run(chunk_seconds=2.0)
+    twelve = ShardedPopulation([other] + [cfg] * 11, [7] + list(range(11)), shards=2).run(
+        chunk_seconds=2.0
+    )
+    assert alone.complete and three.complete and twelve.complete
+    assert (alone.episodes_done == 500).all()
+    for res, i in ((three, 1), (twelve, 2)):
+        np.testing.assert_array_equal(res.returns[i], alone.returns[0])
+        np.testing.assert_array_equal(res.lengths[i], alone.lengths[0])
+        for a, b in zip(_leaves(res.member_params(i)), _leaves(alone.member_params(0))):
+            if name == "dqn":
+                np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+            else:
+                np.testing.assert_array_equal(a, b)
+    # and the seeds really differ from each other
+    assert not np.array_equal(three.returns[0], three.returns[1])

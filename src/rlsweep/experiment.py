@@ -224,6 +224,12 @@ def train_together(
         eval_all, eval_time = _evaluate(pop, res, max(c.eval_episodes for c in configs))
     wall = time.perf_counter() - t_start
     names = [default_run_name(c) for c in configs]
+    if engine == "host":
+        path = {"path": "host", "backend": "cpu", "independent_of_population": False}
+    else:
+        from rlsweep.engine.population import engine_path
+
+        path = engine_path(pop)
     results = []
     for k, (c, idx) in enumerate(zip(configs, slices)):
         ev = None
@@ -255,6 +261,7 @@ def train_together(
         r.summary["program"] = {
             "members": pop.size,
             "engine": engine,
+            "engine_path": path,
             "shards": res.extra.get("shards", 1),  # threads it ran in (a multi-core CPU)
             "runs": names,
             "shared_with": [n for j, n in enumerate(names) if j != k],

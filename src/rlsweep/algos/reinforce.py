@@ -75,7 +75,12 @@ def logits(static: ReinforceStatic, params, obs: jax.Array) -> jax.Array:
 
 def act(static: ReinforceStatic, state: ReinforceState, obs: jax.Array, key) -> jax.Array:
     """Sample a ~ pi(.|obs) for one observation [obs_dim]."""
-    return jax.random.categorical(key, logits(static, state.policy_params, obs)).astype(jnp.int32)
+    return sample(logits(static, state.policy_params, obs), key)
+
+
+def sample(logits_: jax.Array, key) -> jax.Array:
+    """a ~ Categorical(softmax(logits)) for one observation's logits [n_actions]."""
+    return jax.random.categorical(key, logits_).astype(jnp.int32)
 
 
 def greedy_action(static: ReinforceStatic, params, obs: jax.Array) -> jax.Array:

@@ -32,8 +32,10 @@ Random streams: member ``seed`` uses ``member_key(seed)`` split by
 ``rlsweep.engine.programs._keys`` exactly as in the fused engine (parameters, per-step
 keys ``fold_in(step_key, t)``); the environment is seeded once, at its first reset, with
 a 31-bit integer drawn from ``fold_in(reset_key, 0)`` (the key of the fused engine's first
-reset), and later resets continue Gymnasium's own generator. A run is reproducible and a
-seed's results do not depend on which other members share its population.
+reset), and later resets continue Gymnasium's own generator. A run is reproducible. A seed's
+random stream does not depend on which other members share its population, but the
+vmapped act and update calls may round differently for other population sizes
+(docs/algorithms.md, "What a seed's results depend on").
 """
 
 from __future__ import annotations

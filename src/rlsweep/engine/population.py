@@ -3,7 +3,8 @@
 A *member* is one (configuration, seed). Members that share every static field (see
 ``BaseConfig.static_key``) train in one compiled program, vmapped over the member axis,
 each with its own traced hyperparameters and its own random stream
-``fold_in(root, seed)``: a seed's results do not depend on what else is batched with it.
+``fold_in(root, seed)``. On a CPU, programs of up to ``UNROLL_MAX`` members compute each
+member exactly as it would be computed alone (``engine_path``).
 """
 
 from __future__ import annotations
@@ -316,6 +317,24 @@ def cpu_shards(members: int) -> int:
     except AttributeError:  # not Linux
         cores = os.cpu_count() or 1
     return max(1, min(cores, members))
+
+
+def engine_path(pop) -> dict:
+    """Which code path trains ``pop`` and what it promises (recorded in summary.json).
+
+    On a CPU, programs of up to ``UNROLL_MAX`` members write each member's update (and
+    REINFORCE's action samples) out one by one: a member computes exactly what it would
+    alone, so its results are bit-identical whatever its population (tested over the full
+    budget). Vmapped programs (GPUs, larger CPU programs) batch members into one kernel
+    whose rounding can depend on the batch; there a member's results are a draw from the
+    same distribution, not the same draw."""
+    parts = getattr(pop, "parts", [pop])
+    unrolled = all(unroll_members(p.padded_size) for p in parts)
+    return {
+        "path": "fused, members written out one by one" if unrolled else "fused, vmapped",
+        "backend": jax.default_backend(),
+        "independent_of_population": unrolled,
+    }
 
 
 def make_population(configs, seeds, pad_to: int | None = None):

@@ -387,9 +387,10 @@ def _masked_add(buf: dqn.Replay, t: dqn.Transition, valid) -> dqn.Replay:
 # a per-member mask: it lasts as long as the longest episode, shorter ones idle), with the
 # TD(0) value update inside every step, then ONE policy update per member from the padded
 # trajectory. The update is not under a per-step cond (which vmap would turn into
-# computing both branches every step); its cost per round is one batched backward pass, at
-# a padded length picked by a scalar ``lax.switch`` over power-of-two buckets so short
-# episodes do not pay for 500 steps.
+# computing both branches every step). It runs at a padded length picked by a
+# ``lax.switch`` over power-of-two buckets so short episodes do not pay for 500 steps: on a
+# CPU member by member, each at its own length's bucket (so what it computes does not
+# depend on the other members); vmapped elsewhere, at the longest active episode's.
 # ------------------------------------------------------------------------------------------
 
 
@@ -496,9 +497,7 @@ class ReinforceProgram:
             keys = jax.vmap(lambda k, n: jax.random.split(jax.random.fold_in(k, n)))(
                 carry.step_key, total
             )
-            action = jax.vmap(lambda a, o, k: reinforce.act(static, a, o, k))(
-                agent, obs, keys[:, 0]
-            )
+            action = self._act(agent, obs, keys[:, 0])
             next_obs, env_state, reward, terminated = jax.vmap(env.step)(
                 keys[:, 1], env_state, action
             )
@@ -548,6 +547,22 @@ class ReinforceProgram:
         length = total - carry.total_steps  # the steps each member ran in this episode
         return carry.replace(agent=agent, total_steps=total), traj, length, v_loss_sum
 
+    def _act(self, agents, obs, keys):
+        """Every member's action. The logits are vmapped; the sample is drawn member by
+        member on a CPU (``unroll``): it is a Gumbel draw, ``log(-log(u))``, and XLA's CPU
+        code for a transcendental over an array of M elements rounds some elements
+        differently for different M, so one vmapped draw would make a member's actions
+        depend on its population's size. The logits' matrix products do not."""
+        static = self.static
+        if not self.unroll(obs.shape[0]):
+            return jax.vmap(lambda a, o, k: reinforce.act(static, a, o, k))(agents, obs, keys)
+        logits = jax.vmap(lambda a, o: reinforce.logits(static, a.policy_params, o))(agents, obs)
+        return jnp.stack([reinforce.sample(logits[i], keys[i]) for i in range(obs.shape[0])])
+
+    @staticmethod
+    def unroll(n: int) -> bool:
+        return unroll_members(n)
+
     def _update_all(self, agents, trajs, hp, n: int):
         """Policy update of every member on the first ``n`` (static) steps."""
         short = jax.tree.map(lambda x: x[:, :n], trajs)
@@ -555,13 +570,40 @@ class ReinforceProgram:
             agents, short, hp
         )
 
-    def round(self, carry: ReinforceCarry, hp) -> ReinforceCarry:
-        active = jax.vmap(self.active)(carry)
-        after, trajs, length, v_loss_sum = self.run_episodes(carry, hp)
+    def _update_one(self, agent, traj, hp, length):
+        """One member's policy update, padded to its own length's bucket: what it computes
+        does not depend on the other members' episodes."""
+        branch = jnp.searchsorted(jnp.asarray(self.buckets), length)
+
+        def at(n):
+            return lambda a, t, h: reinforce.policy_update(
+                self.static, a, jax.tree.map(lambda x: x[:n], t), h
+            )
+
+        return jax.lax.switch(branch, [at(n) for n in self.buckets], agent, traj, hp)
+
+    def _update(self, agents, trajs, hp, length, active):
+        """Every member's policy update: member by member at its own bucket on a CPU
+        (``unroll``), else vmapped at the bucket of the longest active episode."""
+        m = length.shape[0]
+        if self.unroll(m):
+            outs = [
+                self._update_one(
+                    *(jax.tree.map(lambda x, i=i: x[i], t) for t in (agents, trajs, hp)),
+                    length[i],
+                )
+                for i in range(m)
+            ]
+            return jax.tree.map(lambda *xs: jnp.stack(xs), *outs)
         longest = jnp.max(jnp.where(active, length, 0))
         branch = jnp.searchsorted(jnp.asarray(self.buckets), longest)
         branches = [lambda a, t, h, n=n: self._update_all(a, t, h, n) for n in self.buckets]
-        agent_new, p_loss, diag = jax.lax.switch(branch, branches, after.agent, trajs, hp)
+        return jax.lax.switch(branch, branches, agents, trajs, hp)
+
+    def round(self, carry: ReinforceCarry, hp) -> ReinforceCarry:
+        active = jax.vmap(self.active)(carry)
+        after, trajs, length, v_loss_sum = self.run_episodes(carry, hp)
+        agent_new, p_loss, diag = self._update(after.agent, trajs, hp, length, active)
 
         def finish(c, a_new, p_loss, diag, length, v_loss_sum, traj, active):
             finite = jnp.isfinite(p_loss) & all_finite(a_new.policy_params)
