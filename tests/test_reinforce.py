@@ -274,3 +274,47 @@ def test_gradient_variance_probe_changes_no_training_result():
         assert measured[:, [3, 7, 11]].all() and measured.sum() == 6, v
         assert (v[measured] > 0).all()
     assert "diagnostics/grad_var_baseline" not in off.metrics
+
+
+@pytest.mark.parametrize("backend", ["fused", "host"])
+def test_td0_truncation_zero_stops_the_bootstrap_at_the_time_limit(backend):
+    """``td0_truncation = "zero"`` (the seed listing's TD(0) target): on a task that is
+    never terminated, only truncated, the value of the last state before the limit is
+    fitted to r alone, not r + gamma V(s_T). With the default it bootstraps."""
+    from rlsweep.config import make_config as mk
+    from rlsweep.engine.population import program_for
+    from rlsweep.envs import make_jax_env
+
+    env = make_jax_env("CartPole-v1")
+    vals = {}
+    for mode in ("bootstrap", "zero"):
+        cfg = mk("reinforce", baseline="td0", hidden_dim=16, max_steps=5, episodes=1,
+                 td0_truncation=mode)  # fmt: skip
+        prog = program_for(cfg, env, env.obs_dim, env.n_actions, env.time_limit)
+        assert prog.static.zero_at_truncation == (mode == "zero")
+        vals[mode] = prog
+    # the engines pass "terminated" at the limit: check the TD target it implies
+    state = reinforce.init(jax.random.PRNGKey(0), vals["zero"].static)
+    hp = reinforce.ReinforceHyper(jnp.float32(1e-3), jnp.float32(0.5), jnp.float32(0.9))
+    obs, nxt = jnp.ones(4) * 0.1, jnp.ones(4) * 0.2
+    v_next = float(reinforce.value(vals["zero"].static, state.value_params, nxt))
+    v_now = float(reinforce.value(vals["zero"].static, state.value_params, obs))
+    _, loss_zero = reinforce.td0_update(vals["zero"].static, state, obs, 1.0, nxt, 1.0, hp)
+    _, loss_boot = reinforce.td0_update(vals["zero"].static, state, obs, 1.0, nxt, 0.0, hp)
+    np.testing.assert_allclose(float(loss_zero), (v_now - 1.0) ** 2, rtol=1e-5)
+    np.testing.assert_allclose(float(loss_boot), (v_now - 1.0 - 0.9 * v_next) ** 2, rtol=1e-5)
+    # and both engines train with it: the value losses of the two modes differ
+    runs = {}
+    for mode in ("bootstrap", "zero"):
+        cfg = mk("reinforce", baseline="td0", hidden_dim=16, max_steps=8, episodes=6,
+                 eval_episodes=0, td0_truncation=mode, backend=backend, lr_value=0.05)  # fmt: skip
+        if backend == "host":
+            from rlsweep.engine.host import HostPopulation
+
+            runs[mode] = HostPopulation([cfg], [0]).run()
+        else:
+            runs[mode] = Population([cfg], [0]).run()
+    a, b = (runs[m].metrics["losses/value_loss"] for m in ("bootstrap", "zero"))
+    # the same episodes (the value network does not act), different value targets
+    np.testing.assert_array_equal(runs["bootstrap"].lengths, runs["zero"].lengths)
+    assert not np.array_equal(a, b)

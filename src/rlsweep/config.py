@@ -209,6 +209,13 @@ class ReinforceConfig(BaseConfig):
     lr_value: float = _f(
         1e-3, "traced", "Adam learning rate of the value baseline", low=0.0, low_open=True
     )
+    td0_truncation: str = _f(
+        "bootstrap",
+        "static",
+        "TD(0) target at the time limit: bootstrap from V(s_T) (SPEC) or zero it, as the "
+        "seed report's listing does",
+        choices=("bootstrap", "zero"),
+    )
     grad_var_every: int = _f(
         50,
         "static",

@@ -318,12 +318,13 @@ def summarise(
             row["diverged_at_episode"] = int(episodes_done[i]) + 1
         if r.eval_returns is not None:
             row["eval_mean_return"] = float(r.eval_returns[i].mean())
-            row["eval_std_return"] = float(r.eval_returns[i].std())
+            row["eval_std_return"] = _std(r.eval_returns[i])
         per_seed.append(row)
     ok = ~r.diverged  # statistics across seeds leave diverged seeds out, and say so
     env_steps = int(np.sum(total_steps))
     summary: dict[str, Any] = {
         "rlsweep_summary_version": 1,
+        "std_ddof": 1,  # every std below is the sample std (ddof=1)
         "config_hash": cfg.config_hash(),
         "algo": cfg.algo,
         "env": cfg.env,
@@ -346,7 +347,7 @@ def summarise(
             "episodes_per_seed": int(r.eval_returns.shape[1]),
             "env": "gymnasium.make",
             "mean_return": float(r.eval_returns[ok].mean()) if ok.any() else None,
-            "std_return": float(r.eval_returns[ok].std()) if ok.any() else None,
+            "std_return": _std(r.eval_returns[ok].ravel()) if ok.any() else None,
         },
         "env_steps": env_steps,
         "wall_time_s": wall_time,
@@ -365,7 +366,8 @@ def _mean(x: np.ndarray) -> float | None:
 
 
 def _std(x: np.ndarray) -> float | None:
-    return float(np.std(x)) if len(x) else None
+    """Sample std across seeds (ddof=1); 0 for one seed."""
+    return float(np.std(x, ddof=1)) if len(x) > 1 else (0.0 if len(x) else None)
 
 
 # ------------------------------------------------------------------------------------------

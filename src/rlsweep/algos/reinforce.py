@@ -27,6 +27,7 @@ class ReinforceStatic:
     n_actions: int
     hidden_dim: int
     baseline: bool  # True: TD(0) value baseline
+    zero_at_truncation: bool = False  # TD(0) target r at the time limit (the seed listing's)
 
     @property
     def policy(self):
@@ -104,7 +105,9 @@ def td0_update(
     """TD(0) on one transition: target ``r + gamma V(s') (1 - terminated)``, squared error.
 
     ``next_obs`` is the true next observation; truncation is not termination, so it
-    bootstraps (the seed's listing zeroes it there; see docs/algorithms.md). Where
+    bootstraps (the seed's listing zeroes it there, which the engines do for
+    ``static.zero_at_truncation`` by passing ``terminated`` true at the time limit; see
+    docs/algorithms.md). Where
     ``applied`` is False the value network and its Adam state are left as they were.
     """
     v_next = value(static, state.value_params, next_obs)

@@ -348,8 +348,9 @@ class HostPopulation:
         state.traj_action[idx, t] = actions[idx]
         state.traj_reward[idx, t] = reward[idx]
         if static.baseline:  # TD(0) on this single transition, after every step
+            stop = ended.astype(np.float32) if static.zero_at_truncation else terminated
             vstate, v_loss = _rf_functions(static)[1](
-                _rf_value(state.agents), state.obs, reward, next_obs, terminated, active, self.hp
+                _rf_value(state.agents), state.obs, reward, next_obs, stop, active, self.hp
             )
             state.agents = state.agents.replace(
                 value_params=vstate.value_params, value_opt=vstate.value_opt

@@ -46,7 +46,11 @@ def program_for(cfg: BaseConfig, env, obs_dim: int, n_actions: int, time_limit: 
         return DQNProgram(env, static, cfg.episodes, max_steps)
     if isinstance(cfg, ReinforceConfig):
         static = reinforce.ReinforceStatic(
-            obs_dim, n_actions, cfg.hidden_dim, cfg.baseline == "td0"
+            obs_dim,
+            n_actions,
+            cfg.hidden_dim,
+            cfg.baseline == "td0",
+            cfg.td0_truncation == "zero",
         )
         return ReinforceProgram(
             env, static, cfg.episodes, max_steps, cfg.grad_var_every, cfg.grad_var_episodes

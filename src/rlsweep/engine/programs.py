@@ -513,11 +513,13 @@ class ReinforceProgram:
                 row(traj.mask, jnp.ones((M,), jnp.float32)),
             )
             if static.baseline:  # TD(0) on this single transition, after every step
+                # the seed listing's variant also stops the bootstrap at the time limit
+                stop = terminated | (t + 1 >= T) if static.zero_at_truncation else terminated
                 agent, v_loss = jax.vmap(
                     lambda a, o, r, n, d, h, u: reinforce.td0_update(
                         static, a, o, r, n, d, h, applied=u
                     )
-                )(agent, obs, reward, next_obs, terminated.astype(jnp.float32), hp, running)
+                )(agent, obs, reward, next_obs, stop.astype(jnp.float32), hp, running)
                 v_loss_sum = v_loss_sum + jnp.where(running, v_loss, 0.0)
             step = running.astype(jnp.int32)
             done = terminated | (t + 1 >= T)
