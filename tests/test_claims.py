@@ -2,6 +2,8 @@
 case for each verdict, a diverged seed left out and named, and the same verdicts for a run
 in memory and the same run reloaded from disk."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -157,3 +159,29 @@ def test_compare_any_runs_and_its_readings():
     assert "max has lower regret than mean" in text
     same = compare_runs([runs["cartpole-dqn-max"], runs["cartpole-dqn-max"]], ["a", "b"])
     assert "no difference detected at 5/5 seeds" in same["pairs"][0]["tests"]["regret"]["reading"]
+
+
+def test_compare_command(tmp_path, capsys):
+    from rlsweep.cli import main
+
+    rng = np.random.default_rng(6)
+    runs = _dqn_pair(rng, 100, 400)
+    a = save_run(runs["cartpole-dqn-max"], tmp_path / "a", plot=False)
+    b = save_run(runs["cartpole-dqn-mean"], tmp_path / "b", plot=False)
+    assert main(["compare", str(a), str(b), "--names", "max", "mean"]) == 0
+    out = capsys.readouterr().out
+    assert "max has lower regret than mean (p = " in out
+    assert main(["compare", str(a), str(b), "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["pairs"][0]["tests"]["regret"]["direction"] == 1
+    # another task, one run, a missing folder, a name count that does not fit: one line each
+    other = runs["cartpole-dqn-mean"]
+    c = save_run(_run(other.config.replace(env="Acrobot-v1"), other.returns - 500), tmp_path / "c",
+                 plot=False)  # fmt: skip
+    for argv in (
+        [str(a), str(c)], [str(a)], [str(a), str(tmp_path / "none")],
+        [str(a), str(b), "--names", "x"],
+    ):  # fmt: skip
+        assert main(["compare", *argv]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("rlsweep: error:") and "\n" not in err, err

@@ -227,12 +227,13 @@ def format_comparison(data: dict[str, Any]) -> str:
         for key, t in p["tests"].items():
             fmt = "{:.3f}" if key == "threshold" else "{:,.1f}"
             est = f(t["estimate"], fmt) + ci(t["ci"], fmt)
-            lines.append(f"  {key:<12} {est:>28}  {t['reading']}")
+            lines.append(f"  {key:<12} {est:>34}  {t['reading']}")
     lines += [
         "",
-        "final, regret, instability: difference of means (first run minus second) with "
-        "Welch's t interval, p from an exact permutation test; threshold: P(first run "
-        "reaches it earlier), Gehan-Wilcoxon permutation test with unreached seeds "
-        "censored at the budget.",
+        "final, regret, instability: difference of means (first run minus second), its 95% "
+        "interval (the shifts the test does not reject), p from a permutation test of "
+        "Welch's t (exact up to 50,000 relabellings, else 9,999 random ones); threshold: "
+        "P(first run reaches it earlier), Gehan-Wilcoxon permutation test, unreached seeds "
+        "censored at the budget. docs/statistics.md explains each.",
     ]
     return "\n".join(lines)

@@ -554,7 +554,7 @@ def render_html(
         seeds = " vs ".join(str(k) for k in c["n"])
         parts.append(
             f"<tr><td>{e(c['claim'])}</td><td>{e(c['env'])}</td>"
-            f"<td>{e(c['metric'])}<div class='small'>{e(c['test'])}</div>"
+            f"<td>{e(c['metric'])}<div class='small'><i>Test: {e(c['test'])}.</i></div>"
             f"<div class='small'>{e(c['detail'])}</div></td><td class='n'>{seeds}</td>"
             f"<td class='n'>{val}</td><td class='n'>{_num(c['p'], '{:.3g}')}</td>"
             f"<td><span class='badge {cls}'>{e(c['verdict'])}</span></td></tr>"
