@@ -132,22 +132,37 @@ def discounted_returns(rewards: jax.Array, gamma) -> jax.Array:
     return returns
 
 
+def masked_moments(x: jax.Array, mask: jax.Array):
+    """``(n, mean, var)`` of ``x`` over the masked steps, var unbiased (ddof=1)."""
+    n = mask.sum()
+    mean = (x * mask).sum() / jnp.maximum(n, 1.0)
+    var = (((x - mean) * mask) ** 2).sum() / jnp.maximum(n - 1.0, 1.0)
+    return n, mean, var
+
+
 def standardise(adv: jax.Array, mask: jax.Array) -> jax.Array:
     """``(adv - mean) / (std + 1e-8)`` over the masked steps, unbiased std (ddof=1),
     applied only when the episode has more than one step."""
-    n = mask.sum()
-    mean = (adv * mask).sum() / jnp.maximum(n, 1.0)
-    var = (((adv - mean) * mask) ** 2).sum() / jnp.maximum(n - 1.0, 1.0)
+    n, mean, var = masked_moments(adv, mask)
     normed = (adv - mean) / (jnp.sqrt(var) + ADV_EPS)
     return jnp.where(n > 1, normed, adv) * mask
 
 
-def advantages(static: ReinforceStatic, state: ReinforceState, traj: Trajectory, gamma):
+def raw_advantages(static: ReinforceStatic, value_params, traj: Trajectory, gamma):
+    """``(adv, G, V)`` before standardisation: ``adv = G_t - V(s_t)`` with V held fixed,
+    or ``G_t`` (and V None) when ``value_params`` is None."""
     returns = discounted_returns(traj.reward * traj.mask, gamma)
-    adv = returns
-    if static.baseline:
-        adv = returns - jax.lax.stop_gradient(value(static, state.value_params, traj.obs))
-    return standardise(adv, traj.mask), returns
+    if value_params is None:
+        return returns, returns, None
+    v = jax.lax.stop_gradient(value(static, value_params, traj.obs))
+    return returns - v, returns, v
+
+
+def advantages(static: ReinforceStatic, state: ReinforceState, traj: Trajectory, gamma):
+    raw, returns, _ = raw_advantages(
+        static, state.value_params if static.baseline else None, traj, gamma
+    )
+    return standardise(raw, traj.mask), returns
 
 
 def policy_loss(static: ReinforceStatic, params, traj: Trajectory, adv: jax.Array):
@@ -163,11 +178,9 @@ def policy_update(
     the advantages' mean and std (ddof=1) before standardisation, the policy's mean
     entropy over the episode, the gradient's global L2 norm and, with the baseline,
     ``V(s_0)``."""
-    returns = discounted_returns(traj.reward * traj.mask, hp.gamma)
-    raw = returns
-    if static.baseline:
-        v = jax.lax.stop_gradient(value(static, state.value_params, traj.obs))
-        raw = returns - v
+    raw, _, v = raw_advantages(
+        static, state.value_params if static.baseline else None, traj, hp.gamma
+    )
     adv = standardise(raw, traj.mask)
     loss, grads = jax.value_and_grad(policy_loss, argnums=1)(static, state.policy_params, traj, adv)
     pi, pi_opt = adam_step(state.policy_params, state.policy_opt, grads, hp.lr_policy)
@@ -186,9 +199,7 @@ DIAGNOSTICS = (
 
 
 def episode_diagnostics(static, params, traj: Trajectory, raw_adv, grads) -> dict:
-    n = traj.mask.sum()
-    mean = (raw_adv * traj.mask).sum() / jnp.maximum(n, 1.0)
-    var = (((raw_adv - mean) * traj.mask) ** 2).sum() / jnp.maximum(n - 1.0, 1.0)
+    n, mean, var = masked_moments(raw_adv, traj.mask)
     logp = jax.nn.log_softmax(logits(static, params, traj.obs))
     entropy = (-(jnp.exp(logp) * logp).sum(-1) * traj.mask).sum() / jnp.maximum(n, 1.0)
     norm = jnp.sqrt(sum(jnp.sum(g * g) for g in jax.tree.leaves(grads)))
@@ -208,11 +219,9 @@ def gradient_variances(static: ReinforceStatic, state: ReinforceState, trajs: Tr
     comparison isolates what subtracting ``V(s_t)`` changes."""
 
     def grad_of(traj, with_baseline: bool):
-        returns = discounted_returns(traj.reward * traj.mask, gamma)
-        raw = returns
-        if with_baseline:
-            raw = returns - value(static, state.value_params, traj.obs)
-        adv = jax.lax.stop_gradient(standardise(raw, traj.mask))
+        v_params = state.value_params if with_baseline else None
+        raw, _, _ = raw_advantages(static, v_params, traj, gamma)
+        adv = standardise(raw, traj.mask)
         g = jax.grad(policy_loss, argnums=1)(static, state.policy_params, traj, adv)
         return jnp.concatenate([x.ravel() for x in jax.tree.leaves(g)])
 

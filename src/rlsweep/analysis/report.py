@@ -140,13 +140,6 @@ def run_report(
 # ------------------------------------------------------------------------------------------
 
 
-def threshold_episodes(run) -> tuple[list[int | None], int]:
-    """Per seed: first episode whose 100-episode moving average reaches the threshold."""
-    info = task_info(run.config.env)
-    window = min(100, run.config.episodes)
-    return [stats.threshold_episode(r, info.threshold, window) for r in run.returns], window
-
-
 def experiment_row(name: str, run) -> dict[str, Any]:
     """The numbers of one results-table row (diverged seeds left out and named)."""
     m = compare.run_metrics(run, name)

@@ -512,9 +512,10 @@ class ReinforceProgram:
                 row(traj.reward, reward),
                 row(traj.mask, jnp.ones((M,), jnp.float32)),
             )
+            done = terminated | (t + 1 >= T)
             if static.baseline:  # TD(0) on this single transition, after every step
                 # the seed listing's variant also stops the bootstrap at the time limit
-                stop = terminated | (t + 1 >= T) if static.zero_at_truncation else terminated
+                stop = done if static.zero_at_truncation else terminated
                 agent, v_loss = jax.vmap(
                     lambda a, o, r, n, d, h, u: reinforce.td0_update(
                         static, a, o, r, n, d, h, applied=u
@@ -522,7 +523,6 @@ class ReinforceProgram:
                 )(agent, obs, reward, next_obs, stop.astype(jnp.float32), hp, running)
                 v_loss_sum = v_loss_sum + jnp.where(running, v_loss, 0.0)
             step = running.astype(jnp.int32)
-            done = terminated | (t + 1 >= T)
             return (
                 t + 1,
                 running & ~done,
@@ -551,19 +551,15 @@ class ReinforceProgram:
 
     def _act(self, agents, obs, keys):
         """Every member's action. The logits are vmapped; the sample is drawn member by
-        member on a CPU (``unroll``): it is a Gumbel draw, ``log(-log(u))``, and XLA's CPU
+        member on a CPU (``unroll_members``): it is a Gumbel draw, ``log(-log(u))``, and XLA's CPU
         code for a transcendental over an array of M elements rounds some elements
         differently for different M, so one vmapped draw would make a member's actions
         depend on its population's size. The logits' matrix products do not."""
         static = self.static
-        if not self.unroll(obs.shape[0]):
+        if not unroll_members(obs.shape[0]):
             return jax.vmap(lambda a, o, k: reinforce.act(static, a, o, k))(agents, obs, keys)
         logits = jax.vmap(lambda a, o: reinforce.logits(static, a.policy_params, o))(agents, obs)
         return jnp.stack([reinforce.sample(logits[i], keys[i]) for i in range(obs.shape[0])])
-
-    @staticmethod
-    def unroll(n: int) -> bool:
-        return unroll_members(n)
 
     def _update_all(self, agents, trajs, hp, n: int):
         """Policy update of every member on the first ``n`` (static) steps."""
@@ -586,9 +582,9 @@ class ReinforceProgram:
 
     def _update(self, agents, trajs, hp, length, active):
         """Every member's policy update: member by member at its own bucket on a CPU
-        (``unroll``), else vmapped at the bucket of the longest active episode."""
+        (``unroll_members``), else vmapped at the bucket of the longest active episode."""
         m = length.shape[0]
-        if self.unroll(m):
+        if unroll_members(m):
             outs = [
                 self._update_one(
                     *(jax.tree.map(lambda x, i=i: x[i], t) for t in (agents, trajs, hp)),
@@ -698,8 +694,8 @@ class ReinforceProgram:
             return arr.at[rows, i].set(jnp.where(due, v, arr[rows, i]))
 
         metrics = dict(log.metrics)
-        metrics[GRAD_VAR_METRICS[0]] = put(metrics[GRAD_VAR_METRICS[0]], with_b)
-        metrics[GRAD_VAR_METRICS[1]] = put(metrics[GRAD_VAR_METRICS[1]], without)
+        for k, v in zip(GRAD_VAR_METRICS, (with_b, without)):
+            metrics[k] = put(metrics[k], v)
         return carry.replace(log=log._replace(metrics=metrics))
 
     def chunk(self, carry: ReinforceCarry, hp, budget: jax.Array) -> ReinforceCarry:
