@@ -110,7 +110,7 @@ class _StopFlag:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from rlsweep.experiment import default_run_name, run_experiment
+    from rlsweep.experiment import default_run_name, efficiency_line, run_experiment
 
     cfg = _config_from_args(args)
     out = Path(args.out) if args.out else Path("runs") / default_run_name(cfg)
@@ -148,6 +148,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             f"  {s['env_steps']:,} env steps in {s['train_time_s']:.1f} s "
             f"({s['env_steps_per_s']:,.0f} steps/s; compile {s['compile_time_s']:.1f} s)"
         )
+    if line := efficiency_line(s):
+        print(f"  {line}")
     return 0 if result.complete else 130
 
 

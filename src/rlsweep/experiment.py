@@ -267,9 +267,24 @@ def train_together(
             "shared_with": [n for j, n in enumerate(names) if j != k],
             "env_steps": program_steps,
             "env_steps_per_s": program_steps / res.train_time_s if res.train_time_s else None,
+            # what the program computed beside what its members needed (DQN; see
+            # docs/scaling.md, "Members that finish early")
+            "efficiency": res.extra.get("efficiency"),
         }
         results.append(r)
     return results
+
+
+def efficiency_line(summary: dict) -> str | None:
+    """One line on what a run's program computed, or None where it is not measured."""
+    e = (summary.get("program") or {}).get("efficiency")
+    if not e or e.get("population_efficiency") is None:
+        return None
+    return (
+        f"population efficiency {e['population_efficiency']:.0%} (useful / computed "
+        f"member-steps), core utilisation {e['core_utilisation']:.0%}, "
+        f"{e['members_moved']} member move(s) between shards"
+    )
 
 
 def _evaluate(pop, res, episodes: int) -> tuple[np.ndarray | None, float]:

@@ -11,7 +11,8 @@ from rlsweep.engine.population import ChunkInfo
 
 
 class ProgressBar:
-    """Episodes done (all seeds), mean recent return and environment steps per second."""
+    """Episodes done (all seeds), mean recent return, environment steps per second and the
+    time left (``remaining_seconds``)."""
 
     def __init__(
         self, total_episodes: int, description: str, enabled: bool = True, recent: int = 10
@@ -19,6 +20,7 @@ class ProgressBar:
         from tqdm.auto import tqdm
 
         self.recent = recent
+        self.history: list[tuple[float, int, int]] = []  # (elapsed, steps, active members)
         self.bar = tqdm(
             total=total_episodes,
             desc=description,
@@ -27,7 +29,7 @@ class ProgressBar:
             dynamic_ncols=True,
             file=sys.stderr,
             bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} ep "
-            "[{elapsed}<{remaining}{postfix}]",
+            "[{elapsed}{postfix}]",
         )
 
     def __call__(self, info: ChunkInfo) -> None:
@@ -38,12 +40,49 @@ class ProgressBar:
             if k > 0
         ]
         sps = info.total_steps.sum() / max(info.elapsed_s, 1e-9)
+        left = self.remaining_seconds(info)
+        eta = "<?" if left is None else "<" + _clock(left)
         post = f"return={np.mean(recent):.1f}" if recent else "return=–"
-        self.bar.set_postfix_str(f"{post}, {sps:,.0f} steps/s", refresh=False)
+        self.bar.set_postfix_str(f"{eta}, {post}, {sps:,.0f} steps/s", refresh=False)
         self.bar.update(done - self.bar.n)
+
+    def remaining_seconds(self, info: ChunkInfo, window_s: float = 30.0) -> float | None:
+        """Time left, from the members' remaining steps rather than episodes: a member's
+        remaining episodes times the mean length of its last ``recent`` ones, run at the
+        rate (member-steps per second per busy core) of the last ``window_s`` seconds.
+        Members run side by side on ``info.shards`` cores, one member on one core at a
+        time, so the time left is the larger of the total over all cores and the longest
+        single member's remaining steps."""
+        steps = int(info.total_steps.sum())
+        n_episodes = info.returns.shape[1]
+        active = (info.episodes_done < n_episodes) & ~info.diverged
+        self.history.append((info.elapsed_s, steps, int(active.sum())))
+        past = [h for h in self.history if info.elapsed_s - h[0] >= window_s]
+        t0, s0, a0 = past[-1] if past else self.history[0]
+        if info.elapsed_s <= t0 or steps <= s0:
+            return None
+        busy = max(1, min(info.shards, a0))
+        per_core = (steps - s0) / (info.elapsed_s - t0) / busy
+        remaining = []
+        for m in np.flatnonzero(active):
+            k = int(info.episodes_done[m])
+            if k == 0:
+                return None  # no episode yet to say how long they are
+            mean_len = info.lengths[m, max(0, k - self.recent) : k].mean()
+            remaining.append((n_episodes - k) * mean_len)
+        if not remaining:
+            return 0.0
+        remaining = np.asarray(remaining)
+        return float(max(remaining.sum() / info.shards, remaining.max()) / per_core)
 
     def close(self) -> None:
         self.bar.close()
+
+
+def _clock(seconds: float) -> str:
+    m, s = divmod(int(round(seconds)), 60)
+    h, m = divmod(m, 60)
+    return f"{h}:{m:02d}:{s:02d}" if h else f"{m:02d}:{s:02d}"
 
 
 class TensorBoardLogger:

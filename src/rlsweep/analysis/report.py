@@ -91,6 +91,7 @@ def run_report(
     stopped before every run finished (finished runs are kept; rerun to resume)."""
     from rlsweep.experiment import (
         default_run_name,
+        efficiency_line,
         group_by_program,
         is_finished_run,
         load_run,
@@ -123,6 +124,12 @@ def run_report(
             save_run(r, runs_dir / default_run_name(ex.config), plot=r.complete)
             if r.complete:
                 runs[ex.name] = r
+        prog = results[0].summary.get("program", {})
+        line = efficiency_line(results[0].summary)
+        log(
+            f"  {' + '.join(prog.get('runs', []))}: {prog.get('env_steps', 0):,} env steps "
+            f"in {results[0].summary.get('train_time_s', 0):.0f} s" + (f"; {line}" if line else "")
+        )
         if not all(r.complete for r in results):
             return None
         if should_stop is not None and should_stop():

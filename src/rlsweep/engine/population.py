@@ -75,6 +75,7 @@ class ChunkInfo:
     metrics: dict[str, np.ndarray]
     diverged: np.ndarray  # [M] bool
     elapsed_s: float  # training wall time so far (compilation excluded)
+    shards: int = 1  # programs running side by side (cores busy at once, at most)
 
 
 @dataclass
@@ -219,19 +220,31 @@ class Population:
         return self._chunk(carry, self.hp, jnp.int32(budget))
 
     def view(self, carry, elapsed: float) -> ChunkInfo:
-        n = self.size
+        return _take(self.slot_view(carry, elapsed), np.arange(self.size))
+
+    def slot_view(self, carry, elapsed: float) -> ChunkInfo:
+        """``view`` of every slot of the program, phantoms included."""
         c = jax.device_get((carry.episode, carry.total_steps, carry.log, carry.diverged))
         episode, total_steps, log, diverged = c
         return ChunkInfo(
-            np.asarray(episode)[:n],
-            np.asarray(total_steps)[:n],
-            np.asarray(log.ret)[:n],
-            np.asarray(log.length)[:n],
-            np.asarray(log.end_step)[:n],
-            {k: np.asarray(v)[:n] for k, v in log.metrics.items()},
-            np.asarray(diverged)[:n],
+            np.asarray(episode),
+            np.asarray(total_steps),
+            np.asarray(log.ret),
+            np.asarray(log.length),
+            np.asarray(log.end_step),
+            {k: np.asarray(v) for k, v in log.metrics.items()},
+            np.asarray(diverged),
             elapsed,
         )
+
+    def slot_steps(self, carry) -> list[np.ndarray]:
+        """Environment steps of every slot, one array per program (here one)."""
+        return [np.asarray(jax.device_get(carry.total_steps))]
+
+    def skips_idle(self) -> bool:
+        """Whether a slot with no update due computes no update (``SKIP_IDLE``): on the
+        member-by-member DQN path a finished member then costs almost nothing."""
+        return _skips_idle(self)
 
     def active(self, carry) -> bool:
         return bool(jax.device_get(jnp.any(jax.vmap(self.program.active)(carry))))
@@ -239,6 +252,9 @@ class Population:
     def run(self, **kwargs) -> PopulationResult:
         """Train until every member has spent its episode budget (or ``should_stop``)."""
         return _run(self, **kwargs)
+
+    def rebalance(self, carry, eff=None):
+        return carry  # one program: nothing to balance
 
     def policy_params(self, carry):
         """The real members' policy parameters, as NumPy arrays [members, ...]."""
@@ -255,6 +271,77 @@ class Population:
     def greedy_fn_for(self, hp):
         greedy = jax.vmap(self.program.greedy(self.program.static))
         return jax.jit(lambda params, obs: greedy(params, obs, hp))
+
+
+def _take(info: ChunkInfo, rows: np.ndarray, shards: int = 1) -> ChunkInfo:
+    """The rows ``rows`` of ``info`` (members, in order)."""
+    return ChunkInfo(
+        info.episodes_done[rows],
+        info.total_steps[rows],
+        info.returns[rows],
+        info.lengths[rows],
+        info.end_steps[rows],
+        {k: v[rows] for k, v in info.metrics.items()},
+        info.diverged[rows],
+        info.elapsed_s,
+        shards,
+    )
+
+
+def _skips_idle(part) -> bool:
+    from rlsweep.engine import programs
+
+    return (
+        isinstance(part.program, DQNProgram)
+        and programs.SKIP_IDLE
+        and unroll_members(part.padded_size)
+    )
+
+
+class Efficiency:
+    """What a population's programs computed, chunk by chunk (the run summary's
+    ``program.efficiency``; see docs/scaling.md).
+
+    - *useful* member-steps: environment steps of members still training;
+    - *computed* member-steps: the slots' steps that ran an update: on the vmapped path
+      every slot of a program for as long as its loop runs (the longest member's steps in
+      the chunk), finished and phantom slots included; on the member-by-member DQN path
+      only the active members' steps, since a slot with no update due skips it;
+    - *capacity*: per chunk, the number of programs times the busiest one's computed
+      steps: what the cores could have done in the time the chunk took.
+
+    ``population_efficiency`` = useful / computed, ``core_utilisation`` = useful /
+    capacity (the figure that sets wall time). DQN only: a REINFORCE round's cost is not a
+    count of steps.
+    """
+
+    def __init__(self):
+        self.useful = self.computed = self.capacity = 0
+        self.rebalances = self.moved = 0
+
+    def add(self, parts, before: list[np.ndarray], after: list[np.ndarray]) -> None:
+        busiest, n = 0, 0
+        for part, b, a in zip(parts, before, after):
+            d = (a - b).astype(np.int64)
+            useful = int(d.sum())
+            if not useful:
+                continue  # a program with nothing left to do returns at once
+            computed = useful if part.skips_idle() else int(d.max()) * part.padded_size
+            self.useful += useful
+            self.computed += computed
+            busiest, n = max(busiest, computed), n + 1
+        self.capacity += busiest * len(parts)
+
+    def summary(self) -> dict:
+        ratio = lambda a, b: round(a / b, 4) if b else None  # noqa: E731
+        return {
+            "useful_member_steps": self.useful,
+            "computed_member_steps": self.computed,
+            "population_efficiency": ratio(self.useful, self.computed),
+            "core_utilisation": ratio(self.useful, self.capacity),
+            "rebalances": self.rebalances,
+            "members_moved": self.moved,
+        }
 
 
 def _result(pop, info, params, complete: bool, chunks: int, extra=None) -> PopulationResult:
@@ -287,13 +374,18 @@ def _run(
     budget = initial_budget or (256 if is_dqn else 4)
     max_budget = 1_000_000 if is_dqn else 10_000
     elapsed, chunks, complete = 0.0, 0, False
+    eff = Efficiency() if is_dqn else None
+    parts = getattr(pop, "parts", [pop])
     while True:
         t0 = time.perf_counter()
+        before = pop.slot_steps(carry) if eff else None
         carry = pop.advance(carry, budget)
         info_active = pop.active(carry)
         dt = time.perf_counter() - t0
         elapsed += dt
         chunks += 1
+        if eff:
+            eff.add(parts, before, pop.slot_steps(carry))
         if on_chunk is not None:
             on_chunk(pop.view(carry, elapsed))
         if not info_active:
@@ -301,10 +393,15 @@ def _run(
             break
         if should_stop is not None and should_stop():
             break
+        # Move members between programs so that no core idles while another has work.
+        carry = pop.rebalance(carry, eff)
         # Aim each chunk at ~chunk_seconds; chunk boundaries never change results.
         scale = chunk_seconds / max(dt, 1e-3)
         budget = int(np.clip(budget * min(max(scale, 0.25), 4.0), 1, max_budget))
-    return pop.result(carry, elapsed, complete, chunks)
+    res = pop.result(carry, elapsed, complete, chunks)
+    if eff:
+        res.extra["efficiency"] = eff.summary()
+    return res
 
 
 def cpu_shards(members: int) -> int:
@@ -363,12 +460,18 @@ class ShardedPopulation:
     Shards are padded with phantoms to one size so that they share one compiled
     program, except for DQN without ``pad_to``: there the members are split as evenly
     as they go (5 -> 3 + 2), one program per distinct shard size. A DQN phantom still
-    runs a full update every step, and although the larger shard sets the pace, that
-    work competes with it for memory bandwidth and cache (measured: 5 DQN members as
-    3 + 2 run 7.5% faster than as 3 + 3 with a phantom); the second compile (a few
-    seconds) is small beside DQN's training time. REINFORCE's fused training usually
-    takes less time than a second compile, and a sweep (``pad_to``) wants one program
-    for batches of varying size, so those keep the padding.
+    runs a full update every step on the vmapped path, and although the larger shard
+    sets the pace, that work competes with it for memory bandwidth and cache (measured:
+    5 DQN members as 3 + 2 run 7.5% faster than as 3 + 3 with a phantom); the second
+    compile (a few seconds) is small beside DQN's training time. REINFORCE's fused
+    training usually takes less time than a second compile, and a sweep (``pad_to``)
+    wants one program for batches of varying size, so those keep the padding.
+
+    Members finish at different times (DQN episodes end when they end). Between chunks,
+    ``rebalance`` moves members still training from the busiest shard into the slots of
+    finished members of the idlest one, so that every core keeps work while there is
+    work for it; slots are swapped, programs keep their shapes and nothing recompiles.
+    ``owner`` says which member each slot holds (-1: a phantom).
     """
 
     def __init__(self, configs, seeds, pad_to: int | None = None, shards: int = 2):
@@ -385,13 +488,16 @@ class ShardedPopulation:
         self.parts = [
             Population(self.configs[a:b], self.seeds[a:b], pad_to=pad) for a, b, pad in bounds
         ]
+        self.owner = [
+            np.array(list(range(a, b)) + [-1] * (p.padded_size - p.size))
+            for (a, b, _), p in zip(bounds, self.parts)
+        ]
         first = {}
         for p in self.parts:  # parts of one size share one program and one init
             q = first.setdefault(p.padded_size, p)
             p.program, p._init = q.program, q._init
         self.program = self.parts[0].program
         self.padded_size = sum(p.padded_size for p in self.parts)
-        self.hp = jax.tree.map(lambda *xs: jnp.concatenate(xs), *(p.hp for p in self.parts))
         self._pool = ThreadPoolExecutor(len(self.parts), thread_name_prefix="rlsweep-shard")
         self._compile_s = 0.0
 
@@ -431,10 +537,18 @@ class ShardedPopulation:
 
         return list(self._pool.map(one, self.parts, carry))
 
+    def _member_rows(self) -> np.ndarray:
+        """Row of each member in the shards' slots laid end to end."""
+        flat = np.concatenate(self.owner)
+        rows = np.empty(self.size, dtype=np.int64)
+        real = flat >= 0
+        rows[flat[real]] = np.flatnonzero(real)
+        return rows
+
     def view(self, carry, elapsed: float) -> ChunkInfo:
-        views = [p.view(c, elapsed) for p, c in zip(self.parts, carry)]
+        views = [p.slot_view(c, elapsed) for p, c in zip(self.parts, carry)]
         cat = lambda xs: np.concatenate(xs)  # noqa: E731
-        return ChunkInfo(
+        slots = ChunkInfo(
             cat([v.episodes_done for v in views]),
             cat([v.total_steps for v in views]),
             cat([v.returns for v in views]),
@@ -444,6 +558,10 @@ class ShardedPopulation:
             cat([v.diverged for v in views]),
             elapsed,
         )
+        return _take(slots, self._member_rows(), shards=len(self.parts))
+
+    def slot_steps(self, carry) -> list[np.ndarray]:
+        return [np.asarray(x) for x in jax.device_get([c.total_steps for c in carry])]
 
     def active(self, carry) -> bool:
         return any(p.active(c) for p, c in zip(self.parts, carry))
@@ -451,17 +569,79 @@ class ShardedPopulation:
     def run(self, **kwargs) -> PopulationResult:
         return _run(self, **kwargs)
 
+    def rebalance(self, carry, eff: Efficiency | None = None):
+        """Swap slots so that the shards' counts of members still training differ by at
+        most one (where the idler shard has a finished slot to give). A swapped member
+        takes its whole carry and its hyperparameters along; both shards keep their
+        compiled programs. Returns the new carry (the old one is consumed).
+        ``RLSWEEP_REBALANCE=0`` turns it off."""
+        if os.environ.get("RLSWEEP_REBALANCE", "1") == "0":  # for side-by-side benchmarks
+            return carry
+        active = [
+            np.asarray(a)
+            for a in jax.device_get(
+                [jax.vmap(p.program.active)(c) for p, c in zip(self.parts, carry)]
+            )
+        ]
+        swaps = plan_swaps(active)
+        if not swaps:
+            return carry
+        # slot (part, index) <- slot (part, index), applied to carry, hp and owner at once
+        carry, hps = list(carry), [p.hp for p in self.parts]
+        for (i, s), (j, t) in swaps:
+            carry[i], carry[j] = _swap_rows(carry[i], s, carry[j], t)
+            hps[i], hps[j] = _swap_rows(hps[i], s, hps[j], t)
+            self.owner[i][s], self.owner[j][t] = self.owner[j][t], self.owner[i][s]
+        for p, h in zip(self.parts, hps):
+            p.hp = h
+        if eff is not None:
+            eff.rebalances += 1
+            eff.moved += len(swaps)
+        return carry
+
     def result(self, carry, elapsed: float, complete: bool, chunks: int) -> PopulationResult:
-        parts = [p.policy_params(c) for p, c in zip(self.parts, carry)]
-        params = jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
+        parts = [
+            jax.tree.map(np.asarray, jax.device_get(p.program.policy_params(c)))
+            for p, c in zip(self.parts, carry)
+        ]
+        rows = self._member_rows()
+        params = jax.tree.map(lambda *xs: np.concatenate(xs)[rows], *parts)
         info = self.view(carry, elapsed)
         return _result(self, info, params, complete, chunks, {"shards": len(self.parts)})
 
     def greedy_fn(self):
-        return self.parts[0].greedy_fn_for(self._real_hp())
+        hp = jax.tree.map(lambda *xs: jnp.stack(xs), *(self.program.hyper(c) for c in self.configs))
+        return self.parts[0].greedy_fn_for(hp)
 
-    def _real_hp(self):
-        return jax.tree.map(
-            lambda *xs: jnp.concatenate(xs),
-            *(jax.tree.map(lambda x, p=p: x[: p.size], p.hp) for p in self.parts),
-        )
+
+def plan_swaps(active: list[np.ndarray]) -> list[tuple[tuple[int, int], tuple[int, int]]]:
+    """Swaps ``((shard, slot), (shard, slot))`` that even out the shards' counts of active
+    slots: while the busiest shard has at least two more than the idlest shard that has an
+    inactive slot, one of its active slots trades places with that inactive slot."""
+    active = [a.astype(bool).copy() for a in active]
+    swaps = []
+    while True:
+        counts = [int(a.sum()) for a in active]
+        i = int(np.argmax(counts))
+        free = [j for j, a in enumerate(active) if (~a).any()]
+        if not free:
+            return swaps
+        j = min(free, key=lambda j: counts[j])
+        if counts[i] - counts[j] <= 1:
+            return swaps
+        s = int(np.flatnonzero(active[i])[-1])
+        t = int(np.flatnonzero(~active[j])[0])
+        active[i][s], active[j][t] = False, True
+        swaps.append(((i, s), (j, t)))
+
+
+def _swap_rows(tree_a, s: int, tree_b, t: int):
+    """Row ``s`` of every leaf of ``tree_a`` traded with row ``t`` of ``tree_b``."""
+    leaves_a, treedef = jax.tree.flatten(tree_a)
+    leaves_b = jax.tree.leaves(tree_b)
+    out_a, out_b = [], []
+    for a, b in zip(leaves_a, leaves_b):
+        ra, rb = a[s], b[t]
+        out_a.append(a.at[s].set(rb))
+        out_b.append(b.at[t].set(ra))
+    return jax.tree.unflatten(treedef, out_a), jax.tree.unflatten(treedef, out_b)

@@ -304,11 +304,25 @@ class DQNProgram:
                 _, _, a, batch = jax.lax.optimization_barrier(
                     (new[-1].params, actions[-1], a, batch)
                 )
-            b, loss, applied = dqn.update(static, a, batch, h, s.do_update[i])
+            if SKIP_IDLE:
+                b, loss, applied, action = jax.lax.cond(
+                    s.do_update[i],
+                    lambda a, batch, i=i, h=h: _update_act(
+                        static, a, batch, h, next_obs[i], next_k_act[i]
+                    ),
+                    lambda a, batch, i=i, h=h: _act_only(
+                        static, a, h, next_obs[i], next_k_act[i], s.active[i], c.action[i]
+                    ),
+                    a,
+                    batch,
+                )
+            else:
+                b, loss, applied = dqn.update(static, a, batch, h, s.do_update[i])
+                action = dqn.act(static, b, next_obs[i], next_k_act[i], h)
             new.append(b)
             losses.append(loss)
             oks.append(applied)
-            actions.append(dqn.act(static, b, next_obs[i], next_k_act[i], h))
+            actions.append(action)
         eps = jnp.stack([a.epsilon for a in new])
         c = jax.vmap(self.member_finish)(
             c, s, eps, jnp.stack(losses), jnp.stack(oks), jnp.stack(actions)
@@ -355,6 +369,20 @@ class DQNProgram:
     @staticmethod
     def greedy(static: dqn.DQNStatic):
         return lambda params, obs, hp: dqn.greedy_action(static, params, obs, hp.aggregation)
+
+
+SKIP_IDLE = os.environ.get("RLSWEEP_SKIP_IDLE", "1") == "1"
+
+
+def _update_act(static, agent, batch, hp, obs, key):
+    b, loss, applied = dqn.update(static, agent, batch, hp, jnp.bool_(True))
+    return b, loss, applied, dqn.act(static, b, obs, key, hp)
+
+
+def _act_only(static, agent, hp, obs, key, active, old_action):
+    """A step without an update: the next action (only an active member needs one)."""
+    action = jax.lax.cond(active, lambda: dqn.act(static, agent, obs, key, hp), lambda: old_action)
+    return agent, jnp.float32(0), jnp.bool_(False), action
 
 
 class _Step(NamedTuple):

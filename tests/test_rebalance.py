@@ -1,0 +1,144 @@
+"""Finished members cost nothing: shards rebalance as members finish, and a member's
+results do not change when it moves."""
+
+import jax
+import numpy as np
+import pytest
+
+from rlsweep.config import make_config
+from rlsweep.engine.population import (
+    Efficiency,
+    Population,
+    ShardedPopulation,
+    plan_swaps,
+)
+
+# CartPole-v1 DQN members that finish at very different times: a learner's episodes grow
+# long, an untrained one's (tiny lr, fast greedy) stay at ~10 steps.
+LEARNER = make_config(
+    "dqn", hidden_dim=32, batch_size=16, buffer_size=2000, episodes=40, eval_episodes=0,
+    lr=3e-3, epsilon_decay=0.9, target_update=10,
+)  # fmt: skip
+IDLER = LEARNER.replace(lr=1e-7, epsilon_decay=0.5)
+
+
+def _leaves(tree):
+    return [np.asarray(x) for x in jax.tree.leaves(tree)]
+
+
+def test_plan_swaps_evens_out_active_counts():
+    a = lambda *x: np.array(x, bool)  # noqa: E731
+    # 5 + 5 slots, the first shard finished: two of the busy shard's members move over
+    swaps = plan_swaps([a(0, 0, 0, 0, 0), a(1, 1, 1, 1, 1)])
+    assert len(swaps) == 2
+    assert all(i == 1 and j == 0 for (i, _), (j, _) in swaps)
+    # already balanced (counts differ by one at most): nothing moves
+    assert plan_swaps([a(1, 0, 1), a(1, 1, 1)]) == []
+    # the idle shard has no free slot to give: nothing can move
+    assert plan_swaps([a(1, 1), a(0, 0, 0, 0)])[0][0][0] == 0
+    assert plan_swaps([a(1, 1, 1, 1), a(1)]) == []
+    # three shards: every count ends within one of the others
+    active = [a(1, 1, 1, 1, 1, 1), a(0, 0, 0, 0, 0, 0), a(0, 1, 0, 0, 0, 0)]
+    for (i, s), (j, t) in plan_swaps(active):
+        active[i][s], active[j][t] = active[j][t], active[i][s]
+    counts = [int(x.sum()) for x in active]
+    assert sorted(counts) == [2, 2, 3]
+
+
+def test_a_moved_member_trains_exactly_as_it_would_alone():
+    """Two learners in one shard, two idlers in the other: the idlers finish first, a
+    learner moves into the idle shard, and every member's returns, lengths, episode end
+    steps and final parameters are what it gets trained alone."""
+    cfgs, seeds = [IDLER, IDLER, LEARNER, LEARNER], [0, 1, 2, 3]
+    pop = ShardedPopulation(cfgs, seeds, shards=2)
+    res = pop.run(chunk_seconds=0.05, initial_budget=64)
+    assert res.complete
+    eff = res.extra["efficiency"]
+    assert eff["rebalances"] >= 1 and eff["members_moved"] >= 1
+    # the learners really did outlast the idlers by far
+    assert res.total_steps[2:].min() > 3 * res.total_steps[:2].max()
+    # and at least one member now sits in a slot of the other shard
+    assert any(sorted(o.tolist()) != list(range(2 * k, 2 * k + 2)) for k, o in enumerate(pop.owner))
+    for i, (c, s) in enumerate(zip(cfgs, seeds)):
+        alone = Population([c], [s]).run(chunk_seconds=0.05)
+        np.testing.assert_array_equal(res.returns[i], alone.returns[0])
+        np.testing.assert_array_equal(res.lengths[i], alone.lengths[0])
+        np.testing.assert_array_equal(res.end_steps[i], alone.end_steps[0])
+        for x, y in zip(_leaves(res.member_params(i)), _leaves(alone.member_params(0))):
+            np.testing.assert_array_equal(x, y)
+
+
+def test_efficiency_counts_what_each_path_computes():
+    class Part:
+        def __init__(self, padded, skips):
+            self.padded_size, self._skips = padded, skips
+
+        def skips_idle(self):
+            return self._skips
+
+    z = lambda *x: np.array(x)  # noqa: E731
+    # vmapped: every slot of a program runs as long as its longest member
+    eff = Efficiency()
+    eff.add([Part(3, False), Part(3, False)], [z(0, 0, 0), z(0, 0, 0)], [z(10, 2, 0), z(4, 4, 4)])
+    assert (eff.useful, eff.computed, eff.capacity) == (24, 30 + 12, 2 * 30)
+    # member by member: only the active members' steps; the capacity is the busiest
+    eff = Efficiency()
+    eff.add([Part(3, True), Part(3, True)], [z(0, 0, 0), z(0, 0, 0)], [z(10, 2, 0), z(4, 4, 4)])
+    assert (eff.useful, eff.computed, eff.capacity) == (24, 24, 2 * 12)
+    s = eff.summary()
+    assert s["population_efficiency"] == 1.0 and s["core_utilisation"] == 1.0
+
+
+def test_a_finished_member_computes_no_update(monkeypatch):
+    """The member-by-member DQN step skips the update of a member with none due (its
+    branch is not taken) and computes exactly what the masked update did; the efficiency
+    figures say which work each one counted."""
+    from rlsweep.engine import population, programs
+
+    cfgs, seeds = [IDLER, LEARNER], [0, 1]
+    out = {}
+    for skip in (False, True):
+        monkeypatch.setattr(programs, "SKIP_IDLE", skip)
+        population._PROGRAMS.clear()  # the cache does not know the flag
+        out[skip] = Population(cfgs, seeds).run(chunk_seconds=0.05)
+    population._PROGRAMS.clear()
+    masked, skipped = out[False], out[True]
+    np.testing.assert_array_equal(masked.returns, skipped.returns)
+    for x, y in zip(_leaves(masked.params), _leaves(skipped.params)):
+        np.testing.assert_array_equal(x, y)
+    e0, e1 = masked.extra["efficiency"], skipped.extra["efficiency"]
+    assert e0["useful_member_steps"] == e1["useful_member_steps"] == masked.total_steps.sum()
+    assert e1["population_efficiency"] == 1.0
+    # masked: the idler's slot computed for as long as the learner ran
+    assert e0["population_efficiency"] < 0.75
+
+
+def test_the_progress_bar_eta_follows_remaining_steps_not_episodes():
+    """A straggler with 500-step episodes and a member with 20-step ones, on 2 cores: the
+    time left is the straggler's remaining steps at one core's rate (an ETA from episodes
+    would say a few seconds)."""
+    from rlsweep.engine.population import ChunkInfo
+    from rlsweep.monitor import ProgressBar
+
+    def info(t, steps, done, shards=2):
+        lengths = np.zeros((2, 500), np.int32)
+        lengths[0], lengths[1] = 500, 20
+        z = np.zeros((2, 500), np.float32)
+        return ChunkInfo(
+            np.array(done), np.array(steps), z, lengths, lengths, {}, np.zeros(2, bool),
+            t, shards,
+        )  # fmt: skip
+
+    bar = ProgressBar(1000, "test", enabled=False)
+    assert bar.remaining_seconds(info(10.0, [0, 0], [0, 0])) is None  # no rate yet
+    # 8,000 member-steps in 40 s with both members busy: 100 per second per core
+    left = bar.remaining_seconds(info(50.0, [4000, 4000], [400, 450]))
+    # member 0: 100 episodes x 500 steps; member 1: 50 x 20; the straggler sets the pace
+    assert left == pytest.approx(max((50_000 + 1_000) / 2, 50_000) / 100)
+    # on one core the two share it
+    bar = ProgressBar(1000, "test", enabled=False)
+    bar.remaining_seconds(info(10.0, [0, 0], [0, 0], shards=1))
+    left = bar.remaining_seconds(info(50.0, [4000, 4000], [400, 450], shards=1))
+    assert left == pytest.approx(51_000 / 200)
+    # all done: nothing left
+    assert bar.remaining_seconds(info(60.0, [9000, 9000], [500, 500], shards=1)) == 0.0
