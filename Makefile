@@ -23,7 +23,7 @@ install: $(BIN)/python
 # Install and run the default test suite (the one CI runs).
 test: install
 	$(BIN)/ruff check src tests benchmarks
-	$(BIN)/python -m pytest -q -n 2 -p no:cacheprovider
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup -p no:cacheprovider
 
 test-slow: install
 	$(BIN)/python -m pytest -q -m slow -p no:cacheprovider

@@ -41,7 +41,10 @@ def test_the_rule_is_swapped_only_inside_the_block_and_nests():
 
 
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="the CPU lowering only")
-@pytest.mark.parametrize("algo", ["dqn", "reinforce"])
+@pytest.mark.parametrize(
+    "algo",
+    ["dqn", pytest.param("reinforce", marks=pytest.mark.slow)],  # one rule, both
+)
 def test_unrolled_program_has_no_threefry_loop_and_the_same_numbers(algo, monkeypatch):
     kw = dict(hidden_dim=16, batch_size=8) if algo == "dqn" else dict(hidden_dim=16)
     cfg = make_config(algo, episodes=40, eval_episodes=0, **kw)

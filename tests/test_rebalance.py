@@ -142,3 +142,60 @@ def test_the_progress_bar_eta_follows_remaining_steps_not_episodes():
     assert left == pytest.approx(51_000 / 200)
     # all done: nothing left
     assert bar.remaining_seconds(info(60.0, [9000, 9000], [500, 500], shards=1)) == 0.0
+
+
+def test_a_vmapped_program_shrinks_at_points_fixed_by_the_members(monkeypatch):
+    """On the vmapped path (a GPU; here forced on the CPU) a finished slot computes as much
+    as a running one, so the program shrinks: once half its slots are still active, the
+    finished members retire and the rest go on in a program half the size. The point is
+    fixed by the members' own steps, so the results do not depend on chunk sizes; members
+    that finished before the first shrink are exactly what they are without repacking;
+    every member's results come back in its own row."""
+    from rlsweep.engine import population
+
+    monkeypatch.setenv("RLSWEEP_UNROLL", "0")
+    cfgs = [IDLER, IDLER, IDLER, LEARNER]
+    seeds = [0, 1, 2, 3]
+
+    def run(repack, chunk_seconds, budget):
+        monkeypatch.setattr(population, "REPACK", repack)
+        pop = ShardedPopulation(cfgs, seeds, shards=1)
+        return pop.run(chunk_seconds=chunk_seconds, initial_budget=budget), pop
+
+    a, pop = run(True, 0.05, 32)
+    b, _ = run(True, 1.0, 5000)
+    plain, _ = run(False, 0.05, 32)
+    assert a.complete and b.complete and plain.complete
+    assert (a.episodes_done == IDLER.episodes).all()
+    assert a.extra["efficiency"]["programs_shrunk"] >= 1
+    assert plain.extra["efficiency"]["programs_shrunk"] == 0
+    assert pop.parts[0].padded_size < 4 and len(pop.retired) >= 1
+    for x, y in ((a.returns, b.returns), (a.lengths, b.lengths), (a.end_steps, b.end_steps)):
+        np.testing.assert_array_equal(x, y)
+    for x, y in zip(_leaves(a.params), _leaves(b.params)):
+        np.testing.assert_array_equal(x, y)
+    # the members that retired at the first shrink trained in the 4-slot program only
+    first = pop.retired[0][0]
+    assert len(first) >= 2
+    for i in first:
+        np.testing.assert_array_equal(a.returns[i], plain.returns[i])
+        np.testing.assert_array_equal(a.lengths[i], plain.lengths[i])
+    assert a.total_steps[3] > 3 * a.total_steps[:3].max()
+    # with the finished slots gone, less was computed for the same useful steps
+    ea, ep = a.extra["efficiency"], plain.extra["efficiency"]
+    assert ea["useful_member_steps"] == a.total_steps.sum()
+    assert ea["population_efficiency"] > ep["population_efficiency"] + 0.2
+
+
+def test_the_run_summary_line_reports_the_efficiency():
+    from rlsweep.experiment import efficiency_line
+
+    eff = Efficiency()
+    eff.useful, eff.computed, eff.capacity, eff.moved = 90, 100, 120, 3
+    line = efficiency_line({"program": {"efficiency": eff.summary()}})
+    assert line == (
+        "population efficiency 90% (useful / computed member-steps), core utilisation 75%, "
+        "3 member move(s) between shards"
+    )
+    assert efficiency_line({"program": {"efficiency": None}}) is None  # REINFORCE
+    assert efficiency_line({}) is None  # a run folder from before

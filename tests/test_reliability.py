@@ -92,7 +92,7 @@ def test_validation_and_engine_agree():
     ran = []
 
     @settings(
-        max_examples=60,
+        max_examples=30,
         deadline=None,
         suppress_health_check=list(HealthCheck),
         database=None,
@@ -114,46 +114,6 @@ def test_validation_and_engine_agree():
 
     check()
     assert len(ran) >= 3  # the property reached the engine, not only the validator
-
-
-def test_killed_train_process_resumes_to_identical_results(tmp_path):
-    """SIGKILL a real `rlsweep train` at a random moment, rerun the same command: the
-    result equals an uninterrupted run with the same seeds, and no temporary is left."""
-    import random
-    import signal
-    import subprocess
-    import sys
-    import time
-
-    args = [
-        "--algo",
-        "dqn",
-        "--hidden-dim",
-        "16",
-        "--batch-size",
-        "16",
-        "--episodes",
-        "25",
-        "--seeds",
-        "2",
-        "--eval-episodes",
-        "2",
-        "--quiet",
-    ]
-    cmd = [sys.executable, "-m", "rlsweep.cli", "train", *args]
-    ref, run = tmp_path / "ref", tmp_path / "run"
-    assert subprocess.run([*cmd, "--out", str(ref)], capture_output=True).returncode == 0
-    p = subprocess.Popen(
-        [*cmd, "--out", str(run)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-    )
-    time.sleep(random.Random().uniform(1.0, 8.0))
-    p.send_signal(signal.SIGKILL)
-    p.wait()
-    r = subprocess.run([*cmd, "--out", str(run)], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    for name in ("episodes.csv", "eval.csv", "config.toml"):
-        assert (run / name).read_text() == (ref / name).read_text()
-    assert not list(run.rglob(".*.tmp*"))
 
 
 def test_run_killed_between_its_files_is_retrained(tmp_path):

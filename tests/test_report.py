@@ -24,6 +24,7 @@ def report(tmp_path_factory):
     return out
 
 
+@pytest.mark.xdist_group("report")  # one worker builds the module's report once
 def test_report_files_and_figures(report):
     assert (report / "index.html").is_file()
     data = json.loads((report / "report.json").read_text())
@@ -56,6 +57,7 @@ def test_report_files_and_figures(report):
         assert pixels.std() > 5  # not blank
 
 
+@pytest.mark.xdist_group("report")
 def test_report_table_rows_are_finite(report):
     rows = json.loads((report / "report.json").read_text())["rows"]
     assert [r["name"] for r in rows] == [

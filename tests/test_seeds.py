@@ -107,7 +107,15 @@ def test_unrolled_and_vmapped_dqn_updates_agree(monkeypatch):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("algo, pad_to", [("dqn", 4), ("dqn", None), ("reinforce", None)])
+@pytest.mark.parametrize(
+    "algo, pad_to",
+    [
+        ("dqn", 4),
+        ("dqn", None),
+        # covered by the full-budget population test's twelve members over two shards
+        pytest.param("reinforce", None, marks=pytest.mark.slow),
+    ],
+)
 def test_sharded_population_equals_one_program(algo, pad_to):
     """A population split into shards that run in threads (the multi-core CPU path)
     trains every member exactly as one program does: uneven shards padded to one size,
@@ -153,7 +161,13 @@ FULL = {
 
 
 @pytest.mark.parametrize(
-    "name", ["reinforce", "reinforce-td0", pytest.param("dqn", marks=pytest.mark.slow)]
+    "name",
+    [
+        # the TD(0) case runs the same per-member sampling and updates, and the value net
+        pytest.param("reinforce", marks=pytest.mark.slow),
+        "reinforce-td0",
+        pytest.param("dqn", marks=pytest.mark.slow),
+    ],
 )
 def test_a_seed_does_not_depend_on_its_population_over_the_full_budget(name):
     """Seed 1 trained alone, as one of 3 members (one program), and as one of 12 members

@@ -120,6 +120,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         cfg,
         out,
         overwrite=args.overwrite,
+        fresh=args.fresh,
+        checkpoint_every=args.checkpoint_every,
         progress=not args.quiet,
         tensorboard=args.tensorboard,
         should_stop=stop,
@@ -278,6 +280,8 @@ def cmd_report(args: argparse.Namespace) -> int:
         should_stop=stop,
         title_note=note,
         sweeps=args.with_sweeps,
+        checkpoint_every=args.checkpoint_every,
+        fresh=args.fresh,
     )
     if page is None:
         print(
@@ -382,6 +386,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", metavar="DIR", help="run folder (default runs/<env>_<variant>_<config hash>)"
     )
     t.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
+    _add_checkpoint_options(t)
     t.add_argument("--tensorboard", metavar="DIR", help="also write TensorBoard event files")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_config_options(t)
@@ -473,6 +478,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="curve band: +/- 1 std (default) or 95%% t interval of the mean",
     )
     rp.add_argument("--quiet", action="store_true", help="no progress bars")
+    _add_checkpoint_options(rp)
     rp.add_argument(
         "--with-sweeps",
         nargs="+",
@@ -528,6 +534,32 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--smooth", type=int, default=1, help="moving-average window (episodes)")
     pl.set_defaults(func=cmd_plot)
     return p
+
+
+def _checkpoint_every(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not v >= 0:
+        raise argparse.ArgumentTypeError(f"{text} is out of range; must be >= 0 (0: never)")
+    return v
+
+
+def _add_checkpoint_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--checkpoint-every",
+        type=_checkpoint_every,
+        default=60.0,
+        metavar="SECONDS",
+        help="save the training state this often, between chunks (default 60; 0: never); "
+        "rerunning the same command after a kill resumes from it exactly",
+    )
+    p.add_argument(
+        "--fresh",
+        action="store_true",
+        help="discard a checkpoint left by a killed run and start from episode 0",
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

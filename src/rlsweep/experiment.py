@@ -19,6 +19,7 @@ import io
 import json
 import os
 import platform
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -165,9 +166,18 @@ def train_together(
     chunk_seconds: float = 1.0,
     description: str | None = None,
     pad_to: int | None = None,
+    checkpoint: str | Path | None = None,
+    checkpoint_every: float = 60.0,
+    fresh: bool = False,
+    log: Callable[[str], None] | None = None,
 ) -> list[RunResult]:
     """Train several configurations that share their static fields in ONE compiled program
-    (members = configurations x seeds) and split the results into one run each."""
+    (members = configurations x seeds) and split the results into one run each.
+
+    ``checkpoint``: a file the fused engine saves the population to every
+    ``checkpoint_every`` seconds (between chunks) and resumes from, exactly, when it
+    exists (``fresh``: discard it first); removed once training completes. The host
+    engine does not checkpoint (its Gymnasium environments cannot be saved in general)."""
     from rlsweep.engine.population import make_population
 
     for c in configs:
@@ -210,15 +220,23 @@ def train_together(
             tb = TensorBoardLogger(tensorboard, [member_seeds[i] for i in idx], default_run_name(c))
             callbacks.append(lambda info, tb=tb, idx=idx: tb(_slice_info(info, idx)))
             closers.append(tb.close)
+    ckpt_kwargs: dict[str, Any] = {}
+    if checkpoint is not None and engine == "fused":
+        ckpt_kwargs = _checkpointing(
+            pop, Path(checkpoint), member_cfgs, member_seeds, pad_to, checkpoint_every, fresh, log
+        )
     try:
         res = pop.run(
             on_chunk=lambda info: [cb(info) for cb in callbacks],
             should_stop=should_stop,
             chunk_seconds=chunk_seconds,
+            **ckpt_kwargs,
         )
     finally:
         for close in closers:
             close()
+    if checkpoint is not None and res.complete:
+        Path(checkpoint).unlink(missing_ok=True)
     eval_all, eval_time = None, 0.0
     if evaluate and res.complete and max(c.eval_episodes for c in configs) > 0:
         eval_all, eval_time = _evaluate(pop, res, max(c.eval_episodes for c in configs))
@@ -273,6 +291,36 @@ def train_together(
         }
         results.append(r)
     return results
+
+
+def _checkpointing(pop, path: Path, cfgs, seeds, pad_to, every: float, fresh: bool, log):
+    """``Population.run`` keywords that save to ``path`` and resume from it."""
+    from rlsweep.engine import checkpoint as ckpt
+
+    key = ckpt.population_key(cfgs, seeds, pad_to)
+    out: dict[str, Any] = {
+        "checkpoint_every": every,
+        "checkpoint": lambda carry, loop: ckpt.save(
+            path, key, {"population": pop.state_dict(carry), "loop": loop}
+        ),
+    }
+    if fresh:
+        path.unlink(missing_ok=True)
+    if path.exists():
+        state = ckpt.load(path, key)
+        carry = pop.load_state_dict(state["population"])
+        out["resume"] = {"carry": carry, **state["loop"]}
+        info = pop.view(carry, 0.0)
+        (log or _stderr)(
+            f"resumed from checkpoint {path}: {int(info.episodes_done.sum())} of "
+            f"{info.returns.size} member-episodes done (episodes "
+            f"{int(info.episodes_done.min())}-{int(info.episodes_done.max())} per seed)"
+        )
+    return out
+
+
+def _stderr(msg: str) -> None:
+    print(msg, file=sys.stderr)
 
 
 def efficiency_line(summary: dict) -> str | None:
@@ -550,16 +598,22 @@ def run_experiment(
     out: str | Path | None = None,
     *,
     overwrite: bool = False,
+    fresh: bool = False,
+    checkpoint_every: float = 60.0,
     **train_kwargs: Any,
 ) -> RunResult:
     """Train and save. ``out`` defaults to ``runs/<env>_<variant>_<config hash>``.
 
     A folder that already holds a finished run of the same configuration is reused (nothing
-    is retrained); one that holds anything else is refused unless ``overwrite``.
+    is retrained); one that holds anything else is refused unless ``overwrite``. Training
+    saves ``out/checkpoint`` every ``checkpoint_every`` seconds (0: never); a run of the
+    same configuration that was killed or stopped resumes from it exactly, unless
+    ``fresh`` or ``overwrite``.
     """
     config.validate()
     check_trainable(config)
     out = Path(out) if out is not None else Path("runs") / default_run_name(config)
+    user_overwrite = overwrite
     if out.exists() and any(out.iterdir()) and not overwrite:
         prev = _read_summary(out)
         if prev is not None and prev.get("config_hash") == config.config_hash():
@@ -575,7 +629,13 @@ def run_experiment(
                 "folder or pass --overwrite"
             )
         raise ConfigError(f"--out {str(out)!r} exists and is not empty; choose another folder")
-    result = train(config, **train_kwargs)
+    fresh = fresh or user_overwrite
+    ckpt = out / "checkpoint" if checkpoint_every > 0 else None
+    if ckpt is not None:  # a killed run's folder must say which configuration it holds
+        atomic_write(out / "config.toml", config.to_toml())
+    result = train_together(
+        [config], checkpoint=ckpt, checkpoint_every=checkpoint_every, fresh=fresh, **train_kwargs
+    )[0]
     save_run(result, out, plot=result.complete)
     return result
 

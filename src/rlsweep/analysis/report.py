@@ -86,6 +86,8 @@ def run_report(
     title_note: str = "",
     log: Callable[[str], None] = print,
     sweeps: list[str | Path] | None = None,
+    checkpoint_every: float = 60.0,
+    fresh: bool = False,
 ) -> Path | None:
     """Train what is missing, then write ``OUT/index.html``. Returns its path, or None if
     stopped before every run finished (finished runs are kept; rerun to resume)."""
@@ -117,8 +119,16 @@ def run_report(
     t0 = time.perf_counter()
     for g in groups:
         exs = [todo[i] for i in g]
+        first = default_run_name(exs[0].config)
         results = train_together(
-            [ex.config for ex in exs], progress=progress, should_stop=should_stop
+            [ex.config for ex in exs],
+            progress=progress,
+            should_stop=should_stop,
+            # one checkpoint per program, beside its runs' folders
+            checkpoint=runs_dir / f"{first}.checkpoint" if checkpoint_every > 0 else None,
+            checkpoint_every=checkpoint_every,
+            fresh=fresh,
+            log=log,
         )
         for ex, r in zip(exs, results):
             save_run(r, runs_dir / default_run_name(ex.config), plot=r.complete)

@@ -187,6 +187,7 @@ class Population:
             self._init = jax.jit(jax.vmap(self.program.init))
             self._chunk = None
         self.compile_time_s = 0.0
+        self.floor = 0  # a chunk stops once no more than this many members are active
 
     @property
     def size(self) -> int:
@@ -205,7 +206,7 @@ class Population:
             t0 = time.perf_counter()
             with unrolled_threefry():
                 lowered = jax.jit(self.program.chunk, donate_argnums=(0,)).lower(
-                    carry, self.hp, jnp.int32(1)
+                    carry, self.hp, jnp.int32(1), jnp.int32(0)
                 )
             self._chunk = lowered.compile()
             self.compile_time_s = time.perf_counter() - t0
@@ -217,12 +218,12 @@ class Population:
     def advance(self, carry, budget: int):
         """One chunk: up to ``budget`` steps (DQN) or rounds (REINFORCE). Consumes carry."""
         self.compile(carry)
-        return self._chunk(carry, self.hp, jnp.int32(budget))
+        return self._chunk(carry, self.hp, jnp.int32(budget), jnp.int32(self.floor))
 
     def view(self, carry, elapsed: float) -> ChunkInfo:
         return _take(self.slot_view(carry, elapsed), np.arange(self.size))
 
-    def slot_view(self, carry, elapsed: float) -> ChunkInfo:
+    def slot_view(self, carry, elapsed: float = 0.0) -> ChunkInfo:
         """``view`` of every slot of the program, phantoms included."""
         c = jax.device_get((carry.episode, carry.total_steps, carry.log, carry.diverged))
         episode, total_steps, log, diverged = c
@@ -317,7 +318,7 @@ class Efficiency:
 
     def __init__(self):
         self.useful = self.computed = self.capacity = 0
-        self.rebalances = self.moved = 0
+        self.rebalances = self.moved = self.shrinks = 0
 
     def add(self, parts, before: list[np.ndarray], after: list[np.ndarray]) -> None:
         busiest, n = 0, 0
@@ -332,6 +333,15 @@ class Efficiency:
             busiest, n = max(busiest, computed), n + 1
         self.capacity += busiest * len(parts)
 
+    FIELDS = ("useful", "computed", "capacity", "rebalances", "moved", "shrinks")
+
+    def state(self) -> dict:
+        return {k: int(getattr(self, k)) for k in self.FIELDS}
+
+    def load(self, state: dict) -> None:
+        for k in self.FIELDS:
+            setattr(self, k, int(state.get(k, 0)))
+
     def summary(self) -> dict:
         ratio = lambda a, b: round(a / b, 4) if b else None  # noqa: E731
         return {
@@ -341,6 +351,7 @@ class Efficiency:
             "core_utilisation": ratio(self.useful, self.capacity),
             "rebalances": self.rebalances,
             "members_moved": self.moved,
+            "programs_shrunk": self.shrinks,
         }
 
 
@@ -365,18 +376,33 @@ def _run(
     chunk_seconds: float = 1.0,
     initial_budget: int | None = None,
     carry=None,
+    checkpoint: Callable[[Any, dict], None] | None = None,
+    checkpoint_every: float = 60.0,
+    resume: dict | None = None,
 ) -> PopulationResult:
-    """The chunk loop of ``Population.run`` and ``ShardedPopulation.run``."""
+    """The chunk loop of ``Population.run`` and ``ShardedPopulation.run``.
+
+    ``checkpoint(carry, loop)`` is called between chunks every ``checkpoint_every``
+    seconds with the carry and the loop's counters; ``resume`` is such a ``loop`` dict
+    with the restored ``carry`` in it (``ShardedPopulation.load_state_dict``)."""
+    loop = dict(resume or {})
+    if resume is not None:
+        carry = loop.pop("carry")
     if carry is None:
         carry = pop.init()
     pop.compile(carry)
     is_dqn = isinstance(pop.program, DQNProgram)
-    budget = initial_budget or (256 if is_dqn else 4)
+    budget = int(loop.get("budget", 0)) or initial_budget or (256 if is_dqn else 4)
     max_budget = 1_000_000 if is_dqn else 10_000
-    elapsed, chunks, complete = 0.0, 0, False
+    elapsed, chunks, complete = float(loop.get("elapsed", 0.0)), int(loop.get("chunks", 0)), False
     eff = Efficiency() if is_dqn else None
+    if eff and "efficiency" in loop:
+        eff.load(loop["efficiency"])
     parts = getattr(pop, "parts", [pop])
+    last_save = time.perf_counter()
     while True:
+        parts = getattr(pop, "parts", [pop])
+        pop.compile(carry)  # a repacked program's first chunk: compiling is not training
         t0 = time.perf_counter()
         before = pop.slot_steps(carry) if eff else None
         carry = pop.advance(carry, budget)
@@ -391,13 +417,22 @@ def _run(
         if not info_active:
             complete = True
             break
-        if should_stop is not None and should_stop():
-            break
-        # Move members between programs so that no core idles while another has work.
+        stop = should_stop is not None and should_stop()
+        # Move members between programs so that no core idles while another has work,
+        # and shrink programs whose members have finished.
         carry = pop.rebalance(carry, eff)
         # Aim each chunk at ~chunk_seconds; chunk boundaries never change results.
         scale = chunk_seconds / max(dt, 1e-3)
         budget = int(np.clip(budget * min(max(scale, 0.25), 4.0), 1, max_budget))
+        due = stop or time.perf_counter() - last_save >= checkpoint_every
+        if checkpoint is not None and due:  # a stop saves too: the rerun resumes from here
+            state = {"elapsed": elapsed, "chunks": chunks, "budget": budget}
+            if eff:
+                state["efficiency"] = eff.state()
+            checkpoint(carry, state)
+            last_save = time.perf_counter()
+        if stop:
+            break
     res = pop.result(carry, elapsed, complete, chunks)
     if eff:
         res.extra["efficiency"] = eff.summary()
@@ -429,8 +464,8 @@ def engine_path(pop) -> dict:
     budget). Vmapped programs (GPUs, larger CPU programs) batch members into one kernel
     whose rounding can depend on the batch; there a member's results are a draw from the
     same distribution, not the same draw."""
-    parts = getattr(pop, "parts", [pop])
-    unrolled = all(unroll_members(p.padded_size) for p in parts)
+    sizes = getattr(pop, "initial_sizes", None) or [pop.padded_size]
+    unrolled = all(unroll_members(n) for n in sizes)
     return {
         "path": "fused, members written out one by one" if unrolled else "fused, vmapped",
         "backend": jax.default_backend(),
@@ -439,12 +474,13 @@ def engine_path(pop) -> dict:
 
 
 def make_population(configs, seeds, pad_to: int | None = None):
-    """The fused engine's population: one program, or on a multi-core CPU, shards."""
+    """The fused engine's population: one program, or on a multi-core CPU, shards; either
+    way it rebalances and repacks as members finish (``ShardedPopulation``)."""
     total = max(len(configs), pad_to or 0)
-    k = cpu_shards(total)
-    if k == 1:
-        return Population(configs, seeds, pad_to=pad_to)
-    return ShardedPopulation(configs, seeds, pad_to=pad_to, shards=k)
+    return ShardedPopulation(configs, seeds, pad_to=pad_to, shards=cpu_shards(total))
+
+
+REPACK = os.environ.get("RLSWEEP_REPACK", "1") != "0"  # 0: for side-by-side benchmarks
 
 
 class ShardedPopulation:
@@ -471,7 +507,13 @@ class ShardedPopulation:
     ``rebalance`` moves members still training from the busiest shard into the slots of
     finished members of the idlest one, so that every core keeps work while there is
     work for it; slots are swapped, programs keep their shapes and nothing recompiles.
-    ``owner`` says which member each slot holds (-1: a phantom).
+    That is for shards on the member-by-member path, where a finished member costs
+    nothing and a member computes the same in any program. A vmapped DQN program (a GPU,
+    or more than ``UNROLL_MAX`` members) computes every slot every step, so it shrinks
+    instead: its chunk stops when half its slots are still active (``floor``), the
+    finished members' results are kept on the host (``retired``) and the others go on in
+    a program of the next power of two down (the compiled-program cache holds each
+    size). ``owner`` says which member each slot holds (-1: a phantom).
     """
 
     def __init__(self, configs, seeds, pad_to: int | None = None, shards: int = 2):
@@ -498,8 +540,20 @@ class ShardedPopulation:
             p.program, p._init = q.program, q._init
         self.program = self.parts[0].program
         self.padded_size = sum(p.padded_size for p in self.parts)
+        self.initial_sizes = [p.padded_size for p in self.parts]  # before any repacking
         self._pool = ThreadPoolExecutor(len(self.parts), thread_name_prefix="rlsweep-shard")
         self._compile_s = 0.0
+        # members that have left the programs: (owners, their ChunkInfo rows, params rows)
+        self.retired: list[tuple[np.ndarray, ChunkInfo, Any]] = []
+        for p in self.parts:
+            p.floor = p.padded_size // 2 if self._shrinks(p) else 0
+        self._background: ThreadPoolExecutor | None = None  # ahead-of-time compiles
+        self._precompiling: dict[tuple, Any] = {}
+
+    @staticmethod
+    def _shrinks(p) -> bool:
+        """Whether shard ``p`` shrinks as its members finish (see the class docstring)."""
+        return REPACK and isinstance(p.program, DQNProgram) and not p.skips_idle()
 
     @property
     def size(self) -> int:
@@ -525,7 +579,29 @@ class ShardedPopulation:
             for p, c in zip(self.parts, carry):
                 p.compile(c)
             self._compile_s += time.perf_counter() - t0
+        for k, (p, c) in enumerate(zip(self.parts, carry)):
+            if p.floor > 0:
+                self._precompile(k, c, 1 << (p.floor - 1).bit_length())
         return self._compile_s
+
+    def _precompile(self, k: int, carry, size: int) -> None:
+        """Compile the program a shrink of shard ``k`` will most likely want (``size``
+        slots) in a background thread while the shard trains, so that the shrink finds it
+        in the cache instead of stalling the run (on a GPU the host compiles while the
+        device trains)."""
+        key = (self.configs[0].static_key(), size)
+        if key in self._precompiling:
+            return
+        members = [int(m) for m in self.owner[k] if m >= 0][:size]
+        pop = Population(
+            [self.configs[m] for m in members], [self.seeds[m] for m in members], pad_to=size
+        )
+        if pop._chunk is not None:  # in the cache already
+            return
+        spec = jax.tree.map(lambda x: jax.ShapeDtypeStruct((size,) + x.shape[1:], x.dtype), carry)
+        if self._background is None:
+            self._background = ThreadPoolExecutor(1, thread_name_prefix="rlsweep-compile")
+        self._precompiling[key] = self._background.submit(pop.compile, spec)
 
     def advance(self, carry, budget: int):
         self.compile(carry)
@@ -538,8 +614,9 @@ class ShardedPopulation:
         return list(self._pool.map(one, self.parts, carry))
 
     def _member_rows(self) -> np.ndarray:
-        """Row of each member in the shards' slots laid end to end."""
-        flat = np.concatenate(self.owner)
+        """Row of each member in the shards' slots laid end to end, then the retired
+        members' rows."""
+        flat = np.concatenate(self.owner + [r[0] for r in self.retired])
         rows = np.empty(self.size, dtype=np.int64)
         real = flat >= 0
         rows[flat[real]] = np.flatnonzero(real)
@@ -547,6 +624,7 @@ class ShardedPopulation:
 
     def view(self, carry, elapsed: float) -> ChunkInfo:
         views = [p.slot_view(c, elapsed) for p, c in zip(self.parts, carry)]
+        views += [r[1] for r in self.retired]
         cat = lambda xs: np.concatenate(xs)  # noqa: E731
         slots = ChunkInfo(
             cat([v.episodes_done for v in views]),
@@ -574,8 +652,9 @@ class ShardedPopulation:
         most one (where the idler shard has a finished slot to give). A swapped member
         takes its whole carry and its hyperparameters along; both shards keep their
         compiled programs. Returns the new carry (the old one is consumed).
-        ``RLSWEEP_REBALANCE=0`` turns it off."""
-        if os.environ.get("RLSWEEP_REBALANCE", "1") == "0":  # for side-by-side benchmarks
+        Vmapped DQN shards shrink first (``_shrink``). ``RLSWEEP_REPACK=0`` turns both
+        off."""
+        if not REPACK:
             return carry
         active = [
             np.asarray(a)
@@ -583,11 +662,25 @@ class ShardedPopulation:
                 [jax.vmap(p.program.active)(c) for p, c in zip(self.parts, carry)]
             )
         ]
-        swaps = plan_swaps(active)
+        carry = list(carry)
+        for k, (p, a) in enumerate(zip(self.parts, active)):
+            if self._shrinks(p) and p.padded_size > 1 and 0 < a.sum() <= p.floor:
+                carry[k] = self._shrink(k, carry[k], a)
+                active[k] = np.asarray(
+                    jax.device_get(jax.vmap(self.parts[k].program.active)(carry[k]))
+                )
+                if eff is not None:
+                    eff.shrinks += 1
+        # swaps only between member-by-member shards (see the class docstring)
+        movable = [k for k, p in enumerate(self.parts) if p.skips_idle()]
+        swaps = [
+            ((movable[i], s), (movable[j], t))
+            for (i, s), (j, t) in plan_swaps([active[k] for k in movable])
+        ]
         if not swaps:
             return carry
         # slot (part, index) <- slot (part, index), applied to carry, hp and owner at once
-        carry, hps = list(carry), [p.hp for p in self.parts]
+        hps = [p.hp for p in self.parts]
         for (i, s), (j, t) in swaps:
             carry[i], carry[j] = _swap_rows(carry[i], s, carry[j], t)
             hps[i], hps[j] = _swap_rows(hps[i], s, hps[j], t)
@@ -599,11 +692,120 @@ class ShardedPopulation:
             eff.moved += len(swaps)
         return carry
 
+    def _shrink(self, k: int, carry, active: np.ndarray):
+        """Shard ``k`` without its finished members: they retire to the host and the
+        active ones go on in a program of the next power of two of their count."""
+        p, owner = self.parts[k], self.owner[k]
+        keep = np.flatnonzero(active)
+        gone = np.flatnonzero(~active & (owner >= 0))
+        if gone.size:
+            params = jax.tree.map(np.asarray, jax.device_get(p.program.policy_params(carry)))
+            self.retired.append(
+                (
+                    owner[gone],
+                    _take(p.slot_view(carry), gone),
+                    jax.tree.map(lambda x: x[gone], params),
+                )
+            )
+        size = 1 << (len(keep) - 1).bit_length()
+        pending = self._precompiling.get((self.configs[0].static_key(), size))
+        if pending is not None:
+            t0 = time.perf_counter()
+            pending.result()  # compiled ahead of time; wait for the rest, if any
+            self._compile_s += time.perf_counter() - t0
+        members = owner[keep]
+        new = Population(
+            [self.configs[m] for m in members], [self.seeds[m] for m in members], pad_to=size
+        )
+        rows = jnp.asarray(np.concatenate([keep, np.full(size - len(keep), keep[-1])]))
+        carry = jax.tree.map(lambda x: x[rows], carry)
+        carry = carry.replace(diverged=carry.diverged | new._phantom)  # phantoms frozen
+        new.floor = size // 2 if self._shrinks(new) else 0
+        self.parts[k] = new
+        self.owner[k] = np.concatenate([members, np.full(size - len(keep), -1)])
+        return carry
+
+    def state_dict(self, carry) -> dict:
+        """The population between chunks as plain arrays (``engine.checkpoint``)."""
+        from rlsweep.engine.checkpoint import leaves_dict
+
+        info_dict = lambda v: {  # noqa: E731
+            "episodes_done": v.episodes_done,
+            "total_steps": v.total_steps,
+            "returns": v.returns,
+            "lengths": v.lengths,
+            "end_steps": v.end_steps,
+            "metrics": dict(v.metrics),
+            "diverged": v.diverged,
+        }
+        return {
+            "parts": {
+                str(k): {
+                    "owner": self.owner[k],
+                    "floor": p.floor,
+                    "carry": leaves_dict(c),
+                }
+                for k, (p, c) in enumerate(zip(self.parts, carry))
+            },
+            "retired": {
+                str(k): {"owner": o, "info": info_dict(v), "params": leaves_dict(pr)}
+                for k, (o, v, pr) in enumerate(self.retired)
+            },
+        }
+
+    def load_state_dict(self, state: dict):
+        """The carry of ``state_dict``'s population, with this population's layout (shards,
+        slots, hyperparameters, retired members) set to match it."""
+        from rlsweep.engine.checkpoint import CheckpointError, tree_from
+
+        parts, owners, carry = [], [], []
+        for k in sorted(state["parts"], key=int):
+            d = state["parts"][k]
+            owner = np.asarray(d["owner"]).astype(np.int64)
+            real = owner[owner >= 0]
+            if real.size == 0 or real.max() >= self.size:
+                raise CheckpointError("checkpoint: a shard holds no known member")
+            # phantom slots take a real member's hyperparameters: they are frozen
+            slots = [int(m) if m >= 0 else int(real[0]) for m in owner]
+            p = Population([self.configs[m] for m in slots], [self.seeds[m] for m in slots])
+            template = p.init()
+            carry.append(tree_from(template, d["carry"], f"checkpoint shard {k}"))
+            p.floor = int(d["floor"])
+            parts.append(p)
+            owners.append(owner)
+        retired = []
+        for k in sorted(state["retired"], key=int):
+            d = state["retired"][k]
+            v = d["info"]
+            info = ChunkInfo(
+                *(np.asarray(v[f]) for f in ("episodes_done", "total_steps", "returns")),
+                np.asarray(v["lengths"]),
+                np.asarray(v["end_steps"]),
+                {m: np.asarray(x) for m, x in v["metrics"].items()},
+                np.asarray(v["diverged"]),
+                0.0,
+            )
+            owner = np.asarray(d["owner"]).astype(np.int64)
+            n = len(owner)
+            ref = jax.tree.map(
+                lambda x: np.zeros((n,) + x.shape[1:], x.dtype),  # noqa: B023
+                jax.device_get(parts[0].program.policy_params(carry[0])),
+            )
+            retired.append((owner, info, tree_from(ref, d["params"], "checkpoint retired")))
+        seen = np.concatenate(owners + [r[0] for r in retired])
+        if sorted(seen[seen >= 0].tolist()) != list(range(self.size)):
+            raise CheckpointError("checkpoint: its slots do not hold each member exactly once")
+        self.parts, self.owner, self.retired = parts, owners, retired
+        self.program = parts[0].program
+        if len(parts) != self._pool._max_workers:
+            self._pool = ThreadPoolExecutor(len(parts), thread_name_prefix="rlsweep-shard")
+        return [jax.tree.map(jnp.asarray, c) for c in carry]
+
     def result(self, carry, elapsed: float, complete: bool, chunks: int) -> PopulationResult:
         parts = [
             jax.tree.map(np.asarray, jax.device_get(p.program.policy_params(c)))
             for p, c in zip(self.parts, carry)
-        ]
+        ] + [r[2] for r in self.retired]
         rows = self._member_rows()
         params = jax.tree.map(lambda *xs: np.concatenate(xs)[rows], *parts)
         info = self.view(carry, elapsed)
@@ -620,6 +822,8 @@ def plan_swaps(active: list[np.ndarray]) -> list[tuple[tuple[int, int], tuple[in
     inactive slot, one of its active slots trades places with that inactive slot."""
     active = [a.astype(bool).copy() for a in active]
     swaps = []
+    if len(active) < 2:
+        return swaps
     while True:
         counts = [int(a.sum()) for a in active]
         i = int(np.argmax(counts))

@@ -329,14 +329,16 @@ class DQNProgram:
         )
         return c, new
 
-    def chunk(self, carry: DQNCarry, hp: dqn.DQNHyper, budget: jax.Array) -> DQNCarry:
-        """Advance every member by up to ``budget`` environment steps (traced)."""
+    def chunk(self, carry: DQNCarry, hp: dqn.DQNHyper, budget: jax.Array, floor=0) -> DQNCarry:
+        """Advance every member by up to ``budget`` environment steps (traced), and stop as
+        soon as no more than ``floor`` members are active (the host repacks the program
+        then: a point fixed by the members' own steps, not by the clock)."""
         n = carry.episode.shape[0]
         if not unroll_members(n):
 
             def cond(state):
                 i, c = state
-                return (i < budget) & jnp.any(jax.vmap(self.active)(c))
+                return (i < budget) & (jnp.sum(jax.vmap(self.active)(c)) > floor)
 
             def body(state):
                 i, c = state
@@ -351,7 +353,7 @@ class DQNProgram:
 
         def cond_u(state):
             i, c, _ = state
-            return (i < budget) & jnp.any(jax.vmap(self.active)(c))
+            return (i < budget) & (jnp.sum(jax.vmap(self.active)(c)) > floor)
 
         def body_u(state):
             i, c, a = state
@@ -726,12 +728,13 @@ class ReinforceProgram:
             metrics[k] = put(metrics[k], v)
         return carry.replace(log=log._replace(metrics=metrics))
 
-    def chunk(self, carry: ReinforceCarry, hp, budget: jax.Array) -> ReinforceCarry:
-        """Advance by up to ``budget`` rounds (one episode per active member each)."""
+    def chunk(self, carry: ReinforceCarry, hp, budget: jax.Array, floor=0) -> ReinforceCarry:
+        """Advance by up to ``budget`` rounds (one episode per active member each), and
+        stop once no more than ``floor`` members are active (as ``DQNProgram.chunk``)."""
 
         def cond(state):
             i, c = state
-            return (i < budget) & jnp.any(jax.vmap(self.active)(c))
+            return (i < budget) & (jnp.sum(jax.vmap(self.active)(c)) > floor)
 
         def body(state):
             i, c = state

@@ -1,0 +1,184 @@
+"""Long runs survive: checkpoints between chunks, exact resume, refused checkpoints."""
+
+import csv
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import pytest
+
+from rlsweep.cli import main
+from rlsweep.config import make_config
+from rlsweep.engine import checkpoint as ckpt
+from rlsweep.experiment import train_together
+
+# Members that finish at very different times, so a resumed run also restores moved
+# members (shards rebalance) and retired ones.
+LEARNER = make_config(
+    "dqn", hidden_dim=32, batch_size=16, buffer_size=2000, episodes=40, eval_episodes=0,
+    lr=3e-3, epsilon_decay=0.9, target_update=10, seeds=2,
+)  # fmt: skip
+IDLER = LEARNER.replace(lr=1e-7, epsilon_decay=0.5, seed=5)
+REINFORCE = make_config(
+    "reinforce", baseline="td0", hidden_dim=16, episodes=60, eval_episodes=0, seeds=3
+)
+
+
+def _leaves(tree):
+    return [np.asarray(x) for x in jax.tree.leaves(tree)]
+
+
+def _same(a, b):
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x.returns, y.returns)
+        np.testing.assert_array_equal(x.lengths, y.lengths)
+        np.testing.assert_array_equal(x.end_steps, y.end_steps)
+        for k in x.metrics:
+            np.testing.assert_array_equal(x.metrics[k], y.metrics[k])
+        for p, q in zip(x.params, y.params):
+            for u, v in zip(_leaves(p), _leaves(q)):
+                np.testing.assert_array_equal(u, v)
+
+
+class StopAfter:
+    """``should_stop`` that asks to stop after ``n`` chunks."""
+
+    def __init__(self, n):
+        self.n = n
+
+    def __call__(self):
+        self.n -= 1
+        return self.n <= 0
+
+
+@pytest.mark.parametrize(
+    "cfgs, every", [([IDLER, LEARNER], 1), ([REINFORCE], 1)], ids=["dqn", "reinforce"]
+)
+def test_stopped_and_resumed_again_and_again_equals_uninterrupted(
+    tmp_path, cfgs, every, monkeypatch
+):
+    monkeypatch.setenv("RLSWEEP_SHARDS", "2")
+    whole = train_together(cfgs, evaluate=False, chunk_seconds=0.05)
+    path = tmp_path / "ckpt"
+    pieces, resumed = 0, []
+    while True:
+        runs = train_together(
+            cfgs, evaluate=False, chunk_seconds=0.05, should_stop=StopAfter(every),
+            checkpoint=path, checkpoint_every=1e9, log=resumed.append,
+        )  # fmt: skip
+        pieces += 1
+        if runs[0].complete:
+            break
+        assert path.is_file()  # a stop leaves a checkpoint to resume from
+        assert pieces < 200
+    assert pieces >= 3 and len(resumed) == pieces - 1
+    assert "resumed from checkpoint" in resumed[0]
+    assert not path.exists()  # removed once training completed
+    _same(runs, whole)
+    if cfgs[0].algo == "dqn":
+        e, f = runs[0].summary["program"]["efficiency"], whole[0].summary["program"]["efficiency"]
+        assert e["useful_member_steps"] == f["useful_member_steps"]
+
+
+def test_a_checkpoint_of_other_members_is_refused(tmp_path):
+    path = tmp_path / "ckpt"
+    train_together([LEARNER], evaluate=False, should_stop=StopAfter(1), checkpoint=path)
+    assert path.is_file()
+    before = path.read_bytes()
+    with pytest.raises(ckpt.CheckpointError, match="other members"):
+        train_together([LEARNER.replace(seeds=3)], evaluate=False, checkpoint=path)
+    assert path.read_bytes() == before  # nothing lost
+    with pytest.raises(ckpt.CheckpointError, match="other members"):
+        train_together([LEARNER.replace(lr=1e-3)], evaluate=False, checkpoint=path)
+    # fresh: discarded, trained from episode 0
+    runs = train_together([LEARNER], evaluate=False, checkpoint=path, fresh=True)
+    assert runs[0].complete and not path.exists()
+
+
+TRAIN = [
+    "train", "--algo", "dqn", "--hidden-dim", "32", "--batch-size", "16",
+    "--buffer-size", "2000", "--episodes", "40", "--eval-episodes", "0", "--seeds", "3",
+    "--lr", "0.003", "--epsilon-decay", "0.9", "--quiet",
+]  # fmt: skip
+
+
+def test_a_damaged_checkpoint_gets_one_line_and_loses_nothing(tmp_path, capsys):
+    out = tmp_path / "run"
+    out.mkdir()
+    cfg = make_config(
+        "dqn", hidden_dim=32, batch_size=16, buffer_size=2000, episodes=40, eval_episodes=0,
+        seeds=3, lr=0.003, epsilon_decay=0.9,
+    )  # fmt: skip
+    (out / "config.toml").write_text(cfg.to_toml())
+    (out / "checkpoint").write_bytes(b"\x85\xa3key\xa4trun")  # truncated
+    assert main(TRAIN + ["--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "damaged" in err[0] and "--fresh" in err[0]
+    assert (out / "checkpoint").read_bytes() == b"\x85\xa3key\xa4trun"
+    assert main(TRAIN + ["--out", str(out), "--fresh"]) == 0
+    assert not (out / "checkpoint").exists() and (out / "summary.json").is_file()
+
+
+def _mtime(path):
+    try:
+        return path.stat().st_mtime_ns
+    except FileNotFoundError:
+        return None
+
+
+def _episodes(out):
+    with open(out / "episodes.csv") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.slow  # about 1.5 min: five processes' start-up and compile
+def test_sigkill_at_random_moments_then_rerun_gives_the_uninterrupted_files(tmp_path):
+    """A real ``rlsweep train`` process, SIGKILLed three times (at random moments after
+    its first checkpoint: during chunks, between them, during checkpoint writes), then
+    rerun to the end: episodes.csv, eval.csv and every parameter file equal an
+    uninterrupted run's, and the summary's metrics too."""
+    cmd = [sys.executable, "-m", "rlsweep.cli"] + TRAIN + ["--checkpoint-every", "0.3"]
+    # about 15 s of training: long enough to be killed three times
+    for flag, value in (("--eval-episodes", "2"), ("--hidden-dim", "128"), ("--batch-size", "64")):
+        cmd[cmd.index(flag) + 1] = value
+    env = {**os.environ, "RLSWEEP_SHARDS": "2"}
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    subprocess.run(cmd + ["--out", str(whole)], check=True, env=env, capture_output=True)
+    rng = random.Random(20261215)
+    kills = 0
+    while kills < 3:
+        last = _mtime(killed / "checkpoint")
+        proc = subprocess.Popen(
+            cmd + ["--out", str(killed)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE
+        )
+        t0 = time.monotonic()
+        while _mtime(killed / "checkpoint") == last and proc.poll() is None:
+            time.sleep(0.02)  # until this process has written a checkpoint of its own
+            assert time.monotonic() - t0 < 120
+        assert proc.poll() is None, "training finished before it could be killed"
+        time.sleep(rng.uniform(0.0, 2.0))
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        kills += 1
+    final = subprocess.run(cmd + ["--out", str(killed)], env=env, capture_output=True, text=True)
+    assert final.returncode == 0, final.stderr
+    assert "resumed from checkpoint" in final.stderr
+    assert _episodes(killed) == _episodes(whole)
+    assert (killed / "eval.csv").read_text() == (whole / "eval.csv").read_text()
+    assert not list(killed.rglob(".*.tmp*"))  # a write killed midway leaves nothing behind
+    for f in sorted((whole / "params").iterdir()):
+        a, b = np.load(f), np.load(killed / "params" / f.name)
+        assert sorted(a.files) == sorted(b.files)
+        for k in a.files:
+            np.testing.assert_array_equal(a[k], b[k])
+    import json
+
+    s, t = (json.loads((d / "summary.json").read_text()) for d in (whole, killed))
+    for k in ("per_seed", "mean_regret", "env_steps", "complete"):
+        assert s[k] == t[k]
+    assert not (killed / "checkpoint").exists()
