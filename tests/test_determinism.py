@@ -39,7 +39,11 @@ def _train(args, out):
     return out
 
 
-@pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.parametrize(
+    "case",
+    # fused DQN reruns are compared bit for bit by test_checkpoint's SIGKILL test (slow too)
+    [pytest.param(c, marks=pytest.mark.slow) if c == "fused-dqn" else c for c in CASES],
+)
 def test_same_config_and_seeds_give_bit_identical_runs_in_fresh_processes(case, tmp_path):
     a = _train(CASES[case], tmp_path / "a")
     b = _train(CASES[case], tmp_path / "b")

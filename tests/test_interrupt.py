@@ -117,6 +117,7 @@ def test_report_sigterm_stops_at_a_chunk_keeps_finished_runs_and_resumes(
         assert (out / "runs" / name / "summary.json").stat().st_mtime_ns == mtime
 
 
+@pytest.mark.slow  # about 50 s; the stop-and-resume path is in test_checkpoint's default tests
 def test_train_sigterm_stops_keeps_partial_results_and_rerun_completes(tmp_path):
     args = ["train", "--algo", "reinforce", "--baseline", "td0", "--hidden-dim", "32"]
     args += ["--episodes", "400", "--seeds", "2", "--eval-episodes", "0"]

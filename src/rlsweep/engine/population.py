@@ -597,6 +597,7 @@ class ShardedPopulation:
             [self.configs[m] for m in members], [self.seeds[m] for m in members], pad_to=size
         )
         if pop._chunk is not None:  # in the cache already
+            self._precompiling[key] = None
             return
         spec = jax.tree.map(lambda x: jax.ShapeDtypeStruct((size,) + x.shape[1:], x.dtype), carry)
         if self._background is None:
