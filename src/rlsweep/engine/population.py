@@ -9,6 +9,7 @@ member exactly as it would be computed alone (``engine_path``).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -289,6 +290,13 @@ def _take(info: ChunkInfo, rows: np.ndarray, shards: int = 1) -> ChunkInfo:
     )
 
 
+def _info_arrays(info: ChunkInfo) -> dict:
+    """``info``'s per-member arrays (not its clock or shard count), for a checkpoint."""
+    d = dataclasses.asdict(info)
+    del d["elapsed_s"], d["shards"]
+    return d
+
+
 def _skips_idle(part) -> bool:
     from rlsweep.engine import programs
 
@@ -390,7 +398,6 @@ def _run(
         carry = loop.pop("carry")
     if carry is None:
         carry = pop.init()
-    pop.compile(carry)
     is_dqn = isinstance(pop.program, DQNProgram)
     budget = int(loop.get("budget", 0)) or initial_budget or (256 if is_dqn else 4)
     max_budget = 1_000_000 if is_dqn else 10_000
@@ -398,7 +405,6 @@ def _run(
     eff = Efficiency() if is_dqn else None
     if eff and "efficiency" in loop:
         eff.load(loop["efficiency"])
-    parts = getattr(pop, "parts", [pop])
     last_save = time.perf_counter()
     while True:
         parts = getattr(pop, "parts", [pop])
@@ -730,15 +736,6 @@ class ShardedPopulation:
         """The population between chunks as plain arrays (``engine.checkpoint``)."""
         from rlsweep.engine.checkpoint import leaves_dict
 
-        info_dict = lambda v: {  # noqa: E731
-            "episodes_done": v.episodes_done,
-            "total_steps": v.total_steps,
-            "returns": v.returns,
-            "lengths": v.lengths,
-            "end_steps": v.end_steps,
-            "metrics": dict(v.metrics),
-            "diverged": v.diverged,
-        }
         return {
             "parts": {
                 str(k): {
@@ -749,7 +746,7 @@ class ShardedPopulation:
                 for k, (p, c) in enumerate(zip(self.parts, carry))
             },
             "retired": {
-                str(k): {"owner": o, "info": info_dict(v), "params": leaves_dict(pr)}
+                str(k): {"owner": o, "info": _info_arrays(v), "params": leaves_dict(pr)}
                 for k, (o, v, pr) in enumerate(self.retired)
             },
         }
@@ -777,15 +774,7 @@ class ShardedPopulation:
         retired = []
         for k in sorted(state["retired"], key=int):
             d = state["retired"][k]
-            v = d["info"]
-            info = ChunkInfo(
-                *(np.asarray(v[f]) for f in ("episodes_done", "total_steps", "returns")),
-                np.asarray(v["lengths"]),
-                np.asarray(v["end_steps"]),
-                {m: np.asarray(x) for m, x in v["metrics"].items()},
-                np.asarray(v["diverged"]),
-                0.0,
-            )
+            info = ChunkInfo(**jax.tree.map(np.asarray, d["info"]), elapsed_s=0.0)
             owner = np.asarray(d["owner"]).astype(np.int64)
             n = len(owner)
             ref = jax.tree.map(
