@@ -473,3 +473,59 @@ def test_cli_train_and_eval_on_a_task_without_a_port(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "-30" in printed  # MountainCar: -1 per step, cut at 30 steps
     assert gif.read_bytes()[:6] in (b"GIF89a", b"GIF87a")
+
+
+# A fresh interpreter, started outside the module's folder, as the `rlsweep` command is:
+# the module is found from the current directory, never from the test's sys.path.
+RERUN_SCRIPT = r"""
+import sys
+from pathlib import Path
+import numpy as np
+from rlsweep.cli import main
+from rlsweep.experiment import load_run
+
+run = Path("run")
+assert main(["eval", str(run), "--episodes", "1"]) == 0
+policy = load_run(run).policy()
+print("action", policy(np.zeros(3, np.float32)))
+assert main(["train", "--config", str(run / "config.toml"), "--out", "again", "--quiet"]) == 0
+"""
+
+
+def test_a_run_folder_reruns_and_evaluates_its_own_environment_module(tmp_path, monkeypatch):
+    import subprocess
+
+    from rlsweep.cli import main
+
+    (tmp_path / "rlsweep_user_envs2.py").write_text(
+        USER_MODULE.replace("rlsweep-test/Shifted-v0", "rlsweep-test/Shifted2-v0")
+    )
+    monkeypatch.chdir(tmp_path)
+    argv = ["train", "--algo", "reinforce", "--env", "rlsweep-test/Shifted2-v0"]
+    argv += ["--env-module", "rlsweep_user_envs2", "--hidden-dim", "8", "--episodes", "5"]
+    argv += ["--seeds", "2", "--eval-episodes", "2", "--out", "run", "--quiet"]
+    assert main(argv) == 0
+    config = (tmp_path / "run" / "config.toml").read_text()
+    assert 'env_modules = [\n    "rlsweep_user_envs2",\n]' in config
+
+    script = tmp_path / "elsewhere" / "rerun.py"
+    script.parent.mkdir()
+    script.write_text(RERUN_SCRIPT)
+    done = subprocess.run(
+        [sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stderr
+    assert "seed 1: " in done.stdout and "action " in done.stdout
+    action = int(done.stdout.split("action ")[1].split()[0])
+    assert action in (5, 6, 7)  # the environment's own action labels (Discrete(3, start=5))
+    # the rerun from config.toml alone is the same run, episode by episode
+    first = (tmp_path / "run" / "episodes.csv").read_text()
+    assert (tmp_path / "again" / "episodes.csv").read_text() == first
+    assert (tmp_path / "again" / "config.toml").read_text() == config
+
+    # a recorded module that cannot be imported: one line that names it, nothing lost
+    (tmp_path / "run" / "config.toml").write_text(
+        config.replace("rlsweep_user_envs2", "rlsweep_gone_envs")
+    )
+    assert main(["eval", "run", "--episodes", "1"]) == 2
+    assert (tmp_path / "run" / "episodes.csv").read_text() == first

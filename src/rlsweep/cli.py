@@ -27,6 +27,8 @@ def _config_fields() -> dict[str, tuple[dataclasses.Field, list[str]]]:
     out: dict[str, tuple[dataclasses.Field, list[str]]] = {}
     for algo, cls in CONFIG_CLASSES.items():
         for f in dataclasses.fields(cls):
+            if f.metadata["kind"] == "meta":  # recorded from other options (--env-module)
+                continue
             if f.name in out:
                 out[f.name][1].append(algo)
             else:
@@ -83,6 +85,9 @@ def _config_from_args(args: argparse.Namespace):
                 f"{_opt(name)} does not apply to algo {algo!r} (it is a {'/'.join(algos)} option)"
             )
         given[name] = value
+    modules = list(base.get("env_modules", [])) + list(getattr(args, "env_module", None) or [])
+    if modules:  # recorded in config.toml, so the run folder reruns and evaluates without it
+        given["env_modules"] = list(dict.fromkeys(modules))
     return from_dict({**base, "algo": algo, **given}, source=source)
 
 

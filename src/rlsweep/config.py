@@ -11,8 +11,12 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import hashlib
+import importlib
 import json
 import math
+import os
+import sys
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -23,6 +27,37 @@ import tomllib
 
 class ConfigError(ValueError):
     """A configuration value that cannot be used. The message is one line for the user."""
+
+
+def _one_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {text[0]}" if text else type(e).__name__
+
+
+def import_env_module(name: str, *, what: str | None = None) -> None:
+    """Import a module that registers Gymnasium environments (``--env-module NAME``).
+
+    The current directory is searched too, as ``python -m`` does, so a module beside the
+    run folders imports from the ``rlsweep`` command. ``what`` names the module in the
+    one-line error (default ``--env-module NAME``)."""
+    what = what or f"--env-module {name!r}"
+    if not isinstance(name, str) or not name.strip():
+        raise ConfigError(f"{what} is not a module name")
+    if "" not in sys.path and os.getcwd() not in sys.path:
+        sys.path.append(os.getcwd())
+    try:
+        importlib.import_module(name.strip())
+    except Exception as e:  # an import can fail in any way; the user gets one line
+        raise ConfigError(f"{what} cannot be imported: {_one_line(e)}") from None
+
+
+def import_env_modules(names: Iterable[str] | None, *, recorded: bool = False) -> None:
+    """``import_env_module`` for each name, in order (``None`` or empty: nothing).
+
+    ``recorded``: the names come from a configuration's ``env_modules``, and the error says
+    so."""
+    for name in names or ():
+        import_env_module(name, what=f"env_modules: module {name!r}" if recorded else None)
 
 
 def _f(
@@ -77,6 +112,17 @@ class BaseConfig:
         "(fused where a port exists)",
         choices=("auto", "fused", "host"),
     )
+    # Recorded, not tuned: modules imported before the environment is made, so that the run
+    # folder's config.toml reruns and evaluates a user's environment without --env-module.
+    # Left out of config.toml and the config hash when empty (older runs keep their hash).
+    env_modules: tuple[str, ...] = field(
+        default=(),
+        metadata=dict(kind="meta", help="modules that register the environment (--env-module)"),
+    )
+
+    def __post_init__(self) -> None:
+        if isinstance(self.env_modules, list):  # TOML and JSON give lists
+            object.__setattr__(self, "env_modules", tuple(self.env_modules))
 
     # ----------------------------------------------------------------------------------
     @classmethod
@@ -93,6 +139,7 @@ class BaseConfig:
             value = getattr(self, f.name)
             _check_field(f, value)
         self._validate_extra()
+        import_env_modules(self.env_modules, recorded=True)
         return self
 
     def _validate_extra(self) -> None:
@@ -120,6 +167,10 @@ class BaseConfig:
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {"algo": self.algo}
         d.update(dataclasses.asdict(self))
+        if d["env_modules"]:
+            d["env_modules"] = list(d["env_modules"])
+        else:
+            del d["env_modules"]
         return d
 
     def to_toml(self) -> str:
@@ -251,6 +302,10 @@ def _check_field(f: dataclasses.Field, value: Any) -> None:
             raise ConfigError(f"{name}={value!r} must be a finite number")
     elif ftype == "str" and not isinstance(value, str):
         raise ConfigError(f"{name}={value!r} is not a string")
+    elif ftype.startswith("tuple[str") and not (
+        isinstance(value, tuple) and all(isinstance(v, str) and v.strip() for v in value)
+    ):
+        raise ConfigError(f"{name}={value!r} is not a list of module names")
     if md.get("choices") and value not in md["choices"]:
         allowed = ", ".join(md["choices"])
         raise ConfigError(f"{name}={value!r} is not allowed; choose one of: {allowed}")

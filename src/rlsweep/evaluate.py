@@ -13,7 +13,6 @@ import io
 import os
 import tempfile
 import warnings
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -35,18 +34,6 @@ def _seed_index(run, seed: int | None) -> int:
     return run.seeds.index(seed)
 
 
-def _env_policy(run, seed: int) -> Callable[[np.ndarray], np.ndarray]:
-    """The run's greedy policy for ``seed`` (``RunResult.policy``), in the environment's
-    action numbering (``Discrete(n, start)``: index + start)."""
-    from rlsweep.envs.gym_host import action_start
-
-    policy = run.policy(seed)
-    start = action_start(run.config.env)
-    if start == 0:
-        return policy
-    return lambda obs: policy(obs) + start
-
-
 def evaluate_run(
     run, seed: int | None = None, episodes: int = 20, max_steps: int | None = None
 ) -> np.ndarray:
@@ -64,7 +51,7 @@ def evaluate_run(
     if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
         raise ConfigError(f"--max-steps {max_steps!r} is out of range; must be >= 1")
     seeds = list(run.seeds) if seed is None else [run.seeds[_seed_index(run, seed)]]
-    policies = [_env_policy(run, s) for s in seeds]
+    policies = [run.policy(s) for s in seeds]  # in the environment's action labels
 
     def act(obs: np.ndarray) -> np.ndarray:  # [M, N, obs_dim] -> [M, N]
         return np.stack([np.asarray(p(o)) for p, o in zip(policies, obs)])
@@ -120,7 +107,7 @@ def render_episode(
     if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
         raise ConfigError(f"--max-steps {max_steps!r} is out of range; must be >= 1")
     s = run.seeds[_seed_index(run, seed)]
-    policy = _env_policy(run, s)
+    policy = run.policy(s)
     env_id = run.config.env
     # pygame renders off-screen; keep it from looking for a display or a sound card
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")

@@ -11,7 +11,9 @@ from rlsweep.config import BaseConfig, DQNConfig
 
 
 def greedy_policy(config: BaseConfig, params: Any) -> Callable[[np.ndarray], int]:
-    """``policy(obs) -> action``: the greedy action of one seed's trained network.
+    """``policy(obs) -> action``: the greedy action of one seed's trained network, in the
+    environment's own action labels (``Discrete(n, start=s)``: the network's index + s), so
+    it can be passed to ``env.step`` as it is.
 
     Works on a single observation [obs_dim] (returns an int) or a batch [N, obs_dim]
     (returns an int array). Knows nothing about the population used in training.
@@ -20,7 +22,7 @@ def greedy_policy(config: BaseConfig, params: Any) -> Callable[[np.ndarray], int
     import jax.numpy as jnp
 
     from rlsweep.algos import dqn, reinforce
-    from rlsweep.envs.gym_host import env_dims
+    from rlsweep.envs.gym_host import action_start, env_dims
     from rlsweep.networks import AGGREGATIONS
 
     obs_dim, n_actions = env_dims(config.env)  # the JAX port's, or Gymnasium's spaces
@@ -36,11 +38,12 @@ def greedy_policy(config: BaseConfig, params: Any) -> Callable[[np.ndarray], int
         )
         fn = jax.jit(lambda p, o: reinforce.greedy_action(static, p, o))
     params = jax.tree.map(jnp.asarray, params)
+    start = action_start(config.env)
 
     def policy(obs: np.ndarray):
         obs = np.asarray(obs, np.float32)
         if obs.ndim == 1:
-            return int(fn(params, obs[None])[0])
-        return np.asarray(fn(params, obs))
+            return int(fn(params, obs[None])[0]) + start
+        return np.asarray(fn(params, obs)) + start
 
     return policy

@@ -13,11 +13,11 @@ which imports ``mypkg.envs`` first and keeps the module in the run's ``config.to
 from __future__ import annotations
 
 import difflib
-import importlib
-from collections.abc import Iterable
 from dataclasses import dataclass
 
-from rlsweep.config import ConfigError
+from rlsweep.config import ConfigError, _one_line, import_env_module, import_env_modules
+
+__all__ = ["GymEnvInfo", "check_gym_env", "import_env_module", "import_env_modules"]
 
 NEEDS = "rlsweep's agents need a Discrete action space and a 1-D Box observation space"
 
@@ -31,30 +31,6 @@ class GymEnvInfo:
     n_actions: int
     action_start: int  # Discrete(n, start=s): the agent's action index a is env action a + s
     time_limit: int | None  # the spec's max_episode_steps (None: no limit of its own)
-
-
-def _one_line(e: BaseException) -> str:
-    text = str(e).strip().splitlines()
-    return f"{type(e).__name__}: {text[0]}" if text else type(e).__name__
-
-
-def import_env_module(name: str, *, what: str | None = None) -> None:
-    """Import a module that registers Gymnasium environments (``--env-module NAME``).
-
-    ``what`` names the module in the error message (default ``--env-module NAME``)."""
-    what = what or f"--env-module {name!r}"
-    if not isinstance(name, str) or not name.strip():
-        raise ConfigError(f"{what} is not a module name")
-    try:
-        importlib.import_module(name.strip())
-    except Exception as e:  # an import can fail in any way; the user gets one line
-        raise ConfigError(f"{what} cannot be imported: {_one_line(e)}") from None
-
-
-def import_env_modules(names: Iterable[str] | None) -> None:
-    """``import_env_module`` for each name, in order (``None`` or empty: nothing)."""
-    for name in names or ():
-        import_env_module(name)
 
 
 def _split_module(env_id: str) -> tuple[str | None, str]:
