@@ -15,7 +15,7 @@ import pytest
 from rlsweep.cli import main
 from rlsweep.config import make_config
 from rlsweep.engine import checkpoint as ckpt
-from rlsweep.experiment import train_together
+from rlsweep.experiment import default_run_name, train_together
 
 # Members that finish at very different times, so a resumed run also restores moved
 # members (shards rebalance) and retired ones.
@@ -27,6 +27,10 @@ IDLER = LEARNER.replace(lr=1e-7, epsilon_decay=0.5, seed=5)
 REINFORCE = make_config(
     "reinforce", baseline="td0", hidden_dim=16, episodes=60, eval_episodes=0, seeds=3
 )
+# The host engine (Gymnasium environments stepped from Python): a checkpoint drains every
+# member to an episode boundary and saves the environments' generators.
+HOST_DQN = LEARNER.replace(backend="host", episodes=40, seeds=3)
+HOST_REINFORCE = REINFORCE.replace(backend="host", episodes=30)
 
 
 def _leaves(tree):
@@ -57,7 +61,9 @@ class StopAfter:
 
 
 @pytest.mark.parametrize(
-    "cfgs, every", [([IDLER, LEARNER], 1), ([REINFORCE], 1)], ids=["dqn", "reinforce"]
+    "cfgs, every",
+    [([IDLER, LEARNER], 1), ([REINFORCE], 1), ([HOST_DQN], 1), ([HOST_REINFORCE], 1)],
+    ids=["dqn", "reinforce", "host-dqn", "host-reinforce"],
 )
 def test_stopped_and_resumed_again_and_again_equals_uninterrupted(
     tmp_path, cfgs, every, monkeypatch
@@ -80,7 +86,7 @@ def test_stopped_and_resumed_again_and_again_equals_uninterrupted(
     assert "resumed from checkpoint" in resumed[0]
     assert not path.exists()  # removed once training completed
     _same(runs, whole)
-    if cfgs[0].algo == "dqn":
+    if cfgs[0].algo == "dqn" and cfgs[0].backend != "host":
         e, f = runs[0].summary["program"]["efficiency"], whole[0].summary["program"]["efficiency"]
         assert e["useful_member_steps"] == f["useful_member_steps"]
 
@@ -182,3 +188,111 @@ def test_sigkill_at_random_moments_then_rerun_gives_the_uninterrupted_files(tmp_
     for k in ("per_seed", "mean_regret", "env_steps", "complete"):
         assert s[k] == t[k]
     assert not (killed / "checkpoint").exists()
+
+
+@pytest.mark.slow  # about a minute: three processes' start-up and compile
+def test_a_tune_worker_killed_mid_trial_resumes_the_trial_from_its_checkpoint(tmp_path):
+    """A real ``rlsweep tune`` worker SIGKILLed after its trial's first checkpoint: the
+    next worker fails the silent trial (no heartbeat), retries its parameters, and the
+    retry resumes from the checkpoint, scoring what an uninterrupted trial scores."""
+    import optuna
+
+    cmd = [sys.executable, "-m", "rlsweep.cli", "tune", "--algo", "reinforce", "--baseline"]
+    cmd += ["td0", "--episodes", "400", "--seeds", "2", "--trials", "1", "--heartbeat", "1"]
+    cmd += ["--checkpoint-every", "0.5", "--quiet"]
+    space = tmp_path / "space.toml"
+    space.write_text("hidden_dim = 32\n")
+    cmd += ["--space", str(space)]
+    killed, whole = tmp_path / "killed", tmp_path / "whole"
+    folder = killed / "checkpoints"
+    proc = subprocess.Popen(
+        cmd + ["--out", str(killed)], stdout=subprocess.PIPE, stderr=subprocess.PIPE
+    )
+    t0 = time.monotonic()
+    while not list(folder.glob("*.ckpt")) and proc.poll() is None:
+        time.sleep(0.05)
+        assert time.monotonic() - t0 < 120
+    assert proc.poll() is None, "the trial finished before it could be killed"
+    time.sleep(0.7)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    again = subprocess.run(
+        [c for c in cmd if c != "--quiet"] + ["--out", str(killed)], capture_output=True, text=True
+    )
+    assert again.returncode == 0, again.stderr
+    assert "resumed from checkpoint" in again.stdout + again.stderr
+    assert not list(folder.glob("*.ckpt"))
+    trials = optuna.load_study(
+        study_name="reinforce-td0-CartPole-v1", storage=f"sqlite:///{killed / 'study.db'}"
+    ).trials
+    done = [t for t in trials if t.state.name == "COMPLETE"]
+    assert len(done) == 1 and done[0].user_attrs["retry_of"] == trials[0].number
+    # the same parameters, never interrupted
+    whole.mkdir()
+    from rlsweep import tune
+    from rlsweep.config import make_config
+
+    base = make_config(
+        "reinforce", baseline="td0", episodes=400, seeds=2, seed=tune.TUNING_SEED_BASE,
+        hidden_dim=32,
+    )  # fmt: skip
+    ref = tune.run_study(
+        base, trials=1, storage=f"sqlite:///{whole / 's.db'}", enqueue=[done[0].params],
+        space=tune.search_space(base, {"hidden_dim": 32}), log=lambda s: None,
+    )  # fmt: skip
+    assert ref.trials[0].value == done[0].value
+
+
+def test_tensorboard_after_a_kill_shows_every_episode_once(tmp_path):
+    """A kill after a checkpoint leaves events of episodes the resumed run trains again:
+    the resumed writer purges them (purge_step), and earlier episodes are not rewritten."""
+    import shutil
+
+    from rlsweep.monitor import read_tensorboard_scalars
+
+    whole_tb, tb, path = tmp_path / "whole", tmp_path / "tb", tmp_path / "ckpt"
+    kw = dict(evaluate=False, chunk_seconds=0.05, checkpoint=path, checkpoint_every=1e9)
+    whole = train_together([REINFORCE], tensorboard=whole_tb, evaluate=False, chunk_seconds=0.05)
+    train_together([REINFORCE], tensorboard=tb, should_stop=StopAfter(3), **kw)
+    shutil.copy(path, tmp_path / "saved")
+    train_together([REINFORCE], tensorboard=tb, should_stop=StopAfter(3), **kw)
+    shutil.copy(tmp_path / "saved", path)  # as if killed after writing beyond this checkpoint
+    runs = train_together([REINFORCE], tensorboard=tb, **kw)
+    _same(runs, whole)
+    name = default_run_name(REINFORCE)
+    for s in runs[0].seeds:
+        got = read_tensorboard_scalars(tb / name / f"seed_{s}")
+        want = read_tensorboard_scalars(whole_tb / name / f"seed_{s}")
+        assert len(list((tb / name / f"seed_{s}").iterdir())) == 3
+        assert got["charts/episodic_return"] == want["charts/episodic_return"]
+        assert sorted(got) == sorted(want)
+
+
+@pytest.mark.slow  # about 2 min: three report processes
+def test_a_report_killed_inside_a_program_resumes_it_and_ends_with_the_same_runs(tmp_path):
+    cmd = [sys.executable, "-m", "rlsweep.cli", "report", "--quick", "--envs", "CartPole-v1"]
+    cmd += ["--episodes", "60", "--seeds", "2", "--eval-episodes", "2", "--quiet"]
+    cmd += ["--checkpoint-every", "0.5"]
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    subprocess.run(cmd + ["--out", str(whole)], check=True, capture_output=True)
+    proc = subprocess.Popen(
+        cmd + ["--out", str(killed)], stdout=subprocess.PIPE, stderr=subprocess.PIPE
+    )
+    t0 = time.monotonic()
+    while not list((killed / "runs").glob("*.checkpoint")) and proc.poll() is None:
+        time.sleep(0.05)
+        assert time.monotonic() - t0 < 300
+    assert proc.poll() is None, "the report finished before it could be killed"
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    again = subprocess.run(cmd + ["--out", str(killed)], capture_output=True, text=True)
+    assert again.returncode == 0, again.stderr
+    assert "resumed from checkpoint" in again.stdout + again.stderr
+    runs = sorted(p.name for p in (whole / "runs").iterdir() if p.is_dir())
+    assert runs == sorted(p.name for p in (killed / "runs").iterdir() if p.is_dir())
+    assert len(runs) == 4 and not list((killed / "runs").glob("*.checkpoint"))
+    for name in runs:
+        assert _episodes(killed / "runs" / name) == _episodes(whole / "runs" / name)
+        a, b = (d / "runs" / name / "eval.csv" for d in (whole, killed))
+        assert a.read_text() == b.read_text()

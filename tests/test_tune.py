@@ -316,3 +316,35 @@ def test_report_with_sweeps(tmp_path):
     assert study["trials"] == 3 and (rep / study["file"]).read_bytes()[:4] == b"\x89PNG"
     assert "Hyperparameter sweeps" in (rep / "index.html").read_text()
     assert main(["report", "--with-sweeps", str(tmp_path / "nope"), "--out", str(rep)]) == 2
+
+
+def test_a_stopped_trial_resumes_from_its_checkpoint_when_retried(tmp_path):
+    base = make_config("reinforce", hidden_dim=32, **{**BASE, "episodes": 120})
+    space = _space(base)
+    calls = {"n": 0}
+
+    def stop_in_the_second_chunk():  # run_study asks once, then once per chunk
+        calls["n"] += 1
+        return calls["n"] >= 3
+
+    storage = f"sqlite:///{tmp_path / 's.db'}"
+    folder = tmp_path / "checkpoints"
+    kw = dict(storage=storage, space=space, checkpoint_dir=folder, checkpoint_every=1e9)
+    logs = []
+    tune.run_study(base, trials=1, should_stop=stop_in_the_second_chunk, log=logs.append, **kw)
+    assert len(list(folder.glob("*.ckpt"))) == 1  # a stop saves the trial's program
+    study = tune.run_study(base, trials=1, log=logs.append, **kw)
+    first, retry = study.trials[0], study.trials[-1]
+    assert first.state == TrialState.FAIL and retry.state == TrialState.COMPLETE
+    assert retry.user_attrs["retry_of"] == first.number and retry.params == first.params
+    resumed = [m for m in logs if f"trial(s) {retry.number}: resumed from checkpoint" in m]
+    assert resumed and ": 0 of" not in resumed[0]  # from where the stop left it
+    assert not list(folder.glob("*.ckpt"))  # removed once the trial finished
+    # what an uninterrupted trial of the same parameters scores, exactly
+    whole = tune.run_study(
+        base, trials=1, storage=f"sqlite:///{tmp_path / 'w.db'}", space=space,
+        enqueue=[first.params], log=lambda s: None,
+    )  # fmt: skip
+    assert whole.trials[0].params == first.params
+    assert retry.value == whole.trials[0].value
+    assert retry.user_attrs["regret_per_seed"] == whole.trials[0].user_attrs["regret_per_seed"]

@@ -191,6 +191,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
         should_stop=stop,
         log=(lambda s: None) if args.quiet else print,
         heartbeat=args.heartbeat,
+        checkpoint_dir=out / "checkpoints",
+        checkpoint_every=args.checkpoint_every,
+        fresh=args.fresh,
     )
     from optuna.trial import TrialState
 
@@ -427,6 +430,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--space",
         metavar="FILE.toml",
         help="search-space overrides: name = {low, high, log} | {choices = [...]} | a fixed value",
+    )
+    tn.add_argument(
+        "--checkpoint-every",
+        type=_checkpoint_every,
+        default=60.0,
+        metavar="SECONDS",
+        help="save running trials this often, in OUT/checkpoints (default 60; 0: never); the "
+        "retry of a killed or stopped trial resumes from its checkpoint exactly",
+    )
+    tn.add_argument(
+        "--fresh", action="store_true", help="discard the trial checkpoints found in OUT"
     )
     tn.add_argument("--sampler-seed", type=int, default=0, help="TPE sampler seed")
     tn.add_argument(

@@ -174,10 +174,10 @@ def train_together(
     """Train several configurations that share their static fields in ONE compiled program
     (members = configurations x seeds) and split the results into one run each.
 
-    ``checkpoint``: a file the fused engine saves the population to every
-    ``checkpoint_every`` seconds (between chunks) and resumes from, exactly, when it
-    exists (``fresh``: discard it first); removed once training completes. The host
-    engine does not checkpoint (its Gymnasium environments cannot be saved in general)."""
+    ``checkpoint``: a file the population is saved to every ``checkpoint_every`` seconds
+    (between chunks; the host engine's at an episode boundary of every member, see
+    ``engine.host``) and resumed from, exactly, when it exists (``fresh``: discard it
+    first); removed once training completes."""
     from rlsweep.engine.population import make_population
 
     for c in configs:
@@ -213,18 +213,26 @@ def train_together(
         bar = ProgressBar(sum(c.episodes * c.seeds for c in configs), label)
         callbacks.append(bar)
         closers.append(bar.close)
-    if tensorboard is not None:
-        from rlsweep.monitor import TensorBoardLogger
-
-        for c, idx in zip(configs, slices):
-            tb = TensorBoardLogger(tensorboard, [member_seeds[i] for i in idx], default_run_name(c))
-            callbacks.append(lambda info, tb=tb, idx=idx: tb(_slice_info(info, idx)))
-            closers.append(tb.close)
     ckpt_kwargs: dict[str, Any] = {}
-    if checkpoint is not None and engine == "fused":
+    if checkpoint is not None:
         ckpt_kwargs = _checkpointing(
             pop, Path(checkpoint), member_cfgs, member_seeds, pad_to, checkpoint_every, fresh, log
         )
+    if tensorboard is not None:
+        from rlsweep.monitor import TensorBoardLogger
+
+        start = None  # a resumed run writes on from its checkpoint, not from episode 0
+        if "resume" in ckpt_kwargs:
+            start = pop.view(ckpt_kwargs["resume"]["carry"], 0.0)
+        for c, idx in zip(configs, slices):
+            tb = TensorBoardLogger(
+                tensorboard,
+                [member_seeds[i] for i in idx],
+                default_run_name(c),
+                start=None if start is None else _slice_info(start, idx),
+            )
+            callbacks.append(lambda info, tb=tb, idx=idx: tb(_slice_info(info, idx)))
+            closers.append(tb.close)
     try:
         res = pop.run(
             on_chunk=lambda info: [cb(info) for cb in callbacks],

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -90,12 +91,27 @@ class TensorBoardLogger:
     chunks. Keys are namespaced (``charts/episodic_return``, ``losses/td_loss``); the step
     axis is the member's environment step at the end of the episode."""
 
-    def __init__(self, logdir: str | Path, seeds: list[int], run_name: str):
+    def __init__(
+        self, logdir: str | Path, seeds: list[int], run_name: str, start: ChunkInfo | None = None
+    ):
+        """``start``: the members as a resumed run restored them. Their episodes so far
+        are not written again, and each seed's new event file starts with a purge at the
+        checkpoint's step (TensorBoard's ``purge_step``), so that what a killed process
+        wrote after its last checkpoint is shown once, not twice."""
         from tensorboardX import SummaryWriter
 
         self.root = Path(logdir) / run_name
-        self.writers = [SummaryWriter(str(self.root / f"seed_{s}")) for s in seeds]
         self.written = np.zeros(len(seeds), dtype=np.int64)
+        purge = [None] * len(seeds)
+        if start is not None:
+            self.written[:] = start.episodes_done
+            purge = [int(t) + 1 for t in start.total_steps]
+        # a file name of its own (tensorboardX names files to the second), in time order
+        suffix = f".{time.time_ns():020d}"
+        self.writers = [
+            SummaryWriter(str(self.root / f"seed_{s}"), purge_step=p, filename_suffix=suffix)
+            for s, p in zip(seeds, purge)
+        ]
 
     def __call__(self, info: ChunkInfo) -> None:
         for m, w in enumerate(self.writers):
@@ -115,21 +131,33 @@ class TensorBoardLogger:
 
 
 def read_tensorboard_scalars(path: str | Path) -> dict[str, list[tuple[int, float]]]:
-    """Read the scalars of every event file under ``path`` (no TensorFlow needed)."""
+    """Read the scalars of every event file under ``path`` (no TensorFlow needed), as
+    TensorBoard shows them: in each folder, a file's ``SessionLog.START`` at step s (a
+    ``purge_step``) drops the earlier files' events at steps >= s."""
     import struct
 
     from tensorboardX.proto import event_pb2
 
     out: dict[str, list[tuple[int, float]]] = {}
+    folders: dict[Path, list[Path]] = {}
     for f in sorted(Path(path).rglob("events.out.tfevents.*")):
-        data = f.read_bytes()
-        pos = 0
-        while pos + 12 <= len(data):
-            (length,) = struct.unpack("<Q", data[pos : pos + 8])
-            record = data[pos + 12 : pos + 12 + length]
-            pos += 12 + length + 4
-            event = event_pb2.Event()
-            event.ParseFromString(record)
-            for v in event.summary.value:
-                out.setdefault(v.tag, []).append((event.step, v.simple_value))
+        folders.setdefault(f.parent, []).append(f)
+    for files in folders.values():
+        seen: dict[str, list[tuple[int, float]]] = {}
+        for f in files:
+            data = f.read_bytes()
+            pos = 0
+            while pos + 12 <= len(data):
+                (length,) = struct.unpack("<Q", data[pos : pos + 8])
+                record = data[pos + 12 : pos + 12 + length]
+                pos += 12 + length + 4
+                event = event_pb2.Event()
+                event.ParseFromString(record)
+                if event.session_log.status == event_pb2.SessionLog.START:
+                    for tag in seen:
+                        seen[tag] = [(t, v) for t, v in seen[tag] if t < event.step]
+                for v in event.summary.value:
+                    seen.setdefault(v.tag, []).append((event.step, v.simple_value))
+        for tag, points in seen.items():
+            out.setdefault(tag, []).extend(points)
     return out

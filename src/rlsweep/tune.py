@@ -17,13 +17,21 @@ study waiting for a trial nobody runs nor loses that trial's configuration. A wo
 beats for a trial as soon as it has asked for it; a running trial that never beat (its
 worker died in between) is failed and enqueued the same way once another worker has seen
 it stay beat-less for the grace period, timed on that worker's own clock. A trial
-stopped by Ctrl-C / SIGTERM is likewise failed and enqueued again, to restart cleanly on
-the next run.
+stopped by Ctrl-C / SIGTERM is likewise failed and enqueued again.
+
+Trial checkpoints (``checkpoint_dir``): each program of trials saves its whole state there
+every ``checkpoint_every`` seconds and at a stop, in a file named after its members
+(``group_checkpoint``). The retry of a killed or stopped trial asks for the same
+parameters, so the same program finds its file and resumes from it, exactly, instead of
+from episode 0. With several machines this needs a folder they share; elsewhere a retry
+that lands on another machine, or with other trials beside it, starts afresh.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import json
 import math
 import threading
 import time
@@ -374,11 +382,16 @@ def run_study(
     log: Callable[[str], None] = print,
     max_failures: int | None = None,
     heartbeat: int = HEARTBEAT_S,
+    checkpoint_dir: str | Path | None = None,
+    checkpoint_every: float = 60.0,
+    fresh: bool = False,
 ):
     """Run (or resume, or join) a study until it holds ``trials`` complete trials.
 
     Gives up (returns) after ``max_failures`` failed trials in this call (default
     ``max(10, trials)``): a search space where everything diverges is reported, not looped.
+    ``checkpoint_dir``: where running trials checkpoint (module docstring); ``fresh``
+    discards the checkpoints found there first.
     """
     import optuna
     from optuna.trial import TrialState
@@ -395,6 +408,15 @@ def run_study(
         study.enqueue_trial(params, skip_if_exists=True)
     max_failures = max(10, trials) if max_failures is None else max_failures
     failures, waiting, beatless = 0, False, {}
+    if checkpoint_dir is not None and checkpoint_every > 0:
+        checkpoint_dir = Path(checkpoint_dir)
+        checkpoint_dir.mkdir(parents=True, exist_ok=True)
+        if fresh:
+            for f in checkpoint_dir.glob("*.ckpt"):
+                f.unlink()
+        saving = {"dir": checkpoint_dir, "every": checkpoint_every}
+    else:
+        saving = None
     while True:
         if should_stop is not None and should_stop():
             break
@@ -440,14 +462,21 @@ def run_study(
             configs.append(cfg)
         t0 = time.perf_counter()
         with _Heartbeat(study, wanted, heartbeat):
-            failures += _train_and_tell(study, wanted, configs, progress, should_stop, log)
+            failures += _train_and_tell(study, wanted, configs, progress, should_stop, log, saving)
         log(f"batch of {len(wanted)} trial(s) in {time.perf_counter() - t0:.1f} s")
     return study
 
 
-def _train_and_tell(study, wanted, configs, progress, should_stop, log) -> int:
+def group_checkpoint(folder: Path, configs: list[BaseConfig], pad_to: int) -> Path:
+    """The checkpoint file of a program of trials: named after its members, so the retry of
+    the same trials finds it (and a program of other trials never does)."""
+    blob = json.dumps({"configs": [c.config_hash() for c in configs], "pad_to": pad_to})
+    return folder / f"{hashlib.sha256(blob.encode()).hexdigest()[:16]}.ckpt"
+
+
+def _train_and_tell(study, wanted, configs, progress, should_stop, log, saving=None) -> int:
     """Train the wanted trials (one program per shape group) and tell each its result;
-    returns how many failed."""
+    returns how many failed. ``saving``: ``{"dir", "every"}`` for trial checkpoints."""
     from optuna.trial import TrialState
 
     from rlsweep.experiment import group_by_program, train_together
@@ -457,12 +486,24 @@ def _train_and_tell(study, wanted, configs, progress, should_stop, log) -> int:
         # Pad every group to a power of two of members: groups of varying size reuse
         # a handful of compiled programs over the study instead of one per size.
         members = sum(configs[i].seeds for i in group)
+        pad_to = 1 << (members - 1).bit_length()
+        cfgs = [configs[i] for i in group]
+        ckpt = {}
+        if saving is not None:
+            ckpt = dict(
+                checkpoint=group_checkpoint(saving["dir"], cfgs, pad_to),
+                checkpoint_every=saving["every"],
+                log=lambda msg, trials=[wanted[i].number for i in group]: log(
+                    f"trial(s) {', '.join(map(str, trials))}: {msg}"
+                ),
+            )
         results = train_together(
-            [configs[i] for i in group],
+            cfgs,
             progress=progress,
             evaluate=False,
             should_stop=should_stop,
-            pad_to=1 << (members - 1).bit_length(),
+            pad_to=pad_to,
+            **ckpt,
         )
         for i, run in zip(group, results):
             t = wanted[i]

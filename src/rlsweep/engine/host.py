@@ -20,8 +20,19 @@ there is no second implementation of them.
 - **REINFORCE**: the TD(0) value update after every step (vmapped, masked to the members
   that stepped), and on steps where at least one member's episode ended (decided in Python,
   so it costs nothing on the other steps) one vmapped, masked policy update from the
-  trajectories, padded to ``max_steps`` or to a shorter bucket that holds the longest of
-  the finished episodes (``policy_buckets``; padded steps add exact zeros).
+  trajectories, padded to ``max_steps`` or to a shorter bucket that holds the episode
+  (``policy_buckets``; padded steps add exact zeros). Each member's bucket is its own
+  episode's, so which members finish on the same step does not change its update.
+
+Checkpoints (``run(checkpoint=...)``): Gymnasium environments cannot be saved in general,
+so a checkpoint is taken where none of their state matters: every member at an episode
+boundary. When one is due the engine *drains*: a member that ends an episode waits (it
+neither acts nor learns, so its results do not change) until every member has ended its
+current one; then the whole ``HostState`` is saved (arrays only) with each environment's
+random generator (``np_random``), and the waiting members reset and go on. A resume makes
+fresh environments, restores their generators and resets them: what the uninterrupted
+run's resets give, so the resumed run is exact (tested). An environment that keeps other
+state across episodes, or draws from a generator of its own, resumes with that state new.
 
 Truncation: an episode ends when Gymnasium says ``terminated`` or ``truncated``, or at
 ``T_max = min(config.max_steps, spec.max_episode_steps)``; only ``terminated`` is stored as
@@ -41,6 +52,7 @@ vmapped act and update calls may round differently for other population sizes
 from __future__ import annotations
 
 import functools
+import json
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -137,6 +149,9 @@ class HostState:
     traj_action: np.ndarray | None = None  # [M, T]
     traj_reward: np.ndarray | None = None  # [M, T]
     v_loss_sum: np.ndarray | None = None  # [M]
+    # at an episode boundary, its reset deferred until a checkpoint is saved (``drain``)
+    held: np.ndarray | None = None  # [M] bool
+    draining: bool = False
     closed: bool = False
     steps: int = 0  # population steps taken (calls of the act function)
 
@@ -216,6 +231,7 @@ class HostPopulation:
             log_length=np.zeros((m, e), np.int32),
             log_end=np.zeros((m, e), np.int32),
             log_metrics={k: np.zeros((m, e), np.float32) for k in names},
+            held=np.zeros(m, bool),
         )
         if self.is_dqn:
             empty = dqn.replay_init(self.program.static)
@@ -272,12 +288,35 @@ class HostPopulation:
         return policy(*args)
 
     # ------------------------------------------------------------------------- stepping
-    def _active(self, state: HostState) -> np.ndarray:
+    def _unfinished(self, state: HostState) -> np.ndarray:
         return (state.episode < self.n_episodes) & ~state.diverged
 
+    def _active(self, state: HostState) -> np.ndarray:
+        return self._unfinished(state) & ~state.held
+
     def _reset(self, state: HostState, i: int) -> None:
+        if state.draining:  # wait at the episode boundary until the checkpoint is saved
+            state.held[i] = True
+            return
         o, _ = state.envs[i].reset()
         state.obs[i] = _flat(o)
+
+    def drain(self, state: HostState) -> None:
+        """Step until every member is at an episode boundary: the members that end an
+        episode wait, unreset, for the others. Nothing a member computes changes."""
+        step = self._dqn_step if self.is_dqn else self._rf_step
+        state.draining = True
+        try:
+            while self._active(state).any():
+                step(state)
+        finally:
+            state.draining = False
+
+    def release(self, state: HostState) -> None:
+        """Reset the members that waited at their episode boundary; they go on."""
+        for i in np.flatnonzero(state.held):
+            state.held[i] = False
+            self._reset(state, i)
 
     def _step_envs(self, state: HostState, actions: np.ndarray, active: np.ndarray):
         """Step every active member's environment once. Returns next_obs (the TRUE next
@@ -366,9 +405,14 @@ class HostPopulation:
             self._rf_finish(state, finished)
 
     def _rf_finish(self, state: HostState, finished: np.ndarray) -> None:
-        longest = int(state.ep_length[finished].max())
-        buckets = self.buckets
-        n = buckets[int(np.searchsorted(np.asarray(buckets), longest))]
+        """The policy updates of the members whose episode ended on this step: one masked
+        update per trajectory bucket, each member padded to its own episode's bucket."""
+        buckets = np.asarray(self.buckets)
+        own = buckets[np.searchsorted(buckets, state.ep_length)]
+        for n in np.unique(own[finished]):
+            self._rf_update(state, finished & (own == n), int(n))
+
+    def _rf_update(self, state: HostState, finished: np.ndarray, n: int) -> None:
         mask = (np.arange(n)[None, :] < state.ep_length[:, None]) & finished[:, None]
         mask = mask.astype(np.float32)
         reward = state.traj_reward[:, :n] * mask
@@ -441,37 +485,118 @@ class HostPopulation:
         chunk_seconds: float = 1.0,
         initial_budget: int | None = None,
         carry: HostState | None = None,
+        checkpoint: Callable[[HostState, dict], None] | None = None,
+        checkpoint_every: float = 60.0,
+        resume: dict | None = None,
     ) -> PopulationResult:
         """Train until every member has spent its episode budget (or ``should_stop``).
 
         Chunks last about ``chunk_seconds``; ``initial_budget`` (environment steps of the
         population) sets the length of the first one. ``on_chunk`` sees a ``ChunkInfo``
-        after each chunk, as with ``Population.run``.
+        after each chunk, as with ``Population.run``. ``checkpoint(state, loop)`` is called
+        every ``checkpoint_every`` seconds and at a stop, with every member drained to an
+        episode boundary (``state_dict``); ``resume`` is such a ``loop`` dict with the
+        restored ``carry`` in it (``load_state_dict``).
         """
+        loop = dict(resume or {})
+        if resume is not None:
+            carry = loop.pop("carry")
         state = carry if carry is not None else self.init()
         self.compile(state)
-        elapsed, chunks, complete = 0.0, 0, False
+        elapsed, chunks, complete = (
+            float(loop.get("elapsed", 0.0)),
+            int(loop.get("chunks", 0)),
+            False,
+        )
         budget = initial_budget
+        last_save = time.perf_counter()
+
+        def timed(fn, *args) -> None:
+            nonlocal elapsed
+            t0, c0 = time.perf_counter(), self.compile_time_s
+            fn(*args)
+            # first-use compilation of a policy-update bucket is not training time
+            elapsed += time.perf_counter() - t0 - (self.compile_time_s - c0)
+
         try:
             while True:
-                t0, c0 = time.perf_counter(), self.compile_time_s
-                self.advance(state, budget, chunk_seconds)
-                # first-use compilation of a policy-update bucket is not training time
-                dt = time.perf_counter() - t0 - (self.compile_time_s - c0)
-                elapsed += dt
+                timed(self.advance, state, budget, chunk_seconds)
                 chunks += 1
                 if on_chunk is not None:
                     on_chunk(self.view(state, elapsed))
                 if not self._active(state).any():
                     complete = True
                     break
-                if should_stop is not None and should_stop():
+                stop = should_stop is not None and should_stop()
+                due = stop or time.perf_counter() - last_save >= checkpoint_every
+                if checkpoint is not None and due:
+                    timed(self.drain, state)
+                    if not self._unfinished(state).any():  # the drain finished them all
+                        complete = True
+                        break
+                    checkpoint(state, {"elapsed": elapsed, "chunks": chunks})
+                    self.release(state)
+                    last_save = time.perf_counter()
+                if stop:
                     break
                 budget = None
         finally:
             if complete:
                 state.close()
         return self.result(state, elapsed, complete, chunks)
+
+    # ----------------------------------------------------------------------- checkpoints
+    _ARRAYS = (
+        "obs", "episode", "total_steps", "ep_length", "ep_return", "diverged", "log_ret",
+        "log_length", "log_end", "loss_sum", "loss_count", "traj_obs", "traj_action",
+        "traj_reward", "v_loss_sum",
+    )  # fmt: skip
+
+    def state_dict(self, state: HostState) -> dict:
+        """A drained population (``drain``) as plain arrays, with each environment's random
+        generator state (``engine.checkpoint``)."""
+        from rlsweep.engine.checkpoint import leaves_dict
+
+        if self._active(state).any():
+            raise RuntimeError("a host population is saved only when drained")
+        return {
+            "jax": leaves_dict((state.agents, state.step_keys, state.replay, state.snapshot)),
+            "arrays": {k: getattr(state, k) for k in self._ARRAYS if getattr(state, k) is not None},
+            "metrics": dict(state.log_metrics),
+            "env_rng": json.dumps([_rng_state(e) for e in state.envs]),
+            "steps": state.steps,
+        }
+
+    def load_state_dict(self, saved: dict) -> HostState:
+        """Fresh environments and the saved state: every unfinished member's environment
+        gets its saved generator back and is reset, as the uninterrupted run resets it."""
+        from rlsweep.engine.checkpoint import CheckpointError, tree_from
+
+        state = self.init()
+        jax_part = (state.agents, state.step_keys, state.replay, state.snapshot)
+        agents, keys, replay, snapshot = tree_from(jax_part, saved["jax"], "checkpoint")
+        state.agents, state.step_keys = jax.tree.map(jnp.asarray, (agents, keys))
+        state.replay, state.snapshot = jax.tree.map(jnp.asarray, (replay, snapshot))
+        for name, table in (("arrays", None), ("metrics", state.log_metrics)):
+            for k, x in saved[name].items():
+                ref = getattr(state, k) if table is None else table.get(k)
+                x = np.asarray(x)
+                if ref is None or x.shape != ref.shape or x.dtype != ref.dtype:
+                    raise CheckpointError(f"checkpoint: {k} does not fit this population")
+                if table is None:
+                    setattr(state, k, x.copy())
+                else:
+                    table[k] = x.copy()
+        rng = json.loads(saved["env_rng"])
+        if len(rng) != len(state.envs):
+            raise CheckpointError("checkpoint: another number of environments")
+        for env, r in zip(state.envs, rng):
+            _set_rng_state(env, r)
+        state.steps = int(saved["steps"])
+        state.held = self._unfinished(state)
+        state.held[self.size :] = False
+        self.release(state)
+        return state
 
     def result(
         self, state: HostState, elapsed: float, complete: bool, chunks: int
@@ -627,6 +752,17 @@ def _rf_acting(agents: reinforce.ReinforceState) -> reinforce.ReinforceState:
 def _rf_value(agents: reinforce.ReinforceState) -> reinforce.ReinforceState:
     """What ``reinforce.td0_update`` reads and writes: the value network and its Adam."""
     return agents.replace(policy_params=None, policy_opt=None)
+
+
+def _rng_state(env) -> dict | None:
+    """The state of an environment's ``np_random`` (JSON-able; None: it has none)."""
+    g = getattr(env.unwrapped, "_np_random", None)
+    return None if g is None else g.bit_generator.state
+
+
+def _set_rng_state(env, state: dict | None) -> None:
+    if state is not None:
+        env.unwrapped.np_random.bit_generator.state = state
 
 
 def _flat(obs) -> np.ndarray:
