@@ -38,6 +38,7 @@ def test_static_and_traced_split():
         "epsilon_decay",
         "target_update",
         "train_freq",
+        "double",
     }
     static = {k for k, _ in c.static_key()[1:]}
     assert {"hidden_dim", "batch_size", "buffer_size", "episodes", "env"} <= static
@@ -45,8 +46,10 @@ def test_static_and_traced_split():
     # Traced changes keep the program; static changes do not.
     assert c.replace(lr=0.5).static_key() == c.static_key()
     assert c.replace(hidden_dim=64).static_key() != c.static_key()
-    # Mean and max aggregation share one program (aggregation is traced).
+    # Mean and max aggregation share one program (aggregation is traced), and so do plain
+    # and Double DQN.
     assert c.replace(aggregation="max").static_key() == c.static_key()
+    assert c.replace(double=True).static_key() == c.static_key()
     # Seeds do not change the program either (more members, same program).
     assert c.replace(seeds=3, seed=7).static_key() == c.static_key()
 
@@ -58,6 +61,39 @@ def test_toml_round_trip_and_hash(tmp_path):
     back = from_dict(load_toml(p))
     assert back == c and back.config_hash() == c.config_hash()
     assert c.replace(lr_value=0.5).config_hash() != c.config_hash()
+
+
+def test_fields_added_later_keep_older_runs_hashes():
+    """A run folder written before ``double`` and ``env_modules`` existed: its config.toml
+    lacks them, and the configuration it loads into has the hash of exactly that file, so
+    a finished run is still found and reused."""
+    import hashlib
+    import json
+
+    import tomllib
+
+    from rlsweep.cli import _config_from_args, build_parser
+
+    old = 'algo = "dqn"\nenv = "CartPole-v1"\n' + "".join(
+        f"{k} = {json.dumps(v)}\n"
+        for k, v in make_config("dqn").to_dict().items()
+        if k not in ("algo", "env")
+    )
+    data = tomllib.loads(old)
+    # the keys of a DQN run's config.toml before either field existed
+    assert set(data) == {
+        "algo", "env", "seeds", "seed", "episodes", "max_steps", "hidden_dim", "gamma",
+        "eval_episodes", "backend", "aggregation", "lr", "batch_size", "buffer_size",
+        "epsilon_start", "epsilon_min", "epsilon_decay", "target_update", "train_freq",
+    }  # fmt: skip
+    blob = json.dumps(data, sort_keys=True).encode()
+    assert from_dict(data).config_hash() == hashlib.sha256(blob).hexdigest()[:12]
+    on = from_dict({**data, "double": True})
+    assert on.config_hash() != from_dict(data).config_hash() and "double = true" in on.to_toml()
+    args = build_parser().parse_args(["train", "--algo", "dqn", "--double", "true"])
+    assert _config_from_args(args).double is True
+    with pytest.raises(ConfigError, match="double=1 is not true or false"):
+        make_config("dqn", double=1)
 
 
 def test_int_given_for_float_is_accepted():

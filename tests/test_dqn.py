@@ -22,13 +22,16 @@ def _hp(**kw):
         target_update=3,
         train_freq=1,
         aggregation=0,
+        double=0,
     )
     base.update(kw)
     return dqn.DQNHyper(
         *[
             jnp.asarray(
                 base[k],
-                jnp.int32 if k in ("target_update", "train_freq", "aggregation") else jnp.float32,
+                jnp.int32
+                if k in ("target_update", "train_freq", "aggregation", "double")
+                else jnp.float32,
             )
             for k in dqn.DQNHyper._fields
         ]
@@ -60,6 +63,70 @@ def test_td_loss_matches_hand_computation(aggregation):
     expected = np.mean((q[np.arange(5), np.asarray(b.action)] - target) ** 2)
     got = dqn.td_loss(STATIC, state.params, target_params, b, jnp.float32(0.9), jnp.int32(code))
     np.testing.assert_allclose(float(got), expected, rtol=1e-5)
+
+
+@pytest.mark.parametrize("aggregation", ["mean", "max"])
+def test_double_dqn_target_is_the_target_net_at_the_online_argmax(aggregation):
+    """Double DQN (``double = true``): y = r + gamma (1 - d) Q_target(s', argmax Q_online(s'))."""
+    code = ["mean", "max"].index(aggregation)
+    state = dqn.init(jax.random.PRNGKey(0), STATIC, _hp(aggregation=code))
+    target_params = jax.tree.map(lambda x: -0.7 * x, state.params)  # they disagree on a'
+    b = _batch(jax.random.PRNGKey(1))
+    q_online = np.asarray(STATIC.network.apply(state.params, b.next_obs, aggregation))
+    q_target = np.asarray(STATIC.network.apply(target_params, b.next_obs, aggregation))
+    assert (q_online.argmax(1) != q_target.argmax(1)).any()  # the two targets differ here
+    not_done = 0.9 * (1 - np.asarray(b.terminated))
+    double = q_target[np.arange(5), q_online.argmax(1)]
+    for flag, q_next in ((1, double), (0, q_target.max(1))):
+        got = dqn.td_target(
+            STATIC, target_params, b, jnp.float32(0.9), jnp.int32(code), jnp.int32(flag),
+            state.params,
+        )  # fmt: skip
+        np.testing.assert_allclose(np.asarray(got), np.asarray(b.reward) + not_done * q_next, 1e-5)
+    # the update uses it: the loss of a double member is the TD error against that target
+    q = np.asarray(STATIC.network.apply(state.params, b.obs, aggregation))
+    y = np.asarray(b.reward) + not_done * double
+    loss, _ = dqn.loss_and_grads(
+        STATIC, state.replace(target_params=target_params), b, _hp(aggregation=code, double=1)
+    )
+    np.testing.assert_allclose(float(loss), np.mean((q[np.arange(5), b.action] - y) ** 2), 1e-5)
+
+
+def test_plain_and_double_dqn_train_in_one_program_each_as_alone(monkeypatch):
+    """A traced flag: one compiled program holds both; on a CPU each member computes exactly
+    what it computes alone, and the double member learns otherwise than the plain one."""
+    import tomllib
+
+    from rlsweep.config import from_dict
+    from rlsweep.experiment import group_by_program
+
+    monkeypatch.setenv("RLSWEEP_SHARDS", "1")
+    plain = make_config(
+        "dqn",
+        hidden_dim=16,
+        batch_size=8,
+        buffer_size=500,
+        episodes=12,
+        seeds=1,
+        eval_episodes=0,
+        lr=1e-2,
+        target_update=50,
+        epsilon_decay=0.95,
+    )  # fmt: skip (a target that lags: the two networks' argmax over s' differ)
+    double = plain.replace(double=True)
+    assert group_by_program([plain, double]) == [[0, 1]]  # one program
+    assert "double" not in plain.to_dict() and double.to_dict()["double"] is True
+    assert from_dict(tomllib.loads(double.to_toml())) == double
+    both = Population([plain, double], [0, 0]).run()
+    alone = [Population([c], [0]).run() for c in (plain, double)]
+    for i, ref in enumerate(alone):
+        np.testing.assert_array_equal(both.returns[i], ref.returns[0])
+        for x, y in zip(jax.tree.leaves(both.params), jax.tree.leaves(ref.params)):
+            np.testing.assert_array_equal(np.asarray(x)[i], np.asarray(y)[0])
+    # same seed, same start; the targets differ, so the networks learn apart
+    w = [np.asarray(x) for x in jax.tree.leaves(both.params)]
+    assert not all(np.array_equal(x[0], x[1]) for x in w)
+    assert not np.array_equal(both.returns[0], both.returns[1])
 
 
 def test_epsilon_decays_per_update_and_target_copies_every_k_updates():

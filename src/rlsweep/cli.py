@@ -36,12 +36,19 @@ def _config_fields() -> dict[str, tuple[dataclasses.Field, list[str]]]:
     return out
 
 
+def _flag(text: str) -> bool:
+    value = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
+    if text.lower() not in value:
+        raise argparse.ArgumentTypeError(f"{text!r} is not true or false")
+    return value[text.lower()]
+
+
 def _add_config_options(p: argparse.ArgumentParser) -> None:
     common = p.add_argument_group("run")
     hyper = p.add_argument_group("hyperparameters (SPEC section 1)")
     for name, (f, algos) in _config_fields().items():
         group = common if name in ("env", "seeds", "seed", "episodes", "eval_episodes") else hyper
-        kind = {"int": int, "float": float, "str": str}[f.type]
+        kind = {"int": int, "float": float, "str": str, "bool": _flag}[f.type]
         only = "" if len(algos) == len(CONFIG_CLASSES) else f" [{'/'.join(algos)}]"
         md = f.metadata
         group.add_argument(
@@ -50,8 +57,12 @@ def _add_config_options(p: argparse.ArgumentParser) -> None:
             type=kind,
             default=None,
             choices=md.get("choices"),
-            metavar=None if md.get("choices") else name.upper(),
-            help=f"{md['help']} (default: {f.default}){only}",
+            metavar="{true,false}"
+            if f.type == "bool"
+            else None
+            if md.get("choices")
+            else name.upper(),
+            help=f"{md['help']} (default: {str(f.default).lower() if f.type == 'bool' else f.default}){only}",
         )
 
 

@@ -117,7 +117,11 @@ class BaseConfig:
     # Left out of config.toml and the config hash when empty (older runs keep their hash).
     env_modules: tuple[str, ...] = field(
         default=(),
-        metadata=dict(kind="meta", help="modules that register the environment (--env-module)"),
+        metadata=dict(
+            kind="meta",
+            help="modules that register the environment (--env-module)",
+            omit_default=True,
+        ),
     )
 
     def __post_init__(self) -> None:
@@ -167,10 +171,11 @@ class BaseConfig:
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {"algo": self.algo}
         d.update(dataclasses.asdict(self))
-        if d["env_modules"]:
+        for f in dataclasses.fields(self):
+            if f.metadata.get("omit_default") and d[f.name] == f.default:
+                del d[f.name]  # a field added later: older runs keep their hash
+        if "env_modules" in d:
             d["env_modules"] = list(d["env_modules"])
-        else:
-            del d["env_modules"]
         return d
 
     def to_toml(self) -> str:
@@ -224,6 +229,16 @@ class DQNConfig(BaseConfig):
     train_freq: int = _f(
         1, "traced", "one gradient update every this many environment steps (the report: 1)", low=1
     )
+    # Left out of config.toml and the hash while false, so that earlier runs keep theirs.
+    double: bool = field(
+        default=False,
+        metadata=dict(
+            kind="traced",
+            help="Double DQN's target: the online network picks the next action, the target "
+            "network values it",
+            omit_default=True,
+        ),
+    )
 
     def _validate_extra(self) -> None:
         if self.batch_size > self.buffer_size:
@@ -239,7 +254,7 @@ class DQNConfig(BaseConfig):
 
     @property
     def variant(self) -> str:
-        return f"DQN ({self.aggregation})"
+        return f"{'Double DQN' if self.double else 'DQN'} ({self.aggregation})"
 
 
 @dataclass(frozen=True)
@@ -285,14 +300,13 @@ class ReinforceConfig(BaseConfig):
 CONFIG_CLASSES: dict[str, type[BaseConfig]] = {"dqn": DQNConfig, "reinforce": ReinforceConfig}
 
 
-def _type_name(t: Any) -> str:
-    return {"int": "an integer", "float": "a number", "str": "a string"}.get(str(t), str(t))
-
-
 def _check_field(f: dataclasses.Field, value: Any) -> None:
     name, md = f.name, f.metadata
     ftype = f.type if isinstance(f.type, str) else f.type.__name__
-    if ftype == "int":
+    if ftype == "bool":
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name}={value!r} is not true or false")
+    elif ftype == "int":
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{name}={value!r} is not an integer")
     elif ftype == "float":

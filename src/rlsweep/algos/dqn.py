@@ -42,6 +42,21 @@ class DQNHyper(NamedTuple):
     target_update: jax.Array  # int32
     train_freq: jax.Array  # int32
     aggregation: jax.Array  # int32 code: 0 = mean (Type-1), 1 = max (Type-2)
+    double: jax.Array  # int32: 1 = Double DQN's target (the online network picks a')
+
+
+_INT_HYPER = ("target_update", "train_freq", "aggregation", "double")
+
+
+def hyper(values: dict[str, float]) -> DQNHyper:
+    """``DQNHyper`` from a configuration's traced values (``BaseConfig.traced_values``: a
+    choice gives its index, a flag 0 or 1)."""
+    return DQNHyper(
+        **{
+            k: jnp.asarray(values[k], jnp.int32 if k in _INT_HYPER else jnp.float32)
+            for k in DQNHyper._fields
+        }
+    )
 
 
 class DQNState(struct.PyTreeNode):
@@ -124,10 +139,28 @@ def greedy_action(static: DQNStatic, params, obs: jax.Array, aggregation) -> jax
     return jnp.argmax(q_values(static, params, obs, aggregation), axis=-1).astype(jnp.int32)
 
 
-def td_target(static: DQNStatic, target_params, batch: Transition, gamma, aggregation):
+def td_target(
+    static: DQNStatic, target_params, batch: Transition, gamma, aggregation, double=0, params=None
+):
     """``r + gamma (1 - terminated) max_a' Q_target(s', a')`` (the target network uses the
-    same aggregation as the online one)."""
-    q_next = q_values(static, target_params, batch.next_obs, aggregation).max(axis=-1)
+    same aggregation as the online one).
+
+    Double DQN (van Hasselt et al., 2016; ``double`` = 1, with the online ``params``): the
+    online network chooses a' and the target network values it,
+    ``r + gamma (1 - terminated) Q_target(s', argmax_a' Q_online(s', a'))``. ``double`` is
+    a traced flag, so plain and Double DQN members share one program; the extra online
+    pass over s' runs only where it is set (a real branch member by member; under vmap
+    both run)."""
+    q_target = q_values(static, target_params, batch.next_obs, aggregation)  # [B, A]
+
+    def online_choice():
+        a = jnp.argmax(q_values(static, params, batch.next_obs, aggregation), axis=-1)
+        return jnp.take_along_axis(q_target, a[:, None], axis=1)[:, 0]
+
+    if params is None:
+        q_next = q_target.max(axis=-1)
+    else:
+        q_next = jax.lax.cond(double == 1, online_choice, lambda: q_target.max(axis=-1))
     return batch.reward + gamma * (1.0 - batch.terminated) * q_next
 
 
@@ -137,14 +170,20 @@ def _td_error_loss(static: DQNStatic, params, batch: Transition, target, aggrega
     return jnp.mean((q_taken - jax.lax.stop_gradient(target)) ** 2)
 
 
-def td_loss(static: DQNStatic, params, target_params, batch: Transition, gamma, aggregation):
+def td_loss(
+    static: DQNStatic, params, target_params, batch: Transition, gamma, aggregation, double=0
+):
     """Mean squared TD error against ``td_target`` (no gradient through the target)."""
-    target = td_target(static, target_params, batch, gamma, aggregation)
+    target = td_target(static, target_params, batch, gamma, aggregation, double, params)
     return _td_error_loss(static, params, batch, target, aggregation)
 
 
-def loss_and_grads(static: DQNStatic, state: DQNState, batch: Transition, hp: DQNHyper):
-    """TD loss of the online network and its gradient.
+def loss_and_grads(
+    static: DQNStatic, state: DQNState, batch: Transition, hp: DQNHyper, double: bool = True
+):
+    """TD loss of the online network and its gradient. ``double=False``: no member is a
+    Double DQN member (``hp.double`` is ignored), so the target is plain DQN's without a
+    branch (under vmap a branch computes both sides).
 
     The target network's forward pass comes first, then the online forward and backward
     passes back to back (an optimisation barrier orders them; no value changes): the
@@ -152,7 +191,10 @@ def loss_and_grads(static: DQNStatic, state: DQNState, batch: Transition, hp: DQ
     XLA does not spread the two forward passes over two threads. Measured on a 2-core
     CPU: 8% more steps per second for one member, about 1.5% for 5.
     """
-    target = td_target(static, state.target_params, batch, hp.gamma, hp.aggregation)
+    target = td_target(
+        static, state.target_params, batch, hp.gamma, hp.aggregation, hp.double,
+        state.params if double else None,
+    )  # fmt: skip
     params, target = jax.lax.optimization_barrier((state.params, target))
     return jax.value_and_grad(_td_error_loss, argnums=1)(
         static, params, batch, target, hp.aggregation

@@ -21,7 +21,6 @@ from flax import struct
 from rlsweep.algos import dqn, reinforce
 from rlsweep.algos.common import all_finite, crossed, tree_select
 from rlsweep.envs.jax_envs import JaxEnv
-from rlsweep.networks import AGGREGATIONS
 
 UNROLL_MAX = 16  # members whose DQN update is written out one by one on a CPU
 
@@ -118,16 +117,7 @@ class DQNProgram:
 
     @staticmethod
     def hyper(cfg) -> dqn.DQNHyper:
-        return dqn.DQNHyper(
-            lr=jnp.float32(cfg.lr),
-            gamma=jnp.float32(cfg.gamma),
-            epsilon_start=jnp.float32(cfg.epsilon_start),
-            epsilon_min=jnp.float32(cfg.epsilon_min),
-            epsilon_decay=jnp.float32(cfg.epsilon_decay),
-            target_update=jnp.int32(cfg.target_update),
-            train_freq=jnp.int32(cfg.train_freq),
-            aggregation=jnp.int32(AGGREGATIONS.index(cfg.aggregation)),
-        )
+        return dqn.hyper(cfg.traced_values())
 
     def init(self, member_key, hp: dqn.DQNHyper) -> DQNCarry:
         k_params, k_step, k_reset = _keys(member_key)
@@ -187,9 +177,16 @@ class DQNProgram:
         """``dqn.update`` for the whole population. The target copy, due only every
         ``target_update`` updates, sits behind one scalar (not per-member) cond, so it
         costs nothing on the other steps; a per-member cond under vmap would run both
-        branches every step."""
-        loss, grads = jax.vmap(lambda a, b, h: dqn.loss_and_grads(self.static, a, b, h))(
-            agents, batches, hp
+        branches every step. So does Double DQN's extra pass (``dqn.td_target``): it runs
+        only on steps where some member of the program is a Double DQN member."""
+
+        def loss_grads(double: bool):
+            return jax.vmap(lambda a, b, h: dqn.loss_and_grads(self.static, a, b, h, double))(
+                agents, batches, hp
+            )
+
+        loss, grads = jax.lax.cond(
+            jnp.any(hp.double == 1), lambda: loss_grads(True), lambda: loss_grads(False)
         )
         new, applied = jax.vmap(dqn.apply_gradients)(
             agents, grads, hp, do_update & jnp.isfinite(loss)
