@@ -190,6 +190,19 @@ def test_sigkill_at_random_moments_then_rerun_gives_the_uninterrupted_files(tmp_
     assert not (killed / "checkpoint").exists()
 
 
+def _kill_after_a_checkpoint(cmd, folder, pattern, delay):
+    """Start ``cmd``, wait for its first checkpoint in ``folder``, then SIGKILL it."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    t0 = time.monotonic()
+    while not list(folder.glob(pattern)) and proc.poll() is None:
+        time.sleep(0.05)
+        assert time.monotonic() - t0 < 300
+    assert proc.poll() is None, "it finished before it could be killed"
+    time.sleep(delay)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+
+
 @pytest.mark.slow  # about a minute: three processes' start-up and compile
 def test_a_tune_worker_killed_mid_trial_resumes_the_trial_from_its_checkpoint(tmp_path):
     """A real ``rlsweep tune`` worker SIGKILLed after its trial's first checkpoint: the
@@ -205,17 +218,7 @@ def test_a_tune_worker_killed_mid_trial_resumes_the_trial_from_its_checkpoint(tm
     cmd += ["--space", str(space)]
     killed, whole = tmp_path / "killed", tmp_path / "whole"
     folder = killed / "checkpoints"
-    proc = subprocess.Popen(
-        cmd + ["--out", str(killed)], stdout=subprocess.PIPE, stderr=subprocess.PIPE
-    )
-    t0 = time.monotonic()
-    while not list(folder.glob("*.ckpt")) and proc.poll() is None:
-        time.sleep(0.05)
-        assert time.monotonic() - t0 < 120
-    assert proc.poll() is None, "the trial finished before it could be killed"
-    time.sleep(0.7)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    _kill_after_a_checkpoint(cmd + ["--out", str(killed)], folder, "*.ckpt", 0.7)
     again = subprocess.run(
         [c for c in cmd if c != "--quiet"] + ["--out", str(killed)], capture_output=True, text=True
     )
@@ -275,17 +278,7 @@ def test_a_report_killed_inside_a_program_resumes_it_and_ends_with_the_same_runs
     cmd += ["--checkpoint-every", "0.5"]
     whole, killed = tmp_path / "whole", tmp_path / "killed"
     subprocess.run(cmd + ["--out", str(whole)], check=True, capture_output=True)
-    proc = subprocess.Popen(
-        cmd + ["--out", str(killed)], stdout=subprocess.PIPE, stderr=subprocess.PIPE
-    )
-    t0 = time.monotonic()
-    while not list((killed / "runs").glob("*.checkpoint")) and proc.poll() is None:
-        time.sleep(0.05)
-        assert time.monotonic() - t0 < 300
-    assert proc.poll() is None, "the report finished before it could be killed"
-    time.sleep(1.0)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    _kill_after_a_checkpoint(cmd + ["--out", str(killed)], killed / "runs", "*.checkpoint", 1.0)
     again = subprocess.run(cmd + ["--out", str(killed)], capture_output=True, text=True)
     assert again.returncode == 0, again.stderr
     assert "resumed from checkpoint" in again.stdout + again.stderr
