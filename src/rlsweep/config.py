@@ -157,15 +157,21 @@ class BaseConfig:
             if f.metadata["kind"] == "static" and f.name not in ("seeds", "seed", "eval_episodes")
         )
 
-    def traced_values(self) -> dict[str, float]:
-        """Traced fields as numbers (a choice field gives the index of its value)."""
-        out = {}
+    def traced_values(self) -> dict[str, int | float]:
+        """Traced fields as numbers: a float field gives a float; an int field, a flag
+        (0 or 1) and a choice field (the index of its value) give an int, so that the
+        program's arrays take their dtype from this declaration."""
+        out: dict[str, int | float] = {}
         for f in dataclasses.fields(self):
             if f.metadata["kind"] != "traced":
                 continue
             value = getattr(self, f.name)
             choices = f.metadata.get("choices")
-            out[f.name] = float(choices.index(value) if choices else value)
+            out[f.name] = (
+                choices.index(value)
+                if choices
+                else (float(value) if f.type == "float" else int(value))
+            )
         return out
 
     def to_dict(self) -> dict[str, Any]:

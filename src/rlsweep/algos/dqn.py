@@ -45,15 +45,12 @@ class DQNHyper(NamedTuple):
     double: jax.Array  # int32: 1 = Double DQN's target (the online network picks a')
 
 
-_INT_HYPER = ("target_update", "train_freq", "aggregation", "double")
-
-
-def hyper(values: dict[str, float]) -> DQNHyper:
-    """``DQNHyper`` from a configuration's traced values (``BaseConfig.traced_values``: a
-    choice gives its index, a flag 0 or 1)."""
+def hyper(values: dict[str, int | float]) -> DQNHyper:
+    """``DQNHyper`` from a configuration's traced values (``BaseConfig.traced_values``):
+    int32 where the value is an int (counts, a choice's index, a flag), else float32."""
     return DQNHyper(
         **{
-            k: jnp.asarray(values[k], jnp.int32 if k in _INT_HYPER else jnp.float32)
+            k: jnp.asarray(values[k], jnp.int32 if isinstance(values[k], int) else jnp.float32)
             for k in DQNHyper._fields
         }
     )

@@ -552,6 +552,13 @@ class HostPopulation:
         "traj_reward", "v_loss_sum",
     )  # fmt: skip
 
+    def _saved_parts(self, state: HostState):
+        """What a checkpoint holds of ``state``, as one pytree: the agents and keys, the
+        replay or trajectory buffers, the counters and the episode log."""
+        arrays = {k: getattr(state, k) for k in self._ARRAYS if getattr(state, k) is not None}
+        return (state.agents, state.step_keys, state.replay, state.snapshot, arrays,
+                state.log_metrics)  # fmt: skip
+
     def state_dict(self, state: HostState) -> dict:
         """A drained population (``drain``) as plain arrays, with each environment's random
         generator state (``engine.checkpoint``)."""
@@ -560,9 +567,7 @@ class HostPopulation:
         if self._active(state).any():
             raise RuntimeError("a host population is saved only when drained")
         return {
-            "jax": leaves_dict((state.agents, state.step_keys, state.replay, state.snapshot)),
-            "arrays": {k: getattr(state, k) for k in self._ARRAYS if getattr(state, k) is not None},
-            "metrics": dict(state.log_metrics),
+            "state": leaves_dict(self._saved_parts(state)),
             "env_rng": json.dumps([_rng_state(e) for e in state.envs]),
             "steps": state.steps,
         }
@@ -573,20 +578,13 @@ class HostPopulation:
         from rlsweep.engine.checkpoint import CheckpointError, tree_from
 
         state = self.init()
-        jax_part = (state.agents, state.step_keys, state.replay, state.snapshot)
-        agents, keys, replay, snapshot = tree_from(jax_part, saved["jax"], "checkpoint")
+        parts = tree_from(self._saved_parts(state), saved["state"], "checkpoint")
+        agents, keys, replay, snapshot, arrays, metrics = parts
         state.agents, state.step_keys = jax.tree.map(jnp.asarray, (agents, keys))
         state.replay, state.snapshot = jax.tree.map(jnp.asarray, (replay, snapshot))
-        for name, table in (("arrays", None), ("metrics", state.log_metrics)):
-            for k, x in saved[name].items():
-                ref = getattr(state, k) if table is None else table.get(k)
-                x = np.asarray(x)
-                if ref is None or x.shape != ref.shape or x.dtype != ref.dtype:
-                    raise CheckpointError(f"checkpoint: {k} does not fit this population")
-                if table is None:
-                    setattr(state, k, x.copy())
-                else:
-                    table[k] = x.copy()
+        for k, x in arrays.items():
+            setattr(state, k, x.copy())
+        state.log_metrics = {k: x.copy() for k, x in metrics.items()}
         rng = json.loads(saved["env_rng"])
         if len(rng) != len(state.envs):
             raise CheckpointError("checkpoint: another number of environments")
