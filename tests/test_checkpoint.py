@@ -253,16 +253,19 @@ def test_tensorboard_after_a_kill_shows_every_episode_once(tmp_path):
 
     from rlsweep.monitor import read_tensorboard_scalars
 
+    # Chunk budgets at most quadruple from 4 episodes, so two chunks, then two more from
+    # the saved budget, stay far from 1000 episodes however fast the machine is.
+    cfg = REINFORCE.replace(episodes=1000, max_steps=50)
     whole_tb, tb, path = tmp_path / "whole", tmp_path / "tb", tmp_path / "ckpt"
     kw = dict(evaluate=False, chunk_seconds=0.05, checkpoint=path, checkpoint_every=1e9)
-    whole = train_together([REINFORCE], tensorboard=whole_tb, evaluate=False, chunk_seconds=0.05)
-    train_together([REINFORCE], tensorboard=tb, should_stop=StopAfter(3), **kw)
+    whole = train_together([cfg], tensorboard=whole_tb, evaluate=False, chunk_seconds=0.05)
+    assert not train_together([cfg], tensorboard=tb, should_stop=StopAfter(2), **kw)[0].complete
     shutil.copy(path, tmp_path / "saved")
-    train_together([REINFORCE], tensorboard=tb, should_stop=StopAfter(3), **kw)
+    assert not train_together([cfg], tensorboard=tb, should_stop=StopAfter(2), **kw)[0].complete
     shutil.copy(tmp_path / "saved", path)  # as if killed after writing beyond this checkpoint
-    runs = train_together([REINFORCE], tensorboard=tb, **kw)
+    runs = train_together([cfg], tensorboard=tb, **kw)
     _same(runs, whole)
-    name = default_run_name(REINFORCE)
+    name = default_run_name(cfg)
     for s in runs[0].seeds:
         got = read_tensorboard_scalars(tb / name / f"seed_{s}")
         want = read_tensorboard_scalars(whole_tb / name / f"seed_{s}")
