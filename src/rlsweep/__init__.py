@@ -10,24 +10,44 @@ Python API::
     act = run.policy(seed=0)                 # observation -> action, for any Gymnasium loop
 """
 
+import rlsweep.algos  # noqa: F401  (registers the built-in algorithms)
+from rlsweep.algos.base import Algorithm, Param, Static, Step, register
 from rlsweep.config import (
     BaseConfig,
     ConfigError,
     DQNConfig,
     ReinforceConfig,
+    config_field,
     from_dict,
     load_toml,
     make_config,
 )
-from rlsweep.experiment import RunResult, load_run, run_experiment, save_run, train
 
 __version__ = "0.1.0"
 
+# Training and run folders load JAX; they are imported on first use, so that the registry
+# and the command line's `--help` do not wait for it.
+_EXPERIMENT = ("RunResult", "load_run", "run_experiment", "save_run", "train")
+
+
+def __getattr__(name: str):
+    if name in _EXPERIMENT:
+        from rlsweep import experiment  # JAX loads here, on first use (see above)
+
+        return getattr(experiment, name)
+    raise AttributeError(f"module 'rlsweep' has no attribute {name!r}")
+
 __all__ = [
+    "Algorithm",
+    "Param",
+    "Static",
+    "Step",
+    "register",
     "BaseConfig",
     "ConfigError",
     "DQNConfig",
     "ReinforceConfig",
+    "config_field",
     "RunResult",
     "from_dict",
     "load_run",

@@ -15,7 +15,16 @@ from typing import Any
 
 import numpy as np
 
-from rlsweep.config import CONFIG_CLASSES, ConfigError, from_dict, load_toml
+from rlsweep.config import (
+    CONFIG_CLASSES,
+    ConfigError,
+    algorithm_names,
+    field_type,
+    from_dict,
+    get_algorithm,
+    import_algo_modules,
+    load_toml,
+)
 
 
 def _opt(name: str) -> str:
@@ -48,7 +57,7 @@ def _add_config_options(p: argparse.ArgumentParser) -> None:
     hyper = p.add_argument_group("hyperparameters (SPEC section 1)")
     for name, (f, algos) in _config_fields().items():
         group = common if name in ("env", "seeds", "seed", "episodes", "eval_episodes") else hyper
-        kind = {"int": int, "float": float, "str": str, "bool": _flag}[f.type]
+        kind = {"int": int, "float": float, "str": str, "bool": _flag}[field_type(f)]
         only = "" if len(algos) == len(CONFIG_CLASSES) else f" [{'/'.join(algos)}]"
         md = f.metadata
         group.add_argument(
@@ -58,11 +67,11 @@ def _add_config_options(p: argparse.ArgumentParser) -> None:
             default=None,
             choices=md.get("choices"),
             metavar="{true,false}"
-            if f.type == "bool"
+            if field_type(f) == "bool"
             else None
             if md.get("choices")
             else name.upper(),
-            help=f"{md['help']} (default: {str(f.default).lower() if f.type == 'bool' else f.default}){only}",
+            help=f"{md['help']} (default: {str(f.default).lower() if field_type(f) == 'bool' else f.default}){only}",
         )
 
 
@@ -79,13 +88,15 @@ def _config_from_args(args: argparse.Namespace):
         source = f"config file {args.config!r}"
     algo = args.algo or base.get("algo")
     if algo is None:
-        raise ConfigError("choose an algorithm with --algo dqn|reinforce (or give --config)")
+        names = "|".join(algorithm_names())
+        raise ConfigError(f"choose an algorithm with --algo {names} (or give --config)")
     if args.algo and base.get("algo") and args.algo != base["algo"]:
         raise ConfigError(f"--algo {args.algo} contradicts algo={base['algo']!r} in {source}")
-    cls = CONFIG_CLASSES.get(algo)
-    if cls is None:
-        raise ConfigError(f"algo={algo!r} is not allowed; choose one of: dqn, reinforce")
-    names = cls.field_names()
+    algo_modules = list(base.get("algo_modules", [])) + list(
+        getattr(args, "algo_module", None) or []
+    )
+    import_algo_modules(algo_modules)
+    names = get_algorithm(algo).config.field_names()
     given = {}
     for name, (_, algos) in _config_fields().items():
         value = getattr(args, name)
@@ -97,7 +108,7 @@ def _config_from_args(args: argparse.Namespace):
             )
         given[name] = value
     modules = list(base.get("env_modules", [])) + list(getattr(args, "env_module", None) or [])
-    if modules:  # recorded in config.toml, so the run folder reruns and evaluates without it
+    if modules:
         given["env_modules"] = list(dict.fromkeys(modules))
     return from_dict({**base, "algo": algo, **given}, source=source)
 
@@ -389,7 +400,7 @@ def build_parser() -> argparse.ArgumentParser:
         "run folder (config, per-episode CSV, summary, "
         "parameters, curve).",
     )
-    t.add_argument("--algo", choices=sorted(CONFIG_CLASSES), help="dqn or reinforce")
+    t.add_argument("--algo", choices=algorithm_names(), help=_algo_help())
     t.add_argument(
         "--preset",
         metavar="NAME",
@@ -418,7 +429,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(TPE, seeded). The objective is the regret averaged over seeds. --batch K trains K "
         "trials at a time, grouped by shape into one compiled program each.",
     )
-    tn.add_argument("--algo", choices=sorted(CONFIG_CLASSES), help="dqn or reinforce")
+    tn.add_argument("--algo", choices=algorithm_names(), help=_algo_help())
     tn.add_argument("--preset", metavar="NAME", help="base configuration from a preset")
     tn.add_argument("--config", metavar="FILE.toml", help="base configuration file")
     tn.add_argument(
@@ -540,6 +551,14 @@ def build_parser() -> argparse.ArgumentParser:
             metavar="MODULE",
             help="import MODULE first, to register its Gymnasium environments (repeatable)",
         )
+    for parser in (t, tn, ev, rp):
+        parser.add_argument(
+            "--algo-module",
+            action="append",
+            metavar="MODULE",
+            help="import MODULE first, to register its algorithms (repeatable; "
+            "docs/adding-an-algorithm.md)",
+        )
 
     cp = sub.add_parser(
         "compare",
@@ -592,9 +611,30 @@ def _add_checkpoint_options(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _algo_help() -> str:
+    return " or ".join(algorithm_names()) + " (more with --algo-module)"
+
+
+def _algo_modules_in(argv: list[str]) -> list[str]:
+    """The ``--algo-module`` values of ``argv``: imported before the parser is built, so
+    that the algorithms they register have their ``--algo`` choice and options."""
+    out = []
+    for i, a in enumerate(argv):
+        if a == "--algo-module" and i + 1 < len(argv):
+            out.append(argv[i + 1])
+        elif a.startswith("--algo-module="):
+            out.append(a.split("=", 1)[1])
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     if hasattr(signal, "SIGPIPE"):  # `rlsweep presets | head` ends quietly
         signal.signal(signal.SIGPIPE, signal.SIG_DFL)
+    try:
+        import_algo_modules(_algo_modules_in(sys.argv[1:] if argv is None else list(argv)))
+    except ConfigError as e:
+        print(f"rlsweep: error: {e}", file=sys.stderr)
+        return 2
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

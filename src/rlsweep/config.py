@@ -35,7 +35,8 @@ def _one_line(e: BaseException) -> str:
 
 
 def import_env_module(name: str, *, what: str | None = None) -> None:
-    """Import a module that registers Gymnasium environments (``--env-module NAME``).
+    """Import a module that registers Gymnasium environments (``--env-module NAME``) or
+    algorithms (``--algo-module NAME``).
 
     The current directory is searched too, as ``python -m`` does, so a module beside the
     run folders imports from the ``rlsweep`` command. ``what`` names the module in the
@@ -51,13 +52,56 @@ def import_env_module(name: str, *, what: str | None = None) -> None:
         raise ConfigError(f"{what} cannot be imported: {_one_line(e)}") from None
 
 
-def import_env_modules(names: Iterable[str] | None, *, recorded: bool = False) -> None:
+def import_env_modules(
+    names: Iterable[str] | None, *, recorded: bool = False, field: str = "env_modules"
+) -> None:
     """``import_env_module`` for each name, in order (``None`` or empty: nothing).
 
-    ``recorded``: the names come from a configuration's ``env_modules``, and the error says
-    so."""
+    ``recorded``: the names come from a configuration's ``field`` (``env_modules`` or
+    ``algo_modules``), and the error says so."""
+    option = "--algo-module" if field == "algo_modules" else "--env-module"
     for name in names or ():
-        import_env_module(name, what=f"env_modules: module {name!r}" if recorded else None)
+        what = f"{field}: module {name!r}" if recorded else f"{option} {name!r}"
+        import_env_module(name, what=what)
+
+
+def import_algo_modules(names: Iterable[str] | None, *, recorded: bool = False) -> None:
+    """Import modules that register algorithms (``--algo-module``, ``algo_modules``)."""
+    import_env_modules(names, recorded=recorded, field="algo_modules")
+
+
+# ------------------------------------------------------------------------------ registry
+# name -> Algorithm (rlsweep.algos.base). The built-in agents register on `import rlsweep`;
+# a user's module registers its own (--algo-module). Every list of algorithms reads this.
+ALGORITHMS: dict[str, Any] = {}
+
+
+def register_algorithm(algorithm: Any) -> None:
+    """Enter ``algorithm`` (checked by ``rlsweep.algos.base.register``) in the registry."""
+    ALGORITHMS[algorithm.name] = algorithm
+    CONFIG_CLASSES[algorithm.name] = algorithm.config
+
+
+def algorithm_names() -> list[str]:
+    return list(ALGORITHMS)
+
+
+def get_algorithm(name: str) -> Any:
+    """The registered algorithm ``name``, or a one-line ConfigError naming the others."""
+    if name not in ALGORITHMS:
+        hint = difflib.get_close_matches(str(name), list(ALGORITHMS), n=1)
+        extra = f"; did you mean {hint[0]!r}?" if hint else ""
+        raise ConfigError(
+            f"algo={name!r} is not allowed; choose one of: {', '.join(ALGORITHMS)}{extra}"
+            " (or register one with --algo-module)"
+        )
+    return ALGORITHMS[name]
+
+
+def field_type(f: dataclasses.Field) -> str:
+    """A config field's type as a name (``"int"``, ``"float"``, ...), whether or not its
+    module uses ``from __future__ import annotations``."""
+    return f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
 
 
 def _f(
@@ -83,6 +127,27 @@ def _f(
             high_open=high_open,
         ),
     )
+
+
+def config_field(
+    default: Any,
+    kind: str,
+    help: str,
+    *,
+    choices: tuple | None = None,
+    low: float | None = None,
+    high: float | None = None,
+    low_open: bool = False,
+    high_open: bool = False,
+) -> Any:
+    """A configuration field: ``kind`` is ``"static"`` (shapes or loop structure: one
+    compiled program per value) or ``"traced"`` (a number members of one program may
+    differ in); ``choices`` or a range (``low``/``high``, open with ``*_open``) is checked
+    by ``validate`` with a one-line error. Every field becomes a CLI option."""
+    if kind not in ("static", "traced"):
+        raise ValueError(f"config_field: kind must be 'static' or 'traced', not {kind!r}")
+    return _f(default, kind, help, choices=choices, low=low, high=high, low_open=low_open,
+              high_open=high_open)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -124,9 +189,20 @@ class BaseConfig:
         ),
     )
 
+    # Recorded likewise: modules that register the algorithm (--algo-module).
+    algo_modules: tuple[str, ...] = field(
+        default=(),
+        metadata=dict(
+            kind="meta",
+            help="modules that register the algorithm (--algo-module)",
+            omit_default=True,
+        ),
+    )
+
     def __post_init__(self) -> None:
-        if isinstance(self.env_modules, list):  # TOML and JSON give lists
-            object.__setattr__(self, "env_modules", tuple(self.env_modules))
+        for name in ("env_modules", "algo_modules"):
+            if isinstance(getattr(self, name), list):  # TOML and JSON give lists
+                object.__setattr__(self, name, tuple(getattr(self, name)))
 
     # ----------------------------------------------------------------------------------
     @classmethod
@@ -145,6 +221,11 @@ class BaseConfig:
         self._validate_extra()
         import_env_modules(self.env_modules, recorded=True)
         return self
+
+    @property
+    def algorithm(self) -> Any:
+        """The registered ``Algorithm`` of this configuration."""
+        return get_algorithm(self.algo)
 
     def _validate_extra(self) -> None:
         pass
@@ -170,7 +251,7 @@ class BaseConfig:
             out[f.name] = (
                 choices.index(value)
                 if choices
-                else (float(value) if f.type == "float" else int(value))
+                else (float(value) if field_type(f) == "float" else int(value))
             )
         return out
 
@@ -180,8 +261,9 @@ class BaseConfig:
         for f in dataclasses.fields(self):
             if f.metadata.get("omit_default") and d[f.name] == f.default:
                 del d[f.name]  # a field added later: older runs keep their hash
-        if "env_modules" in d:
-            d["env_modules"] = list(d["env_modules"])
+        for name in ("env_modules", "algo_modules"):
+            if name in d:
+                d[name] = list(d[name])
         return d
 
     def to_toml(self) -> str:
@@ -197,7 +279,8 @@ class BaseConfig:
 
     @property
     def variant(self) -> str:
-        raise NotImplementedError
+        """A short name of the agent this configuration trains (labels, plots)."""
+        return self.algo
 
     @property
     def label(self) -> str:
@@ -303,12 +386,13 @@ class ReinforceConfig(BaseConfig):
         return "REINFORCE + TD(0) baseline" if self.baseline == "td0" else "REINFORCE"
 
 
-CONFIG_CLASSES: dict[str, type[BaseConfig]] = {"dqn": DQNConfig, "reinforce": ReinforceConfig}
+# name -> config class, kept in step with ALGORITHMS by register_algorithm
+CONFIG_CLASSES: dict[str, type[BaseConfig]] = {}
 
 
 def _check_field(f: dataclasses.Field, value: Any) -> None:
     name, md = f.name, f.metadata
-    ftype = f.type if isinstance(f.type, str) else f.type.__name__
+    ftype = field_type(f)
     if ftype == "bool":
         if not isinstance(value, bool):
             raise ConfigError(f"{name}={value!r} is not true or false")
@@ -348,11 +432,21 @@ def from_dict(data: dict[str, Any], *, source: str = "configuration") -> BaseCon
     """Build and validate a config from a flat mapping with an ``algo`` key."""
     data = dict(data)
     algo = data.pop("algo", None)
+    modules = data.get("algo_modules")
+    if modules:  # a user's algorithm registers on import; a list of names is checked here
+        if isinstance(modules, str) or not all(isinstance(m, str) for m in modules):
+            raise ConfigError(f"algo_modules={modules!r} is not a list of module names")
+        import_algo_modules(modules, recorded=True)
     if algo is None:
-        raise ConfigError(f"{source}: missing 'algo'; choose one of: dqn, reinforce")
-    if algo not in CONFIG_CLASSES:
-        raise ConfigError(f"algo={algo!r} is not allowed; choose one of: dqn, reinforce")
-    cls = CONFIG_CLASSES[algo]
+        raise ConfigError(
+            f"{source}: missing 'algo'; choose one of: {', '.join(algorithm_names())}"
+        )
+    algorithm = get_algorithm(algo)
+    cls = algorithm.config
+    home = type(algorithm).__module__
+    if "algo_modules" not in data and home.split(".")[0] not in ("rlsweep", "__main__"):
+        # recorded, so that a run folder of a user's algorithm reloads in a new process
+        data["algo_modules"] = [home]
     names = cls.field_names()
     for key in data:
         if key not in names:
@@ -368,7 +462,7 @@ def from_dict(data: dict[str, Any], *, source: str = "configuration") -> BaseCon
     for f in dataclasses.fields(cls):
         if (
             f.name in data
-            and f.type == "float"
+            and field_type(f) == "float"
             and isinstance(data[f.name], int)
             and not isinstance(data[f.name], bool)
         ):

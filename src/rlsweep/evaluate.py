@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import io
 import os
-import tempfile
 import warnings
 from pathlib import Path
 
 import numpy as np
 
 from rlsweep.config import ConfigError
+from rlsweep.storage import atomic_path, atomic_write
 
 VIDEO_FORMATS = (".gif", ".mp4")
 VIDEO_EXTRA = "pip install 'rlsweep[video]'"
@@ -145,8 +145,6 @@ def write_gif(frames: list[np.ndarray], path: str | Path, fps: float) -> None:
     ``len(frames) * gif_frame_ms(fps)``."""
     from PIL import Image
 
-    from rlsweep.experiment import atomic_write
-
     images = [Image.fromarray(f) for f in frames]
     buf = io.BytesIO()
     images[0].save(
@@ -169,23 +167,13 @@ def write_mp4(frames: list[np.ndarray], path: str | Path, fps: float) -> None:
         raise ConfigError(
             f"writing an MP4 needs imageio and imageio-ffmpeg: {VIDEO_EXTRA} (or write a .gif)"
         ) from None
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     h, w = frames[0].shape[:2]
     ph, pw = h + h % 2, w + w % 2  # yuv420p needs even sides
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".mp4")
-    os.close(fd)
-    try:
-        with warnings.catch_warnings():
-            # imageio-ffmpeg starts ffmpeg with subprocess (fork + exec at once): harmless,
-            # but Python warns about fork() in a process that has JAX's threads
-            warnings.filterwarnings("ignore", message=".*os.fork", category=RuntimeWarning)
-            _write_frames(imageio, tmp, frames, fps, (h, w), (ph, pw))
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path, suffix=".mp4") as tmp, warnings.catch_warnings():
+        # imageio-ffmpeg starts ffmpeg with subprocess (fork + exec at once): harmless,
+        # but Python warns about fork() in a process that has JAX's threads
+        warnings.filterwarnings("ignore", message=".*os.fork", category=RuntimeWarning)
+        _write_frames(imageio, tmp, frames, fps, (h, w), (ph, pw))
 
 
 def _write_frames(imageio, tmp: str, frames, fps: float, size, padded) -> None:

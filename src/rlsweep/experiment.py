@@ -20,9 +20,8 @@ import json
 import os
 import platform
 import sys
-import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,6 +31,7 @@ import numpy as np
 from rlsweep.analysis import stats
 from rlsweep.config import BaseConfig, ConfigError, from_dict, load_toml
 from rlsweep.envs import check_env, task_info
+from rlsweep.storage import atomic_write  # noqa: F401  (re-exported)
 
 
 @dataclass
@@ -142,7 +142,7 @@ def group_by_program(configs: list[BaseConfig]) -> list[list[int]]:
 
 
 def _slice_info(info, idx: list[int]):
-    from rlsweep.engine.population import ChunkInfo
+    from rlsweep.progress import ChunkInfo
 
     return ChunkInfo(
         info.episodes_done[idx],
@@ -442,32 +442,12 @@ def _std(x: np.ndarray) -> float | None:
 
 
 # ------------------------------------------------------------------------------------------
-# Files
+# Files (written through rlsweep.storage)
 # ------------------------------------------------------------------------------------------
 
 
-def atomic_write(path: Path, data: bytes | str) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same folder and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data.encode() if isinstance(data, str) else data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def default_run_name(config: BaseConfig) -> str:
-    variant = {
-        "dqn": f"dqn-{getattr(config, 'aggregation', '')}",
-        "reinforce": f"reinforce-{getattr(config, 'baseline', '')}",
-    }[config.algo]
+    variant = config.algorithm.run_name(config)
     env = config.env.replace("/", "_")
     return f"{env}_{variant}_{config.config_hash()}"
 
@@ -493,15 +473,29 @@ def episodes_csv(r: RunResult) -> str:
     return buf.getvalue()
 
 
+ARRAY_KEY = "__array__"  # params.npz of an algorithm whose policy parameters are one array
+
+
 def _flatten(params) -> dict[str, np.ndarray]:
+    """One seed's policy parameters as ``params.npz`` entries: a nested dict's paths
+    joined by ``/`` (Flax's parameters), or one array."""
     from flax.traverse_util import flatten_dict
 
+    if not isinstance(params, Mapping):
+        if not hasattr(params, "shape"):
+            raise TypeError(
+                f"policy parameters must be an array or a nested dict of arrays, not "
+                f"{type(params).__name__} (Algorithm.policy_params)"
+            )
+        return {ARRAY_KEY: np.asarray(params)}
     return {"/".join(k): np.asarray(v) for k, v in flatten_dict(params).items()}
 
 
 def _unflatten(arrays: dict[str, np.ndarray]):
     from flax.traverse_util import unflatten_dict
 
+    if set(arrays) == {ARRAY_KEY}:
+        return arrays[ARRAY_KEY]
     return unflatten_dict({tuple(k.split("/")): v for k, v in arrays.items()})
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rlsweep.engine.population import ChunkInfo
+from rlsweep.progress import ChunkInfo
 
 
 class ProgressBar:

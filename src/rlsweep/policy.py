@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from rlsweep.config import BaseConfig, DQNConfig
+from rlsweep.config import BaseConfig
 
 
 def greedy_policy(config: BaseConfig, params: Any) -> Callable[[np.ndarray], int]:
@@ -21,22 +21,12 @@ def greedy_policy(config: BaseConfig, params: Any) -> Callable[[np.ndarray], int
     import jax
     import jax.numpy as jnp
 
-    from rlsweep.algos import dqn, reinforce
     from rlsweep.envs.gym_host import action_start, env_dims
-    from rlsweep.networks import AGGREGATIONS
 
     obs_dim, n_actions = env_dims(config.env)  # the JAX port's, or Gymnasium's spaces
-    if isinstance(config, DQNConfig):
-        static = dqn.DQNStatic(
-            obs_dim, n_actions, config.hidden_dim, config.batch_size, config.buffer_size
-        )
-        code = AGGREGATIONS.index(config.aggregation)
-        fn = jax.jit(lambda p, o: dqn.greedy_action(static, p, o, code))
-    else:
-        static = reinforce.ReinforceStatic(
-            obs_dim, n_actions, config.hidden_dim, config.baseline == "td0"
-        )
-        fn = jax.jit(lambda p, o: reinforce.greedy_action(static, p, o))
+    algo = config.algorithm
+    static, hp = algo.static(config, obs_dim, n_actions), algo.hyper(config)
+    fn = jax.jit(lambda p, o: algo.greedy(static, p, o, hp))
     params = jax.tree.map(jnp.asarray, params)
     start = action_start(config.env)
 

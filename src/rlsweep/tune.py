@@ -37,67 +37,28 @@ import threading
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from rlsweep.algos.base import Param
 from rlsweep.analysis import stats
-from rlsweep.config import BaseConfig, ConfigError, from_dict
+from rlsweep.config import BaseConfig, ConfigError, field_type, from_dict
 from rlsweep.envs import task_info
+from rlsweep.storage import atomic_write
 
 TUNING_SEED_BASE = 10_000  # tuning seeds 10000, 10001, ... never overlap report seeds 0..
 HEARTBEAT_S = 10  # a running trial's heartbeat period; stale after 3 missed beats
 
 
-@dataclass(frozen=True)
-class Param:
-    """One axis of a search space: ``choices`` (categorical) or ``low``/``high``."""
-
-    name: str
-    low: float | None = None
-    high: float | None = None
-    log: bool = False
-    choices: tuple | None = None
-
-    def suggest(self, trial):
-        if self.choices is not None:
-            return trial.suggest_categorical(self.name, list(self.choices))
-        if all(float(v).is_integer() for v in (self.low, self.high)) and self.name in (
-            "hidden_dim",
-            "batch_size",
-            "target_update",
-            "train_freq",
-            "buffer_size",
-        ):
-            return trial.suggest_int(self.name, int(self.low), int(self.high), log=self.log)
-        return trial.suggest_float(self.name, float(self.low), float(self.high), log=self.log)
-
-
-SPACES: dict[str, list[Param]] = {
-    "dqn": [
-        Param("batch_size", choices=(32, 64, 128)),
-        Param("epsilon_decay", 0.98, 0.999),
-        Param("hidden_dim", choices=(64, 128, 256, 512)),
-        Param("lr", 1e-5, 1e-2, log=True),
-        Param("target_update", choices=(10, 50, 100)),
-    ],
-    "reinforce": [
-        Param("hidden_dim", choices=(64, 128, 256, 512)),
-        Param("lr_policy", 1e-4, 1e-2, log=True),
-        Param("lr_value", 1e-4, 1e-2, log=True),  # dropped without a baseline
-    ],
-}
-
-
 def search_space(base: BaseConfig, overrides: dict[str, Any] | None = None) -> list[Param]:
-    """SPEC section 4's space for ``base``'s algorithm, with overrides from a TOML table:
-    ``name = {low = .., high = .., log = true}``, ``name = {choices = [..]}``, or
-    ``name = value`` to fix a value (then it is not searched)."""
-    space = {p.name: p for p in SPACES[base.algo]}
-    if base.algo == "reinforce" and getattr(base, "baseline", "none") == "none":
-        space.pop("lr_value")
+    """The algorithm's default space for ``base`` (SPEC section 4 for the built-in
+    agents), with overrides from a TOML table: ``name = {low = .., high = .., log =
+    true}``, ``name = {choices = [..]}``, or ``name = value`` to fix a value (then it is
+    not searched). Int fields are searched over ints."""
+    space = {p.name: p for p in base.algorithm.search_space(base)}
+    ints = {f.name for f in base.fields() if field_type(f) == "int"}
     for name, spec in (overrides or {}).items():
         if name not in base.field_names() or name in ("algo", "env", "seeds", "seed"):
             raise ConfigError(f"search space: {name!r} is not a hyperparameter of {base.algo!r}")
@@ -124,7 +85,7 @@ def search_space(base: BaseConfig, overrides: dict[str, Any] | None = None) -> l
                     f"search space: {name}: need 0 < low < high for a log axis, "
                     f"low < high otherwise (got {low}, {high})"
                 )
-            space[name] = Param(name, low, high, bool(spec.get("log", False)))
+            space[name] = Param(name, low, high, bool(spec.get("log", False)), integer=name in ints)
     return list(space.values())
 
 
@@ -181,8 +142,9 @@ def objective_of(run) -> tuple[float | None, dict[str, Any], str | None]:
 
 
 def default_study_name(base: BaseConfig) -> str:
-    variant = getattr(base, "aggregation", None) or getattr(base, "baseline", "")
-    return f"{base.algo}-{variant}-{base.env}"
+    """``<algo>-<variant>-<env>`` (``dqn-mean-CartPole-v1``): the variant part of the
+    run names (``Algorithm.run_name``)."""
+    return f"{base.algorithm.run_name(base)}-{base.env}"
 
 
 @contextlib.contextmanager
@@ -542,8 +504,6 @@ def best_config(study, base: BaseConfig) -> BaseConfig:
 
 def export_preset(cfg: BaseConfig, path: str | Path, note: str = "") -> None:
     """Write ``cfg`` as a preset TOML that ``rlsweep train --config`` accepts."""
-    from rlsweep.experiment import atomic_write
-
     d = cfg.to_dict()
     for k in ("seeds", "seed"):  # a preset describes the configuration, not the seeds
         d.pop(k, None)
@@ -562,7 +522,6 @@ def load_base(args_config: dict[str, Any]) -> BaseConfig:
 
 __all__ = [
     "Param",
-    "SPACES",
     "TUNING_SEED_BASE",
     "best_config",
     "export_preset",

@@ -44,9 +44,8 @@ def adam_step_if_finite(params, opt_state, grads, lr: jax.Array, apply: jax.Arra
     finite exactly when a gradient is not (or when its square overflows float32, past
     1.8e19: divergence too). Each leaf of ``nu`` is checked right after it is written,
     while it is still in cache, and each moment is written right after its gradient is
-    computed, without waiting for a check of every gradient first. Measured on the
-    2-core CPU with 5 DQN members (H=256): 5% more steps per second than checking the
-    gradients before the step.
+    computed, without waiting for a check of every gradient first
+    (docs/scaling.md, "Why the CPU code looks the way it does").
 
     The price: where the check fails, the parameters and the step count are kept, but the
     moments are not restored (they hold the non-finite gradient). Callers treat such a

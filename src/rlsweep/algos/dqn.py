@@ -185,8 +185,8 @@ def loss_and_grads(
     The target network's forward pass comes first, then the online forward and backward
     passes back to back (an optimisation barrier orders them; no value changes): the
     online parameters are still in cache when the backward pass reads them again, and
-    XLA does not spread the two forward passes over two threads. Measured on a 2-core
-    CPU: 8% more steps per second for one member, about 1.5% for 5.
+    XLA does not spread the two forward passes over two threads (docs/scaling.md, "Why
+    the CPU code looks the way it does").
     """
     target = td_target(
         static, state.target_params, batch, hp.gamma, hp.aggregation, hp.double,

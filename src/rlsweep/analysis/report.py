@@ -9,7 +9,6 @@ together in one compiled program.
 
 from __future__ import annotations
 
-import html
 import json
 import math
 import time
@@ -25,6 +24,7 @@ from rlsweep.analysis import compare, stats
 from rlsweep.config import BaseConfig, ConfigError, from_dict
 from rlsweep.envs import task_info
 from rlsweep.presets import REPORT_GRID, load_preset
+from rlsweep.storage import atomic_write
 
 ENV_PREFIX = {"CartPole-v1": "cartpole", "Acrobot-v1": "acrobot"}
 QUICK = dict(episodes=100, seeds=3, hidden_cap=64, eval_episodes=5)
@@ -37,7 +37,7 @@ class Experiment:
 
     @property
     def family(self) -> str:
-        return "dqn" if self.config.algo == "dqn" else "reinforce"
+        return self.config.algorithm.family(self.config)
 
 
 def report_experiments(
@@ -386,7 +386,7 @@ def write_report(
 ) -> Path:
     """Figures (PNG) and ``index.html`` from finished runs (and tune folders, if given)."""
     from rlsweep.analysis.plots import plot_runs
-    from rlsweep.experiment import atomic_write, machine_info, package_versions
+    from rlsweep.experiment import machine_info, package_versions
 
     out = Path(out)
     fig_dir = out / "figures"
@@ -449,47 +449,6 @@ def _num(x, fmt="{:.1f}") -> str:
     return fmt.format(x)
 
 
-CSS = """
-:root { --ink:#1d2330; --muted:#5b6475; --line:#dde1e8; --bg:#f7f8fa; --accent:#2c5cc5; }
-* { box-sizing: border-box; }
-body { font: 15px/1.5 system-ui, -apple-system, "Segoe UI", Roboto, sans-serif; color: var(--ink);
-       margin: 0; background: var(--bg); }
-main { max-width: 1100px; margin: 0 auto; padding: 32px 24px 64px; }
-h1 { font-size: 28px; margin: 0 0 4px; } h2 { font-size: 20px; margin: 36px 0 12px; }
-.sub { color: var(--muted); margin: 0 0 24px; }
-.card { background: #fff; border: 1px solid var(--line); border-radius: 10px; padding: 16px 20px;
-        margin: 12px 0; }
-table { border-collapse: collapse; width: 100%; font-variant-numeric: tabular-nums; }
-.scroll { overflow-x: auto; }
-#results { font-size: 13px; } #results th { font-size: 11px; }
-#results td:first-child { min-width: 190px; }
-th, td { text-align: left; padding: 7px 10px; border-bottom: 1px solid var(--line); vertical-align: top; }
-th { font-size: 12px; text-transform: uppercase; letter-spacing: .03em; color: var(--muted); }
-td.n { text-align: right; white-space: nowrap; }
-.badge { display: inline-block; padding: 2px 9px; border-radius: 999px; font-size: 12px; font-weight: 600; }
-.supported { background: #e3f4e8; color: #17643a; }
-.contradicted { background: #fbe5e5; color: #9c1f1f; }
-.few, .not { background: #eef1f6; color: #5b6475; }
-.inconclusive { background: #fff3d6; color: #7a5500; }
-.grid { display: grid; grid-template-columns: repeat(auto-fit, minmax(480px, 1fr)); gap: 16px; }
-figure { margin: 0; } figure img { width: 100%; height: auto; border-radius: 6px; }
-figcaption { color: var(--muted); font-size: 13px; margin-top: 6px; }
-.swatch { display:inline-block; width: 10px; height: 10px; border-radius: 2px; margin-right: 6px; }
-code { background: #eef1f6; padding: 1px 5px; border-radius: 4px; font-size: 13px; }
-details summary { cursor: pointer; color: var(--accent); }
-.small { font-size: 13px; color: var(--muted); }
-"""
-
-LOADED_JS = """
-window.addEventListener('load', function () {
-  var imgs = Array.prototype.slice.call(document.images);
-  var ok = imgs.filter(function (i) { return i.complete && i.naturalWidth > 0; });
-  imgs.forEach(function (i) { i.setAttribute('data-natural-width', i.naturalWidth); });
-  document.body.setAttribute('data-images-loaded', ok.length + '/' + imgs.length);
-});
-"""
-
-
 def sweep_section(folder: Path, fig_dir: Path) -> dict[str, Any]:
     """Parallel-coordinates plot and best configuration of one tune folder (``study.db``)."""
     import optuna
@@ -522,178 +481,90 @@ def sweep_section(folder: Path, fig_dir: Path) -> dict[str, Any]:
     return {"folder": str(folder), "studies": out}
 
 
+TEMPLATES = Path(__file__).parent / "templates"
+
+
 def render_html(
     sweeps, experiments, runs, rows, claims, figures, *, band, meta, versions, machine
 ) -> str:
+    """``index.html`` from ``templates/report.html.j2`` (Jinja2, autoescaped): the numbers
+    are formatted here, the page's structure and text live in the template."""
+    import jinja2
+
     from rlsweep.analysis.plots import colour_for
 
-    e = html.escape
-    now = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     first = next(iter(runs.values())) if runs else None
-    budget = (
-        f"{first.config.episodes} episodes x {first.config.seeds} seeds"
-        if first is not None
-        else ""
-    )
-    parts = [
-        f"<!doctype html><html lang='en'><head><meta charset='utf-8'>"
-        f"<meta name='viewport' content='width=device-width, initial-scale=1'>"
-        f"<title>rlsweep report</title><style>{CSS}</style></head><body><main>"
-    ]
-    parts.append("<h1>Dueling DQN and REINFORCE on CartPole-v1 and Acrobot-v1</h1>")
-    parts.append(
-        f"<p class='sub'>A reproduction of the seed report by rlsweep · {e(budget)}"
-        f" · generated {now}{' · ' + e(meta['note']) if meta.get('note') else ''}"
-        "</p>"
-    )
+    cfg = first.config if first is not None else None
 
-    first_cfg = first.config if first is not None else None
-    parts.append(
-        "<h2>The seed's conclusions, checked</h2><div class='card'><div class='scroll'>"
-        "<table id='claims'><tr><th>claim</th><th>environment</th><th>metric and test</th>"
-        "<th class='n'>seeds</th><th class='n'>estimate [95% CI]</th><th class='n'>p</th>"
-        "<th>verdict</th></tr>"
-    )
-    for c in claims:
-        ci = c["ci"]
+    def claim(c):
         fmt = "{:.3f}" if abs(c["estimate"] or 0) < 10 else "{:,.0f}"
-        val = _num(c["estimate"], fmt) + (
+        ci = c["ci"]
+        value = _num(c["estimate"], fmt) + (
             f" [{_num(ci[0], fmt)}, {_num(ci[1], fmt)}]" if ci else ""
         )
-        cls = c["verdict"].split(" ")[0].replace("too", "few")
-        seeds = " vs ".join(str(k) for k in c["n"])
-        parts.append(
-            f"<tr><td>{e(c['claim'])}</td><td>{e(c['env'])}</td>"
-            f"<td>{e(c['metric'])}<div class='small'><i>Test: {e(c['test'])}.</i></div>"
-            f"<div class='small'>{e(c['detail'])}</div></td><td class='n'>{seeds}</td>"
-            f"<td class='n'>{val}</td><td class='n'>{_num(c['p'], '{:.3g}')}</td>"
-            f"<td><span class='badge {cls}'>{e(c['verdict'])}</span></td></tr>"
-        )
-    if not claims:
-        parts.append(
-            "<tr><td colspan='7'>No claim can be checked with the runs selected.</td></tr>"
-        )
-    few = first_cfg is not None and first_cfg.seeds < 4
-    parts.append(
-        "</table></div><p class='small'>How to read it: each row tests one claim on one "
-        "metric over seeds (the independent unit), with a two-sided test at the 5% level; "
-        "<b>supported</b> or <b>contradicted</b> means the test rejected &ldquo;no "
-        "difference&rdquo; in that direction, <b>inconclusive</b> that it did not. The "
-        "intervals are 95% Student or Welch t intervals (Clopper-Pearson for fractions), "
-        "and docs/statistics.md says what each metric and test means."
-        + (
-            f" <b>This run has {first_cfg.seeds} seeds: an exact permutation test of "
-            f"{first_cfg.seeds} against {first_cfg.seeds} seeds cannot reach p &lt; 0.05, "
-            "so the two-run comparisons cannot be decided; use 5 seeds or more.</b>"
-            if few
-            else ""
-        )
-        + "</p></div>"
-    )
+        return {
+            **c,
+            "value": value,
+            "p": _num(c["p"], "{:.3g}"),
+            "seeds": " vs ".join(str(k) for k in c["n"]),
+            "cls": c["verdict"].split(" ")[0].replace("too", "few"),
+        }
 
-    spread = "95% t interval of the mean" if band == "ci" else "± 1 std"
-    parts.append(
-        f"<h2>Learning curves</h2><p class='small'>Return of every training episode,"
-        f" mean across seeds with a shaded band ({spread} across seeds); the dashed "
-        "line is the task's threshold.</p><div class='grid'>"
-    )
-    for f in figures:
-        parts.append(
-            f"<figure class='card'><img src='{e(f['file'])}' alt='{e(f['caption'])}'>"
-            f"<figcaption>{e(f['caption'])}</figcaption></figure>"
-        )
-    parts.append("</div>")
-
-    parts.append(
-        "<h2>Results</h2><div class='card'><div class='scroll'><table id='results'><tr>"
-        "<th>experiment</th><th class='n'>last-100 mean ± std [95% CI]</th>"
-        "<th class='n'>IQM</th><th class='n'>regret ± std</th>"
-        "<th class='n'>threshold episode</th><th class='n'>Gymnasium eval</th>"
-        "<th class='n'>wall time</th><th class='n'>steps/s</th></tr>"
-    )
-    for k, r in enumerate(rows):
-        sw = colour_for(r["variant"], k)
-        thr = (
+    def row(k, r):
+        threshold = (
             f"{_num(r['threshold_median'], '{:.0f}')} ({r['reached']}/{r['seeds']} reached)"
             if r["reached"]
             else f"not reached (0/{r['seeds']})"
         )
-        evalc = (
-            f"{_num(r['eval_mean'])} ± {_num(r['eval_std'])}" if r["eval_mean"] is not None else "–"
-        )
-        div = f"<div class='small'>diverged seeds: {r['diverged']}</div>" if r["diverged"] else ""
-        shared = (
-            f"<div class='small'>one program for {r['program_runs']} runs</div>"
-            if r["program_runs"] > 1
-            else ""
-        )
-        parts.append(
-            f"<tr><td><span class='swatch' style='background:{sw}'></span>{e(r['variant'])}"
-            f" · {e(r['env'])}<div class='small'><code>{e(r['name'])}</code></div>{div}</td>"
-            f"<td class='n'>{_num(r['last_mean'])} ± {_num(r['last_std'])} "
-            f"[{_num(r['last_ci'][0])}, {_num(r['last_ci'][1])}]</td>"
-            f"<td class='n'>{_num(r['iqm'])}"
-            f"</td><td class='n'>{_num(r['regret_mean'], '{:,.0f}')} ± "
-            f"{_num(r['regret_std'], '{:,.0f}')}</td><td class='n'>{thr}</td>"
-            f"<td class='n'>{evalc}</td><td class='n'>{_num(r['wall_time_s'], '{:.0f} s')}"
-            f"{shared}</td><td class='n'>{_num(r['steps_per_s'], '{:,.0f}')}</td></tr>"
-        )
-    parts.append(
-        "</table></div><p class='small'>Last-100 mean: mean return of each seed's last "
-        "100 training episodes (or all, if fewer), then mean ± std (ddof=1) across seeds "
-        "and a 95% Student t interval. IQM: interquartile mean of the last-100 returns "
-        "pooled over seeds (rliable's definition, 25% trimmed at each end). Regret: Σ<sub>e</sub> (G<sub>max</sub> − "
-        "G<sub>e</sub>) over the training episodes (G<sub>max</sub> = 500 on "
-        "CartPole-v1, 0 on Acrobot-v1), mean ± std (ddof=1) across seeds. Threshold episode: "
-        "first episode at which the 100-episode moving average reaches 475 "
-        "(CartPole-v1) or −100 (Acrobot-v1); median over the seeds that reach it. "
-        "Gymnasium eval: greedy policy of each seed's final network in "
-        "<code>gymnasium.make</code>. Runs that share a program share its wall time "
-        "and steps/s.</p></div>"
-    )
+        return {
+            **r,
+            "swatch": colour_for(r["variant"], k),
+            "last": f"{_num(r['last_mean'])} ± {_num(r['last_std'])} "
+            f"[{_num(r['last_ci'][0])}, {_num(r['last_ci'][1])}]",
+            "iqm": _num(r["iqm"]),
+            "regret": f"{_num(r['regret_mean'], '{:,.0f}')} ± {_num(r['regret_std'], '{:,.0f}')}",
+            "threshold": threshold,
+            "eval": f"{_num(r['eval_mean'])} ± {_num(r['eval_std'])}"
+            if r["eval_mean"] is not None
+            else "–",
+            "wall": _num(r["wall_time_s"], "{:.0f} s"),
+            "steps": _num(r["steps_per_s"], "{:,.0f}"),
+        }
 
-    if sweeps:
-        parts.append(
-            "<h2>Hyperparameter sweeps</h2><p class='small'>One line per trial, "
-            "coloured by its regret (averaged over the tuning seeds); the best trial "
-            "in red.</p><div class='grid'>"
+    def study(st):
+        best = ", ".join(
+            f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}"
+            for k, v in st["best_params"].items()
         )
-        for sw in sweeps:
-            for st in sw["studies"]:
-                best = ", ".join(
-                    f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}"
-                    for k, v in st["best_params"].items()
-                )
-                parts.append(
-                    f"<figure class='card'><img src='{e(st['file'])}' "
-                    f"alt='{e(st['study'])}'><figcaption>{e(st['study'])}: "
-                    f"{st['trials']} trials; best regret {st['best_value']:,.0f} "
-                    f"with {e(best)}</figcaption></figure>"
-                )
-        parts.append("</div>")
+        return {**st, "best": best, "best_value": f"{st['best_value']:,.0f}"}
 
-    parts.append(
-        "<h2>Hyperparameters</h2><div class='card'><table><tr><th>experiment</th>"
-        "<th>configuration</th></tr>"
-    )
+    hyper = []
     for ex in experiments:
         d = ex.config.to_dict()
-        txt = ", ".join(f"{k} = {v}" for k, v in d.items() if k not in ("algo", "env"))
-        parts.append(
-            f"<tr><td>{e(ex.config.label)}<div class='small'><code>{e(ex.name)}"
-            f"</code></div></td><td class='small'>{e(txt)}</td></tr>"
-        )
-    parts.append("</table></div>")
-
-    parts.append("<h2>Software and machine</h2><div class='card'><table>")
-    for k, v in {**versions, **machine}.items():
-        parts.append(f"<tr><td>{e(str(k))}</td><td>{e(str(v))}</td></tr>")
-    if meta.get("training_time_s") is not None:
-        parts.append(
-            f"<tr><td>training time of this report</td><td>"
-            f"{meta['training_time_s']:.0f} s ({meta.get('reused', 0)} runs reused)"
-            "</td></tr>"
-        )
-    parts.append("</table></div>")
-    parts.append(f"<script>{LOADED_JS}</script></main></body></html>")
-    return "\n".join(parts)
+        values = ", ".join(f"{k} = {v}" for k, v in d.items() if k not in ("algo", "env"))
+        hyper.append({"label": ex.config.label, "name": ex.name, "settings": values})
+    training = meta.get("training_time_s")
+    env = jinja2.Environment(
+        loader=jinja2.FileSystemLoader(TEMPLATES),
+        autoescape=True,
+        trim_blocks=True,
+        lstrip_blocks=True,
+        undefined=jinja2.StrictUndefined,
+    )
+    return env.get_template("report.html.j2").render(
+        title="Dueling DQN and REINFORCE on CartPole-v1 and Acrobot-v1",
+        budget=f"{cfg.episodes} episodes x {cfg.seeds} seeds" if cfg is not None else "",
+        now=datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        note=meta.get("note") or "",
+        claims=[claim(c) for c in claims],
+        few_seeds=cfg.seeds if cfg is not None and cfg.seeds < 4 else 0,
+        spread="95% t interval of the mean" if band == "ci" else "± 1 std",
+        figures=figures,
+        rows=[row(k, r) for k, r in enumerate(rows)],
+        sweeps=[study(st) for sw in sweeps for st in sw["studies"]],
+        hyperparameters=hyper,
+        software=[(str(k), str(v)) for k, v in {**versions, **machine}.items()],
+        training_time=f"{training:.0f} s ({meta.get('reused', 0)} runs reused)"
+        if training is not None
+        else "",
+    )

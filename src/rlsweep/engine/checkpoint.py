@@ -25,6 +25,7 @@ import jax
 import numpy as np
 
 from rlsweep.config import ConfigError
+from rlsweep.storage import atomic_write
 
 FORMAT = 1
 
@@ -73,7 +74,6 @@ def save(path: str | Path, key: str, state: dict) -> None:
     from flax import serialization
 
     from rlsweep import __version__
-    from rlsweep.experiment import atomic_write
 
     blob = {"key": key, "format": FORMAT, "rlsweep": __version__, **state}
     atomic_write(Path(path), serialization.msgpack_serialize(blob))

@@ -63,7 +63,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from rlsweep.algos import dqn, reinforce
-from rlsweep.algos.common import all_finite, crossed
+from rlsweep.algos.base import Step
+from rlsweep.algos.common import all_finite, crossed, tree_select
 from rlsweep.config import BaseConfig
 from rlsweep.engine.population import (
     ChunkInfo,
@@ -79,6 +80,7 @@ from rlsweep.engine.programs import (
     _masked_add,
     tree_select_members,
 )
+from rlsweep.engine.step import StepProgram, learn_population, step_keys
 from rlsweep.envs.gym_host import GymEnvInfo, check_gym_env
 
 ENV_SEED_HIGH = 2**31 - 1
@@ -149,6 +151,9 @@ class HostState:
     traj_action: np.ndarray | None = None  # [M, T]
     traj_reward: np.ndarray | None = None  # [M, T]
     v_loss_sum: np.ndarray | None = None  # [M]
+    # any other algorithm (the generic step contract)
+    metric_sum: np.ndarray | None = None  # [M, K] this episode's learn metrics, summed
+    metric_count: np.ndarray | None = None  # [M] updates in this episode
     # at an episode boundary, its reset deferred until a checkpoint is saved (``drain``)
     held: np.ndarray | None = None  # [M] bool
     draining: bool = False
@@ -176,7 +181,12 @@ class HostPopulation:
         self.env_info = check_gym_env(configs[0].env, configs[0].algo)
         self.configs, self.seeds = list(configs), [int(s) for s in seeds]
         self.program = build_host_program(self.configs[0], self.env_info)
+        self.algorithm = self.configs[0].algorithm
         self.is_dqn = isinstance(self.program, DQNProgram)
+        self.generic = isinstance(self.program, StepProgram)
+        self._step = (
+            self._generic_step if self.generic else self._dqn_step if self.is_dqn else self._rf_step
+        )
         self.max_steps = self.program.max_steps
         self.n_episodes = self.program.n_episodes
         self.padded_size, self.hp, self.keys = padded_members(self.program, configs, seeds, pad_to)
@@ -209,7 +219,7 @@ class HostPopulation:
         t0 = time.perf_counter()
         # jit gives every output leaf its own buffer (dqn.init's target network is its
         # online network), so the compiled updates can donate them
-        agents, step_keys = _init_fn(self.program.static)(self.keys, self.hp)
+        agents, member_step_keys = _init_fn(self.algorithm, self.program.static)(self.keys, self.hp)
         self.compile_time_s += time.perf_counter() - t0  # nearly all of it is compilation
         envs = [gymnasium.make(self.configs[0].env) for _ in range(self.size)]
         obs = np.zeros((m, d), np.float32)
@@ -220,7 +230,7 @@ class HostPopulation:
         state = HostState(
             envs=envs,
             agents=agents,
-            step_keys=step_keys,
+            step_keys=member_step_keys,
             obs=obs,
             episode=np.zeros(m, np.int32),
             total_steps=np.zeros(m, np.int32),
@@ -233,7 +243,10 @@ class HostPopulation:
             log_metrics={k: np.zeros((m, e), np.float32) for k in names},
             held=np.zeros(m, bool),
         )
-        if self.is_dqn:
+        if self.generic:
+            state.metric_sum = np.zeros((m, len(names)), np.float64)
+            state.metric_count = np.zeros(m, np.int64)
+        elif self.is_dqn:
             empty = dqn.replay_init(self.program.static)
             state.replay = jax.tree.map(lambda x: jnp.zeros((m,) + x.shape, x.dtype), empty)
             state.loss_sum = np.zeros(m, np.float64)
@@ -254,7 +267,17 @@ class HostPopulation:
         valid = np.zeros(m, bool)
         zeros_f = np.zeros(m, np.float32)
         static = self.program.static
-        if self.is_dqn:
+        if self.generic:
+            act, learn = _step_functions(self.algorithm, static)
+            act_args = (state.agents, state.obs, state.step_keys, state.total_steps, self.hp)
+            self._aot("act", act, act_args)
+            _, k_learn = jax.eval_shape(act, *act_args)
+            learn_args = (
+                state.agents, state.obs, np.zeros(m, np.int32), zeros_f, state.obs, zeros_f,
+                zeros_f, valid, k_learn, self.hp,
+            )  # fmt: skip
+            self._aot("learn", learn, learn_args)
+        elif self.is_dqn:
             act, update = _dqn_functions(static)
             act_args = (
                 _dqn_acting(state.agents),
@@ -304,11 +327,10 @@ class HostPopulation:
     def drain(self, state: HostState) -> None:
         """Step until every member is at an episode boundary: the members that end an
         episode wait, unreset, for the others. Nothing a member computes changes."""
-        step = self._dqn_step if self.is_dqn else self._rf_step
         state.draining = True
         try:
             while self._active(state).any():
-                step(state)
+                self._step(state)
         finally:
             state.draining = False
 
@@ -369,6 +391,44 @@ class HostPopulation:
             state.ep_return[i] = 0.0
             state.loss_sum[i] = 0.0
             state.loss_count[i] = 0
+            if state.episode[i] < self.n_episodes:
+                self._reset(state, i)
+
+    def _generic_step(self, state: HostState) -> None:
+        """One step of every active member of a generic algorithm: act, step the
+        environments, observe and (where due) learn; the fused ``StepProgram``'s cycle."""
+        act, learn = _step_functions(self.algorithm, self.program.static)
+        active = self._active(state)
+        actions_dev, k_learn = act(
+            state.agents, state.obs, state.step_keys, state.total_steps, self.hp
+        )
+        actions = np.asarray(actions_dev)
+        next_obs, reward, terminated, ended = self._step_envs(state, actions, active)
+        state.agents, values, learned, bad = learn(
+            state.agents, state.obs, actions_dev, reward, next_obs, terminated,
+            ended.astype(np.float32), active, k_learn, self.hp,
+        )  # fmt: skip
+        values, learned, bad = (np.asarray(x) for x in jax.device_get((values, learned, bad)))
+        state.steps += 1
+        state.diverged |= bad
+        stepped = active & ~bad  # a member whose update diverged is frozen as it was
+        state.metric_sum += np.where(learned[:, None], values, 0.0)
+        state.metric_count += learned
+        state.total_steps += stepped
+        state.ep_length += stepped
+        state.ep_return += np.where(stepped, reward, 0.0)
+        state.obs = np.where(stepped[:, None], next_obs, state.obs)
+        for i in np.flatnonzero(stepped & ended):
+            e = state.episode[i]
+            self._log(state, i, e)
+            n = state.metric_count[i]
+            for k, name in enumerate(self.program.metric_names):
+                state.log_metrics[name][i, e] = state.metric_sum[i, k] / n if n else np.nan
+            state.episode[i] += 1
+            state.ep_length[i] = 0
+            state.ep_return[i] = 0.0
+            state.metric_sum[i] = 0.0
+            state.metric_count[i] = 0
             if state.episode[i] < self.n_episodes:
                 self._reset(state, i)
 
@@ -451,11 +511,10 @@ class HostPopulation:
     def advance(self, state: HostState, budget: int | None, seconds: float) -> None:
         """One chunk: until ``budget`` population steps (if given) or ``seconds`` have
         passed, or no member is left active. Chunk boundaries never change results."""
-        step = self._dqn_step if self.is_dqn else self._rf_step
         t0 = time.perf_counter()
         n = 0
         while self._active(state).any():
-            step(state)
+            self._step(state)
             n += 1
             if budget is not None:
                 if n >= budget:
@@ -549,7 +608,7 @@ class HostPopulation:
     _ARRAYS = (
         "obs", "episode", "total_steps", "ep_length", "ep_return", "diverged", "log_ret",
         "log_length", "log_end", "loss_sum", "loss_count", "traj_obs", "traj_action",
-        "traj_reward", "v_loss_sum",
+        "traj_reward", "v_loss_sum", "metric_sum", "metric_count",
     )  # fmt: skip
 
     def _saved_parts(self, state: HostState):
@@ -601,7 +660,7 @@ class HostPopulation:
     ) -> PopulationResult:
         info = self.view(state, elapsed)
         agents = state.agents
-        params = jax.device_get(agents.params if self.is_dqn else agents.policy_params)
+        params = jax.device_get(self.algorithm.policy_params(agents))
         params = jax.tree.map(lambda x: np.asarray(x)[: self.size], params)
         return PopulationResult.from_info(
             info,
@@ -637,20 +696,40 @@ class HostPopulation:
 
 
 @functools.cache
-def _init_fn(static):
+def _init_fn(algorithm, static):
     """Members' initial agents and step keys, from their member keys (as the fused
     engine's ``init``: ``_keys`` gives the parameter and step streams)."""
 
     def init_all(keys, hp):
         def one(k, h):
             k_params, k_step, _ = _keys(k)
-            if isinstance(static, dqn.DQNStatic):
-                return dqn.init(k_params, static, h), k_step
-            return reinforce.init(k_params, static), k_step
+            return algorithm.init(static, k_params, h), k_step
 
         return jax.vmap(one)(keys, hp)
 
     return jax.jit(init_all)
+
+
+@functools.cache
+def _step_functions(algorithm, static):
+    """(act, learn) of a generic algorithm: the fused ``StepProgram``'s act, and its
+    observe and population learn, with the same keys."""
+
+    def act_all(agents, obs, member_step_keys, total_steps, hp):
+        def one(agent, o, sk, t, h):
+            k_act, _k_env, k_learn = step_keys(sk, t)
+            return algorithm.act(static, agent, o, k_act, h), k_learn
+
+        return jax.vmap(one)(agents, obs, member_step_keys, total_steps, hp)
+
+    def learn_all(agents, obs, action, reward, next_obs, terminated, done, valid, k_learn, hp):
+        step = Step(obs, action, reward, next_obs, terminated, done)
+        observed = jax.vmap(lambda a, s, h: algorithm.observe(static, a, s, h))(agents, step, hp)
+        agents = jax.vmap(tree_select)(valid, observed, agents)
+        due = valid & jax.vmap(lambda a, h: algorithm.learn_due(static, a, h))(agents, hp)
+        return learn_population(algorithm, static, agents, k_learn, hp, due)
+
+    return jax.jit(act_all), jax.jit(learn_all, donate_argnums=(0,))
 
 
 @functools.cache

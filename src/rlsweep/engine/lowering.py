@@ -7,9 +7,8 @@ faster, but XLA's CPU runtime pays for each iteration: a condition and a handful
 operations, each dispatched on its own. A DQN member draws from about seven Threefry
 calls per environment step (its step keys, epsilon-greedy, the minibatch indices), so
 with 3 members in a program the loops were about 900 of the 2,000 operations the
-runtime dispatched per step. Lowered unrolled, as on a GPU: measured with 5 DQN members
-on a 2-core CPU, 4.5 to 5.6% more environment steps per second (two runs of 40 and 20
-alternating rounds), and compilation no slower.
+runtime dispatched per step. Lowered unrolled, as on a GPU, the steps run faster and
+compile no slower (docs/scaling.md, "Why the CPU code looks the way it does").
 
 The values are the same, bit for bit: the same rounds in the same order (tested against
 JAX's own lowering). The choice is scoped: ``unrolled_threefry()`` swaps JAX's CPU rule

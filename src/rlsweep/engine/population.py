@@ -21,11 +21,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rlsweep.algos import dqn, reinforce
-from rlsweep.config import BaseConfig, ConfigError, DQNConfig, ReinforceConfig
+from rlsweep.config import BaseConfig, ConfigError
 from rlsweep.engine.lowering import unrolled_threefry
-from rlsweep.engine.programs import DQNProgram, ReinforceProgram, unroll_members
+from rlsweep.engine.programs import DQNProgram, unroll_members
+from rlsweep.engine.step import StepProgram
 from rlsweep.envs import check_env, make_jax_env
+from rlsweep.progress import ChunkInfo
 
 ROOT_SEED = 0x5EED
 
@@ -39,44 +40,15 @@ _PROGRAMS: dict[tuple, tuple] = {}  # compiled programs, oldest first
 
 
 def program_for(cfg: BaseConfig, env, obs_dim: int, n_actions: int, time_limit: int | None):
-    """The program object of ``cfg``. ``env`` is the JAX environment (None for the host
-    engine, which uses the program's static facts and update functions, never ``chunk``)."""
+    """The program object of ``cfg``'s algorithm. ``env`` is the JAX environment (None for
+    the host engine, which uses the program's static facts and functions, never ``chunk``)."""
     max_steps = min(cfg.max_steps, time_limit or cfg.max_steps)
-    if isinstance(cfg, DQNConfig):
-        static = dqn.DQNStatic(obs_dim, n_actions, cfg.hidden_dim, cfg.batch_size, cfg.buffer_size)
-        return DQNProgram(env, static, cfg.episodes, max_steps)
-    if isinstance(cfg, ReinforceConfig):
-        static = reinforce.ReinforceStatic(
-            obs_dim,
-            n_actions,
-            cfg.hidden_dim,
-            cfg.baseline == "td0",
-            cfg.td0_truncation == "zero",
-        )
-        return ReinforceProgram(
-            env, static, cfg.episodes, max_steps, cfg.grad_var_every, cfg.grad_var_episodes
-        )
-    raise TypeError(f"unknown config type {type(cfg).__name__}")
+    return cfg.algorithm.program(cfg, env, obs_dim, n_actions, max_steps)
 
 
 def build_program(cfg: BaseConfig):
     env = make_jax_env(cfg.env)
     return program_for(cfg, env, env.obs_dim, env.n_actions, env.time_limit)
-
-
-@dataclass
-class ChunkInfo:
-    """What the host sees between chunks (NumPy arrays, one row per member)."""
-
-    episodes_done: np.ndarray  # [M]
-    total_steps: np.ndarray  # [M]
-    returns: np.ndarray  # [M, E] (valid up to episodes_done)
-    lengths: np.ndarray
-    end_steps: np.ndarray
-    metrics: dict[str, np.ndarray]
-    diverged: np.ndarray  # [M] bool
-    elapsed_s: float  # training wall time so far (compilation excluded)
-    shards: int = 1  # programs running side by side (cores busy at once, at most)
 
 
 @dataclass
@@ -398,11 +370,12 @@ def _run(
         carry = loop.pop("carry")
     if carry is None:
         carry = pop.init()
-    is_dqn = isinstance(pop.program, DQNProgram)
-    budget = int(loop.get("budget", 0)) or initial_budget or (256 if is_dqn else 4)
-    max_budget = 1_000_000 if is_dqn else 10_000
+    steps = getattr(pop.program, "budget_unit", "steps") == "steps"  # else rounds
+    first = pop.configs[0].algorithm.steps_per_chunk
+    budget = int(loop.get("budget", 0)) or initial_budget or first
+    max_budget = 1_000_000 if steps else 10_000
     elapsed, chunks, complete = float(loop.get("elapsed", 0.0)), int(loop.get("chunks", 0)), False
-    eff = Efficiency() if is_dqn else None
+    eff = Efficiency() if steps else None
     if eff and "efficiency" in loop:
         eff.load(loop["efficiency"])
     last_save = time.perf_counter()
@@ -471,7 +444,8 @@ def engine_path(pop) -> dict:
     whose rounding can depend on the batch; there a member's results are a draw from the
     same distribution, not the same draw."""
     sizes = getattr(pop, "initial_sizes", None) or [pop.padded_size]
-    unrolled = all(unroll_members(n) for n in sizes)
+    # the generic step program (engine.step) is vmapped on every device
+    unrolled = getattr(pop.program, "unrolls", True) and all(unroll_members(n) for n in sizes)
     return {
         "path": "fused, members written out one by one" if unrolled else "fused, vmapped",
         "backend": jax.default_backend(),
@@ -503,8 +477,8 @@ class ShardedPopulation:
     program, except for DQN without ``pad_to``: there the members are split as evenly
     as they go (5 -> 3 + 2), one program per distinct shard size. A DQN phantom still
     runs a full update every step on the vmapped path, and although the larger shard
-    sets the pace, that work competes with it for memory bandwidth and cache (measured:
-    5 DQN members as 3 + 2 run 7.5% faster than as 3 + 3 with a phantom); the second
+    sets the pace, that work competes with it for memory bandwidth and cache
+    (docs/scaling.md, "Why the CPU code looks the way it does"); the second
     compile (a few seconds) is small beside DQN's training time. REINFORCE's fused
     training usually takes less time than a second compile, and a sweep (``pad_to``)
     wants one program for batches of varying size, so those keep the padding.
@@ -526,7 +500,7 @@ class ShardedPopulation:
         check_members(configs, seeds)
         self.configs, self.seeds = list(configs), [int(s) for s in seeds]
         n = len(self.configs)
-        if pad_to or self.configs[0].algo != "dqn":
+        if pad_to or not self.configs[0].algorithm.uneven_shards:
             per = -(-max(n, pad_to or 0) // shards)
             bounds = [(i, min(i + per, n), per) for i in range(0, n, per)]
         else:
@@ -559,7 +533,8 @@ class ShardedPopulation:
     @staticmethod
     def _shrinks(p) -> bool:
         """Whether shard ``p`` shrinks as its members finish (see the class docstring)."""
-        return REPACK and isinstance(p.program, DQNProgram) and not p.skips_idle()
+        vmapped_steps = isinstance(p.program, (DQNProgram, StepProgram))
+        return REPACK and vmapped_steps and not p.skips_idle()
 
     @property
     def size(self) -> int:

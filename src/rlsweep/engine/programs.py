@@ -281,15 +281,15 @@ class DQNProgram:
         interleaved over its worker threads, so each member's parameters, optimiser
         state and gradients (about 2.7 MB at H=256, more than a core's L2 cache) keep
         being evicted and fetched again, and with several shards the threads fight over
-        them: chained, each update runs start to finish on one core. Measured with 5
-        members over 2 shards, 8-10% more steps per second; with 20, 15%.
+        them: chained, each update runs start to finish on one core.
 
         Acting is software-pipelined: a member's next action (a forward pass of one
         observation, which reads every parameter for a few thousand FLOPs) is chosen right
         after its update, while the new parameters are still in cache, and waits in the
         carry for the next step. Same values as acting at the start of the next step: the
         same parameters, epsilon, observation and key (tested against the plain loop).
-        Measured with 5 members over 2 shards: 2% more steps per second.
+        The figures of each choice: docs/scaling.md, "Why the CPU code looks the way it
+        does".
         """
         static = self.static
         c, batches, s = jax.vmap(self.member_act)(c, hp)
@@ -435,6 +435,8 @@ class ReinforceCarry(struct.PyTreeNode):
 
 
 class ReinforceProgram:
+    budget_unit = "rounds"  # a chunk's budget: rounds of one episode per member
+
     def __init__(
         self,
         env: JaxEnv,
@@ -499,8 +501,8 @@ class ReinforceProgram:
         value network with its Adam moments and the padded trajectory, a pass over about
         0.2 MB per member and step (H=128) that falls out of cache as the population
         grows. Here the mask is applied only where it matters: fused into the TD(0) Adam
-        step (``applied``) and on the one trajectory row each step writes. Measured on
-        the 2-core CPU, side by side: 1.10x / 1.32x / 1.89x steps/s at 1 / 5 / 20 members.
+        step (``applied``) and on the one trajectory row each step writes
+        (docs/scaling.md, "Why the CPU code looks the way it does").
         """
         static, env, T = self.static, self.env, self.max_steps
         M = carry.episode.shape[0]

@@ -15,7 +15,13 @@ from __future__ import annotations
 import difflib
 from dataclasses import dataclass
 
-from rlsweep.config import ConfigError, _one_line, import_env_module, import_env_modules
+from rlsweep.config import (
+    ConfigError,
+    _one_line,
+    get_algorithm,
+    import_env_module,
+    import_env_modules,
+)
 
 __all__ = ["GymEnvInfo", "check_gym_env", "import_env_module", "import_env_modules"]
 
@@ -50,14 +56,14 @@ def check_gym_env(env_id: str, algo: str | None = None) -> GymEnvInfo:
 
     The environment must be registered (a did-you-mean hint otherwise), constructible, and
     have a 1-D ``Box`` observation space and a ``Discrete`` action space. Returns its
-    ``GymEnvInfo``. ``algo`` (``"dqn"`` or ``"reinforce"``) is checked when given; both
-    agents need the same spaces.
+    ``GymEnvInfo``. ``algo`` (a registered algorithm's name) is checked when given; every
+    agent needs these spaces.
     """
     import gymnasium
     from gymnasium import spaces
 
-    if algo is not None and algo not in ("dqn", "reinforce"):
-        raise ConfigError(f"algo={algo!r} is not allowed; choose one of: dqn, reinforce")
+    if algo is not None:
+        get_algorithm(algo)  # a one-line error for an unknown one
     if not isinstance(env_id, str) or not env_id:
         raise ConfigError(f"env={env_id!r} is not a Gymnasium environment id")
     module, name = _split_module(env_id)

@@ -1,0 +1,211 @@
+"""The algorithm contract: what an agent gives the engines, the CLI, tune and the report.
+
+An algorithm is an ``Algorithm`` subclass registered by name (``register``). Its
+configuration is a ``BaseConfig`` subclass whose fields say, once, which values are
+*static* (shapes, loop structure: one compiled program per distinct value) and which are
+*traced* (numbers that may differ between the members of one program). From that
+declaration the contract builds ``static(cfg, obs_dim, n_actions)`` (a hashable ``Static``
+of the static fields) and ``hyper(cfg)`` (the traced fields as arrays: int32 for ints,
+flags and choices, float32 for floats), so an agent never lists its fields twice.
+
+The agent itself is five pure JAX functions over explicit state, each for ONE member (the
+engines vmap them over the population):
+
+- ``init(static, key, hp) -> agent``: parameters, optimiser state, buffers;
+- ``act(static, agent, obs, key, hp) -> action`` (int32 index into the action space);
+- ``observe(static, agent, step, hp) -> agent``: take one ``Step`` (store a transition,
+  extend a rollout or a trajectory);
+- ``learn_due(static, agent, hp) -> bool`` and ``learn(static, agent, key, hp) ->
+  (agent, metrics)``: the engine calls ``learn`` for the population behind ONE scalar
+  branch, taken when some member is due, and keeps the new agent only for the members
+  due. So an expensive update (a replay minibatch, PPO's epochs over a rollout, a
+  REINFORCE episode) costs nothing on the steps nobody learns. ``metrics`` (scalars named
+  in ``metrics``) are logged per episode as their mean over the episode's updates;
+- ``greedy(static, params, obs, hp) -> action`` on ``policy_params(agent)``, which is
+  what a run saves (``params.npz``) and evaluates.
+
+Both engines drive these functions through the same act, step, observe, learn cycle with
+the same keys (``engine.step.StepProgram`` compiles it whole around a JAX environment;
+``engine.host`` steps Gymnasium environments from Python around the same functions). A
+member whose update is not finite is frozen (diverged), as for the built-in agents.
+
+The built-in agents (``dqn``, ``reinforce``) implement the contract's registry side and
+bring their own tuned fused programs (``program``); see docs/adding-an-algorithm.md for a
+complete agent in one file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from typing import Any, ClassVar, NamedTuple
+
+from rlsweep.config import BaseConfig, ConfigError, field_type, register_algorithm
+
+# Run-level static fields: they do not shape an agent, so they stay out of ``Static``.
+RUN_FIELDS = ("env", "seeds", "seed", "episodes", "max_steps", "eval_episodes", "backend")
+
+
+class Static(Mapping):
+    """The static facts of one program, with attribute access (``static.hidden_dim``):
+    ``obs_dim``, ``n_actions`` and the agent's static config fields. Hashable, so jitted
+    functions can be cached per shape."""
+
+    def __init__(self, **values: Any):
+        object.__setattr__(self, "_values", dict(values))
+
+    def __getattr__(self, name: str) -> Any:
+        try:
+            return self._values[name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+    def __setattr__(self, name, value):
+        raise AttributeError("Static is immutable")
+
+    def __getitem__(self, k: str) -> Any:
+        return self._values[k]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._values)
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+    def __hash__(self) -> int:
+        return hash(tuple(sorted(self._values.items())))
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, Static) and self._values == other._values
+
+    def __repr__(self) -> str:
+        return "Static(" + ", ".join(f"{k}={v!r}" for k, v in self._values.items()) + ")"
+
+
+class Step(NamedTuple):
+    """One environment step of one member, as ``observe`` receives it."""
+
+    obs: Any  # [obs_dim] float32, the observation the action was chosen on
+    action: Any  # int32
+    reward: Any  # float32
+    next_obs: Any  # [obs_dim] the step's true next observation (before any reset)
+    terminated: Any  # float32 1.0 at a terminal state (not at a time limit)
+    done: Any  # float32 1.0 when the episode ends here (terminated, truncated or T_max)
+
+
+@dataclass(frozen=True)
+class Param:
+    """One axis of a search space: ``choices`` (categorical) or ``low``/``high`` (``log``
+    for a log axis). An int config field is searched over ints."""
+
+    name: str
+    low: float | None = None
+    high: float | None = None
+    log: bool = False
+    choices: tuple | None = None
+    integer: bool = False
+
+    def suggest(self, trial):
+        if self.choices is not None:
+            return trial.suggest_categorical(self.name, list(self.choices))
+        if self.integer and all(float(v).is_integer() for v in (self.low, self.high)):
+            return trial.suggest_int(self.name, int(self.low), int(self.high), log=self.log)
+        return trial.suggest_float(self.name, float(self.low), float(self.high), log=self.log)
+
+
+class Algorithm:
+    """The contract. Subclass it, set ``name`` and ``config`` (and ``metrics``, ``space``),
+    write the five functions, and ``register`` an instance. See the module docstring."""
+
+    name: ClassVar[str] = ""
+    config: ClassVar[type[BaseConfig]]
+    metrics: ClassVar[tuple[str, ...]] = ()  # what ``learn`` returns, logged per episode
+    space: ClassVar[tuple[Param, ...]] = ()  # tune's default search space
+    steps_per_chunk: ClassVar[int] = 256  # a fused chunk's first budget (environment steps)
+    # CPU strategy: split members unevenly over shards (5 -> 3 + 2) instead of padding
+    # with phantoms, for programs whose phantoms cost a full update every step.
+    uneven_shards: ClassVar[bool] = False
+
+    # ------------------------------------------------------------- from a configuration
+    def static(self, cfg: BaseConfig, obs_dim: int, n_actions: int) -> Static:
+        values = {
+            f.name: getattr(cfg, f.name)
+            for f in dataclasses.fields(cfg)
+            if f.metadata["kind"] == "static" and f.name not in RUN_FIELDS
+        }
+        return Static(obs_dim=obs_dim, n_actions=n_actions, **values)
+
+    def hyper(self, cfg: BaseConfig) -> dict:
+        """The traced fields as arrays (int32 for ints, flags and choices, else float32)."""
+        import jax.numpy as jnp  # JAX loads when a program is built, not at `import`
+
+        return {
+            k: jnp.asarray(v, jnp.int32 if isinstance(v, int) else jnp.float32)
+            for k, v in cfg.traced_values().items()
+        }
+
+    def search_space(self, cfg: BaseConfig) -> list[Param]:
+        """Tune's default space for ``cfg`` (int fields searched over ints)."""
+        ints = {f.name for f in dataclasses.fields(cfg) if field_type(f) == "int"}
+        return [dataclasses.replace(p, integer=p.name in ints) for p in self.space]
+
+    def run_name(self, cfg: BaseConfig) -> str:
+        """The variant part of a run folder's default name."""
+        return self.name
+
+    def family(self, cfg: BaseConfig) -> str:
+        """The report's grouping of runs (figures per family)."""
+        return self.name
+
+    # ------------------------------------------------------------------------- engines
+    def program(self, cfg: BaseConfig, env, obs_dim: int, n_actions: int, max_steps: int):
+        """The fused engine's program (``env`` is None for the host engine). By default
+        the generic step program; the built-in agents bring tuned ones."""
+        from rlsweep.engine.step import StepProgram  # the engine builds on this module
+
+        return StepProgram(self, env, self.static(cfg, obs_dim, n_actions), cfg, max_steps)
+
+    # ---------------------------------------------------------------- the agent (JAX)
+    def init(self, static: Static, key, hp):
+        raise NotImplementedError
+
+    def act(self, static: Static, agent, obs, key, hp):
+        raise NotImplementedError
+
+    def observe(self, static: Static, agent, step: Step, hp):
+        return agent
+
+    def learn_due(self, static: Static, agent, hp):
+        import jax.numpy as jnp
+
+        return jnp.bool_(True)
+
+    def learn(self, static: Static, agent, key, hp):
+        return agent, {}
+
+    def greedy(self, static: Static, params, obs, hp):
+        raise NotImplementedError
+
+    def policy_params(self, agent):
+        """What a run saves and evaluates: ``agent.params`` or ``agent["params"]``."""
+        return agent["params"] if isinstance(agent, Mapping) else agent.params
+
+
+def register(algorithm: Algorithm) -> Algorithm:
+    """Make ``algorithm`` known by its name to the CLI, configs, tune and the report.
+    Registering a name again replaces the entry (a module imported twice)."""
+    if not isinstance(algorithm, Algorithm):
+        raise ConfigError(f"register: {algorithm!r} is not an rlsweep Algorithm instance")
+    if not algorithm.name or not isinstance(algorithm.name, str):
+        raise ConfigError(f"register: {type(algorithm).__name__} has no name")
+    cfg = getattr(algorithm, "config", None)
+    if not (isinstance(cfg, type) and issubclass(cfg, BaseConfig)):
+        raise ConfigError(f"register: {algorithm.name!r} has no BaseConfig subclass as config")
+    if cfg.algo != algorithm.name:
+        raise ConfigError(
+            f"register: {algorithm.name!r}'s config class says algo={cfg.algo!r}; "
+            "set its ClassVar algo to the algorithm's name"
+        )
+    register_algorithm(algorithm)
+    return algorithm

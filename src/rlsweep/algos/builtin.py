@@ -1,0 +1,124 @@
+"""The built-in agents' registry entries: what the CLI, configs, tune, the policy loader
+and the report need of Dueling DQN and REINFORCE.
+
+Kept apart from their maths (``algos/dqn.py``, ``algos/reinforce.py``) so that the
+registry, and with it ``rlsweep --help``, loads without JAX: each method imports its
+agent's module when it is first called. Both agents train through their own tuned fused
+programs (``engine.programs``) and host steps (``engine.host``), not the generic step
+program.
+"""
+
+from __future__ import annotations
+
+from rlsweep.algos.base import Algorithm, Param, register
+from rlsweep.config import DQNConfig, ReinforceConfig
+
+
+def _dqn():
+    from rlsweep.algos import dqn  # JAX loads at the first program, not at `rlsweep --help`
+
+    return dqn
+
+
+def _reinforce():
+    from rlsweep.algos import reinforce  # as _dqn
+
+    return reinforce
+
+
+def _programs():
+    from rlsweep.engine import programs  # the engine builds on the agents' modules
+
+    return programs
+
+
+class DQN(Algorithm):
+    """Dueling DQN (SPEC section 1), mean (Type-1) or max (Type-2) aggregation, plain or
+    Double DQN's target."""
+
+    name = "dqn"
+    config = DQNConfig
+    metrics = ("losses/td_loss", "charts/epsilon")
+    space = (  # SPEC section 4
+        Param("batch_size", choices=(32, 64, 128)),
+        Param("epsilon_decay", 0.98, 0.999),
+        Param("hidden_dim", choices=(64, 128, 256, 512)),
+        Param("lr", 1e-5, 1e-2, log=True),
+        Param("target_update", choices=(10, 50, 100)),
+    )
+    uneven_shards = True  # see engine.population.ShardedPopulation
+
+    def static(self, cfg, obs_dim, n_actions):
+        return _dqn().DQNStatic(obs_dim, n_actions, cfg.hidden_dim, cfg.batch_size, cfg.buffer_size)
+
+    def hyper(self, cfg):
+        return _dqn().hyper(cfg.traced_values())
+
+    def run_name(self, cfg):
+        return f"dqn-{cfg.aggregation}"
+
+    def program(self, cfg, env, obs_dim, n_actions, max_steps):
+        static = self.static(cfg, obs_dim, n_actions)
+        return _programs().DQNProgram(env, static, cfg.episodes, max_steps)
+
+    def init(self, static, key, hp):
+        return _dqn().init(key, static, hp)
+
+    def act(self, static, agent, obs, key, hp):
+        return _dqn().act(static, agent, obs, key, hp)
+
+    def greedy(self, static, params, obs, hp):
+        return _dqn().greedy_action(static, params, obs, hp.aggregation)
+
+
+class Reinforce(Algorithm):
+    """Monte-Carlo REINFORCE, without or with the TD(0)-trained value baseline."""
+
+    name = "reinforce"
+    config = ReinforceConfig
+    space = (  # SPEC section 4
+        Param("hidden_dim", choices=(64, 128, 256, 512)),
+        Param("lr_policy", 1e-4, 1e-2, log=True),
+        Param("lr_value", 1e-4, 1e-2, log=True),  # dropped without a baseline
+    )
+    steps_per_chunk = 4  # a fused chunk's budget counts rounds: one episode per member
+
+    def static(self, cfg, obs_dim, n_actions):
+        return _reinforce().ReinforceStatic(
+            obs_dim, n_actions, cfg.hidden_dim, cfg.baseline == "td0", cfg.td0_truncation == "zero"
+        )
+
+    def hyper(self, cfg):
+        import jax.numpy as jnp  # as _dqn
+
+        values, hyper = cfg.traced_values(), _reinforce().ReinforceHyper
+        return hyper(**{k: jnp.float32(values[k]) for k in hyper._fields})
+
+    def search_space(self, cfg):
+        space = super().search_space(cfg)
+        return [p for p in space if cfg.baseline == "td0" or p.name != "lr_value"]
+
+    def run_name(self, cfg):
+        return f"reinforce-{cfg.baseline}"
+
+    def program(self, cfg, env, obs_dim, n_actions, max_steps):
+        static = self.static(cfg, obs_dim, n_actions)
+        return _programs().ReinforceProgram(
+            env, static, cfg.episodes, max_steps, cfg.grad_var_every, cfg.grad_var_episodes
+        )
+
+    def init(self, static, key, hp):
+        return _reinforce().init(key, static)
+
+    def act(self, static, agent, obs, key, hp):
+        return _reinforce().act(static, agent, obs, key)
+
+    def greedy(self, static, params, obs, hp):
+        return _reinforce().greedy_action(static, params, obs)
+
+    def policy_params(self, agent):
+        return agent.policy_params
+
+
+register(DQN())
+register(Reinforce())
