@@ -21,7 +21,7 @@ RUNS = [
     ("cartpole-dqn-mean", dict(episodes=60, seeds=3)),
     ("acrobot-dqn-max", dict(episodes=6, seeds=2)),
     ("cartpole-reinforce-td0", dict(episodes=80, seeds=3)),
-    ("acrobot-reinforce-none", dict(episodes=10, seeds=2)),
+    ("acrobot-reinforce", dict(episodes=10, seeds=2)),
     ("cartpole-dqn-max", dict(episodes=20, seeds=2, backend="host")),
     ("cartpole-reinforce-td0", dict(episodes=30, seeds=2, backend="host")),
 ]
