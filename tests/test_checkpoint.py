@@ -62,7 +62,12 @@ class StopAfter:
 
 @pytest.mark.parametrize(
     "cfgs, every",
-    [([IDLER, LEARNER], 1), ([REINFORCE], 1), ([HOST_DQN], 1), ([HOST_REINFORCE], 1)],
+    [
+        ([IDLER, LEARNER], 1),
+        ([REINFORCE], 1),
+        ([HOST_DQN], 1),
+        pytest.param([HOST_REINFORCE], 1, marks=pytest.mark.slow),
+    ],  # host drain: host-dqn
     ids=["dqn", "reinforce", "host-dqn", "host-reinforce"],
 )
 def test_stopped_and_resumed_again_and_again_equals_uninterrupted(
@@ -246,6 +251,7 @@ def test_a_tune_worker_killed_mid_trial_resumes_the_trial_from_its_checkpoint(tm
     assert ref.trials[0].value == done[0].value
 
 
+@pytest.mark.slow  # about 45 s
 def test_tensorboard_after_a_kill_shows_every_episode_once(tmp_path):
     """A kill after a checkpoint leaves events of episodes the resumed run trains again:
     the resumed writer purges them (purge_step), and earlier episodes are not rewritten."""

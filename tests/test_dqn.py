@@ -92,6 +92,7 @@ def test_double_dqn_target_is_the_target_net_at_the_online_argmax(aggregation):
     np.testing.assert_allclose(float(loss), np.mean((q[np.arange(5), b.action] - y) ** 2), 1e-5)
 
 
+@pytest.mark.slow  # about 30 s; the Double DQN target is pinned by its unit test
 def test_plain_and_double_dqn_train_in_one_program_each_as_alone(monkeypatch):
     """A traced flag: one compiled program holds both; on a CPU each member computes exactly
     what it computes alone, and the double member learns otherwise than the plain one."""
@@ -255,7 +256,9 @@ def test_probe_action_dependent_reward(aggregation):
     np.testing.assert_allclose(q[:, 0, 1], 1.0, atol=0.05)  # Q(0, a=1) = 1
 
 
-@pytest.mark.parametrize("do_update", [[True, True, True], [True, False, True]])
+@pytest.mark.parametrize(
+    "do_update", [[True, True, True], pytest.param([True, False, True], marks=pytest.mark.slow)]
+)
 def test_population_update_equals_per_member_update(do_update):
     """The engine's population-level update (scalar conds) == vmap of dqn.update."""
     cfgs = [
@@ -280,7 +283,7 @@ def test_population_update_equals_per_member_update(do_update):
     assert np.asarray(agents.n_updates).tolist() == [3 * int(m) for m in do_update]
 
 
-@pytest.mark.parametrize("unroll", ["0", "1"])
+@pytest.mark.parametrize("unroll", ["0", pytest.param("1", marks=pytest.mark.slow)])
 def test_engine_steps_as_the_plain_loop_of_the_algorithm_functions(unroll, monkeypatch):
     """The fused engine (which chooses each action at the end of the previous step, right
     after the update, and carries it) against the textbook loop written here from the

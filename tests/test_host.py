@@ -97,6 +97,7 @@ def cartpole_saved(cartpole_host, tmp_path_factory):
 # --------------------------------------------------------------------------------------
 
 
+@pytest.mark.xdist_group("cartpole-host")  # one worker builds the fixture once
 def test_host_learns_cartpole_as_the_fused_engine_does(cartpole_host):
     cfg, pop, host = cartpole_host
     fused = Population([cfg] * 4, SEEDS).run()
@@ -250,6 +251,7 @@ def test_train_mountaincar_through_the_experiment_api():
 # --------------------------------------------------------------------------------------
 
 
+@pytest.mark.xdist_group("cartpole-host")  # one worker builds the fixture once
 def test_saved_policy_acts_exactly_as_the_trained_one(cartpole_host, cartpole_saved):
     cfg, pop, res = cartpole_host
     loaded = load_run(cartpole_saved)
@@ -277,6 +279,7 @@ def test_saved_policy_acts_exactly_as_the_trained_one(cartpole_host, cartpole_sa
 # --------------------------------------------------------------------------------------
 
 
+@pytest.mark.xdist_group("cartpole-host")  # one worker builds the fixture once
 def test_gif_video(cartpole_saved, tmp_path, monkeypatch):
     from PIL import Image, ImageSequence
 

@@ -227,6 +227,7 @@ STORAGES = [
 ]
 
 
+@pytest.mark.slow  # about 50 s of real processes; test_tune's dead-worker test runs in the default suite
 @pytest.mark.parametrize("kind", STORAGES)
 def test_worker_killed_mid_trial_is_failed_and_retried_by_another(tmp_path, kind):
     storage = f"sqlite:///{tmp_path / 'study.db'}" if kind == "sqlite" else POSTGRES
@@ -256,6 +257,7 @@ def test_worker_killed_mid_trial_is_failed_and_retried_by_another(tmp_path, kind
     assert not [t for t in trials if t.state in (TrialState.RUNNING, TrialState.WAITING)]
 
 
+@pytest.mark.slow  # about 70 s of real processes; test_tune's stopped-trial test is in process
 def test_tune_sigterm_fails_the_running_trial_and_the_rerun_restarts_it(tmp_path):
     storage = f"sqlite:///{tmp_path / 'study.db'}"
     name = "term"

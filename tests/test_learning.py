@@ -21,7 +21,9 @@ def _last20(cfg):
     return res.returns[:, -20:].mean()
 
 
-@pytest.mark.parametrize("aggregation, lr", [("mean", 0.003181), ("max", 0.001)])
+@pytest.mark.parametrize(
+    "aggregation, lr", [("mean", 0.003181), pytest.param("max", 0.001, marks=pytest.mark.slow)]
+)
 def test_dqn_learns_cartpole(aggregation, lr):
     cfg = make_config(
         "dqn",

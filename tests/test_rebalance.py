@@ -89,6 +89,7 @@ def test_efficiency_counts_what_each_path_computes():
     assert s["population_efficiency"] == 1.0 and s["core_utilisation"] == 1.0
 
 
+@pytest.mark.slow  # about 40 s; benchmarks/population_efficiency.py measures it
 def test_a_finished_member_computes_no_update(monkeypatch):
     """The member-by-member DQN step skips the update of a member with none due (its
     branch is not taken) and computes exactly what the masked update did; the efficiency

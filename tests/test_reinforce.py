@@ -255,6 +255,7 @@ def test_gradient_variances_hand_computed():
     assert float(with_b) != float(without)
 
 
+@pytest.mark.slow  # about 50 s
 def test_gradient_variance_probe_changes_no_training_result():
     """The probe rolls out on its own random stream: returns, lengths and parameters are
     bit-identical with and without it, and it writes both variances every k-th episode."""
@@ -276,7 +277,7 @@ def test_gradient_variance_probe_changes_no_training_result():
     assert "diagnostics/grad_var_baseline" not in off.metrics
 
 
-@pytest.mark.parametrize("backend", ["fused", "host"])
+@pytest.mark.parametrize("backend", ["fused", pytest.param("host", marks=pytest.mark.slow)])
 def test_td0_truncation_zero_stops_the_bootstrap_at_the_time_limit(backend):
     """``td0_truncation = "zero"`` (the seed listing's TD(0) target): on a task that is
     never terminated, only truncated, the value of the last state before the limit is

@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -86,6 +87,7 @@ def configs(draw):
     return d
 
 
+@pytest.mark.slow  # about 40 s
 def test_validation_and_engine_agree():
     """What validation accepts, the engine runs to completion; what it refuses gets a
     one-line ConfigError (hypothesis draws mostly valid, sometimes invalid fields)."""

@@ -95,6 +95,7 @@ def test_report_table_rows_are_finite(report):
     assert "cannot reach p &lt; 0.05" in page
 
 
+@pytest.mark.xdist_group("report")
 def test_rerun_reuses_finished_runs(report, capsys):
     before = {p: p.stat().st_mtime_ns for p in (report / "runs").rglob("summary.json")}
     assert len(before) == 8
@@ -104,6 +105,7 @@ def test_rerun_reuses_finished_runs(report, capsys):
     assert after == before
 
 
+@pytest.mark.slow  # about 55 s; train_together's stop-and-resume tests cover the engine side
 def test_interrupted_report_resumes(tmp_path):
     exps = report_experiments(["CartPole-v1"], episodes=3, seeds=2, quick=True, eval_episodes=1)
 
@@ -148,6 +150,7 @@ FLAGS = [
     CHROMIUM is None,
     reason="chromium is not installed (.ci/run installs Debian's chromium package)",
 )
+@pytest.mark.xdist_group("report")
 def test_page_in_headless_browser(report, tmp_path):
     url = (report / "index.html").as_uri()
     dom = subprocess.run(

@@ -80,6 +80,7 @@ def test_frozen_members_stop_while_others_finish():
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.slow  # about 1 min; the padded shards of test_sharded_population_equals_one_program
 def test_phantom_padding_changes_nothing():
     cfg = CASES["reinforce"].replace(episodes=6)
     _, plain = _train([cfg, cfg], [3, 4])
@@ -110,7 +111,7 @@ def test_unrolled_and_vmapped_dqn_updates_agree(monkeypatch):
 @pytest.mark.parametrize(
     "algo, pad_to",
     [
-        ("dqn", 4),
+        pytest.param("dqn", 4, marks=pytest.mark.slow),  # pad_to: as the tune tests' programs
         ("dqn", None),
         # covered by the full-budget population test's twelve members over two shards
         pytest.param("reinforce", None, marks=pytest.mark.slow),
@@ -165,7 +166,8 @@ FULL = {
     [
         # the TD(0) case runs the same per-member sampling and updates, and the value net
         pytest.param("reinforce", marks=pytest.mark.slow),
-        "reinforce-td0",
+        # about 80 s; the default suite's short population tests check the same claim
+        pytest.param("reinforce-td0", marks=pytest.mark.slow),
         pytest.param("dqn", marks=pytest.mark.slow),
     ],
 )

@@ -174,7 +174,7 @@ def _shifted(rng, kind, n):
     return draw() + 30.0, draw()
 
 
-@pytest.mark.parametrize("n, reps", [(5, 400), (10, 100)])
+@pytest.mark.parametrize("n, reps", [(5, 400), pytest.param(10, 100, marks=pytest.mark.slow)])
 def test_intervals_cover_at_their_nominal_level(n, reps):
     """Nominal 95% intervals cover the true value at least 93% of the time (less the Monte
     Carlo error of ``reps`` repetitions): a difference of means (the inverted permutation

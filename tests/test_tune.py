@@ -263,6 +263,7 @@ def test_two_workers_share_a_postgres_study(tmp_path):
     assert all("best of" in o for o, _ in outs)
 
 
+@pytest.mark.slow  # about 40 s
 def test_report_with_sweeps(tmp_path):
     import json
 
