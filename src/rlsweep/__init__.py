@@ -37,6 +37,7 @@ def __getattr__(name: str):
         return getattr(experiment, name)
     raise AttributeError(f"module 'rlsweep' has no attribute {name!r}")
 
+
 __all__ = [
     "Algorithm",
     "Param",

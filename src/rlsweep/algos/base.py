@@ -166,6 +166,13 @@ class Algorithm:
 
         return StepProgram(self, env, self.static(cfg, obs_dim, n_actions), cfg, max_steps)
 
+    def host_driver(self, program):
+        """What one step of the host engine computes (``engine.host``): by default the
+        generic step program's cycle; the built-in agents bring tuned ones."""
+        from rlsweep.engine.step import StepHostDriver  # as ``program``
+
+        return StepHostDriver()
+
     # ---------------------------------------------------------------- the agent (JAX)
     def init(self, static: Static, key, hp):
         raise NotImplementedError

@@ -26,6 +26,12 @@ def _reinforce():
     return reinforce
 
 
+def _host():
+    from rlsweep.engine import host_agents  # as _programs
+
+    return host_agents
+
+
 def _programs():
     from rlsweep.engine import programs  # the engine builds on the agents' modules
 
@@ -60,6 +66,9 @@ class DQN(Algorithm):
     def program(self, cfg, env, obs_dim, n_actions, max_steps):
         static = self.static(cfg, obs_dim, n_actions)
         return _programs().DQNProgram(env, static, cfg.episodes, max_steps)
+
+    def host_driver(self, program):
+        return _host().DQNHostDriver()
 
     def init(self, static, key, hp):
         return _dqn().init(key, static, hp)
@@ -106,6 +115,9 @@ class Reinforce(Algorithm):
         return _programs().ReinforceProgram(
             env, static, cfg.episodes, max_steps, cfg.grad_var_every, cfg.grad_var_episodes
         )
+
+    def host_driver(self, program):
+        return _host().ReinforceHostDriver()
 
     def init(self, static, key, hp):
         return _reinforce().init(key, static)
