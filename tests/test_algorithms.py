@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_checkpoint import StopAfter
 
 import rlsweep
 from rlsweep import tune
@@ -140,17 +141,6 @@ def test_a_users_algorithm_learns_through_either_engine_and_saves_a_run(hill, ba
     obs = np.array([0.01, 0.2, -0.03, -0.3], np.float32)
     w = np.asarray(back.params[0])
     assert policy(obs) == int(np.argmax(obs @ w))
-
-
-class StopAfter:
-    """``should_stop`` that asks to stop after ``n`` chunks."""
-
-    def __init__(self, n):
-        self.n = n
-
-    def __call__(self):
-        self.n -= 1
-        return self.n <= 0
 
 
 @pytest.mark.parametrize("backend", ["fused", "host"])

@@ -104,31 +104,6 @@ def field_type(f: dataclasses.Field) -> str:
     return f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
 
 
-def _f(
-    default: Any,
-    kind: str,
-    help: str,
-    *,
-    choices: tuple | None = None,
-    low: float | None = None,
-    high: float | None = None,
-    low_open: bool = False,
-    high_open: bool = False,
-) -> Any:
-    return field(
-        default=default,
-        metadata=dict(
-            kind=kind,
-            help=help,
-            choices=choices,
-            low=low,
-            high=high,
-            low_open=low_open,
-            high_open=high_open,
-        ),
-    )
-
-
 def config_field(
     default: Any,
     kind: str,
@@ -146,8 +121,21 @@ def config_field(
     by ``validate`` with a one-line error. Every field becomes a CLI option."""
     if kind not in ("static", "traced"):
         raise ValueError(f"config_field: kind must be 'static' or 'traced', not {kind!r}")
-    return _f(default, kind, help, choices=choices, low=low, high=high, low_open=low_open,
-              high_open=high_open)  # fmt: skip
+    return field(
+        default=default,
+        metadata=dict(
+            kind=kind,
+            help=help,
+            choices=choices,
+            low=low,
+            high=high,
+            low_open=low_open,
+            high_open=high_open,
+        ),
+    )
+
+
+_f = config_field  # the built-in configurations' fields
 
 
 @dataclass(frozen=True)

@@ -76,6 +76,34 @@ def _log_write(log: EpisodeLog, index, record, ret, length, end_step, metrics) -
     )
 
 
+def _counters(k_step, k_reset, log: EpisodeLog) -> dict:
+    """The bookkeeping every program's member starts with: no episode finished, no step
+    taken, not diverged, its step and reset streams, an empty log."""
+    return dict(
+        episode=jnp.int32(0),
+        total_steps=jnp.int32(0),
+        diverged=jnp.bool_(False),
+        step_key=k_step,
+        reset_key=k_reset,
+        log=log,
+    )
+
+
+def bounded_loop(step, active, carry, hp, budget, floor):
+    """``carry = step(carry, hp)`` up to ``budget`` times (traced), stopping as soon as no
+    more than ``floor`` members are ``active``: the loop of every program's chunk."""
+
+    def cond(state):
+        i, c = state
+        return (i < budget) & (jnp.sum(jax.vmap(active)(c)) > floor)
+
+    def body(state):
+        i, c = state
+        return i + 1, step(c, hp)
+
+    return jax.lax.while_loop(cond, body, (jnp.int32(0), carry))[1]
+
+
 def _keys(member_key):
     """Independent streams of one member: parameters, per-step randomness, resets."""
     return (
@@ -134,12 +162,7 @@ class DQNProgram:
             ep_length=jnp.int32(0),
             loss_sum=jnp.float32(0),
             loss_count=jnp.int32(0),
-            episode=jnp.int32(0),
-            total_steps=jnp.int32(0),
-            diverged=jnp.bool_(False),
-            step_key=k_step,
-            reset_key=k_reset,
-            log=_log_init(self.n_episodes, self.metric_names),
+            **_counters(k_step, k_reset, _log_init(self.n_episodes, self.metric_names)),
         )
 
     def active(self, c: DQNCarry) -> jax.Array:
@@ -332,16 +355,7 @@ class DQNProgram:
         then: a point fixed by the members' own steps, not by the clock)."""
         n = carry.episode.shape[0]
         if not unroll_members(n):
-
-            def cond(state):
-                i, c = state
-                return (i < budget) & (jnp.sum(jax.vmap(self.active)(c)) > floor)
-
-            def body(state):
-                i, c = state
-                return i + 1, self.population_step(c, hp)
-
-            return jax.lax.while_loop(cond, body, (jnp.int32(0), carry))[1]
+            return bounded_loop(self.population_step, self.active, carry, hp, budget, floor)
 
         # The agents travel through the loop as a list (split once per chunk, stacked back
         # at its end): slicing and stacking them every step would copy every parameter.
@@ -475,14 +489,9 @@ class ReinforceProgram:
     def init(self, member_key, hp) -> ReinforceCarry:
         del hp
         k_params, k_step, k_reset = _keys(member_key)
+        log = _log_init(self.n_episodes, self.metric_names, self.sparse_metrics)
         return ReinforceCarry(
-            agent=reinforce.init(k_params, self.static),
-            episode=jnp.int32(0),
-            total_steps=jnp.int32(0),
-            diverged=jnp.bool_(False),
-            step_key=k_step,
-            reset_key=k_reset,
-            log=_log_init(self.n_episodes, self.metric_names, self.sparse_metrics),
+            agent=reinforce.init(k_params, self.static), **_counters(k_step, k_reset, log)
         )
 
     def active(self, c: ReinforceCarry) -> jax.Array:
@@ -730,16 +739,7 @@ class ReinforceProgram:
     def chunk(self, carry: ReinforceCarry, hp, budget: jax.Array, floor=0) -> ReinforceCarry:
         """Advance by up to ``budget`` rounds (one episode per active member each), and
         stop once no more than ``floor`` members are active (as ``DQNProgram.chunk``)."""
-
-        def cond(state):
-            i, c = state
-            return (i < budget) & (jnp.sum(jax.vmap(self.active)(c)) > floor)
-
-        def body(state):
-            i, c = state
-            return i + 1, self.round(c, hp)
-
-        return jax.lax.while_loop(cond, body, (jnp.int32(0), carry))[1]
+        return bounded_loop(self.round, self.active, carry, hp, budget, floor)
 
     def policy_params(self, carry: ReinforceCarry):
         return carry.agent.policy_params

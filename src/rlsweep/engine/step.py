@@ -31,7 +31,14 @@ from flax import struct
 
 from rlsweep.algos.base import Step
 from rlsweep.algos.common import all_finite, tree_select
-from rlsweep.engine.programs import EpisodeLog, _keys, _log_init, _log_write
+from rlsweep.engine.programs import (
+    EpisodeLog,
+    _counters,
+    _keys,
+    _log_init,
+    _log_write,
+    bounded_loop,
+)
 
 
 class StepCarry(struct.PyTreeNode):
@@ -113,12 +120,7 @@ class StepProgram:
             ep_length=jnp.int32(0),
             metric_sum=jnp.zeros((len(self.metric_names),), jnp.float32),
             metric_count=jnp.int32(0),
-            episode=jnp.int32(0),
-            total_steps=jnp.int32(0),
-            diverged=jnp.bool_(False),
-            step_key=k_step,
-            reset_key=k_reset,
-            log=_log_init(self.n_episodes, self.metric_names),
+            **_counters(k_step, k_reset, _log_init(self.n_episodes, self.metric_names)),
         )
 
     def active(self, c: StepCarry) -> jax.Array:
@@ -171,16 +173,7 @@ class StepProgram:
     def chunk(self, carry: StepCarry, hp, budget: jax.Array, floor=0) -> StepCarry:
         """Up to ``budget`` environment steps of the population, stopping once no more than
         ``floor`` members are active (as ``DQNProgram.chunk``)."""
-
-        def cond(state):
-            i, c = state
-            return (i < budget) & (jnp.sum(jax.vmap(self.active)(c)) > floor)
-
-        def body(state):
-            i, c = state
-            return i + 1, self.population_step(c, hp)
-
-        return jax.lax.while_loop(cond, body, (jnp.int32(0), carry))[1]
+        return bounded_loop(self.population_step, self.active, carry, hp, budget, floor)
 
     def policy_params(self, carry: StepCarry):
         return self.algorithm.policy_params(carry.agent)
