@@ -137,12 +137,12 @@ class _StopFlag:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    stop = _StopFlag()  # first: a signal during the imports below stops at chunk one
+    stop.install()
     from rlsweep.experiment import default_run_name, efficiency_line, run_experiment
 
     cfg = _config_from_args(args)
     out = Path(args.out) if args.out else Path("runs") / default_run_name(cfg)
-    stop = _StopFlag()
-    stop.install()
     result = run_experiment(
         cfg,
         out,
@@ -183,6 +183,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
+    stop = _StopFlag()  # first: a signal during the imports below stops at chunk one
+    stop.install()
     from rlsweep import tune
 
     cfg = _config_from_args(args)
@@ -199,8 +201,6 @@ def cmd_tune(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("tunes") / name.replace("/", "_")
     out.mkdir(parents=True, exist_ok=True)
     storage = args.storage or f"sqlite:///{(out / 'study.db').resolve()}"
-    stop = _StopFlag()
-    stop.install()
     study = tune.run_study(
         cfg,
         trials=args.trials,
@@ -281,6 +281,8 @@ def cmd_presets(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    stop = _StopFlag()  # first: a signal during the imports below stops at chunk one
+    stop.install()
     from rlsweep.analysis.report import QUICK, report_experiments, run_report
 
     for name in ("episodes", "seeds"):
@@ -294,8 +296,6 @@ def cmd_report(args: argparse.Namespace) -> int:
         args.envs, args.episodes, args.seeds, args.quick, args.eval_episodes
     )
     out = Path(args.out or ("reports/quick" if args.quick else "reports/seed"))
-    stop = _StopFlag()
-    stop.install()
     note = (
         f"quick: {QUICK['episodes']} episodes, {QUICK['seeds']} seeds, networks capped at "
         f"{QUICK['hidden_cap']} units"
