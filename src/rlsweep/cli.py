@@ -108,7 +108,7 @@ def _config_from_args(args: argparse.Namespace):
             )
         given[name] = value
     modules = list(base.get("env_modules", [])) + list(getattr(args, "env_module", None) or [])
-    if modules:
+    if modules:  # recorded in config.toml, so the run folder reruns and evaluates without it
         given["env_modules"] = list(dict.fromkeys(modules))
     return from_dict({**base, "algo": algo, **given}, source=source)
 

@@ -33,7 +33,7 @@ import numpy as np
 from rlsweep.algos import dqn, reinforce
 from rlsweep.algos.common import all_finite, crossed
 from rlsweep.engine.host import HostState
-from rlsweep.engine.programs import DQNProgram, _masked_add, tree_select_members
+from rlsweep.engine.programs import DQNProgram, _masked_add, step_keys, tree_select_members
 
 
 def policy_buckets(max_steps: int) -> tuple[int, ...]:
@@ -233,13 +233,13 @@ def _dqn_functions(static: dqn.DQNStatic):
     """(act, update) for DQN: ``dqn.act`` and the fused engine's population update."""
     program = DQNProgram(None, static, 0, 0)  # for population_update, which needs static
 
-    def act_all(agents, obs, step_keys, total_steps, hp):
+    def act_all(agents, obs, member_step_keys, total_steps, hp):
         def one(agent, o, sk, t, h):
             # the fused engine's split of the step key: action, (environment), minibatch
-            k_act, _k_env, k_sample = jax.random.split(jax.random.fold_in(sk, t), 3)
+            k_act, _k_env, k_sample = step_keys(sk, t)
             return dqn.act(static, agent, o, k_act, h), k_sample
 
-        return jax.vmap(one)(agents, obs, step_keys, total_steps, hp)
+        return jax.vmap(one)(agents, obs, member_step_keys, total_steps, hp)
 
     def update_all(
         agents, replay, obs, action, reward, next_obs, terminated, valid, k_sample,

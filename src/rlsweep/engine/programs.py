@@ -104,6 +104,14 @@ def bounded_loop(step, active, carry, hp, budget, floor):
     return jax.lax.while_loop(cond, body, (jnp.int32(0), carry))[1]
 
 
+def step_keys(step_key, t):
+    """The three keys of a member's environment step ``t``: ``(k_act, k_env, k_learn)``
+    (for DQN the third samples the minibatch). Every program and host driver draws them
+    so, so both engines give a member the same stream."""
+    k = jax.random.split(jax.random.fold_in(step_key, t), 3)
+    return k[0], k[1], k[2]
+
+
 def _keys(member_key):
     """Independent streams of one member: parameters, per-step randomness, resets."""
     return (
@@ -168,11 +176,7 @@ class DQNProgram:
     def active(self, c: DQNCarry) -> jax.Array:
         return (c.episode < self.n_episodes) & ~c.diverged
 
-    @staticmethod
-    def member_keys(step_key, total_steps):
-        """The (act, env, sample) keys of one member's environment step ``total_steps``."""
-        k = jax.random.split(jax.random.fold_in(step_key, total_steps), 3)
-        return k[0], k[1], k[2]
+    member_keys = staticmethod(step_keys)  # (act, env, sample) keys of a member's step
 
     def member_act(self, c: DQNCarry, hp: dqn.DQNHyper):
         """Take the carried action, step the environment, store the transition, sample a

@@ -38,6 +38,8 @@ from rlsweep.engine.programs import (
     _log_init,
     _log_write,
     bounded_loop,
+    step_keys,
+    tree_select_members,
 )
 
 
@@ -55,12 +57,6 @@ class StepCarry(struct.PyTreeNode):
     step_key: jax.Array
     reset_key: jax.Array
     log: EpisodeLog
-
-
-def step_keys(step_key, t):
-    """``(k_act, k_env, k_learn)`` of a member's environment step ``t``."""
-    k = jax.random.split(jax.random.fold_in(step_key, t), 3)
-    return k[0], k[1], k[2]
 
 
 def learn_population(algorithm, static, agents, keys, hp, due):
@@ -82,10 +78,7 @@ def learn_population(algorithm, static, agents, keys, hp, due):
             new, values
         )
         keep = due & finite
-        agents = jax.tree.map(
-            lambda n, o: jnp.where(keep.reshape((m,) + (1,) * (n.ndim - 1)), n, o), new, agents
-        )
-        return agents, values, keep, due & ~finite
+        return tree_select_members(keep, new, agents), values, keep, due & ~finite
 
     def skip(agents):
         return agents, jnp.zeros((m, len(names)), jnp.float32), due & False, due & False
