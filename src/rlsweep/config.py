@@ -374,6 +374,52 @@ class ReinforceConfig(BaseConfig):
         return "REINFORCE + TD(0) baseline" if self.baseline == "td0" else "REINFORCE"
 
 
+@dataclass(frozen=True)
+class PPOConfig(BaseConfig):
+    """PPO with the clipped surrogate (Schulman et al., 2017), discrete actions. The
+    defaults are rl-baselines3-zoo's CartPole-v1 settings (docs/algorithms.md)."""
+
+    algo: ClassVar[str] = "ppo"
+
+    hidden_dim: int = _f(64, "static", "hidden layer width H (actor and critic: H-H tanh)", low=2)
+    gamma: float = _f(0.98, "traced", "discount factor", low=0.0, high=1.0, low_open=True)
+    num_envs: int = _f(8, "static", "environment copies per seed, stepped together", low=1)
+    num_steps: int = _f(32, "static", "rollout length per environment copy", low=1)
+    num_minibatches: int = _f(
+        1, "static", "minibatches per epoch (they split num_envs * num_steps)", low=1
+    )
+    update_epochs: int = _f(20, "static", "epochs over each rollout", low=1)
+    lr: float = _f(1e-3, "traced", "Adam learning rate (eps 1e-5)", low=0.0, low_open=True)
+    anneal_lr: bool = _f(True, "traced", "anneal the learning rate linearly to 0 over anneal_steps")
+    anneal_steps: int = _f(
+        100_000,
+        "traced",
+        "environment steps per seed over which the learning rate falls to 0",
+        low=1,
+    )
+    gae_lambda: float = _f(0.8, "traced", "GAE lambda", low=0.0, high=1.0)
+    clip_coef: float = _f(0.2, "traced", "surrogate clip range epsilon", low=0.0, low_open=True)
+    clip_vloss: bool = _f(False, "traced", "clip the value loss as the surrogate is clipped")
+    ent_coef: float = _f(0.0, "traced", "entropy bonus coefficient", low=0.0)
+    vf_coef: float = _f(0.5, "traced", "value loss coefficient", low=0.0)
+    max_grad_norm: float = _f(
+        0.5, "traced", "clip the gradient's global norm to this", low=0.0, low_open=True
+    )
+    norm_adv: bool = _f(True, "traced", "normalise the advantages per minibatch")
+
+    def _validate_extra(self) -> None:
+        batch = self.num_envs * self.num_steps
+        if batch % self.num_minibatches:
+            raise ConfigError(
+                f"num_minibatches={self.num_minibatches} does not divide the rollout of "
+                f"num_envs * num_steps = {batch} transitions"
+            )
+
+    @property
+    def variant(self) -> str:
+        return "PPO"
+
+
 # name -> config class, kept in step with ALGORITHMS by register_algorithm
 CONFIG_CLASSES: dict[str, type[BaseConfig]] = {}
 

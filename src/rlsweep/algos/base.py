@@ -158,6 +158,12 @@ class Algorithm:
         """The report's grouping of runs (figures per family)."""
         return self.name
 
+    def num_envs(self, cfg: BaseConfig) -> int | None:
+        """Environment copies (lanes) per member. None: one, and ``act``/``observe`` see
+        it without a lane axis; an int E: ``act`` gets ``obs [E, obs_dim]`` and returns
+        ``[E]`` actions, ``observe`` a ``Step`` of ``[E, ...]`` leaves."""
+        return None
+
     # ------------------------------------------------------------------------- engines
     def program(self, cfg: BaseConfig, env, obs_dim: int, n_actions: int, max_steps: int):
         """The fused engine's program (``env`` is None for the host engine). By default

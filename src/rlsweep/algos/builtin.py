@@ -11,7 +11,7 @@ program.
 from __future__ import annotations
 
 from rlsweep.algos.base import Algorithm, Param, register
-from rlsweep.config import DQNConfig, ReinforceConfig
+from rlsweep.config import DQNConfig, PPOConfig, ReinforceConfig
 
 
 def _dqn():
@@ -24,6 +24,12 @@ def _reinforce():
     from rlsweep.algos import reinforce  # as _dqn
 
     return reinforce
+
+
+def _ppo():
+    from rlsweep.algos import ppo  # as _dqn
+
+    return ppo
 
 
 def _host():
@@ -132,5 +138,48 @@ class Reinforce(Algorithm):
         return agent.policy_params
 
 
+class PPO(Algorithm):
+    """PPO, clipped surrogate, discrete actions, on the generic step program: rollouts of
+    ``num_steps`` over ``num_envs`` lanes per member, learned from when full."""
+
+    name = "ppo"
+    config = PPOConfig
+    metrics = (
+        "losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl",
+        "losses/clipfrac",
+    )  # fmt: skip
+    space = (  # around rl-baselines3-zoo's CartPole-v1 and Acrobot-v1 settings
+        Param("lr", 1e-4, 3e-3, log=True),
+        Param("gamma", 0.95, 0.999),
+        Param("gae_lambda", 0.8, 0.99),
+        Param("clip_coef", 0.1, 0.3),
+        Param("ent_coef", 1e-8, 0.05, log=True),
+        Param("update_epochs", choices=(4, 10, 20)),
+        Param("num_steps", choices=(32, 64, 128, 256)),
+    )
+
+    def num_envs(self, cfg):
+        return cfg.num_envs
+
+    def init(self, static, key, hp):
+        return _ppo().init(static, key, hp)
+
+    def act(self, static, agent, obs, key, hp):
+        return _ppo().act(static, agent, obs, key)
+
+    def observe(self, static, agent, step, hp):
+        return _ppo().observe(agent, step)
+
+    def learn_due(self, static, agent, hp):
+        return agent.t >= static.num_steps
+
+    def learn(self, static, agent, key, hp):
+        return _ppo().learn(static, agent, key, hp)
+
+    def greedy(self, static, params, obs, hp):
+        return _ppo().greedy(static, params, obs)
+
+
 register(DQN())
 register(Reinforce())
+register(PPO())

@@ -22,6 +22,7 @@ the same keys (``engine.host``), so both engines give a member the same random s
 from __future__ import annotations
 
 import functools
+import os
 from typing import Any
 
 import jax
@@ -31,52 +32,92 @@ from flax import struct
 
 from rlsweep.algos.base import Step
 from rlsweep.algos.common import all_finite, tree_select
+from rlsweep.config import ConfigError
 from rlsweep.engine.programs import (
     EpisodeLog,
     _counters,
     _keys,
     _log_init,
-    _log_write,
     bounded_loop,
     step_keys,
     tree_select_members,
 )
 
 
+def _log_write_lanes(log: EpisodeLog, index, ret, length, end_step, metrics) -> EpisodeLog:
+    """Write lane ``l``'s episode at row ``index[l]``; rows past the log are dropped."""
+
+    def put(arr, value):
+        value = jnp.broadcast_to(value, index.shape).astype(arr.dtype)
+        return arr.at[index].set(value, mode="drop")
+
+    return EpisodeLog(
+        put(log.ret, ret),
+        put(log.length, length),
+        put(log.end_step, end_step),
+        {k: put(v, metrics[k]) if k in metrics else v for k, v in log.metrics.items()},
+    )
+
+
 class StepCarry(struct.PyTreeNode):
     agent: Any
-    env_state: Any
-    obs: jax.Array
-    ep_return: jax.Array
-    ep_length: jax.Array
-    metric_sum: jax.Array  # [K] float32, this episode's learn metrics summed over updates
-    metric_count: jax.Array  # int32: updates in this episode
+    env_state: Any  # leaves [E, ...]: one state per environment copy (lane)
+    obs: jax.Array  # [E, obs_dim]
+    ep_return: jax.Array  # [E] float32
+    ep_length: jax.Array  # [E] int32
+    metric_sum: jax.Array  # [K] float32, the learn metrics summed since the last episode end
+    metric_count: jax.Array  # int32: updates since the last episode end
+    started: jax.Array  # int32: episodes started (resets drawn), over the lanes
     episode: jax.Array
-    total_steps: jax.Array
+    total_steps: jax.Array  # int32: environment steps, over the lanes
     diverged: jax.Array
     step_key: jax.Array
     reset_key: jax.Array
     log: EpisodeLog
 
 
-def learn_population(algorithm, static, agents, keys, hp, due):
-    """``algorithm.learn`` for the members ``due`` (others keep their agent), behind one
-    scalar branch: nothing runs on steps where no member is due. Returns the agents, the
-    metrics ``[M, K]`` (in ``algorithm.metrics`` order), which members learned and which
-    of those diverged (a non-finite metric or policy parameter)."""
+def learn_population(algorithm, static, agents, keys, hp, due, by_member=None):
+    """``algorithm.learn`` for the members ``due`` (others keep their agent). Returns the
+    agents, the metrics ``[M, K]`` (in ``algorithm.metrics`` order), which members learned
+    and which of those diverged (a non-finite metric or policy parameter).
+
+    ``by_member`` (default: on a CPU): one member after another (``lax.map``), each behind
+    its own branch, so a member's update is the same computation in any population (bit
+    for bit: a seed's results do not depend on its population) and a member not due (or
+    finished) costs nothing. Otherwise (GPUs): vmapped, one batched update behind ONE
+    branch taken when any member is due, which is what fills a GPU."""
     names = algorithm.metrics
     m = due.shape[0]
+    if by_member is None:  # RLSWEEP_UNROLL=0|1 overrides, as for DQN's members
+        by_member = (
+            os.environ.get("RLSWEEP_UNROLL", "1" if jax.default_backend() == "cpu" else "0") == "1"
+        )
+
+    def learn_one(agent, key, h):
+        new, metrics = algorithm.learn(static, agent, key, h)
+        values = jnp.stack([metrics[n].astype(jnp.float32) for n in names]) if names else (
+            jnp.zeros((0,), jnp.float32))  # fmt: skip
+        finite = all_finite(algorithm.policy_params(new)) & all_finite(values)
+        return new, values, finite
+
+    if by_member:
+
+        def one(x):
+            agent, key, h, d = x
+
+            def run(agent):
+                new, values, finite = learn_one(agent, key, h)
+                return tree_select(finite, new, agent), values, finite, ~finite
+
+            def skip(agent):
+                return agent, jnp.zeros((len(names),), jnp.float32), False, False
+
+            return jax.lax.cond(d, run, skip, agent)
+
+        return jax.lax.map(one, (agents, keys, hp, due))
 
     def run(agents):
-        new, metrics = jax.vmap(lambda a, k, h: algorithm.learn(static, a, k, h))(agents, keys, hp)
-        values = (
-            jnp.stack([metrics[n].astype(jnp.float32) for n in names], -1)
-            if names
-            else (jnp.zeros((m, 0), jnp.float32))
-        )
-        finite = jax.vmap(lambda a, v: all_finite(algorithm.policy_params(a)) & all_finite(v))(
-            new, values
-        )
+        new, values, finite = jax.vmap(learn_one)(agents, keys, hp)
         keep = due & finite
         return tree_select_members(keep, new, agents), values, keep, due & ~finite
 
@@ -86,10 +127,38 @@ def learn_population(algorithm, static, agents, keys, hp, due):
     return jax.lax.cond(jnp.any(due), run, skip, agents)
 
 
+def lane_functions(algorithm, static, lanes: int | None):
+    """``(act, observe)`` of one member over its lanes: ``obs [E, obs_dim] -> actions
+    [E]`` and a ``Step`` of ``[E, ...]`` leaves. An algorithm of one environment per member
+    (``lanes`` None) sees its single lane without the axis."""
+    if lanes is not None:
+        return (
+            lambda a, o, k, h: algorithm.act(static, a, o, k, h),
+            lambda a, s, h: algorithm.observe(static, a, s, h),
+        )
+    return (
+        lambda a, o, k, h: algorithm.act(static, a, o[0], k, h)[None],
+        lambda a, s, h: algorithm.observe(static, a, jax.tree.map(lambda x: x[0], s), h),
+    )
+
+
+def lane_keys(key, lanes: int | None):
+    """The environment-step keys of a member's lanes (one lane: the key itself)."""
+    return key[None] if lanes is None else jax.random.split(key, lanes)
+
+
 class StepProgram:
     """The fused program of a generic ``Algorithm`` (the interface of ``DQNProgram``).
     Vmapped on every device (``unrolls`` False): a member's results are a draw from the
-    same distribution whatever its population, not always the same draw."""
+    same distribution whatever its population, not always the same draw.
+
+    A member steps ``E = algorithm.num_envs(cfg)`` copies of the environment (lanes; one
+    when the algorithm says None). Every lane auto-resets on its own; the episodes of a
+    member's lanes fill its one episode log in the order they end (lanes in index order
+    within a step), up to the episode budget; ``total_steps`` counts the steps of every
+    lane. The reset keys are ``fold_in(reset_key, n)`` for the member's ``n``-th episode
+    started (lane ``l`` starts episode ``l``), so one lane is the single-environment
+    program exactly."""
 
     unrolls = False
     budget_unit = "steps"
@@ -98,21 +167,30 @@ class StepProgram:
         self.algorithm, self.env, self.static = algorithm, env, static
         self.n_episodes, self.max_steps = cfg.episodes, max_steps
         self.metric_names = tuple(algorithm.metrics)
+        self.lanes = algorithm.num_envs(cfg)
+        self.n_lanes = self.lanes or 1
+        self._act, self._observe = lane_functions(algorithm, static, self.lanes)
 
     def hyper(self, cfg):
         return self.algorithm.hyper(cfg)
 
+    def _reset(self, reset_key, first):
+        keys = jax.vmap(lambda n: jax.random.fold_in(reset_key, n))(first)
+        return jax.vmap(self.env.reset)(keys)
+
     def init(self, member_key, hp) -> StepCarry:
         k_params, k_step, k_reset = _keys(member_key)
-        obs, env_state = self.env.reset(jax.random.fold_in(k_reset, 0))
+        e = self.n_lanes
+        obs, env_state = self._reset(k_reset, jnp.arange(e, dtype=jnp.int32))
         return StepCarry(
             agent=self.algorithm.init(self.static, k_params, hp),
             env_state=env_state,
             obs=obs,
-            ep_return=jnp.float32(0),
-            ep_length=jnp.int32(0),
+            ep_return=jnp.zeros((e,), jnp.float32),
+            ep_length=jnp.zeros((e,), jnp.int32),
             metric_sum=jnp.zeros((len(self.metric_names),), jnp.float32),
             metric_count=jnp.int32(0),
+            started=jnp.int32(e),
             **_counters(k_step, k_reset, _log_init(self.n_episodes, self.metric_names)),
         )
 
@@ -123,14 +201,15 @@ class StepProgram:
         algo, static, env = self.algorithm, self.static, self.env
         active = jax.vmap(self.active)(c)
         k_act, k_env, k_learn = jax.vmap(step_keys)(c.step_key, c.total_steps)
-        action = jax.vmap(lambda a, o, k, h: algo.act(static, a, o, k, h))(
-            c.agent, c.obs, k_act, hp
+        action = jax.vmap(self._act)(c.agent, c.obs, k_act, hp)  # [M, E]
+        k_lanes = jax.vmap(lambda k: lane_keys(k, self.lanes))(k_env)
+        next_obs, env_state, reward, terminated = jax.vmap(jax.vmap(env.step))(
+            k_lanes, c.env_state, action
         )
-        next_obs, env_state, reward, terminated = jax.vmap(env.step)(k_env, c.env_state, action)
         done = terminated | (c.ep_length + 1 >= self.max_steps)
         step = Step(c.obs, action, reward, next_obs, terminated.astype(jnp.float32),
                     done.astype(jnp.float32))  # fmt: skip
-        observed = jax.vmap(lambda a, s, h: algo.observe(static, a, s, h))(c.agent, step, hp)
+        observed = jax.vmap(self._observe)(c.agent, step, hp)
         agent = jax.vmap(tree_select)(active, observed, c.agent)
         due = active & jax.vmap(lambda a, h: algo.learn_due(static, a, h))(agent, hp)
         agent, values, learned, bad = learn_population(algo, static, agent, k_learn, hp, due)
@@ -143,20 +222,24 @@ class StepProgram:
         ep_length, ep_return = c.ep_length + 1, c.ep_return + reward
         metric_sum = c.metric_sum + jnp.where(learned, values, 0.0)
         metric_count = c.metric_count + learned.astype(jnp.int32)
-        total_steps = c.total_steps + 1
-        record = done & active & ~bad
+        total_steps = c.total_steps + self.n_lanes
+        rank = jnp.cumsum(done.astype(jnp.int32)) - 1  # of each ending lane, this step
+        index = c.episode + rank
+        record = done & active & ~bad & (index < self.n_episodes)
         mean = jnp.where(metric_count > 0, metric_sum / jnp.maximum(metric_count, 1), jnp.nan)
-        log = _log_write(c.log, c.episode, record, ep_return, ep_length, total_steps,
-                         dict(zip(self.metric_names, mean)))  # fmt: skip
-        reset_obs, reset_state = self.env.reset(jax.random.fold_in(c.reset_key, c.episode + 1))
+        log = _log_write_lanes(c.log, jnp.where(record, index, self.n_episodes), ep_return,
+                               ep_length, total_steps, dict(zip(self.metric_names, mean)))  # fmt: skip
+        reset_obs, reset_state = self._reset(c.reset_key, c.started + rank)
+        ended = jnp.any(record)
         new = c.replace(
-            env_state=tree_select(done, reset_state, env_state),
-            obs=jnp.where(done, reset_obs, next_obs),
+            env_state=jax.vmap(tree_select)(done, reset_state, env_state),
+            obs=jnp.where(done[:, None], reset_obs, next_obs),
             ep_return=jnp.where(done, 0.0, ep_return),
             ep_length=jnp.where(done, 0, ep_length),
-            metric_sum=jnp.where(done, 0.0, metric_sum),
-            metric_count=jnp.where(done, 0, metric_count),
-            episode=c.episode + record.astype(jnp.int32),
+            metric_sum=jnp.where(ended, 0.0, metric_sum),
+            metric_count=jnp.where(ended, 0, metric_count),
+            started=c.started + jnp.sum(done.astype(jnp.int32)),
+            episode=c.episode + jnp.sum(record.astype(jnp.int32)),
             total_steps=total_steps,
             log=log,
         )
@@ -185,6 +268,11 @@ class StepHostDriver:
     act, observe, learn and keys; the learn metrics summed per episode in ``state.own``."""
 
     def init(self, pop, state) -> None:
+        if pop.program.n_lanes != 1:
+            raise ConfigError(
+                f"num_envs={pop.program.n_lanes}: the host engine steps one environment per "
+                "member; pass --num-envs 1, or train on an environment with a JAX port"
+            )
         m, k = pop.padded_size, len(pop.program.metric_names)
         state.own = {
             "metric_sum": np.zeros((m, k), np.float64),
@@ -194,7 +282,7 @@ class StepHostDriver:
     def compile(self, pop, state) -> None:
         m = pop.padded_size
         valid, zeros_f = np.zeros(m, bool), np.zeros(m, np.float32)
-        act, learn = _step_functions(pop.algorithm, pop.program.static)
+        act, learn = _step_functions(pop.algorithm, pop.program.static, pop.program.lanes)
         act_args = (state.agents, state.obs, state.step_keys, state.total_steps, pop.hp)
         pop._aot("act", act, act_args)
         _, k_learn = jax.eval_shape(act, *act_args)
@@ -207,7 +295,7 @@ class StepHostDriver:
     def step(self, pop, state) -> None:
         """One step of every active member of a generic algorithm: act, step the
         environments, observe and (where due) learn: ``StepProgram``'s cycle."""
-        act, learn = _step_functions(pop.algorithm, pop.program.static)
+        act, learn = _step_functions(pop.algorithm, pop.program.static, pop.program.lanes)
         active = pop._active(state)
         actions_dev, k_learn = act(
             state.agents, state.obs, state.step_keys, state.total_steps, pop.hp
@@ -244,20 +332,22 @@ class StepHostDriver:
 
 
 @functools.cache
-def _step_functions(algorithm, static):
+def _step_functions(algorithm, static, lanes):
     """(act, learn) of a generic algorithm: the fused ``StepProgram``'s act, and its
-    observe and population learn, with the same keys."""
+    observe and population learn, with the same keys (one lane per member)."""
+    act_lanes, observe_lanes = lane_functions(algorithm, static, lanes)
 
     def act_all(agents, obs, member_step_keys, total_steps, hp):
         def one(agent, o, sk, t, h):
             k_act, _k_env, k_learn = step_keys(sk, t)
-            return algorithm.act(static, agent, o, k_act, h), k_learn
+            return act_lanes(agent, o[None], k_act, h)[0], k_learn
 
         return jax.vmap(one)(agents, obs, member_step_keys, total_steps, hp)
 
     def learn_all(agents, obs, action, reward, next_obs, terminated, done, valid, k_learn, hp):
-        step = Step(obs, action, reward, next_obs, terminated, done)
-        observed = jax.vmap(lambda a, s, h: algorithm.observe(static, a, s, h))(agents, step, hp)
+        step = jax.tree.map(lambda x: x[:, None], Step(obs, action, reward, next_obs,
+                                                        terminated, done))  # fmt: skip
+        observed = jax.vmap(observe_lanes)(agents, step, hp)
         agents = jax.vmap(tree_select)(valid, observed, agents)
         due = valid & jax.vmap(lambda a, h: algorithm.learn_due(static, a, h))(agents, hp)
         return learn_population(algorithm, static, agents, k_learn, hp, due)

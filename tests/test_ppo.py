@@ -1,0 +1,155 @@
+"""PPO (docs/algorithms.md, "PPO"): its pieces against hand-computed values, probe
+environments with known values, the engine's lanes, and learning on CartPole-v1."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rlsweep.algos import ppo
+from rlsweep.config import ConfigError, make_config
+from rlsweep.engine.population import Population
+
+
+def _leaves(tree):
+    return [np.asarray(x) for x in jax.tree.leaves(tree)]
+
+
+def test_gae_by_hand_through_a_termination_and_a_truncation():
+    # one lane, 4 steps: step 1 ends its episode at a terminal state, step 2 at a time
+    # limit (its next observation is not terminal, so it bootstraps from V(s'_2))
+    r = jnp.array([1.0, 2.0, 3.0, 4.0])
+    v = jnp.array([0.5, 0.6, 0.7, 0.8])
+    v_next = jnp.array([0.6, 9.0, 5.0, 0.9])  # V(s'_t), the true next observations
+    term = jnp.array([0.0, 1.0, 0.0, 0.0])
+    done = jnp.array([0.0, 1.0, 1.0, 0.0])
+    g, lam = 0.9, 0.5
+    d3 = 4.0 + g * 0.9 - 0.8
+    d2 = 3.0 + g * 5.0 - 0.7  # truncated: bootstraps from V(s'_2) = 5
+    d1 = 2.0 - 0.6  # terminal: no bootstrap (V(s'_1) = 9 is ignored)
+    d0 = 1.0 + g * 0.6 - 0.5
+    a3, a2, a1 = d3, d2, d1  # the recursion is cut after steps 1 and 2
+    a0 = d0 + g * lam * a1
+    adv, ret = ppo.gae(r, v, v_next, term, done, g, lam)
+    np.testing.assert_allclose(adv, [a0, a1, a2, a3], rtol=1e-6)
+    np.testing.assert_allclose(ret, np.array([a0, a1, a2, a3]) + np.asarray(v), rtol=1e-6)
+    # lanes are independent: two copies side by side give the same columns
+    two = ppo.gae(*(jnp.stack([x, x], 1) for x in (r, v, v_next, term, done)), g, lam)[0]
+    np.testing.assert_allclose(two, np.stack([adv, adv], 1), rtol=1e-6)
+
+
+def test_the_clipped_surrogate_inside_and_outside_the_clip_range():
+    ratio = jnp.array([1.1, 1.5, 0.5, 1.5, 0.5])
+    adv = jnp.array([2.0, 2.0, 2.0, -1.0, -1.0])
+    # inside: -A r; A > 0, r above 1 + eps: clipped at 1.2 (no gain from pushing further);
+    # A > 0, r below: unclipped (the pessimistic bound); A < 0, r above: unclipped; A < 0,
+    # r below 1 - eps: clipped at 0.8
+    expected = [-2.2, -2.4, -1.0, 1.5, 0.8]
+    for i, e in enumerate(expected):
+        got = ppo.clipped_surrogate(ratio[i : i + 1], adv[i : i + 1], 0.2)
+        np.testing.assert_allclose(got, e, rtol=1e-6)
+    np.testing.assert_allclose(ppo.clipped_surrogate(ratio, adv, 0.2), np.mean(expected), 1e-6)
+
+
+def test_advantage_normalisation_and_the_learning_rate_anneal():
+    a = ppo.normalise(jnp.array([1.0, 2.0, 3.0, 6.0]))
+    np.testing.assert_allclose([a.mean(), a.std()], [0.0, 1.0], atol=1e-6)
+    np.testing.assert_allclose(a, (np.array([1, 2, 3, 6.0]) - 3) / np.std([1, 2, 3, 6.0]), 1e-5)
+    hp = {"lr": jnp.float32(1e-3), "anneal_steps": jnp.int32(1000), "anneal_lr": jnp.int32(1)}
+    got = [float(ppo.lr_at(hp, jnp.int32(t))) for t in (0, 250, 1000, 5000)]
+    np.testing.assert_allclose(got, [1e-3, 7.5e-4, 0.0, 0.0], atol=1e-12)
+    hp["anneal_lr"] = jnp.int32(0)
+    assert float(ppo.lr_at(hp, jnp.int32(5000))) == pytest.approx(1e-3)
+
+
+def test_value_clipping_takes_the_larger_loss():
+    v, v_old, ret = jnp.array([2.0]), jnp.array([1.0]), jnp.array([3.0])
+    # clipped prediction 1.2: (1.2 - 3)^2 = 3.24 > (2 - 3)^2 = 1
+    np.testing.assert_allclose(ppo.value_loss(v, v_old, ret, 0.2, 1), 0.5 * 3.24, rtol=1e-6)
+    np.testing.assert_allclose(ppo.value_loss(v, v_old, ret, 0.2, 0), 0.5, rtol=1e-6)
+
+
+def _train(env, episodes, seeds=(0, 1), **kw):
+    args = dict(env=env, episodes=episodes, seeds=len(seeds), eval_episodes=0, hidden_dim=16)
+    cfg = make_config("ppo", **{**args, **kw})
+    pop = Population([cfg] * len(seeds), list(seeds))
+    return pop, pop.run(chunk_seconds=1.0)
+
+
+def test_probe_bandit_the_policy_picks_the_rewarded_action_and_the_value_is_its_reward():
+    pop, res = _train("probe/ActionReward-v0", 600, num_envs=4, num_steps=8, lr=3e-3,
+                      anneal_lr=False, ent_coef=0.0)  # fmt: skip
+    static, obs = pop.program.static, jnp.zeros((1,))
+    for i in range(2):
+        params = jax.tree.map(jnp.asarray, res.member_params(i))
+        p = jax.nn.softmax(ppo.logits_of(static, params, obs))
+        assert float(p[1]) > 0.95, p
+        # V(0) -> E[r] under the (nearly greedy) policy
+        assert abs(float(ppo.value_of(static, params, obs)) - float(p[1])) < 0.05
+    assert res.returns[:, -50:].mean() > 0.95
+
+
+def test_probe_two_step_the_value_head_learns_the_discount():
+    # reward 1 at the second step: V(s_0) = gamma, V(s_1) = 1
+    pop, res = _train("probe/TwoStepDiscount-v0", 1000, num_envs=4, num_steps=8, lr=3e-3,
+                      gamma=0.9, anneal_lr=False)  # fmt: skip
+    static = pop.program.static
+    for i in range(2):
+        params = jax.tree.map(jnp.asarray, res.member_params(i))
+        v = ppo.value_of(static, params, jnp.array([[0.0], [1.0]]))
+        np.testing.assert_allclose(np.asarray(v), [0.9, 1.0], atol=0.05)
+
+
+def test_lanes_fill_one_log_and_count_every_lanes_steps():
+    # probe/Counter-v0 never terminates: every episode is truncated at max_steps, so with
+    # 3 lanes the member ends 3 episodes every 5 steps, and the budget cuts the last step's
+    pop, res = _train("probe/Counter-v0", 7, seeds=(0,), num_envs=3, num_steps=4, max_steps=5)
+    np.testing.assert_array_equal(res.lengths[0], [5] * 7)
+    # episodes 0-2 end at the member's 15th environment step (5 steps of 3 lanes), 3-5 at
+    # its 30th; the 7th at the 45th, where the other two lanes' episodes are not logged
+    np.testing.assert_array_equal(res.end_steps[0], [15, 15, 15, 30, 30, 30, 45])
+    assert int(res.total_steps[0]) == 45
+
+
+def test_a_member_alone_equals_the_member_in_a_population():
+    """Bit for bit on a CPU, where the population learns member by member
+    (``engine.step.learn_population``)."""
+    cfg = make_config("ppo", episodes=25, eval_episodes=0, num_envs=4, num_steps=16)
+    other = cfg.replace(lr=3e-4, clip_coef=0.1)
+    three = Population([cfg, cfg, other], [0, 1, 1]).run(chunk_seconds=0.5)
+    assert not np.array_equal(three.returns[0], three.returns[1])
+    for i, c in ((1, cfg), (2, other)):
+        alone = Population([c], [1]).run(chunk_seconds=0.5)
+        np.testing.assert_array_equal(alone.returns[0], three.returns[i])
+        np.testing.assert_array_equal(alone.end_steps[0], three.end_steps[i])
+        for a, b in zip(_leaves(alone.member_params(0)), _leaves(three.member_params(i))):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_a_rollout_that_does_not_split_into_minibatches_gets_one_line():
+    with pytest.raises(ConfigError, match=r"num_minibatches=3 does not divide .* = 256"):
+        make_config("ppo", num_minibatches=3)
+    with pytest.raises(ConfigError, match="lr=-0.1 is out of range"):
+        make_config("ppo", lr=-0.1)
+
+
+def _last20_within(res, budget):
+    out = []
+    for i in range(res.returns.shape[0]):
+        k = int(np.searchsorted(res.end_steps[i], budget, side="right"))
+        assert k >= 20, "fewer than 20 episodes within the budget"
+        out.append(res.returns[i, k - 20 : k].mean())
+    return np.array(out)
+
+
+@pytest.mark.parametrize(
+    "env, episodes, goal",
+    [("CartPole-v1", 220, 400.0), pytest.param("Acrobot-v1", 300, -120.0, marks=pytest.mark.slow)],
+)
+def test_the_defaults_learn_within_100k_steps_per_seed(env, episodes, goal):
+    """Issue 15's goal: with the defaults, 5 seeds, the mean of the last 20 episodes that
+    end within 100k environment steps of each seed."""
+    cfg = make_config("ppo", env=env, episodes=episodes, seeds=5, eval_episodes=0)
+    res = Population([cfg] * 5, list(range(5))).run(chunk_seconds=2.0)
+    last = _last20_within(res, 100_000)
+    assert last.mean() >= goal, last
