@@ -153,3 +153,47 @@ def test_the_defaults_learn_within_100k_steps_per_seed(env, episodes, goal):
     res = Population([cfg] * 5, list(range(5))).run(chunk_seconds=2.0)
     last = _last20_within(res, 100_000)
     assert last.mean() >= goal, last
+
+
+@pytest.mark.parametrize("backend, lanes, episodes", [("fused", 4, 100), ("host", 1, 60)])
+def test_a_stopped_run_resumes_exactly_and_logs_the_five_losses(
+    backend, lanes, episodes, tmp_path
+):
+    from test_checkpoint import StopAfter
+
+    from rlsweep.experiment import train_together
+
+    cfg = make_config("ppo", backend=backend, episodes=episodes, seeds=2, eval_episodes=0,
+                      num_envs=lanes, num_steps=32, hidden_dim=16)  # fmt: skip
+    (whole,) = train_together([cfg], evaluate=False, chunk_seconds=0.05)
+    assert sorted(whole.metrics) == sorted(
+        f"losses/{k}" for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac")
+    )
+    # an episode's losses are the mean over the updates since the member's last episode
+    # ended: NaN where none came between (lanes end episodes faster than rollouts fill)
+    kl = whole.metrics["losses/approx_kl"]
+    assert (np.isfinite(kl).sum(1) >= 3).all() and (kl[np.isfinite(kl)] > -1e-6).all()
+    assert np.isnan(kl[:, 0]).all()  # no update before the first rollout is full
+    path, pieces = tmp_path / "ckpt", 0
+    while True:
+        (run,) = train_together(
+            [cfg], evaluate=False, chunk_seconds=0.05, should_stop=StopAfter(2),
+            checkpoint=path, checkpoint_every=1e9,
+        )  # fmt: skip
+        pieces += 1
+        if run.complete:
+            break
+        assert pieces < 100
+    assert pieces >= 2
+    np.testing.assert_array_equal(run.returns, whole.returns)
+    for k in whole.metrics:
+        np.testing.assert_array_equal(run.metrics[k], whole.metrics[k])
+
+
+def test_the_host_engine_refuses_lanes_in_one_line_before_writing(tmp_path):
+    from rlsweep.experiment import run_experiment
+
+    cfg = make_config("ppo", backend="host", episodes=5, eval_episodes=0)
+    with pytest.raises(ConfigError, match=r"num_envs=8: the host engine steps one environment"):
+        run_experiment(cfg, tmp_path / "run")
+    assert not (tmp_path / "run").exists()

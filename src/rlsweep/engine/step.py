@@ -32,7 +32,6 @@ from flax import struct
 
 from rlsweep.algos.base import Step
 from rlsweep.algos.common import all_finite, tree_select
-from rlsweep.config import ConfigError
 from rlsweep.engine.programs import (
     EpisodeLog,
     _counters,
@@ -268,11 +267,6 @@ class StepHostDriver:
     act, observe, learn and keys; the learn metrics summed per episode in ``state.own``."""
 
     def init(self, pop, state) -> None:
-        if pop.program.n_lanes != 1:
-            raise ConfigError(
-                f"num_envs={pop.program.n_lanes}: the host engine steps one environment per "
-                "member; pass --num-envs 1, or train on an environment with a JAX port"
-            )
         m, k = pop.padded_size, len(pop.program.metric_names)
         state.own = {
             "metric_sum": np.zeros((m, k), np.float64),
