@@ -156,9 +156,7 @@ def test_the_defaults_learn_within_100k_steps_per_seed(env, episodes, goal):
 
 
 @pytest.mark.parametrize("backend, lanes, episodes", [("fused", 4, 100), ("host", 1, 60)])
-def test_a_stopped_run_resumes_exactly_and_logs_the_five_losses(
-    backend, lanes, episodes, tmp_path
-):
+def test_a_stopped_run_resumes_exactly_and_logs_the_five_losses(backend, lanes, episodes, tmp_path):
     from test_checkpoint import StopAfter
 
     from rlsweep.experiment import train_together
