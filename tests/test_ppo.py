@@ -195,3 +195,14 @@ def test_the_host_engine_refuses_lanes_in_one_line_before_writing(tmp_path):
     with pytest.raises(ConfigError, match=r"num_envs=8: the host engine steps one environment"):
         run_experiment(cfg, tmp_path / "run")
     assert not (tmp_path / "run").exists()
+
+
+def test_curves_on_environment_steps_interpolate_each_seed_onto_one_grid():
+    from rlsweep.analysis.plots import on_steps
+
+    returns = np.array([[10.0, 20.0, 30.0], [0.0, 100.0, 200.0]])
+    ends = np.array([[10, 20, 40], [5, 30, 50]])
+    grid, r = on_steps(returns, ends, points=4)
+    np.testing.assert_allclose(grid, [10, 20, 30, 40])  # every seed ended an episode by 10
+    np.testing.assert_allclose(r[0], [10, 20, 25, 30])
+    np.testing.assert_allclose(r[1], [20, 60, 100, 150])

@@ -33,6 +33,22 @@ DQN = dict(
 )
 # Workload B: the rlsweep preset cartpole-reinforce-td0.toml.
 REINFORCE = dict(hidden_dim=128, lr_policy=0.00228, lr_value=0.002119, gamma=0.99)
+# Workload C: rlsweep's PPO defaults (rl-baselines3-zoo's CartPole-v1 settings), the
+# learning rate annealed linearly to 0 over the run, the clip range constant.
+PPO = dict(
+    hidden_dim=64,
+    num_envs=8,
+    num_steps=32,
+    num_minibatches=1,
+    update_epochs=20,
+    lr=1e-3,
+    gamma=0.98,
+    gae_lambda=0.8,
+    clip_coef=0.2,
+    ent_coef=0.0,
+    vf_coef=0.5,
+    max_grad_norm=0.5,
+)
 MAX_STEPS = 500  # CartPole-v1's time limit (truncation, not termination)
 LAST_N = 20  # the "last-20 return" column
 

@@ -2,13 +2,16 @@
 
     python rlsweep_runner.py --algo dqn --seeds 5 --steps 50000
     python rlsweep_runner.py --algo reinforce --seeds 5 --episodes 300
+    python rlsweep_runner.py --algo ppo --seeds 5 --steps 100000
 
 The configuration is the rlsweep preset itself (cartpole-dqn-mean / cartpole-reinforce-td0)
 with ``eval_episodes=0``, driven through the Python API as benchmarks/throughput.py does:
 ``make_population(configs, seeds)`` (on a multi-core CPU, shards of the population run in
 one thread per core), ``init``, ``compile`` (timed apart), then ``advance``. For
 DQN ``advance``'s budget counts environment steps of every member (the members step in
-lockstep), for REINFORCE rounds of one episode per member. Prints one ``@@RESULT`` line.
+lockstep), for REINFORCE rounds of one episode per member, for PPO steps of every
+member's ``num_envs`` copies. PPO runs rlsweep's defaults (workload C, ``common.PPO``),
+the learning rate annealed over the step budget. Prints one ``@@RESULT`` line.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import time
 
 import jax
 import numpy as np
-from common import LAST_N, emit
+from common import LAST_N, PPO, emit
 
 from rlsweep.config import make_config
 from rlsweep.engine.population import make_population
@@ -29,13 +32,21 @@ PRESETS = {"dqn": "cartpole-dqn-mean", "reinforce": "cartpole-reinforce-td0"}
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--algo", choices=tuple(PRESETS), required=True)
+    ap.add_argument("--algo", choices=(*PRESETS, "ppo"), required=True)
     ap.add_argument("--seeds", type=int, default=1)
-    ap.add_argument("--steps", type=int, default=50_000, help="DQN environment steps per seed")
+    ap.add_argument(
+        "--steps", type=int, default=50_000, help="DQN or PPO environment steps per seed"
+    )
     ap.add_argument("--episodes", type=int, default=300, help="REINFORCE episodes per seed")
     args = ap.parse_args()
-    fields = load_preset(PRESETS[args.algo])
-    if args.algo == "dqn":
+    if args.algo == "ppo":
+        fields = dict(algo="ppo", env="CartPole-v1", **PPO, anneal_steps=args.steps)
+    else:
+        fields = load_preset(PRESETS[args.algo])
+    if args.algo == "ppo":
+        # every population step is num_envs environment steps of each member
+        episodes, budget = args.steps, args.steps // PPO["num_envs"]
+    elif args.algo == "dqn":
         # The episode budget only sizes the episode log and must not stop a member before
         # its step budget: no CartPole episode is shorter than one step.
         episodes, budget = args.steps, args.steps

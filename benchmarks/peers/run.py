@@ -1,15 +1,18 @@
 """rlsweep against the tools a user would use instead, side by side on CartPole-v1.
 
     benchmarks/peers/.venv/bin/python benchmarks/peers/run.py [--dqn-steps 50000]
-        [--episodes 300] [--seeds 1 5] [--tools rlsweep torch sb3 rejax rejax-spec]
-        [--workloads dqn reinforce] [--procs 2] [--torch-threads 0] [--json peers.json]
+        [--episodes 300] [--ppo-steps 100000] [--seeds 1 5]
+        [--tools rlsweep torch sb3 rejax rejax-spec] [--workloads dqn reinforce ppo]
+        [--procs 2] [--torch-threads 0] [--json peers.json]
 
 Runs every (workload, seeds, tool) one after another, each in its own process(es), and
 prints one table. Workload A: Dueling DQN, hidden 256, batch 64, one update per
 environment step, ``--dqn-steps`` steps per seed. Workload B: REINFORCE with the TD(0)
 value baseline, hidden 128, ``--episodes`` episodes per seed. rejax runs twice: with its
 own DuelingQNetwork (one dense layer per stream, about half the multiply-adds) and with
-workload A's network in rejax's interface (the same work). See README.md.
+workload A's network in rejax's interface (the same work). Workload C: PPO, 64-64 tanh,
+8 copies x 32 steps per rollout, 20 epochs of one minibatch, ``--ppo-steps`` steps per
+seed. See README.md.
 """
 
 from __future__ import annotations
@@ -29,30 +32,41 @@ TOOL_NAMES = {
     "rejax": "rejax (own net)",
     "rejax-spec": "rejax (A's net)",
 }
-WORKLOADS = ("dqn", "reinforce")
-WORKLOAD_NAMES = {"dqn": "A: Dueling DQN", "reinforce": "B: REINFORCE+TD(0)"}
+WORKLOADS = ("dqn", "reinforce", "ppo")
+WORKLOAD_NAMES = {"dqn": "A: Dueling DQN", "reinforce": "B: REINFORCE+TD(0)", "ppo": "C: PPO"}
+# each tool's script per workload (None: the tool has no such algorithm)
+PER_SEED_SCRIPTS = {
+    ("torch", "dqn"): "torch_reference.py",
+    ("torch", "reinforce"): "torch_reference.py",
+    ("torch", "ppo"): "torch_ppo.py",
+    ("sb3", "dqn"): "sb3_dqn.py",
+    ("sb3", "ppo"): "sb3_ppo.py",
+}
 
 
 def measure(tool: str, workload: str, seeds: int, args) -> dict | None:
     """One row's numbers, or None where the tool has no such algorithm."""
-    budget = (
-        ["--steps", str(args.dqn_steps)]
-        if workload == "dqn"
-        else ["--episodes", str(args.episodes)]
-    )
+    budget = {
+        "dqn": ["--steps", str(args.dqn_steps)],
+        "reinforce": ["--episodes", str(args.episodes)],
+        "ppo": ["--steps", str(args.ppo_steps)],
+    }[workload]
     if tool == "rlsweep":
         r = run_tool("rlsweep_runner.py", ["--algo", workload, "--seeds", str(seeds), *budget])
         return dict(r, concurrent_procs=1)
     if tool in ("rejax", "rejax-spec"):
+        if workload == "ppo" and tool == "rejax":  # its own networks are workload C's
+            r = run_tool("rejax_ppo.py", ["--seeds", str(seeds), *budget])
+            return dict(r, concurrent_procs=1)
         if workload != "dqn":
             return None
         net = "spec" if tool == "rejax-spec" else "rejax"
         r = run_tool("rejax_dqn.py", ["--seeds", str(seeds), "--net", net, *budget])
         return dict(r, concurrent_procs=1)
-    if tool == "sb3" and workload != "dqn":
+    script = PER_SEED_SCRIPTS.get((tool, workload))
+    if script is None:
         return None
-    script = "torch_reference.py" if tool == "torch" else "sb3_dqn.py"
-    algo = ["--algo", workload] if tool == "torch" else []
+    algo = ["--algo", workload] if script == "torch_reference.py" else []
     per_seed = [[*algo, "--seed", str(s), *budget] for s in range(seeds)]
     pool = run_pool(script, per_seed, args.procs, args.torch_threads)
     res = pool["results"]
@@ -102,6 +116,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--dqn-steps", type=int, default=50_000, help="DQN env steps per seed")
     ap.add_argument("--episodes", type=int, default=300, help="REINFORCE episodes per seed")
+    ap.add_argument("--ppo-steps", type=int, default=100_000, help="PPO env steps per seed")
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 5])
     ap.add_argument("--tools", nargs="+", choices=TOOLS, default=list(TOOLS))
     ap.add_argument("--workloads", nargs="+", choices=WORKLOADS, default=list(WORKLOADS))
@@ -126,7 +141,7 @@ def main() -> None:
     print("versions: " + ", ".join(f"{k} {val}" for k, val in v.items()))
     print(
         f"budgets: DQN {args.dqn_steps} env steps per seed, REINFORCE {args.episodes} "
-        f"episodes per seed; seed processes {args.procs} at a time (1 torch thread each), "
+        f"episodes per seed, PPO {args.ppo_steps} env steps per seed; seed processes {args.procs} at a time (1 torch thread each), "
         f"a lone one with {args.torch_threads or 'torch default'} threads\n",
         flush=True,
     )

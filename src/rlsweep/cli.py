@@ -360,7 +360,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
     runs = [load_run(p) for p in args.runs]
     out = Path(args.out)
-    plot_runs(runs, out, title=args.title, smooth=args.smooth)
+    plot_runs(runs, out, title=args.title, smooth=args.smooth, x=args.x)
     print(f"wrote {out}")
     return 0
 
@@ -564,7 +564,7 @@ def build_parser() -> argparse.ArgumentParser:
         "compare",
         help="compare finished runs of one task: metrics and a test for every pair",
         description="Per run: final performance, regret, episodes to the threshold and "
-        "stability over its seeds; for every pair, the estimate with a 95%% interval, the "
+        "stability over its seeds; for every pair, the estimate with a 95% interval, the "
         "p-value of an exact permutation test and a plain reading (docs/statistics.md).",
     )
     cp.add_argument("runs", nargs="+", help="run folders (at least two, one task)")
@@ -581,6 +581,13 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--out", default="curves.png", help="PNG file (default curves.png)")
     pl.add_argument("--title", default=None)
     pl.add_argument("--smooth", type=int, default=1, help="moving-average window (episodes)")
+    pl.add_argument(
+        "--x",
+        choices=("episode", "steps"),
+        default="episode",
+        help="x axis: episode (default) or environment steps per seed, which compares "
+        "agents sample for sample (PPO against DQN)",
+    )
     pl.set_defaults(func=cmd_plot)
     return p
 

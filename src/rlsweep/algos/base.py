@@ -16,11 +16,12 @@ engines vmap them over the population):
 - ``observe(static, agent, step, hp) -> agent``: take one ``Step`` (store a transition,
   extend a rollout or a trajectory);
 - ``learn_due(static, agent, hp) -> bool`` and ``learn(static, agent, key, hp) ->
-  (agent, metrics)``: the engine calls ``learn`` for the population behind ONE scalar
-  branch, taken when some member is due, and keeps the new agent only for the members
-  due. So an expensive update (a replay minibatch, PPO's epochs over a rollout, a
-  REINFORCE episode) costs nothing on the steps nobody learns. ``metrics`` (scalars named
-  in ``metrics``) are logged per episode as their mean over the episode's updates;
+  (agent, metrics)``: the engine runs ``learn`` only for the members due (on a CPU one
+  member after another, each behind its own branch, so a member's update does not depend
+  on its population; on a GPU vmapped behind one branch). So an expensive update (a
+  replay minibatch, PPO's epochs over a rollout, a REINFORCE episode) costs nothing on the
+  steps nobody learns. ``metrics`` (scalars named in ``metrics``) are logged per episode
+  as their mean over the updates since the member's previous episode ended;
 - ``greedy(static, params, obs, hp) -> action`` on ``policy_params(agent)``, which is
   what a run saves (``params.npz``) and evaluates.
 
@@ -29,9 +30,11 @@ the same keys (``engine.step.StepProgram`` compiles it whole around a JAX enviro
 ``engine.host`` steps Gymnasium environments from Python around the same functions). A
 member whose update is not finite is frozen (diverged), as for the built-in agents.
 
-The built-in agents (``dqn``, ``reinforce``) implement the contract's registry side and
-bring their own tuned fused programs (``program``); see docs/adding-an-algorithm.md for a
-complete agent in one file.
+``num_envs(cfg)`` gives a member several environment copies (lanes): ``act`` and
+``observe`` then see a leading ``[E]`` axis. PPO (``algos/ppo.py``) is written on the
+contract alone; DQN and REINFORCE implement its registry side and bring their own tuned
+fused programs (``program``). See docs/adding-an-algorithm.md for a complete agent in
+one file.
 """
 
 from __future__ import annotations

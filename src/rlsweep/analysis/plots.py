@@ -13,24 +13,38 @@ VARIANT_COLOURS = {
     "DQN (max)": "#d62728",
     "REINFORCE": "#2ca02c",
     "REINFORCE + TD(0) baseline": "#9467bd",
+    "PPO": "#ff7f0e",
 }
-_FALLBACK = ["#ff7f0e", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f"]
+_FALLBACK = ["#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f"]
 
 
 def colour_for(variant: str, index: int) -> str:
     return VARIANT_COLOURS.get(variant, _FALLBACK[index % len(_FALLBACK)])
 
 
-def _valid_returns(run) -> np.ndarray:
-    """[S, E'] returns of the non-diverged seeds, over the episodes all of them finished."""
+def _valid_returns(run, steps: bool = False):
+    """[S, E'] returns of the non-diverged seeds, over the episodes all of them finished
+    (``steps``: and their end steps, ``(returns, end_steps)``)."""
     done = [int(p["episodes_done"]) for p in run.summary.get("per_seed", [])] or [
         run.returns.shape[1]
     ] * run.returns.shape[0]
     keep = [i for i in range(run.returns.shape[0]) if not (len(run.diverged) and run.diverged[i])]
     if not keep:
-        return np.zeros((0, 0))
+        return (np.zeros((0, 0)),) * 2 if steps else np.zeros((0, 0))
     n = min(done[i] for i in keep)
-    return np.asarray(run.returns)[keep, :n]
+    returns = np.asarray(run.returns)[keep, :n]
+    return (returns, np.asarray(run.end_steps)[keep, :n]) if steps else returns
+
+
+def on_steps(returns: np.ndarray, end_steps: np.ndarray, points: int = 200):
+    """Per seed, the return against environment steps: each seed's curve (the return of
+    an episode at the step it ended) linearly interpolated onto one grid, from the step by
+    which every seed has ended an episode to the step by which the first seed stopped.
+    Returns ``(grid, [S, points])``; how agents that learn per step (PPO) and per episode
+    (DQN, REINFORCE) compare sample for sample."""
+    lo, hi = end_steps[:, 0].max(), end_steps[:, -1].min()
+    grid = np.linspace(lo, max(hi, lo), points)
+    return grid, np.stack([np.interp(grid, e, r) for e, r in zip(end_steps, returns)])
 
 
 def plot_runs(
@@ -42,8 +56,10 @@ def plot_runs(
     smooth: int = 1,
     band: str = "std",
     threshold: float | None = None,
+    x: str = "episode",
 ) -> Path:
-    """Return against episode: mean across seeds with a shaded band, one line per run.
+    """Return against episode (``x="steps"``: against environment steps, ``on_steps``):
+    mean across seeds with a shaded band, one line per run.
 
     ``band="std"``: +/- 1 std across seeds (ddof=1); ``band="ci"``: 95% Student t
     interval of the mean over seeds, per episode. ``threshold`` draws the task's "solved" level as a dashed line.
@@ -57,22 +73,26 @@ def plot_runs(
 
     fig, ax = plt.subplots(figsize=(8, 4.5), dpi=120)
     for k, run in enumerate(runs):
-        r = _valid_returns(run)
+        r, ends = _valid_returns(run, steps=True)
         if r.size == 0:
             continue
         if smooth > 1:
             kernel = np.ones(smooth) / smooth
-            r = np.stack([np.convolve(x, kernel, mode="valid") for x in r])
+            r = np.stack([np.convolve(row, kernel, mode="valid") for row in r])
+            ends = ends[:, smooth - 1 :]
+        if x == "steps":
+            xs, r = on_steps(r, ends)
+        else:
+            xs = np.arange(1, r.shape[1] + 1) + (smooth - 1)
         mean, std = mean_std(r)
         lo, hi = t_band(r) if band == "ci" else (mean - std, mean + std)
-        x = np.arange(1, len(mean) + 1) + (smooth - 1)
         multi_env = len({rr.config.env for rr in runs}) > 1
         label = labels[k] if labels else (run.config.label if multi_env else run.config.variant)
         n_div = int(np.sum(run.diverged)) if len(run.diverged) else 0
         label += f" (n={r.shape[0]} seeds" + (f", {n_div} diverged)" if n_div else ")")
         colour = colour_for(run.config.variant, k)
-        ax.plot(x, mean, color=colour, lw=1.6, label=label)
-        ax.fill_between(x, lo, hi, color=colour, alpha=0.2, lw=0)
+        ax.plot(xs, mean, color=colour, lw=1.6, label=label)
+        ax.fill_between(xs, lo, hi, color=colour, alpha=0.2, lw=0)
     if threshold is not None:
         ax.axhline(threshold, color="#555555", lw=1, ls="--", alpha=0.7)
         ax.annotate(
@@ -91,7 +111,7 @@ def plot_runs(
     if info is not None and info.g_min is not None and info.g_max is not None:
         pad = 0.04 * (info.g_max - info.g_min)  # the band may not leave the possible range
         ax.set_ylim(info.g_min - pad, info.g_max + pad)
-    ax.set_xlabel("episode")
+    ax.set_xlabel("environment steps (per seed)" if x == "steps" else "episode")
     ax.set_ylabel("episodic return")
     envs = sorted({run.config.env for run in runs})
     ax.set_title(title or " / ".join(envs))

@@ -3,18 +3,19 @@
 Every member steps asynchronously (auto-reset, as DQN's program): per environment step
 of the population,
 
-1. act: ``algorithm.act`` on every member's observation (key ``k_act``);
-2. step: the JAX environment (key ``k_env``); an episode ends at termination or at
-   ``max_steps`` (truncation is not termination);
+1. act: ``algorithm.act`` on every member's observation(s) (key ``k_act``);
+2. step: the JAX environment, each of a member's lanes (``Algorithm.num_envs``; key
+   ``k_env``, split over the lanes); an episode ends at termination or at ``max_steps``
+   (truncation is not termination);
 3. observe: ``algorithm.observe`` with the ``Step`` (frozen members keep their agent);
-4. learn: behind one scalar branch, taken when any active member's ``learn_due`` holds,
-   ``algorithm.learn`` vmapped over the population (key ``k_learn``); the new agent is
-   kept for the members due whose update is finite, and a member whose update is not
-   finite is frozen (``diverged``) with the agent it had;
+4. learn: ``learn_population``, for the active members whose ``learn_due`` holds (key
+   ``k_learn``); the new agent is kept for the members due whose update is finite, and a
+   member whose update is not finite is frozen (``diverged``) with the agent it had;
 5. bookkeeping: returns, lengths, the episode log, the mean of each learn metric over the
-   episode's updates (NaN in an episode without one), auto-reset.
+   updates since the member's previous episode ended (NaN with none), auto-reset.
 
-Keys: ``(k_act, k_env, k_learn) = split(fold_in(step_key, t), 3)`` at member step ``t``,
+Keys: ``(k_act, k_env, k_learn) = split(fold_in(step_key, t), 3)`` at member step ``t``
+(``t`` counts the steps of every lane),
 with the parameter, step and reset streams of ``programs._keys``: the host engine draws
 the same keys (``engine.host``), so both engines give a member the same random stream.
 """
@@ -113,17 +114,20 @@ def learn_population(algorithm, static, agents, keys, hp, due, by_member=None):
 
             return jax.lax.cond(d, run, skip, agent)
 
-        return jax.lax.map(one, (agents, keys, hp, due))
+        def run_members(agents):
+            return jax.lax.map(one, (agents, keys, hp, due))
 
-    def run(agents):
-        new, values, finite = jax.vmap(learn_one)(agents, keys, hp)
-        keep = due & finite
-        return tree_select_members(keep, new, agents), values, keep, due & ~finite
+    else:
+
+        def run_members(agents):
+            new, values, finite = jax.vmap(learn_one)(agents, keys, hp)
+            keep = due & finite
+            return tree_select_members(keep, new, agents), values, keep, due & ~finite
 
     def skip(agents):
         return agents, jnp.zeros((m, len(names)), jnp.float32), due & False, due & False
 
-    return jax.lax.cond(jnp.any(due), run, skip, agents)
+    return jax.lax.cond(jnp.any(due), run_members, skip, agents)
 
 
 def lane_functions(algorithm, static, lanes: int | None):
@@ -240,10 +244,11 @@ class StepProgram:
             started=c.started + jnp.sum(done.astype(jnp.int32)),
             episode=c.episode + jnp.sum(record.astype(jnp.int32)),
             total_steps=total_steps,
-            log=log,
         )
+        # the log is written where ``record`` holds (active and not diverged) and left out
+        # of the select: selecting it whole would copy every member's log every step
         out = tree_select(active & ~bad, new, c)
-        return out.replace(diverged=c.diverged | bad)
+        return out.replace(diverged=c.diverged | bad, log=log)
 
     def chunk(self, carry: StepCarry, hp, budget: jax.Array, floor=0) -> StepCarry:
         """Up to ``budget`` environment steps of the population, stopping once no more than
