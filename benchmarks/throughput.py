@@ -1,10 +1,12 @@
 """Throughput of the fused engine on CartPole-v1, populations of 1, 5 and 20 members.
 
     python benchmarks/throughput.py [--populations 1 5 20] [--seconds 6] [--rounds 30]
+        [--algos dqn reinforce ppo]
 
 Prints one table: environment steps per second (all members together) for Dueling DQN
-(hidden 256, batch 64, one update per environment step) and REINFORCE with the TD(0)
-baseline (hidden 128, the report's CartPole preset); for DQN also the FLOP rate of the
+(hidden 256, batch 64, one update per environment step), REINFORCE with the TD(0)
+baseline (hidden 128, the report's CartPole preset) and PPO (its defaults: 8 copies x 32
+steps per rollout, 20 epochs; steps count every copy's); for DQN also the FLOP rate of the
 training step's matrix products beside the rate this machine reaches on the bare matrix
 products of the same shapes (the ceiling), measured in the same run, round by round.
 """
@@ -26,6 +28,10 @@ from rlsweep.engine.population import make_population
 
 DQN = dict(hidden_dim=256, batch_size=64, lr=0.003181, epsilon_decay=0.9962, target_update=10)
 REINFORCE = dict(baseline="td0", hidden_dim=128, lr_policy=0.00228, lr_value=0.002119)
+PPO: dict = {}  # the defaults
+KWARGS = {"dqn": DQN, "reinforce": REINFORCE, "ppo": PPO}
+WARM = {"dqn": 200, "reinforce": 5, "ppo": 64}  # DQN: past batch_size, so updates happen
+PROBE = {"dqn": 50, "reinforce": 5, "ppo": 64}  # PPO: two rollouts
 
 
 def dqn_gemms(obs_dim: int, n_actions: int, hidden: int, batch: int):
@@ -92,20 +98,20 @@ def measure(algo: str, members: int, seconds: float, rounds: int) -> dict:
     chunk is followed at once by the bare products of the same number of steps, so that
     each round's ratio compares engine and ceiling under the same machine conditions (a
     shared machine drifts by tens of percent within a minute)."""
-    kw = DQN if algo == "dqn" else REINFORCE
-    cfg = make_config(algo, episodes=100_000, eval_episodes=0, **kw)
+    cfg = make_config(algo, episodes=100_000, eval_episodes=0, **KWARGS[algo])
     pop = make_population([cfg] * members, list(range(members)))
     carry = pop.init()
     compile_s = pop.compile(carry)
-    warm = 200 if algo == "dqn" else 5  # DQN: past batch_size, so updates really happen
-    carry = pop.advance(carry, warm)
+    carry = pop.advance(carry, WARM[algo])
     jax.block_until_ready(carry)
-    probe = 50 if algo == "dqn" else 5
+    probe = PROBE[algo]
     t0 = time.perf_counter()
     carry = pop.advance(carry, probe)
     jax.block_until_ready(carry)
     per = (time.perf_counter() - t0) / probe
     budget = max(probe, int(seconds / rounds / max(per, 1e-6)))
+    if algo == "ppo":  # whole rollouts per round
+        budget = -(-budget // probe) * probe
     shards = len(getattr(pop, "parts", [pop]))
     ceiling = None
     if algo == "dqn":
@@ -150,6 +156,7 @@ def main() -> None:
     ap.add_argument("--populations", type=int, nargs="+", default=[1, 5, 20])
     ap.add_argument("--seconds", type=float, default=6.0, help="timed engine seconds per row")
     ap.add_argument("--rounds", type=int, default=30, help="timed rounds per row")
+    ap.add_argument("--algos", nargs="+", default=["dqn", "reinforce", "ppo"])
     args = ap.parse_args()
 
     dev = jax.devices()[0]
@@ -158,9 +165,7 @@ def main() -> None:
         f"JAX {jax.__version__} on {jax.default_backend()} ({dev.device_kind})"
     )
     rows = [
-        measure(algo, m, args.seconds, args.rounds)
-        for algo in ("dqn", "reinforce")
-        for m in args.populations
+        measure(algo, m, args.seconds, args.rounds) for algo in args.algos for m in args.populations
     ]
 
     head = (
@@ -170,9 +175,11 @@ def main() -> None:
     print(head)
     print("-" * len(head))
     for r in rows:
-        name = (
-            "Dueling DQN H256 B64, 1 upd/step" if r["algo"] == "dqn" else "REINFORCE + TD(0) H128"
-        )
+        name = {
+            "dqn": "Dueling DQN H256 B64, 1 upd/step",
+            "reinforce": "REINFORCE + TD(0) H128",
+            "ppo": "PPO 8x32, 20 epochs, H64",
+        }[r["algo"]]
         extra = (
             f"{r['gflops']:9.1f}{r['ceiling']:9.1f}{r['ratio']:9.0%}"
             f"{r['ratio_range'][0]:6.0%}-{r['ratio_range'][1]:.0%}{r['ratio_best']:6.0%}"

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_checkpoint import StopAfter
+from test_checkpoint import train_in_pieces
 
 import rlsweep
 from rlsweep import tune
@@ -147,16 +147,7 @@ def test_a_users_algorithm_learns_through_either_engine_and_saves_a_run(hill, ba
 def test_checkpoints_of_a_users_algorithm_resume_exactly(hill, backend, tmp_path):
     cfg = small(backend=backend, episodes=30)
     (whole,) = train_together([cfg], evaluate=False, chunk_seconds=0.02)
-    path, pieces = tmp_path / "ckpt", 0
-    while True:
-        (run,) = train_together(
-            [cfg], evaluate=False, chunk_seconds=0.02, should_stop=StopAfter(2),
-            checkpoint=path, checkpoint_every=1e9,
-        )  # fmt: skip
-        pieces += 1
-        if run.complete:
-            break
-        assert pieces < 100
+    run, pieces = train_in_pieces(cfg, tmp_path / "ckpt", chunk_seconds=0.02)
     assert pieces >= 3
     np.testing.assert_array_equal(run.returns, whole.returns)
     np.testing.assert_array_equal(run.metrics["charts/best_return"],

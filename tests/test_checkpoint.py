@@ -60,6 +60,24 @@ class StopAfter:
         return self.n <= 0
 
 
+def train_in_pieces(cfg, path, chunk_seconds: float, chunks: int = 2):
+    """Train ``cfg`` as a user who stops it every ``chunks`` chunks and reruns it: each
+    piece resumes from the checkpoint the last one saved. Returns (the finished run, the
+    number of pieces)."""
+    from rlsweep.experiment import train_together
+
+    pieces = 0
+    while True:
+        (run,) = train_together(
+            [cfg], evaluate=False, chunk_seconds=chunk_seconds, should_stop=StopAfter(chunks),
+            checkpoint=path, checkpoint_every=1e9,
+        )  # fmt: skip
+        pieces += 1
+        if run.complete:
+            return run, pieces
+        assert pieces < 100
+
+
 @pytest.mark.parametrize(
     "cfgs, every",
     [

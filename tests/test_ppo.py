@@ -157,7 +157,7 @@ def test_the_defaults_learn_within_100k_steps_per_seed(env, episodes, goal):
 
 @pytest.mark.parametrize("backend, lanes, episodes", [("fused", 4, 100), ("host", 1, 60)])
 def test_a_stopped_run_resumes_exactly_and_logs_the_five_losses(backend, lanes, episodes, tmp_path):
-    from test_checkpoint import StopAfter
+    from test_checkpoint import train_in_pieces
 
     from rlsweep.experiment import train_together
 
@@ -172,16 +172,7 @@ def test_a_stopped_run_resumes_exactly_and_logs_the_five_losses(backend, lanes, 
     kl = whole.metrics["losses/approx_kl"]
     assert (np.isfinite(kl).sum(1) >= 3).all() and (kl[np.isfinite(kl)] > -1e-6).all()
     assert np.isnan(kl[:, 0]).all()  # no update before the first rollout is full
-    path, pieces = tmp_path / "ckpt", 0
-    while True:
-        (run,) = train_together(
-            [cfg], evaluate=False, chunk_seconds=0.05, should_stop=StopAfter(2),
-            checkpoint=path, checkpoint_every=1e9,
-        )  # fmt: skip
-        pieces += 1
-        if run.complete:
-            break
-        assert pieces < 100
+    run, pieces = train_in_pieces(cfg, tmp_path / "ckpt", chunk_seconds=0.05)
     assert pieces >= 2
     np.testing.assert_array_equal(run.returns, whole.returns)
     for k in whole.metrics:

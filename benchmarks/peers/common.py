@@ -87,6 +87,23 @@ def emit_seed(seed: int, steps: int, returns, wall: float, t_start: float, threa
     )
 
 
+def seed_process_args(default_steps: int):
+    """The options of a one-seed PyTorch/SB3 process: ``--seed``, ``--steps``,
+    ``--threads`` (torch threads; 0: torch's default, applied here)."""
+    import argparse
+
+    import torch
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--steps", type=int, default=default_steps)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    return args
+
+
 def parse_result(stdout: str) -> dict:
     for line in reversed(stdout.splitlines()):
         if line.startswith("@@RESULT "):

@@ -140,6 +140,23 @@ def make_algo(steps: int, net: str = "rejax") -> RejaxDQN:
     return algo.replace(agent=agent, eval_callback=lambda algo, ts, rng: jnp.float32(0))
 
 
+def train_seeds(algo, seeds: int):
+    """rejax's way to train seeds: ``jit(train)`` for one, ``jit(vmap(train))`` for
+    several, compiled ahead of time. Returns (final train state, compile s, wall s)."""
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in range(seeds)])
+    if seeds == 1:
+        fn, arg = jax.jit(algo.train), keys[0]
+    else:
+        fn, arg = jax.jit(jax.vmap(algo.train)), keys
+    t0 = time.perf_counter()
+    compiled = fn.lower(arg).compile()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ts, _ = compiled(arg)
+    jax.block_until_ready(ts)
+    return ts, compile_s, time.perf_counter() - t0
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=1)
@@ -152,18 +169,7 @@ def main() -> None:
     )
     args = ap.parse_args()
     algo = make_algo(args.steps, args.net)
-    keys = jnp.stack([jax.random.PRNGKey(s) for s in range(args.seeds)])
-    if args.seeds == 1:
-        fn, arg = jax.jit(algo.train), keys[0]
-    else:
-        fn, arg = jax.jit(jax.vmap(algo.train)), keys
-    t0 = time.perf_counter()
-    compiled = fn.lower(arg).compile()
-    compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    ts, _ = compiled(arg)
-    jax.block_until_ready(ts)
-    wall = time.perf_counter() - t0
+    ts, compile_s, wall = train_seeds(algo, args.seeds)
     stats = jax.device_get(ts.env_state)
     recent = np.asarray(stats.recent).reshape(args.seeds, LAST_N)
     finished = np.asarray(stats.finished).reshape(args.seeds)

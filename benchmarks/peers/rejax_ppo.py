@@ -16,7 +16,6 @@ Prints one ``@@RESULT`` JSON line.
 from __future__ import annotations
 
 import argparse
-import time
 from typing import Any
 
 import jax
@@ -26,7 +25,7 @@ from common import LAST_N, PPO, emit
 from flax import struct
 from gymnax import make as gymnax_make
 from rejax import PPO as RejaxPPO
-from rejax_dqn import EpisodeStats
+from rejax_dqn import EpisodeStats, train_seeds
 
 
 class TimedStatsState(struct.PyTreeNode):
@@ -96,19 +95,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--steps", type=int, default=100_000)
     args = ap.parse_args()
-    algo = make_algo(args.steps)
-    keys = jnp.stack([jax.random.PRNGKey(s) for s in range(args.seeds)])
-    if args.seeds == 1:
-        fn, arg = jax.jit(algo.train), keys[0]
-    else:
-        fn, arg = jax.jit(jax.vmap(algo.train)), keys
-    t0 = time.perf_counter()
-    compiled = fn.lower(arg).compile()
-    compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    ts, _ = compiled(arg)
-    jax.block_until_ready(ts)
-    wall = time.perf_counter() - t0
+    ts, compile_s, wall = train_seeds(make_algo(args.steps), args.seeds)
     stats = jax.device_get(ts.env_state)
     per_seed = last20(stats, args.seeds, PPO["num_envs"])
     valid = [x for x in per_seed if x is not None]

@@ -10,24 +10,17 @@ observation, as rlsweep does. Prints one ``@@RESULT`` JSON line.
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import torch
-from common import PPO, emit_seed
+from common import PPO, emit_seed, seed_process_args
 from stable_baselines3 import PPO as SB3PPO
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecMonitor
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--steps", type=int, default=100_000)
-    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
-    args = ap.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    args = seed_process_args(100_000)
     hp = PPO
     env = VecMonitor(make_vec_env("CartPole-v1", n_envs=hp["num_envs"], seed=args.seed))
     total = hp["lr"]

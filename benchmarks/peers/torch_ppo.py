@@ -14,13 +14,12 @@ final observation, and the rollout's shuffled minibatches are the whole rollout 
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import gymnasium as gym
 import numpy as np
 import torch
-from common import PPO, emit_seed
+from common import PPO, emit_seed, seed_process_args
 from torch import nn
 
 
@@ -54,13 +53,7 @@ class Agent(nn.Module):
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--steps", type=int, default=100_000)
-    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
-    args = ap.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    args = seed_process_args(100_000)
     hp = PPO
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
