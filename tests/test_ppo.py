@@ -197,3 +197,15 @@ def test_curves_on_environment_steps_interpolate_each_seed_onto_one_grid():
     np.testing.assert_allclose(grid, [10, 20, 30, 40])  # every seed ended an episode by 10
     np.testing.assert_allclose(r[0], [10, 20, 25, 30])
     np.testing.assert_allclose(r[1], [20, 60, 100, 150])
+
+
+def test_a_member_whose_update_blows_up_is_frozen_and_the_others_do_not_notice():
+    cfg = make_config("ppo", episodes=20, eval_episodes=0, num_envs=2, hidden_dim=16)
+    wild = cfg.replace(lr=1e30, anneal_lr=False)
+    pop = Population([cfg, wild], [0, 0]).run(chunk_seconds=0.5)
+    assert pop.diverged.tolist() == [False, True]
+    assert pop.episodes_done[1] < 20 and pop.episodes_done[0] == 20
+    alone = Population([cfg], [0]).run(chunk_seconds=0.5)
+    np.testing.assert_array_equal(alone.returns[0], pop.returns[0])
+    # the frozen member keeps the last finite parameters
+    assert all(np.isfinite(x).all() for x in _leaves(pop.member_params(1)))
