@@ -119,7 +119,7 @@ def test_int_given_for_float_is_accepted():
         (dict(algo="dqn", lr=float("nan")), r"lr=nan must be a finite number"),
         (dict(algo="dqn", lrr=0.1), r"unknown key 'lrr' for algo 'dqn'; did you mean 'lr'\?"),
         (dict(algo="dqn", lr_policy=0.1), r"unknown key 'lr_policy'"),
-        (dict(algo="ppo"), r"algo='ppo' is not allowed"),
+        (dict(algo="a2c"), r"algo='a2c' is not allowed"),
         (dict(lr=0.1), r"missing 'algo'"),
     ],
 )

@@ -444,8 +444,8 @@ def engine_path(pop) -> dict:
     whose rounding can depend on the batch; there a member's results are a draw from the
     same distribution, not the same draw."""
     sizes = getattr(pop, "initial_sizes", None) or [pop.padded_size]
-    # the generic step program (engine.step) is vmapped on every device
-    unrolled = getattr(pop.program, "unrolls", True) and all(unroll_members(n) for n in sizes)
+    apart = getattr(pop.program, "members_apart", None)  # the generic step program's say
+    unrolled = apart() if apart is not None else all(unroll_members(n) for n in sizes)
     return {
         "path": "fused, members written out one by one" if unrolled else "fused, vmapped",
         "backend": jax.default_backend(),

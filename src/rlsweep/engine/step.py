@@ -76,6 +76,14 @@ class StepCarry(struct.PyTreeNode):
     log: EpisodeLog
 
 
+def learns_by_member() -> bool:
+    """Whether ``learn_population`` runs members one after another: on a CPU (no limit on
+    the count: ``lax.map`` compiles one member's update whatever the population), not on
+    a GPU. ``RLSWEEP_UNROLL=0|1`` overrides, as for DQN's members."""
+    default = "1" if jax.default_backend() == "cpu" else "0"
+    return os.environ.get("RLSWEEP_UNROLL", default) == "1"
+
+
 def learn_population(algorithm, static, agents, keys, hp, due, by_member=None):
     """``algorithm.learn`` for the members ``due`` (others keep their agent). Returns the
     agents, the metrics ``[M, K]`` (in ``algorithm.metrics`` order), which members learned
@@ -88,10 +96,8 @@ def learn_population(algorithm, static, agents, keys, hp, due, by_member=None):
     branch taken when any member is due, which is what fills a GPU."""
     names = algorithm.metrics
     m = due.shape[0]
-    if by_member is None:  # RLSWEEP_UNROLL=0|1 overrides, as for DQN's members
-        by_member = (
-            os.environ.get("RLSWEEP_UNROLL", "1" if jax.default_backend() == "cpu" else "0") == "1"
-        )
+    if by_member is None:
+        by_member = learns_by_member()
 
     def learn_one(agent, key, h):
         new, metrics = algorithm.learn(static, agent, key, h)
@@ -152,8 +158,10 @@ def lane_keys(key, lanes: int | None):
 
 class StepProgram:
     """The fused program of a generic ``Algorithm`` (the interface of ``DQNProgram``).
-    Vmapped on every device (``unrolls`` False): a member's results are a draw from the
-    same distribution whatever its population, not always the same draw.
+    Acting and the environment are vmapped over the members; learning runs member by
+    member on a CPU (``learn_population``), so there a member's results are the same
+    whatever its population (``members_apart``; tested for PPO bit for bit), and on a GPU
+    they are a draw from the same distribution.
 
     A member steps ``E = algorithm.num_envs(cfg)`` copies of the environment (lanes; one
     when the algorithm says None). Every lane auto-resets on its own; the episodes of a
@@ -163,8 +171,12 @@ class StepProgram:
     started (lane ``l`` starts episode ``l``), so one lane is the single-environment
     program exactly."""
 
-    unrolls = False
     budget_unit = "steps"
+
+    @staticmethod
+    def members_apart() -> bool:
+        """Whether a member computes what it would alone (``engine_path``)."""
+        return learns_by_member()
 
     def __init__(self, algorithm, env, static, cfg, max_steps: int):
         self.algorithm, self.env, self.static = algorithm, env, static
