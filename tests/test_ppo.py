@@ -216,3 +216,16 @@ def test_a_member_whose_update_blows_up_is_frozen_and_the_others_do_not_notice()
     np.testing.assert_array_equal(alone.returns[0], pop.returns[0])
     # the frozen member keeps the last finite parameters
     assert all(np.isfinite(x).all() for x in _leaves(pop.member_params(1)))
+
+
+def test_the_cli_trains_ppo_with_its_own_defaults_and_says_so(capsys):
+    from rlsweep.cli import _config_from_args, build_parser
+
+    parser = build_parser()
+    cfg = _config_from_args(parser.parse_args(["train", "--algo", "ppo", "--num-envs", "4"]))
+    assert (cfg.num_envs, cfg.gamma, cfg.hidden_dim, cfg.lr) == (4, 0.98, 64, 1e-3)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["train", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "discount factor (default: 0.99; ppo: 0.98)" in text
+    assert "(default: 128; ppo: 64)" in text

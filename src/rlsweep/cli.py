@@ -71,8 +71,22 @@ def _add_config_options(p: argparse.ArgumentParser) -> None:
             else None
             if md.get("choices")
             else name.upper(),
-            help=f"{md['help']} (default: {str(f.default).lower() if field_type(f) == 'bool' else f.default}){only}",
+            help=f"{md['help']} ({_defaults_text(name, f, algos)}){only}",
         )
+
+
+def _defaults_text(name: str, f: dataclasses.Field, algos: list[str]) -> str:
+    """``default: 128``, or ``default: 128; ppo: 64`` where an algorithm declares its own."""
+
+    def show(v):
+        return str(v).lower() if isinstance(v, bool) else str(v)
+
+    text = f"default: {show(f.default)}"
+    for algo in algos[1:]:
+        own = {g.name: g.default for g in dataclasses.fields(CONFIG_CLASSES[algo])}[name]
+        if own != f.default:
+            text += f"; {algo}: {show(own)}"
+    return text
 
 
 def _config_from_args(args: argparse.Namespace):
