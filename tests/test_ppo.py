@@ -229,3 +229,15 @@ def test_the_cli_trains_ppo_with_its_own_defaults_and_says_so(capsys):
     text = " ".join(capsys.readouterr().out.split())
     assert "discount factor (default: 0.99; ppo: 0.98)" in text
     assert "(default: 128; ppo: 64)" in text
+
+
+@pytest.mark.slow  # about 90 s: the host engine steps Gymnasium from Python
+def test_the_host_engine_learns_cartpole_with_one_copy_per_seed():
+    from rlsweep.experiment import train_together
+
+    cfg = make_config("ppo", env="CartPole-v1", backend="host", num_envs=1, num_steps=128,
+                      num_minibatches=4, seeds=3, episodes=150, eval_episodes=0)  # fmt: skip
+    (run,) = train_together([cfg], evaluate=False)
+    assert run.complete and not run.diverged.any()
+    assert run.returns[:, -20:].mean() >= 400, run.returns[:, -20:].mean(1)
+    assert run.returns[:, :10].mean() < 60  # it started from a poor policy
