@@ -25,15 +25,16 @@ from rlsweep.envs.jax_envs import JaxEnv
 UNROLL_MAX = 16  # members whose DQN update is written out one by one on a CPU
 
 
-def unroll_members(n: int) -> bool:
+def unroll_members(n: int | None) -> bool:
     """Whether a DQN population of ``n`` members runs its update member by member
     (``DQNProgram.unrolled_step``) rather than vmapped: on a CPU, up to ``UNROLL_MAX``
     members (compile time grows with the count); on a GPU never, where one batched
-    kernel per layer is what fills the device. ``RLSWEEP_UNROLL=0|1`` overrides."""
+    kernel per layer is what fills the device. ``RLSWEEP_UNROLL=0|1`` overrides.
+    ``n`` None: no limit on the count (a ``lax.map`` over members compiles one member)."""
     forced = os.environ.get("RLSWEEP_UNROLL")
     if forced is not None:
         return forced == "1"
-    return jax.default_backend() == "cpu" and n <= UNROLL_MAX
+    return jax.default_backend() == "cpu" and (n is None or n <= UNROLL_MAX)
 
 
 class EpisodeLog(NamedTuple):

@@ -23,7 +23,6 @@ the same keys (``engine.host``), so both engines give a member the same random s
 from __future__ import annotations
 
 import functools
-import os
 from typing import Any
 
 import jax
@@ -41,6 +40,7 @@ from rlsweep.engine.programs import (
     bounded_loop,
     step_keys,
     tree_select_members,
+    unroll_members,
 )
 
 
@@ -79,9 +79,8 @@ class StepCarry(struct.PyTreeNode):
 def learns_by_member() -> bool:
     """Whether ``learn_population`` runs members one after another: on a CPU (no limit on
     the count: ``lax.map`` compiles one member's update whatever the population), not on
-    a GPU. ``RLSWEEP_UNROLL=0|1`` overrides, as for DQN's members."""
-    default = "1" if jax.default_backend() == "cpu" else "0"
-    return os.environ.get("RLSWEEP_UNROLL", default) == "1"
+    a GPU. ``RLSWEEP_UNROLL=0|1`` overrides, as for DQN's members (``unroll_members``)."""
+    return unroll_members(None)
 
 
 def learn_population(algorithm, static, agents, keys, hp, due, by_member=None):
