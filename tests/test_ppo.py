@@ -241,3 +241,16 @@ def test_the_host_engine_learns_cartpole_with_one_copy_per_seed():
     assert run.complete and not run.diverged.any()
     assert run.returns[:, -20:].mean() >= 400, run.returns[:, -20:].mean(1)
     assert run.returns[:, :10].mean() < 60  # it started from a poor policy
+
+
+@pytest.mark.slow  # about 1-2 min: the full default budget, 500 episodes
+def test_a_member_alone_equals_the_member_in_a_population_over_the_full_budget():
+    cfg = make_config("ppo", eval_episodes=0, num_envs=3)
+    other = cfg.replace(lr=3e-4)
+    three = Population([cfg, cfg, other], [0, 1, 1]).run(chunk_seconds=2.0)
+    alone = Population([other], [1]).run(chunk_seconds=2.0)
+    assert (alone.episodes_done == 500).all() and three.complete
+    np.testing.assert_array_equal(alone.returns[0], three.returns[2])
+    np.testing.assert_array_equal(alone.end_steps[0], three.end_steps[2])
+    for a, b in zip(_leaves(alone.member_params(0)), _leaves(three.member_params(2))):
+        np.testing.assert_array_equal(a, b)
