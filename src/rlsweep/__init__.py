@@ -8,6 +8,7 @@ Python API::
     rlsweep.save_run(result, "runs/dqn-max")
     run = rlsweep.load_run("runs/dqn-max")   # the same, read back from disk
     act = run.policy(seed=0)                 # observation -> action, for any Gymnasium loop
+    df = rlsweep.load_runs("runs")           # every episode of every run, for pandas
 """
 
 import rlsweep.algos  # noqa: F401  (registers the built-in algorithms)
@@ -35,6 +36,10 @@ def __getattr__(name: str):
         from rlsweep import experiment  # JAX loads here, on first use (see above)
 
         return getattr(experiment, name)
+    if name == "load_runs":
+        from rlsweep.analysis.runs import load_runs
+
+        return load_runs
     raise AttributeError(f"module 'rlsweep' has no attribute {name!r}")
 
 
@@ -52,6 +57,7 @@ __all__ = [
     "RunResult",
     "from_dict",
     "load_run",
+    "load_runs",
     "load_toml",
     "make_config",
     "run_experiment",

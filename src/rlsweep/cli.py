@@ -25,6 +25,25 @@ from rlsweep.config import (
     import_algo_modules,
     load_toml,
 )
+from rlsweep.credentials import ENV_VAR, mask, password, redact, resolve_storage
+
+
+def _wandb_settings(args: argparse.Namespace):
+    """The command's W&B settings, checked (installed, logged in) before any training;
+    None without ``--wandb``."""
+    if not args.wandb:
+        if args.wandb_entity or args.wandb_group:
+            raise ConfigError("--wandb-entity and --wandb-group need --wandb PROJECT")
+        return None
+    from rlsweep.tracking import WandbSettings
+
+    settings = WandbSettings(args.wandb, args.wandb_entity, args.wandb_group)
+    settings.check()
+    return settings
+
+
+def _warn(message: str) -> None:
+    print(f"rlsweep: warning: {message}", file=sys.stderr)
 
 
 def _opt(name: str) -> str:
@@ -156,6 +175,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from rlsweep.experiment import default_run_name, efficiency_line, run_experiment
 
     cfg = _config_from_args(args)
+    wandb = _wandb_settings(args)
     out = Path(args.out) if args.out else Path("runs") / default_run_name(cfg)
     result = run_experiment(
         cfg,
@@ -166,6 +186,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         tensorboard=args.tensorboard,
         should_stop=stop,
+        wandb=wandb,
     )
     s = result.summary
     n = s["last_n"]
@@ -214,7 +235,15 @@ def cmd_tune(args: argparse.Namespace) -> int:
     name = args.study or tune.default_study_name(cfg)
     out = Path(args.out) if args.out else Path("tunes") / name.replace("/", "_")
     out.mkdir(parents=True, exist_ok=True)
-    storage = args.storage or f"sqlite:///{(out / 'study.db').resolve()}"
+    storage = resolve_storage(args.storage, args.storage_file, warn=_warn) or (
+        f"sqlite:///{(out / 'study.db').resolve()}"
+    )
+    wandb = _wandb_settings(args)
+    with tune.storage_errors(storage):
+        return _tune(args, tune, cfg, name, out, storage, space, stop, wandb)
+
+
+def _tune(args, tune, cfg, name, out, storage, space, stop, wandb) -> int:
     study = tune.run_study(
         cfg,
         trials=args.trials,
@@ -230,6 +259,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
         checkpoint_dir=out / "checkpoints",
         checkpoint_every=args.checkpoint_every,
         fresh=args.fresh,
+        wandb=wandb,
     )
     from optuna.trial import TrialState
 
@@ -248,7 +278,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     print(note)
     for k, v in study.best_trial.params.items():
         print(f"  {k} = {v}")
-    print(f"study: {storage} (name {name!r}); best configuration: {out / 'best.toml'}")
+    print(f"study: {mask(storage)} (name {name!r}); best configuration: {out / 'best.toml'}")
     return 130 if stop() and len(complete) < args.trials else 0
 
 
@@ -258,7 +288,16 @@ def cmd_tune_plot(args: argparse.Namespace) -> int:
     from rlsweep import tune
     from rlsweep.analysis.plots import plot_parallel_coordinates
 
-    target = args.study
+    target = args.study or resolve_storage(None, args.storage_file)
+    if target is None:
+        raise ConfigError(
+            f"give a tune folder or a storage URL (or --storage-file FILE, or ${ENV_VAR})"
+        )
+    if args.study and "://" in args.study and password(args.study) is not None:
+        _warn(
+            "a password on the command line is visible to every user of this machine (ps); "
+            f"put the URL in ${ENV_VAR} or a file for --storage-file instead"
+        )
     if "://" in target:
         storage, folder = target, Path(".")
     else:
@@ -268,7 +307,13 @@ def cmd_tune_plot(args: argparse.Namespace) -> int:
                 f"{target!r} is neither a storage URL nor a tune folder with study.db"
             )
         storage = f"sqlite:///{(folder / 'study.db').resolve()}"
-    names = optuna.get_all_study_names(storage)
+    try:
+        names = optuna.get_all_study_names(storage)
+    except Exception as e:  # sqlalchemy errors: unreachable server, bad URL
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise ConfigError(
+            f"cannot open study storage {mask(storage)!r}: {redact(msg, storage)}"
+        ) from None
     name = args.study_name or (names[0] if len(names) == 1 else None)
     if name is None or name not in names:
         raise ConfigError(f"choose a study with --study-name; the storage holds: {names}")
@@ -309,6 +354,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     experiments = report_experiments(
         args.envs, args.episodes, args.seeds, args.quick, args.eval_episodes
     )
+    wandb = _wandb_settings(args)
     out = Path(args.out or ("reports/quick" if args.quick else "reports/seed"))
     note = (
         f"quick: {QUICK['episodes']} episodes, {QUICK['seeds']} seeds, networks capped at "
@@ -326,6 +372,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         sweeps=args.with_sweeps,
         checkpoint_every=args.checkpoint_every,
         fresh=args.fresh,
+        wandb=wandb,
     )
     if page is None:
         print(
@@ -397,6 +444,30 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_runs(args: argparse.Namespace) -> int:
+    import csv
+    import json
+
+    from rlsweep.analysis.runs import COLUMNS, format_table, runs_table
+
+    rows = runs_table(args.dirs, sort=args.sort)
+    if args.json:
+        print(json.dumps(rows, indent=2, default=_json_number))
+    elif args.csv:
+        w = csv.DictWriter(sys.stdout, fieldnames=list(COLUMNS), lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+    elif rows:
+        print(format_table(rows))
+    else:
+        print(f"no finished run under {', '.join(args.dirs)}", file=sys.stderr)
+    return 0
+
+
+def _json_number(v):
+    return float(v)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="rlsweep",
@@ -457,8 +528,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tn.add_argument(
         "--storage",
-        help="Optuna storage URL (default: sqlite file OUT/study.db; "
-        "postgresql://user:pw@host/db lets many workers join)",
+        help="Optuna storage URL (default: $RLSWEEP_STORAGE, else a sqlite file OUT/study.db; "
+        "postgresql://user:pw@host/db lets many workers join; a password is better kept "
+        "in $RLSWEEP_STORAGE or --storage-file, out of ps)",
+    )
+    tn.add_argument(
+        "--storage-file",
+        metavar="FILE",
+        help="read the storage URL from FILE's first line (keeps a password out of ps)",
     )
     tn.add_argument("--study", help="study name (default <algo>-<variant>-<env>)")
     tn.add_argument("--out", metavar="DIR", help="output folder (default tunes/<study>)")
@@ -497,7 +574,14 @@ def build_parser() -> argparse.ArgumentParser:
     tn.set_defaults(func=cmd_tune)
 
     tp = sub.add_parser("tune-plot", help="parallel-coordinates plot of a study")
-    tp.add_argument("study", metavar="STUDY", help="a tune output folder, or a storage URL")
+    tp.add_argument(
+        "study",
+        metavar="STUDY",
+        nargs="?",
+        help="a tune output folder, or a storage URL (default: --storage-file, or "
+        "$RLSWEEP_STORAGE)",
+    )
+    tp.add_argument("--storage-file", metavar="FILE", help="read the storage URL from FILE")
     tp.add_argument("--study-name", help="which study, if the storage holds several")
     tp.add_argument("--out", help="PNG file (default STUDY/parallel_coordinates.png)")
     tp.set_defaults(func=cmd_tune_plot)
@@ -565,6 +649,21 @@ def build_parser() -> argparse.ArgumentParser:
             metavar="MODULE",
             help="import MODULE first, to register its Gymnasium environments (repeatable)",
         )
+    for parser in (t, tn, rp):
+        w = parser.add_argument_group("Weights & Biases (pip install 'rlsweep[wandb]')")
+        w.add_argument(
+            "--wandb",
+            metavar="PROJECT",
+            help="also log to this W&B project: one W&B run per seed"
+            + (" per trial" if parser is tn else "")
+            + " (WANDB_MODE=offline: no account or network; `wandb sync` later)",
+        )
+        w.add_argument("--wandb-entity", metavar="ENTITY", help="W&B entity (team or user)")
+        w.add_argument(
+            "--wandb-group",
+            metavar="GROUP",
+            help="W&B group (default: the rlsweep run's folder name; tune: the study)",
+        )
     for parser in (t, tn, ev, rp):
         parser.add_argument(
             "--algo-module",
@@ -585,6 +684,21 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--names", nargs="+", help="names to print instead of the folder names")
     cp.add_argument("--json", action="store_true", help="print JSON instead of a table")
     cp.set_defaults(func=cmd_compare)
+
+    rn = sub.add_parser(
+        "runs",
+        help="list the finished runs under folders: one row each",
+        description="Every finished run at or under DIR (run, report and tune folders, at "
+        "any depth): id, algorithm, variant, environment, seeds (diverged), episodes, "
+        "last-100 mean, IQM, regret, steps/s, date. rlsweep.load_runs(DIR) gives every "
+        "episode as a pandas DataFrame.",
+    )
+    rn.add_argument("dirs", nargs="*", default=["runs"], metavar="DIR", help="default: runs")
+    fmt = rn.add_mutually_exclusive_group()
+    fmt.add_argument("--csv", action="store_true", help="CSV on stdout (pandas.read_csv)")
+    fmt.add_argument("--json", action="store_true", help="JSON list of rows on stdout")
+    rn.add_argument("--sort", default="path", help="column to sort by (default path)")
+    rn.set_defaults(func=cmd_runs)
 
     pl = sub.add_parser(
         "plot",

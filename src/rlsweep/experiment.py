@@ -15,6 +15,7 @@ Every file is written atomically (temporary file in the same folder, then rename
 from __future__ import annotations
 
 import csv
+import datetime
 import io
 import json
 import os
@@ -32,6 +33,7 @@ from rlsweep.analysis import stats
 from rlsweep.config import BaseConfig, ConfigError, from_dict, load_toml
 from rlsweep.envs import check_env, task_info
 from rlsweep.storage import atomic_write  # noqa: F401  (re-exported)
+from rlsweep.tracking import WandbSettings
 
 
 @dataclass
@@ -176,9 +178,13 @@ def train_together(
     checkpoint_every: float = 60.0,
     fresh: bool = False,
     log: Callable[[str], None] | None = None,
+    wandb: WandbSettings | None = None,
 ) -> list[RunResult]:
     """Train several configurations that share their static fields in ONE compiled program
     (members = configurations x seeds) and split the results into one run each.
+
+    ``wandb``: also log every seed to Weights & Biases (``rlsweep.tracking``), between
+    chunks like ``tensorboard``.
 
     ``checkpoint``: a file the population is saved to every ``checkpoint_every`` seconds
     (between chunks; the host engine's at an episode boundary of every member, see
@@ -189,6 +195,8 @@ def train_together(
     for c in configs:
         c.validate()
         check_trainable(c)
+    if wandb is not None:
+        wandb.check()
     engines = {engine_for(c) for c in configs}
     if len(engines) > 1:
         raise ConfigError("configurations trained together must use one engine (backend)")
@@ -239,6 +247,14 @@ def train_together(
             )
             callbacks.append(lambda info, tb=tb, idx=idx: tb(_slice_info(info, idx)))
             closers.append(tb.close)
+    trackers = []
+    if wandb is not None:
+        from rlsweep.tracking import WandbLogger
+
+        for c, idx in zip(configs, slices):
+            wl = WandbLogger(wandb, c, [member_seeds[i] for i in idx], default_run_name(c))
+            trackers.append(wl)
+            callbacks.append(lambda info, wl=wl, idx=idx: wl(_slice_info(info, idx)))
     try:
         res = pop.run(
             on_chunk=lambda info: [cb(info) for cb in callbacks],
@@ -246,6 +262,10 @@ def train_together(
             chunk_seconds=chunk_seconds,
             **ckpt_kwargs,
         )
+    except BaseException:
+        for wl in trackers:
+            wl.finish(failed=True)
+        raise
     finally:
         for close in closers:
             close()
@@ -304,6 +324,8 @@ def train_together(
             "efficiency": res.extra.get("efficiency"),
         }
         results.append(r)
+    for wl, r in zip(trackers, results):
+        wl.finish(r.summary)
     return results
 
 
@@ -432,6 +454,7 @@ def summarise(
         "train_time_s": train_time,
         "eval_time_s": eval_time,
         "env_steps_per_s": env_steps / train_time if train_time > 0 else None,
+        "finished_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "versions": package_versions(),
         "machine": machine_info(),
     }
@@ -534,8 +557,9 @@ def save_run(r: RunResult, out: str | Path, *, plot: bool = True) -> Path:
     return out
 
 
-def load_run(path: str | Path) -> RunResult:
-    """Read a run folder written by ``save_run`` back into a ``RunResult``."""
+def load_run(path: str | Path, *, params: bool = True) -> RunResult:
+    """Read a run folder written by ``save_run`` back into a ``RunResult``
+    (``params=False``: without the policy parameters, ``RunResult.params`` empty)."""
     path = Path(path)
     if not (path / "config.toml").is_file():
         raise ConfigError(f"{str(path)!r} is not a run folder (no config.toml)")
@@ -566,10 +590,10 @@ def load_run(path: str | Path) -> RunResult:
             end_steps[i, e] = int(row["env_step"])
             for k in names:
                 metrics[k][i, e] = float(row[k])
-    params = []
-    for s in seeds:
+    policy_params = []
+    for s in seeds if params else []:
         with np.load(path / "params" / f"seed_{s}.npz") as z:
-            params.append(_unflatten({k: z[k] for k in z.files}))
+            policy_params.append(_unflatten({k: z[k] for k in z.files}))
     eval_returns = None
     if (path / "eval.csv").is_file():
         eval_returns = np.zeros((n_s, config.eval_episodes))
@@ -588,7 +612,7 @@ def load_run(path: str | Path) -> RunResult:
         lengths=lengths,
         end_steps=end_steps,
         metrics=metrics,
-        params=params,
+        params=policy_params,
         eval_returns=eval_returns,
         summary=summary,
         path=path,

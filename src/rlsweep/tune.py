@@ -45,6 +45,7 @@ import numpy as np
 from rlsweep.algos.base import Param
 from rlsweep.analysis import stats
 from rlsweep.config import BaseConfig, ConfigError, field_type, from_dict
+from rlsweep.credentials import mask, redact
 from rlsweep.envs import task_info
 from rlsweep.storage import atomic_write
 
@@ -178,10 +179,34 @@ def open_study(
             load_if_exists=True,
         )
     except ImportError as e:
-        raise ConfigError(f"storage {storage.split(':')[0]!r} needs a driver: {e}") from None
+        raise ConfigError(
+            f"storage {storage.split(':')[0]!r} needs a driver: {redact(str(e), storage)}"
+        ) from None
     except Exception as e:  # sqlalchemy errors: unreachable server, bad URL
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
-        raise ConfigError(f"cannot open study storage {storage!r}: {msg}") from None
+        raise ConfigError(
+            f"cannot open study storage {mask(storage)!r}: {redact(msg, storage)}"
+        ) from None
+
+
+@contextlib.contextmanager
+def storage_errors(storage: str):
+    """Turn a database error raised while a study runs (a server gone away) into a one-line
+    ConfigError that names the storage with its password masked."""
+    try:
+        yield
+    except ConfigError:
+        raise
+    except Exception as e:
+        import optuna
+        import sqlalchemy.exc
+
+        if not isinstance(
+            e, (sqlalchemy.exc.SQLAlchemyError, optuna.exceptions.StorageInternalError)
+        ):
+            raise
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise ConfigError(f"study storage {mask(storage)!r}: {redact(msg, storage)}") from None
 
 
 def _rdb_storage(url: str, heartbeat: int):
@@ -347,8 +372,12 @@ def run_study(
     checkpoint_dir: str | Path | None = None,
     checkpoint_every: float = 60.0,
     fresh: bool = False,
+    wandb=None,
 ):
     """Run (or resume, or join) a study until it holds ``trials`` complete trials.
+
+    ``wandb``: a ``tracking.WandbSettings``; each trial this worker finishes becomes one
+    W&B run (its parameters and regret).
 
     Gives up (returns) after ``max_failures`` failed trials in this call (default
     ``max(10, trials)``): a search space where everything diverges is reported, not looped.
@@ -361,6 +390,8 @@ def run_study(
     if trials < 1 or batch < 1:
         raise ConfigError("--trials and --batch must be >= 1")
     base.validate()
+    if wandb is not None:
+        wandb.check()
     space = space if space is not None else search_space(base)
     name = study_name or default_study_name(base)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -424,7 +455,9 @@ def run_study(
             configs.append(cfg)
         t0 = time.perf_counter()
         with _Heartbeat(study, wanted, heartbeat):
-            failures += _train_and_tell(study, wanted, configs, progress, should_stop, log, saving)
+            failures += _train_and_tell(
+                study, wanted, configs, progress, should_stop, log, saving, wandb
+            )
         log(f"batch of {len(wanted)} trial(s) in {time.perf_counter() - t0:.1f} s")
     return study
 
@@ -436,7 +469,9 @@ def group_checkpoint(folder: Path, configs: list[BaseConfig], pad_to: int) -> Pa
     return folder / f"{hashlib.sha256(blob.encode()).hexdigest()[:16]}.ckpt"
 
 
-def _train_and_tell(study, wanted, configs, progress, should_stop, log, saving=None) -> int:
+def _train_and_tell(
+    study, wanted, configs, progress, should_stop, log, saving=None, wandb=None
+) -> int:
     """Train the wanted trials (one program per shape group) and tell each its result;
     returns how many failed. ``saving``: ``{"dir", "every"}`` for trial checkpoints."""
     from optuna.trial import TrialState
@@ -485,6 +520,12 @@ def _train_and_tell(study, wanted, configs, progress, should_stop, log, saving=N
                     log(f"trial {t.number}: FAILED: {reason}")
             elif _tell(study, t, log, value):
                 log(f"trial {t.number}: regret {value:,.0f}  {t.params}")
+                if wandb is not None:
+                    from rlsweep.tracking import log_trial
+
+                    log_trial(
+                        wandb, study.study_name, t.number, t.params, {"regret": value, **attrs}
+                    )
     return failures
 
 

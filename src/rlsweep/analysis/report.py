@@ -88,9 +88,12 @@ def run_report(
     sweeps: list[str | Path] | None = None,
     checkpoint_every: float = 60.0,
     fresh: bool = False,
+    wandb=None,
 ) -> Path | None:
     """Train what is missing, then write ``OUT/index.html``. Returns its path, or None if
-    stopped before every run finished (finished runs are kept; rerun to resume)."""
+    stopped before every run finished (finished runs are kept; rerun to resume).
+    ``wandb``: a ``tracking.WandbSettings`` for the runs trained (reused runs are not
+    logged again)."""
     from rlsweep.experiment import (
         default_run_name,
         efficiency_line,
@@ -129,6 +132,7 @@ def run_report(
             checkpoint_every=checkpoint_every,
             fresh=fresh,
             log=log,
+            wandb=wandb,
         )
         for ex, r in zip(exs, results):
             save_run(r, runs_dir / default_run_name(ex.config), plot=r.complete)
