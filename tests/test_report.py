@@ -146,44 +146,75 @@ FLAGS = [
 ]
 
 
-@pytest.mark.skipif(
-    CHROMIUM is None,
-    reason="chromium is not installed (.ci/run installs Debian's chromium package)",
-)
-@pytest.mark.xdist_group("report")
-def test_page_in_headless_browser(report, tmp_path):
-    url = (report / "index.html").as_uri()
-    dom = subprocess.run(
+OFFLINE = [  # the network off: every request that leaves the machine fails
+    "--proxy-server=127.0.0.1:9",
+    "--proxy-bypass-list=<-loopback>",
+    "--host-resolver-rules=MAP * ~NOTFOUND",
+]
+
+
+def _browse(url: str, profile, *extra: str) -> tuple[str, list[str]]:
+    """The page's DOM after its load handler, and what it wrote to the console."""
+    p = subprocess.run(
         [
             CHROMIUM,
             *FLAGS,
-            f"--user-data-dir={tmp_path / 'u1'}",
+            *OFFLINE,
+            f"--user-data-dir={profile}",
+            "--enable-logging=stderr",
+            "--v=0",
             "--virtual-time-budget=10000",
-            "--dump-dom",
+            *extra,
             url,
         ],
         capture_output=True,
         text=True,
         timeout=120,
-    ).stdout
+    )
+    return p.stdout, [s for s in p.stderr.splitlines() if ":CONSOLE" in s]
+
+
+def _check_page(page, tmp_path, images: int) -> str:
+    html = page.read_text()
+    # nothing fetched from the network: no remote script, style sheet, image or font
+    remote = re.findall(r"""(?:src|href)\s*=\s*['"]?(?:https?:)?//""", html)
+    assert not remote, remote
+    assert "@import" not in html and "url(http" not in html
+    dom, console = _browse(page.as_uri(), tmp_path / f"{page.parent.name}-u1", "--dump-dom")
+    assert not console, console  # no error, no warning, no log line
     m = re.search(r'data-images-loaded="(\d+)/(\d+)"', dom)
     assert m, "the page's load handler did not run"
-    assert m.group(1) == m.group(2) == "4"  # every figure loaded
+    assert m.group(1) == m.group(2) == str(images)  # every figure loaded, offline
     assert all(int(w) > 0 for w in re.findall(r'data-natural-width="(\d+)"', dom))
-    assert 'id="results"' in dom and dom.count('class="swatch"') == 8
-    shot = report / "screenshot.png"
-    subprocess.run(
-        [
-            CHROMIUM,
-            *FLAGS,
-            f"--user-data-dir={tmp_path / 'u2'}",
-            "--window-size=1200,2400",
-            "--virtual-time-budget=10000",
-            f"--screenshot={shot}",
-            url,
-        ],
-        capture_output=True,
-        timeout=120,
+    shot = tmp_path / f"{page.parent.name}.png"
+    _browse(
+        page.as_uri(),
+        tmp_path / f"{page.parent.name}-u2",
+        "--window-size=1200,2400",
+        f"--screenshot={shot}",
     )
     assert shot.read_bytes()[:8] == PNG
     assert np.asarray(Image.open(shot).convert("L"), float).std() > 5
+    return dom
+
+
+@pytest.mark.skipif(
+    CHROMIUM is None,
+    reason="chromium is not installed (.ci/run installs Debian's chromium package)",
+)
+@pytest.mark.xdist_group("report")
+def test_every_page_in_headless_browser_offline(report, tmp_path):
+    """Every HTML page rlsweep writes: the report, and the report with sweeps (its
+    parallel-coordinates figures), opened with the network off."""
+    dom = _check_page(report / "index.html", tmp_path, images=4)
+    assert 'id="results"' in dom and dom.count('class="swatch"') == 8
+    # the same report with a sweep: its runs are reused, only the page is new
+    sweep = tmp_path / "tune"
+    tune = ["tune", "--algo", "reinforce", "--trials", "3", "--batch", "3", "--seeds", "1"]
+    assert main([*tune, "--episodes", "3", "--out", str(sweep), "--quiet"]) == 0
+    with_sweeps = tmp_path / "with-sweeps"
+    shutil.copytree(report / "runs", with_sweeps / "runs")
+    args = [*ARGS, "--out", str(with_sweeps), "--with-sweeps", str(sweep)]
+    assert main(["report", *args]) == 0
+    dom = _check_page(with_sweeps / "index.html", tmp_path, images=5)
+    assert "Hyperparameter sweeps" in dom
