@@ -213,9 +213,12 @@ def test_load_runs_long_format(two_runs):
     assert (dqn["hidden_dim"] == 16).all()
     assert rf["batch_size"].isna().all() and dqn["lr_policy"].isna().all()
     assert dqn["losses/td_loss"].notna().any() and rf["losses/td_loss"].isna().all()
-    # the three-line comparison of the README
-    means = df.groupby(["algo", "seed"])["return"].mean().unstack()
-    assert means.shape == (2, 2)
+    # the README's comparison, as printed there
+    keys = ["env", "algo", "aggregation", "baseline"]
+    late = df[df.episode > 6].groupby(keys, dropna=False)["return"].mean()
+    assert len(late) == 2
+    for (_, algo, _, _), value in late.items():
+        assert value == pytest.approx(df[(df.algo == algo) & (df.episode > 6)]["return"].mean())
     cols = rlsweep.load_runs(two_runs, numpy=True)
     assert set(cols) == set(df.columns)
     assert np.array_equal(cols["return"], df["return"].to_numpy())

@@ -232,6 +232,8 @@ def train_together(
         ckpt_kwargs = _checkpointing(
             pop, Path(checkpoint), member_cfgs, member_seeds, pad_to, checkpoint_every, fresh, log
         )
+    writers: list[Callable] = []  # TensorBoard and W&B: run beside the next chunk
+    writer_closers: list[Callable] = []
     if tensorboard is not None:
         from rlsweep.monitor import TensorBoardLogger
 
@@ -245,8 +247,8 @@ def train_together(
                 default_run_name(c),
                 start=None if start is None else _slice_info(start, idx),
             )
-            callbacks.append(lambda info, tb=tb, idx=idx: tb(_slice_info(info, idx)))
-            closers.append(tb.close)
+            writers.append(lambda info, tb=tb, idx=idx: tb(_slice_info(info, idx)))
+            writer_closers.append(tb.close)
     trackers = []
     if wandb is not None:
         from rlsweep.tracking import WandbLogger
@@ -254,21 +256,36 @@ def train_together(
         for c, idx in zip(configs, slices):
             wl = WandbLogger(wandb, c, [member_seeds[i] for i in idx], default_run_name(c))
             trackers.append(wl)
-            callbacks.append(lambda info, wl=wl, idx=idx: wl(_slice_info(info, idx)))
+            writers.append(lambda info, wl=wl, idx=idx: wl(_slice_info(info, idx)))
+    if writers:  # beside the next chunk, in a thread of their own (monitor.Background)
+        from rlsweep.monitor import Background
+
+        background = Background(writers)
+        callbacks.append(background)
+        closers += [background.close, *writer_closers]
+    host_s = [0.0]  # what the chunk loop waited for the host between chunks
+
+    def on_chunk(info) -> None:
+        t0 = time.perf_counter()
+        for cb in callbacks:
+            cb(info)
+        host_s[0] += time.perf_counter() - t0
+
     try:
-        res = pop.run(
-            on_chunk=lambda info: [cb(info) for cb in callbacks],
-            should_stop=should_stop,
-            chunk_seconds=chunk_seconds,
-            **ckpt_kwargs,
-        )
+        try:
+            res = pop.run(
+                on_chunk=on_chunk,
+                should_stop=should_stop,
+                chunk_seconds=chunk_seconds,
+                **ckpt_kwargs,
+            )
+        finally:
+            for close in closers:
+                close()
     except BaseException:
         for wl in trackers:
             wl.finish(failed=True)
         raise
-    finally:
-        for close in closers:
-            close()
     if checkpoint is not None and res.complete:
         Path(checkpoint).unlink(missing_ok=True)
     eval_all, eval_time = None, 0.0
@@ -319,6 +336,9 @@ def train_together(
             "shared_with": [n for j, n in enumerate(names) if j != k],
             "env_steps": program_steps,
             "env_steps_per_s": program_steps / res.train_time_s if res.train_time_s else None,
+            # seconds the chunk loop waited between chunks for the progress bar and for
+            # handing the writers (TensorBoard, W&B) their copy of the chunk
+            "host_callbacks_s": host_s[0],
             # what the program computed beside what its members needed (DQN; see
             # docs/scaling.md, "Members that finish early")
             "efficiency": res.extra.get("efficiency"),

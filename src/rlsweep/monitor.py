@@ -1,9 +1,13 @@
-"""What the host does between chunks: progress bar and TensorBoard event files."""
+"""What the host does between chunks: progress bar, and the writers (TensorBoard event
+files, W&B) that run beside the next chunk in a thread of their own (``Background``)."""
 
 from __future__ import annotations
 
+import queue
 import sys
+import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -84,6 +88,57 @@ def _clock(seconds: float) -> str:
     m, s = divmod(int(round(seconds)), 60)
     h, m = divmod(m, 60)
     return f"{h}:{m:02d}:{s:02d}" if h else f"{m:02d}:{s:02d}"
+
+
+class Background:
+    """Host-side writers (TensorBoard events, W&B) run in a thread of their own, on a copy
+    of each chunk's view: the chunk loop hands the copy over and goes on with the next
+    chunk while they write. At most ``depth`` views wait; beyond that the loop waits
+    for the writers. ``close`` waits until every view is written and raises, there or at
+    the next chunk, what a writer raised."""
+
+    def __init__(self, writers: list[Callable[[ChunkInfo], None]], depth: int = 4):
+        self.writers = writers
+        self.queue: queue.Queue = queue.Queue(maxsize=depth)
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._work, name="rlsweep-writers", daemon=True)
+        self.thread.start()
+
+    def __call__(self, info: ChunkInfo) -> None:
+        if self.error is not None:
+            raise self.error
+        self.queue.put(_copy(info))  # the engine may reuse the arrays' memory next chunk
+
+    def _work(self) -> None:
+        while (info := self.queue.get()) is not None:
+            if self.error is None:
+                try:
+                    for w in self.writers:
+                        w(info)
+                except BaseException as e:  # raised in the caller's thread
+                    self.error = e
+
+    def close(self) -> None:
+        if self.thread.is_alive():
+            self.queue.put(None)
+            self.thread.join()
+        if self.error is not None:
+            error, self.error = self.error, None
+            raise error
+
+
+def _copy(info: ChunkInfo) -> ChunkInfo:
+    return ChunkInfo(
+        np.array(info.episodes_done),
+        np.array(info.total_steps),
+        np.array(info.returns),
+        np.array(info.lengths),
+        np.array(info.end_steps),
+        {k: np.array(v) for k, v in info.metrics.items()},
+        np.array(info.diverged),
+        info.elapsed_s,
+        info.shards,
+    )
 
 
 class TensorBoardLogger:
