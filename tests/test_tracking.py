@@ -222,3 +222,21 @@ def test_load_runs_long_format(two_runs):
     cols = rlsweep.load_runs(two_runs, numpy=True)
     assert set(cols) == set(df.columns)
     assert np.array_equal(cols["return"], df["return"].to_numpy())
+
+
+@pytest.mark.slow  # about 80 s; train_together's W&B hook, which report uses, runs by default
+def test_report_logs_every_trained_run(tmp_path, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_DIR", str(tmp_path))
+    args = ["report", "--quick", "--envs", "CartPole-v1", "--episodes", "2", "--seeds", "1"]
+    args += ["--eval-episodes", "1", "--quiet", "--out", str(tmp_path / "rep")]
+    assert main([*args, "--wandb", "rlsweep-test", "--wandb-group", "seed-report"]) == 0
+    runs = _offline_runs(tmp_path)
+    folders = sorted(p.name for p in (tmp_path / "rep" / "runs").iterdir() if p.is_dir())
+    assert len(folders) == 4  # the four CartPole-v1 presets, one seed each
+    assert sorted(r["config"]["rlsweep_run"] for r in runs) == folders
+    assert {r["group"] for r in runs} == {"seed-report"}
+    assert all(len([h for h in r["history"] if "env_step" in h]) == 2 for r in runs)
+    # a rerun reuses the finished runs: nothing is trained, nothing logged again
+    assert main([*args, "--wandb", "rlsweep-test"]) == 0
+    assert len(_offline_runs(tmp_path)) == 4
