@@ -144,3 +144,17 @@ def test_run_killed_between_its_files_is_retrained(tmp_path):
     assert main([*args, "--out", str(run)]) == 0
     assert (run / "episodes.csv").read_text() == (ref / "episodes.csv").read_text()
     assert not list(run.rglob(".*.tmp*"))
+
+
+def test_written_files_are_readable_like_any_other(tmp_path):
+    """Atomic writes go through mkstemp, whose files are 0600: results (a report page
+    others open, a preset) get the umask's usual mode instead."""
+    import os
+
+    from rlsweep.storage import atomic_write
+
+    atomic_write(tmp_path / "page.html", "<p>hi</p>")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (tmp_path / "page.html").stat().st_mode & 0o777 == 0o666 & ~mask
+    assert (tmp_path / "page.html").read_text() == "<p>hi</p>"

@@ -164,6 +164,7 @@ def _browse(url: str, profile, *extra: str) -> tuple[str, list[str]]:
             "--enable-logging=stderr",
             "--v=0",
             "--virtual-time-budget=10000",
+            "--enable-unsafe-swiftshader",  # WebGL in software (plotly's parcoords)
             *extra,
             url,
         ],
@@ -171,7 +172,11 @@ def _browse(url: str, profile, *extra: str) -> tuple[str, list[str]]:
         text=True,
         timeout=120,
     )
-    return p.stdout, [s for s in p.stderr.splitlines() if ":CONSOLE" in s]
+    # the software WebGL of a GPU-less browser notes its own slowness ("GL Driver
+    # Message ... GPU stall"): the browser's, not the page's; anything else counts
+    return p.stdout, [
+        s for s in p.stderr.splitlines() if ":CONSOLE" in s and "GL Driver Message" not in s
+    ]
 
 
 def _check_page(page, tmp_path, images: int) -> str:
@@ -218,3 +223,9 @@ def test_every_page_in_headless_browser_offline(report, tmp_path):
     assert main(["report", *args]) == 0
     dom = _check_page(with_sweeps / "index.html", tmp_path, images=5)
     assert "Hyperparameter sweeps" in dom
+    # tune's interactive parallel coordinates (Optuna's plotly figure, plotly.js inline)
+    page = sweep / "parallel_coordinates.html"
+    dom, console = _browse(page.as_uri(), tmp_path / "pc", "--dump-dom")
+    assert not console, console
+    titles = re.findall(r'class="axis-title"[^>]*>([^<]+)<', dom)
+    assert sorted(titles) == ["hidden_dim", "lr_policy", "regret"], titles

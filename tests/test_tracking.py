@@ -95,6 +95,10 @@ def test_tune_logs_one_wandb_run_per_trial(tmp_path, monkeypatch):
     study = optuna.load_study(
         study_name="reinforce-none-CartPole-v1", storage=f"sqlite:///{out / 'study.db'}"
     )
+    # tune draws its own figures: a PNG, and Optuna's plotly figure with plotly.js inline
+    assert (out / "parallel_coordinates.png").read_bytes()[:4] == b"\x89PNG"
+    html = (out / "parallel_coordinates.html").read_text()
+    assert '"type":"parcoords"' in html and 'src="http' not in html and len(html) > 1e6
     runs = {r["config"]["trial"]: r for r in _offline_runs(tmp_path)}
     assert sorted(runs) == [t.number for t in study.trials] == [0, 1]
     for t in study.trials:

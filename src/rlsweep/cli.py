@@ -279,6 +279,13 @@ def _tune(args, tune, cfg, name, out, storage, space, stop, wandb) -> int:
     for k, v in study.best_trial.params.items():
         print(f"  {k} = {v}")
     print(f"study: {mask(storage)} (name {name!r}); best configuration: {out / 'best.toml'}")
+    from rlsweep.analysis.plots import parallel_coordinates_html, plot_parallel_coordinates
+
+    figures = [
+        plot_parallel_coordinates(study, out / "parallel_coordinates.png", space),
+        parallel_coordinates_html(study, out / "parallel_coordinates.html", space),
+    ]
+    print(f"parallel coordinates: {figures[0]} and {figures[1]} (interactive, offline)")
     return 130 if stop() and len(complete) < args.trials else 0
 
 

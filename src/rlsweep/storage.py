@@ -28,6 +28,7 @@ def atomic_path(path: str | Path, suffix: str = ".tmp") -> Iterator[str]:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
     os.close(fd)
+    os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp's 0600 is for secrets; these are results
     try:
         yield tmp
         os.replace(tmp, path)
@@ -35,6 +36,15 @@ def atomic_path(path: str | Path, suffix: str = ".tmp") -> Iterator[str]:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _umask()  # read once, at import: os.umask is process-wide, and writers run in threads
 
 
 __all__: list[str] = ["atomic_path", "atomic_write"]
