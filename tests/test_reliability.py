@@ -12,12 +12,16 @@ from rlsweep.config import ConfigError, from_dict
 from rlsweep.engine.population import Population
 
 
-def test_forced_divergence_is_detected_frozen_and_reported(tmp_path):
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_forced_divergence_is_detected_frozen_and_reported(tmp_path, precision):
     # lr = 1e8: the first Adam steps blow the parameters up; the loss overflows float32
+    # (bfloat16 products accumulate in float32: the overflow is the same one, caught alike)
     out = tmp_path / "div"
     code = main(
         [
             "train",
+            "--precision",
+            precision,
             "--algo",
             "dqn",
             "--lr",

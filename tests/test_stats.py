@@ -210,3 +210,28 @@ def test_percentile_bootstrap_would_not_cover():
         lo, hi = np.quantile(boot, [0.025, 0.975])
         cover += lo <= 0.0 <= hi
     assert cover / reps < 0.90, cover / reps
+
+
+def test_equivalence_tost_size_at_the_margin_and_power_inside_it():
+    """TOST at alpha = 0.05, 6 seeds a side: with the true shift exactly at the margin,
+    equivalence is (wrongly) shown in at most about 5% of samples; with no shift and a
+    margin of two standard deviations, it is shown most of the time (power about 0.9)."""
+    from rlsweep.analysis.stats import equivalence
+
+    gen = np.random.default_rng(1)
+    n_sim = 300
+    at_margin = sum(
+        equivalence(gen.normal(1.0, 1, 6), gen.normal(0, 1, 6), 1.0, "x").direction == 1
+        for _ in range(n_sim)
+    )
+    # binomial(300, 0.05): mean 15, sd 3.8; 27 is 3 sd above
+    assert at_margin <= 27, at_margin
+    inside = [equivalence(gen.normal(0, 1, 6), gen.normal(0, 1, 6), 2.0, "x") for _ in range(60)]
+    assert sum(t.direction == 1 for t in inside) >= 45
+    for t in inside:  # shown exactly when the 90% interval lies inside the margins
+        if t.ci is not None and (t.ci[0] > -1.99 and t.ci[1] < 1.99):
+            assert t.direction == 1
+        if t.ci is not None and (t.ci[0] < -2.01 or t.ci[1] > 2.01):
+            assert t.direction == 0
+    few = equivalence([1.0, 2.0], [1.5, 2.5], 5.0, "x")  # 2 seeds: TOST cannot reach 0.05
+    assert few.direction == 0 and few.p is None

@@ -359,7 +359,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         if not (Path(d) / "study.db").is_file():
             raise ConfigError(f"--with-sweeps: {d!r} is not a tune folder (no study.db)")
     experiments = report_experiments(
-        args.envs, args.episodes, args.seeds, args.quick, args.eval_episodes
+        args.envs, args.episodes, args.seeds, args.quick, args.eval_episodes, args.precision
     )
     wandb = _wandb_settings(args)
     out = Path(args.out or ("reports/quick" if args.quick else "reports/seed"))
@@ -446,7 +446,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
         raise ConfigError(
             f"--names: give one name per run ({len(args.runs)}), not {len(args.names)}"
         )
-    data = compare_runs([load_run(p) for p in args.runs], args.names)
+    if args.equivalence is not None and not 0 < args.equivalence < 1:
+        raise ConfigError(f"--equivalence {args.equivalence}: give a fraction in (0, 1)")
+    data = compare_runs([load_run(p) for p in args.runs], args.names, args.equivalence)
     print(json.dumps(data, indent=2, default=float) if args.json else format_comparison(data))
     return 0
 
@@ -623,6 +625,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="std",
         help="curve band: +/- 1 std (default) or 95%% t interval of the mean",
     )
+    rp.add_argument(
+        "--precision",
+        choices=("fp32", "bf16"),
+        default="fp32",
+        help="matrix products of every run: fp32 (default) or bf16 (bfloat16 inputs, "
+        "float32 accumulation); the page says which",
+    )
     rp.add_argument("--quiet", action="store_true", help="no progress bars")
     _add_checkpoint_options(rp)
     rp.add_argument(
@@ -690,6 +699,13 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("runs", nargs="+", help="run folders (at least two, one task)")
     cp.add_argument("--names", nargs="+", help="names to print instead of the folder names")
     cp.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    cp.add_argument(
+        "--equivalence",
+        type=float,
+        metavar="FRACTION",
+        help="also test equivalence (TOST) of final performance and regret for every pair, "
+        "margin FRACTION of the first run's mean (0.1: they differ by less than 10%%)",
+    )
     cp.set_defaults(func=cmd_compare)
 
     rn = sub.add_parser(

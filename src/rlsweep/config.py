@@ -165,6 +165,18 @@ class BaseConfig:
         "(fused where a port exists)",
         choices=("auto", "fused", "host"),
     )
+    # Left out of config.toml and the config hash at its default (older runs keep their
+    # hash); any other value is another program and another run.
+    precision: str = field(
+        default="fp32",
+        metadata=dict(
+            kind="static",
+            help="matrix products: fp32, or bf16 (bfloat16 inputs, float32 accumulation, "
+            "forward and backward; parameters, Adam, targets and replay stay float32)",
+            choices=("fp32", "bf16"),
+            omit_default=True,
+        ),
+    )
     # Recorded, not tuned: modules imported before the environment is made, so that the run
     # folder's config.toml reruns and evaluates a user's environment without --env-module.
     # Left out of config.toml and the config hash when empty (older runs keep their hash).

@@ -449,6 +449,7 @@ def summarise(
         "env": cfg.env,
         "variant": cfg.variant,
         "label": cfg.label,
+        "precision": cfg.precision,  # the matrix products' (config key precision)
         "seeds": r.seeds,
         "episodes": cfg.episodes,
         "complete": complete,

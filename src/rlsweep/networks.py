@@ -7,9 +7,65 @@ transfer to the same starting point.
 
 from __future__ import annotations
 
+from typing import Any
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+
+PRECISIONS = ("fp32", "bf16")
+
+
+def compute_dtype(precision: str):
+    """The matrix products' input dtype of a ``precision`` (None: float32 throughout)."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"unknown precision {precision!r}; choose one of {PRECISIONS}")
+    return None if precision == "fp32" else jnp.bfloat16
+
+
+@jax.custom_vjp
+def _bf16_dot(x: jax.Array, w: jax.Array) -> jax.Array:
+    """``x @ w.T`` (``w`` is ``[out, in]``) with bfloat16 inputs and float32 accumulation
+    and output; its backward products take bfloat16 inputs and accumulate in float32 too
+    (JAX's own transpose would feed them the float32 cotangent)."""
+    return _dot(x.astype(jnp.bfloat16), w.astype(jnp.bfloat16), x.ndim)
+
+
+def _dot(x, w, ndim):
+    return jax.lax.dot_general(
+        x, w, (((ndim - 1,), (1,)), ((), ())), preferred_element_type=jnp.float32
+    )
+
+
+def _bf16_dot_fwd(x, w):
+    xb, wb = x.astype(jnp.bfloat16), w.astype(jnp.bfloat16)
+    # empty arrays carry the inputs' dtypes (a residual must be an array)
+    return _dot(xb, wb, x.ndim), (xb, wb, jnp.zeros(0, x.dtype), jnp.zeros(0, w.dtype))
+
+
+def _bf16_dot_bwd(res, g):
+    xb, wb, x_like, w_like = res
+    gb = g.astype(jnp.bfloat16)
+    # dx = g @ w: contract g's last axis with w's first; dw = g^T x over every batch axis
+    dx = jax.lax.dot_general(
+        gb, wb, (((gb.ndim - 1,), (0,)), ((), ())), preferred_element_type=jnp.float32
+    )
+    batch = tuple(range(gb.ndim - 1))
+    dw = jax.lax.dot_general(gb, xb, ((batch, batch), ((), ())), preferred_element_type=jnp.float32)
+    return dx.astype(x_like.dtype), dw.astype(w_like.dtype)
+
+
+_bf16_dot.defvjp(_bf16_dot_fwd, _bf16_dot_bwd)
+
+
+def matmul(x: jax.Array, w: jax.Array, dtype=None) -> jax.Array:
+    """``x @ w.T`` for a ``[out, in]`` weight: float32 (``dtype`` None, the plain product,
+    unchanged), or bfloat16 inputs with float32 accumulation forward and backward."""
+    if dtype is None:
+        return jax.lax.dot_general(x, w, (((x.ndim - 1,), (1,)), ((), ())))
+    if dtype != jnp.bfloat16:
+        raise ValueError(f"matmul: dtype must be None or bfloat16, not {dtype}")
+    return _bf16_dot(x, w)
 
 
 def _torch_uniform(fan_in: int):
@@ -32,13 +88,14 @@ class Linear(nn.Module):
     """
 
     features: int
+    dtype: Any = None  # the product's input dtype (``compute_dtype``); None: float32
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         fan_in = x.shape[-1]
         weight = self.param("weight", _torch_uniform(fan_in), (self.features, fan_in))
         bias = self.param("bias", _torch_uniform(fan_in), (self.features,))
-        return jax.lax.dot_general(x, weight, (((x.ndim - 1,), (1,)), ((), ()))) + bias
+        return matmul(x, weight, self.dtype) + bias
 
 
 class MLP(nn.Module):
@@ -46,12 +103,13 @@ class MLP(nn.Module):
 
     hidden_dim: int
     out_dim: int
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        x = nn.relu(Linear(self.hidden_dim, name="fc1")(x))
-        x = nn.relu(Linear(self.hidden_dim, name="fc2")(x))
-        return Linear(self.out_dim, name="out")(x)
+        x = nn.relu(Linear(self.hidden_dim, self.dtype, name="fc1")(x))
+        x = nn.relu(Linear(self.hidden_dim, self.dtype, name="fc2")(x))
+        return Linear(self.out_dim, self.dtype, name="out")(x)
 
 
 AGGREGATIONS = ("mean", "max")  # codes 0 and 1 when the aggregation is a traced value
@@ -86,25 +144,27 @@ class DuelingQNetwork(nn.Module):
     hidden_dim: int
     n_actions: int
     aggregation: str = "mean"  # used when the call does not give one
+    dtype: Any = None  # the products' input dtype (``compute_dtype``); None: float32
 
     @nn.compact
     def __call__(self, obs: jax.Array, aggregation=None, return_streams: bool = False):
-        h = nn.relu(Linear(self.hidden_dim, name="torso1")(obs))
-        h = nn.relu(Linear(self.hidden_dim, name="torso2")(h))
+        dt = self.dtype
+        h = nn.relu(Linear(self.hidden_dim, dt, name="torso1")(obs))
+        h = nn.relu(Linear(self.hidden_dim, dt, name="torso2")(h))
         half = self.hidden_dim // 2
-        value = Linear(1, name="value_out")(nn.relu(Linear(half, name="value1")(h)))
-        adv = Linear(self.n_actions, name="adv_out")(nn.relu(Linear(half, name="adv1")(h)))
+        value = Linear(1, dt, name="value_out")(nn.relu(Linear(half, dt, name="value1")(h)))
+        adv = Linear(self.n_actions, dt, name="adv_out")(nn.relu(Linear(half, dt, name="adv1")(h)))
         q = aggregate(value, adv, self.aggregation if aggregation is None else aggregation)
         if return_streams:
             return q, value, adv
         return q
 
 
-def policy_network(hidden_dim: int, n_actions: int) -> MLP:
+def policy_network(hidden_dim: int, n_actions: int, dtype=None) -> MLP:
     """REINFORCE policy: ``obs -> H -> ReLU -> H -> ReLU -> |A|`` logits."""
-    return MLP(hidden_dim, n_actions)
+    return MLP(hidden_dim, n_actions, dtype)
 
 
-def value_network(hidden_dim: int) -> MLP:
+def value_network(hidden_dim: int, dtype=None) -> MLP:
     """Baseline V(s; phi): ``obs -> H -> ReLU -> H -> ReLU -> 1``."""
-    return MLP(hidden_dim, 1)
+    return MLP(hidden_dim, 1, dtype)

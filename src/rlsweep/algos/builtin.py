@@ -61,7 +61,9 @@ class DQN(Algorithm):
     uneven_shards = True  # see engine.population.ShardedPopulation
 
     def static(self, cfg, obs_dim, n_actions):
-        return _dqn().DQNStatic(obs_dim, n_actions, cfg.hidden_dim, cfg.batch_size, cfg.buffer_size)
+        return _dqn().DQNStatic(
+            obs_dim, n_actions, cfg.hidden_dim, cfg.batch_size, cfg.buffer_size, cfg.precision
+        )
 
     def hyper(self, cfg):
         return _dqn().hyper(cfg.traced_values())
@@ -100,7 +102,12 @@ class Reinforce(Algorithm):
 
     def static(self, cfg, obs_dim, n_actions):
         return _reinforce().ReinforceStatic(
-            obs_dim, n_actions, cfg.hidden_dim, cfg.baseline == "td0", cfg.td0_truncation == "zero"
+            obs_dim,
+            n_actions,
+            cfg.hidden_dim,
+            cfg.baseline == "td0",
+            cfg.td0_truncation == "zero",
+            cfg.precision,
         )
 
     def hyper(self, cfg):

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from rlsweep.algos.common import ADAM, adam_step_if_finite, crossed
-from rlsweep.networks import DuelingQNetwork
+from rlsweep.networks import DuelingQNetwork, compute_dtype
 
 
 @dataclass(frozen=True)
@@ -25,10 +25,11 @@ class DQNStatic:
     hidden_dim: int
     batch_size: int
     buffer_size: int
+    precision: str = "fp32"
 
     @property
     def network(self) -> DuelingQNetwork:
-        return DuelingQNetwork(self.hidden_dim, self.n_actions)
+        return DuelingQNetwork(self.hidden_dim, self.n_actions, dtype=compute_dtype(self.precision))
 
 
 class DQNHyper(NamedTuple):

@@ -27,13 +27,15 @@ critic's 1), zero biases.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+
+from rlsweep.networks import compute_dtype, matmul
 
 ADAM = optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-5)  # CleanRL's and SB3's eps
 METRICS = (
@@ -49,23 +51,36 @@ class Torso(nn.Module):
     hidden_dim: int
     out_dim: int
     out_scale: float
+    dtype: Any = None  # the products' input dtype (networks.compute_dtype); None: float32
 
     @nn.compact
     def __call__(self, x):
+        dot = {} if self.dtype is None else {"dot_general": _bf16_dot_general}
         dense = lambda n, s: nn.Dense(  # noqa: E731
-            n, kernel_init=nn.initializers.orthogonal(s), bias_init=nn.initializers.zeros
+            n, kernel_init=nn.initializers.orthogonal(s), bias_init=nn.initializers.zeros, **dot
         )
         x = jnp.tanh(dense(self.hidden_dim, np.sqrt(2))(x))
         x = jnp.tanh(dense(self.hidden_dim, np.sqrt(2))(x))
         return dense(self.out_dim, self.out_scale)(x)
 
 
+def _bf16_dot_general(x, kernel, dims, precision=None, preferred_element_type=None):
+    """Flax ``Dense``'s product (``x @ kernel``, kernel ``[in, out]``) through
+    ``networks.matmul``: bfloat16 inputs, float32 accumulation, forward and backward."""
+    assert dims == (((x.ndim - 1,), (0,)), ((), ())), dims
+    return matmul(x, kernel.T, jnp.bfloat16)
+
+
 def actor(static) -> Torso:
-    return Torso(static.hidden_dim, static.n_actions, 0.01)
+    return Torso(static.hidden_dim, static.n_actions, 0.01, _dtype(static))
 
 
 def critic(static) -> Torso:
-    return Torso(static.hidden_dim, 1, 1.0)
+    return Torso(static.hidden_dim, 1, 1.0, _dtype(static))
+
+
+def _dtype(static):
+    return compute_dtype(getattr(static, "precision", "fp32"))
 
 
 class Rollout(NamedTuple):

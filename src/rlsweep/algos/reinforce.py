@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from rlsweep.algos.common import ADAM, adam_step
-from rlsweep.networks import policy_network, value_network
+from rlsweep.networks import compute_dtype, policy_network, value_network
 
 ADV_EPS = 1e-8
 
@@ -28,14 +28,15 @@ class ReinforceStatic:
     hidden_dim: int
     baseline: bool  # True: TD(0) value baseline
     zero_at_truncation: bool = False  # TD(0) target r at the time limit (the seed listing's)
+    precision: str = "fp32"
 
     @property
     def policy(self):
-        return policy_network(self.hidden_dim, self.n_actions)
+        return policy_network(self.hidden_dim, self.n_actions, compute_dtype(self.precision))
 
     @property
     def value(self):
-        return value_network(self.hidden_dim)
+        return value_network(self.hidden_dim, compute_dtype(self.precision))
 
 
 class ReinforceHyper(NamedTuple):

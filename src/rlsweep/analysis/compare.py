@@ -172,8 +172,26 @@ def _verb(phrase: str) -> str:
     return phrase if phrase.startswith(("reaches", "learns")) else "has " + phrase
 
 
-def compare_runs(runs: list, names: list[str] | None = None) -> dict[str, Any]:
-    """Per-run metrics and every pairwise test of ``runs`` (one task). JSON-ready."""
+EQUIVALENCE_METRICS = ("final", "regret")
+
+
+def equivalence_pair(a: RunMetrics, b: RunMetrics, metric: str, relative: float) -> stats.Test:
+    """TOST of ``metric`` between two runs, the margin ``relative`` times the first run's
+    mean (``|mean(a)|``): "the two differ by less than 10%" for ``relative = 0.1``."""
+    x, y = getattr(a, metric), getattr(b, metric)
+    if x is None or y is None or not len(x):
+        return stats.Test(METRICS[metric].title, "TOST", (0, 0), math.nan, None, None, 0,
+                          "not available for this task")  # fmt: skip
+    margin = relative * abs(float(np.mean(x)))
+    return stats.equivalence(x, y, margin, METRICS[metric].title)
+
+
+def compare_runs(
+    runs: list, names: list[str] | None = None, equivalence: float | None = None
+) -> dict[str, Any]:
+    """Per-run metrics and every pairwise test of ``runs`` (one task). JSON-ready.
+    ``equivalence``: also a TOST of final performance and regret for every pair, with the
+    margin this fraction of the first run's mean (``rlsweep compare --equivalence``)."""
     if len(runs) < 2:
         raise ConfigError("compare: give at least two runs")
     envs = {r.config.env for r in runs}
@@ -195,7 +213,13 @@ def compare_runs(runs: list, names: list[str] | None = None) -> dict[str, Any]:
                 continue
             t = compare_pair(a, b, key)
             tests[key] = {**t.to_dict(), "reading": reading(t, a.name, b.name, key)}
-        pairs.append({"a": a.name, "b": b.name, "tests": tests})
+        pair = {"a": a.name, "b": b.name, "tests": tests}
+        if equivalence is not None:
+            pair["equivalence"] = {}
+            for key in EQUIVALENCE_METRICS:
+                t = equivalence_pair(a, b, key, equivalence)
+                pair["equivalence"][key] = {**t.to_dict(), "relative_margin": equivalence}
+        pairs.append(pair)
     return {"env": ms[0].env, "alpha": stats.ALPHA, "runs": [m.summary() for m in ms],
             "pairs": pairs}  # fmt: skip
 
@@ -228,6 +252,17 @@ def format_comparison(data: dict[str, Any]) -> str:
             fmt = "{:.3f}" if key == "threshold" else "{:,.1f}"
             est = f(t["estimate"], fmt) + ci(t["ci"], fmt)
             lines.append(f"  {key:<12} {est:>34}  {t['reading']}")
+        for key, t in p.get("equivalence", {}).items():
+            est = f(t["estimate"], "{:,.1f}") + ci(t["ci"], "{:,.1f}")
+            pct = f"{100 * t['relative_margin']:g}%"
+            verdict = (
+                f"equivalent: differ by less than {pct} (TOST p = {t['p']:.3g})"
+                if t["direction"] == 1
+                else f"equivalence within {pct} not shown"
+                + ("" if t["p"] is None else f" (TOST p = {t['p']:.3g})")
+                + (f"; {t['note']}" if t["p"] is None else "")
+            )
+            lines.append(f"  {key + ' ≈':<12} {est:>34}  {verdict}")
     lines += [
         "",
         "final, regret, instability: difference of means (first run minus second), its 95% "
@@ -236,4 +271,10 @@ def format_comparison(data: dict[str, Any]) -> str:
         "P(first run reaches it earlier), Gehan-Wilcoxon permutation test, unreached seeds "
         "censored at the budget. docs/statistics.md explains each.",
     ]
+    if any("equivalence" in p for p in data["pairs"]):
+        lines.append(
+            "≈: equivalence (TOST), two one-sided permutation tests of Welch's t at the "
+            "margin ± the given fraction of the first run's mean; its interval is the 90% "
+            "one, inside the margins when equivalence is shown."
+        )
     return "\n".join(lines)

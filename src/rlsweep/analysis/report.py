@@ -40,14 +40,22 @@ class Experiment:
         return self.config.algorithm.family(self.config)
 
 
+PRECISION_TEXT = {
+    "fp32": "float32 matrix products",
+    "bf16": "bfloat16 matrix products (float32 accumulation)",
+}
+
+
 def report_experiments(
     envs: list[str] | None = None,
     episodes: int | None = None,
     seeds: int | None = None,
     quick: bool = False,
     eval_episodes: int | None = None,
+    precision: str = "fp32",
 ) -> list[Experiment]:
-    """The grid's configurations: presets, with the budget overrides applied."""
+    """The grid's configurations: presets, with the budget overrides (and the matrix
+    products' precision) applied."""
     envs = envs or list(ENV_PREFIX)
     for e in envs:
         if e not in ENV_PREFIX:
@@ -72,6 +80,8 @@ def report_experiments(
             fields["seeds"] = seeds
         if eval_episodes is not None:
             fields["eval_episodes"] = eval_episodes
+        if precision != "fp32":
+            fields["precision"] = precision
         out.append(Experiment(name, from_dict(fields, source=f"preset {name!r}")))
     return out
 
@@ -197,6 +207,7 @@ def experiment_row(name: str, run) -> dict[str, Any]:
         "steps_per_s": (s.get("program") or {}).get("env_steps_per_s", s.get("env_steps_per_s")),
         "program_runs": len((s.get("program") or {}).get("runs", [name])),
         "engine_path": s.get("engine_path"),
+        "precision": run.config.precision,
     }
     return row
 
@@ -557,7 +568,9 @@ def render_html(
     )
     return env.get_template("report.html.j2").render(
         title="Dueling DQN and REINFORCE on CartPole-v1 and Acrobot-v1",
-        budget=f"{cfg.episodes} episodes x {cfg.seeds} seeds" if cfg is not None else "",
+        budget=f"{cfg.episodes} episodes x {cfg.seeds} seeds · {PRECISION_TEXT[cfg.precision]}"
+        if cfg is not None
+        else "",
         now=datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         note=meta.get("note") or "",
         claims=[claim(c) for c in claims],

@@ -180,6 +180,38 @@ class _Welch:
         return float(min(1.0, 2 * min(np.mean(t >= t0 - tol), np.mean(t <= t0 + tol))))
 
 
+def _one_sided_p(welch: _Welch, a: np.ndarray, b: np.ndarray, delta: float, upper: bool):
+    """p of the one-sided permutation test of Welch's t for ``a - delta`` against ``b``:
+    H0 shift <= delta (``upper``: the data say the shift is above delta) or >= delta."""
+    t = welch.t(np.concatenate([a - delta, b]))
+    tol = 1e-9 * max(1.0, abs(t[0]))
+    return float(np.mean(t >= t[0] - tol) if upper else np.mean(t <= t[0] + tol))
+
+
+def equivalence(a, b, margin: float, metric: str, *, alpha: float = ALPHA, rng: int = 0) -> Test:
+    """Two one-sided tests (TOST) that ``mean(a) - mean(b)`` lies within ``(-margin,
+    margin)``: H0 "the shift is <= -margin" and H0 "the shift is >= margin", each a
+    one-sided permutation test of Welch's t at ``alpha``; equivalence is shown when both
+    reject (the TOST p, the larger of the two, is below ``alpha``). The interval is the
+    ``1 - 2 alpha`` one that inverts the same test (``shift_ci``): equivalence at ``alpha``
+    goes with it lying inside the margins. ``direction`` is +1 when equivalence is shown,
+    else 0 (not shown: not the same as shown different)."""
+    a, b = _finite(a), _finite(b)
+    n = (len(a), len(b))
+    est = float(a.mean() - b.mean()) if min(n) else math.nan
+    test = f"TOST: two one-sided permutation tests of Welch's t, margin ±{margin:.4g}"
+    if not margin > 0:
+        raise ValueError(f"equivalence: margin must be > 0, not {margin}")
+    if min(n) < 2 or smallest_p(*n) / 2 >= alpha:
+        return Test(metric, test, n, est, None, None, 0, f"too few seeds (n={min(n)})")
+    welch = _Welch(len(a), len(b), rng)
+    p = max(_one_sided_p(welch, a, b, -margin, True), _one_sided_p(welch, a, b, margin, False))
+    ci = shift_ci(a, b, alpha=2 * alpha, rng=rng)
+    shown = p < alpha
+    note = f"equivalent within ±{margin:.4g}" if shown else f"not shown within ±{margin:.4g}"
+    return Test(metric, test, n, est, ci, p, 1 if shown else 0, note)
+
+
 def shift_ci(a, b, *, alpha: float = ALPHA, rng: int = 0) -> tuple[float, float] | None:
     """Interval for the shift ``delta`` in ``a = b + delta`` (a difference of means): every
     ``delta`` that the two-sided studentised permutation test of ``a - delta`` against
