@@ -76,9 +76,11 @@ def build(row: str, precision: str):
 def fingerprints(pop) -> list[str]:
     out = []
     for part in getattr(pop, "parts", [pop]):
-        text = part._chunk.as_text()
-        text = re.sub(r"metadata=\{[^}]*\}", "", text)  # source lines and op names
-        out.append(hashlib.sha256(text.encode()).hexdigest()[:16])
+        # the instructions only: not the tables of source files and stack frames (the
+        # checkout's path is in them), nor each instruction's metadata and frame id
+        text = re.sub(r"metadata=\{[^}]*\}|, stack_frame_id=\d+", "", part._chunk.as_text())
+        keep = [ln for ln in text.splitlines() if re.match(r"\s*(ROOT )?%?[\w.-]+ = ", ln)]
+        out.append(hashlib.sha256("\n".join(keep).encode()).hexdigest()[:16])
     return out
 
 

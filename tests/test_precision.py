@@ -101,3 +101,26 @@ def test_report_experiments_carry_the_precision():
     exps = report_experiments(["CartPole-v1"], episodes=3, seeds=1, precision="bf16")
     assert len(exps) == 4 and {e.config.precision for e in exps} == {"bf16"}
     assert {e.config.precision for e in report_experiments(["CartPole-v1"])} == {"fp32"}
+
+
+def test_bf16_on_the_host_engine_and_in_tune(tmp_path):
+    """The host engine (Gymnasium stepped from Python) and tune's trials take the key
+    like the fused engine."""
+    from rlsweep import tune
+    from rlsweep.experiment import train
+
+    cfg = make_config(
+        "reinforce", episodes=3, seeds=1, hidden_dim=8, eval_episodes=0, backend="host"
+    )
+    r16 = train(cfg.replace(precision="bf16"))
+    assert r16.summary["precision"] == "bf16" and r16.complete
+    assert np.isfinite(r16.returns).all()
+    base = make_config("reinforce", episodes=2, seeds=1, hidden_dim=8, precision="bf16")
+    study = tune.run_study(
+        base,
+        trials=1,
+        storage=f"sqlite:///{tmp_path / 'study.db'}",
+        log=lambda s: None,
+        checkpoint_dir=None,
+    )
+    assert tune.best_config(study, base).precision == "bf16"
