@@ -127,9 +127,10 @@ def test_no_output_log_or_file_holds_the_password(tmp_path):
     args = ["tune", "--algo", "reinforce", "--trials", "2", "--batch", "2", "--seeds", "1"]
     args += ["--episodes", "3", "--out", str(tmp_path / "t"), "--study", "secret-study"]
     outs = []
-    for extra in (["--wandb", "rlsweep-test"], ["--quiet"]):  # with progress and W&B; quiet
+
+    def rlsweep(*argv: str) -> None:
         p = subprocess.run(
-            [sys.executable, "-m", "rlsweep.cli", *args, *extra],
+            [sys.executable, "-m", "rlsweep.cli", *argv],
             capture_output=True,
             text=True,
             env=env,
@@ -137,18 +138,12 @@ def test_no_output_log_or_file_holds_the_password(tmp_path):
             timeout=600,
         )
         assert p.returncode == 0, p.stderr
-        outs += [p.stdout, p.stderr]
+        outs.extend([p.stdout, p.stderr])
+
+    rlsweep(*args, "--wandb", "rlsweep-test")  # with progress bars and W&B
+    rlsweep(*args, "--quiet")
     assert "rlsweep_secret:***@" in outs[0]  # the final line names the storage, masked
-    p = subprocess.run(
-        [sys.executable, "-m", "rlsweep.cli", "tune-plot", "--study-name", "secret-study"],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=tmp_path,
-        timeout=300,
-    )
-    assert p.returncode == 0, p.stderr
-    outs += [p.stdout, p.stderr]
+    rlsweep("tune-plot", "--study-name", "secret-study")
     leaks = [i for i, text in enumerate(outs) if SECRET in text]
     assert not leaks, f"outputs {leaks} hold the password"
     files = [f for f in tmp_path.rglob("*") if f.is_file()]
