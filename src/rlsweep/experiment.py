@@ -183,8 +183,8 @@ def train_together(
     """Train several configurations that share their static fields in ONE compiled program
     (members = configurations x seeds) and split the results into one run each.
 
-    ``wandb``: also log every seed to Weights & Biases (``rlsweep.tracking``), between
-    chunks like ``tensorboard``.
+    ``wandb``: also log every seed to Weights & Biases (``rlsweep.tracking``); it and
+    ``tensorboard`` write in a thread of their own beside the next chunk.
 
     ``checkpoint``: a file the population is saved to every ``checkpoint_every`` seconds
     (between chunks; the host engine's at an episode boundary of every member, see

@@ -7,8 +7,9 @@
   configuration, every episode's metrics under TensorBoard's keys
   (``charts/episodic_return``, ``charts/episodic_length``, ``charts/episode``,
   ``losses/...``) against ``env_step``, and the seed's final summary (last-100 mean,
-  regret, Gymnasium evaluation). Episodes are logged between chunks, from the host, like
-  the TensorBoard events: the compiled program never waits on W&B.
+  regret, Gymnasium evaluation). Episodes are logged from the host, like the TensorBoard
+  events, in the writers' thread (``monitor.Background``) beside the next chunk: the
+  chunk loop does not wait on W&B (``benchmarks/tracking.py`` measures what it costs).
 - ``tune``: one W&B run per finished trial (group: the study), its parameters as the
   run's config and its regret in the summary, so that W&B's parallel-coordinates panel
   draws the sweep.
