@@ -244,3 +244,25 @@ def test_report_logs_every_trained_run(tmp_path, monkeypatch):
     # a rerun reuses the finished runs: nothing is trained, nothing logged again
     assert main([*args, "--wandb", "rlsweep-test"]) == 0
     assert len(_offline_runs(tmp_path)) == 4
+
+
+def test_resumed_run_logs_every_episode_to_new_wandb_runs(tmp_path, monkeypatch):
+    """Stopped at its first chunk boundary and resumed from the checkpoint: the resuming
+    process's W&B run holds every episode from the first, once."""
+    from rlsweep.config import make_config
+    from rlsweep.experiment import train_together
+    from rlsweep.tracking import WandbSettings
+
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_DIR", str(tmp_path))
+    cfg = make_config("reinforce", episodes=40, seeds=1, hidden_dim=8, eval_episodes=0)
+    kw = dict(checkpoint=tmp_path / "ckpt", wandb=WandbSettings("rlsweep-test"))
+    (first,) = train_together([cfg], should_stop=lambda: True, chunk_seconds=0.01, **kw)
+    assert not first.complete and (tmp_path / "ckpt").exists()
+    (done,) = train_together([cfg], **kw)
+    assert done.complete
+    runs = {r["summary"]["complete"]: r for r in _offline_runs(tmp_path)}
+    assert set(runs) == {False, True}
+    rows = [h for h in runs[True]["history"] if "charts/episode" in h]
+    assert [h["charts/episode"] for h in rows] == list(range(1, 41))
+    assert [h["charts/episodic_return"] for h in rows] == pytest.approx(done.returns[0].tolist())
