@@ -349,3 +349,87 @@ def test_a_stopped_trial_resumes_from_its_checkpoint_when_retried(tmp_path):
     assert whole.trials[0].params == first.params
     assert retry.value == whole.trials[0].value
     assert retry.user_attrs["regret_per_seed"] == whole.trials[0].user_attrs["regret_per_seed"]
+
+
+@pytest.mark.parametrize(
+    "algo,kw",
+    [
+        ("dqn", dict(hidden_dim=16, batch_size=8, env="CartPole-v1")),
+        ("reinforce", dict(hidden_dim=16, env="CartPole-v1")),
+        ("reinforce", dict(hidden_dim=16, env="CartPole-v1", backend="host")),
+    ],
+    ids=["dqn-fused", "reinforce-fused", "reinforce-host"],
+)
+def test_a_frozen_member_stops_where_it_is_and_the_others_are_unchanged(algo, kw):
+    """``train_together(freeze=...)``, what a pruned trial's members get: the member named
+    stops at the chunk boundary, and every other member trains exactly as without it."""
+    from rlsweep.experiment import train_together
+
+    cfgs = [make_config(algo, episodes=30, seeds=2, eval_episodes=0, seed=s, **kw) for s in (0, 2)]
+    calls = []
+
+    def freeze(info):
+        calls.append(int(info.episodes_done[1]))
+        return [1] if len(calls) == 1 else []
+
+    plain = train_together(cfgs, evaluate=False)
+    frozen = train_together(cfgs, evaluate=False, freeze=freeze, chunk_seconds=0.05)
+    at = calls[0]
+    assert 0 < at < 30, "the test needs a first chunk that ends mid-run"
+    stopped = frozen[0]
+    # the frozen member (run 0, seed 1) kept only what it had done by the first chunk
+    assert np.count_nonzero(stopped.lengths[1]) == at
+    assert np.array_equal(stopped.returns[1, :at], plain[0].returns[1, :at])
+    # the others: bit for bit the run without freezing
+    assert np.array_equal(stopped.returns[0], plain[0].returns[0])
+    assert np.array_equal(frozen[1].returns, plain[1].returns)
+    assert np.count_nonzero(frozen[1].lengths) == 2 * 30
+
+
+def test_median_pruner_stops_bad_trials_by_its_rule(tmp_path):
+    """--pruner median: trials report their projected regret every tenth of the budget; a
+    trial is pruned exactly when its best value so far is worse than the complete trials'
+    median at an episode past the warm-up (Optuna's rule); pruned trials count against
+    --trials and stop early."""
+    base = make_config(
+        "reinforce", hidden_dim=32, baseline="none", episodes=40, seeds=2, eval_episodes=0,
+        seed=tune.TUNING_SEED_BASE,
+    )  # fmt: skip
+    # a huge learning rate collapses the policy onto one action: ~9 steps an episode,
+    # against ~22 for the nearly random policies of small ones
+    space = tune.search_space(
+        base, {"hidden_dim": 32, "lr_policy": {"low": 1e-4, "high": 2.0, "log": True}}
+    )
+    good = [{"lr_policy": lr} for lr in (1e-4, 2e-4, 3e-4, 4e-4, 5e-4)]
+    bad = [{"lr_policy": lr} for lr in (1.0, 1.5, 2.0)]
+    study = tune.run_study(
+        base, trials=8, storage=f"sqlite:///{tmp_path}/p.db", space=space,
+        enqueue=good + bad, pruner="median", log=lambda s: None, chunk_seconds=0.01,
+    )  # fmt: skip
+    trials = sorted(study.get_trials(), key=lambda t: t.number)
+    finished = [t for t in trials if not t.user_attrs.get("surplus")]
+    assert len(finished) == 8 and all(
+        t.state in (TrialState.COMPLETE, TrialState.PRUNED) for t in finished
+    )
+    every, warm = tune.report_interval(40), 40 // 5
+    pruned = [t for t in finished if t.state == TrialState.PRUNED]
+    assert [t.params["lr_policy"] for t in pruned] == [1.0, 1.5, 2.0]
+    for t in finished:
+        values = t.intermediate_values
+        steps = sorted(values)
+        assert steps == list(range(every, steps[-1] + 1, every))
+        if t.state == TrialState.COMPLETE:
+            assert steps[-1] == 40 and values[40] == pytest.approx(t.value)
+        # the rule, replayed: the median of the trials complete before it, at each step
+        earlier = [u for u in finished if u.number < t.number and u.state == TrialState.COMPLETE]
+        prunes = [
+            s for s in steps
+            if len(earlier) >= 5 and warm <= s < 40
+            and min(values[r] for r in steps if r <= s)
+            > np.median([u.intermediate_values[s] for u in earlier])
+        ]  # fmt: skip
+        if t.state == TrialState.PRUNED:
+            # pruned at the first step the rule fired (a chunk may report several steps)
+            assert prunes and prunes[-1] == steps[-1] == t.user_attrs["pruned_at_episode"]
+        else:
+            assert not prunes

@@ -260,6 +260,7 @@ def _tune(args, tune, cfg, name, out, storage, space, stop, wandb) -> int:
         checkpoint_every=args.checkpoint_every,
         fresh=args.fresh,
         wandb=wandb,
+        pruner=args.pruner,
     )
     from optuna.trial import TrialState
 
@@ -268,8 +269,14 @@ def _tune(args, tune, cfg, name, out, storage, space, stop, wandb) -> int:
         print("rlsweep: no complete trial yet", file=sys.stderr)
         return 130 if stop() else 1
     best = tune.best_config(study, cfg)
+    pruned = sum(
+        t.state == TrialState.PRUNED and not t.user_attrs.get("surplus")
+        for t in study.get_trials(deepcopy=False)
+    )
     note = (
-        f"best of {len(complete)} trials of study {name!r}: regret "
+        f"best of {len(complete)} complete trials"
+        + (f" ({pruned} pruned)" if pruned else "")
+        + f" of study {name!r}: regret "
         f"{study.best_value:,.1f} (trial {study.best_trial.number})"
     )
     tune.export_preset(best, out / "best.toml", note)
@@ -392,6 +399,71 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_study(args: argparse.Namespace) -> int:
+    stop = _StopFlag()  # first: a signal during the imports below stops at chunk one
+    stop.install()
+    from rlsweep import study, tune
+    from rlsweep.analysis.report import QUICK, report_experiments
+
+    for name in ("episodes", "seeds"):
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            raise ConfigError(f"--{name} {v} is out of range; must be >= 1")
+    defaults = study.QUICK_STUDY if args.quick else study.FULL_STUDY
+    experiments = report_experiments(
+        args.envs, args.episodes, args.seeds, args.quick, None, args.precision
+    )
+    if args.only:
+        names = [ex.name for ex in experiments]
+        unknown = [n for n in args.only if n not in names]
+        if unknown:
+            raise ConfigError(
+                f"--only: {unknown[0]!r} is not in the grid; choose from: {', '.join(names)}"
+            )
+        experiments = [ex for ex in experiments if ex.name in args.only]
+    out = Path(args.out or ("reports/study-quick" if args.quick else "reports/study"))
+    storage = resolve_storage(args.storage, args.storage_file, warn=_warn)
+    note = (
+        f"quick: {QUICK['episodes']} episodes, {QUICK['seeds']} seeds, networks capped at "
+        f"{QUICK['hidden_cap']} units"
+        if args.quick
+        else ""
+    )
+    with tune.storage_errors(storage or "sqlite"):
+        page = study.run(
+            out,
+            experiments,
+            trials=args.trials or defaults["trials"],
+            tune_seeds=args.tune_seeds or defaults["tune_seeds"],
+            tune_episodes=args.tune_episodes or defaults.get("tune_episodes"),
+            hidden_cap=QUICK["hidden_cap"] if args.quick else None,
+            batch=args.batch,
+            pruner=args.pruner,
+            storage=storage,
+            sampler_seed=args.sampler_seed,
+            sweeps_only=args.sweeps_only,
+            estimate_cost=not args.no_estimate,
+            band=args.band,
+            progress=not args.quiet,
+            should_stop=stop,
+            log=print,
+            checkpoint_every=args.checkpoint_every,
+            fresh=args.fresh,
+            note=note,
+            suffix="-quick" if args.quick else "",
+            prefix=args.study_prefix,
+        )
+    if page is None:
+        print(
+            f"rlsweep: study stopped; finished trials and runs are kept in {out}; rerun the "
+            "same command to resume",
+            file=sys.stderr,
+        )
+        return 130
+    print(f"wrote {page}")
+    return 0
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     from rlsweep.evaluate import check_video_path, evaluate_run, record_video
     from rlsweep.experiment import load_run
@@ -475,6 +547,17 @@ def cmd_runs(args: argparse.Namespace) -> int:
 
 def _json_number(v):
     return float(v)
+
+
+def _add_pruner_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--pruner",
+        choices=("none", "median", "hyperband"),
+        default="none",
+        help="stop bad trials early (default none): each trial reports its regret so far "
+        "10 times over its budget; median stops one worse than the complete trials' median "
+        "at the same episode, hyperband runs Hyperband over the episode budget",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -565,6 +648,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--fresh", action="store_true", help="discard the trial checkpoints found in OUT"
     )
     tn.add_argument("--sampler-seed", type=int, default=0, help="TPE sampler seed")
+    _add_pruner_option(tn)
     tn.add_argument(
         "--heartbeat",
         type=int,
@@ -641,6 +725,72 @@ def build_parser() -> argparse.ArgumentParser:
         help="add the parallel-coordinates plots and best configurations of these tune folders",
     )
     rp.set_defaults(func=cmd_report)
+
+    st = sub.add_parser(
+        "study",
+        help="the seed report's whole study: 8 sweeps, their picks trained, one HTML report",
+        description="Sweep each of the report's 8 experiments with Optuna (regret objective, "
+        "tuning seeds 10000.., TPE seeded), train each sweep's best configuration beside the "
+        "seed's preset on the report's seeds, and write OUT/index.html: figures 1-4 for both, "
+        "figures 5-12 (parallel coordinates, PNG and interactive), the picks against the "
+        "seed's, and the seed's conclusions checked for both. Prints the cost first; reruns "
+        "resume.",
+    )
+    st.add_argument(
+        "--out", metavar="DIR", help="study folder (default reports/study, or reports/study-quick)"
+    )
+    st.add_argument("--trials", type=int, help="finished trials per sweep (default 16; --quick: 4)")
+    st.add_argument("--tune-seeds", type=int, help="seeds per trial (default 3; --quick: 2)")
+    st.add_argument(
+        "--tune-episodes",
+        type=int,
+        help="episodes per trial (default: the report's budget; --quick: 50)",
+    )
+    st.add_argument(
+        "--batch",
+        type=int,
+        help="trials asked and trained at once (default 1 on a CPU, where batches measured "
+        "slower per trial; 16 on an accelerator)",
+    )
+    _add_pruner_option(st)
+    st.add_argument("--sampler-seed", type=int, default=0, help="TPE sampler seed")
+    st.add_argument(
+        "--storage",
+        help="Optuna storage URL shared by the 8 sweeps (default: $RLSWEEP_STORAGE, else "
+        "OUT/sweeps/study.db); postgresql://... lets workers on many machines share them",
+    )
+    st.add_argument("--storage-file", metavar="FILE", help="read the storage URL from FILE")
+    st.add_argument(
+        "--study-prefix",
+        metavar="NAME",
+        help="prefix of the 8 Optuna studies' names (<prefix>-<preset>), for a storage that "
+        "holds several studies",
+    )
+    st.add_argument(
+        "--sweeps-only",
+        action="store_true",
+        help="stop after the sweeps (a helper worker; one worker without it trains the finals)",
+    )
+    st.add_argument(
+        "--no-estimate", action="store_true", help="skip the cost estimate (and its probes)"
+    )
+    st.add_argument("--episodes", type=int, help="episodes of the final runs (default 500)")
+    st.add_argument("--seeds", type=int, help="seeds of the final runs (default 5)")
+    st.add_argument("--envs", nargs="+", metavar="ENV", help="subset of CartPole-v1 Acrobot-v1")
+    st.add_argument(
+        "--only", nargs="+", metavar="NAME", help="a subset of the grid's experiments (presets)"
+    )
+    st.add_argument(
+        "--quick",
+        action="store_true",
+        help="the same study on tiny budgets: 4 trials of 2 seeds x 50 episodes per sweep, "
+        "finals as report --quick",
+    )
+    st.add_argument("--band", choices=("std", "ci"), default="std", help="curve band")
+    st.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
+    st.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_checkpoint_options(st)
+    st.set_defaults(func=cmd_study)
 
     ev = sub.add_parser(
         "eval",

@@ -179,6 +179,8 @@ def train_together(
     fresh: bool = False,
     log: Callable[[str], None] | None = None,
     wandb: WandbSettings | None = None,
+    freeze: Callable[[Any], list[int]] | None = None,
+    on_chunk: Callable[[Any], None] | None = None,
 ) -> list[RunResult]:
     """Train several configurations that share their static fields in ONE compiled program
     (members = configurations x seeds) and split the results into one run each.
@@ -189,7 +191,11 @@ def train_together(
     ``checkpoint``: a file the population is saved to every ``checkpoint_every`` seconds
     (between chunks; the host engine's at an episode boundary of every member, see
     ``engine.host``) and resumed from, exactly, when it exists (``fresh``: discard it
-    first); removed once training completes."""
+    first); removed once training completes.
+
+    ``freeze(info)``: after each chunk, the members (indices into configurations x seeds,
+    in order) that stop where they are: tune's pruned trials. ``on_chunk(info)``: one more
+    callback after each chunk (the whole population's view)."""
     from rlsweep.engine.population import make_population
 
     for c in configs:
@@ -214,7 +220,7 @@ def train_together(
         pop = HostPopulation(member_cfgs, member_seeds, pad_to=pad_to)
     else:
         pop = make_population(member_cfgs, member_seeds, pad_to=pad_to)
-    callbacks: list[Callable] = []
+    callbacks: list[Callable] = [on_chunk] if on_chunk is not None else []
     closers: list[Callable] = []
     if progress:
         from rlsweep.monitor import ProgressBar
@@ -277,6 +283,7 @@ def train_together(
                 on_chunk=on_chunk,
                 should_stop=should_stop,
                 chunk_seconds=chunk_seconds,
+                freeze=freeze,
                 **ckpt_kwargs,
             )
         finally:

@@ -33,6 +33,8 @@ import contextlib
 import hashlib
 import json
 import math
+import os
+import socket
 import threading
 import time
 import warnings
@@ -51,6 +53,7 @@ from rlsweep.storage import atomic_write
 
 TUNING_SEED_BASE = 10_000  # tuning seeds 10000, 10001, ... never overlap report seeds 0..
 HEARTBEAT_S = 10  # a running trial's heartbeat period; stale after 3 missed beats
+WORKER = f"{socket.gethostname()}:{os.getpid()}"  # recorded on every trial this process asks
 
 
 def search_space(base: BaseConfig, overrides: dict[str, Any] | None = None) -> list[Param]:
@@ -159,7 +162,12 @@ def _experimental_ok():
 
 
 def open_study(
-    storage: str, name: str, sampler_seed: int, batch: int, heartbeat: int = HEARTBEAT_S
+    storage: str,
+    name: str,
+    sampler_seed: int,
+    batch: int,
+    heartbeat: int = HEARTBEAT_S,
+    pruner=None,
 ):
     import optuna
 
@@ -175,6 +183,7 @@ def open_study(
             study_name=name,
             storage=rdb,
             sampler=sampler,
+            pruner=pruner,
             direction="minimize",
             load_if_exists=True,
         )
@@ -347,11 +356,107 @@ class _Heartbeat:
 
 
 def _counts(study) -> tuple[int, list[int]]:
+    """(finished trials: complete or pruned, numbers of the finished and running ones). A
+    pruned trial counts against ``--trials`` as in Optuna's ``n_trials``; a surplus trial
+    (asked, then not wanted) does not."""
     from optuna.trial import TrialState
 
-    trials = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.RUNNING))
-    done = sum(t.state == TrialState.COMPLETE for t in trials)
+    trials = [
+        t
+        for t in study.get_trials(
+            deepcopy=False, states=(TrialState.COMPLETE, TrialState.RUNNING, TrialState.PRUNED)
+        )
+        if not (t.state == TrialState.PRUNED and t.user_attrs.get("surplus"))
+    ]
+    done = sum(t.state != TrialState.RUNNING for t in trials)
     return done, sorted(t.number for t in trials)
+
+
+PRUNERS = ("none", "median", "hyperband")
+REPORTS_PER_TRIAL = 10  # intermediate regrets a trial reports over its budget
+
+
+def report_interval(episodes: int) -> int:
+    """Episodes between a trial's intermediate reports (its regret so far)."""
+    return max(1, episodes // REPORTS_PER_TRIAL)
+
+
+def make_pruner(name: str, episodes: int):
+    """Optuna's pruner for ``--pruner``; steps are episodes (every seed of the trial past
+    them), values the regret projected from those first episodes (``_Pruning``).
+
+    - ``median``: stop a trial whose projected regret is worse than the median of the
+      complete trials' at the same episode, once 5 trials are complete and after the
+      first fifth of the budget (RL Zoo's MedianPruner settings, in episodes);
+    - ``hyperband``: Hyperband over the episode budget, from one report interval up.
+    """
+    import optuna
+
+    if name == "none":
+        return optuna.pruners.NopPruner()
+    if name == "median":
+        return optuna.pruners.MedianPruner(n_startup_trials=5, n_warmup_steps=episodes // 5)
+    if name == "hyperband":
+        return optuna.pruners.HyperbandPruner(
+            min_resource=report_interval(episodes), max_resource=episodes, reduction_factor=3
+        )
+    raise ConfigError(f"--pruner {name!r}: choose from {', '.join(PRUNERS)}")
+
+
+class _Pruning:
+    """``freeze`` for ``train_together``: at every chunk boundary, each trial of a program
+    reports, at each report milestone its seeds have all passed (``report_interval``), its
+    regret projected to the whole budget at its pace so far (mean regret per episode of
+    the first ``step`` episodes x the budget, averaged over seeds: at the last episode,
+    the objective itself), and asks its pruner; a pruned trial is told PRUNED at once and
+    its members are frozen where they are.
+
+    Projected, not cumulative: Optuna's pruners compare a trial's best value over its
+    steps with the others' at the current step, and a cumulative regret is best at the
+    first step, so no trial would ever be pruned."""
+
+    def __init__(self, study, trials, configs, log):
+        self.study, self.trials, self.log = study, trials, log
+        self.members, start = [], 0
+        for c in configs:
+            self.members.append(list(range(start, start + c.seeds)))
+            start += c.seeds
+        self.configs = configs
+        self.reported = [0] * len(trials)
+        self.pruned: set[int] = set()
+
+    def __call__(self, info) -> list[int]:
+        import optuna
+        from optuna.trial import TrialState
+
+        out = []
+        for k, (t, cfg, idx) in enumerate(zip(self.trials, self.configs, self.members)):
+            if k in self.pruned:
+                continue
+            every, g_max = report_interval(cfg.episodes), task_info(cfg.env).g_max
+            reached = int(np.min(info.episodes_done[idx]))
+            if np.any(info.diverged[idx]) or g_max is None:
+                continue  # a diverged trial fails at the end; nothing to report
+            step = self.reported[k]
+            try:
+                while step + every <= min(reached, cfg.episodes):
+                    step += every
+                    regret = np.mean(np.sum(g_max - info.returns[idx, :step], axis=1))
+                    t.report(float(regret * cfg.episodes / step), step)
+            except optuna.exceptions.UpdateFinishedTrialError:
+                self.pruned.add(k)  # failed meanwhile by another worker (_tell says so)
+                continue
+            if step == self.reported[k]:
+                continue
+            self.reported[k] = step
+            if step < cfg.episodes and t.should_prune():
+                self.pruned.add(k)
+                t.set_user_attr("pruned_at_episode", step)
+                t.set_user_attr("env_steps", int(np.sum(info.total_steps[idx])))
+                if _tell(self.study, t, self.log, state=TrialState.PRUNED):
+                    self.log(f"trial {t.number}: pruned at episode {step} ({t.params})")
+                out += idx
+        return out
 
 
 def run_study(
@@ -373,8 +478,18 @@ def run_study(
     checkpoint_every: float = 60.0,
     fresh: bool = False,
     wandb=None,
+    pruner: str = "none",
+    wait: bool = True,
+    chunk_seconds: float = 1.0,
+    on_program: Callable[[], Callable] | None = None,
 ):
-    """Run (or resume, or join) a study until it holds ``trials`` complete trials.
+    """Run (or resume, or join) a study until it holds ``trials`` finished trials
+    (complete or pruned).
+
+    ``pruner``: ``none``, ``median`` or ``hyperband`` (``make_pruner``): trials report
+    their regret so far at chunk boundaries and a pruned trial stops there. ``wait``: when
+    the trials still missing are all running in other workers, wait for them (default) or
+    return (``study`` takes the next trial of another sweep instead).
 
     ``wandb``: a ``tracking.WandbSettings``; each trial this worker finishes becomes one
     W&B run (its parameters and regret).
@@ -395,7 +510,9 @@ def run_study(
     space = space if space is not None else search_space(base)
     name = study_name or default_study_name(base)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    study = open_study(storage, name, sampler_seed, batch, heartbeat)
+    study = open_study(
+        storage, name, sampler_seed, batch, heartbeat, make_pruner(pruner, base.episodes)
+    )
     study.set_user_attr("base_config", base.to_dict())
     for params in enqueue or []:
         study.enqueue_trial(params, skip_if_exists=True)
@@ -427,6 +544,7 @@ def run_study(
             for _ in range(batch):
                 asked.append(study.ask())
                 _beat(study, asked[-1])  # at once: a trial that never beat is not stale
+                asked[-1].set_user_attr("worker", WORKER)
         wanted = []
         for t in asked:
             # A trial is wanted if fewer than `trials` complete-or-running trials precede it
@@ -439,6 +557,8 @@ def run_study(
                 t.set_user_attr("surplus", True)
                 study.tell(t, state=TrialState.PRUNED)
         if not wanted:  # other workers hold the remaining trials: wait for them
+            if not wait:
+                break
             if not waiting:
                 log(
                     f"waiting for trials running in other workers (a dead worker's trial is "
@@ -456,8 +576,9 @@ def run_study(
         t0 = time.perf_counter()
         with _Heartbeat(study, wanted, heartbeat):
             failures += _train_and_tell(
-                study, wanted, configs, progress, should_stop, log, saving, wandb
-            )
+                study, wanted, configs, progress, should_stop, log, saving, wandb,
+                chunk_seconds, on_program,
+            )  # fmt: skip
         log(f"batch of {len(wanted)} trial(s) in {time.perf_counter() - t0:.1f} s")
     return study
 
@@ -470,8 +591,9 @@ def group_checkpoint(folder: Path, configs: list[BaseConfig], pad_to: int) -> Pa
 
 
 def _train_and_tell(
-    study, wanted, configs, progress, should_stop, log, saving=None, wandb=None
-) -> int:
+    study, wanted, configs, progress, should_stop, log, saving=None, wandb=None, chunk_s=1.0,
+    on_program=None,
+) -> int:  # fmt: skip
     """Train the wanted trials (one program per shape group) and tell each its result;
     returns how many failed. ``saving``: ``{"dir", "every"}`` for trial checkpoints."""
     from optuna.trial import TrialState
@@ -494,16 +616,22 @@ def _train_and_tell(
                     f"trial(s) {', '.join(map(str, trials))}: {msg}"
                 ),
             )
+        pruning = _Pruning(study, [wanted[i] for i in group], cfgs, log)
         results = train_together(
             cfgs,
             progress=progress,
             evaluate=False,
             should_stop=should_stop,
             pad_to=pad_to,
+            freeze=pruning,
+            chunk_seconds=chunk_s,
+            on_chunk=on_program() if on_program is not None else None,
             **ckpt,
         )
-        for i, run in zip(group, results):
+        for k, (i, run) in enumerate(zip(group, results)):
             t = wanted[i]
+            if k in pruning.pruned:  # told PRUNED when it was stopped
+                continue
             if not run.complete:  # Ctrl-C / SIGTERM: restart it cleanly next time
                 t.set_user_attr("fail_reason", "stopped before the end")
                 if _tell(study, t, log, state=TrialState.FAIL):

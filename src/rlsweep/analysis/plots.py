@@ -146,21 +146,27 @@ def plot_runs(
     return out
 
 
-def parallel_coordinates_html(study, out: str | Path, space=None) -> Path:
+def parallel_coordinates_figure(study, space=None):
     """Optuna's own interactive parallel-coordinates plot of ``study`` (a plotly figure,
-    ``optuna.visualization.plot_parallel_coordinate``) as one HTML file with plotly.js
-    inside it: it opens offline, with no CDN. Axes: the searched hyperparameters and the
-    regret."""
+    ``optuna.visualization.plot_parallel_coordinate``). Axes: the searched
+    hyperparameters and the regret."""
     import optuna.visualization as vis
     from optuna.trial import TrialState
-
-    from rlsweep.storage import atomic_path
 
     if not study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
         raise ValueError("the study has no complete trial to plot")
     params = [p.name for p in space] if space else None
     fig = vis.plot_parallel_coordinate(study, params=params, target_name="regret")
     fig.update_layout(title=f"{study.study_name}: regret (lower is better)")
+    return fig
+
+
+def parallel_coordinates_html(study, out: str | Path, space=None) -> Path:
+    """``parallel_coordinates_figure`` as one HTML file with plotly.js inside it: it opens
+    offline, with no CDN."""
+    from rlsweep.storage import atomic_path
+
+    fig = parallel_coordinates_figure(study, space)
     with atomic_path(out, suffix=".html") as tmp:
         fig.write_html(tmp, include_plotlyjs=True, full_html=True)
     return Path(out)

@@ -104,6 +104,39 @@ def run_report(
     stopped before every run finished (finished runs are kept; rerun to resume).
     ``wandb``: a ``tracking.WandbSettings`` for the runs trained (reused runs are not
     logged again)."""
+    trained = train_experiments(
+        out,
+        experiments,
+        progress=progress,
+        should_stop=should_stop,
+        log=log,
+        checkpoint_every=checkpoint_every,
+        fresh=fresh,
+        wandb=wandb,
+    )
+    if trained is None:
+        return None
+    runs, meta = trained
+    meta["note"] = title_note
+    return write_report(Path(out), experiments, runs, band=band, meta=meta, sweeps=sweeps)
+
+
+def train_experiments(
+    out: str | Path,
+    experiments: list[Experiment],
+    *,
+    progress: bool = True,
+    should_stop: Callable[[], bool] | None = None,
+    log: Callable[[str], None] = print,
+    checkpoint_every: float = 60.0,
+    fresh: bool = False,
+    wandb=None,
+    on_program: Callable[[], Callable] | None = None,
+) -> tuple[dict[str, Any], dict[str, Any]] | None:
+    """The finished run of every experiment, by name, and the training's figures: runs
+    found in ``OUT/runs/`` are reused, the others trained, one program per shape. None if
+    stopped first. ``on_program()``: a fresh chunk callback for each program trained
+    (``rlsweep study``'s whole-study progress bar)."""
     from rlsweep.experiment import (
         default_run_name,
         efficiency_line,
@@ -126,12 +159,17 @@ def run_report(
             todo.append(ex)
     if runs:
         log(f"reusing {len(runs)} finished run(s) from {runs_dir}")
-    groups = group_by_program([ex.config for ex in todo])
+    # two experiments of one configuration (a tuned pick equal to the preset) share a run
+    unique: dict[str, list[Experiment]] = {}
+    for ex in todo:
+        unique.setdefault(default_run_name(ex.config), []).append(ex)
+    firsts = [exs[0] for exs in unique.values()]
+    groups = group_by_program([ex.config for ex in firsts])
     if todo:
-        log(f"training {len(todo)} run(s) in {len(groups)} compiled program(s)")
+        log(f"training {len(firsts)} run(s) in {len(groups)} compiled program(s)")
     t0 = time.perf_counter()
     for g in groups:
-        exs = [todo[i] for i in g]
+        exs = [firsts[i] for i in g]
         first = default_run_name(exs[0].config)
         results = train_together(
             [ex.config for ex in exs],
@@ -143,11 +181,13 @@ def run_report(
             fresh=fresh,
             log=log,
             wandb=wandb,
+            on_chunk=on_program() if on_program is not None else None,
         )
         for ex, r in zip(exs, results):
             save_run(r, runs_dir / default_run_name(ex.config), plot=r.complete)
             if r.complete:
-                runs[ex.name] = r
+                for same in unique[default_run_name(ex.config)]:
+                    runs[same.name] = r
         prog = results[0].summary.get("program", {})
         line = efficiency_line(results[0].summary)
         log(
@@ -158,12 +198,8 @@ def run_report(
             return None
         if should_stop is not None and should_stop():
             return None
-    meta = {
-        "training_time_s": time.perf_counter() - t0,
-        "note": title_note,
-        "reused": len(experiments) - len(todo),
-    }
-    return write_report(out, experiments, runs, band=band, meta=meta, sweeps=sweeps)
+    meta = {"training_time_s": time.perf_counter() - t0, "reused": len(experiments) - len(todo)}
+    return runs, meta
 
 
 # ------------------------------------------------------------------------------------------
@@ -398,31 +434,50 @@ def write_report(
     band: str = "std",
     meta: dict | None = None,
     sweeps: list[str | Path] | None = None,
+    study: dict[str, Any] | None = None,
 ) -> Path:
-    """Figures (PNG) and ``index.html`` from finished runs (and tune folders, if given)."""
+    """Figures (PNG) and ``index.html`` from finished runs (and tune folders, if given).
+
+    ``study`` (``rlsweep study``): ``{"sweeps": ..., "picks": ...}`` from
+    ``rlsweep.study``; the runs then also hold each preset's pick as ``<name>-tuned``,
+    drawn in figures of their own and checked against the seed's conclusions too."""
     from rlsweep.analysis.plots import plot_runs
     from rlsweep.experiment import machine_info, package_versions
 
     out = Path(out)
     fig_dir = out / "figures"
     figures = []
-    for slug, caption, names in FIGURES:
-        chosen = [runs[n] for n in names if n in runs]
-        if not chosen:
-            continue
-        path = fig_dir / f"{slug}.png"
-        env = chosen[0].config.env
-        plot_runs(
-            chosen,
-            path,
-            title=caption.split(": ", 1)[1],
-            band=band,
-            threshold=task_info(env).threshold,
-        )
-        figures.append({"file": f"figures/{slug}.png", "caption": caption, "runs": names})
+    for suffix, note in [("", "")] + ([("-tuned", ", the study's picks")] if study else []):
+        for slug, caption, names in FIGURES:
+            chosen = [runs[n + suffix] for n in names if n + suffix in runs]
+            if not chosen:
+                continue
+            caption += note
+            path = fig_dir / f"{slug}{suffix}.png"
+            env = chosen[0].config.env
+            plot_runs(
+                chosen,
+                path,
+                title=caption.split(": ", 1)[1],
+                band=band,
+                threshold=task_info(env).threshold,
+            )
+            figures.append(
+                {
+                    "file": f"figures/{slug}{suffix}.png",
+                    "caption": caption,
+                    "runs": [n + suffix for n in names],
+                }
+            )
     rows = [experiment_row(ex.name, runs[ex.name]) for ex in experiments if ex.name in runs]
     claims = check_claims(runs)
     sweep_info = [sweep_section(Path(d), fig_dir) for d in sweeps or []]
+    if study is not None:
+        tuned = {n[: -len("-tuned")]: r for n, r in runs.items() if n.endswith("-tuned")}
+        study = {**study, "claims": check_claims(tuned)}
+        import plotly.offline
+
+        atomic_write(fig_dir / "plotly.min.js", plotly.offline.get_plotlyjs())
     page = render_html(
         sweep_info,
         experiments,
@@ -434,6 +489,7 @@ def write_report(
         meta=meta or {},
         versions=package_versions(),
         machine=machine_info(),
+        study_info=study,
     )
     data = {
         "rows": rows,
@@ -443,6 +499,11 @@ def write_report(
         "sweeps": sweep_info,
         "meta": meta or {},
     }
+    if study is not None:
+        data["study"] = {
+            **study,
+            "sweeps": [{k: v for k, v in st.items() if k != "plotly"} for st in study["sweeps"]],
+        }
     atomic_write(out / "report.json", json.dumps(data, indent=2, default=_json_default) + "\n")
     atomic_write(out / "index.html", page)
     return out / "index.html"
@@ -500,11 +561,13 @@ TEMPLATES = Path(__file__).parent / "templates"
 
 
 def render_html(
-    sweeps, experiments, runs, rows, claims, figures, *, band, meta, versions, machine
-) -> str:
+    sweeps, experiments, runs, rows, claims, figures, *, band, meta, versions, machine,
+    study_info=None,
+) -> str:  # fmt: skip
     """``index.html`` from ``templates/report.html.j2`` (Jinja2, autoescaped): the numbers
     are formatted here, the page's structure and text live in the template."""
     import jinja2
+    import markupsafe
 
     from rlsweep.analysis.plots import colour_for
 
@@ -553,6 +616,36 @@ def render_html(
         )
         return {**st, "best": best, "best_value": f"{st['best_value']:,.0f}"}
 
+    def pick(st):
+        def show(v):
+            return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+        params = [
+            {"name": k, "seed": show(st["seed_params"].get(k)), "pick": show(v)}
+            for k, v in st["best_params"].items()
+        ]
+        # plotly's JSON inside a <script> element: nothing in it may close the element
+        data = markupsafe.Markup(st["plotly"].replace("</", "<\\/"))
+        return {**st, "params": params, "best_value": f"{st['best_value']:,.0f}", "data": data}
+
+    def picked(c):
+        fmt = "{:.3f}" if abs(c["estimate"] or 0) < 10 else "{:,.0f}"
+        ci = c["ci"]
+        value = _num(c["estimate"], fmt) + (
+            f" [{_num(ci[0], fmt)}, {_num(ci[1], fmt)}]" if ci else ""
+        )
+        cls = {"better": "supported", "worse": "contradicted"}.get(c["verdict"], "inconclusive")
+        return {**c, "value": value, "p": _num(c["p"], "{:.3g}"), "cls": cls,
+                "seeds": " vs ".join(str(k) for k in c["n"])}  # fmt: skip
+
+    study_view = None
+    if study_info is not None:
+        study_view = {
+            "sweeps": [pick(st) for st in study_info["sweeps"]],
+            "picks": [picked(c) for c in study_info["picks"]],
+            "claims": [claim(c) for c in study_info["claims"]],
+            "note": study_info.get("note", ""),
+        }
     hyper = []
     for ex in experiments:
         d = ex.config.to_dict()
@@ -584,4 +677,5 @@ def render_html(
         training_time=f"{training:.0f} s ({meta.get('reused', 0)} runs reused)"
         if training is not None
         else "",
+        study=study_view,
     )

@@ -299,6 +299,7 @@ class HostPopulation:
         checkpoint: Callable[[HostState, dict], None] | None = None,
         checkpoint_every: float = 60.0,
         resume: dict | None = None,
+        freeze: Callable[[ChunkInfo], Sequence[int]] | None = None,
     ) -> PopulationResult:
         """Train until every member has spent its episode budget (or ``should_stop``).
 
@@ -307,7 +308,8 @@ class HostPopulation:
         after each chunk, as with ``Population.run``. ``checkpoint(state, loop)`` is called
         every ``checkpoint_every`` seconds and at a stop, with every member drained to an
         episode boundary (``state_dict``); ``resume`` is such a ``loop`` dict with the
-        restored ``carry`` in it (``load_state_dict``).
+        restored ``carry`` in it (``load_state_dict``). ``freeze(info)``, after
+        ``on_chunk``: the members it names stop where they are, as in ``Population.run``.
         """
         loop = dict(resume or {})
         if resume is not None:
@@ -333,8 +335,12 @@ class HostPopulation:
             while True:
                 timed(self.advance, state, budget, chunk_seconds)
                 chunks += 1
-                if on_chunk is not None:
-                    on_chunk(self.view(state, elapsed))
+                if on_chunk is not None or freeze is not None:
+                    info = self.view(state, elapsed)
+                    if on_chunk is not None:
+                        on_chunk(info)
+                    for i in freeze(info) if freeze is not None else ():
+                        state.diverged[i] = True  # frozen: never stepped again
                 if not self._active(state).any():
                     complete = True
                     break

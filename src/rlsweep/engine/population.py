@@ -230,6 +230,10 @@ class Population:
     def rebalance(self, carry, eff=None):
         return carry  # one program: nothing to balance
 
+    def freeze(self, carry, members: Sequence[int]):
+        """Stop ``members`` where they are: frozen like a diverged member."""
+        return carry.replace(diverged=carry.diverged.at[jnp.asarray(members)].set(True))
+
     def policy_params(self, carry):
         """The real members' policy parameters, as NumPy arrays [members, ...]."""
         params = jax.device_get(self.program.policy_params(carry))
@@ -359,12 +363,16 @@ def _run(
     checkpoint: Callable[[Any, dict], None] | None = None,
     checkpoint_every: float = 60.0,
     resume: dict | None = None,
+    freeze: Callable[[ChunkInfo], Sequence[int]] | None = None,
 ) -> PopulationResult:
     """The chunk loop of ``Population.run`` and ``ShardedPopulation.run``.
 
     ``checkpoint(carry, loop)`` is called between chunks every ``checkpoint_every``
     seconds with the carry and the loop's counters; ``resume`` is such a ``loop`` dict
-    with the restored ``carry`` in it (``ShardedPopulation.load_state_dict``)."""
+    with the restored ``carry`` in it (``ShardedPopulation.load_state_dict``).
+    ``freeze(info)``: called after ``on_chunk`` with the same view; the members it names
+    stop where they are (a pruned trial), like a diverged member, and repacking drops
+    them as it drops finished ones."""
     loop = dict(resume or {})
     if resume is not None:
         carry = loop.pop("carry")
@@ -391,8 +399,14 @@ def _run(
         chunks += 1
         if eff:
             eff.add(parts, before, pop.slot_steps(carry))
-        if on_chunk is not None:
-            on_chunk(pop.view(carry, elapsed))
+        if on_chunk is not None or freeze is not None:
+            info = pop.view(carry, elapsed)
+            if on_chunk is not None:
+                on_chunk(info)
+            stopped = list(freeze(info)) if freeze is not None else []
+            if stopped:
+                carry = pop.freeze(carry, stopped)
+                info_active = pop.active(carry)
         if not info_active:
             complete = True
             break
@@ -672,6 +686,16 @@ class ShardedPopulation:
         if eff is not None:
             eff.rebalances += 1
             eff.moved += len(swaps)
+        return carry
+
+    def freeze(self, carry, members: Sequence[int]):
+        """Stop ``members`` where they are (``Population.freeze``), in whichever shard
+        holds them; a retired member has finished already."""
+        carry = list(carry)
+        for k, (p, owner) in enumerate(zip(self.parts, self.owner)):
+            slots = np.flatnonzero(np.isin(owner, np.asarray(members)))
+            if slots.size:
+                carry[k] = p.freeze(carry[k], slots)
         return carry
 
     def _shrink(self, k: int, carry, active: np.ndarray):

@@ -1,0 +1,578 @@
+"""``rlsweep study``: the seed report's whole study in one command.
+
+1. **Sweeps.** One Optuna study per experiment of the report's grid (SPEC section 4's
+   search space, the regret objective, TPE seeded), on tuning seeds 10000.. that never
+   overlap the report's seeds 0.. . All eight live in one storage (``OUT/sweeps/study.db``,
+   or ``--storage postgresql://...``, where any number of workers on any number of
+   machines share them: each worker takes the next trial of whichever sweep still needs
+   one).
+2. **Picks.** Each sweep's best trial, applied to the experiment's preset.
+3. **Finals.** The presets and the picks, trained on the report's seeds, and one HTML
+   report: figures 1-4 for both, figures 5-12 (the sweeps' parallel coordinates, as PNG
+   and as Optuna's interactive plotly figure), the picks beside the seed's, each pick
+   compared with its preset, and the seed's conclusions checked for both.
+
+Every piece is an ordinary one: the studies open with ``rlsweep tune-plot`` or
+``optuna-dashboard``, the runs with ``load_run``, and a rerun reuses finished trials and
+runs, so an interrupted study resumes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rlsweep.algos.base import Param
+from rlsweep.analysis.report import Experiment
+from rlsweep.config import BaseConfig, ConfigError
+from rlsweep.credentials import mask
+from rlsweep.storage import atomic_write
+
+QUICK_STUDY = dict(trials=4, tune_seeds=2, tune_episodes=50)
+FULL_STUDY = dict(trials=16, tune_seeds=3)
+# Trials trained at once when --batch is not given. On a CPU, 1 for every algorithm: the
+# measurements (README, "Tuning throughput") found batches slower per trial there (a DQN
+# trial's seeds already use both cores; a batch of REINFORCE trials waits, round by round,
+# for its longest episode). On an accelerator, where a program of 16 trials' members costs
+# about what one does, 16 (unmeasured until a GPU is lent: benchmarks/gpu.sh).
+def default_batch() -> int:
+    import jax
+
+    return 1 if jax.default_backend() == "cpu" else 16
+
+
+# Mean episode length assumed by the estimate (a learning agent's episodes lengthen on
+# CartPole-v1, up to 500, and shorten on Acrobot-v1, from 500): the seed report's tuned
+# runs averaged about 200-300 on both over 500 episodes.
+ASSUMED_LENGTH = {"CartPole-v1": 250, "Acrobot-v1": 250}
+
+
+@dataclass
+class Sweep:
+    experiment: Experiment  # the preset at the report's budget
+    base: BaseConfig  # what a trial trains: the preset on tuning seeds, at the tuning budget
+    space: list[Param]
+    name: str  # the Optuna study's name
+    batch: int
+
+    @property
+    def tuned_name(self) -> str:
+        return f"{self.experiment.name}-tuned"
+
+
+def sweeps_for(
+    experiments: list[Experiment],
+    *,
+    tune_seeds: int,
+    tune_episodes: int | None,
+    hidden_cap: int | None = None,
+    batch: int | None = None,
+    suffix: str = "",
+    prefix: str | None = None,
+) -> list[Sweep]:
+    """One sweep per experiment: the preset on tuning seeds, searched over its
+    algorithm's space (``hidden_cap``: only network widths up to it, as ``--quick``)."""
+    from rlsweep import tune
+
+    out = []
+    for ex in experiments:
+        base = ex.config.replace(
+            seed=tune.TUNING_SEED_BASE,
+            seeds=tune_seeds,
+            episodes=tune_episodes or ex.config.episodes,
+            eval_episodes=0,
+        )
+        overrides: dict[str, Any] = {}
+        if hidden_cap is not None:
+            for p in tune.search_space(base):
+                if p.name == "hidden_dim" and p.choices is not None:
+                    overrides["hidden_dim"] = {
+                        "choices": [c for c in p.choices if c <= hidden_cap] or [hidden_cap]
+                    }
+        space = tune.search_space(base, overrides)
+        k = batch if batch is not None else default_batch()
+        name = (f"{prefix}-" if prefix else "") + ex.name + suffix
+        out.append(Sweep(ex, base, space, name, k))
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# The cost, before spending it
+# ------------------------------------------------------------------------------------------
+
+
+def _dqn_cost(cfg: BaseConfig, hidden: int, batch: int) -> float:
+    """Relative cost of a DQN step at (hidden, batch): the update's products (batch rows
+    through the online and target networks, forward and backward) plus acting's, plus a
+    fixed overhead the size of the smallest shape's (latency: small shapes do not run
+    proportionally faster)."""
+    n = task_dims(cfg.env)
+    params = lambda h: n[0] * h + h * h + h * (n[1] + 1)  # noqa: E731
+    flops = lambda h, b: (3 * b + b) * params(h) / max(cfg.train_freq, 1) + params(h)  # noqa: E731
+    return flops(hidden, batch) + flops(64, 32)
+
+
+DIMS = {"CartPole-v1": (4, 2), "Acrobot-v1": (6, 3)}  # observation size, actions
+
+
+def task_dims(env: str) -> tuple[int, int]:
+    return DIMS.get(env, (8, 4))
+
+
+def _dqn_speedup(sw: Sweep) -> float:
+    """How much faster than the preset's shape a trial of the sweep runs, on average."""
+    b = sw.base
+    ref = _dqn_cost(b, b.hidden_dim, b.batch_size)
+    return ref / _mean_over_space(
+        sw,
+        lambda pt: _dqn_cost(
+            b, pt.get("hidden_dim", b.hidden_dim), pt.get("batch_size", b.batch_size)
+        ),
+    )
+
+
+def _mean_over_space(sweep: Sweep, fn: Callable[[dict], float]) -> float:
+    """``fn``'s mean over the space's categorical axes, uniformly (TPE's random start)."""
+    axes = [
+        p for p in sweep.space if p.choices is not None and p.name in ("hidden_dim", "batch_size")
+    ]
+    points = [{}]
+    for p in axes:
+        points = [{**pt, p.name: c} for pt in points for c in p.choices]
+    return float(np.mean([fn(pt) for pt in points]))
+
+
+PROBE_EPISODES = 1000  # a budget no probe reaches: its few chunks are all training
+
+
+def measure_rate(cfg: BaseConfig, chunks: int = 3) -> float:
+    """Environment steps per second of ``cfg``'s program on this machine (compilation
+    excluded): a few chunks of a run with a long budget."""
+    from rlsweep.experiment import train_together
+
+    calls = [0]
+
+    def stop() -> bool:
+        calls[0] += 1
+        return calls[0] >= chunks
+
+    probe = cfg.replace(episodes=PROBE_EPISODES, eval_episodes=0)
+    res = train_together(
+        [probe], evaluate=False, should_stop=stop, chunk_seconds=0.5, progress=False
+    )[0]
+    return float(res.summary["program"]["env_steps_per_s"] or math.nan)
+
+
+@dataclass
+class Cost:
+    label: str
+    trials: int
+    members: int  # per program
+    env_steps: float
+    steps_per_s: float
+
+    @property
+    def seconds(self) -> float:
+        return self.env_steps / self.steps_per_s
+
+
+def estimate(
+    sweeps: list[Sweep],
+    finals: list[Experiment],
+    trials: int,
+    cache: Path,
+    log: Callable[[str], None] = print,
+) -> list[Cost]:
+    """The study's cost, program shape by program shape: throughput measured here, once
+    per preset shape (cached in ``cache``), DQN's searched shapes scaled by their FLOPs
+    (``_dqn_cost``), and episodes of ``ASSUMED_LENGTH`` steps."""
+    rates: dict[str, float] = json.loads(cache.read_text()) if cache.is_file() else {}
+    measured = 0
+
+    def rate(cfg: BaseConfig) -> float:
+        nonlocal measured
+        key = f"{cfg.replace(episodes=PROBE_EPISODES).static_key()}|{cfg.seeds}"
+        if key not in rates:
+            rates[key] = measure_rate(cfg)
+            measured += 1
+        return rates[key]
+
+    t0 = time.perf_counter()
+    out = []
+    for sw in sweeps:
+        members = sw.base.seeds * sw.batch
+        r = rate(sw.base.replace(seeds=members))
+        steps_per_trial = sw.base.seeds * sw.base.episodes * ASSUMED_LENGTH.get(sw.base.env, 250)
+        if sw.base.algo == "dqn":
+            r *= _dqn_speedup(sw)
+        out.append(Cost(f"sweep {sw.name}", trials, members, trials * steps_per_trial, r))
+    for ex in finals:
+        c = ex.config
+        steps = c.seeds * c.episodes * ASSUMED_LENGTH.get(c.env, 250)
+        out.append(Cost(f"final {ex.name}", 1, c.seeds, steps, rate(c)))
+    if measured:
+        atomic_write(cache, json.dumps(rates, indent=1) + "\n")
+        log(f"measured {measured} program shape(s) in {time.perf_counter() - t0:.0f} s")
+    return out
+
+
+def format_estimate(costs: list[Cost]) -> str:
+    lines = [
+        "study cost estimate on this machine (throughput measured per program shape; "
+        f"episodes of ~{ASSUMED_LENGTH['CartPole-v1']} steps assumed, so expect a factor of 2 "
+        "either way):",
+        f"  {'':34} {'trials':>6} {'members':>7} {'env steps':>10} {'steps/s':>8} {'time':>8}",
+    ]
+    for c in costs:
+        lines.append(
+            f"  {c.label:34} {c.trials:>6} {c.members:>7} {c.env_steps / 1e6:>9.1f}M "
+            f"{c.steps_per_s:>8,.0f} {_clock(c.seconds):>8}"
+        )
+    total = sum(c.seconds for c in costs)
+    steps = sum(c.env_steps for c in costs)
+    lines.append(f"  {'total':34} {'':>6} {'':>7} {steps / 1e6:>9.1f}M {'':>8} {_clock(total):>8}")
+    return "\n".join(lines)
+
+
+def _clock(s: float) -> str:
+    if not math.isfinite(s):
+        return "?"
+    s = int(round(s))
+    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+# ------------------------------------------------------------------------------------------
+# Progress over the whole study
+# ------------------------------------------------------------------------------------------
+
+
+class StudyProgress:
+    """One bar for the whole study, in member-episodes (a pruned or diverged member's
+    remaining episodes count as done), with tqdm's time left from the study's own rate."""
+
+    def __init__(self, total: int, enabled: bool = True):
+        import sys
+
+        from tqdm.auto import tqdm
+
+        self.bar = tqdm(
+            total=total, desc="study", unit="ep", disable=not enabled, file=sys.stderr,
+            dynamic_ncols=True, smoothing=0.05,
+        )  # fmt: skip
+
+    def advance(self, n: int) -> None:
+        self.bar.update(min(n, self.bar.total - self.bar.n))
+
+    def program(self) -> Callable:
+        """A chunk callback for one program: adds what the program did since its last
+        chunk."""
+        last = [0]
+
+        def on_chunk(info) -> None:
+            n_ep = info.returns.shape[1]
+            stopped = info.diverged & (info.episodes_done < n_ep)
+            done = int(np.where(stopped, n_ep, info.episodes_done).sum())
+            self.advance(done - last[0])
+            last[0] = done
+
+        return on_chunk
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+# ------------------------------------------------------------------------------------------
+# The study
+# ------------------------------------------------------------------------------------------
+
+
+def _open(sw: Sweep, storage: str, sampler_seed: int):
+    """The sweep's Optuna study; refuses one made for another base configuration (the
+    same name in a storage shared with another study)."""
+    import optuna
+
+    from rlsweep import tune
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = tune.open_study(storage, sw.name, sampler_seed, sw.batch)
+    held = study.user_attrs.get("base_config")
+    if held is not None and held != sw.base.to_dict():
+        diff = sorted(
+            k for k in set(held) | set(sw.base.to_dict()) if held.get(k) != sw.base.to_dict().get(k)
+        )
+        raise ConfigError(
+            f"study {sw.name!r} in {mask(storage)} was made for another base configuration "
+            f"(differs in {', '.join(diff)}); use another --out or --storage"
+        )
+    return study
+
+
+def finished_trials(study) -> int:
+    from rlsweep import tune
+
+    return tune._counts(study)[0]
+
+
+def run_sweeps(
+    sweeps: list[Sweep],
+    *,
+    trials: int,
+    storage: str,
+    pruner: str = "none",
+    sampler_seed: int = 0,
+    checkpoint_dir: Path | None = None,
+    checkpoint_every: float = 60.0,
+    fresh: bool = False,
+    should_stop: Callable[[], bool] | None = None,
+    log: Callable[[str], None] = print,
+    progress: StudyProgress | None = None,
+) -> bool:
+    """Run every sweep until each holds ``trials`` finished trials; True when they all do.
+    A worker takes trials of the first sweep that still has some to hand out, so several
+    workers on one storage spread over the sweeps, and waits only when every missing
+    trial is running elsewhere."""
+    from rlsweep import tune
+
+    studies = [_open(sw, storage, sampler_seed) for sw in sweeps]
+    waiting = False
+    while True:
+        if should_stop is not None and should_stop():
+            return False
+        missing = [finished_trials(st) < trials for st in studies]
+        if not any(missing):
+            return True
+        before = sum(finished_trials(st) for st in studies)
+        for sw, need in zip(sweeps, missing):
+            if not need:
+                continue
+            tune.run_study(
+                sw.base,
+                trials=trials,
+                batch=sw.batch,
+                storage=storage,
+                study_name=sw.name,
+                space=sw.space,
+                sampler_seed=sampler_seed,
+                should_stop=should_stop,
+                log=lambda m, n=sw.name: log(f"[{n}] {m}"),
+                checkpoint_dir=checkpoint_dir / sw.name if checkpoint_dir else None,
+                checkpoint_every=checkpoint_every,
+                fresh=fresh,
+                pruner=pruner,
+                wait=False,
+                on_program=progress.program if progress is not None else None,
+            )
+            if should_stop is not None and should_stop():
+                return False
+        if sum(finished_trials(st) for st in studies) == before:
+            if not waiting:
+                log("waiting for trials running in other workers")
+            waiting = True
+            time.sleep(1.0)
+        else:
+            waiting = False
+
+
+def tuned_experiments(sweeps: list[Sweep], storage: str, sampler_seed: int = 0) -> list[Experiment]:
+    """Each sweep's best configuration on the experiment's final budget and seeds."""
+    out = []
+    for sw in sweeps:
+        study = _open(sw, storage, sampler_seed)
+        try:
+            best = study.best_trial
+        except ValueError:
+            raise ConfigError(f"sweep {sw.name!r} has no complete trial") from None
+        out.append(Experiment(sw.tuned_name, sw.experiment.config.replace(**best.params)))
+    return out
+
+
+def sweep_summaries(sweeps: list[Sweep], storage: str, fig_dir: Path) -> list[dict[str, Any]]:
+    """Figures 5-12 and the best trial of each sweep: a PNG, an interactive plotly figure
+    (Optuna's ``plot_parallel_coordinate``; the page loads plotly.js from its own folder),
+    and the seed's values beside the pick."""
+    from optuna.trial import TrialState
+
+    from rlsweep.analysis.plots import parallel_coordinates_figure, plot_parallel_coordinates
+
+    out = []
+    for k, sw in enumerate(sweeps):
+        study = _open(sw, storage, 0)
+        states = [t.state for t in study.get_trials(deepcopy=False)]
+        complete = states.count(TrialState.COMPLETE)
+        slug = "sweep-" + "".join(c if c.isalnum() or c in "-_" else "_" for c in sw.name)
+        png = plot_parallel_coordinates(
+            study, fig_dir / f"{slug}.png", sw.space,
+            title=f"Figure {5 + k}: {sw.experiment.config.label}, {complete} trials",
+        )  # fmt: skip
+        fig = parallel_coordinates_figure(study, sw.space)
+        best = study.best_trial
+        seed_values = {p.name: getattr(sw.experiment.config, p.name) for p in sw.space}
+        out.append(
+            {
+                "figure": 5 + k,
+                "study": sw.name,
+                "experiment": sw.experiment.name,
+                "label": sw.experiment.config.label,
+                "file": f"figures/{png.name}",
+                "plotly": fig.to_json(),
+                "div": f"pc-{k}",
+                "trials": complete,
+                "pruned": states.count(TrialState.PRUNED),
+                "best_value": study.best_value,
+                "best_trial": best.number,
+                "best_params": best.params,
+                "seed_params": seed_values,
+                "tuning": f"{sw.base.seeds} tuning seeds x {sw.base.episodes} episodes",
+            }
+        )
+    return out
+
+
+def picks_compared(pairs: list[tuple[str, Any, Any]]) -> list[dict[str, Any]]:
+    """Each pick against its preset (``compare_pair``: the permutation test and the
+    interval of the difference), on regret and on final performance."""
+    from rlsweep.analysis import compare
+
+    rows = []
+    for name, tuned, preset in pairs:
+        a, b = compare.run_metrics(tuned, f"{name}-tuned"), compare.run_metrics(preset, name)
+        for metric in ("regret", "final"):
+            t = compare.compare_pair(a, b, metric)
+            rows.append(
+                {
+                    "experiment": name,
+                    "metric": t.metric,
+                    "test": t.test,
+                    "n": list(t.n),
+                    "estimate": t.estimate,
+                    "ci": t.ci,
+                    "p": t.p,
+                    "reading": compare.reading(t, "the pick", "the seed's", metric),
+                    "verdict": t.note
+                    if t.note.startswith("too few")
+                    else "better"
+                    if t.direction > 0
+                    else "worse"
+                    if t.direction < 0
+                    else "no difference detected",
+                }
+            )
+    return rows
+
+
+def _finals_to_train(out, sweeps, experiments, storage, done, trials) -> list[Experiment]:
+    """The final runs not yet on disk: the presets, and the picks (a sweep not finished
+    yet stands in with its preset's configuration, the shape the estimate needs)."""
+    from rlsweep.experiment import default_run_name, is_finished_run
+
+    todo = []
+    for sw, ex, d in zip(sweeps, experiments, done):
+        pick = Experiment(sw.tuned_name, ex.config)
+        if d >= trials:
+            pick = tuned_experiments([sw], storage)[0]
+        for e in (ex, pick):
+            if not is_finished_run(Path(out) / "runs" / default_run_name(e.config)):
+                todo.append(e)
+    return todo
+
+
+def run(
+    out: str | Path,
+    experiments: list[Experiment],
+    *,
+    trials: int,
+    tune_seeds: int,
+    tune_episodes: int | None = None,
+    hidden_cap: int | None = None,
+    batch: int | None = None,
+    pruner: str = "none",
+    storage: str | None = None,
+    sampler_seed: int = 0,
+    sweeps_only: bool = False,
+    estimate_cost: bool = True,
+    band: str = "std",
+    progress: bool = True,
+    should_stop: Callable[[], bool] | None = None,
+    log: Callable[[str], None] = print,
+    checkpoint_every: float = 60.0,
+    fresh: bool = False,
+    note: str = "",
+    suffix: str = "",
+    prefix: str | None = None,
+) -> Path | None:
+    """The whole study (module docstring) in ``out``; returns the report's path, ``out``
+    itself after the sweeps with ``sweeps_only``, or None if stopped first (rerun to
+    resume: finished trials and runs are reused)."""
+    from rlsweep.analysis.report import train_experiments, write_report
+
+    if trials < 1 or tune_seeds < 1 or (batch is not None and batch < 1):
+        raise ConfigError("--trials, --tune-seeds and --batch must be >= 1")
+    if tune_episodes is not None and tune_episodes < 1:
+        raise ConfigError(f"--tune-episodes {tune_episodes} is out of range; must be >= 1")
+    out = Path(out)
+    (out / "sweeps").mkdir(parents=True, exist_ok=True)
+    storage = storage or f"sqlite:///{(out / 'sweeps' / 'study.db').resolve()}"
+    sweeps = sweeps_for(
+        experiments, tune_seeds=tune_seeds, tune_episodes=tune_episodes,
+        hidden_cap=hidden_cap, batch=batch, suffix=suffix, prefix=prefix,
+    )  # fmt: skip
+    for sw in sweeps:
+        _open(sw, storage, sampler_seed)  # a study of another configuration: refused now
+    done = [min(finished_trials(_open(sw, storage, sampler_seed)), trials) for sw in sweeps]
+    finals = (
+        [] if sweeps_only else _finals_to_train(out, sweeps, experiments, storage, done, trials)
+    )
+    if estimate_cost and (finals or min(done) < trials):
+        todo = [(sw, trials - d) for sw, d in zip(sweeps, done) if d < trials]
+        costs = estimate([sw for sw, _ in todo], finals, 1, out / "throughput.json", log)
+        for c, (_, n) in zip(costs, todo):
+            c.trials, c.env_steps = n, c.env_steps * n
+        log(format_estimate(costs))
+    total = sum((trials - d) * sw.base.seeds * sw.base.episodes for sw, d in zip(sweeps, done))
+    total += sum(ex.config.seeds * ex.config.episodes for ex in finals)
+    bar = StudyProgress(total, enabled=progress and total > 0)
+    if progress and total > 0:  # lines above the bar, not through it
+        log = bar.bar.write
+    try:
+        finished = run_sweeps(
+            sweeps, trials=trials, storage=storage, pruner=pruner, sampler_seed=sampler_seed,
+            checkpoint_dir=out / "sweeps" / "checkpoints", checkpoint_every=checkpoint_every,
+            fresh=fresh, should_stop=should_stop, log=log, progress=bar,
+        )  # fmt: skip
+        if not finished:
+            return None
+        if sweeps_only:
+            log(f"sweeps complete: {trials} trials each in {mask(storage)}")
+            return out
+        tuned = tuned_experiments(sweeps, storage, sampler_seed)
+        grid = experiments + tuned
+        trained = train_experiments(
+            out, grid, progress=False, should_stop=should_stop, log=log,
+            checkpoint_every=checkpoint_every, fresh=fresh, on_program=bar.program,
+        )  # fmt: skip
+    finally:
+        bar.close()
+    if trained is None:
+        return None
+    runs, meta = trained
+    meta["note"] = note
+    summaries = sweep_summaries(sweeps, storage, out / "figures")
+    picks = picks_compared(
+        [(ex.name, runs[f"{ex.name}-tuned"], runs[ex.name]) for ex in experiments]
+    )
+    info = {
+        "sweeps": summaries,
+        "picks": picks,
+        "trials": trials,
+        "pruner": pruner,
+        "storage": mask(storage),
+        "note": f"{trials} trials per sweep, pruner {pruner}, TPE seeded with {sampler_seed}.",
+    }
+    return write_report(out, grid, runs, band=band, meta=meta, study=info)

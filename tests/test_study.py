@@ -1,0 +1,197 @@
+"""``rlsweep study``: the sweeps, the picks, the finals and one report, resumed; the cost
+estimate's arithmetic; two workers sharing the sweeps through PostgreSQL."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import uuid
+
+import numpy as np
+import optuna
+import pytest
+from optuna.trial import TrialState
+
+from rlsweep import study
+from rlsweep.analysis import compare
+from rlsweep.analysis.report import report_experiments
+from rlsweep.cli import main
+from rlsweep.experiment import load_run
+
+ONLY = ["cartpole-reinforce", "cartpole-reinforce-td0"]
+ARGS = [
+    "--quick", "--only", *ONLY, "--trials", "3", "--tune-seeds", "2", "--tune-episodes", "8",
+    "--episodes", "10", "--seeds", "3", "--no-estimate", "--quiet",
+]  # fmt: skip
+
+
+def _studies(out):
+    storage = f"sqlite:///{out / 'sweeps' / 'study.db'}"
+    return {
+        n: optuna.load_study(study_name=n, storage=storage)
+        for n in optuna.get_all_study_names(storage)
+    }
+
+
+@pytest.mark.xdist_group("study")
+def test_study_sweeps_picks_finals_and_report_then_resumes(tmp_path, capsys):
+    out = tmp_path / "study"
+    assert main(["study", *ARGS, "--pruner", "median", "--out", str(out)]) == 0
+    studies = _studies(out)
+    assert sorted(studies) == [f"{n}-quick" for n in ONLY]
+    data = json.loads((out / "report.json").read_text())
+    presets = {ex.name: ex.config for ex in report_experiments(quick=True, episodes=10, seeds=3)}
+    for name in ONLY:
+        st = studies[f"{name}-quick"]
+        finished = [
+            t for t in st.trials
+            if t.state in (TrialState.COMPLETE, TrialState.PRUNED) and not t.user_attrs.get("surplus")
+        ]  # fmt: skip
+        assert len(finished) == 3
+        for t in finished:  # tuning seeds, tuning budget; the quick cap on widths
+            if t.state == TrialState.COMPLETE:
+                assert t.user_attrs["seeds"] == [10_000, 10_001]
+            assert t.params.get("hidden_dim", 64) <= 64
+        # the pick: the sweep's best trial on the preset, at the report's seeds and budget
+        pick = load_run(out / "runs" / _run_name(presets[name], st))
+        assert pick.seeds == [0, 1, 2] and pick.config.episodes == 10
+        for k, v in st.best_trial.params.items():
+            assert getattr(pick.config, k) == v
+        preset = load_run(out / "runs" / _run_name(presets[name], None))
+        # the comparison on the page is compare_pair's, recomputed here
+        rows = [r for r in data["study"]["picks"] if r["experiment"] == name]
+        assert [r["metric"] for r in rows] == [
+            compare.METRICS[m].title for m in ("regret", "final")
+        ]
+        t = compare.compare_pair(compare.run_metrics(pick), compare.run_metrics(preset), "regret")
+        assert rows[0]["estimate"] == pytest.approx(t.estimate)
+        assert rows[0]["p"] == pytest.approx(t.p)
+        sw = next(s for s in data["study"]["sweeps"] if s["experiment"] == name)
+        assert sw["best_params"] == st.best_trial.params and sw["trials"] == sum(
+            t.state == TrialState.COMPLETE for t in st.trials
+        )
+        assert sw["best_value"] == pytest.approx(st.best_value)
+        assert (out / sw["file"]).is_file()
+    assert [s["figure"] for s in data["study"]["sweeps"]] == [5, 6]
+    assert (out / "figures" / "plotly.min.js").stat().st_size > 1_000_000
+    html = (out / "index.html").read_text()
+    assert html.count("class='plotly-pc'") == 2 and "checked with the study's picks" in html
+    assert len(data["study"]["claims"]) == len(data["claims"])
+    # a rerun resumes: no new trial, every run reused
+    capsys.readouterr()
+    counts = {n: len(s.trials) for n, s in _studies(out).items()}
+    assert main(["study", *ARGS, "--pruner", "median", "--out", str(out)]) == 0
+    assert "reusing 4 finished run(s)" in capsys.readouterr().out
+    assert {n: len(s.trials) for n, s in _studies(out).items()} == counts
+    # another base configuration under the same study name: refused, nothing changed
+    before = (out / "report.json").read_bytes()
+    assert main(["study", *[a if a != "8" else "9" for a in ARGS], "--out", str(out)]) == 2
+    assert (
+        "was made for another base configuration (differs in episodes)" in capsys.readouterr().err
+    )
+    assert (out / "report.json").read_bytes() == before
+
+
+def _run_name(preset, st):
+    from rlsweep.experiment import default_run_name
+
+    cfg = preset if st is None else preset.replace(**st.best_trial.params)
+    return default_run_name(cfg)
+
+
+def test_estimate_is_throughput_times_budget(tmp_path):
+    """The cost table's arithmetic, with the throughput cache filled in (no probe): env
+    steps = trials x seeds x episodes x the assumed episode length, time = steps / rate,
+    DQN's rate scaled from the preset's shape by the mean FLOPs of the searched shapes."""
+    exps = [
+        ex for ex in report_experiments() if ex.name in ("cartpole-dqn-mean", "acrobot-reinforce")
+    ]
+    sweeps = study.sweeps_for(exps, tune_seeds=3, tune_episodes=None)
+    cache = tmp_path / "throughput.json"
+    key = lambda c: f"{c.replace(episodes=study.PROBE_EPISODES).static_key()}|{c.seeds}"  # noqa: E731
+    rates = {key(sw.base.replace(seeds=sw.base.seeds * sw.batch)): 1000.0 for sw in sweeps}
+    rates.update({key(ex.config): 2000.0 for ex in exps})
+    cache.write_text(json.dumps(rates))
+    costs = study.estimate(sweeps, exps, 16, cache, log=lambda s: pytest.fail(s))
+    dqn, reinforce, f1, f2 = costs
+    assert dqn.env_steps == 16 * 3 * 500 * study.ASSUMED_LENGTH["CartPole-v1"]
+    assert reinforce.steps_per_s == 1000.0 and reinforce.members == 3 * study.default_batch()
+    shapes = [(h, b) for h in (64, 128, 256, 512) for b in (32, 64, 128)]
+    base = sweeps[0].base
+    ratio = study._dqn_cost(base, base.hidden_dim, base.batch_size) / np.mean(
+        [study._dqn_cost(base, h, b) for h, b in shapes]
+    )
+    assert dqn.steps_per_s == pytest.approx(1000.0 * ratio)
+    assert f1.seconds == pytest.approx(5 * 500 * 250 / 2000.0)
+    text = study.format_estimate(costs)
+    assert re.search(r"total\s+\S+M", text) and "sweep cartpole-dqn-mean" in text
+
+
+def test_a_probe_measures_and_is_cached(tmp_path):
+    exps = [ex for ex in report_experiments(quick=True) if ex.name == "cartpole-reinforce"]
+    cache = tmp_path / "t.json"
+    lines = []
+    (cost,) = study.estimate([], exps, 1, cache, log=lines.append)
+    assert 100 < cost.steps_per_s < 1e7 and len(lines) == 1
+    again = study.estimate([], exps, 1, cache, log=lambda s: pytest.fail(s))  # no probe
+    assert again[0].steps_per_s == cost.steps_per_s
+
+
+def _postgres_ok():
+    url = os.environ.get("RLSWEEP_TEST_POSTGRES")
+    if not url:
+        return None
+    try:
+        import sqlalchemy
+
+        sqlalchemy.create_engine(url).connect().close()
+    except Exception:
+        return None
+    return url
+
+
+@pytest.mark.skipif(
+    _postgres_ok() is None, reason="set RLSWEEP_TEST_POSTGRES to a reachable server"
+)
+def test_two_workers_share_the_study_through_postgres(tmp_path):
+    """Two `study --sweeps-only` workers on one PostgreSQL storage: each sweep ends with
+    exactly its trials, both workers ran some; a third process trains the finals."""
+    url = _postgres_ok()
+    prefix = f"s{uuid.uuid4().hex[:6]}"
+    args = [a for a in ARGS if a != "--quiet"]
+    env = {**os.environ, "RLSWEEP_STORAGE": url}
+    cmd = [
+        sys.executable, "-c", "import sys; from rlsweep.cli import main; sys.exit(main())",
+        "study", *args, "--trials", "4", "--batch", "2", "--study-prefix", prefix,
+    ]  # fmt: skip
+    procs = [
+        subprocess.Popen(
+            [*cmd, "--sweeps-only", "--out", str(tmp_path / f"w{k}"), "--sampler-seed", "0"],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )  # fmt: skip
+        for k in range(2)
+    ]
+    outs = [p.communicate(timeout=600)[0] for p in procs]
+    assert all(p.returncode == 0 for p in procs), outs
+    workers = set()
+    for name in ONLY:
+        st = optuna.load_study(study_name=f"{prefix}-{name}-quick", storage=url)
+        finished = [t for t in st.trials if t.state == TrialState.COMPLETE]
+        assert len(finished) == 4, [(t.number, t.state) for t in st.trials]
+        workers |= {t.user_attrs["worker"] for t in finished}
+    assert len(workers) == 2, outs
+    p = subprocess.run(
+        [*cmd, "--out", str(tmp_path / "main")], env=env,
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "main" / "index.html").is_file()
+    for name in ONLY:
+        st = optuna.load_study(study_name=f"{prefix}-{name}-quick", storage=url)
+        assert sum(t.state == TrialState.COMPLETE for t in st.trials) == 4
