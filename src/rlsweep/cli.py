@@ -293,7 +293,7 @@ def _tune(args, tune, cfg, name, out, storage, space, stop, wandb) -> int:
         parallel_coordinates_html(study, out / "parallel_coordinates.html", space),
     ]
     print(f"parallel coordinates: {figures[0]} and {figures[1]} (interactive, offline)")
-    return 130 if stop() and len(complete) < args.trials else 0
+    return 130 if stop() and len(complete) + pruned < args.trials else 0
 
 
 def cmd_tune_plot(args: argparse.Namespace) -> int:

@@ -37,6 +37,8 @@ from rlsweep.storage import atomic_write
 
 QUICK_STUDY = dict(trials=4, tune_seeds=2, tune_episodes=50)
 FULL_STUDY = dict(trials=16, tune_seeds=3)
+
+
 # Trials trained at once when --batch is not given. On a CPU, 1 for every algorithm: the
 # measurements (README, "Tuning throughput") found batches slower per trial there (a DQN
 # trial's seeds already use both cores; a batch of REINFORCE trials waits, round by round,
