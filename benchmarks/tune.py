@@ -71,6 +71,7 @@ def main() -> None:
             n = sum(s in (TrialState.COMPLETE, TrialState.PRUNED) for s in states)
             pruned = states.count(TrialState.PRUNED)
             rows.append((pruner, batch, n, pruned, dt, n / dt * 3600, study.best_value))
+            print(f"  done: pruner {pruner}, batch {batch}: {dt:.1f} s", flush=True)
     base_rate = rows[0][5]
     print(
         f"{'pruner':>8}{'batch':>6}{'trials':>8}{'pruned':>8}{'wall s':>9}{'trials/hour':>13}"

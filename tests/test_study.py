@@ -75,7 +75,7 @@ def test_study_sweeps_picks_finals_and_report_then_resumes(tmp_path, capsys):
         )
         assert sw["best_value"] == pytest.approx(st.best_value)
         assert (out / sw["file"]).is_file()
-    assert [s["figure"] for s in data["study"]["sweeps"]] == [5, 6]
+    assert [s["figure"] for s in data["study"]["sweeps"]] == [9, 10]  # the seed's numbers
     assert (out / "figures" / "plotly.min.js").stat().st_size > 1_000_000
     html = (out / "index.html").read_text()
     assert html.count("class='plotly-pc'") == 2 and "checked with the study's picks" in html
@@ -195,3 +195,20 @@ def test_two_workers_share_the_study_through_postgres(tmp_path):
     for name in ONLY:
         st = optuna.load_study(study_name=f"{prefix}-{name}-quick", storage=url)
         assert sum(t.state == TrialState.COMPLETE for t in st.trials) == 4
+
+
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        (["--trials", "0"], "--trials, --tune-seeds and --batch must be >= 1"),
+        (["--tune-episodes", "-3"], "--tune-episodes -3 is out of range"),
+        (["--only", "nope"], "--only: 'nope' is not in the grid"),
+        (["--envs", "Pong-v5"], "--envs: 'Pong-v5' is not in the report's grid"),
+    ],
+)
+def test_bad_study_input_is_one_line_and_writes_nothing(tmp_path, capsys, bad, message):
+    out = tmp_path / "s"
+    assert main(["study", "--quick", "--no-estimate", "--out", str(out), *bad]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not out.exists()

@@ -399,6 +399,10 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _given(value, default):
+    return default if value is None else value
+
+
 def cmd_study(args: argparse.Namespace) -> int:
     stop = _StopFlag()  # first: a signal during the imports below stops at chunk one
     stop.install()
@@ -433,9 +437,9 @@ def cmd_study(args: argparse.Namespace) -> int:
         page = study.run(
             out,
             experiments,
-            trials=args.trials or defaults["trials"],
-            tune_seeds=args.tune_seeds or defaults["tune_seeds"],
-            tune_episodes=args.tune_episodes or defaults.get("tune_episodes"),
+            trials=_given(args.trials, defaults["trials"]),
+            tune_seeds=_given(args.tune_seeds, defaults["tune_seeds"]),
+            tune_episodes=_given(args.tune_episodes, defaults.get("tune_episodes")),
             hidden_cap=QUICK["hidden_cap"] if args.quick else None,
             batch=args.batch,
             pruner=args.pruner,

@@ -8,8 +8,8 @@
    one).
 2. **Picks.** Each sweep's best trial, applied to the experiment's preset.
 3. **Finals.** The presets and the picks, trained on the report's seeds, and one HTML
-   report: figures 1-4 for both, figures 5-12 (the sweeps' parallel coordinates, as PNG
-   and as Optuna's interactive plotly figure), the picks beside the seed's, each pick
+   report: figures 1-4 for both, figures 5-12 (the sweeps' parallel coordinates, numbered
+   as in the seed report, as PNG and as Optuna's interactive plotly figure), the picks beside the seed's, each pick
    compared with its preset, and the seed's conclusions checked for both.
 
 Every piece is an ordinary one: the studies open with ``rlsweep tune-plot`` or
@@ -395,6 +395,19 @@ def tuned_experiments(sweeps: list[Sweep], storage: str, sampler_seed: int = 0) 
     return out
 
 
+# The seed report's figure of each sweep
+SWEEP_FIGURES = {
+    "cartpole-dqn-mean": 5,
+    "cartpole-dqn-max": 6,
+    "acrobot-dqn-mean": 7,
+    "acrobot-dqn-max": 8,
+    "cartpole-reinforce": 9,
+    "cartpole-reinforce-td0": 10,
+    "acrobot-reinforce": 11,
+    "acrobot-reinforce-td0": 12,
+}
+
+
 def sweep_summaries(sweeps: list[Sweep], storage: str, fig_dir: Path) -> list[dict[str, Any]]:
     """Figures 5-12 and the best trial of each sweep: a PNG, an interactive plotly figure
     (Optuna's ``plot_parallel_coordinate``; the page loads plotly.js from its own folder),
@@ -404,21 +417,23 @@ def sweep_summaries(sweeps: list[Sweep], storage: str, fig_dir: Path) -> list[di
     from rlsweep.analysis.plots import parallel_coordinates_figure, plot_parallel_coordinates
 
     out = []
-    for k, sw in enumerate(sweeps):
+    order = sorted(sweeps, key=lambda sw: SWEEP_FIGURES.get(sw.experiment.name, 99))
+    for k, sw in enumerate(order):
+        number = SWEEP_FIGURES.get(sw.experiment.name, 5 + k)
         study = _open(sw, storage, 0)
         states = [t.state for t in study.get_trials(deepcopy=False)]
         complete = states.count(TrialState.COMPLETE)
         slug = "sweep-" + "".join(c if c.isalnum() or c in "-_" else "_" for c in sw.name)
         png = plot_parallel_coordinates(
             study, fig_dir / f"{slug}.png", sw.space,
-            title=f"Figure {5 + k}: {sw.experiment.config.label}, {complete} trials",
+            title=f"Figure {number}: {sw.experiment.config.label}, {complete} trials",
         )  # fmt: skip
         fig = parallel_coordinates_figure(study, sw.space)
         best = study.best_trial
         seed_values = {p.name: getattr(sw.experiment.config, p.name) for p in sw.space}
         out.append(
             {
-                "figure": 5 + k,
+                "figure": number,
                 "study": sw.name,
                 "experiment": sw.experiment.name,
                 "label": sw.experiment.config.label,
