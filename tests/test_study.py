@@ -118,7 +118,7 @@ def test_estimate_is_throughput_times_budget(tmp_path):
     costs = study.estimate(sweeps, exps, 16, cache, log=lambda s: pytest.fail(s))
     dqn, reinforce, f1, f2 = costs
     assert dqn.env_steps == 16 * 3 * 500 * study.ASSUMED_LENGTH["CartPole-v1"]
-    assert reinforce.steps_per_s == 1000.0 and reinforce.members == 3 * study.default_batch()
+    assert reinforce.steps_per_s == 1000.0 and reinforce.members == 3 * study.default_batch("reinforce")
     shapes = [(h, b) for h in (64, 128, 256, 512) for b in (32, 64, 128)]
     base = sweeps[0].base
     ratio = study._dqn_cost(base, base.hidden_dim, base.batch_size) / np.mean(

@@ -244,6 +244,10 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
 
 def _tune(args, tune, cfg, name, out, storage, space, stop, wandb) -> int:
+    if args.batch is None:
+        from rlsweep.study import default_batch
+
+        args.batch = default_batch(cfg.algo)
     study = tune.run_study(
         cfg,
         trials=args.trials,
@@ -353,15 +357,26 @@ def cmd_presets(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_budget(args: argparse.Namespace) -> None:
+    for name in ("episodes", "seeds"):
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            raise ConfigError(f"--{name} {v} is out of range; must be >= 1")
+
+
+def _quick_note(quick: dict) -> str:
+    return (
+        f"quick: {quick['episodes']} episodes, {quick['seeds']} seeds, networks capped at "
+        f"{quick['hidden_cap']} units"
+    )
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     stop = _StopFlag()  # first: a signal during the imports below stops at chunk one
     stop.install()
     from rlsweep.analysis.report import QUICK, report_experiments, run_report
 
-    for name in ("episodes", "seeds"):
-        v = getattr(args, name)
-        if v is not None and v < 1:
-            raise ConfigError(f"--{name} {v} is out of range; must be >= 1")
+    _check_budget(args)
     for d in args.with_sweeps or []:
         if not (Path(d) / "study.db").is_file():
             raise ConfigError(f"--with-sweeps: {d!r} is not a tune folder (no study.db)")
@@ -370,12 +385,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     )
     wandb = _wandb_settings(args)
     out = Path(args.out or ("reports/quick" if args.quick else "reports/seed"))
-    note = (
-        f"quick: {QUICK['episodes']} episodes, {QUICK['seeds']} seeds, networks capped at "
-        f"{QUICK['hidden_cap']} units"
-        if args.quick
-        else ""
-    )
+    note = _quick_note(QUICK) if args.quick else ""
     page = run_report(
         out,
         experiments,
@@ -409,10 +419,7 @@ def cmd_study(args: argparse.Namespace) -> int:
     from rlsweep import study, tune
     from rlsweep.analysis.report import QUICK, report_experiments
 
-    for name in ("episodes", "seeds"):
-        v = getattr(args, name)
-        if v is not None and v < 1:
-            raise ConfigError(f"--{name} {v} is out of range; must be >= 1")
+    _check_budget(args)
     defaults = study.QUICK_STUDY if args.quick else study.FULL_STUDY
     experiments = report_experiments(
         args.envs, args.episodes, args.seeds, args.quick, None, args.precision
@@ -427,12 +434,7 @@ def cmd_study(args: argparse.Namespace) -> int:
         experiments = [ex for ex in experiments if ex.name in args.only]
     out = Path(args.out or ("reports/study-quick" if args.quick else "reports/study"))
     storage = resolve_storage(args.storage, args.storage_file, warn=_warn)
-    note = (
-        f"quick: {QUICK['episodes']} episodes, {QUICK['seeds']} seeds, networks capped at "
-        f"{QUICK['hidden_cap']} units"
-        if args.quick
-        else ""
-    )
+    note = _quick_note(QUICK) if args.quick else ""
     with tune.storage_errors(storage or "sqlite"):
         page = study.run(
             out,
@@ -620,7 +622,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="complete trials the study should hold (default 32); workers stop when it does",
     )
     tn.add_argument(
-        "--batch", type=int, default=1, help="trials asked and trained at once (default 1)"
+        "--batch",
+        type=int,
+        help="trials asked and trained at once (default on a CPU: dqn 4, others 1, as "
+        "measured by benchmarks/tune.py; 16 on an accelerator)",
     )
     tn.add_argument(
         "--storage",
@@ -753,8 +758,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument(
         "--batch",
         type=int,
-        help="trials asked and trained at once (default 1 on a CPU, where batches measured "
-        "slower per trial; 16 on an accelerator)",
+        help="trials asked and trained at once (default on a CPU: dqn 4, others 1, as "
+        "measured by benchmarks/tune.py; 16 on an accelerator)",
     )
     _add_pruner_option(st)
     st.add_argument("--sampler-seed", type=int, default=0, help="TPE sampler seed")

@@ -39,15 +39,19 @@ QUICK_STUDY = dict(trials=4, tune_seeds=2, tune_episodes=50)
 FULL_STUDY = dict(trials=16, tune_seeds=3)
 
 
-# Trials trained at once when --batch is not given. On a CPU, 1 for every algorithm: the
-# measurements (README, "Tuning throughput") found batches slower per trial there (a DQN
-# trial's seeds already use both cores; a batch of REINFORCE trials waits, round by round,
-# for its longest episode). On an accelerator, where a program of 16 trials' members costs
-# about what one does, 16 (unmeasured until a GPU is lent: benchmarks/gpu.sh).
-def default_batch() -> int:
+# Trials trained at once when --batch is not given (tune and study), from
+# benchmarks/tune.py on a 2-core CPU (README, "Tuning throughput"): DQN batch 4 ran 1.24x
+# the trials per hour of batch 1 (trials of one shape share a program and its
+# compilation), REINFORCE batches ran 0.82-0.84x (a batch's episode-synchronous rounds
+# wait for its longest episode). On an accelerator, where a program of 16 trials' members
+# costs about what one does, 16 (unmeasured until a GPU is lent: benchmarks/gpu_tune.sh).
+CPU_BATCH = {"dqn": 4}
+
+
+def default_batch(algo: str) -> int:
     import jax
 
-    return 1 if jax.default_backend() == "cpu" else 16
+    return CPU_BATCH.get(algo, 1) if jax.default_backend() == "cpu" else 16
 
 
 # Mean episode length assumed by the estimate (a learning agent's episodes lengthen on
@@ -99,7 +103,7 @@ def sweeps_for(
                         "choices": [c for c in p.choices if c <= hidden_cap] or [hidden_cap]
                     }
         space = tune.search_space(base, overrides)
-        k = batch if batch is not None else default_batch()
+        k = batch if batch is not None else default_batch(base.algo)
         name = (f"{prefix}-" if prefix else "") + ex.name + suffix
         out.append(Sweep(ex, base, space, name, k))
     return out
