@@ -112,20 +112,27 @@ def test_estimate_is_throughput_times_budget(tmp_path):
     sweeps = study.sweeps_for(exps, tune_seeds=3, tune_episodes=None)
     cache = tmp_path / "throughput.json"
     key = lambda c: f"{c.replace(episodes=study.PROBE_EPISODES).static_key()}|{c.seeds}"  # noqa: E731
-    rates = {key(sw.base.replace(seeds=sw.base.seeds * sw.batch)): 1000.0 for sw in sweeps}
+    # (steps/s, compile s) per shape; a bare number (an older cache) has no compile time
+    rates = {key(sw.base.replace(seeds=sw.base.seeds * sw.batch)): [1000.0, 7.0] for sw in sweeps}
     rates.update({key(ex.config): 2000.0 for ex in exps})
     cache.write_text(json.dumps(rates))
     costs = study.estimate(sweeps, exps, 16, cache, log=lambda s: pytest.fail(s))
     dqn, reinforce, f1, f2 = costs
     assert dqn.env_steps == 16 * 3 * 500 * study.ASSUMED_LENGTH["CartPole-v1"]
-    assert reinforce.steps_per_s == 1000.0 and reinforce.members == 3 * study.default_batch("reinforce")
+    assert reinforce.steps_per_s == 1000.0 and reinforce.members == 3 * study.default_batch(
+        "reinforce"
+    )
     shapes = [(h, b) for h in (64, 128, 256, 512) for b in (32, 64, 128)]
     base = sweeps[0].base
     ratio = study._dqn_cost(base, base.hidden_dim, base.batch_size) / np.mean(
         [study._dqn_cost(base, h, b) for h, b in shapes]
     )
     assert dqn.steps_per_s == pytest.approx(1000.0 * ratio)
-    assert f1.seconds == pytest.approx(5 * 500 * 250 / 2000.0)
+    assert f1.seconds == pytest.approx(5 * 500 * 250 / 2000.0)  # no compile time cached
+    # compilations: one per program shape the trials can reach, at most one per trial
+    assert dqn.shapes == 12 and reinforce.shapes == 4  # hidden_dim x batch_size; hidden_dim
+    assert dqn.seconds == pytest.approx(dqn.env_steps / dqn.steps_per_s + 12 * 7.0)
+    assert reinforce.seconds == pytest.approx(reinforce.env_steps / 1000.0 + 4 * 7.0)
     text = study.format_estimate(costs)
     assert re.search(r"total\s+\S+M", text) and "sweep cartpole-dqn-mean" in text
 
@@ -135,7 +142,7 @@ def test_a_probe_measures_and_is_cached(tmp_path):
     cache = tmp_path / "t.json"
     lines = []
     (cost,) = study.estimate([], exps, 1, cache, log=lines.append)
-    assert 100 < cost.steps_per_s < 1e7 and len(lines) == 1
+    assert 100 < cost.steps_per_s < 1e7 and 0 < cost.compile_s < 600 and len(lines) == 1
     again = study.estimate([], exps, 1, cache, log=lambda s: pytest.fail(s))  # no probe
     assert again[0].steps_per_s == cost.steps_per_s
 

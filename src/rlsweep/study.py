@@ -144,13 +144,17 @@ def _dqn_speedup(sw: Sweep) -> float:
     )
 
 
-def _mean_over_space(sweep: Sweep, fn: Callable[[dict], float]) -> float:
-    """``fn``'s mean over the space's categorical axes, uniformly (TPE's random start)."""
-    axes = [
+def _shape_axes(sweep: Sweep) -> list[Param]:
+    """The searched axes that set a program's shape."""
+    return [
         p for p in sweep.space if p.choices is not None and p.name in ("hidden_dim", "batch_size")
     ]
+
+
+def _mean_over_space(sweep: Sweep, fn: Callable[[dict], float]) -> float:
+    """``fn``'s mean over the space's shape axes, uniformly (TPE's random start)."""
     points = [{}]
-    for p in axes:
+    for p in _shape_axes(sweep):
         points = [{**pt, p.name: c} for pt in points for c in p.choices]
     return float(np.mean([fn(pt) for pt in points]))
 
@@ -158,9 +162,10 @@ def _mean_over_space(sweep: Sweep, fn: Callable[[dict], float]) -> float:
 PROBE_EPISODES = 1000  # a budget no probe reaches: its few chunks are all training
 
 
-def measure_rate(cfg: BaseConfig, chunks: int = 3) -> float:
+def measure_rate(cfg: BaseConfig, chunks: int = 3) -> tuple[float, float]:
     """Environment steps per second of ``cfg``'s program on this machine (compilation
-    excluded): a few chunks of a run with a long budget."""
+    excluded), and the seconds its compilation took: a few chunks of a run with a long
+    budget."""
     from rlsweep.experiment import train_together
 
     calls = [0]
@@ -173,7 +178,8 @@ def measure_rate(cfg: BaseConfig, chunks: int = 3) -> float:
     res = train_together(
         [probe], evaluate=False, should_stop=stop, chunk_seconds=0.5, progress=False
     )[0]
-    return float(res.summary["program"]["env_steps_per_s"] or math.nan)
+    rate = float(res.summary["program"]["env_steps_per_s"] or math.nan)
+    return rate, float(res.summary.get("compile_time_s") or 0.0)
 
 
 @dataclass
@@ -183,10 +189,17 @@ class Cost:
     members: int  # per program
     env_steps: float
     steps_per_s: float
+    compile_s: float = 0.0  # one compilation of the program shape
+    shapes: int = 1  # program shapes the trials can take (a sweep's searched widths)
+
+    @property
+    def compiles(self) -> int:
+        """Compilations expected: one per shape the trials reach (at most one a trial)."""
+        return min(self.trials, self.shapes)
 
     @property
     def seconds(self) -> float:
-        return self.env_steps / self.steps_per_s
+        return self.env_steps / self.steps_per_s + self.compiles * self.compile_s
 
 
 def estimate(
@@ -199,30 +212,37 @@ def estimate(
     """The study's cost, program shape by program shape: throughput measured here, once
     per preset shape (cached in ``cache``), DQN's searched shapes scaled by their FLOPs
     (``_dqn_cost``), and episodes of ``ASSUMED_LENGTH`` steps."""
-    rates: dict[str, float] = json.loads(cache.read_text()) if cache.is_file() else {}
+    rates: dict[str, list[float]] = json.loads(cache.read_text()) if cache.is_file() else {}
     measured = 0
 
-    def rate(cfg: BaseConfig) -> float:
+    def rate(cfg: BaseConfig) -> tuple[float, float]:
+        """(steps/s, compile s); a cache entry of one number has no compile time."""
         nonlocal measured
         key = f"{cfg.replace(episodes=PROBE_EPISODES).static_key()}|{cfg.seeds}"
         if key not in rates:
-            rates[key] = measure_rate(cfg)
+            rates[key] = list(measure_rate(cfg))
             measured += 1
-        return rates[key]
+        value = rates[key]
+        return (float(value), 0.0) if isinstance(value, (int, float)) else tuple(value)
 
     t0 = time.perf_counter()
     out = []
     for sw in sweeps:
         members = sw.base.seeds * sw.batch
-        r = rate(sw.base.replace(seeds=members))
+        r, compile_s = rate(sw.base.replace(seeds=members))
         steps_per_trial = sw.base.seeds * sw.base.episodes * ASSUMED_LENGTH.get(sw.base.env, 250)
         if sw.base.algo == "dqn":
             r *= _dqn_speedup(sw)
-        out.append(Cost(f"sweep {sw.name}", trials, members, trials * steps_per_trial, r))
+        shapes = int(np.prod([len(p.choices) for p in _shape_axes(sw)]))
+        out.append(
+            Cost(
+                f"sweep {sw.name}", trials, members, trials * steps_per_trial, r, compile_s, shapes
+            )
+        )
     for ex in finals:
         c = ex.config
         steps = c.seeds * c.episodes * ASSUMED_LENGTH.get(c.env, 250)
-        out.append(Cost(f"final {ex.name}", 1, c.seeds, steps, rate(c)))
+        out.append(Cost(f"final {ex.name}", 1, c.seeds, steps, *rate(c)))
     if measured:
         atomic_write(cache, json.dumps(rates, indent=1) + "\n")
         log(f"measured {measured} program shape(s) in {time.perf_counter() - t0:.0f} s")
@@ -231,9 +251,9 @@ def estimate(
 
 def format_estimate(costs: list[Cost]) -> str:
     lines = [
-        "study cost estimate on this machine (throughput measured per program shape; "
-        f"episodes of ~{ASSUMED_LENGTH['CartPole-v1']} steps assumed, so expect a factor of 2 "
-        "either way):",
+        "study cost estimate on this machine (throughput and compilation measured per program "
+        f"shape; episodes of ~{ASSUMED_LENGTH['CartPole-v1']} steps assumed, so expect a "
+        "factor of 2 either way):",
         f"  {'':34} {'trials':>6} {'members':>7} {'env steps':>10} {'steps/s':>8} {'time':>8}",
     ]
     for c in costs:
