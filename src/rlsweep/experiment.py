@@ -149,6 +149,16 @@ def group_by_program(configs: list[BaseConfig]) -> list[list[int]]:
     return list(groups.values())
 
 
+def member_slices(configs: list[BaseConfig]) -> list[list[int]]:
+    """The members of each configuration in a program of ``train_together``: its seeds,
+    one member each, laid end to end in the order of the configurations."""
+    out, start = [], 0
+    for c in configs:
+        out.append(list(range(start, start + c.seeds)))
+        start += c.seeds
+    return out
+
+
 def _slice_info(info, idx: list[int]):
     from rlsweep.progress import ChunkInfo
 
@@ -208,12 +218,9 @@ def train_together(
         raise ConfigError("configurations trained together must use one engine (backend)")
     engine = engines.pop()
     t_start = time.perf_counter()
-    member_cfgs, member_seeds, slices = [], [], []
-    for c in configs:
-        seeds = list(range(c.seed, c.seed + c.seeds))
-        slices.append(list(range(len(member_seeds), len(member_seeds) + len(seeds))))
-        member_cfgs += [c] * len(seeds)
-        member_seeds += seeds
+    slices = member_slices(configs)
+    member_cfgs = [c for c in configs for _ in range(c.seeds)]
+    member_seeds = [s for c in configs for s in range(c.seed, c.seed + c.seeds)]
     if engine == "host":
         from rlsweep.engine.host import HostPopulation
 

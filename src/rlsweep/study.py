@@ -564,9 +564,9 @@ def run(
         experiments, tune_seeds=tune_seeds, tune_episodes=tune_episodes,
         hidden_cap=hidden_cap, batch=batch, suffix=suffix, prefix=prefix,
     )  # fmt: skip
-    for sw in sweeps:
-        _open(sw, storage, sampler_seed)  # a study of another configuration: refused now
-    done = [min(finished_trials(_open(sw, storage, sampler_seed)), trials) for sw in sweeps]
+    # a study of another configuration is refused here, before anything trains
+    studies = [_open(sw, storage, sampler_seed) for sw in sweeps]
+    done = [min(finished_trials(st), trials) for st in studies]
     finals = (
         [] if sweeps_only else _finals_to_train(out, sweeps, experiments, storage, done, trials)
     )

@@ -377,7 +377,7 @@ REPORTS_PER_TRIAL = 10  # intermediate regrets a trial reports over its budget
 
 
 def report_interval(episodes: int) -> int:
-    """Episodes between a trial's intermediate reports (its regret so far)."""
+    """Episodes between a trial's intermediate reports (``_Pruning``)."""
     return max(1, episodes // REPORTS_PER_TRIAL)
 
 
@@ -416,11 +416,10 @@ class _Pruning:
     first step, so no trial would ever be pruned."""
 
     def __init__(self, study, trials, configs, log):
+        from rlsweep.experiment import member_slices
+
         self.study, self.trials, self.log = study, trials, log
-        self.members, start = [], 0
-        for c in configs:
-            self.members.append(list(range(start, start + c.seeds)))
-            start += c.seeds
+        self.members = member_slices(configs)
         self.configs = configs
         self.reported = [0] * len(trials)
         self.pruned: set[int] = set()
@@ -487,7 +486,8 @@ def run_study(
     (complete or pruned).
 
     ``pruner``: ``none``, ``median`` or ``hyperband`` (``make_pruner``): trials report
-    their regret so far at chunk boundaries and a pruned trial stops there. ``wait``: when
+    their projected regret at chunk boundaries (``_Pruning``) and a pruned trial stops
+    there. ``wait``: when
     the trials still missing are all running in other workers, wait for them (default) or
     return (``study`` takes the next trial of another sweep instead).
 

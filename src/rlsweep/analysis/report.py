@@ -628,15 +628,9 @@ def render_html(
         data = markupsafe.Markup(st["plotly"].replace("</", "<\\/"))
         return {**st, "params": params, "best_value": f"{st['best_value']:,.0f}", "data": data}
 
-    def picked(c):
-        fmt = "{:.3f}" if abs(c["estimate"] or 0) < 10 else "{:,.0f}"
-        ci = c["ci"]
-        value = _num(c["estimate"], fmt) + (
-            f" [{_num(ci[0], fmt)}, {_num(ci[1], fmt)}]" if ci else ""
-        )
+    def picked(c):  # a claim's row, with the pick's verdicts coloured as claims' are
         cls = {"better": "supported", "worse": "contradicted"}.get(c["verdict"], "inconclusive")
-        return {**c, "value": value, "p": _num(c["p"], "{:.3g}"), "cls": cls,
-                "seeds": " vs ".join(str(k) for k in c["n"])}  # fmt: skip
+        return {**claim(c), "cls": cls}
 
     study_view = None
     if study_info is not None:
