@@ -22,6 +22,9 @@ import tempfile
 import time
 
 import jax
+
+# every row pays its own compilations: no program loaded from an earlier row or run
+os.environ.setdefault("RLSWEEP_COMPILE_CACHE", "0")
 import numpy as np
 from optuna.trial import TrialState
 from tune import base_config  # benchmarks/tune.py: the same two sweeps

@@ -22,6 +22,9 @@ import tempfile
 import time
 
 import jax
+
+# every row pays its own compilations: no program loaded from an earlier row or run
+os.environ.setdefault("RLSWEEP_COMPILE_CACHE", "0")
 from optuna.trial import TrialState
 
 from rlsweep import tune
