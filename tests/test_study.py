@@ -17,7 +17,7 @@ from optuna.trial import TrialState
 
 from rlsweep import study
 from rlsweep.analysis import compare
-from rlsweep.analysis.report import report_experiments
+from rlsweep.analysis.report import Experiment, report_experiments
 from rlsweep.cli import main
 from rlsweep.experiment import load_run
 
@@ -54,7 +54,7 @@ def test_study_sweeps_picks_finals_and_report_then_resumes(tmp_path, capsys):
         for t in finished:  # tuning seeds, tuning budget; the quick cap on widths
             if t.state == TrialState.COMPLETE:
                 assert t.user_attrs["seeds"] == [10_000, 10_001]
-            assert t.params.get("hidden_dim", 64) <= 64
+            assert "hidden_dim" not in t.params  # --quick keeps the preset's shape
         # the pick: the sweep's best trial on the preset, at the report's seeds and budget
         pick = load_run(out / "runs" / _run_name(presets[name], st))
         assert pick.seeds == [0, 1, 2] and pick.config.episodes == 10
@@ -135,6 +135,31 @@ def test_estimate_is_throughput_times_budget(tmp_path):
     assert reinforce.seconds == pytest.approx(reinforce.env_steps / 1000.0 + 4 * 7.0)
     text = study.format_estimate(costs)
     assert re.search(r"total\s+\S+M", text) and "sweep cartpole-dqn-mean" in text
+    # the finals: one row per program, at the rate measured for its shape at the nearest
+    # member count (here the sweep's 12 members, for a program of 2 x 5), one compilation
+    pair = [exps[0], Experiment("cartpole-dqn-mean-tuned", exps[0].config)]
+    (final,) = study.estimate(sweeps, pair, 16, cache, log=lambda s: pytest.fail(s))[2:]
+    assert final.label == "final cartpole-dqn-mean +1" and final.members == 10
+    assert final.seconds == pytest.approx(2 * 5 * 500 * 250 / 1000.0 + 7.0)
+
+
+def test_quick_sweeps_keep_the_shape_and_the_probe_compiles_the_sweeps_program(tmp_path):
+    """--quick searches no shape axis, so a sweep is one program; the estimate's probe
+    compiles that very program, and the sweep's training compiles nothing more."""
+    from rlsweep.engine import population
+
+    exps = [ex for ex in report_experiments(quick=True) if ex.name == "cartpole-dqn-mean"]
+    full = study.sweeps_for(exps, tune_seeds=2, tune_episodes=6)[0]
+    (sw,) = study.sweeps_for(exps, tune_seeds=2, tune_episodes=6, fixed_shape=True)
+    assert {"hidden_dim", "batch_size"} <= {p.name for p in full.space}
+    assert not {"hidden_dim", "batch_size"} & {p.name for p in sw.space}
+    assert {p.name for p in sw.space} == {p.name for p in full.space} - {"hidden_dim", "batch_size"}
+    (cost,) = study.estimate([sw], [], 1, tmp_path / "t.json", log=lambda s: None)
+    assert cost.compiled == 1 and cost.shapes == 1 and cost.compiles == 0
+    probed = set(population._PROGRAMS)
+    storage = f"sqlite:///{tmp_path / 'db.sqlite'}"
+    assert study.run_sweeps([sw], trials=sw.batch, storage=storage, log=lambda s: None)
+    assert set(population._PROGRAMS) <= probed  # every trial ran in the probe's program
 
 
 def test_a_probe_measures_and_is_cached(tmp_path):

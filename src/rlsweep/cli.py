@@ -434,7 +434,7 @@ def cmd_study(args: argparse.Namespace) -> int:
         experiments = [ex for ex in experiments if ex.name in args.only]
     out = Path(args.out or ("reports/study-quick" if args.quick else "reports/study"))
     storage = resolve_storage(args.storage, args.storage_file, warn=_warn)
-    note = _quick_note(QUICK) if args.quick else ""
+    note = _quick_note(QUICK) + "; sweeps keep the presets' shapes" if args.quick else ""
     with tune.storage_errors(storage or "sqlite"):
         page = study.run(
             out,
@@ -443,6 +443,7 @@ def cmd_study(args: argparse.Namespace) -> int:
             tune_seeds=_given(args.tune_seeds, defaults["tune_seeds"]),
             tune_episodes=_given(args.tune_episodes, defaults.get("tune_episodes")),
             hidden_cap=QUICK["hidden_cap"] if args.quick else None,
+            fixed_shape=args.quick,
             batch=args.batch,
             pruner=args.pruner,
             storage=storage,
@@ -793,7 +794,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--quick",
         action="store_true",
         help="the same study on tiny budgets: 4 trials of 2 seeds x 50 episodes per sweep, "
-        "finals as report --quick",
+        "network shapes kept at the presets' (one compiled program per sweep), finals as "
+        "report --quick",
     )
     st.add_argument("--band", choices=("std", "ci"), default="std", help="curve band")
     st.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")

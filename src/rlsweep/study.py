@@ -82,9 +82,13 @@ def sweeps_for(
     batch: int | None = None,
     suffix: str = "",
     prefix: str | None = None,
+    fixed_shape: bool = False,
 ) -> list[Sweep]:
     """One sweep per experiment: the preset on tuning seeds, searched over its
-    algorithm's space (``hidden_cap``: only network widths up to it, as ``--quick``)."""
+    algorithm's space (``hidden_cap``: only network widths up to it). ``fixed_shape``
+    (``--quick``): the axes that set a program's shape (``SHAPE_AXES``) stay the preset's,
+    so that every trial of a sweep runs in one compiled program: at budgets this small,
+    compiling one program per searched width costs more than the training."""
     from rlsweep import tune
 
     out = []
@@ -102,6 +106,9 @@ def sweeps_for(
                     overrides["hidden_dim"] = {
                         "choices": [c for c in p.choices if c <= hidden_cap] or [hidden_cap]
                     }
+        if fixed_shape:
+            searched = {p.name for p in tune.search_space(base)}
+            overrides.update({n: getattr(base, n) for n in SHAPE_AXES if n in searched})
         space = tune.search_space(base, overrides)
         k = batch if batch is not None else default_batch(base.algo)
         name = (f"{prefix}-" if prefix else "") + ex.name + suffix
@@ -144,11 +151,12 @@ def _dqn_speedup(sw: Sweep) -> float:
     )
 
 
+SHAPE_AXES = ("hidden_dim", "batch_size")  # searched static fields that set array shapes
+
+
 def _shape_axes(sweep: Sweep) -> list[Param]:
     """The searched axes that set a program's shape."""
-    return [
-        p for p in sweep.space if p.choices is not None and p.name in ("hidden_dim", "batch_size")
-    ]
+    return [p for p in sweep.space if p.choices is not None and p.name in SHAPE_AXES]
 
 
 def _mean_over_space(sweep: Sweep, fn: Callable[[dict], float]) -> float:
@@ -159,27 +167,38 @@ def _mean_over_space(sweep: Sweep, fn: Callable[[dict], float]) -> float:
     return float(np.mean([fn(pt) for pt in points]))
 
 
-PROBE_EPISODES = 1000  # a budget no probe reaches: its few chunks are all training
+PROBE_EPISODES = 1000  # the throughput cache's key: a shape's rate, whatever its budget
 
 
-def measure_rate(cfg: BaseConfig, chunks: int = 3) -> tuple[float, float]:
-    """Environment steps per second of ``cfg``'s program on this machine (compilation
-    excluded), and the seconds its compilation took: a few chunks of a run with a long
-    budget."""
+def measure_rate(
+    cfg: BaseConfig, pad_to: int | None = None, chunks: int = 4
+) -> tuple[float, float]:
+    """Environment steps per second of ``cfg``'s program on this machine, and the seconds
+    its compilation took: its first few chunks, the first left out of the rate (it pays
+    the first calls of the host's small helpers). The probe trains the very program a
+    sweep's batch of trials trains (same budget, same padded members), so the compiled
+    program is reused by the sweep that follows (in this process, and through
+    ``engine.compile_cache`` in the next): the probe's compile is not paid twice."""
     from rlsweep.experiment import train_together
 
-    calls = [0]
+    seen: list[tuple[float, float]] = []  # (training seconds, env steps) after each chunk
 
-    def stop() -> bool:
-        calls[0] += 1
-        return calls[0] >= chunks
+    def on_chunk(info) -> None:
+        seen.append((info.elapsed_s, float(np.sum(info.total_steps))))
 
-    probe = cfg.replace(episodes=PROBE_EPISODES, eval_episodes=0)
+    probe = cfg.replace(eval_episodes=0)
     res = train_together(
-        [probe], evaluate=False, should_stop=stop, chunk_seconds=0.5, progress=False
-    )[0]
-    rate = float(res.summary["program"]["env_steps_per_s"] or math.nan)
+        [probe], evaluate=False, should_stop=lambda: len(seen) >= chunks, chunk_seconds=0.5,
+        progress=False, pad_to=pad_to, on_chunk=on_chunk,
+    )[0]  # fmt: skip
+    (t0, s0), (t1, s1) = seen[0] if len(seen) > 1 else (0.0, 0.0), seen[-1]
+    rate = (s1 - s0) / (t1 - t0) if t1 > t0 and s1 > s0 else math.nan
     return rate, float(res.summary.get("compile_time_s") or 0.0)
+
+
+def _pow2(n: int) -> int:
+    """The members a batch of tune's trials is padded to (``tune._train_and_tell``)."""
+    return 1 << (n - 1).bit_length()
 
 
 @dataclass
@@ -191,11 +210,13 @@ class Cost:
     steps_per_s: float
     compile_s: float = 0.0  # one compilation of the program shape
     shapes: int = 1  # program shapes the trials can take (a sweep's searched widths)
+    compiled: int = 0  # of those, compiled already (by the probe that measured the rate)
 
     @property
     def compiles(self) -> int:
-        """Compilations expected: one per shape the trials reach (at most one a trial)."""
-        return min(self.trials, self.shapes)
+        """Compilations still to pay: one per shape the trials reach (at most one a
+        trial), less the one the probe compiled."""
+        return max(min(self.trials, self.shapes) - self.compiled, 0)
 
     @property
     def seconds(self) -> float:
@@ -209,43 +230,66 @@ def estimate(
     cache: Path,
     log: Callable[[str], None] = print,
 ) -> list[Cost]:
-    """The study's cost, program shape by program shape: throughput measured here, once
-    per preset shape (cached in ``cache``), DQN's searched shapes scaled by their FLOPs
-    (``_dqn_cost``), and episodes of ``ASSUMED_LENGTH`` steps."""
-    rates: dict[str, list[float]] = json.loads(cache.read_text()) if cache.is_file() else {}
-    measured = 0
+    """The study's cost, program shape by program shape: throughput and compile time
+    measured here (``measure_rate``), once per sweep's program shape, and cached in
+    ``cache``; DQN's searched shapes scaled by their FLOPs (``_dqn_cost``); the finals,
+    one row per program, from the measured rate of the same shape at the nearest member
+    count (probed only if no sweep measured that shape); and episodes of
+    ``ASSUMED_LENGTH`` steps."""
+    from rlsweep.experiment import group_by_program
 
-    def rate(cfg: BaseConfig) -> tuple[float, float]:
+    rates: dict[str, list[float]] = json.loads(cache.read_text()) if cache.is_file() else {}
+    measured: set[str] = set()
+
+    def shape(cfg: BaseConfig) -> str:
+        return str(cfg.replace(episodes=PROBE_EPISODES).static_key())
+
+    def entry(value) -> tuple[float, float]:
         """(steps/s, compile s); a cache entry of one number has no compile time."""
-        nonlocal measured
-        key = f"{cfg.replace(episodes=PROBE_EPISODES).static_key()}|{cfg.seeds}"
-        if key not in rates:
-            rates[key] = list(measure_rate(cfg))
-            measured += 1
-        value = rates[key]
         return (float(value), 0.0) if isinstance(value, (int, float)) else tuple(value)
+
+    def rate(cfg: BaseConfig, pad_to: int | None = None) -> tuple[float, float, int]:
+        """(steps/s, compile s, 1 if this call's probe compiled the program else 0)."""
+        key = f"{shape(cfg)}|{cfg.seeds}"
+        if key not in rates:
+            rates[key] = list(measure_rate(cfg, pad_to))
+            measured.add(key)
+            return (*entry(rates[key]), 1)
+        return (*entry(rates[key]), 0)
+
+    def nearest(cfg: BaseConfig, members: int) -> tuple[float, float] | None:
+        """The rate measured for ``cfg``'s shape at the member count nearest ``members``."""
+        found = [
+            (abs(int(k.rsplit("|", 1)[1]) - members), k)
+            for k in rates
+            if k.rsplit("|", 1)[0] == shape(cfg)
+        ]
+        return entry(rates[min(found)[1]]) if found else None
 
     t0 = time.perf_counter()
     out = []
     for sw in sweeps:
         members = sw.base.seeds * sw.batch
-        r, compile_s = rate(sw.base.replace(seeds=members))
+        r, compile_s, fresh = rate(sw.base.replace(seeds=members), _pow2(members))
         steps_per_trial = sw.base.seeds * sw.base.episodes * ASSUMED_LENGTH.get(sw.base.env, 250)
         if sw.base.algo == "dqn":
             r *= _dqn_speedup(sw)
         shapes = int(np.prod([len(p.choices) for p in _shape_axes(sw)]))
-        out.append(
-            Cost(
-                f"sweep {sw.name}", trials, members, trials * steps_per_trial, r, compile_s, shapes
-            )
-        )
-    for ex in finals:
-        c = ex.config
-        steps = c.seeds * c.episodes * ASSUMED_LENGTH.get(c.env, 250)
-        out.append(Cost(f"final {ex.name}", 1, c.seeds, steps, *rate(c)))
+        cost = Cost(f"sweep {sw.name}", trials, members, trials * steps_per_trial, r, compile_s)
+        cost.shapes, cost.compiled = shapes, fresh
+        out.append(cost)
+    configs = [ex.config for ex in finals]
+    for group in group_by_program(configs):
+        cfgs = [configs[i] for i in group]
+        members = sum(c.seeds for c in cfgs)
+        steps = sum(c.seeds * c.episodes * ASSUMED_LENGTH.get(c.env, 250) for c in cfgs)
+        known = nearest(cfgs[0], members)
+        r, compile_s = known if known else rate(cfgs[0].replace(seeds=members))[:2]
+        label = f"final {finals[group[0]].name}" + (f" +{len(group) - 1}" if group[1:] else "")
+        out.append(Cost(label, 1, members, steps, r, compile_s))
     if measured:
         atomic_write(cache, json.dumps(rates, indent=1) + "\n")
-        log(f"measured {measured} program shape(s) in {time.perf_counter() - t0:.0f} s")
+        log(f"measured {len(measured)} program shape(s) in {time.perf_counter() - t0:.0f} s")
     return out
 
 
@@ -532,6 +576,7 @@ def run(
     tune_seeds: int,
     tune_episodes: int | None = None,
     hidden_cap: int | None = None,
+    fixed_shape: bool = False,
     batch: int | None = None,
     pruner: str = "none",
     storage: str | None = None,
@@ -563,6 +608,7 @@ def run(
     sweeps = sweeps_for(
         experiments, tune_seeds=tune_seeds, tune_episodes=tune_episodes,
         hidden_cap=hidden_cap, batch=batch, suffix=suffix, prefix=prefix,
+        fixed_shape=fixed_shape,
     )  # fmt: skip
     # a study of another configuration is refused here, before anything trains
     studies = [_open(sw, storage, sampler_seed) for sw in sweeps]
