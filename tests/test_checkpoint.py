@@ -82,7 +82,7 @@ def train_in_pieces(cfg, path, chunk_seconds: float, chunks: int = 2):
     "cfgs, every",
     [
         ([IDLER, LEARNER], 1),
-        ([REINFORCE], 1),
+        pytest.param([REINFORCE], 1, marks=pytest.mark.slow),  # PPO's resume test: fused rounds
         ([HOST_DQN], 1),
         pytest.param([HOST_REINFORCE], 1, marks=pytest.mark.slow),
     ],  # host drain: host-dqn

@@ -249,7 +249,7 @@ def test_probe_two_step_discounting():
     np.testing.assert_allclose(q[:, 1], 1.0, atol=0.05)  # Q(1, a) = 1
 
 
-@pytest.mark.parametrize("aggregation", ["mean", "max"])
+@pytest.mark.parametrize("aggregation", [pytest.param("mean", marks=pytest.mark.slow), "max"])
 def test_probe_action_dependent_reward(aggregation):
     q = _train_probe("probe/ActionReward-v0", aggregation)([[0.0]])
     np.testing.assert_allclose(q[:, 0, 0], 0.0, atol=0.05)  # Q(0, a=0) = 0

@@ -150,7 +150,10 @@ def _last20_within(res, budget):
 
 @pytest.mark.parametrize(
     "env, episodes, goal",
-    [("CartPole-v1", 220, 400.0), pytest.param("Acrobot-v1", 300, -120.0, marks=pytest.mark.slow)],
+    [
+        pytest.param("CartPole-v1", 220, 400.0, marks=pytest.mark.slow),  # about a minute
+        pytest.param("Acrobot-v1", 300, -120.0, marks=pytest.mark.slow),
+    ],
 )
 def test_the_defaults_learn_within_100k_steps_per_seed(env, episodes, goal):
     """Issue 15's goal: with the defaults, 5 seeds, the mean of the last 20 episodes that

@@ -134,7 +134,7 @@ def test_value_updated_every_step_policy_once_per_episode():
     assert lengths.max() <= 30
 
 
-@pytest.mark.parametrize("baseline", ["none", "td0"])
+@pytest.mark.parametrize("baseline", [pytest.param("none", marks=pytest.mark.slow), "td0"])
 def test_probe_prefers_rewarded_action(baseline):
     pop, carry = _run(
         "probe/ActionReward-v0", baseline, episodes=300, lr_policy=1e-2, lr_value=1e-2

@@ -33,7 +33,8 @@ CASES = {
 }
 
 
-@pytest.mark.parametrize("algo", ["dqn", "reinforce"])
+# DQN: test_sharded_population_equals_one_program and test_rebalance check its members
+@pytest.mark.parametrize("algo", [pytest.param("dqn", marks=pytest.mark.slow), "reinforce"])
 def test_seeds_population_and_determinism(algo):
     cfg = CASES[algo]
     other = cfg.replace(**({"lr": 1e-3} if algo == "dqn" else {"lr_policy": 1e-2}))

@@ -84,6 +84,7 @@ def test_wandb_config_is_the_resolved_configuration(tracked):
         assert {k: run["config"].get(k) for k in expected} == expected
 
 
+@pytest.mark.slow  # about 35 s; train's and report's W&B runs are checked in the default suite
 def test_tune_logs_one_wandb_run_per_trial(tmp_path, monkeypatch):
     import optuna
 

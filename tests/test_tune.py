@@ -21,6 +21,7 @@ def _space(base):
     return tune.search_space(base, {"hidden_dim": 32})
 
 
+@pytest.mark.slow  # about 70 s; test_batched_and_sequential_trials_agree batches in the default suite
 def test_small_batched_study_best_and_export(tmp_path):
     base = make_config("reinforce", hidden_dim=32, **BASE)
     storage = f"sqlite:///{tmp_path / 's.db'}"
@@ -355,7 +356,7 @@ def test_a_stopped_trial_resumes_from_its_checkpoint_when_retried(tmp_path):
     "algo,kw",
     [
         ("dqn", dict(hidden_dim=16, batch_size=8, env="CartPole-v1")),
-        ("reinforce", dict(hidden_dim=16, env="CartPole-v1")),
+        pytest.param("reinforce", dict(hidden_dim=16, env="CartPole-v1"), marks=pytest.mark.slow),
         ("reinforce", dict(hidden_dim=16, env="CartPole-v1", backend="host")),
     ],
     ids=["dqn-fused", "reinforce-fused", "reinforce-host"],
