@@ -41,9 +41,10 @@ FULL_STUDY = dict(trials=16, tune_seeds=3)
 
 # Trials trained at once when --batch is not given (tune and study), from
 # benchmarks/tune.py on a 2-core CPU (README, "Tuning throughput"): DQN batch 4 ran 1.24x
-# the trials per hour of batch 1 (trials of one shape share a program and its
-# compilation), REINFORCE batches ran 0.82-0.84x (a batch's episode-synchronous rounds
-# wait for its longest episode). On an accelerator, where a program of 16 trials' members
+# the trials per hour of batch 1 at 60 episodes (trials of one shape share a program and
+# its compilation), but 0.80x at 20 episodes, where compiling the batch's programs of
+# several member counts dominates; REINFORCE batches ran 0.82-0.84x (a batch's
+# episode-synchronous rounds wait for its longest episode). On an accelerator, where a program of 16 trials' members
 # costs about what one does, 16 (unmeasured until a GPU is lent: benchmarks/gpu_tune.sh).
 CPU_BATCH = {"dqn": 4}
 
