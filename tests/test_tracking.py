@@ -185,6 +185,7 @@ def test_runs_table_matches_compare(two_runs, capsys):
             2,
             12,
         )
+        assert r["precision"] == run.config.precision == "fp32"
         assert r["last100"] == pytest.approx(m.final.mean())
         assert r["iqm"] == pytest.approx(m.iqm)
         assert r["regret"] == pytest.approx(run.summary["mean_regret"])
@@ -195,7 +196,8 @@ def test_runs_table_matches_compare(two_runs, capsys):
     assert regrets == sorted(regrets) and len(table) == 2
     assert main(["runs", str(two_runs)]) == 0
     text = capsys.readouterr().out.splitlines()
-    assert text[0].split()[:4] == ["id", "algo", "variant", "env"] and len(text) == 3
+    assert text[0].split()[:5] == ["id", "algo", "variant", "env", "precision"] and len(text) == 3
+    assert all("fp32" in line.split() for line in text[1:])
     assert main(["runs", str(two_runs / "nope")]) == 2
     assert main(["runs", str(two_runs), "--sort", "colour"]) == 2
 

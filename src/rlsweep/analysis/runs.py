@@ -25,6 +25,7 @@ COLUMNS = (
     "algo",
     "variant",
     "env",
+    "precision",
     "seeds",
     "diverged",
     "episodes",
@@ -81,6 +82,7 @@ def run_row(path: str | Path) -> dict[str, Any]:
         "algo": run.config.algo,
         "variant": run.config.variant,
         "env": run.config.env,
+        "precision": run.config.precision,  # fp32 for runs written before the key existed
         "seeds": len(run.seeds),
         "diverged": len(m.diverged),
         "episodes": run.config.episodes,
