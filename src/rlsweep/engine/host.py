@@ -55,6 +55,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rlsweep.config import BaseConfig
+from rlsweep.engine.compile_cache import run_once
 from rlsweep.engine.population import (
     ChunkInfo,
     PopulationResult,
@@ -468,7 +469,7 @@ def _init_fn(algorithm, static):
 
         return jax.vmap(one)(keys, hp)
 
-    return jax.jit(init_all)
+    return run_once(init_all)
 
 
 def _rng_state(env) -> dict | None:
