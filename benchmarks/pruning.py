@@ -15,19 +15,15 @@ trials per hour.
 
 from __future__ import annotations
 
-import argparse
 import os
-import platform
 import tempfile
 import time
-
-import jax
 
 # every row pays its own compilations: no program loaded from an earlier row or run
 os.environ.setdefault("RLSWEEP_COMPILE_CACHE", "0")
 import numpy as np
 from optuna.trial import TrialState
-from tune import base_config  # benchmarks/tune.py: the same two sweeps
+from tune import base_config, machine, sweep_arguments  # benchmarks/tune.py: the same sweeps
 
 from rlsweep import tune
 from rlsweep.analysis import stats
@@ -52,19 +48,14 @@ def one(base, trials: int, pruner: str, seed: int) -> tuple[float, int, float]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--algo", choices=("reinforce", "dqn"), default="reinforce")
+    ap = sweep_arguments(__doc__, episodes=100)
     ap.add_argument("--reruns", type=int, default=5)
-    ap.add_argument("--trials", type=int, default=16)
-    ap.add_argument("--episodes", type=int, default=100)
-    ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--pruner", default="median", choices=tune.PRUNERS[1:])
     args = ap.parse_args()
     base = base_config(args.algo, args.episodes, args.seeds)
     print(
-        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-        f"JAX {jax.__version__} on {jax.default_backend()}; sweep: {args.trials} trials of "
-        f"{base.label}, {args.episodes} episodes x {args.seeds} seeds, {args.reruns} re-runs"
+        f"{machine()}; sweep: {args.trials} trials of {base.label}, {args.episodes} episodes "
+        f"x {args.seeds} seeds, {args.reruns} re-runs"
     )
     res: dict[str, list[tuple[float, int, float]]] = {"none": [], args.pruner: []}
     for seed in range(args.reruns):  # alternate, so that drift in the machine hits both

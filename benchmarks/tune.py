@@ -40,20 +40,32 @@ def base_config(algo: str, episodes: int, seeds: int):
     return make_config("reinforce", baseline="td0", **common)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def sweep_arguments(doc: str, episodes: int) -> argparse.ArgumentParser:
+    """The options of a sweep benchmark (this one and pruning.py): the sweep and its size."""
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     ap.add_argument("--algo", choices=("reinforce", "dqn"), default="reinforce")
     ap.add_argument("--trials", type=int, default=16)
-    ap.add_argument("--episodes", type=int, default=30)
+    ap.add_argument("--episodes", type=int, default=episodes)
     ap.add_argument("--seeds", type=int, default=2)
+    return ap
+
+
+def machine() -> str:
+    return (
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"JAX {jax.__version__} on {jax.default_backend()}"
+    )
+
+
+def main() -> None:
+    ap = sweep_arguments(__doc__, episodes=30)
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 4, 16])
     ap.add_argument("--pruners", nargs="+", default=["none"], choices=tune.PRUNERS)
     args = ap.parse_args()
     base = base_config(args.algo, args.episodes, args.seeds)
     print(
-        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-        f"JAX {jax.__version__} on {jax.default_backend()}; study: {args.trials} trials of "
-        f"{base.label}, {args.episodes} episodes x {args.seeds} seeds"
+        f"{machine()}; study: {args.trials} trials of {base.label}, {args.episodes} episodes "
+        f"x {args.seeds} seeds"
     )
     rows = []
     for pruner in args.pruners:

@@ -556,13 +556,20 @@ def _json_number(v):
     return float(v)
 
 
-def _add_pruner_option(p: argparse.ArgumentParser) -> None:
+def _add_trial_options(p: argparse.ArgumentParser) -> None:
+    """--batch and --pruner, as tune and study share them."""
+    p.add_argument(
+        "--batch",
+        type=int,
+        help="trials asked and trained at once (default on a CPU: dqn 4, others 1, as "
+        "measured by benchmarks/tune.py; 16 on an accelerator)",
+    )
     p.add_argument(
         "--pruner",
         choices=("none", "median", "hyperband"),
         default="none",
-        help="stop bad trials early (default none): each trial reports its regret so far "
-        "10 times over its budget; median stops one worse than the complete trials' median "
+        help="stop bad trials early (default none): each trial reports its regret, projected "
+        "to the whole budget, 10 times over its budget; median stops one worse than the complete trials' median "
         "at the same episode, hyperband runs Hyperband over the episode budget",
     )
 
@@ -623,12 +630,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="complete trials the study should hold (default 32); workers stop when it does",
     )
     tn.add_argument(
-        "--batch",
-        type=int,
-        help="trials asked and trained at once (default on a CPU: dqn 4, others 1, as "
-        "measured by benchmarks/tune.py; 16 on an accelerator)",
-    )
-    tn.add_argument(
         "--storage",
         help="Optuna storage URL (default: $RLSWEEP_STORAGE, else a sqlite file OUT/study.db; "
         "postgresql://user:pw@host/db lets many workers join; a password is better kept "
@@ -658,7 +659,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--fresh", action="store_true", help="discard the trial checkpoints found in OUT"
     )
     tn.add_argument("--sampler-seed", type=int, default=0, help="TPE sampler seed")
-    _add_pruner_option(tn)
+    _add_trial_options(tn)
     tn.add_argument(
         "--heartbeat",
         type=int,
@@ -756,13 +757,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         help="episodes per trial (default: the report's budget; --quick: 50)",
     )
-    st.add_argument(
-        "--batch",
-        type=int,
-        help="trials asked and trained at once (default on a CPU: dqn 4, others 1, as "
-        "measured by benchmarks/tune.py; 16 on an accelerator)",
-    )
-    _add_pruner_option(st)
+    _add_trial_options(st)
     st.add_argument("--sampler-seed", type=int, default=0, help="TPE sampler seed")
     st.add_argument(
         "--storage",

@@ -9,8 +9,9 @@
 2. **Picks.** Each sweep's best trial, applied to the experiment's preset.
 3. **Finals.** The presets and the picks, trained on the report's seeds, and one HTML
    report: figures 1-4 for both, figures 5-12 (the sweeps' parallel coordinates, numbered
-   as in the seed report, as PNG and as Optuna's interactive plotly figure), the picks beside the seed's, each pick
-   compared with its preset, and the seed's conclusions checked for both.
+   as in the seed report, as PNG and as Optuna's interactive plotly figure), the picks
+   beside the seed's, each pick compared with its preset, and the seed's conclusions
+   checked for both.
 
 Every piece is an ordinary one: the studies open with ``rlsweep tune-plot`` or
 ``optuna-dashboard``, the runs with ``load_run``, and a rerun reuses finished trials and
@@ -44,8 +45,9 @@ FULL_STUDY = dict(trials=16, tune_seeds=3)
 # the trials per hour of batch 1 at 60 episodes (trials of one shape share a program and
 # its compilation), but 0.80x at 20 episodes, where compiling the batch's programs of
 # several member counts dominates; REINFORCE batches ran 0.82-0.84x (a batch's
-# episode-synchronous rounds wait for its longest episode). On an accelerator, where a program of 16 trials' members
-# costs about what one does, 16 (unmeasured until a GPU is lent: benchmarks/gpu_tune.sh).
+# episode-synchronous rounds wait for its longest episode). On an accelerator, where a
+# program of 16 trials' members costs about what one does, 16 (unmeasured until a GPU is
+# lent: benchmarks/gpu_tune.sh).
 CPU_BATCH = {"dqn": 4}
 
 
@@ -197,11 +199,6 @@ def measure_rate(
     return rate, float(res.summary.get("compile_time_s") or 0.0)
 
 
-def _pow2(n: int) -> int:
-    """The members a batch of tune's trials is padded to (``tune._train_and_tell``)."""
-    return 1 << (n - 1).bit_length()
-
-
 @dataclass
 class Cost:
     label: str
@@ -238,6 +235,7 @@ def estimate(
     count (probed only if no sweep measured that shape); and episodes of
     ``ASSUMED_LENGTH`` steps."""
     from rlsweep.experiment import group_by_program
+    from rlsweep.tune import padded_members
 
     rates: dict[str, list[float]] = json.loads(cache.read_text()) if cache.is_file() else {}
     measured: set[str] = set()
@@ -260,10 +258,11 @@ def estimate(
 
     def nearest(cfg: BaseConfig, members: int) -> tuple[float, float] | None:
         """The rate measured for ``cfg``'s shape at the member count nearest ``members``."""
+        want = shape(cfg)
         found = [
             (abs(int(k.rsplit("|", 1)[1]) - members), k)
             for k in rates
-            if k.rsplit("|", 1)[0] == shape(cfg)
+            if k.rsplit("|", 1)[0] == want
         ]
         return entry(rates[min(found)[1]]) if found else None
 
@@ -271,14 +270,17 @@ def estimate(
     out = []
     for sw in sweeps:
         members = sw.base.seeds * sw.batch
-        r, compile_s, fresh = rate(sw.base.replace(seeds=members), _pow2(members))
+        r, compile_s, fresh = rate(sw.base.replace(seeds=members), padded_members(members))
         steps_per_trial = sw.base.seeds * sw.base.episodes * ASSUMED_LENGTH.get(sw.base.env, 250)
         if sw.base.algo == "dqn":
             r *= _dqn_speedup(sw)
         shapes = int(np.prod([len(p.choices) for p in _shape_axes(sw)]))
-        cost = Cost(f"sweep {sw.name}", trials, members, trials * steps_per_trial, r, compile_s)
-        cost.shapes, cost.compiled = shapes, fresh
-        out.append(cost)
+        out.append(
+            Cost(
+                f"sweep {sw.name}", trials, members, trials * steps_per_trial, r, compile_s,
+                shapes=shapes, compiled=fresh,
+            )
+        )  # fmt: skip
     configs = [ex.config for ex in finals]
     for group in group_by_program(configs):
         cfgs = [configs[i] for i in group]

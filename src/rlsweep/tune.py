@@ -583,6 +583,13 @@ def run_study(
     return study
 
 
+def padded_members(members: int) -> int:
+    """The members a program of trials is padded to: the next power of two, so that groups
+    of varying size reuse a handful of compiled programs over a study instead of one per
+    size (the study's throughput probe pads the same way)."""
+    return 1 << (members - 1).bit_length()
+
+
 def group_checkpoint(folder: Path, configs: list[BaseConfig], pad_to: int) -> Path:
     """The checkpoint file of a program of trials: named after its members, so the retry of
     the same trials finds it (and a program of other trials never does)."""
@@ -602,10 +609,7 @@ def _train_and_tell(
 
     failures = 0
     for group in group_by_program(configs):
-        # Pad every group to a power of two of members: groups of varying size reuse
-        # a handful of compiled programs over the study instead of one per size.
-        members = sum(configs[i].seeds for i in group)
-        pad_to = 1 << (members - 1).bit_length()
+        pad_to = padded_members(sum(configs[i].seeds for i in group))
         cfgs = [configs[i] for i in group]
         ckpt = {}
         if saving is not None:

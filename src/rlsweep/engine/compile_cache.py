@@ -35,7 +35,7 @@ def default_dir() -> Path:
 def enable() -> str | None:
     """Turn the cache on (see the module docstring); returns its folder, or None if off."""
     setting = os.environ.get("RLSWEEP_COMPILE_CACHE", "").strip()
-    if setting.lower() in _OFF and setting:
+    if setting.lower() in _OFF:
         return None
     current = jax.config.jax_compilation_cache_dir
     if current:
