@@ -6,8 +6,6 @@ import os
 import subprocess
 import sys
 
-import jax
-import numpy as np
 import pytest
 
 CHILD = r"""
@@ -64,32 +62,3 @@ def test_a_second_process_loads_the_program_and_trains_the_same(tmp_path):
     assert off["dir"] in (None, "") and off["hits"] == 0
     assert not (tmp_path / "home" / "rlsweep").exists()  # (matplotlib may cache there)
     assert off["returns"] == first["returns"]
-
-
-@pytest.mark.parametrize(
-    "algo, kw",
-    [
-        ("dqn", dict(hidden_dim=32, batch_size=16)),
-        ("reinforce", dict(hidden_dim=32, baseline="td0")),
-        ("ppo", dict(hidden_dim=32)),
-    ],
-)
-def test_a_populations_init_compiled_at_o1_equals_the_default_compilation(algo, kw):
-    """``run_once`` compiles inits with LLVM at -O1 (half the compile time on a CPU): the
-    initial state of every member, fused and host engines, is bit for bit the default
-    compilation's."""
-    from rlsweep.config import make_config
-    from rlsweep.engine import host
-    from rlsweep.engine.population import Population
-
-    cfg = make_config(algo, env="CartPole-v1", episodes=4, eval_episodes=0, **kw)
-    pop = Population([cfg.replace(lr=1e-3) if algo == "dqn" else cfg, cfg], [3, 4])
-    h = host.HostPopulation([cfg, cfg], [3, 4])
-    init_host = host._init_fn(h.algorithm, h.program.static)
-    for fast, args in ((pop._init, (pop.keys, pop.hp)), (init_host, (h.keys, h.hp))):
-        a, b = jax.tree.leaves(fast(*args)), jax.tree.leaves(fast.jitted(*args))
-        assert len(a) == len(b) > 4
-        for x, y in zip(a, b):
-            if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
-                x, y = jax.random.key_data(x), jax.random.key_data(y)
-            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

@@ -21,7 +21,6 @@ import os
 from pathlib import Path
 
 import jax
-import numpy as np
 
 MAX_BYTES = 2 * 1024**3
 _OFF = {"0", "off", "false", "no", "none"}
@@ -56,29 +55,3 @@ def enable() -> str | None:
     except ImportError:
         pass
     return str(path)
-
-
-# LLVM at -O1 for programs a run calls once (a population's ``init``): on a CPU this halves
-# their compile time (4.8 s -> 2.4 s for a DQN population's init here) and gives the same
-# numbers (``test_compile_cache.py`` compares every built-in algorithm's init bit for bit).
-# -O0 was faster still but changed the initial parameters' rounding.
-RUN_ONCE_OPTIONS = {"xla_backend_optimization_level": 1}
-
-
-def run_once(fn):
-    """``jax.jit(fn)`` for a function called once per run: compiled with
-    ``RUN_ONCE_OPTIONS`` on a CPU (elsewhere as ``jax.jit``), once per argument shape."""
-    jitted = jax.jit(fn)
-    compiled: dict = {}
-
-    def call(*args):
-        if jax.default_backend() != "cpu":
-            return jitted(*args)
-        leaves, tree = jax.tree.flatten(args)
-        key = (tree, tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves))
-        if key not in compiled:
-            compiled[key] = jitted.lower(*args).compile(compiler_options=RUN_ONCE_OPTIONS)
-        return compiled[key](*args)
-
-    call.jitted = jitted  # compiled with the default options, for comparison
-    return call

@@ -55,7 +55,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from rlsweep.config import BaseConfig
-from rlsweep.engine.compile_cache import run_once
 from rlsweep.engine.population import (
     ChunkInfo,
     PopulationResult,
@@ -469,7 +468,7 @@ def _init_fn(algorithm, static):
 
         return jax.vmap(one)(keys, hp)
 
-    return run_once(init_all)
+    return jax.jit(init_all)
 
 
 def _rng_state(env) -> dict | None:

@@ -22,7 +22,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from rlsweep.config import BaseConfig, ConfigError
-from rlsweep.engine.compile_cache import run_once
 from rlsweep.engine.lowering import unrolled_threefry
 from rlsweep.engine.programs import DQNProgram, unroll_members
 from rlsweep.engine.step import StepProgram
@@ -158,7 +157,7 @@ class Population:
         if cached is not None:
             self.program, self._init, self._chunk = cached
         else:
-            self._init = run_once(jax.vmap(self.program.init))
+            self._init = jax.jit(jax.vmap(self.program.init))
             self._chunk = None
         self.compile_time_s = 0.0
         self.floor = 0  # a chunk stops once no more than this many members are active

@@ -1,0 +1,74 @@
+"""Compile time of a population's ``init`` at XLA's default LLVM level and at -O1, side
+by side, and whether the two give the same initial state bit for bit (why the engine does
+not use -O1 for inits: it is faster to compile, but not always the same state).
+
+    python benchmarks/init_compile.py [--repeats 3]
+
+Each row lowers the init of a 2-member population once and compiles it ``--repeats``
+times at each level, alternating (the persistent cache off, so every compile is real);
+the table shows the median seconds and the ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+os.environ["RLSWEEP_COMPILE_CACHE"] = "0"  # every compilation is a real one
+import jax
+import numpy as np
+
+from rlsweep.config import make_config
+from rlsweep.engine.population import Population
+
+# LLVM at -O1: tried for inits (they run once, so only their compile time matters) and
+# not used, because it changed REINFORCE + TD(0)'s initial state at H128 (this table).
+RUN_ONCE_OPTIONS = {"xla_backend_optimization_level": 1}
+
+CASES = {
+    "DQN H64 B32": ("dqn", dict(hidden_dim=64, batch_size=32)),
+    "DQN H256 B64": ("dqn", dict(hidden_dim=256, batch_size=64)),
+    "REINFORCE + TD(0) H128": ("reinforce", dict(hidden_dim=128, baseline="td0")),
+    "PPO": ("ppo", dict()),
+}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    print(f"JAX {jax.__version__} on {jax.default_backend()}, {os.cpu_count()} cores")
+    print(f"{'init of':<24}{'default s':>11}{'-O1 s':>9}{'ratio':>8}  same state")
+    for name, (algo, kw) in CASES.items():
+        cfg = make_config(algo, env="CartPole-v1", episodes=10, eval_episodes=0, **kw)
+        pop = Population([cfg, cfg], [0, 1])
+        lowered = jax.jit(jax.vmap(pop.program.init)).lower(pop.keys, pop.hp)
+        times: dict[str, list[float]] = {"default": [], "O1": []}
+        for _ in range(args.repeats):
+            for level, opts in (("default", None), ("O1", RUN_ONCE_OPTIONS)):
+                t0 = time.perf_counter()
+                exe = lowered.compile(compiler_options=opts) if opts else lowered.compile()
+                times[level].append(time.perf_counter() - t0)
+                out = exe(pop.keys, pop.hp)
+                times.setdefault(f"out-{level}", out)
+        a, b = (jax.tree.leaves(times[f"out-{k}"]) for k in ("default", "O1"))
+        same = all(
+            np.array_equal(
+                *(
+                    np.asarray(
+                        jax.random.key_data(v)
+                        if jax.dtypes.issubdtype(v.dtype, jax.dtypes.prng_key)
+                        else v
+                    )
+                    for v in (x, y)
+                )
+            )
+            for x, y in zip(a, b)
+        )
+        d, o = np.median(times["default"]), np.median(times["O1"])
+        print(f"{name:<24}{d:>11.2f}{o:>9.2f}{d / o:>7.2f}x  {'yes' if same else 'NO'}")
+
+
+if __name__ == "__main__":
+    main()
