@@ -1,12 +1,22 @@
 """Compile time of a population's ``init`` at XLA's default LLVM level and at -O1, side
-by side, and whether the two give the same initial state bit for bit (why the engine does
-not use -O1 for inits: it is faster to compile, but not always the same state).
+by side, and whether the two give the same initial state bit for bit.
 
     python benchmarks/init_compile.py [--repeats 3]
 
 Each row lowers the init of a 2-member population once and compiles it ``--repeats``
 times at each level, alternating (the persistent cache off, so every compile is real);
 the table shows the median seconds and the ratio.
+
+History: -O1 inits were tried (f8f9c93) and reverted (7213386) because this table said
+REINFORCE + TD(0)'s state at H128 differed. That was this script's mistake, found
+2026-12-17: the state holds a log whose unwritten rows are NaN, and ``np.array_equal``
+without ``equal_nan`` calls NaN unequal to itself, so even two runs of one executable
+"differed". Compared properly, every row is the same state at both levels. -O1 stays off
+all the same: it made no visible difference to the quick study or the suite. Lowering
+inits with ``engine.lowering.unrolled_threefry``, as the chunks are, was also tried
+then: 1.1-2.1x faster to compile and the same state for DQN and REINFORCE, but PPO's
+init so compiled never finished running (XLA CPU, jaxlib 0.10.2), so inits keep JAX's
+rolled lowering.
 """
 
 from __future__ import annotations
@@ -22,8 +32,8 @@ import numpy as np
 from rlsweep.config import make_config
 from rlsweep.engine.population import Population
 
-# LLVM at -O1: tried for inits (they run once, so only their compile time matters) and
-# not used, because it changed REINFORCE + TD(0)'s initial state at H128 (this table).
+# LLVM at -O1: tried for inits (they run once, so only their compile time matters); not
+# used (the module docstring says why).
 RUN_ONCE_OPTIONS = {"xla_backend_optimization_level": 1}
 
 CASES = {
@@ -54,7 +64,7 @@ def main() -> None:
                 times.setdefault(f"out-{level}", out)
         a, b = (jax.tree.leaves(times[f"out-{k}"]) for k in ("default", "O1"))
         same = all(
-            np.array_equal(
+            np.array_equal(  # equal_nan: a log's unwritten rows are NaN
                 *(
                     np.asarray(
                         jax.random.key_data(v)
@@ -62,7 +72,8 @@ def main() -> None:
                         else v
                     )
                     for v in (x, y)
-                )
+                ),
+                equal_nan=True,
             )
             for x, y in zip(a, b)
         )

@@ -143,6 +143,69 @@ def test_estimate_is_throughput_times_budget(tmp_path):
     assert final.seconds == pytest.approx(2 * 5 * 500 * 250 / 1000.0 + 7.0)
 
 
+def test_the_estimate_learns_episode_lengths_from_finished_trials_and_runs(tmp_path):
+    """A resumed study's estimate uses the steps per episode its finished trials and runs
+    showed: a sweep's from its complete trials (pruned and failed ones left out), a final's
+    from a finished run of the same task, algorithm, variant and budget (a damaged or
+    unfinished one teaches nothing), else from its sweep's trials, else the assumption."""
+    exps = [
+        ex for ex in report_experiments() if ex.name in ("cartpole-dqn-mean", "acrobot-reinforce")
+    ]
+    sweeps = study.sweeps_for(exps, tune_seeds=3, tune_episodes=100)
+    seeds = [10000, 10001, 10002]
+    dist = {"x": optuna.distributions.FloatDistribution(0, 1)}
+
+    def trial(state, steps):
+        return optuna.trial.create_trial(
+            state=state, value=1.0 if state == TrialState.COMPLETE else None, params={"x": 0.5},
+            distributions=dist, user_attrs={"env_steps": steps, "seeds": seeds},
+        )  # fmt: skip
+
+    dqn, reinforce = (optuna.create_study(study_name=sw.name) for sw in sweeps)
+    dqn.add_trials(
+        [trial(TrialState.COMPLETE, 3 * 100 * 100), trial(TrialState.COMPLETE, 3 * 100 * 300)]
+    )
+    dqn.add_trial(trial(TrialState.PRUNED, 7))  # stopped early: its steps say nothing
+    reinforce.add_trial(trial(TrialState.COMPLETE, 3 * 100 * 80))
+    runs = tmp_path / "runs"
+
+    def run(name, cfg, steps, complete=True):
+        (runs / name).mkdir(parents=True)
+        per = [{"env_steps": steps, "episodes_done": cfg.episodes} for _ in range(cfg.seeds)]
+        summary = dict(
+            env=cfg.env, algo=cfg.algo, variant=cfg.variant, episodes=cfg.episodes,
+            complete=complete, per_seed=per,
+        )  # fmt: skip
+        (runs / name / "summary.json").write_text(json.dumps(summary))
+
+    cart, acro = exps[0].config, exps[1].config
+    run("a", cart, 410 * cart.episodes)
+    run("b", cart, 90 * cart.episodes, complete=False)  # unfinished: left out
+    run("c", cart.replace(episodes=7), 20 * 7)  # another budget: left out
+    (runs / "d").mkdir()
+    (runs / "d" / "summary.json").write_text("{not json")
+    lengths = study.EpisodeLengths.learn(runs, sweeps, [dqn, reinforce])
+    assert lengths.sweep(sweeps[0]) == study.Length(200.0, "2 trials")
+    assert lengths.sweep(sweeps[1]) == study.Length(80.0, "1 trials")
+    assert lengths.final(cart) == study.Length(410.0, "1 runs")
+    assert lengths.final(acro) == study.Length(80.0, "1 trials (sweep budget)")
+    assert lengths.final(acro.replace(env="MountainCar-v0")).source == "assumed"
+    assert study.EpisodeLengths().sweep(sweeps[0]) == study.Length(250.0, "assumed")
+
+    cache = tmp_path / "throughput.json"
+    key = lambda c: f"{c.replace(episodes=study.PROBE_EPISODES).static_key()}|{c.seeds}"  # noqa: E731
+    rates = {key(sw.base.replace(seeds=sw.base.seeds * sw.batch)): [1000.0, 0.0] for sw in sweeps}
+    rates.update({key(ex.config): [2000.0, 0.0] for ex in exps})
+    cache.write_text(json.dumps(rates))
+    costs = study.estimate(sweeps, exps, 1, cache, log=pytest.fail, lengths=lengths)
+    assert costs[0].env_steps == 3 * 100 * 200 and costs[1].env_steps == 3 * 100 * 80
+    assert costs[2].env_steps == cart.seeds * cart.episodes * 410
+    assert costs[3].seconds == pytest.approx(acro.seeds * acro.episodes * 80 / 2000.0)
+    text = study.format_estimate(costs)
+    assert "assumed" not in text and "1 runs" in text and "2 trials" in text
+    assert "assumed" in study.format_estimate(study.estimate(sweeps, exps, 1, cache, pytest.fail))
+
+
 def test_quick_sweeps_keep_the_shape_and_the_probe_compiles_the_sweeps_program(tmp_path):
     """--quick searches no shape axis, so a sweep is one program; the estimate's probe
     compiles that very program, and the sweep's training compiles nothing more."""

@@ -259,6 +259,9 @@ def test_two_workers_share_a_postgres_study(tmp_path):
     assert len(complete) == 6  # exactly the number asked for
     numbers = [t.number for t in study.trials]
     assert len(numbers) == len(set(numbers))  # no duplicates
+    # two processes with one sampler seed: still no point drawn twice (trial-seeded TPE)
+    points = [tuple(sorted(t.params.items())) for t in complete]
+    assert len(points) == len(set(points))
     assert not study.get_trials(states=(TrialState.RUNNING, TrialState.WAITING))  # none lost
     # both workers did some of the work
     assert all("best of" in o for o, _ in outs)
@@ -434,3 +437,38 @@ def test_median_pruner_stops_bad_trials_by_its_rule(tmp_path):
             assert prunes and prunes[-1] == steps[-1] == t.user_attrs["pruned_at_episode"]
         else:
             assert not prunes
+
+
+def test_a_resumed_or_shared_sweep_draws_new_points_and_the_same_as_one_run_through(tmp_path):
+    """TPE's draws are seeded by trial number: a sweep resumed in another process (a new
+    study object) or shared by two workers does not draw its first points again, and asks
+    exactly the points an uninterrupted sweep asks (random start-up and TPE alike)."""
+    base = make_config("reinforce", hidden_dim=32, **BASE)
+    space = _space(base)
+
+    def ask_tell(study, n):
+        for _ in range(n):
+            t = study.ask()
+            params = {p.name: p.suggest(t) for p in space}
+            study.tell(t, sum(np.log(abs(v) + 1e-9) for v in params.values() if v))
+
+    def points(study):
+        return [tuple(sorted(t.params.items())) for t in study.get_trials()]
+
+    through = tune.open_study(f"sqlite:///{tmp_path / 'a.db'}", "s", 0, 1)
+    ask_tell(through, 14)  # past the 10 random start-up trials, into TPE
+    resumed = f"sqlite:///{tmp_path / 'b.db'}"
+    for n in (3, 9, 2):  # three processes' worth of study objects, one after another
+        ask_tell(tune.open_study(resumed, "s", 0, 1), n)
+    assert points(tune.open_study(resumed, "s", 0, 1)) == points(through)
+    assert len(set(points(through))) == 14  # no point drawn twice
+    # two workers on one storage, asking in turn: no trial repeats another's point
+    shared = f"sqlite:///{tmp_path / 'c.db'}"
+    w1, w2 = (tune.open_study(shared, "s", 0, 2) for _ in range(2))
+    asked = [w.ask() for w in (w1, w2, w1, w2)]
+    drawn = [tuple(p.suggest(t) for p in space) for t in asked]
+    assert len(set(drawn)) == 4
+    # another sampler seed, another sweep
+    other = tune.open_study(f"sqlite:///{tmp_path / 'd.db'}", "s", 1, 1)
+    ask_tell(other, 3)
+    assert points(other) != points(through)[:3]

@@ -57,10 +57,12 @@ def default_batch(algo: str) -> int:
     return CPU_BATCH.get(algo, 1) if jax.default_backend() == "cpu" else 16
 
 
-# Mean episode length assumed by the estimate (a learning agent's episodes lengthen on
-# CartPole-v1, up to 500, and shorten on Acrobot-v1, from 500): the seed report's tuned
-# runs averaged about 200-300 on both over 500 episodes.
+# Mean episode length the estimate assumes where the study has trained nothing like it yet
+# (a learning agent's episodes lengthen on CartPole-v1, up to 500, and shorten on
+# Acrobot-v1, from 500): the seed report's tuned runs averaged about 200-300 on both over
+# 500 episodes. ``EpisodeLengths`` replaces it with what finished trials and runs show.
 ASSUMED_LENGTH = {"CartPole-v1": 250, "Acrobot-v1": 250}
+DEFAULT_LENGTH = 250
 
 
 @dataclass
@@ -199,6 +201,78 @@ def measure_rate(
     return rate, float(res.summary.get("compile_time_s") or 0.0)
 
 
+@dataclass(frozen=True)
+class Length:
+    steps: float  # mean environment steps per episode
+    source: str  # where the figure comes from, for the table
+
+
+class EpisodeLengths:
+    """Mean episode lengths learned from what the study has trained already (a resumed
+    study, or a worker joining others): a sweep's from its finished trials, a final run's
+    from finished runs of the same task, algorithm, variant and budget in the study's
+    ``runs`` folder (the preset beside its pick share all four), else from its sweep's
+    trials (a shorter budget), else ``ASSUMED_LENGTH``. Empty (``EpisodeLengths()``),
+    everything is assumed."""
+
+    def __init__(self) -> None:
+        self.trials: dict[str, list[tuple[int, int]]] = {}  # sweep -> (env steps, episodes)
+        self.by_kind: dict[tuple, list[tuple[int, int]]] = {}  # sweeps' trials, by kind
+        self.runs: dict[tuple, list[tuple[int, int]]] = {}  # (kind, episodes) -> runs
+
+    @staticmethod
+    def _kind(cfg: BaseConfig) -> tuple:
+        return (cfg.env, cfg.algo, cfg.variant)
+
+    @classmethod
+    def learn(cls, runs_dir: Path, sweeps: list[Sweep], studies: list) -> EpisodeLengths:
+        from optuna.trial import TrialState
+
+        self = cls()
+        for sw, st in zip(sweeps, studies):
+            for t in st.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
+                steps, seeds = t.user_attrs.get("env_steps"), t.user_attrs.get("seeds")
+                if steps and seeds:
+                    row = (int(steps), len(seeds) * sw.base.episodes)
+                    self.trials.setdefault(sw.name, []).append(row)
+                    self.by_kind.setdefault(self._kind(sw.base), []).append(row)
+        for summary_file in sorted(Path(runs_dir).glob("*/summary.json")):
+            try:
+                s = json.loads(summary_file.read_text())
+                if not s.get("complete"):
+                    continue
+                kind = (s["env"], s["algo"], s["variant"])
+                row = (
+                    sum(int(p["env_steps"]) for p in s["per_seed"]),
+                    sum(int(p["episodes_done"]) for p in s["per_seed"]),
+                )
+            except (OSError, ValueError, KeyError, TypeError):
+                continue  # a damaged or foreign summary teaches nothing
+            self.runs.setdefault((kind, int(s["episodes"])), []).append(row)
+        return self
+
+    @staticmethod
+    def _mean(rows: list[tuple[int, int]], what: str) -> Length | None:
+        episodes = sum(e for _, e in rows)
+        if not rows or episodes <= 0:
+            return None
+        return Length(sum(s for s, _ in rows) / episodes, f"{len(rows)} {what}")
+
+    def assumed(self, cfg: BaseConfig) -> Length:
+        return Length(float(ASSUMED_LENGTH.get(cfg.env, DEFAULT_LENGTH)), "assumed")
+
+    def sweep(self, sw: Sweep) -> Length:
+        return self._mean(self.trials.get(sw.name, []), "trials") or self.assumed(sw.base)
+
+    def final(self, cfg: BaseConfig) -> Length:
+        kind = self._kind(cfg)
+        return (
+            self._mean(self.runs.get((kind, cfg.episodes), []), "runs")
+            or self._mean(self.by_kind.get(kind, []), "trials (sweep budget)")
+            or self.assumed(cfg)
+        )
+
+
 @dataclass
 class Cost:
     label: str
@@ -209,6 +283,7 @@ class Cost:
     compile_s: float = 0.0  # one compilation of the program shape
     shapes: int = 1  # program shapes the trials can take (a sweep's searched widths)
     compiled: int = 0  # of those, compiled already (by the probe that measured the rate)
+    length: Length = Length(float(DEFAULT_LENGTH), "assumed")  # steps per episode used
 
     @property
     def compiles(self) -> int:
@@ -227,18 +302,20 @@ def estimate(
     trials: int,
     cache: Path,
     log: Callable[[str], None] = print,
+    lengths: EpisodeLengths | None = None,
 ) -> list[Cost]:
     """The study's cost, program shape by program shape: throughput and compile time
     measured here (``measure_rate``), once per sweep's program shape, and cached in
     ``cache``; DQN's searched shapes scaled by their FLOPs (``_dqn_cost``); the finals,
     one row per program, from the measured rate of the same shape at the nearest member
-    count (probed only if no sweep measured that shape); and episodes of
-    ``ASSUMED_LENGTH`` steps."""
+    count (probed only if no sweep measured that shape); and episode lengths from
+    ``lengths`` (what the study trained already; ``ASSUMED_LENGTH`` where nothing)."""
     from rlsweep.experiment import group_by_program
     from rlsweep.tune import padded_members
 
     rates: dict[str, list[float]] = json.loads(cache.read_text()) if cache.is_file() else {}
     measured: set[str] = set()
+    lengths = lengths or EpisodeLengths()
 
     def shape(cfg: BaseConfig) -> str:
         return str(cfg.replace(episodes=PROBE_EPISODES).static_key())
@@ -271,25 +348,29 @@ def estimate(
     for sw in sweeps:
         members = sw.base.seeds * sw.batch
         r, compile_s, fresh = rate(sw.base.replace(seeds=members), padded_members(members))
-        steps_per_trial = sw.base.seeds * sw.base.episodes * ASSUMED_LENGTH.get(sw.base.env, 250)
+        length = lengths.sweep(sw)
+        steps_per_trial = sw.base.seeds * sw.base.episodes * length.steps
         if sw.base.algo == "dqn":
             r *= _dqn_speedup(sw)
         shapes = int(np.prod([len(p.choices) for p in _shape_axes(sw)]))
         out.append(
             Cost(
                 f"sweep {sw.name}", trials, members, trials * steps_per_trial, r, compile_s,
-                shapes=shapes, compiled=fresh,
+                shapes=shapes, compiled=fresh, length=length,
             )
         )  # fmt: skip
     configs = [ex.config for ex in finals]
     for group in group_by_program(configs):
         cfgs = [configs[i] for i in group]
         members = sum(c.seeds for c in cfgs)
-        steps = sum(c.seeds * c.episodes * ASSUMED_LENGTH.get(c.env, 250) for c in cfgs)
+        per = [lengths.final(c) for c in cfgs]
+        steps = sum(c.seeds * c.episodes * n.steps for c, n in zip(cfgs, per))
+        sources = " + ".join(dict.fromkeys(n.source for n in per))
+        length = Length(steps / sum(c.seeds * c.episodes for c in cfgs), sources)
         known = nearest(cfgs[0], members)
         r, compile_s = known if known else rate(cfgs[0].replace(seeds=members))[:2]
         label = f"final {finals[group[0]].name}" + (f" +{len(group) - 1}" if group[1:] else "")
-        out.append(Cost(label, 1, members, steps, r, compile_s))
+        out.append(Cost(label, 1, members, steps, r, compile_s, length=length))
     if measured:
         atomic_write(cache, json.dumps(rates, indent=1) + "\n")
         log(f"measured {len(measured)} program shape(s) in {time.perf_counter() - t0:.0f} s")
@@ -297,20 +378,29 @@ def estimate(
 
 
 def format_estimate(costs: list[Cost]) -> str:
+    guessed = any(c.length.source == "assumed" for c in costs)
     lines = [
         "study cost estimate on this machine (throughput and compilation measured per program "
-        f"shape; episodes of ~{ASSUMED_LENGTH['CartPole-v1']} steps assumed, so expect a "
-        "factor of 2 either way):",
-        f"  {'':34} {'trials':>6} {'members':>7} {'env steps':>10} {'steps/s':>8} {'time':>8}",
+        "shape; steps per episode from the trials and runs finished so far"
+        + (
+            f", else ~{DEFAULT_LENGTH} assumed, so expect a factor of 2 either way):"
+            if guessed
+            else "):"
+        ),
+        f"  {'':34} {'trials':>6} {'members':>7} {'steps/ep':>8} {'env steps':>10} "
+        f"{'steps/s':>8} {'time':>8}  steps/ep from",
     ]
     for c in costs:
         lines.append(
-            f"  {c.label:34} {c.trials:>6} {c.members:>7} {c.env_steps / 1e6:>9.1f}M "
-            f"{c.steps_per_s:>8,.0f} {_clock(c.seconds):>8}"
+            f"  {c.label:34} {c.trials:>6} {c.members:>7} {c.length.steps:>8.0f} "
+            f"{c.env_steps / 1e6:>9.1f}M {c.steps_per_s:>8,.0f} {_clock(c.seconds):>8}  "
+            f"{c.length.source}"
         )
     total = sum(c.seconds for c in costs)
     steps = sum(c.env_steps for c in costs)
-    lines.append(f"  {'total':34} {'':>6} {'':>7} {steps / 1e6:>9.1f}M {'':>8} {_clock(total):>8}")
+    lines.append(
+        f"  {'total':34} {'':>6} {'':>7} {'':>8} {steps / 1e6:>9.1f}M {'':>8} {_clock(total):>8}"
+    )
     return "\n".join(lines)
 
 
@@ -621,7 +711,10 @@ def run(
     )
     if estimate_cost and (finals or min(done) < trials):
         todo = [(sw, trials - d) for sw, d in zip(sweeps, done) if d < trials]
-        costs = estimate([sw for sw, _ in todo], finals, 1, out / "throughput.json", log)
+        lengths = EpisodeLengths.learn(out / "runs", sweeps, studies)
+        costs = estimate(
+            [sw for sw, _ in todo], finals, 1, out / "throughput.json", log, lengths=lengths
+        )
         for c, (_, n) in zip(costs, todo):
             c.trials, c.env_steps = n, c.env_steps * n
         log(format_estimate(costs))

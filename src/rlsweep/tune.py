@@ -161,6 +161,26 @@ def _experimental_ok():
         yield
 
 
+def trial_seeded_tpe(seed: int, **kwargs):
+    """Optuna's TPESampler, its random draws for trial n seeded with (``seed``, n).
+
+    A plain seeded TPESampler seeds its generator once per process: a resumed sweep, or a
+    second worker on the same storage, draws again the points the first process drew
+    (every random start-up trial repeated). Seeded by the trial's number instead, a sweep
+    asks the same points whether it runs through, resumes or is shared by workers (each
+    trial number is taken once), and no two trials share a draw."""
+    import optuna
+
+    class TrialSeededTPE(optuna.samplers.TPESampler):
+        def before_trial(self, study, trial) -> None:
+            super().before_trial(study, trial)
+            state = np.random.SeedSequence([seed, trial.number]).generate_state(2)
+            self._rng.rng.seed(int(state[0]))  # TPE's own draws
+            self._random_sampler._rng.rng.seed(int(state[1]))  # the start-up trials'
+
+    return TrialSeededTPE(seed=seed, **kwargs)
+
+
 def open_study(
     storage: str,
     name: str,
@@ -174,9 +194,7 @@ def open_study(
     with _experimental_ok():
         # constant_liar: trials asked together (a batch, or other workers' running trials)
         # are spread out instead of all landing on the same promising point.
-        sampler = optuna.samplers.TPESampler(
-            seed=sampler_seed, constant_liar=batch > 1, n_startup_trials=10
-        )
+        sampler = trial_seeded_tpe(sampler_seed, constant_liar=batch > 1, n_startup_trials=10)
     try:
         rdb = _rdb_storage(storage, heartbeat)
         return optuna.create_study(
