@@ -14,9 +14,12 @@ without ``equal_nan`` calls NaN unequal to itself, so even two runs of one execu
 "differed". Compared properly, every row is the same state at both levels. -O1 stays off
 all the same: it made no visible difference to the quick study or the suite. Lowering
 inits with ``engine.lowering.unrolled_threefry``, as the chunks are, was also tried
-then: 1.1-2.1x faster to compile and the same state for DQN and REINFORCE, but PPO's
-init so compiled never finished running (XLA CPU, jaxlib 0.10.2), so inits keep JAX's
-rolled lowering.
+then: 1.1-2.1x faster to compile and the same state for DQN and REINFORCE; not adopted.
+
+Caution: PPO's init compiled ahead of time and called directly, as this script does,
+sometimes never finishes running on jaxlib 0.10.2's CPU runtime (4 of 10 runs, with
+either Threefry lowering; never through the engine's own call). If the PPO row hangs,
+stop it and run again.
 """
 
 from __future__ import annotations
