@@ -175,8 +175,13 @@ def trial_seeded_tpe(seed: int, **kwargs):
         def before_trial(self, study, trial) -> None:
             super().before_trial(study, trial)
             state = np.random.SeedSequence([seed, trial.number]).generate_state(2)
-            self._rng.rng.seed(int(state[0]))  # TPE's own draws
-            self._random_sampler._rng.rng.seed(int(state[1]))  # the start-up trials'
+            # TPE's own draws, and its start-up trials' (Optuna's private generators: if a
+            # version moves them, sweeps still run, seeded per process as before, and
+            # tests/test_tune.py's resumed-sweep test fails)
+            for owner, s in ((self, state[0]), (getattr(self, "_random_sampler", None), state[1])):
+                rng = getattr(getattr(owner, "_rng", None), "rng", None)
+                if rng is not None:
+                    rng.seed(int(s))
 
     return TrialSeededTPE(seed=seed, **kwargs)
 
