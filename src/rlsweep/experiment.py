@@ -656,7 +656,7 @@ def load_run(path: str | Path, *, params: bool = True) -> RunResult:
 
 
 def is_finished_run(path: str | Path) -> bool:
-    summary = _read_summary(Path(path))
+    summary = read_summary(Path(path))
     return bool(summary and summary.get("complete"))
 
 
@@ -682,7 +682,7 @@ def run_experiment(
     out = Path(out) if out is not None else Path("runs") / default_run_name(config)
     user_overwrite = overwrite
     if out.exists() and any(out.iterdir()) and not overwrite:
-        prev = _read_summary(out)
+        prev = read_summary(out)
         if prev is not None and prev.get("config_hash") == config.config_hash():
             if prev.get("complete"):
                 return load_run(out)  # finished already: nothing to train
@@ -714,7 +714,8 @@ def _same_config_file(path: Path, config: BaseConfig) -> bool:
         return False
 
 
-def _read_summary(path: Path) -> dict | None:
+def read_summary(path: Path) -> dict | None:
+    """A run folder's ``summary.json``, or None if it is missing or damaged."""
     try:
         return json.loads((path / "summary.json").read_text())
     except (OSError, json.JSONDecodeError):

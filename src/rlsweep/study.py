@@ -228,6 +228,8 @@ class EpisodeLengths:
     def learn(cls, runs_dir: Path, sweeps: list[Sweep], studies: list) -> EpisodeLengths:
         from optuna.trial import TrialState
 
+        from rlsweep.experiment import read_summary
+
         self = cls()
         for sw, st in zip(sweeps, studies):
             for t in st.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
@@ -237,24 +239,24 @@ class EpisodeLengths:
                     self.trials.setdefault(sw.name, []).append(row)
                     self.by_kind.setdefault(self._kind(sw.base), []).append(row)
         for summary_file in sorted(Path(runs_dir).glob("*/summary.json")):
+            s = read_summary(summary_file.parent)
+            if not (isinstance(s, dict) and s.get("complete")):
+                continue
             try:
-                s = json.loads(summary_file.read_text())
-                if not s.get("complete"):
-                    continue
                 kind = (s["env"], s["algo"], s["variant"])
                 row = (
                     sum(int(p["env_steps"]) for p in s["per_seed"]),
                     sum(int(p["episodes_done"]) for p in s["per_seed"]),
                 )
-            except (OSError, ValueError, KeyError, TypeError):
-                continue  # a damaged or foreign summary teaches nothing
+            except (ValueError, KeyError, TypeError):
+                continue  # a foreign summary teaches nothing
             self.runs.setdefault((kind, int(s["episodes"])), []).append(row)
         return self
 
     @staticmethod
     def _mean(rows: list[tuple[int, int]], what: str) -> Length | None:
         episodes = sum(e for _, e in rows)
-        if not rows or episodes <= 0:
+        if episodes <= 0:  # no rows, or none with an episode
             return None
         return Length(sum(s for s, _ in rows) / episodes, f"{len(rows)} {what}")
 

@@ -166,9 +166,9 @@ def trial_seeded_tpe(seed: int, **kwargs):
 
     A plain seeded TPESampler seeds its generator once per process: a resumed sweep, or a
     second worker on the same storage, draws again the points the first process drew
-    (every random start-up trial repeated). Seeded by the trial's number instead, a sweep
-    asks the same points whether it runs through, resumes or is shared by workers (each
-    trial number is taken once), and no two trials share a draw."""
+    (every random start-up trial repeated). Seeded by the trial's number instead (each
+    number is taken once in a storage), no two trials share a draw, and a sweep stopped
+    and resumed asks the same points as one run through."""
     import optuna
 
     class TrialSeededTPE(optuna.samplers.TPESampler):
