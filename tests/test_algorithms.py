@@ -147,7 +147,10 @@ def test_a_users_algorithm_learns_through_either_engine_and_saves_a_run(hill, ba
 def test_checkpoints_of_a_users_algorithm_resume_exactly(hill, backend, tmp_path):
     cfg = small(backend=backend, episodes=30)
     (whole,) = train_together([cfg], evaluate=False, chunk_seconds=0.02)
-    run, pieces = train_in_pieces(cfg, tmp_path / "ckpt", chunk_seconds=0.02)
+    # the host engine checkpoints where its members stand (no drain to an episode's end),
+    # so a piece advances by its two chunks only: longer chunks keep the pieces few
+    seconds = 0.02 if backend == "fused" else 0.2
+    run, pieces = train_in_pieces(cfg, tmp_path / "ckpt", chunk_seconds=seconds)
     assert pieces >= 3
     np.testing.assert_array_equal(run.returns, whole.returns)
     np.testing.assert_array_equal(run.metrics["charts/best_return"],

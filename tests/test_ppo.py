@@ -1,10 +1,14 @@
 """PPO (docs/algorithms.md, "PPO"): its pieces against hand-computed values, probe
 environments with known values, the engine's lanes, and learning on CartPole-v1."""
 
+import random
+
+import gymnasium
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from gymnasium import spaces
 
 from rlsweep.algos import ppo
 from rlsweep.config import ConfigError, make_config
@@ -149,22 +153,30 @@ def _last20_within(res, budget):
 
 
 @pytest.mark.parametrize(
-    "env, episodes, goal",
+    "env, backend, episodes, goal",
     [
-        pytest.param("CartPole-v1", 220, 400.0, marks=pytest.mark.slow),  # about a minute
-        pytest.param("Acrobot-v1", 300, -120.0, marks=pytest.mark.slow),
+        pytest.param("CartPole-v1", "fused", 220, 400.0, marks=pytest.mark.slow),  # a minute
+        pytest.param("Acrobot-v1", "fused", 300, -120.0, marks=pytest.mark.slow),
+        # Gymnasium's own CartPole, stepped from Python, 8 lanes per seed
+        pytest.param("CartPole-v1", "host", 220, 400.0, marks=pytest.mark.slow),
     ],
 )
-def test_the_defaults_learn_within_100k_steps_per_seed(env, episodes, goal):
+def test_the_defaults_learn_within_100k_steps_per_seed(env, backend, episodes, goal):
     """Issue 15's goal: with the defaults, 5 seeds, the mean of the last 20 episodes that
     end within 100k environment steps of each seed."""
-    cfg = make_config("ppo", env=env, episodes=episodes, seeds=5, eval_episodes=0)
-    res = Population([cfg] * 5, list(range(5))).run(chunk_seconds=2.0)
+    from rlsweep.engine.host import HostPopulation
+
+    cfg = make_config("ppo", env=env, episodes=episodes, seeds=5, eval_episodes=0,
+                      backend=backend)  # fmt: skip
+    engine = Population if backend == "fused" else HostPopulation
+    res = engine([cfg] * 5, list(range(5))).run(chunk_seconds=2.0)
     last = _last20_within(res, 100_000)
     assert last.mean() >= goal, last
 
 
-@pytest.mark.parametrize("backend, lanes, episodes", [("fused", 4, 100), ("host", 1, 60)])
+@pytest.mark.parametrize(
+    "backend, lanes, episodes", [("fused", 4, 100), ("host", 1, 60), ("host", 3, 90)]
+)
 def test_a_stopped_run_resumes_exactly_and_logs_the_five_losses(backend, lanes, episodes, tmp_path):
     from test_checkpoint import train_in_pieces
 
@@ -188,13 +200,90 @@ def test_a_stopped_run_resumes_exactly_and_logs_the_five_losses(backend, lanes, 
         np.testing.assert_array_equal(run.metrics[k], whole.metrics[k])
 
 
-def test_the_host_engine_refuses_lanes_in_one_line_before_writing(tmp_path):
-    from rlsweep.experiment import run_experiment
+class _LaneTwin(gymnasium.Env):
+    """The Gymnasium twin of ``_lane_twin_jax``: observation t, reward 1 for action t % 2,
+    terminated by action 0 from t = 2 on, or at t = 6. Its episodes depend on the policy,
+    so the lanes end in a varying order."""
 
-    cfg = make_config("ppo", backend="host", episodes=5, eval_episodes=0)
-    with pytest.raises(ConfigError, match=r"num_envs=8: the host engine steps one environment"):
-        run_experiment(cfg, tmp_path / "run")
-    assert not (tmp_path / "run").exists()
+    observation_space = spaces.Box(-np.inf, np.inf, (1,), np.float32)
+    action_space = spaces.Discrete(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        reward = float(action == self.t % 2)
+        self.t += 1
+        terminated = (action == 0 and self.t >= 2) or self.t >= 6
+        return np.full(1, self.t, np.float32), reward, terminated, False, {}
+
+
+class _OwnRandom(_LaneTwin):
+    """Draws its first observation from Python's generator, not ``np_random``."""
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.full(1, random.random(), np.float32), {}
+
+
+def _lane_twin_jax():
+    from rlsweep.envs.jax_envs import JaxEnv
+
+    def step(key, t, action):
+        reward = (action == t % 2).astype(jnp.float32)
+        t = t + 1
+        done = ((action == 0) & (t >= 2)) | (t >= 6)
+        return jnp.full((1,), t, jnp.float32), t, reward, done
+
+    reset = lambda key: (jnp.zeros((1,), jnp.float32), jnp.int32(0))  # noqa: E731
+    return JaxEnv("probe/LaneTwin-v0", 1, 2, reset, step, time_limit=10_000)
+
+
+@pytest.fixture
+def twins(monkeypatch):
+    from rlsweep.envs import jax_envs
+
+    monkeypatch.setitem(jax_envs.PROBES, "probe/LaneTwin-v0", _lane_twin_jax)
+    for name, cls in (("LaneTwin", _LaneTwin), ("OwnRandom", _OwnRandom)):
+        if f"rlsweep_test/{name}-v0" not in gymnasium.registry:
+            gymnasium.register(f"rlsweep_test/{name}-v0", entry_point=cls)
+
+
+def test_the_host_engine_steps_lanes_as_the_fused_engine_does(twins):
+    """The same environment in JAX and in Gymnasium, 3 lanes: the host engine's members
+    act, log and learn as the fused engine's do, episode for episode."""
+    from rlsweep.engine.host import HostPopulation
+
+    args = dict(episodes=120, seeds=2, eval_episodes=0, num_envs=3, num_steps=8,
+                hidden_dim=16, max_steps=5, lr=3e-3)  # fmt: skip
+    fused_cfg = make_config("ppo", env="probe/LaneTwin-v0", **args)
+    host_cfg = make_config("ppo", env="rlsweep_test/LaneTwin-v0", backend="host", **args)
+    fused = Population([fused_cfg] * 2, [0, 1]).run(chunk_seconds=1.0)
+    host = HostPopulation([host_cfg] * 2, [0, 1]).run(chunk_seconds=1.0)
+    assert (fused.lengths < 5).any() and (fused.lengths == 5).any()  # ends and truncations
+    assert fused.returns[:, -20:].mean() > fused.returns[:, :20].mean() + 1  # it learns
+    np.testing.assert_array_equal(host.returns, fused.returns)
+    np.testing.assert_array_equal(host.lengths, fused.lengths)
+    np.testing.assert_array_equal(host.end_steps, fused.end_steps)
+    np.testing.assert_array_equal(host.total_steps, fused.total_steps)
+    for k in fused.metrics:  # NaN where no update came between two episode ends
+        np.testing.assert_allclose(host.metrics[k], fused.metrics[k], rtol=1e-4, atol=1e-6)
+    for a, b in zip(_leaves(host.member_params(1)), _leaves(fused.member_params(1))):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_a_host_checkpoint_of_an_environment_that_cannot_be_replayed_is_refused(twins, tmp_path):
+    from test_checkpoint import train_in_pieces
+
+    from rlsweep.engine.checkpoint import CheckpointError
+
+    cfg = make_config("ppo", env="rlsweep_test/OwnRandom-v0", backend="host", episodes=400,
+                      seeds=1, eval_episodes=0, num_envs=2, num_steps=8, hidden_dim=16)  # fmt: skip
+    with pytest.raises(CheckpointError, match="does not replay to the saved state"):
+        train_in_pieces(cfg, tmp_path / "ckpt", chunk_seconds=0.02)
+    assert (tmp_path / "ckpt").exists()  # kept: --fresh discards it
 
 
 def test_curves_on_environment_steps_interpolate_each_seed_onto_one_grid():

@@ -133,12 +133,6 @@ def check_trainable(config: BaseConfig) -> None:
         from rlsweep.envs.gym_host import check_gym_env
 
         check_gym_env(config.env, config.algo)
-        lanes = config.algorithm.num_envs(config)
-        if lanes not in (None, 1):
-            raise ConfigError(
-                f"num_envs={lanes}: the host engine steps one environment per seed; pass "
-                "--num-envs 1, or train on an environment with a JAX port"
-            )
 
 
 def group_by_program(configs: list[BaseConfig]) -> list[list[int]]:

@@ -176,11 +176,10 @@ class Algorithm:
         return StepProgram(self, env, self.static(cfg, obs_dim, n_actions), cfg, max_steps)
 
     def host_driver(self, program):
-        """What one step of the host engine computes (``engine.host``): by default the
-        generic step program's cycle; the built-in agents bring tuned ones."""
-        from rlsweep.engine.step import StepHostDriver  # as ``program``
-
-        return StepHostDriver()
+        """What one step of the host engine computes (``engine.host``). None, the default:
+        the generic step program's cycle over the algorithm's lanes
+        (``engine.host.LaneHostPopulation``); the built-in agents bring tuned ones."""
+        return None
 
     # ---------------------------------------------------------------- the agent (JAX)
     def init(self, static: Static, key, hp):

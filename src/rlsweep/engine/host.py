@@ -11,14 +11,16 @@ member, all stepped in one Python loop, and per environment step one jitted, vma
 call and one jitted, vmapped learning call for the whole population. This module knows
 no algorithm: it steps the environments, keeps the episode counters, the log, resets and
 checkpoints, and asks the algorithm's host driver (``Algorithm.host_driver``) what a step
-computes. Any algorithm of the contract gets ``engine.step.StepHostDriver``, the fused
-``StepProgram``'s cycle with the same keys; DQN and REINFORCE keep their tuned steps
-(``engine.host_agents``). Either way the agents are the fused engine's own functions:
-there is no second implementation of them.
+computes. Any algorithm of the contract without a host driver of its own gets
+``LaneHostPopulation``: the fused ``StepProgram``'s cycle over the algorithm's lanes
+(``num_envs`` environments per member), with the same keys; DQN and REINFORCE keep their
+tuned steps (``engine.host_agents``). Either way the agents are the fused engine's own
+functions: there is no second implementation of them.
 
-Checkpoints (``run(checkpoint=...)``): Gymnasium environments cannot be saved in general,
-so a checkpoint is taken where none of their state matters: every member at an episode
-boundary. When one is due the engine *drains*: a member that ends an episode waits (it
+Checkpoints (``run(checkpoint=...)``): Gymnasium environments cannot be saved in general.
+``LaneHostPopulation`` replays each lane's current episode at a resume (its docstring);
+for the built-in drivers a checkpoint is taken where none of the environments' state
+matters: every member at an episode boundary. When one is due the engine *drains*: a member that ends an episode waits (it
 neither acts nor learns, so its results do not change) until every member has ended its
 current one; then the whole ``HostState`` is saved (arrays only) with each environment's
 random generator (``np_random``), and the waiting members reset and go on. A resume makes
@@ -64,6 +66,7 @@ from rlsweep.engine.population import (
     program_for,
 )
 from rlsweep.engine.programs import _keys
+from rlsweep.engine.step import host_functions
 from rlsweep.envs.gym_host import GymEnvInfo, check_gym_env
 
 ENV_SEED_HIGH = 2**31 - 1
@@ -71,19 +74,22 @@ ENV_SEED_HIGH = 2**31 - 1
 
 def env_seed(seed: int) -> int:
     """The Gymnasium seed of member ``seed``'s environment (its first ``reset``)."""
-    return int(_env_seeds(jnp.stack([member_key(int(seed))]))[0])
+    return int(_env_seeds(jnp.stack([member_key(int(seed))]))[0, 0])
 
 
-@jax.jit
-def _env_seeds_jit(keys: jax.Array) -> jax.Array:
-    def one(k):
-        return jax.random.randint(jax.random.fold_in(_keys(k)[2], 0), (), 0, ENV_SEED_HIGH)
+@functools.partial(jax.jit, static_argnums=1)
+def _env_seeds_jit(keys: jax.Array, lanes: int) -> jax.Array:
+    def one(k, lane):
+        return jax.random.randint(jax.random.fold_in(_keys(k)[2], lane), (), 0, ENV_SEED_HIGH)
 
-    return jax.vmap(one)(keys)
+    lane = jnp.arange(lanes, dtype=jnp.int32)
+    return jax.vmap(lambda k: jax.vmap(lambda n: one(k, n))(lane))(keys)
 
 
-def _env_seeds(keys: jax.Array) -> np.ndarray:
-    return np.asarray(_env_seeds_jit(keys), dtype=np.int64)
+def _env_seeds(keys: jax.Array, lanes: int = 1) -> np.ndarray:
+    """``[M, lanes]``: lane ``l``'s seed from ``fold_in(reset_key, l)``, the key of the
+    fused engine's ``l``-th reset (lane ``l`` starts episode ``l`` there too)."""
+    return np.asarray(_env_seeds_jit(keys, lanes), dtype=np.int64)
 
 
 def build_host_program(cfg: BaseConfig, info: GymEnvInfo):
@@ -117,6 +123,8 @@ class HostState:
     own: dict = field(default_factory=dict)
     # at an episode boundary, its reset deferred until a checkpoint is saved (``drain``)
     held: np.ndarray | None = None  # [M] bool
+    # ``LaneHostPopulation``: per environment, how its episode began and the actions since
+    replay: list | None = None
     draining: bool = False
     closed: bool = False
     steps: int = 0  # population steps taken (calls of the act function)
@@ -130,7 +138,14 @@ class HostState:
 
 class HostPopulation:
     """Members sharing one set of compiled agent functions, stepped in Gymnasium from the
-    host. ``configs[i]`` trains with seed ``seeds[i]``. Same interface as ``Population``."""
+    host. ``configs[i]`` trains with seed ``seeds[i]``. Same interface as ``Population``.
+    An algorithm without a host step of its own (``Algorithm.host_driver`` None) gets a
+    ``LaneHostPopulation``: the generic cycle over its lanes."""
+
+    def __new__(cls, configs, seeds, pad_to=None):
+        if cls is HostPopulation and configs and configs[0].algorithm.host_driver(None) is None:
+            cls = LaneHostPopulation
+        return super().__new__(cls)
 
     def __init__(
         self, configs: Sequence[BaseConfig], seeds: Sequence[int], pad_to: int | None = None
@@ -147,7 +162,7 @@ class HostPopulation:
         self.max_steps = self.program.max_steps
         self.n_episodes = self.program.n_episodes
         self.padded_size, self.hp, self.keys = padded_members(self.program, configs, seeds, pad_to)
-        self.env_seeds = [int(s) for s in _env_seeds(self.keys)][: self.size]
+        self.env_seeds = [int(s) for s in _env_seeds(self.keys)[:, 0]][: self.size]
         self.compile_time_s = 0.0
         self._compiled: dict[Any, Any] = {}
 
@@ -221,13 +236,17 @@ class HostPopulation:
         o, _ = state.envs[i].reset()
         state.obs[i] = _flat(o)
 
+    def _step(self, state: HostState) -> None:
+        """One population step: what the algorithm's host driver computes."""
+        self.driver.step(self, state)
+
     def drain(self, state: HostState) -> None:
         """Step until every member is at an episode boundary: the members that end an
         episode wait, unreset, for the others. Nothing a member computes changes."""
         state.draining = True
         try:
             while self._active(state).any():
-                self.driver.step(self, state)
+                self._step(state)
         finally:
             state.draining = False
 
@@ -266,7 +285,7 @@ class HostPopulation:
         t0 = time.perf_counter()
         n = 0
         while self._active(state).any():
-            self.driver.step(self, state)
+            self._step(state)
             n += 1
             if budget is not None:
                 if n >= budget:
@@ -387,10 +406,9 @@ class HostPopulation:
             "steps": state.steps,
         }
 
-    def load_state_dict(self, saved: dict) -> HostState:
-        """Fresh environments and the saved state: every unfinished member's environment
-        gets its saved generator back and is reset, as the uninterrupted run resets it."""
-        from rlsweep.engine.checkpoint import CheckpointError, tree_from
+    def _restore(self, saved: dict) -> HostState:
+        """A fresh state (new environments) with the saved arrays, agents and keys."""
+        from rlsweep.engine.checkpoint import tree_from
 
         state = self.init()
         parts = tree_from(self._saved_parts(state), saved["state"], "checkpoint")
@@ -405,12 +423,22 @@ class HostPopulation:
         for k, x in arrays.items():
             setattr(state, k, x.copy())
         state.log_metrics = {k: x.copy() for k, x in metrics.items()}
+        state.steps = int(saved["steps"])
+        return state
+
+    def load_state_dict(self, saved: dict) -> HostState:
+        """Fresh environments and the saved state: every unfinished member's environment
+        gets its saved generator back and is reset, as the uninterrupted run resets it."""
+        from rlsweep.engine.checkpoint import CheckpointError
+
+        if "env_rng" not in saved:
+            raise CheckpointError("checkpoint: not a host checkpoint of this algorithm")
+        state = self._restore(saved)
         rng = json.loads(saved["env_rng"])
         if len(rng) != len(state.envs):
             raise CheckpointError("checkpoint: another number of environments")
         for env, r in zip(state.envs, rng):
             _set_rng_state(env, r)
-        state.steps = int(saved["steps"])
         state.held = self._unfinished(state)
         state.held[self.size :] = False
         self.release(state)
@@ -448,6 +476,197 @@ class HostPopulation:
         hp = jax.tree.map(lambda x: x[: self.size], self.hp)
         start = self.env_info.action_start
         return jax.jit(lambda params, obs: greedy(params, obs, hp) + start)
+
+
+class LaneHostPopulation(HostPopulation):
+    """The host engine's generic cycle: any algorithm of the contract, over its lanes.
+
+    Each member steps ``E = algorithm.num_envs(cfg)`` Gymnasium environments (one where
+    the algorithm says None), and every population step is ``engine.step.StepProgram``'s:
+    act on the ``[M, E]`` observations, step each lane, observe the ``Step`` and learn
+    where due, with the same keys (``engine.step.host_functions``). As in the fused
+    program, every lane resets on its own, a member's lanes fill its one episode log in
+    the order they end (lanes in index order within a step), ``total_steps`` counts the
+    steps of every lane, and lane ``l`` is seeded from ``fold_in(reset_key, l)``.
+
+    Checkpoints need no drain (a member acts on all its lanes at once, so none of them
+    can wait at a boundary without changing what it computes). Instead each lane keeps
+    how its current episode began (the seed of its first reset, or its generator's state
+    before a later one) and the actions taken since; a resume resets a fresh environment
+    the same way and replays the actions, then checks that it arrives at the saved
+    observation. That is exact for an environment whose dynamics draw only on its
+    ``np_random``; one that does not is refused with a one-line ``CheckpointError``.
+    """
+
+    def __init__(self, configs, seeds, pad_to=None):
+        super().__init__(configs, seeds, pad_to)
+        self.lanes, self.n_lanes = self.program.lanes, self.program.n_lanes
+        self.lane_seeds = _env_seeds(self.keys, self.n_lanes)[: self.size].tolist()
+        self.env_seeds = self.lane_seeds if self.lanes is not None else self.env_seeds
+
+    def _functions(self):
+        return host_functions(self.algorithm, self.program.static, self.lanes)
+
+    def init(self) -> HostState:
+        import gymnasium
+
+        m, n, e = self.padded_size, self.n_episodes, self.n_lanes
+        t0 = time.perf_counter()
+        agents, member_step_keys = _init_fn(self.algorithm, self.program.static)(self.keys, self.hp)
+        self.compile_time_s += time.perf_counter() - t0  # nearly all of it is compilation
+        envs = [gymnasium.make(self.configs[0].env) for _ in range(self.size * e)]
+        obs = np.zeros((m, e, self.program.static.obs_dim), np.float32)
+        replay = []
+        for k, env in enumerate(envs):
+            seed = self.lane_seeds[k // e][k % e]
+            o, _ = env.reset(seed=seed)
+            obs[k // e, k % e] = _flat(o)
+            replay.append({"seed": seed, "actions": []})
+        names = self.program.metric_names
+        return HostState(
+            envs=envs,
+            agents=agents,
+            step_keys=member_step_keys,
+            obs=obs,
+            episode=np.zeros(m, np.int32),
+            total_steps=np.zeros(m, np.int32),
+            ep_length=np.zeros((m, e), np.int32),
+            ep_return=np.zeros((m, e), np.float64),
+            diverged=np.arange(m) >= self.size,  # phantoms are frozen from the start
+            log_ret=np.zeros((m, n), np.float32),
+            log_length=np.zeros((m, n), np.int32),
+            log_end=np.zeros((m, n), np.int32),
+            log_metrics={k: np.zeros((m, n), np.float32) for k in names},
+            own={
+                "metric_sum": np.zeros((m, len(names)), np.float64),
+                "metric_count": np.zeros(m, np.int64),
+            },  # fmt: skip
+            held=np.zeros(m, bool),
+            replay=replay,
+        )
+
+    def compile(self, state: HostState) -> float:
+        m, e = self.padded_size, self.n_lanes
+        act, learn = self._functions()
+        act_args = (state.agents, state.obs, state.step_keys, state.total_steps, self.hp)
+        self._aot("act", act, act_args)
+        _, k_learn = jax.eval_shape(act, *act_args)
+        zeros = np.zeros((m, e), np.float32)
+        learn_args = (state.agents, state.obs, np.zeros((m, e), np.int32), zeros, state.obs,
+                      zeros, zeros, np.zeros(m, bool), k_learn, self.hp)  # fmt: skip
+        self._aot("learn", learn, learn_args)
+        return self.compile_time_s
+
+    def _reset_lane(self, state: HostState, i: int, lane: int) -> None:
+        k = i * self.n_lanes + lane
+        env = state.envs[k]
+        state.replay[k] = {"rng": _rng_state(env), "actions": []}
+        o, _ = env.reset()
+        state.obs[i, lane] = _flat(o)
+
+    def _step(self, state: HostState) -> None:
+        """One step of every active member: act, step its lanes, observe, learn where due,
+        then ``StepProgram._finish``'s bookkeeping."""
+        act, learn = self._functions()
+        active = self._active(state)
+        e, start = self.n_lanes, self.env_info.action_start
+        actions_dev, k_learn = act(
+            state.agents, state.obs, state.step_keys, state.total_steps, self.hp
+        )
+        actions = np.asarray(actions_dev)
+        next_obs, reward = state.obs.copy(), np.zeros(actions.shape, np.float32)
+        terminated, done = np.zeros(actions.shape, np.float32), np.zeros(actions.shape, bool)
+        for i in np.flatnonzero(active):
+            for lane in range(e):
+                k, a = i * e + lane, int(actions[i, lane]) + start
+                o, r, term, trunc, _ = state.envs[k].step(a)
+                state.replay[k]["actions"].append(a)
+                next_obs[i, lane], reward[i, lane] = _flat(o), r
+                terminated[i, lane] = float(bool(term))
+                done[i, lane] = (
+                    bool(term) or bool(trunc) or state.ep_length[i, lane] + 1 >= self.max_steps
+                )
+        state.agents, values, learned, bad = learn(
+            state.agents, state.obs, actions_dev, reward, next_obs, terminated,
+            done.astype(np.float32), active, k_learn, self.hp,
+        )  # fmt: skip
+        values, learned, bad = (np.asarray(x) for x in jax.device_get((values, learned, bad)))
+        state.steps += 1
+        state.diverged |= bad
+        stepped = active & ~bad  # a member whose update diverged is frozen as it was
+        own = state.own
+        own["metric_sum"] += np.where(learned[:, None], values, 0.0)
+        own["metric_count"] += learned
+        state.total_steps += stepped * e
+        state.ep_length += stepped[:, None]
+        state.ep_return += np.where(stepped[:, None], reward, 0.0)
+        state.obs = np.where(stepped[:, None, None], next_obs, state.obs)
+        for i in np.flatnonzero(stepped & done.any(axis=1)):
+            n = own["metric_count"][i]
+            mean = own["metric_sum"][i] / n if n else np.full(len(values[i]), np.nan)
+            ended = False
+            for lane in np.flatnonzero(done[i]):
+                ep = state.episode[i]
+                if ep < self.n_episodes:
+                    state.log_ret[i, ep] = state.ep_return[i, lane]
+                    state.log_length[i, ep] = state.ep_length[i, lane]
+                    state.log_end[i, ep] = state.total_steps[i]
+                    for name, x in zip(self.program.metric_names, mean):
+                        state.log_metrics[name][i, ep] = x
+                    state.episode[i] += 1
+                    ended = True
+                state.ep_length[i, lane], state.ep_return[i, lane] = 0, 0.0
+            if ended:
+                own["metric_sum"][i], own["metric_count"][i] = 0.0, 0
+            if state.episode[i] < self.n_episodes:
+                for lane in np.flatnonzero(done[i]):
+                    self._reset_lane(state, i, lane)
+
+    def drain(self, state: HostState) -> None:
+        """Nothing to wait for: a checkpoint replays each lane's episode (class docstring)."""
+
+    def release(self, state: HostState) -> None:
+        """Nothing waited (``drain``)."""
+
+    def state_dict(self, state: HostState) -> dict:
+        from rlsweep.engine.checkpoint import leaves_dict
+
+        return {
+            "state": leaves_dict(self._saved_parts(state)),
+            "env_replay": json.dumps(state.replay),
+            "steps": state.steps,
+        }
+
+    def load_state_dict(self, saved: dict) -> HostState:
+        """Fresh environments and the saved state; each unfinished member's lanes reset as
+        their episodes began and replay the actions taken since (class docstring)."""
+        from rlsweep.engine.checkpoint import CheckpointError
+
+        if "env_replay" not in saved:
+            raise CheckpointError("checkpoint: not a host checkpoint of this algorithm")
+        state = self._restore(saved)
+        replay = json.loads(saved["env_replay"])
+        if len(replay) != len(state.envs):
+            raise CheckpointError("checkpoint: another number of environments")
+        e = self.n_lanes
+        for k, (env, r) in enumerate(zip(state.envs, replay)):
+            i, lane = divmod(k, e)
+            if not self._unfinished(state)[i]:
+                continue
+            if "seed" in r:
+                o, _ = env.reset(seed=r["seed"])
+            else:
+                _set_rng_state(env, r["rng"])
+                o, _ = env.reset()
+            for a in r["actions"]:
+                o = env.step(a)[0]
+            if not np.array_equal(_flat(o), state.obs[i, lane]):
+                raise CheckpointError(
+                    f"checkpoint: {self.configs[0].env} does not replay to the saved state "
+                    "(it draws randomness outside its np_random); pass --fresh to start over"
+                )
+        state.replay = replay
+        return state
 
 
 # ------------------------------------------------------------------------------------------

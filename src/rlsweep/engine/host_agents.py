@@ -3,7 +3,7 @@
 ``engine.host.HostPopulation`` knows no algorithm: it steps the Gymnasium environments,
 keeps the episode counters and the log, and asks its algorithm's host driver
 (``Algorithm.host_driver``) to set up, compile and run each population step. Any
-algorithm of the contract gets ``engine.step.StepHostDriver``; these two keep the tuned
+algorithm of the contract gets ``engine.host.LaneHostPopulation``; these two keep the tuned
 per-step functions they had, built on the fused engine's own (``DQNProgram``'s population
 update and masked replay add, ``reinforce``'s TD(0) and policy updates):
 

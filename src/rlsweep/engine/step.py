@@ -27,7 +27,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from rlsweep.algos.base import Step
@@ -274,89 +273,27 @@ class StepProgram:
 
 
 # ------------------------------------------------------------------------------------------
-# The host engine's step of a generic algorithm (engine.host drives it)
+# The host engine's functions of a generic algorithm (engine.host.LaneHostPopulation)
 # ------------------------------------------------------------------------------------------
 
 
-class StepHostDriver:
-    """``StepProgram``'s cycle around Gymnasium environments stepped by the host: the same
-    act, observe, learn and keys; the learn metrics summed per episode in ``state.own``."""
-
-    def init(self, pop, state) -> None:
-        m, k = pop.padded_size, len(pop.program.metric_names)
-        state.own = {
-            "metric_sum": np.zeros((m, k), np.float64),
-            "metric_count": np.zeros(m, np.int64),
-        }
-
-    def compile(self, pop, state) -> None:
-        m = pop.padded_size
-        valid, zeros_f = np.zeros(m, bool), np.zeros(m, np.float32)
-        act, learn = _step_functions(pop.algorithm, pop.program.static, pop.program.lanes)
-        act_args = (state.agents, state.obs, state.step_keys, state.total_steps, pop.hp)
-        pop._aot("act", act, act_args)
-        _, k_learn = jax.eval_shape(act, *act_args)
-        learn_args = (
-            state.agents, state.obs, np.zeros(m, np.int32), zeros_f, state.obs, zeros_f,
-            zeros_f, valid, k_learn, pop.hp,
-        )  # fmt: skip
-        pop._aot("learn", learn, learn_args)
-
-    def step(self, pop, state) -> None:
-        """One step of every active member of a generic algorithm: act, step the
-        environments, observe and (where due) learn: ``StepProgram``'s cycle."""
-        act, learn = _step_functions(pop.algorithm, pop.program.static, pop.program.lanes)
-        active = pop._active(state)
-        actions_dev, k_learn = act(
-            state.agents, state.obs, state.step_keys, state.total_steps, pop.hp
-        )
-        actions = np.asarray(actions_dev)
-        next_obs, reward, terminated, ended = pop._step_envs(state, actions, active)
-        state.agents, values, learned, bad = learn(
-            state.agents, state.obs, actions_dev, reward, next_obs, terminated,
-            ended.astype(np.float32), active, k_learn, pop.hp,
-        )  # fmt: skip
-        values, learned, bad = (np.asarray(x) for x in jax.device_get((values, learned, bad)))
-        state.steps += 1
-        state.diverged |= bad
-        stepped = active & ~bad  # a member whose update diverged is frozen as it was
-        state.own["metric_sum"] += np.where(learned[:, None], values, 0.0)
-        state.own["metric_count"] += learned
-        state.total_steps += stepped
-        state.ep_length += stepped
-        state.ep_return += np.where(stepped, reward, 0.0)
-        state.obs = np.where(stepped[:, None], next_obs, state.obs)
-        for i in np.flatnonzero(stepped & ended):
-            e = state.episode[i]
-            pop._log(state, i, e)
-            n = state.own["metric_count"][i]
-            for k, name in enumerate(pop.program.metric_names):
-                state.log_metrics[name][i, e] = state.own["metric_sum"][i, k] / n if n else np.nan
-            state.episode[i] += 1
-            state.ep_length[i] = 0
-            state.ep_return[i] = 0.0
-            state.own["metric_sum"][i] = 0.0
-            state.own["metric_count"][i] = 0
-            if state.episode[i] < pop.n_episodes:
-                pop._reset(state, i)
-
-
 @functools.cache
-def _step_functions(algorithm, static, lanes):
-    """(act, learn) of a generic algorithm: the fused ``StepProgram``'s act, and its
-    observe and population learn, with the same keys (one lane per member)."""
+def host_functions(algorithm, static, lanes):
+    """(act, learn) of a generic algorithm for the host engine (``engine.host``): the fused
+    ``StepProgram``'s act, and its observe and population learn, with the same keys.
+    Observations and every ``Step`` leaf carry a lane axis, ``[M, E, ...]`` (``E = 1``
+    where the algorithm says ``num_envs`` None)."""
     act_lanes, observe_lanes = lane_functions(algorithm, static, lanes)
 
     def act_all(agents, obs, member_step_keys, total_steps, hp):
         def one(agent, o, sk, t, h):
             k_act, _k_env, k_learn = step_keys(sk, t)
-            return act_lanes(agent, o[None], k_act, h)[0], k_learn
+            return act_lanes(agent, o, k_act, h), k_learn
 
         return jax.vmap(one)(agents, obs, member_step_keys, total_steps, hp)
 
     def learn_all(agents, obs, action, reward, next_obs, terminated, done, valid, k_learn, hp):
-        step = jax.tree.map(lambda x: x[:, None], Step(obs, action, reward, next_obs,
-                                                        terminated, done))  # fmt: skip
+        step = Step(obs, action, reward, next_obs, terminated, done)
         observed = jax.vmap(observe_lanes)(agents, step, hp)
         agents = jax.vmap(tree_select)(valid, observed, agents)
         due = valid & jax.vmap(lambda a, h: algorithm.learn_due(static, a, h))(agents, hp)
