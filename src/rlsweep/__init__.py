@@ -37,7 +37,7 @@ def __getattr__(name: str):
 
         return getattr(experiment, name)
     if name == "load_runs":
-        from rlsweep.analysis.runs import load_runs
+        from rlsweep.analysis.runs import load_runs  # as experiment, on first use
 
         return load_runs
     raise AttributeError(f"module 'rlsweep' has no attribute {name!r}")

@@ -26,6 +26,8 @@ from rlsweep.config import (
     load_toml,
 )
 from rlsweep.credentials import ENV_VAR, mask, password, redact, resolve_storage
+from rlsweep.presets import load_preset, preset_description, preset_names
+from rlsweep.tracking import WandbSettings
 
 
 def _wandb_settings(args: argparse.Namespace):
@@ -35,8 +37,6 @@ def _wandb_settings(args: argparse.Namespace):
         if args.wandb_entity or args.wandb_group:
             raise ConfigError("--wandb-entity and --wandb-group need --wandb PROJECT")
         return None
-    from rlsweep.tracking import WandbSettings
-
     settings = WandbSettings(args.wandb, args.wandb_entity, args.wandb_group)
     settings.check()
     return settings
@@ -112,8 +112,6 @@ def _config_from_args(args: argparse.Namespace):
     base: dict[str, Any] = {}
     source = "options"
     if getattr(args, "preset", None):
-        from rlsweep.presets import load_preset
-
         base.update(load_preset(args.preset))
         source = f"preset {args.preset!r}"
     if args.config:
@@ -172,7 +170,11 @@ class _StopFlag:
 def cmd_train(args: argparse.Namespace) -> int:
     stop = _StopFlag()  # first: a signal during the imports below stops at chunk one
     stop.install()
-    from rlsweep.experiment import default_run_name, efficiency_line, run_experiment
+    from rlsweep.experiment import (  # loads JAX/SciPy/Optuna: not at --help
+        default_run_name,
+        efficiency_line,
+        run_experiment,
+    )
 
     cfg = _config_from_args(args)
     wandb = _wandb_settings(args)
@@ -220,7 +222,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_tune(args: argparse.Namespace) -> int:
     stop = _StopFlag()  # first: a signal during the imports below stops at chunk one
     stop.install()
-    from rlsweep import tune
+    from rlsweep import tune  # loads JAX/SciPy/Optuna: not at --help
 
     cfg = _config_from_args(args)
     if args.heartbeat < 1:
@@ -245,7 +247,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
 def _tune(args, tune, cfg, name, out, storage, space, stop, wandb) -> int:
     if args.batch is None:
-        from rlsweep.study import default_batch
+        from rlsweep.study import default_batch  # loads JAX/SciPy/Optuna: not at --help
 
         args.batch = default_batch(cfg.algo)
     study = tune.run_study(
@@ -290,7 +292,10 @@ def _tune(args, tune, cfg, name, out, storage, space, stop, wandb) -> int:
     for k, v in study.best_trial.params.items():
         print(f"  {k} = {v}")
     print(f"study: {mask(storage)} (name {name!r}); best configuration: {out / 'best.toml'}")
-    from rlsweep.analysis.plots import parallel_coordinates_html, plot_parallel_coordinates
+    from rlsweep.analysis.plots import (  # loads JAX/SciPy/Optuna: not at --help
+        parallel_coordinates_html,
+        plot_parallel_coordinates,
+    )
 
     figures = [
         plot_parallel_coordinates(study, out / "parallel_coordinates.png", space),
@@ -303,8 +308,10 @@ def _tune(args, tune, cfg, name, out, storage, space, stop, wandb) -> int:
 def cmd_tune_plot(args: argparse.Namespace) -> int:
     import optuna
 
-    from rlsweep import tune
-    from rlsweep.analysis.plots import plot_parallel_coordinates
+    from rlsweep import tune  # loads JAX/SciPy/Optuna: not at --help
+    from rlsweep.analysis.plots import (
+        plot_parallel_coordinates,  # loads JAX/SciPy/Optuna: not at --help
+    )
 
     target = args.study or resolve_storage(None, args.storage_file)
     if target is None:
@@ -347,8 +354,6 @@ def cmd_tune_plot(args: argparse.Namespace) -> int:
 
 
 def cmd_presets(args: argparse.Namespace) -> int:
-    from rlsweep.presets import load_preset, preset_description, preset_names
-
     for name in preset_names():
         values = load_preset(name)
         print(f"{name}")
@@ -374,7 +379,11 @@ def _quick_note(quick: dict) -> str:
 def cmd_report(args: argparse.Namespace) -> int:
     stop = _StopFlag()  # first: a signal during the imports below stops at chunk one
     stop.install()
-    from rlsweep.analysis.report import QUICK, report_experiments, run_report
+    from rlsweep.analysis.report import (  # loads JAX/SciPy/Optuna: not at --help
+        QUICK,
+        report_experiments,
+        run_report,
+    )
 
     _check_budget(args)
     for d in args.with_sweeps or []:
@@ -416,8 +425,11 @@ def _given(value, default):
 def cmd_study(args: argparse.Namespace) -> int:
     stop = _StopFlag()  # first: a signal during the imports below stops at chunk one
     stop.install()
-    from rlsweep import study, tune
-    from rlsweep.analysis.report import QUICK, report_experiments
+    from rlsweep import study, tune  # loads JAX/SciPy/Optuna: not at --help
+    from rlsweep.analysis.report import (  # loads JAX/SciPy/Optuna: not at --help
+        QUICK,
+        report_experiments,
+    )
 
     _check_budget(args)
     defaults = study.QUICK_STUDY if args.quick else study.FULL_STUDY
@@ -472,8 +484,12 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from rlsweep.evaluate import check_video_path, evaluate_run, record_video
-    from rlsweep.experiment import load_run
+    from rlsweep.evaluate import (  # loads JAX/SciPy/Optuna: not at --help
+        check_video_path,
+        evaluate_run,
+        record_video,
+    )
+    from rlsweep.experiment import load_run  # loads JAX/SciPy/Optuna: not at --help
 
     if args.episodes < 0:
         raise ConfigError(f"--episodes {args.episodes} is out of range; must be >= 0")
@@ -502,8 +518,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from rlsweep.analysis.plots import plot_runs
-    from rlsweep.experiment import load_run
+    from rlsweep.analysis.plots import plot_runs  # loads JAX/SciPy/Optuna: not at --help
+    from rlsweep.experiment import load_run  # loads JAX/SciPy/Optuna: not at --help
 
     runs = [load_run(p) for p in args.runs]
     out = Path(args.out)
@@ -515,8 +531,14 @@ def cmd_plot(args: argparse.Namespace) -> int:
 def cmd_compare(args: argparse.Namespace) -> int:
     import json
 
-    from rlsweep.analysis.compare import compare_runs, format_comparison
-    from rlsweep.experiment import is_finished_run, load_run
+    from rlsweep.analysis.compare import (  # loads JAX/SciPy/Optuna: not at --help
+        compare_runs,
+        format_comparison,
+    )
+    from rlsweep.experiment import (  # loads JAX/SciPy/Optuna: not at --help
+        is_finished_run,
+        load_run,
+    )
 
     for p in args.runs:
         if not is_finished_run(p):
@@ -536,7 +558,11 @@ def cmd_runs(args: argparse.Namespace) -> int:
     import csv
     import json
 
-    from rlsweep.analysis.runs import COLUMNS, format_table, runs_table
+    from rlsweep.analysis.runs import (  # loads JAX/SciPy/Optuna: not at --help
+        COLUMNS,
+        format_table,
+        runs_table,
+    )
 
     rows = runs_table(args.dirs, sort=args.sort)
     if args.json:
@@ -953,7 +979,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         if getattr(args, "env_module", None):
-            from rlsweep.envs.gym_host import import_env_modules
+            from rlsweep.envs.gym_host import import_env_modules  # rlsweep.envs loads JAX
 
             import_env_modules(args.env_module)
         return args.func(args)

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from rlsweep.config import ConfigError
+from rlsweep.envs.gym_eval import eval_seed, evaluate_gymnasium
 from rlsweep.storage import atomic_path, atomic_write
 
 VIDEO_FORMATS = (".gif", ".mp4")
@@ -44,8 +45,6 @@ def evaluate_run(
     ``rlsweep.envs.gym_eval.eval_seed(s, j)``, as in the evaluation after training.
     ``max_steps`` cuts episodes short (default: the environment's own time limit).
     """
-    from rlsweep.envs.gym_eval import evaluate_gymnasium
-
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ConfigError(f"--episodes {episodes!r} is out of range; must be >= 1")
     if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
@@ -101,8 +100,6 @@ def render_episode(
     """The frames of one greedy episode (the first evaluation episode of ``seed``): the
     reset frame and one after every step, so ``steps + 1`` frames. Returns (frames, fps)."""
     import gymnasium
-
-    from rlsweep.envs.gym_eval import eval_seed
 
     if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
         raise ConfigError(f"--max-steps {max_steps!r} is out of range; must be >= 1")

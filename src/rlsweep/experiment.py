@@ -30,10 +30,16 @@ from typing import Any
 import numpy as np
 
 from rlsweep.analysis import stats
+from rlsweep.analysis.plots import plot_runs
 from rlsweep.config import BaseConfig, ConfigError, from_dict, load_toml
-from rlsweep.envs import check_env, task_info
+from rlsweep.envs import check_env, has_jax_env, task_info
+from rlsweep.envs.gym_eval import evaluate_gymnasium
+from rlsweep.envs.gym_host import check_gym_env
+from rlsweep.monitor import Background, ProgressBar, TensorBoardLogger
+from rlsweep.policy import greedy_policy
+from rlsweep.progress import ChunkInfo
 from rlsweep.storage import atomic_write  # noqa: F401  (re-exported)
-from rlsweep.tracking import WandbSettings
+from rlsweep.tracking import WandbLogger, WandbSettings
 
 
 @dataclass
@@ -58,8 +64,6 @@ class RunResult:
 
     def policy(self, seed: int | None = None) -> Callable[[np.ndarray], int]:
         """Greedy policy of one seed as a plain callable: observation -> action."""
-        from rlsweep.policy import greedy_policy
-
         i = 0 if seed is None else self.seeds.index(seed)
         return greedy_policy(self.config, self.params[i])
 
@@ -118,8 +122,6 @@ def engine_for(config: BaseConfig) -> str:
     """The engine that trains ``config``: ``"fused"`` (the whole run compiled around a JAX
     port of the environment) or ``"host"`` (Gymnasium stepped from Python around the same
     agent functions). ``backend = "auto"`` picks fused where a JAX port exists."""
-    from rlsweep.envs import has_jax_env
-
     if config.backend == "fused" or (config.backend == "auto" and has_jax_env(config.env)):
         return "fused"
     return "host"
@@ -130,8 +132,6 @@ def check_trainable(config: BaseConfig) -> None:
     if engine_for(config) == "fused":
         check_env(config.env)
     else:
-        from rlsweep.envs.gym_host import check_gym_env
-
         check_gym_env(config.env, config.algo)
 
 
@@ -154,7 +154,6 @@ def member_slices(configs: list[BaseConfig]) -> list[list[int]]:
 
 
 def _slice_info(info, idx: list[int]):
-    from rlsweep.progress import ChunkInfo
 
     return ChunkInfo(
         info.episodes_done[idx],
@@ -200,8 +199,6 @@ def train_together(
     ``freeze(info)``: after each chunk, the members (indices into configurations x seeds,
     in order) that stop where they are: tune's pruned trials. ``on_chunk(info)``: one more
     callback after each chunk (the whole population's view)."""
-    from rlsweep.engine.population import make_population
-
     for c in configs:
         c.validate()
         check_trainable(c)
@@ -215,17 +212,17 @@ def train_together(
     slices = member_slices(configs)
     member_cfgs = [c for c in configs for _ in range(c.seeds)]
     member_seeds = [s for c in configs for s in range(c.seed, c.seed + c.seeds)]
-    if engine == "host":
-        from rlsweep.engine.host import HostPopulation
+    # the engine (Flax, Optax: 0.4 s) loads when training, not when a run is only read
+    from rlsweep.engine.host import HostPopulation
+    from rlsweep.engine.population import engine_path, make_population
 
+    if engine == "host":
         pop = HostPopulation(member_cfgs, member_seeds, pad_to=pad_to)
     else:
         pop = make_population(member_cfgs, member_seeds, pad_to=pad_to)
     callbacks: list[Callable] = [on_chunk] if on_chunk is not None else []
     closers: list[Callable] = []
     if progress:
-        from rlsweep.monitor import ProgressBar
-
         label = description or (
             configs[0].label
             if len(configs) == 1
@@ -242,8 +239,6 @@ def train_together(
     writers: list[Callable] = []  # TensorBoard and W&B: run beside the next chunk
     writer_closers: list[Callable] = []
     if tensorboard is not None:
-        from rlsweep.monitor import TensorBoardLogger
-
         start = None  # a resumed run writes on from its checkpoint, not from episode 0
         if "resume" in ckpt_kwargs:
             start = pop.view(ckpt_kwargs["resume"]["carry"], 0.0)
@@ -258,15 +253,11 @@ def train_together(
             writer_closers.append(tb.close)
     trackers = []
     if wandb is not None:
-        from rlsweep.tracking import WandbLogger
-
         for c, idx in zip(configs, slices):
             wl = WandbLogger(wandb, c, [member_seeds[i] for i in idx], default_run_name(c))
             trackers.append(wl)
             writers.append(lambda info, wl=wl, idx=idx: wl(_slice_info(info, idx)))
     if writers:  # beside the next chunk, in a thread of their own (monitor.Background)
-        from rlsweep.monitor import Background
-
         background = Background(writers)
         callbacks.append(background)
         closers += [background.close, *writer_closers]
@@ -304,8 +295,6 @@ def train_together(
     if engine == "host":
         path = {"path": "host", "backend": "cpu", "independent_of_population": False}
     else:
-        from rlsweep.engine.population import engine_path
-
         path = engine_path(pop)
     results = []
     for k, (c, idx) in enumerate(zip(configs, slices)):
@@ -359,7 +348,7 @@ def train_together(
 
 def _checkpointing(pop, path: Path, cfgs, seeds, pad_to, every: float, fresh: bool, log):
     """``Population.run`` keywords that save to ``path`` and resume from it."""
-    from rlsweep.engine import checkpoint as ckpt
+    from rlsweep.engine import checkpoint as ckpt  # as train_together's engine import
 
     key = ckpt.population_key(cfgs, seeds, pad_to)
     out: dict[str, Any] = {
@@ -401,8 +390,6 @@ def efficiency_line(summary: dict) -> str | None:
 
 def _evaluate(pop, res, episodes: int) -> tuple[np.ndarray | None, float]:
     import gymnasium
-
-    from rlsweep.envs.gym_eval import evaluate_gymnasium
 
     env_id = pop.configs[0].env
     # probe environments have no Gymnasium twin ("module:Env-v0" ids: the id after the colon)
@@ -578,8 +565,6 @@ def save_run(r: RunResult, out: str | Path, *, plot: bool = True) -> Path:
                 w.writerow([s, j + 1, repr(float(g))])
         atomic_write(out / "eval.csv", buf.getvalue())
     if plot:
-        from rlsweep.analysis.plots import plot_runs
-
         plot_runs([r], out / "curve.png", title=r.config.label)
     atomic_write(out / "summary.json", json.dumps(r.summary, indent=2) + "\n")
     r.path = out

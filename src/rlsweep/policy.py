@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from rlsweep.config import BaseConfig
+from rlsweep.envs.gym_host import action_start, env_dims
 
 
 def greedy_policy(config: BaseConfig, params: Any) -> Callable[[np.ndarray], int]:
@@ -20,8 +21,6 @@ def greedy_policy(config: BaseConfig, params: Any) -> Callable[[np.ndarray], int
     """
     import jax
     import jax.numpy as jnp
-
-    from rlsweep.envs.gym_host import action_start, env_dims
 
     obs_dim, n_actions = env_dims(config.env)  # the JAX port's, or Gymnasium's spaces
     algo = config.algorithm

@@ -30,11 +30,22 @@ from typing import Any
 
 import numpy as np
 
+from rlsweep import tune
 from rlsweep.algos.base import Param
-from rlsweep.analysis.report import Experiment
+from rlsweep.analysis import compare
+from rlsweep.analysis.plots import parallel_coordinates_figure, plot_parallel_coordinates
+from rlsweep.analysis.report import Experiment, train_experiments, write_report
 from rlsweep.config import BaseConfig, ConfigError
 from rlsweep.credentials import mask
+from rlsweep.experiment import (
+    default_run_name,
+    group_by_program,
+    is_finished_run,
+    read_summary,
+    train_together,
+)
 from rlsweep.storage import atomic_write
+from rlsweep.tune import padded_members
 
 QUICK_STUDY = dict(trials=4, tune_seeds=2, tune_episodes=50)
 FULL_STUDY = dict(trials=16, tune_seeds=3)
@@ -94,8 +105,6 @@ def sweeps_for(
     (``--quick``): the axes that set a program's shape (``SHAPE_AXES``) stay the preset's,
     so that every trial of a sweep runs in one compiled program: at budgets this small,
     compiling one program per searched width costs more than the training."""
-    from rlsweep import tune
-
     out = []
     for ex in experiments:
         base = ex.config.replace(
@@ -184,8 +193,6 @@ def measure_rate(
     sweep's batch of trials trains (same budget, same padded members), so the compiled
     program is reused by the sweep that follows (in this process, and through
     ``engine.compile_cache`` in the next): the probe's compile is not paid twice."""
-    from rlsweep.experiment import train_together
-
     seen: list[tuple[float, float]] = []  # (training seconds, env steps) after each chunk
 
     def on_chunk(info) -> None:
@@ -227,8 +234,6 @@ class EpisodeLengths:
     @classmethod
     def learn(cls, runs_dir: Path, sweeps: list[Sweep], studies: list) -> EpisodeLengths:
         from optuna.trial import TrialState
-
-        from rlsweep.experiment import read_summary
 
         self = cls()
         for sw, st in zip(sweeps, studies):
@@ -312,9 +317,6 @@ def estimate(
     one row per program, from the measured rate of the same shape at the nearest member
     count (probed only if no sweep measured that shape); and episode lengths from
     ``lengths`` (what the study trained already; ``ASSUMED_LENGTH`` where nothing)."""
-    from rlsweep.experiment import group_by_program
-    from rlsweep.tune import padded_members
-
     rates: dict[str, list[float]] = json.loads(cache.read_text()) if cache.is_file() else {}
     measured: set[str] = set()
     lengths = lengths or EpisodeLengths()
@@ -463,8 +465,6 @@ def _open(sw: Sweep, storage: str, sampler_seed: int):
     same name in a storage shared with another study)."""
     import optuna
 
-    from rlsweep import tune
-
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = tune.open_study(storage, sw.name, sampler_seed, sw.batch)
     held = study.user_attrs.get("base_config")
@@ -480,7 +480,6 @@ def _open(sw: Sweep, storage: str, sampler_seed: int):
 
 
 def finished_trials(study) -> int:
-    from rlsweep import tune
 
     return tune._counts(study)[0]
 
@@ -503,8 +502,6 @@ def run_sweeps(
     A worker takes trials of the first sweep that still has some to hand out, so several
     workers on one storage spread over the sweeps, and waits only when every missing
     trial is running elsewhere."""
-    from rlsweep import tune
-
     studies = [_open(sw, storage, sampler_seed) for sw in sweeps]
     waiting = False
     while True:
@@ -577,8 +574,6 @@ def sweep_summaries(sweeps: list[Sweep], storage: str, fig_dir: Path) -> list[di
     and the seed's values beside the pick."""
     from optuna.trial import TrialState
 
-    from rlsweep.analysis.plots import parallel_coordinates_figure, plot_parallel_coordinates
-
     out = []
     order = sorted(sweeps, key=lambda sw: SWEEP_FIGURES.get(sw.experiment.name, 99))
     for k, sw in enumerate(order):
@@ -618,8 +613,6 @@ def sweep_summaries(sweeps: list[Sweep], storage: str, fig_dir: Path) -> list[di
 def picks_compared(pairs: list[tuple[str, Any, Any]]) -> list[dict[str, Any]]:
     """Each pick against its preset (``compare_pair``: the permutation test and the
     interval of the difference), on regret and on final performance."""
-    from rlsweep.analysis import compare
-
     rows = []
     for name, tuned, preset in pairs:
         a, b = compare.run_metrics(tuned, f"{name}-tuned"), compare.run_metrics(preset, name)
@@ -650,8 +643,6 @@ def picks_compared(pairs: list[tuple[str, Any, Any]]) -> list[dict[str, Any]]:
 def _finals_to_train(out, sweeps, experiments, storage, done, trials) -> list[Experiment]:
     """The final runs not yet on disk: the presets, and the picks (a sweep not finished
     yet stands in with its preset's configuration, the shape the estimate needs)."""
-    from rlsweep.experiment import default_run_name, is_finished_run
-
     todo = []
     for sw, ex, d in zip(sweeps, experiments, done):
         pick = Experiment(sw.tuned_name, ex.config)
@@ -691,8 +682,6 @@ def run(
     """The whole study (module docstring) in ``out``; returns the report's path, ``out``
     itself after the sweeps with ``sweeps_only``, or None if stopped first (rerun to
     resume: finished trials and runs are reused)."""
-    from rlsweep.analysis.report import train_experiments, write_report
-
     if trials < 1 or tune_seeds < 1 or (batch is not None and batch < 1):
         raise ConfigError("--trials, --tune-seeds and --batch must be >= 1")
     if tune_episodes is not None and tune_episodes < 1:

@@ -49,7 +49,9 @@ from rlsweep.analysis import stats
 from rlsweep.config import BaseConfig, ConfigError, field_type, from_dict
 from rlsweep.credentials import mask, redact
 from rlsweep.envs import task_info
+from rlsweep.experiment import group_by_program, member_slices, train_together
 from rlsweep.storage import atomic_write
+from rlsweep.tracking import log_trial
 
 TUNING_SEED_BASE = 10_000  # tuning seeds 10000, 10001, ... never overlap report seeds 0..
 HEARTBEAT_S = 10  # a running trial's heartbeat period; stale after 3 missed beats
@@ -439,7 +441,6 @@ class _Pruning:
     first step, so no trial would ever be pruned."""
 
     def __init__(self, study, trials, configs, log):
-        from rlsweep.experiment import member_slices
 
         self.study, self.trials, self.log = study, trials, log
         self.members = member_slices(configs)
@@ -628,8 +629,6 @@ def _train_and_tell(
     returns how many failed. ``saving``: ``{"dir", "every"}`` for trial checkpoints."""
     from optuna.trial import TrialState
 
-    from rlsweep.experiment import group_by_program, train_together
-
     failures = 0
     for group in group_by_program(configs):
         pad_to = padded_members(sum(configs[i].seeds for i in group))
@@ -676,8 +675,6 @@ def _train_and_tell(
             elif _tell(study, t, log, value):
                 log(f"trial {t.number}: regret {value:,.0f}  {t.params}")
                 if wandb is not None:
-                    from rlsweep.tracking import log_trial
-
                     log_trial(
                         wandb, study.study_name, t.number, t.params, {"regret": value, **attrs}
                     )

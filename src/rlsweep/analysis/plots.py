@@ -7,6 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
+from rlsweep.analysis.stats import mean_std, t_band
+from rlsweep.envs import task_info
+from rlsweep.storage import atomic_path
+
 # One colour per variant, the same in every figure.
 VARIANT_COLOURS = {
     "DQN (mean)": "#1f77b4",
@@ -69,8 +73,6 @@ def plot_runs(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from rlsweep.analysis.stats import mean_std, t_band
-
     fig, ax = plt.subplots(figsize=(8, 4.5), dpi=120)
     for k, run in enumerate(runs):
         r, ends = _valid_returns(run, steps=True)
@@ -105,7 +107,6 @@ def plot_runs(
             fontsize=8,
             color="#555555",
         )
-    from rlsweep.envs import task_info
 
     info = task_info(runs[0].config.env) if runs else None
     if info is not None and info.g_min is not None and info.g_max is not None:
@@ -164,8 +165,6 @@ def parallel_coordinates_figure(study, space=None):
 def parallel_coordinates_html(study, out: str | Path, space=None) -> Path:
     """``parallel_coordinates_figure`` as one HTML file with plotly.js inside it: it opens
     offline, with no CDN."""
-    from rlsweep.storage import atomic_path
-
     fig = parallel_coordinates_figure(study, space)
     with atomic_path(out, suffix=".html") as tmp:
         fig.write_html(tmp, include_plotlyjs=True, full_html=True)

@@ -20,9 +20,22 @@ from typing import Any
 
 import numpy as np
 
+from rlsweep import tune
 from rlsweep.analysis import compare, stats
+from rlsweep.analysis.plots import colour_for, plot_parallel_coordinates, plot_runs
 from rlsweep.config import BaseConfig, ConfigError, from_dict
 from rlsweep.envs import task_info
+from rlsweep.experiment import (
+    default_run_name,
+    efficiency_line,
+    group_by_program,
+    is_finished_run,
+    load_run,
+    machine_info,
+    package_versions,
+    save_run,
+    train_together,
+)
 from rlsweep.presets import REPORT_GRID, load_preset
 from rlsweep.storage import atomic_write
 
@@ -137,16 +150,6 @@ def train_experiments(
     found in ``OUT/runs/`` are reused, the others trained, one program per shape. None if
     stopped first. ``on_program()``: a fresh chunk callback for each program trained
     (``rlsweep study``'s whole-study progress bar)."""
-    from rlsweep.experiment import (
-        default_run_name,
-        efficiency_line,
-        group_by_program,
-        is_finished_run,
-        load_run,
-        save_run,
-        train_together,
-    )
-
     out = Path(out)
     runs_dir = out / "runs"
     runs: dict[str, Any] = {}
@@ -441,9 +444,6 @@ def write_report(
     ``study`` (``rlsweep study``): ``{"sweeps": ..., "picks": ...}`` from
     ``rlsweep.study``; the runs then also hold each preset's pick as ``<name>-tuned``,
     drawn in figures of their own and checked against the seed's conclusions too."""
-    from rlsweep.analysis.plots import plot_runs
-    from rlsweep.experiment import machine_info, package_versions
-
     out = Path(out)
     fig_dir = out / "figures"
     figures = []
@@ -530,9 +530,6 @@ def sweep_section(folder: Path, fig_dir: Path) -> dict[str, Any]:
     import optuna
     from optuna.trial import TrialState
 
-    from rlsweep import tune
-    from rlsweep.analysis.plots import plot_parallel_coordinates
-
     if not (folder / "study.db").is_file():
         raise ConfigError(f"--with-sweeps: {str(folder)!r} is not a tune folder (no study.db)")
     storage = f"sqlite:///{(folder / 'study.db').resolve()}"
@@ -568,8 +565,6 @@ def render_html(
     are formatted here, the page's structure and text live in the template."""
     import jinja2
     import markupsafe
-
-    from rlsweep.analysis.plots import colour_for
 
     first = next(iter(runs.values())) if runs else None
     cfg = first.config if first is not None else None

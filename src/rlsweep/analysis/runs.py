@@ -18,7 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from rlsweep.config import ConfigError
+from rlsweep.analysis.compare import run_metrics
+from rlsweep.config import ConfigError, load_toml
+from rlsweep.experiment import load_run
 
 COLUMNS = (
     "id",
@@ -70,9 +72,6 @@ def _date(path: Path, summary: dict) -> str:
 
 def run_row(path: str | Path) -> dict[str, Any]:
     """One row of ``rlsweep runs``: the run's identity and its headline numbers."""
-    from rlsweep.analysis.compare import run_metrics
-    from rlsweep.experiment import load_run
-
     run = load_run(path, params=False)
     m = run_metrics(run, Path(path).name)
     s = run.summary
@@ -148,8 +147,6 @@ def load_runs(*dirs: str | Path, numpy: bool = False):
     Returns a pandas DataFrame (``pip install pandas``), or with ``numpy=True`` a dict of
     equal-length NumPy columns that needs no pandas."""
     import csv
-
-    from rlsweep.config import load_toml
 
     paths = find_runs(dirs or (".",))
     columns: dict[str, list] = {}

@@ -24,6 +24,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from rlsweep import __version__
 from rlsweep.config import ConfigError
 from rlsweep.storage import atomic_write
 
@@ -72,8 +73,6 @@ def tree_from(template, leaves: dict[str, Any], what: str):
 
 def save(path: str | Path, key: str, state: dict) -> None:
     from flax import serialization
-
-    from rlsweep import __version__
 
     blob = {"key": key, "format": FORMAT, "rlsweep": __version__, **state}
     atomic_write(Path(path), serialization.msgpack_serialize(blob))

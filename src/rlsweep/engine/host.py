@@ -57,6 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rlsweep.config import BaseConfig
+from rlsweep.engine.checkpoint import CheckpointError, leaves_dict, tree_from
 from rlsweep.engine.population import (
     ChunkInfo,
     PopulationResult,
@@ -396,8 +397,6 @@ class HostPopulation:
     def state_dict(self, state: HostState) -> dict:
         """A drained population (``drain``) as plain arrays, with each environment's random
         generator state (``engine.checkpoint``)."""
-        from rlsweep.engine.checkpoint import leaves_dict
-
         if self._active(state).any():
             raise RuntimeError("a host population is saved only when drained")
         return {
@@ -408,8 +407,6 @@ class HostPopulation:
 
     def _restore(self, saved: dict) -> HostState:
         """A fresh state (new environments) with the saved arrays, agents and keys."""
-        from rlsweep.engine.checkpoint import tree_from
-
         state = self.init()
         parts = tree_from(self._saved_parts(state), saved["state"], "checkpoint")
         agents, keys, own, arrays, metrics = parts
@@ -429,8 +426,6 @@ class HostPopulation:
     def load_state_dict(self, saved: dict) -> HostState:
         """Fresh environments and the saved state: every unfinished member's environment
         gets its saved generator back and is reset, as the uninterrupted run resets it."""
-        from rlsweep.engine.checkpoint import CheckpointError
-
         if "env_rng" not in saved:
             raise CheckpointError("checkpoint: not a host checkpoint of this algorithm")
         state = self._restore(saved)
@@ -629,7 +624,6 @@ class LaneHostPopulation(HostPopulation):
         """Nothing waited (``drain``)."""
 
     def state_dict(self, state: HostState) -> dict:
-        from rlsweep.engine.checkpoint import leaves_dict
 
         return {
             "state": leaves_dict(self._saved_parts(state)),
@@ -640,8 +634,6 @@ class LaneHostPopulation(HostPopulation):
     def load_state_dict(self, saved: dict) -> HostState:
         """Fresh environments and the saved state; each unfinished member's lanes reset as
         their episodes began and replay the actions taken since (class docstring)."""
-        from rlsweep.engine.checkpoint import CheckpointError
-
         if "env_replay" not in saved:
             raise CheckpointError("checkpoint: not a host checkpoint of this algorithm")
         state = self._restore(saved)

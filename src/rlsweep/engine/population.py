@@ -22,6 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from rlsweep.config import BaseConfig, ConfigError
+from rlsweep.engine import programs
+from rlsweep.engine.checkpoint import CheckpointError, leaves_dict, tree_from
 from rlsweep.engine.lowering import unrolled_threefry
 from rlsweep.engine.programs import DQNProgram, unroll_members
 from rlsweep.engine.step import StepProgram
@@ -274,7 +276,6 @@ def _info_arrays(info: ChunkInfo) -> dict:
 
 
 def _skips_idle(part) -> bool:
-    from rlsweep.engine import programs
 
     return (
         isinstance(part.program, DQNProgram)
@@ -733,8 +734,6 @@ class ShardedPopulation:
 
     def state_dict(self, carry) -> dict:
         """The population between chunks as plain arrays (``engine.checkpoint``)."""
-        from rlsweep.engine.checkpoint import leaves_dict
-
         return {
             "parts": {
                 str(k): {
@@ -753,8 +752,6 @@ class ShardedPopulation:
     def load_state_dict(self, state: dict):
         """The carry of ``state_dict``'s population, with this population's layout (shards,
         slots, hyperparameters, retired members) set to match it."""
-        from rlsweep.engine.checkpoint import CheckpointError, tree_from
-
         parts, owners, carry = [], [], []
         for k in sorted(state["parts"], key=int):
             d = state["parts"][k]

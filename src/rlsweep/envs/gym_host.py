@@ -116,7 +116,7 @@ def check_gym_env(env_id: str, algo: str | None = None) -> GymEnvInfo:
 def env_dims(env_id: str) -> tuple[int, int]:
     """``(obs_dim, n_actions)`` of an environment: its JAX port where there is one, else
     the Gymnasium spaces (checked by ``check_gym_env``)."""
-    from rlsweep.envs.jax_envs import has_jax_env, make_jax_env
+    from rlsweep.envs.jax_envs import has_jax_env, make_jax_env  # JAX: not at --help
 
     if has_jax_env(env_id):
         env = make_jax_env(env_id)
@@ -127,7 +127,7 @@ def env_dims(env_id: str) -> tuple[int, int]:
 
 def action_start(env_id: str) -> int:
     """Offset from the agent's action index to the environment's action (0 almost always)."""
-    from rlsweep.envs.jax_envs import has_jax_env
+    from rlsweep.envs.jax_envs import has_jax_env  # as env_dims
 
     if has_jax_env(env_id):
         return 0
