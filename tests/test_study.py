@@ -105,10 +105,10 @@ def _run_name(preset, st):
 def test_estimate_is_throughput_times_budget(tmp_path):
     """The cost table's arithmetic, with the throughput cache filled in (no probe): env
     steps = trials x seeds x episodes x the assumed episode length, time = steps / rate,
-    DQN's rate scaled from the preset's shape by the mean FLOPs of the searched shapes."""
-    exps = [
-        ex for ex in report_experiments() if ex.name in ("cartpole-dqn-mean", "acrobot-reinforce")
-    ]
+    each rate scaled from the preset's shape by the mean FLOPs of the searched shapes
+    (DQN's widths and batch sizes, REINFORCE's widths)."""
+    names = ("cartpole-dqn-mean", "acrobot-reinforce-td0")
+    exps = [ex for ex in report_experiments() if ex.name in names]
     sweeps = study.sweeps_for(exps, tune_seeds=3, tune_episodes=None)
     cache = tmp_path / "throughput.json"
     key = lambda c: f"{c.replace(episodes=study.PROBE_EPISODES).static_key()}|{c.seeds}"  # noqa: E731
@@ -119,20 +119,29 @@ def test_estimate_is_throughput_times_budget(tmp_path):
     costs = study.estimate(sweeps, exps, 16, cache, log=lambda s: pytest.fail(s))
     dqn, reinforce, f1, f2 = costs
     assert dqn.env_steps == 16 * 3 * 500 * study.ASSUMED_LENGTH["CartPole-v1"]
-    assert reinforce.steps_per_s == 1000.0 and reinforce.members == 3 * study.default_batch(
-        "reinforce"
-    )
+    assert reinforce.members == 3 * study.default_batch("reinforce")
     shapes = [(h, b) for h in (64, 128, 256, 512) for b in (32, 64, 128)]
     base = sweeps[0].base
-    ratio = study._dqn_cost(base, base.hidden_dim, base.batch_size) / np.mean(
-        [study._dqn_cost(base, h, b) for h, b in shapes]
+    ratio = study._step_cost(base, base.hidden_dim, base.batch_size) / np.mean(
+        [study._step_cost(base, h, b) for h, b in shapes]
     )
     assert dqn.steps_per_s == pytest.approx(1000.0 * ratio)
+    # REINFORCE + TD(0)'s widths by their parameters: (6*H + H*H + 4*H) on Acrobot-v1, plus
+    # the overhead at H = 64; without a baseline, the preset's rate
+    params = lambda h: 6 * h + h * h + 4 * h + (6 * 64 + 64 * 64 + 4 * 64)  # noqa: E731
+    width = sweeps[1].base.hidden_dim
+    ratio = params(width) / np.mean([params(h) for h in (64, 128, 256, 512)])
+    assert reinforce.steps_per_s == pytest.approx(1000.0 * ratio) and ratio < 0.8
+    (plain,) = study.sweeps_for(
+        [ex for ex in report_experiments() if ex.name == "acrobot-reinforce"],
+        tune_seeds=3, tune_episodes=None,
+    )  # fmt: skip
+    assert study._shape_speedup(plain) == 1.0
     assert f1.seconds == pytest.approx(5 * 500 * 250 / 2000.0)  # no compile time cached
     # compilations: one per program shape the trials can reach, at most one per trial
     assert dqn.shapes == 12 and reinforce.shapes == 4  # hidden_dim x batch_size; hidden_dim
     assert dqn.seconds == pytest.approx(dqn.env_steps / dqn.steps_per_s + 12 * 7.0)
-    assert reinforce.seconds == pytest.approx(reinforce.env_steps / 1000.0 + 4 * 7.0)
+    assert reinforce.seconds == pytest.approx(reinforce.env_steps / reinforce.steps_per_s + 4 * 7.0)
     text = study.format_estimate(costs)
     assert re.search(r"total\s+\S+M", text) and "sweep cartpole-dqn-mean" in text
     # the finals: one row per program, at the rate measured for its shape at the nearest

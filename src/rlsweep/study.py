@@ -135,15 +135,23 @@ def sweeps_for(
 # ------------------------------------------------------------------------------------------
 
 
-def _dqn_cost(cfg: BaseConfig, hidden: int, batch: int) -> float:
-    """Relative cost of a DQN step at (hidden, batch): the update's products (batch rows
-    through the online and target networks, forward and backward) plus acting's, plus a
-    fixed overhead the size of the smallest shape's (latency: small shapes do not run
-    proportionally faster)."""
+def _step_cost(cfg: BaseConfig, hidden: int, batch: int) -> float:
+    """Relative cost of an environment step at (hidden, batch): the rows of the step's
+    matrix products times the network's parameters, plus a fixed overhead the size of the
+    smallest shape's (latency: small shapes do not run proportionally faster). DQN:
+    acting's row and the update's batch rows through the online and target networks,
+    forward and backward, every ``train_freq`` steps. REINFORCE + TD(0): the value
+    network's forward, backward and Adam step every step, so the parameters alone (a
+    full CartPole-v1 study here: widths 128, 256 and 512 trained at about 18k, 5.6k and
+    0.8k steps/s; this model says 3.3x and 12.4x slower, so it still flatters 512, whose
+    update no longer fits the cache). Everything else (REINFORCE without a baseline: one
+    forward pass a step and a batched update an episode): the preset's rate, 1."""
     n = task_dims(cfg.env)
     params = lambda h: n[0] * h + h * h + h * (n[1] + 1)  # noqa: E731
-    flops = lambda h, b: (3 * b + b) * params(h) / max(cfg.train_freq, 1) + params(h)  # noqa: E731
-    return flops(hidden, batch) + flops(64, 32)
+    if cfg.algo != "dqn":
+        return params(hidden) + params(64) if getattr(cfg, "baseline", "") == "td0" else 1.0
+    rows = lambda b: (3 * b + b) / max(cfg.train_freq, 1) + 1  # noqa: E731
+    return rows(batch) * params(hidden) + rows(32) * params(64)
 
 
 DIMS = {"CartPole-v1": (4, 2), "Acrobot-v1": (6, 3)}  # observation size, actions
@@ -153,16 +161,15 @@ def task_dims(env: str) -> tuple[int, int]:
     return DIMS.get(env, (8, 4))
 
 
-def _dqn_speedup(sw: Sweep) -> float:
-    """How much faster than the preset's shape a trial of the sweep runs, on average."""
+def _shape_speedup(sw: Sweep) -> float:
+    """How much faster than the preset's shape a trial of the sweep runs, on average over
+    the shapes its space can reach (1 where it searches none)."""
     b = sw.base
-    ref = _dqn_cost(b, b.hidden_dim, b.batch_size)
-    return ref / _mean_over_space(
-        sw,
-        lambda pt: _dqn_cost(
-            b, pt.get("hidden_dim", b.hidden_dim), pt.get("batch_size", b.batch_size)
-        ),
+    h, n = b.hidden_dim, getattr(b, "batch_size", 0)
+    mean = _mean_over_space(
+        sw, lambda pt: _step_cost(b, pt.get("hidden_dim", h), pt.get("batch_size", n))
     )
+    return _step_cost(b, h, n) / mean
 
 
 SHAPE_AXES = ("hidden_dim", "batch_size")  # searched static fields that set array shapes
@@ -313,7 +320,7 @@ def estimate(
 ) -> list[Cost]:
     """The study's cost, program shape by program shape: throughput and compile time
     measured here (``measure_rate``), once per sweep's program shape, and cached in
-    ``cache``; DQN's searched shapes scaled by their FLOPs (``_dqn_cost``); the finals,
+    ``cache``; searched shapes scaled by their FLOPs (``_step_cost``); the finals,
     one row per program, from the measured rate of the same shape at the nearest member
     count (probed only if no sweep measured that shape); and episode lengths from
     ``lengths`` (what the study trained already; ``ASSUMED_LENGTH`` where nothing)."""
@@ -354,8 +361,7 @@ def estimate(
         r, compile_s, fresh = rate(sw.base.replace(seeds=members), padded_members(members))
         length = lengths.sweep(sw)
         steps_per_trial = sw.base.seeds * sw.base.episodes * length.steps
-        if sw.base.algo == "dqn":
-            r *= _dqn_speedup(sw)
+        r *= _shape_speedup(sw)
         shapes = int(np.prod([len(p.choices) for p in _shape_axes(sw)]))
         out.append(
             Cost(
