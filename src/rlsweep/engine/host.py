@@ -183,38 +183,44 @@ class HostPopulation:
             self._compiled[name] = fn
 
     # ----------------------------------------------------------------------------- init
-    def init(self) -> HostState:
-        """Fresh members: parameters, environments, and the driver's own state."""
+    def _fresh(self, lanes: int, **extra) -> HostState:
+        """Fresh members with ``lanes`` environments each (made, not reset): parameters,
+        step keys, zero counters and an empty log; ``obs``, ``ep_length`` and ``ep_return``
+        have a lane axis where ``lanes`` > 1 or ``extra`` asks for one (``lane_axis``)."""
         import gymnasium
 
-        m, e, d = self.padded_size, self.n_episodes, self.program.static.obs_dim
+        m, n, d = self.padded_size, self.n_episodes, self.program.static.obs_dim
         t0 = time.perf_counter()
         # jit gives every output leaf its own buffer (an agent's init may return one array
         # twice, as DQN's target network is its online network), so updates can donate them
         agents, member_step_keys = _init_fn(self.algorithm, self.program.static)(self.keys, self.hp)
         self.compile_time_s += time.perf_counter() - t0  # nearly all of it is compilation
-        envs = [gymnasium.make(self.configs[0].env) for _ in range(self.size)]
-        obs = np.zeros((m, d), np.float32)
-        for i, env in enumerate(envs):
-            o, _ = env.reset(seed=self.env_seeds[i])
-            obs[i] = _flat(o)
+        per_env = (m, lanes) if extra.pop("lane_axis", False) else (m,)
         names = self.program.metric_names
-        state = HostState(
-            envs=envs,
+        return HostState(
+            envs=[gymnasium.make(self.configs[0].env) for _ in range(self.size * lanes)],
             agents=agents,
             step_keys=member_step_keys,
-            obs=obs,
+            obs=np.zeros(per_env + (d,), np.float32),
             episode=np.zeros(m, np.int32),
             total_steps=np.zeros(m, np.int32),
-            ep_length=np.zeros(m, np.int32),
-            ep_return=np.zeros(m, np.float64),
+            ep_length=np.zeros(per_env, np.int32),
+            ep_return=np.zeros(per_env, np.float64),
             diverged=np.arange(m) >= self.size,  # phantoms are frozen from the start
-            log_ret=np.zeros((m, e), np.float32),
-            log_length=np.zeros((m, e), np.int32),
-            log_end=np.zeros((m, e), np.int32),
-            log_metrics={k: np.zeros((m, e), np.float32) for k in names},
+            log_ret=np.zeros((m, n), np.float32),
+            log_length=np.zeros((m, n), np.int32),
+            log_end=np.zeros((m, n), np.int32),
+            log_metrics={k: np.zeros((m, n), np.float32) for k in names},
             held=np.zeros(m, bool),
+            **extra,
         )
+
+    def init(self) -> HostState:
+        """Fresh members: parameters, environments, and the driver's own state."""
+        state = self._fresh(1)
+        for i, env in enumerate(state.envs):
+            o, _ = env.reset(seed=self.env_seeds[i])
+            state.obs[i] = _flat(o)
         self.driver.init(self, state)
         return state
 
@@ -405,8 +411,11 @@ class HostPopulation:
             "steps": state.steps,
         }
 
-    def _restore(self, saved: dict) -> HostState:
-        """A fresh state (new environments) with the saved arrays, agents and keys."""
+    def _restore(self, saved: dict, envs_key: str) -> tuple[HostState, list]:
+        """A fresh state (new environments) with the saved arrays, agents and keys, and
+        the saved list of what each environment needs (``saved[envs_key]``, JSON)."""
+        if envs_key not in saved:
+            raise CheckpointError("checkpoint: not a host checkpoint of this algorithm")
         state = self.init()
         parts = tree_from(self._saved_parts(state), saved["state"], "checkpoint")
         agents, keys, own, arrays, metrics = parts
@@ -421,17 +430,15 @@ class HostPopulation:
             setattr(state, k, x.copy())
         state.log_metrics = {k: x.copy() for k, x in metrics.items()}
         state.steps = int(saved["steps"])
-        return state
+        per_env = json.loads(saved[envs_key])
+        if len(per_env) != len(state.envs):
+            raise CheckpointError("checkpoint: another number of environments")
+        return state, per_env
 
     def load_state_dict(self, saved: dict) -> HostState:
         """Fresh environments and the saved state: every unfinished member's environment
         gets its saved generator back and is reset, as the uninterrupted run resets it."""
-        if "env_rng" not in saved:
-            raise CheckpointError("checkpoint: not a host checkpoint of this algorithm")
-        state = self._restore(saved)
-        rng = json.loads(saved["env_rng"])
-        if len(rng) != len(state.envs):
-            raise CheckpointError("checkpoint: another number of environments")
+        state, rng = self._restore(saved, "env_rng")
         for env, r in zip(state.envs, rng):
             _set_rng_state(env, r)
         state.held = self._unfinished(state)
@@ -503,42 +510,18 @@ class LaneHostPopulation(HostPopulation):
         return host_functions(self.algorithm, self.program.static, self.lanes)
 
     def init(self) -> HostState:
-        import gymnasium
-
-        m, n, e = self.padded_size, self.n_episodes, self.n_lanes
-        t0 = time.perf_counter()
-        agents, member_step_keys = _init_fn(self.algorithm, self.program.static)(self.keys, self.hp)
-        self.compile_time_s += time.perf_counter() - t0  # nearly all of it is compilation
-        envs = [gymnasium.make(self.configs[0].env) for _ in range(self.size * e)]
-        obs = np.zeros((m, e, self.program.static.obs_dim), np.float32)
-        replay = []
-        for k, env in enumerate(envs):
+        e, k = self.n_lanes, len(self.program.metric_names)
+        own = {
+            "metric_sum": np.zeros((self.padded_size, k), np.float64),
+            "metric_count": np.zeros(self.padded_size, np.int64),
+        }
+        state = self._fresh(e, lane_axis=True, own=own, replay=[])
+        for k, env in enumerate(state.envs):
             seed = self.lane_seeds[k // e][k % e]
             o, _ = env.reset(seed=seed)
-            obs[k // e, k % e] = _flat(o)
-            replay.append({"seed": seed, "actions": []})
-        names = self.program.metric_names
-        return HostState(
-            envs=envs,
-            agents=agents,
-            step_keys=member_step_keys,
-            obs=obs,
-            episode=np.zeros(m, np.int32),
-            total_steps=np.zeros(m, np.int32),
-            ep_length=np.zeros((m, e), np.int32),
-            ep_return=np.zeros((m, e), np.float64),
-            diverged=np.arange(m) >= self.size,  # phantoms are frozen from the start
-            log_ret=np.zeros((m, n), np.float32),
-            log_length=np.zeros((m, n), np.int32),
-            log_end=np.zeros((m, n), np.int32),
-            log_metrics={k: np.zeros((m, n), np.float32) for k in names},
-            own={
-                "metric_sum": np.zeros((m, len(names)), np.float64),
-                "metric_count": np.zeros(m, np.int64),
-            },  # fmt: skip
-            held=np.zeros(m, bool),
-            replay=replay,
-        )
+            state.obs[k // e, k % e] = _flat(o)
+            state.replay.append({"seed": seed, "actions": []})
+        return state
 
     def compile(self, state: HostState) -> float:
         m, e = self.padded_size, self.n_lanes
@@ -634,12 +617,7 @@ class LaneHostPopulation(HostPopulation):
     def load_state_dict(self, saved: dict) -> HostState:
         """Fresh environments and the saved state; each unfinished member's lanes reset as
         their episodes began and replay the actions taken since (class docstring)."""
-        if "env_replay" not in saved:
-            raise CheckpointError("checkpoint: not a host checkpoint of this algorithm")
-        state = self._restore(saved)
-        replay = json.loads(saved["env_replay"])
-        if len(replay) != len(state.envs):
-            raise CheckpointError("checkpoint: another number of environments")
+        state, replay = self._restore(saved, "env_replay")
         e = self.n_lanes
         for k, (env, r) in enumerate(zip(state.envs, replay)):
             i, lane = divmod(k, e)
