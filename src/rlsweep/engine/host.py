@@ -20,12 +20,13 @@ functions: there is no second implementation of them.
 Checkpoints (``run(checkpoint=...)``): Gymnasium environments cannot be saved in general.
 ``LaneHostPopulation`` replays each lane's current episode at a resume (its docstring);
 for the built-in drivers a checkpoint is taken where none of the environments' state
-matters: every member at an episode boundary. When one is due the engine *drains*: a member that ends an episode waits (it
-neither acts nor learns, so its results do not change) until every member has ended its
-current one; then the whole ``HostState`` is saved (arrays only) with each environment's
-random generator (``np_random``), and the waiting members reset and go on. A resume makes
-fresh environments, restores their generators and resets them: what the uninterrupted
-run's resets give, so the resumed run is exact (tested). An environment that keeps other
+matters: every member at an episode boundary. When one is due the engine *drains*: a
+member that ends an episode waits (it neither acts nor learns, so its results do not
+change) until every member has ended its current one; then the whole ``HostState`` is
+saved (arrays only) with each environment's random generator (``np_random``), and the
+waiting members reset and go on. A resume makes fresh environments, restores their
+generators and resets them: what the uninterrupted run's resets give, so the resumed run
+is exact (tested). An environment that keeps other
 state across episodes, or draws from a generator of its own, resumes with that state new.
 
 Truncation: an episode ends when Gymnasium says ``terminated`` or ``truncated``, or at
@@ -183,10 +184,10 @@ class HostPopulation:
             self._compiled[name] = fn
 
     # ----------------------------------------------------------------------------- init
-    def _fresh(self, lanes: int, **extra) -> HostState:
+    def _fresh(self, lanes: int, lane_axis: bool = False, **extra) -> HostState:
         """Fresh members with ``lanes`` environments each (made, not reset): parameters,
         step keys, zero counters and an empty log; ``obs``, ``ep_length`` and ``ep_return``
-        have a lane axis where ``lanes`` > 1 or ``extra`` asks for one (``lane_axis``)."""
+        get a lane axis ``[M, lanes, ...]`` with ``lane_axis``. ``extra``: more fields."""
         import gymnasium
 
         m, n, d = self.padded_size, self.n_episodes, self.program.static.obs_dim
@@ -195,7 +196,7 @@ class HostPopulation:
         # twice, as DQN's target network is its online network), so updates can donate them
         agents, member_step_keys = _init_fn(self.algorithm, self.program.static)(self.keys, self.hp)
         self.compile_time_s += time.perf_counter() - t0  # nearly all of it is compilation
-        per_env = (m, lanes) if extra.pop("lane_axis", False) else (m,)
+        per_env = (m, lanes) if lane_axis else (m,)
         names = self.program.metric_names
         return HostState(
             envs=[gymnasium.make(self.configs[0].env) for _ in range(self.size * lanes)],
@@ -264,21 +265,31 @@ class HostPopulation:
             self._reset(state, i)
 
     def _step_envs(self, state: HostState, actions: np.ndarray, active: np.ndarray):
-        """Step every active member's environment once. Returns next_obs (the TRUE next
-        observation), reward, terminated, end-of-episode (float32/bool arrays [M])."""
-        m = self.padded_size
-        start = self.env_info.action_start
+        """Step every active member's environments once: ``actions`` is ``[M]`` (one per
+        member) or ``[M, E]`` (``LaneHostPopulation``'s lanes; member ``i``'s lane ``l`` is
+        environment ``i * E + l``). Returns next_obs (the TRUE next observation), reward,
+        terminated and end-of-episode, shaped as ``actions`` (float32/bool), and records
+        each action in ``state.replay`` where it is kept."""
+        m, start = self.padded_size, self.env_info.action_start
         next_obs = state.obs.copy()
-        reward = np.zeros(m, np.float32)
-        terminated = np.zeros(m, np.float32)
-        ended = np.zeros(m, bool)
+        reward = np.zeros(actions.shape, np.float32)
+        terminated = np.zeros(actions.shape, np.float32)
+        ended = np.zeros(actions.shape, bool)
+        # [M, E, ...] views of the same arrays (E = 1 without lanes)
+        a_, o_, r_, t_, d_, n_ = (
+            x.reshape((m, -1) + x.shape[actions.ndim :])
+            for x in (actions, next_obs, reward, terminated, ended, state.ep_length)
+        )
+        e = a_.shape[1]
         for i in np.flatnonzero(active):
-            o, r, term, trunc, _ = state.envs[i].step(int(actions[i]) + start)
-            next_obs[i] = _flat(o)
-            reward[i] = r
-            terminated[i] = float(bool(term))
-            length = state.ep_length[i] + 1
-            ended[i] = bool(term) or bool(trunc) or length >= self.max_steps
+            for lane in range(e):
+                k, a = i * e + lane, int(a_[i, lane]) + start
+                o, r, term, trunc, _ = state.envs[k].step(a)
+                if state.replay is not None:
+                    state.replay[k]["actions"].append(a)
+                o_[i, lane], r_[i, lane] = _flat(o), r
+                t_[i, lane] = float(bool(term))
+                d_[i, lane] = bool(term) or bool(trunc) or n_[i, lane] + 1 >= self.max_steps
         return next_obs, reward, terminated, ended
 
     def _log(self, state: HostState, i: int, e: int) -> None:
@@ -547,23 +558,12 @@ class LaneHostPopulation(HostPopulation):
         then ``StepProgram._finish``'s bookkeeping."""
         act, learn = self._functions()
         active = self._active(state)
-        e, start = self.n_lanes, self.env_info.action_start
+        e = self.n_lanes
         actions_dev, k_learn = act(
             state.agents, state.obs, state.step_keys, state.total_steps, self.hp
         )
         actions = np.asarray(actions_dev)
-        next_obs, reward = state.obs.copy(), np.zeros(actions.shape, np.float32)
-        terminated, done = np.zeros(actions.shape, np.float32), np.zeros(actions.shape, bool)
-        for i in np.flatnonzero(active):
-            for lane in range(e):
-                k, a = i * e + lane, int(actions[i, lane]) + start
-                o, r, term, trunc, _ = state.envs[k].step(a)
-                state.replay[k]["actions"].append(a)
-                next_obs[i, lane], reward[i, lane] = _flat(o), r
-                terminated[i, lane] = float(bool(term))
-                done[i, lane] = (
-                    bool(term) or bool(trunc) or state.ep_length[i, lane] + 1 >= self.max_steps
-                )
+        next_obs, reward, terminated, done = self._step_envs(state, actions, active)
         state.agents, values, learned, bad = learn(
             state.agents, state.obs, actions_dev, reward, next_obs, terminated,
             done.astype(np.float32), active, k_learn, self.hp,
@@ -607,7 +607,7 @@ class LaneHostPopulation(HostPopulation):
         """Nothing waited (``drain``)."""
 
     def state_dict(self, state: HostState) -> dict:
-
+        """The population where it stands, with each lane's episode start and actions."""
         return {
             "state": leaves_dict(self._saved_parts(state)),
             "env_replay": json.dumps(state.replay),
@@ -618,10 +618,10 @@ class LaneHostPopulation(HostPopulation):
         """Fresh environments and the saved state; each unfinished member's lanes reset as
         their episodes began and replay the actions taken since (class docstring)."""
         state, replay = self._restore(saved, "env_replay")
-        e = self.n_lanes
+        e, unfinished = self.n_lanes, self._unfinished(state)
         for k, (env, r) in enumerate(zip(state.envs, replay)):
             i, lane = divmod(k, e)
-            if not self._unfinished(state)[i]:
+            if not unfinished[i]:
                 continue
             if "seed" in r:
                 o, _ = env.reset(seed=r["seed"])
