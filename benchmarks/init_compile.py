@@ -13,7 +13,7 @@ REINFORCE + TD(0)'s state at H128 differed. That was this script's mistake, foun
 without ``equal_nan`` calls NaN unequal to itself, so even two runs of one executable
 "differed". Compared properly, every row is the same state at both levels. -O1 stays off
 all the same: it made no visible difference to the quick study or the suite. Lowering
-inits with ``engine.lowering.unrolled_threefry``, as the chunks are, was also tried
+inits with ``engine.cpu.threefry.unrolled_threefry``, as the chunks are, was also tried
 then: 1.1-2.1x faster to compile and the same state for DQN and REINFORCE; not adopted.
 
 Caution: PPO's init compiled ahead of time and called directly, as this script does,

@@ -1,4 +1,4 @@
-"""The engine lowers Threefry unrolled on a CPU (``rlsweep.engine.lowering``): same
+"""The engine lowers Threefry unrolled on a CPU (``rlsweep.engine.cpu.threefry``): same
 numbers as JAX's rolled loop, no loop left in the program, JAX's rule back afterwards."""
 
 import re
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from rlsweep.config import make_config
-from rlsweep.engine import lowering
 from rlsweep.engine import population as P
+from rlsweep.engine.cpu import threefry as lowering
 
 
 def _split_is_rolled() -> bool:

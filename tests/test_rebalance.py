@@ -94,12 +94,12 @@ def test_a_finished_member_computes_no_update(monkeypatch):
     """The member-by-member DQN step skips the update of a member with none due (its
     branch is not taken) and computes exactly what the masked update did; the efficiency
     figures say which work each one counted."""
-    from rlsweep.engine import population, programs
+    from rlsweep.engine import cpu, population
 
     cfgs, seeds = [IDLER, LEARNER], [0, 1]
     out = {}
     for skip in (False, True):
-        monkeypatch.setattr(programs, "SKIP_IDLE", skip)
+        monkeypatch.setattr(cpu, "SKIP_IDLE", skip)
         population._PROGRAMS.clear()  # the cache does not know the flag
         out[skip] = Population(cfgs, seeds).run(chunk_seconds=0.05)
     population._PROGRAMS.clear()

@@ -3,7 +3,7 @@
 A *member* is one (configuration, seed). Members that share every static field (see
 ``BaseConfig.static_key``) train in one compiled program, vmapped over the member axis,
 each with its own traced hyperparameters and its own random stream
-``fold_in(root, seed)``. On a CPU, programs of up to ``UNROLL_MAX`` members compute each
+``fold_in(root, seed)``. On a CPU, programs of up to ``cpu.UNROLL_MAX`` members compute each
 member exactly as it would be computed alone (``engine_path``).
 """
 
@@ -22,10 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from rlsweep.config import BaseConfig, ConfigError
-from rlsweep.engine import programs
+from rlsweep.engine import cpu
 from rlsweep.engine.checkpoint import CheckpointError, leaves_dict, tree_from
-from rlsweep.engine.lowering import unrolled_threefry
-from rlsweep.engine.programs import DQNProgram, unroll_members
+from rlsweep.engine.cpu import cpu_shards, shard_bounds, unroll_members
+from rlsweep.engine.cpu.threefry import unrolled_threefry
+from rlsweep.engine.programs import DQNProgram
 from rlsweep.engine.step import StepProgram
 from rlsweep.envs import check_env, make_jax_env
 from rlsweep.progress import ChunkInfo
@@ -278,9 +279,7 @@ def _info_arrays(info: ChunkInfo) -> dict:
 def _skips_idle(part) -> bool:
 
     return (
-        isinstance(part.program, DQNProgram)
-        and programs.SKIP_IDLE
-        and unroll_members(part.padded_size)
+        isinstance(part.program, DQNProgram) and cpu.SKIP_IDLE and unroll_members(part.padded_size)
     )
 
 
@@ -433,26 +432,10 @@ def _run(
     return res
 
 
-def cpu_shards(members: int) -> int:
-    """How many shards (threads) a population of ``members`` runs in: on a CPU, one per
-    core this process may use (at most one per member); elsewhere one.
-    ``RLSWEEP_SHARDS=K`` overrides."""
-    forced = os.environ.get("RLSWEEP_SHARDS")
-    if forced is not None:
-        return max(1, min(int(forced), members))
-    if jax.default_backend() != "cpu":
-        return 1
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        cores = os.cpu_count() or 1
-    return max(1, min(cores, members))
-
-
 def engine_path(pop) -> dict:
     """Which code path trains ``pop`` and what it promises (recorded in summary.json).
 
-    On a CPU, programs of up to ``UNROLL_MAX`` members write each member's update (and
+    On a CPU, programs of up to ``cpu.UNROLL_MAX`` members write each member's update (and
     REINFORCE's action samples) out one by one: a member computes exactly what it would
     alone, so its results are bit-identical whatever its population (tested over the full
     budget). Vmapped programs (GPUs, larger CPU programs) batch members into one kernel
@@ -504,7 +487,7 @@ class ShardedPopulation:
     work for it; slots are swapped, programs keep their shapes and nothing recompiles.
     That is for shards on the member-by-member path, where a finished member costs
     nothing and a member computes the same in any program. A vmapped DQN program (a GPU,
-    or more than ``UNROLL_MAX`` members) computes every slot every step, so it shrinks
+    or more than ``cpu.UNROLL_MAX`` members) computes every slot every step, so it shrinks
     instead: its chunk stops when half its slots are still active (``floor``), the
     finished members' results are kept on the host (``retired``) and the others go on in
     a program of the next power of two down (the compiled-program cache holds each
@@ -515,13 +498,7 @@ class ShardedPopulation:
         check_members(configs, seeds)
         self.configs, self.seeds = list(configs), [int(s) for s in seeds]
         n = len(self.configs)
-        if pad_to or not self.configs[0].algorithm.uneven_shards:
-            per = -(-max(n, pad_to or 0) // shards)
-            bounds = [(i, min(i + per, n), per) for i in range(0, n, per)]
-        else:
-            sizes = [len(r) for r in np.array_split(np.arange(n), min(shards, n))]
-            starts = np.cumsum([0] + sizes[:-1])
-            bounds = [(int(a), int(a) + k, None) for a, k in zip(starts, sizes)]
+        bounds = shard_bounds(n, shards, pad_to, self.configs[0].algorithm.uneven_shards)
         self.parts = [
             Population(self.configs[a:b], self.seeds[a:b], pad_to=pad) for a, b, pad in bounds
         ]

@@ -11,7 +11,6 @@ carry is selected unchanged while the others go on.
 
 from __future__ import annotations
 
-import os
 from typing import Any, NamedTuple
 
 import jax
@@ -20,21 +19,9 @@ from flax import struct
 
 from rlsweep.algos import dqn, reinforce
 from rlsweep.algos.common import all_finite, crossed, tree_select
+from rlsweep.engine import cpu
+from rlsweep.engine.cpu import one_by_one, unroll_members
 from rlsweep.envs.jax_envs import JaxEnv
-
-UNROLL_MAX = 16  # members whose DQN update is written out one by one on a CPU
-
-
-def unroll_members(n: int | None) -> bool:
-    """Whether a DQN population of ``n`` members runs its update member by member
-    (``DQNProgram.unrolled_step``) rather than vmapped: on a CPU, up to ``UNROLL_MAX``
-    members (compile time grows with the count); on a GPU never, where one batched
-    kernel per layer is what fills the device. ``RLSWEEP_UNROLL=0|1`` overrides.
-    ``n`` None: no limit on the count (a ``lax.map`` over members compiles one member)."""
-    forced = os.environ.get("RLSWEEP_UNROLL")
-    if forced is not None:
-        return forced == "1"
-    return jax.default_backend() == "cpu" and (n is None or n <= UNROLL_MAX)
 
 
 class EpisodeLog(NamedTuple):
@@ -303,13 +290,9 @@ class DQNProgram:
         products of a vmapped update at about half the rate of the same products one by
         one, and each member's target copy is a real branch, taken only when due.
 
-        The members' updates are chained: member ``i + 1``'s update starts once member
-        ``i``'s new parameters exist (an optimisation barrier joins them; no value
-        changes). Left independent, XLA's thunk executor runs the members' updates
-        interleaved over its worker threads, so each member's parameters, optimiser
-        state and gradients (about 2.7 MB at H=256, more than a core's L2 cache) keep
-        being evicted and fetched again, and with several shards the threads fight over
-        them: chained, each update runs start to finish on one core.
+        The members' updates are chained (``cpu.one_by_one``): member ``i + 1``'s update
+        starts once member ``i``'s new parameters exist, so each runs start to finish on
+        one core with its parameters in cache.
 
         Acting is software-pipelined: a member's next action (a forward pass of one
         observation, which reads every parameter for a few thousand FLOPs) is chosen right
@@ -322,32 +305,23 @@ class DQNProgram:
         static = self.static
         c, batches, s = jax.vmap(self.member_act)(c, hp)
         next_obs, next_k_act = jax.vmap(self.next_act_inputs)(c, s)
-        new, losses, oks, actions = [], [], [], []
-        for i, (a, h) in enumerate(zip(agents, hps)):
-            batch = jax.tree.map(lambda x, i=i: x[i], batches)
-            if new:  # wait for the previous member's update and action (see the docstring)
-                _, _, a, batch = jax.lax.optimization_barrier(
-                    (new[-1].params, actions[-1], a, batch)
-                )
-            if SKIP_IDLE:
-                b, loss, applied, action = jax.lax.cond(
-                    s.do_update[i],
-                    lambda a, batch, i=i, h=h: _update_act(
-                        static, a, batch, h, next_obs[i], next_k_act[i]
-                    ),
-                    lambda a, batch, i=i, h=h: _act_only(
-                        static, a, h, next_obs[i], next_k_act[i], s.active[i], c.action[i]
-                    ),
-                    a,
-                    batch,
-                )
-            else:
+
+        def member(i, a, batch, h):
+            if not cpu.SKIP_IDLE:
                 b, loss, applied = dqn.update(static, a, batch, h, s.do_update[i])
-                action = dqn.act(static, b, next_obs[i], next_k_act[i], h)
-            new.append(b)
-            losses.append(loss)
-            oks.append(applied)
-            actions.append(action)
+                return b, loss, applied, dqn.act(static, b, next_obs[i], next_k_act[i], h)
+            return jax.lax.cond(
+                s.do_update[i],
+                lambda a, batch: _update_act(static, a, batch, h, next_obs[i], next_k_act[i]),
+                lambda a, batch: _act_only(
+                    static, a, h, next_obs[i], next_k_act[i], s.active[i], c.action[i]
+                ),
+                a,
+                batch,
+            )
+
+        outs = one_by_one(member, len(agents), agents, batches, hps, chain=True)
+        new, losses, oks, actions = (list(x) for x in zip(*outs))
         eps = jnp.stack([a.epsilon for a in new])
         c = jax.vmap(self.member_finish)(
             c, s, eps, jnp.stack(losses), jnp.stack(oks), jnp.stack(actions)
@@ -362,24 +336,7 @@ class DQNProgram:
         if not unroll_members(n):
             return bounded_loop(self.population_step, self.active, carry, hp, budget, floor)
 
-        # The agents travel through the loop as a list (split once per chunk, stacked back
-        # at its end): slicing and stacking them every step would copy every parameter.
-        agents = [jax.tree.map(lambda x, i=i: x[i], carry.agent) for i in range(n)]
-        hps = [jax.tree.map(lambda x, i=i: x[i], hp) for i in range(n)]
-
-        def cond_u(state):
-            i, c, _ = state
-            return (i < budget) & (jnp.sum(jax.vmap(self.active)(c)) > floor)
-
-        def body_u(state):
-            i, c, a = state
-            c, a = self.unrolled_step(c, a, hps, hp)
-            return i + 1, c, a
-
-        _, rest, agents = jax.lax.while_loop(
-            cond_u, body_u, (jnp.int32(0), carry.replace(agent=None), agents)
-        )
-        return rest.replace(agent=jax.tree.map(lambda *xs: jnp.stack(xs), *agents))
+        return cpu.loop_as_list(self.unrolled_step, self.active, carry, hp, budget, floor)
 
     def policy_params(self, carry: DQNCarry):
         return carry.agent.params
@@ -387,9 +344,6 @@ class DQNProgram:
     @staticmethod
     def greedy(static: dqn.DQNStatic):
         return lambda params, obs, hp: dqn.greedy_action(static, params, obs, hp.aggregation)
-
-
-SKIP_IDLE = os.environ.get("RLSWEEP_SKIP_IDLE", "1") == "1"
 
 
 def _update_act(static, agent, batch, hp, obs, key):
@@ -602,7 +556,8 @@ class ReinforceProgram:
         if not unroll_members(obs.shape[0]):
             return jax.vmap(lambda a, o, k: reinforce.act(static, a, o, k))(agents, obs, keys)
         logits = jax.vmap(lambda a, o: reinforce.logits(static, a.policy_params, o))(agents, obs)
-        return jnp.stack([reinforce.sample(logits[i], keys[i]) for i in range(obs.shape[0])])
+        draws = one_by_one(lambda _, lg, k: reinforce.sample(lg, k), obs.shape[0], logits, keys)
+        return jnp.stack(draws)
 
     def _update_all(self, agents, trajs, hp, n: int):
         """Policy update of every member on the first ``n`` (static) steps."""
@@ -628,13 +583,7 @@ class ReinforceProgram:
         (``unroll_members``), else vmapped at the bucket of the longest active episode."""
         m = length.shape[0]
         if unroll_members(m):
-            outs = [
-                self._update_one(
-                    *(jax.tree.map(lambda x, i=i: x[i], t) for t in (agents, trajs, hp)),
-                    length[i],
-                )
-                for i in range(m)
-            ]
+            outs = one_by_one(lambda _, *a: self._update_one(*a), m, agents, trajs, hp, length)
             return jax.tree.map(lambda *xs: jnp.stack(xs), *outs)
         longest = jnp.max(jnp.where(active, length, 0))
         branch = jnp.searchsorted(jnp.asarray(self.buckets), longest)

@@ -31,6 +31,7 @@ from flax import struct
 
 from rlsweep.algos.base import Step
 from rlsweep.algos.common import all_finite, tree_select
+from rlsweep.engine.cpu import learns_by_member
 from rlsweep.engine.programs import (
     EpisodeLog,
     _counters,
@@ -39,7 +40,6 @@ from rlsweep.engine.programs import (
     bounded_loop,
     step_keys,
     tree_select_members,
-    unroll_members,
 )
 
 
@@ -73,13 +73,6 @@ class StepCarry(struct.PyTreeNode):
     step_key: jax.Array
     reset_key: jax.Array
     log: EpisodeLog
-
-
-def learns_by_member() -> bool:
-    """Whether ``learn_population`` runs members one after another: on a CPU (no limit on
-    the count: ``lax.map`` compiles one member's update whatever the population), not on
-    a GPU. ``RLSWEEP_UNROLL=0|1`` overrides, as for DQN's members (``unroll_members``)."""
-    return unroll_members(None)
 
 
 def learn_population(algorithm, static, agents, keys, hp, due, by_member=None):

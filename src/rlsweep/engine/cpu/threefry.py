@@ -1,4 +1,4 @@
-"""How the engine's programs are lowered to XLA: one choice that differs from JAX's.
+"""How the engine's programs are lowered to XLA on a CPU: one choice that differs from JAX's.
 
 JAX lowers the Threefry hash behind every ``jax.random`` call (``fold_in``, ``split``,
 ``uniform``, ``randint``) to a rolled five-iteration ``while`` loop on a CPU, where every

@@ -1,0 +1,128 @@
+"""The engine's CPU strategies, in one place.
+
+XLA's CPU backend runs the small operations of an RL step one after another on one core,
+runs a vmapped matrix product at about half the rate of the same products one by one, and
+pays for every loop iteration it dispatches. So on a CPU the engine trains a population
+differently from a GPU, with the same arithmetic per member. Each strategy is chosen here
+(with an environment variable to switch it for side-by-side benchmarks) and wraps an
+algorithm's act and learn from outside; the algorithms know none of them.
+
+| strategy | chosen by | applied in |
+|---|---|---|
+| members written out one by one (DQN's update and next action, REINFORCE's action sample and policy update) | ``unroll_members(n)``, ``one_by_one`` | ``programs.DQNProgram``, ``programs.ReinforceProgram`` |
+| members chained: member ``i + 1`` starts once member ``i``'s outputs exist | ``one_by_one(chain=True)`` | ``DQNProgram.unrolled_step`` |
+| the agents carried through a chunk as a list, not a stacked array | ``loop_as_list`` | ``DQNProgram.chunk`` |
+| a member with no update due computes none (a real branch per member) | ``SKIP_IDLE`` | ``DQNProgram.unrolled_step`` |
+| members of the generic program learn one after another (``lax.map``) | ``learns_by_member()`` | ``step.learn_population`` |
+| shards over the cores, one thread each | ``cpu_shards(n)`` | ``population.ShardedPopulation`` |
+| shards split unevenly (5 -> 3 + 2) instead of padded with phantoms | ``shard_bounds`` (``Algorithm.uneven_shards``) | ``population.ShardedPopulation`` |
+| Threefry lowered unrolled, as on a GPU | ``threefry.unrolled_threefry()`` | ``population.Population.compile`` |
+
+Written out one by one, a member computes exactly what it computes alone, so its results
+do not depend on its population (tested bit for bit). The figures behind each choice are
+in docs/scaling.md, "Why the CPU code looks the way it does".
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+UNROLL_MAX = 16  # members written out one by one on a CPU (compile time grows with the count)
+SKIP_IDLE = os.environ.get("RLSWEEP_SKIP_IDLE", "1") == "1"
+
+
+def unroll_members(n: int | None) -> bool:
+    """Whether a population of ``n`` members is written out member by member rather than
+    vmapped: on a CPU, up to ``UNROLL_MAX`` members; on a GPU never, where one batched
+    kernel per layer is what fills the device. ``RLSWEEP_UNROLL=0|1`` overrides.
+    ``n`` None: no limit on the count (a ``lax.map`` over members compiles one member)."""
+    forced = os.environ.get("RLSWEEP_UNROLL")
+    if forced is not None:
+        return forced == "1"
+    return jax.default_backend() == "cpu" and (n is None or n <= UNROLL_MAX)
+
+
+def learns_by_member() -> bool:
+    """Whether ``step.learn_population`` runs members one after another: on a CPU (no
+    limit on the count: ``lax.map`` compiles one member's update whatever the population),
+    not on a GPU. ``RLSWEEP_UNROLL=0|1`` overrides, as for ``unroll_members``."""
+    return unroll_members(None)
+
+
+def _member(tree, i: int):
+    """Member ``i`` of ``tree``: element ``i`` of a list, else row ``i`` of every leaf."""
+    return tree[i] if isinstance(tree, list) else jax.tree.map(lambda x: x[i], tree)
+
+
+def one_by_one(fn, n: int, *trees, chain: bool = False) -> list:
+    """``[fn(i, *member i of trees) for i < n]``, written out member by member (``trees``:
+    lists of per-member values or batched pytrees). ``chain``: member ``i + 1``'s inputs
+    wait behind an optimisation barrier for member ``i``'s outputs (no value changes). Left
+    independent, XLA's thunk executor interleaves the members over its worker threads, so
+    each member's parameters, optimiser state and gradients (about 2.7 MB for DQN at
+    H=256, more than a core's L2 cache) keep being evicted and fetched again; chained,
+    each member runs start to finish on one core."""
+    outs: list = []
+    for i in range(n):
+        args = tuple(_member(t, i) for t in trees)
+        if chain and outs:
+            _, args = jax.lax.optimization_barrier((outs[-1], args))
+        outs.append(fn(i, *args))
+    return outs
+
+
+def loop_as_list(step, active, carry, hp, budget, floor):
+    """``bounded_loop`` (``engine.programs``) for a program written out member by member:
+    ``carry.agent`` travels through the loop as a list of the members' agents, split once
+    per chunk and stacked back at its end (slicing and stacking them every step would copy
+    every parameter). ``step(carry, agents, hps, hp) -> (carry, agents)``, with
+    ``carry.agent`` None and ``hps`` the members' hyperparameters as a list."""
+    n = carry.episode.shape[0]
+    agents = [_member(carry.agent, i) for i in range(n)]
+    hps = [_member(hp, i) for i in range(n)]
+
+    def cond(state):
+        i, c, _ = state
+        return (i < budget) & (jnp.sum(jax.vmap(active)(c)) > floor)
+
+    def body(state):
+        i, c, a = state
+        c, a = step(c, a, hps, hp)
+        return i + 1, c, a
+
+    init = (jnp.int32(0), carry.replace(agent=None), agents)
+    _, rest, agents = jax.lax.while_loop(cond, body, init)
+    return rest.replace(agent=jax.tree.map(lambda *xs: jnp.stack(xs), *agents))
+
+
+def cpu_shards(members: int) -> int:
+    """How many shards (threads) a population of ``members`` runs in: on a CPU, one per
+    core this process may use (at most one per member); elsewhere one.
+    ``RLSWEEP_SHARDS=K`` overrides."""
+    forced = os.environ.get("RLSWEEP_SHARDS")
+    if forced is not None:
+        return max(1, min(int(forced), members))
+    if jax.default_backend() != "cpu":
+        return 1
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, members))
+
+
+def shard_bounds(n: int, shards: int, pad_to: int | None, uneven: bool):
+    """``(start, stop, pad)`` of each shard of ``n`` members: padded with phantoms to one
+    size (``pad``) so that the shards share one compiled program, or, for an algorithm
+    whose phantoms cost a full update every step (``uneven``) and without ``pad_to``,
+    split as evenly as they go (5 -> 3 + 2; ``pad`` None), one program per distinct size."""
+    if pad_to or not uneven:
+        per = -(-max(n, pad_to or 0) // shards)
+        return [(i, min(i + per, n), per) for i in range(0, n, per)]
+    sizes = [len(r) for r in np.array_split(np.arange(n), min(shards, n))]
+    starts = np.cumsum([0] + sizes[:-1])
+    return [(int(a), int(a) + k, None) for a, k in zip(starts, sizes)]
