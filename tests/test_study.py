@@ -10,6 +10,7 @@ import subprocess
 import sys
 import uuid
 
+import jax
 import numpy as np
 import optuna
 import pytest
@@ -150,6 +151,21 @@ def test_estimate_is_throughput_times_budget(tmp_path):
     (final,) = study.estimate(sweeps, pair, 16, cache, log=lambda s: pytest.fail(s))[2:]
     assert final.label == "final cartpole-dqn-mean +1" and final.members == 10
     assert final.seconds == pytest.approx(2 * 5 * 500 * 250 / 1000.0 + 7.0)
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the CPU defaults")
+def test_batched_dqn_trials_are_the_default_only_at_budgets_where_they_measured_faster():
+    # README "Tuning throughput": batch 4 ran 0.80x batch 1 at 20 episodes, 1.24x at 60
+    assert study.default_batch("dqn", 20) == 1
+    assert study.default_batch("dqn", study.CPU_BATCH_EPISODES - 1) == 1
+    assert study.default_batch("dqn", 60) == study.default_batch("dqn") == 4
+    assert study.default_batch("reinforce", 500) == study.default_batch("ppo", 500) == 1
+    short = study.sweeps_for(
+        [ex for ex in report_experiments() if ex.name == "cartpole-dqn-mean"],
+        tune_seeds=2,
+        tune_episodes=20,
+    )
+    assert [sw.batch for sw in short] == [1]
 
 
 def test_the_estimate_learns_episode_lengths_from_finished_trials_and_runs(tmp_path):

@@ -249,7 +249,7 @@ def _tune(args, tune, cfg, name, out, storage, space, stop, wandb) -> int:
     if args.batch is None:
         from rlsweep.study import default_batch  # loads JAX/SciPy/Optuna: not at --help
 
-        args.batch = default_batch(cfg.algo)
+        args.batch = default_batch(cfg.algo, cfg.episodes)
     study = tune.run_study(
         cfg,
         trials=args.trials,
@@ -587,8 +587,8 @@ def _add_trial_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--batch",
         type=int,
-        help="trials asked and trained at once (default on a CPU: dqn 4, others 1, as "
-        "measured by benchmarks/tune.py; 16 on an accelerator)",
+        help="trials asked and trained at once (default on a CPU: dqn 4 from 50 episodes "
+        "a trial, else 1, as measured by benchmarks/tune.py; 16 on an accelerator)",
     )
     p.add_argument(
         "--pruner",

@@ -55,17 +55,24 @@ FULL_STUDY = dict(trials=16, tune_seeds=3)
 # benchmarks/tune.py on a 2-core CPU (README, "Tuning throughput"): DQN batch 4 ran 1.24x
 # the trials per hour of batch 1 at 60 episodes (trials of one shape share a program and
 # its compilation), but 0.80x at 20 episodes, where compiling the batch's programs of
-# several member counts dominates; REINFORCE batches ran 0.82-0.84x (a batch's
+# several member counts outweighs the training; so below CPU_BATCH_EPISODES (between the
+# two budgets measured) DQN keeps batch 1. REINFORCE batches ran 0.82-0.84x (a batch's
 # episode-synchronous rounds wait for its longest episode). On an accelerator, where a
 # program of 16 trials' members costs about what one does, 16 (unmeasured until a GPU is
 # lent: benchmarks/gpu_tune.sh).
 CPU_BATCH = {"dqn": 4}
+CPU_BATCH_EPISODES = 50
 
 
-def default_batch(algo: str) -> int:
+def default_batch(algo: str, episodes: int | None = None) -> int:
+    """``--batch``'s default for trials of ``algo`` at ``episodes`` each (None: long)."""
     import jax
 
-    return CPU_BATCH.get(algo, 1) if jax.default_backend() == "cpu" else 16
+    if jax.default_backend() != "cpu":
+        return 16
+    if episodes is not None and episodes < CPU_BATCH_EPISODES:
+        return 1
+    return CPU_BATCH.get(algo, 1)
 
 
 # Mean episode length the estimate assumes where the study has trained nothing like it yet
@@ -124,7 +131,7 @@ def sweeps_for(
             searched = {p.name for p in tune.search_space(base)}
             overrides.update({n: getattr(base, n) for n in SHAPE_AXES if n in searched})
         space = tune.search_space(base, overrides)
-        k = batch if batch is not None else default_batch(base.algo)
+        k = batch if batch is not None else default_batch(base.algo, base.episodes)
         name = (f"{prefix}-" if prefix else "") + ex.name + suffix
         out.append(Sweep(ex, base, space, name, k))
     return out
