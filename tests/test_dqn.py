@@ -351,3 +351,60 @@ def test_engine_steps_as_the_plain_loop_of_the_algorithm_functions(unroll, monke
     # and the carried action is the one the plain loop takes next
     k_act = jax.random.split(jax.random.fold_in(k_step, n_steps), 3)[0]
     assert int(carry.action[0]) == int(act(agent, obs, k_act))
+
+
+def _same_run(tuned, generic):
+    """Equal returns, lengths, end steps, epsilon and parameters; the TD loss equal where
+    the generic cycle logs one, and 0 in the tuned program's log where no update ran."""
+    for f in ("returns", "lengths", "end_steps", "total_steps", "diverged"):
+        np.testing.assert_array_equal(getattr(tuned, f), getattr(generic, f), err_msg=f)
+    assert sorted(tuned.metrics) == sorted(generic.metrics)
+    np.testing.assert_array_equal(
+        tuned.metrics["charts/epsilon"], generic.metrics["charts/epsilon"]
+    )
+    loss, generic_loss = tuned.metrics["losses/td_loss"], generic.metrics["losses/td_loss"]
+    logged = np.isfinite(generic_loss)
+    np.testing.assert_array_equal(loss[logged], generic_loss[logged])
+    assert (loss[~logged] == 0).all() and logged[:, -1].all()
+    for x, y in zip(jax.tree.leaves(tuned.params), jax.tree.leaves(generic.params)):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_dqn_on_the_generic_cycle_computes_what_its_tuned_programs_compute(monkeypatch):
+    """DQN implements the whole contract (``dqn.Agent``: init, act, observe, learn_due,
+    learn, at_episode_end). Driven by the generic step program, fused, and by the host
+    engine's generic cycle, it trains as its tuned fused program and host driver do, bit
+    for bit: those are optimisations of the same cycle, not other algorithms."""
+    from rlsweep.algos.base import Algorithm
+    from rlsweep.algos.builtin import DQN
+    from rlsweep.engine import population as P
+    from rlsweep.engine.host import HostPopulation, LaneHostPopulation
+    from rlsweep.engine.step import StepProgram
+
+    cfg = make_config(
+        "dqn", hidden_dim=16, batch_size=64, buffer_size=1000, episodes=20, eval_episodes=0,
+        epsilon_decay=0.9, target_update=10, lr=3e-3,
+    )  # fmt: skip
+    seeds = [0, 1]
+    tuned = Population([cfg] * 2, seeds).run()
+    host_tuned = HostPopulation([cfg.replace(backend="host")] * 2, seeds).run()
+    monkeypatch.setattr(DQN, "program", Algorithm.program)
+    monkeypatch.setattr(DQN, "host_driver", Algorithm.host_driver)
+    P._PROGRAMS.clear()
+    try:
+        pop = Population([cfg] * 2, seeds)
+        assert isinstance(pop.program, StepProgram)
+        generic = pop.run()
+        # the host driver's update is vmapped; the generic cycle's, vmapped likewise
+        monkeypatch.setenv("RLSWEEP_UNROLL", "0")
+        host_pop = HostPopulation([cfg.replace(backend="host")] * 2, seeds)
+        assert isinstance(host_pop, LaneHostPopulation)
+        host_generic = host_pop.run()
+    finally:
+        P._PROGRAMS.clear()
+    assert tuned.complete and (tuned.lengths > 0).all()
+    assert (
+        generic.metrics["losses/td_loss"][:, 0] != generic.metrics["losses/td_loss"][:, 0]
+    ).any()
+    _same_run(tuned, generic)
+    _same_run(host_tuned, host_generic)

@@ -349,3 +349,22 @@ def test_a_member_alone_equals_the_member_in_a_population_over_the_full_budget()
     np.testing.assert_array_equal(alone.end_steps[0], three.end_steps[2])
     for a, b in zip(_leaves(alone.member_params(0)), _leaves(three.member_params(2))):
         np.testing.assert_array_equal(a, b)
+
+
+def test_inits_hand_lapack_one_matrix_at_a_time():
+    """PPO's orthogonal init takes QR decompositions. Vmapped over members, LAPACK got a
+    batch that jaxlib's CPU kernel splits over XLA's thread pool and waits for, and with
+    every pool thread in such a wait the process hung (``population.init_members``). The
+    fused and host inits hand it one matrix at a time."""
+    import re
+
+    from rlsweep.engine.host import _init_fn
+
+    pop = Population([make_config("ppo", episodes=5, eval_episodes=0)] * 3, [0, 1, 2])
+    host_init = _init_fn(pop.program.algorithm, pop.program.static)
+    for fn in (pop._init, host_init):
+        text = fn.lower(pop.keys, pop.hp).compile().as_text()
+        shapes = re.findall(
+            r"custom-call\(.*lapack_sgeqrf_ffi.*operand_layout_constraints=\{f32\[([\d,]+)\]", text
+        )
+        assert len(shapes) >= 6 and all(s.count(",") == 1 for s in shapes), shapes

@@ -25,6 +25,11 @@ engines vmap them over the population):
 - ``greedy(static, params, obs, hp) -> action`` on ``policy_params(agent)``, which is
   what a run saves (``params.npz``) and evaluates.
 
+``at_episode_end(static, agent, hp) -> metrics`` (optional; scalars named in
+``episode_metrics``) reads the agent after the step that ends an episode and logs that
+value for the episode: DQN's exploration rate, say, which is a property of the agent,
+not a mean over updates.
+
 Both engines drive these functions through the same act, step, observe, learn cycle with
 the same keys (``engine.step.StepProgram`` compiles it whole around a JAX environment;
 ``engine.host`` steps Gymnasium environments from Python around the same functions). A
@@ -124,6 +129,7 @@ class Algorithm:
     name: ClassVar[str] = ""
     config: ClassVar[type[BaseConfig]]
     metrics: ClassVar[tuple[str, ...]] = ()  # what ``learn`` returns, logged per episode
+    episode_metrics: ClassVar[tuple[str, ...]] = ()  # what ``at_episode_end`` returns
     space: ClassVar[tuple[Param, ...]] = ()  # tune's default search space
     steps_per_chunk: ClassVar[int] = 256  # a fused chunk's first budget (environment steps)
     # CPU strategy: split members unevenly over shards (5 -> 3 + 2) instead of padding
@@ -169,8 +175,13 @@ class Algorithm:
 
     # ------------------------------------------------------------------------- engines
     def program(self, cfg: BaseConfig, env, obs_dim: int, n_actions: int, max_steps: int):
-        """The fused engine's program (``env`` is None for the host engine). By default
-        the generic step program; the built-in agents bring tuned ones."""
+        """The fused engine's program. By default the generic step program
+        (``step_program``); DQN and REINFORCE bring tuned ones."""
+        return self.step_program(cfg, env, obs_dim, n_actions, max_steps)
+
+    def step_program(self, cfg: BaseConfig, env, obs_dim: int, n_actions: int, max_steps: int):
+        """The generic step program of this algorithm (``env`` None: for the host engine's
+        ``LaneHostPopulation``, which steps Gymnasium around its functions)."""
         from rlsweep.engine.step import StepProgram  # the engine builds on this module
 
         return StepProgram(self, env, self.static(cfg, obs_dim, n_actions), cfg, max_steps)
@@ -198,6 +209,9 @@ class Algorithm:
 
     def learn(self, static: Static, agent, key, hp):
         return agent, {}
+
+    def at_episode_end(self, static: Static, agent, hp) -> dict:
+        return {}
 
     def greedy(self, static: Static, params, obs, hp):
         raise NotImplementedError

@@ -50,7 +50,8 @@ class DQN(Algorithm):
 
     name = "dqn"
     config = DQNConfig
-    metrics = ("losses/td_loss", "charts/epsilon")
+    metrics = ("losses/td_loss",)
+    episode_metrics = ("charts/epsilon",)
     space = (  # SPEC section 4
         Param("batch_size", choices=(32, 64, 128)),
         Param("epsilon_decay", 0.98, 0.999),
@@ -75,17 +76,34 @@ class DQN(Algorithm):
         static = self.static(cfg, obs_dim, n_actions)
         return _programs().DQNProgram(env, static, cfg.episodes, max_steps)
 
+    # The contract's functions (an ``dqn.Agent`` per member), for the generic engines.
+    def init(self, static, key, hp):
+        return _dqn().agent_init(static, key, hp)
+
     def host_driver(self, program):
         return _host().DQNHostDriver()
 
-    def init(self, static, key, hp):
-        return _dqn().init(key, static, hp)
-
     def act(self, static, agent, obs, key, hp):
-        return _dqn().act(static, agent, obs, key, hp)
+        return _dqn().act(static, agent.dqn, obs, key, hp)
+
+    def observe(self, static, agent, step, hp):
+        return _dqn().observe(agent, step)
+
+    def learn_due(self, static, agent, hp):
+        return _dqn().learn_due(static, agent, hp)
+
+    def learn(self, static, agent, key, hp):
+        return _dqn().learn(static, agent, key, hp)
+
+    def at_episode_end(self, static, agent, hp):
+        return {"charts/epsilon": agent.dqn.epsilon}
 
     def greedy(self, static, params, obs, hp):
         return _dqn().greedy_action(static, params, obs, hp.aggregation)
+
+    def policy_params(self, agent):
+        # the contract's dqn.Agent, or the host driver's bare dqn.DQNState
+        return getattr(agent, "dqn", agent).params
 
 
 class Reinforce(Algorithm):

@@ -243,3 +243,41 @@ def update(
     # JAX turns it into the per-member select.
     target = jax.lax.cond(copy_due(state, new, hp), lambda: new.params, lambda: new.target_params)
     return new.replace(target_params=target), loss, applied
+
+
+# ------------------------------------------------------------------------------------------
+# The algorithm contract (``rlsweep.algos.base``): DQN as the generic engines drive it
+# ------------------------------------------------------------------------------------------
+
+
+class Agent(struct.PyTreeNode):
+    """One member as the contract's engines carry it: the learner and its replay."""
+
+    dqn: DQNState
+    replay: Replay
+    steps: jax.Array  # environment steps observed (int32)
+
+
+def agent_init(static: DQNStatic, key: jax.Array, hp: DQNHyper) -> Agent:
+    return Agent(init(key, static, hp), replay_init(static), jnp.int32(0))
+
+
+def observe(agent: Agent, step) -> Agent:
+    """Store the step's transition (its true next observation, termination not truncation)."""
+    t = Transition(step.obs, step.action, step.reward, step.next_obs, step.terminated)
+    return agent.replace(replay=replay_add(agent.replay, t), steps=agent.steps + 1)
+
+
+def learn_due(static: DQNStatic, agent: Agent, hp: DQNHyper) -> jax.Array:
+    """One gradient step per ``train_freq`` environment steps, once the buffer holds a batch."""
+    return (agent.replay.size >= static.batch_size) & crossed(
+        agent.steps - 1, agent.steps, hp.train_freq
+    )
+
+
+def learn(static: DQNStatic, agent: Agent, key: jax.Array, hp: DQNHyper):
+    """``update`` on a minibatch drawn with ``key``. A step that could not be applied (a
+    non-finite loss or gradient) reports a NaN loss, so the engine freezes the member."""
+    batch = replay_sample(agent.replay, key, static.batch_size)
+    new, loss, applied = update(static, agent.dqn, batch, hp)
+    return agent.replace(dqn=new), {"losses/td_loss": jnp.where(applied, loss, jnp.nan)}

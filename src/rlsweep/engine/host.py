@@ -95,11 +95,13 @@ def _env_seeds(keys: jax.Array, lanes: int = 1) -> np.ndarray:
 
 
 def build_host_program(cfg: BaseConfig, info: GymEnvInfo):
-    """The fused engine's program object for ``cfg``, without a JAX environment.
-
-    The host engine and its drivers use its ``static``, ``hyper``, ``greedy`` and
-    ``metric_names`` (and the built-in drivers its update functions); never ``chunk``.
-    """
+    """The program object for ``cfg``, without a JAX environment: the algorithm's generic
+    step program where it has no host driver of its own (``LaneHostPopulation``), else its
+    fused program. The host engine uses its ``static``, ``hyper``, ``greedy`` and
+    ``metric_names``; never ``chunk``."""
+    max_steps = min(cfg.max_steps, info.time_limit or cfg.max_steps)
+    if cfg.algorithm.host_driver(None) is None:
+        return cfg.algorithm.step_program(cfg, None, info.obs_dim, info.n_actions, max_steps)
     return program_for(cfg, None, info.obs_dim, info.n_actions, info.time_limit)
 
 
@@ -521,7 +523,7 @@ class LaneHostPopulation(HostPopulation):
         return host_functions(self.algorithm, self.program.static, self.lanes)
 
     def init(self) -> HostState:
-        e, k = self.n_lanes, len(self.program.metric_names)
+        e, k = self.n_lanes, len(self.algorithm.metrics)
         own = {
             "metric_sum": np.zeros((self.padded_size, k), np.float64),
             "metric_count": np.zeros(self.padded_size, np.int64),
@@ -564,11 +566,12 @@ class LaneHostPopulation(HostPopulation):
         )
         actions = np.asarray(actions_dev)
         next_obs, reward, terminated, done = self._step_envs(state, actions, active)
-        state.agents, values, learned, bad = learn(
+        state.agents, values, learned, bad, at_end = learn(
             state.agents, state.obs, actions_dev, reward, next_obs, terminated,
             done.astype(np.float32), active, k_learn, self.hp,
         )  # fmt: skip
-        values, learned, bad = (np.asarray(x) for x in jax.device_get((values, learned, bad)))
+        out = jax.device_get((values, learned, bad, at_end))
+        values, learned, bad, at_end = (np.asarray(x) for x in out)
         state.steps += 1
         state.diverged |= bad
         stepped = active & ~bad  # a member whose update diverged is frozen as it was
@@ -582,6 +585,7 @@ class LaneHostPopulation(HostPopulation):
         for i in np.flatnonzero(stepped & done.any(axis=1)):
             n = own["metric_count"][i]
             mean = own["metric_sum"][i] / n if n else np.full(len(values[i]), np.nan)
+            mean = np.concatenate([mean, at_end[i]])
             ended = False
             for lane in np.flatnonzero(done[i]):
                 ep = state.episode[i]
@@ -655,7 +659,7 @@ def _init_fn(algorithm, static):
             k_params, k_step, _ = _keys(k)
             return algorithm.init(static, k_params, h), k_step
 
-        return jax.vmap(one)(keys, hp)
+        return jax.lax.map(lambda x: one(*x), (keys, hp))  # see population.init_members
 
     return jax.jit(init_all)
 

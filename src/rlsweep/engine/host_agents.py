@@ -52,6 +52,7 @@ class DQNHostDriver:
     """Replay buffers and the fused engine's population update, one call per step."""
 
     def init(self, pop, state: HostState) -> None:
+        state.agents = state.agents.dqn  # the contract's agent, less its replay: kept below
         m = pop.padded_size
         empty = dqn.replay_init(pop.program.static)
         state.own = {

@@ -10,6 +10,7 @@ member exactly as it would be computed alone (``engine_path``).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -40,6 +41,19 @@ def member_key(seed: int) -> jax.Array:
 
 
 _PROGRAMS: dict[tuple, tuple] = {}  # compiled programs, oldest first
+
+
+def init_members(init, keys, hp):
+    """``init`` of each member, one member after another (``lax.map``), not vmapped.
+
+    Vmapped, an init that takes a QR decomposition (PPO's orthogonal weights) hands LAPACK
+    a batch of matrices, one per member, and jaxlib's CPU kernel splits a batch worth
+    splitting into tasks on XLA's intra-op thread pool, then waits for them. When the
+    pool's threads are all in such waits (several layers' decompositions run side by
+    side), none is left to run the tasks: the process hangs (seen on jaxlib 0.10.2 on this
+    2-core machine, in PPO inits). One matrix at a time runs
+    inline. Members' random draws are the same either way; an init runs once."""
+    return jax.lax.map(lambda x: init(*x), (keys, hp))
 
 
 def program_for(cfg: BaseConfig, env, obs_dim: int, n_actions: int, time_limit: int | None):
@@ -160,7 +174,7 @@ class Population:
         if cached is not None:
             self.program, self._init, self._chunk = cached
         else:
-            self._init = jax.jit(jax.vmap(self.program.init))
+            self._init = jax.jit(functools.partial(init_members, self.program.init))
             self._chunk = None
         self.compile_time_s = 0.0
         self.floor = 0  # a chunk stops once no more than this many members are active

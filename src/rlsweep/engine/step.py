@@ -12,7 +12,8 @@ of the population,
    ``k_learn``); the new agent is kept for the members due whose update is finite, and a
    member whose update is not finite is frozen (``diverged``) with the agent it had;
 5. bookkeeping: returns, lengths, the episode log, the mean of each learn metric over the
-   updates since the member's previous episode ended (NaN with none), auto-reset.
+   updates since the member's previous episode ended (NaN with none), the
+   ``at_episode_end`` metrics of the agent as this step leaves it, auto-reset.
 
 Keys: ``(k_act, k_env, k_learn) = split(fold_in(step_key, t), 3)`` at member step ``t``
 (``t`` counts the steps of every lane),
@@ -127,6 +128,14 @@ def learn_population(algorithm, static, agents, keys, hp, due, by_member=None):
     return jax.lax.cond(jnp.any(due), run_members, skip, agents)
 
 
+def episode_values(algorithm, static, agent, hp) -> jax.Array:
+    """``at_episode_end``'s metrics ``[K]`` (in ``algorithm.episode_metrics`` order)."""
+    values = algorithm.at_episode_end(static, agent, hp)
+    names = algorithm.episode_metrics
+    return jnp.stack([jnp.asarray(values[n], jnp.float32) for n in names]) if names else (
+        jnp.zeros((0,), jnp.float32))  # fmt: skip
+
+
 def lane_functions(algorithm, static, lanes: int | None):
     """``(act, observe)`` of one member over its lanes: ``obs [E, obs_dim] -> actions
     [E]`` and a ``Step`` of ``[E, ...]`` leaves. An algorithm of one environment per member
@@ -172,7 +181,7 @@ class StepProgram:
     def __init__(self, algorithm, env, static, cfg, max_steps: int):
         self.algorithm, self.env, self.static = algorithm, env, static
         self.n_episodes, self.max_steps = cfg.episodes, max_steps
-        self.metric_names = tuple(algorithm.metrics)
+        self.metric_names = tuple(algorithm.metrics) + tuple(algorithm.episode_metrics)
         self.lanes = algorithm.num_envs(cfg)
         self.n_lanes = self.lanes or 1
         self._act, self._observe = lane_functions(algorithm, static, self.lanes)
@@ -194,7 +203,7 @@ class StepProgram:
             obs=obs,
             ep_return=jnp.zeros((e,), jnp.float32),
             ep_length=jnp.zeros((e,), jnp.int32),
-            metric_sum=jnp.zeros((len(self.metric_names),), jnp.float32),
+            metric_sum=jnp.zeros((len(self.algorithm.metrics),), jnp.float32),
             metric_count=jnp.int32(0),
             started=jnp.int32(e),
             **_counters(k_step, k_reset, _log_init(self.n_episodes, self.metric_names)),
@@ -219,11 +228,12 @@ class StepProgram:
         agent = jax.vmap(tree_select)(active, observed, c.agent)
         due = active & jax.vmap(lambda a, h: algo.learn_due(static, a, h))(agent, hp)
         agent, values, learned, bad = learn_population(algo, static, agent, k_learn, hp, due)
+        at_end = jax.vmap(lambda a, h: episode_values(algo, static, a, h))(agent, hp)
         return jax.vmap(self._finish)(c.replace(agent=agent), active, next_obs, env_state,
-                                      reward, done, values, learned, bad)  # fmt: skip
+                                      reward, done, values, learned, bad, at_end)  # fmt: skip
 
     def _finish(self, c: StepCarry, active, next_obs, env_state, reward, done, values,
-                learned, bad) -> StepCarry:  # fmt: skip
+                learned, bad, at_end) -> StepCarry:  # fmt: skip
         """One member's bookkeeping after its step: records, auto-reset, freezing."""
         ep_length, ep_return = c.ep_length + 1, c.ep_return + reward
         metric_sum = c.metric_sum + jnp.where(learned, values, 0.0)
@@ -233,6 +243,7 @@ class StepProgram:
         index = c.episode + rank
         record = done & active & ~bad & (index < self.n_episodes)
         mean = jnp.where(metric_count > 0, metric_sum / jnp.maximum(metric_count, 1), jnp.nan)
+        mean = jnp.concatenate([mean, at_end])
         log = _log_write_lanes(c.log, jnp.where(record, index, self.n_episodes), ep_return,
                                ep_length, total_steps, dict(zip(self.metric_names, mean)))  # fmt: skip
         reset_obs, reset_state = self._reset(c.reset_key, c.started + rank)
@@ -290,6 +301,8 @@ def host_functions(algorithm, static, lanes):
         observed = jax.vmap(observe_lanes)(agents, step, hp)
         agents = jax.vmap(tree_select)(valid, observed, agents)
         due = valid & jax.vmap(lambda a, h: algorithm.learn_due(static, a, h))(agents, hp)
-        return learn_population(algorithm, static, agents, k_learn, hp, due)
+        agents, values, learned, bad = learn_population(algorithm, static, agents, k_learn, hp, due)
+        at_end = jax.vmap(lambda a, h: episode_values(algorithm, static, a, h))(agents, hp)
+        return agents, values, learned, bad, at_end
 
     return jax.jit(act_all), jax.jit(learn_all, donate_argnums=(0,))

@@ -1,0 +1,79 @@
+"""What DQN's tuned programs buy over the generic cycle that computes the same run.
+
+    python benchmarks/generic_dqn.py [--populations 1 5] [--seconds 6] [--rounds 12]
+
+DQN implements the whole algorithm contract, so the generic step program
+(``engine.step.StepProgram``) trains it, bit for bit as its tuned ``DQNProgram`` does
+(``tests/test_dqn.py::test_dqn_on_the_generic_cycle_computes_what_its_tuned_programs_compute``).
+This prints the fused engine's environment steps per second for both, side by side in one
+run (Dueling DQN H256 B64 on CartPole-v1, ``throughput.py``'s workload), then the host
+engine's on Gymnasium's CartPole-v1: the tuned ``DQNHostDriver`` against the generic
+``LaneHostPopulation`` (vmapped, as the driver, and member by member, the CPU default).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+from throughput import measure
+
+from rlsweep.algos.base import Algorithm
+from rlsweep.algos.builtin import DQN
+from rlsweep.config import make_config
+from rlsweep.engine import population as P
+from rlsweep.engine.host import HostPopulation
+
+TUNED = (DQN.program, DQN.host_driver)
+
+
+def use(generic: bool) -> None:
+    DQN.program, DQN.host_driver = (Algorithm.program, Algorithm.host_driver) if generic else TUNED
+    P._PROGRAMS.clear()
+
+
+def host_rate(episodes: int, by_member: bool) -> float:
+    os.environ["RLSWEEP_UNROLL"] = "1" if by_member else "0"
+    try:
+        cfg = make_config("dqn", env="CartPole-v1", backend="host", hidden_dim=64,
+                          batch_size=32, buffer_size=10000, episodes=episodes, eval_episodes=0,
+                          epsilon_decay=0.98, target_update=10, lr=1e-3)  # fmt: skip
+        res = HostPopulation([cfg] * 3, [0, 1, 2]).run()
+    finally:
+        del os.environ["RLSWEEP_UNROLL"]
+    return float(res.total_steps.sum() / res.train_time_s)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--populations", type=int, nargs="+", default=[1, 5])
+    ap.add_argument("--seconds", type=float, default=6.0)
+    ap.add_argument("--rounds", type=int, default=12)
+    ap.add_argument("--host-episodes", type=int, default=40)
+    args = ap.parse_args()
+    rows = []
+    for m in args.populations:
+        rate = {}
+        for generic in (False, True, False, True):  # alternating: the machine drifts
+            use(generic)
+            r = measure("dqn", m, args.seconds, args.rounds)["steps_per_s"]
+            rate.setdefault(generic, []).append(r)
+        rows.append((f"fused, {m} member(s)", max(rate[False]), max(rate[True])))
+    use(False)
+    tuned = max(host_rate(args.host_episodes, False) for _ in range(2))
+    use(True)
+    t0 = time.perf_counter()
+    vmapped = max(host_rate(args.host_episodes, False) for _ in range(2))
+    by_member = max(host_rate(args.host_episodes, True) for _ in range(2))
+    use(False)
+    rows.append(("host, 3 seeds, generic vmapped", tuned, vmapped))
+    rows.append(("host, 3 seeds, generic by member", tuned, by_member))
+    print(f"{'engine':<36}{'tuned steps/s':>15}{'generic steps/s':>17}{'generic/tuned':>15}")
+    for name, a, b in rows:
+        print(f"{name:<36}{a:>15,.0f}{b:>17,.0f}{b / a:>14.2f}x")
+    print(f"\nbest of 2 alternating runs each; host rows took {time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
