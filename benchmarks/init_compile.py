@@ -16,15 +16,16 @@ all the same: it made no visible difference to the quick study or the suite. Low
 inits with ``engine.cpu.threefry.unrolled_threefry``, as the chunks are, was also tried
 then: 1.1-2.1x faster to compile and the same state for DQN and REINFORCE; not adopted.
 
-Caution: PPO's init compiled ahead of time and called directly, as this script does,
-sometimes never finishes running on jaxlib 0.10.2's CPU runtime (4 of 10 runs, with
-either Threefry lowering; never through the engine's own call). If the PPO row hangs,
-stop it and run again.
+PPO's init, vmapped over members, sometimes never finished running on jaxlib 0.10.2's CPU
+runtime (4 of 10 runs of this script, then once through the engine's own call): LAPACK's
+batched QR waits on XLA's thread pool for tasks no free thread can run. The engine now
+initialises members one at a time (``population.init_members``), as this script does.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import time
 
@@ -33,7 +34,7 @@ import jax
 import numpy as np
 
 from rlsweep.config import make_config
-from rlsweep.engine.population import Population
+from rlsweep.engine.population import Population, init_members
 
 # LLVM at -O1: tried for inits (they run once, so only their compile time matters); not
 # used (the module docstring says why).
@@ -56,7 +57,8 @@ def main() -> None:
     for name, (algo, kw) in CASES.items():
         cfg = make_config(algo, env="CartPole-v1", episodes=10, eval_episodes=0, **kw)
         pop = Population([cfg, cfg], [0, 1])
-        lowered = jax.jit(jax.vmap(pop.program.init)).lower(pop.keys, pop.hp)
+        init = functools.partial(init_members, pop.program.init)  # as the engine's
+        lowered = jax.jit(init).lower(pop.keys, pop.hp)
         times: dict[str, list[float]] = {"default": [], "O1": []}
         for _ in range(args.repeats):
             for level, opts in (("default", None), ("O1", RUN_ONCE_OPTIONS)):
