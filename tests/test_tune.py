@@ -372,14 +372,17 @@ def test_a_frozen_member_stops_where_it_is_and_the_others_are_unchanged(algo, kw
     cfgs = [make_config(algo, episodes=30, seeds=2, eval_episodes=0, seed=s, **kw) for s in (0, 2)]
     calls = []
 
-    def freeze(info):
-        calls.append(int(info.episodes_done[1]))
-        return [1] if len(calls) == 1 else []
+    def freeze(info):  # at the first chunk boundary where member 1 is mid-run
+        done = int(info.episodes_done[1])
+        if not calls and 0 < done < 30:
+            calls.append(done)
+            return [1]
+        return []
 
     plain = train_together(cfgs, evaluate=False)
     frozen = train_together(cfgs, evaluate=False, freeze=freeze, chunk_seconds=0.05)
+    assert calls, "the test needs a chunk that ends mid-run"
     at = calls[0]
-    assert 0 < at < 30, "the test needs a first chunk that ends mid-run"
     stopped = frozen[0]
     # the frozen member (run 0, seed 1) kept only what it had done by the first chunk
     assert np.count_nonzero(stopped.lengths[1]) == at
