@@ -60,19 +60,23 @@ def main() -> None:
             r = measure("dqn", m, args.seconds, args.rounds)["steps_per_s"]
             rate.setdefault(generic, []).append(r)
         rows.append((f"fused, {m} member(s)", max(rate[False]), max(rate[True])))
-    use(False)
-    tuned = max(host_rate(args.host_episodes, False) for _ in range(2))
-    use(True)
     t0 = time.perf_counter()
-    vmapped = max(host_rate(args.host_episodes, False) for _ in range(2))
-    by_member = max(host_rate(args.host_episodes, True) for _ in range(2))
+    host: dict[str, list[float]] = {}
+    for _ in range(args.rounds // 4):  # tuned, generic vmapped, generic by member, in turn
+        for name, generic, by_member in (("tuned", 0, 0), ("vmapped", 1, 0), ("member", 1, 1)):
+            use(bool(generic))
+            host.setdefault(name, []).append(host_rate(args.host_episodes, bool(by_member)))
     use(False)
-    rows.append(("host, 3 seeds, generic vmapped", tuned, vmapped))
-    rows.append(("host, 3 seeds, generic by member", tuned, by_member))
+    tuned = max(host["tuned"])
+    rows.append(("host, 3 seeds, generic vmapped", tuned, max(host["vmapped"])))
+    rows.append(("host, 3 seeds, generic by member", tuned, max(host["member"])))
     print(f"{'engine':<36}{'tuned steps/s':>15}{'generic steps/s':>17}{'generic/tuned':>15}")
     for name, a, b in rows:
         print(f"{name:<36}{a:>15,.0f}{b:>17,.0f}{b / a:>14.2f}x")
-    print(f"\nbest of 2 alternating runs each; host rows took {time.perf_counter() - t0:.0f} s")
+    print(
+        f"\nbest of the alternating runs (fused: 2 each; host: {args.rounds // 4} each); "
+        f"host rows took {time.perf_counter() - t0:.0f} s"
+    )
 
 
 if __name__ == "__main__":
