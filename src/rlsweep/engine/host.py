@@ -63,6 +63,7 @@ from rlsweep.engine.population import (
     ChunkInfo,
     PopulationResult,
     check_members,
+    init_members,
     member_key,
     padded_members,
     program_for,
@@ -99,10 +100,8 @@ def build_host_program(cfg: BaseConfig, info: GymEnvInfo):
     step program where it has no host driver of its own (``LaneHostPopulation``), else its
     fused program. The host engine uses its ``static``, ``hyper``, ``greedy`` and
     ``metric_names``; never ``chunk``."""
-    max_steps = min(cfg.max_steps, info.time_limit or cfg.max_steps)
-    if cfg.algorithm.host_driver(None) is None:
-        return cfg.algorithm.step_program(cfg, None, info.obs_dim, info.n_actions, max_steps)
-    return program_for(cfg, None, info.obs_dim, info.n_actions, info.time_limit)
+    generic = cfg.algorithm.host_driver(None) is None
+    return program_for(cfg, None, info.obs_dim, info.n_actions, info.time_limit, generic)
 
 
 @dataclass
@@ -659,7 +658,7 @@ def _init_fn(algorithm, static):
             k_params, k_step, _ = _keys(k)
             return algorithm.init(static, k_params, h), k_step
 
-        return jax.lax.map(lambda x: one(*x), (keys, hp))  # see population.init_members
+        return init_members(one, keys, hp)
 
     return jax.jit(init_all)
 

@@ -51,16 +51,20 @@ def init_members(init, keys, hp):
     splitting into tasks on XLA's intra-op thread pool, then waits for them. When the
     pool's threads are all in such waits (several layers' decompositions run side by
     side), none is left to run the tasks: the process hangs (seen on jaxlib 0.10.2 on this
-    2-core machine, in PPO inits). One matrix at a time runs
-    inline. Members' random draws are the same either way; an init runs once."""
+    2-core machine, in PPO inits). One matrix at a time runs inline. Members' random draws
+    are the same either way; an init runs once."""
     return jax.lax.map(lambda x: init(*x), (keys, hp))
 
 
-def program_for(cfg: BaseConfig, env, obs_dim: int, n_actions: int, time_limit: int | None):
-    """The program object of ``cfg``'s algorithm. ``env`` is the JAX environment (None for
-    the host engine, which uses the program's static facts and functions, never ``chunk``)."""
+def program_for(
+    cfg: BaseConfig, env, obs_dim: int, n_actions: int, time_limit: int | None, generic=False
+):
+    """The program object of ``cfg``'s algorithm (``generic``: its generic step program,
+    not a tuned one). ``env`` is the JAX environment (None for the host engine, which uses
+    the program's static facts and functions, never ``chunk``)."""
     max_steps = min(cfg.max_steps, time_limit or cfg.max_steps)
-    return cfg.algorithm.program(cfg, env, obs_dim, n_actions, max_steps)
+    build = cfg.algorithm.step_program if generic else cfg.algorithm.program
+    return build(cfg, env, obs_dim, n_actions, max_steps)
 
 
 def build_program(cfg: BaseConfig):
@@ -291,7 +295,6 @@ def _info_arrays(info: ChunkInfo) -> dict:
 
 
 def _skips_idle(part) -> bool:
-
     return (
         isinstance(part.program, DQNProgram) and cpu.SKIP_IDLE and unroll_members(part.padded_size)
     )

@@ -93,8 +93,7 @@ def learn_population(algorithm, static, agents, keys, hp, due, by_member=None):
 
     def learn_one(agent, key, h):
         new, metrics = algorithm.learn(static, agent, key, h)
-        values = jnp.stack([metrics[n].astype(jnp.float32) for n in names]) if names else (
-            jnp.zeros((0,), jnp.float32))  # fmt: skip
+        values = _stacked(metrics, names)
         finite = all_finite(algorithm.policy_params(new)) & all_finite(values)
         return new, values, finite
 
@@ -128,12 +127,16 @@ def learn_population(algorithm, static, agents, keys, hp, due, by_member=None):
     return jax.lax.cond(jnp.any(due), run_members, skip, agents)
 
 
+def _stacked(metrics: dict, names) -> jax.Array:
+    """``metrics``' scalars ``[K]`` as float32, in the order of ``names``."""
+    if not names:
+        return jnp.zeros((0,), jnp.float32)
+    return jnp.stack([jnp.asarray(metrics[n], jnp.float32) for n in names])
+
+
 def episode_values(algorithm, static, agent, hp) -> jax.Array:
     """``at_episode_end``'s metrics ``[K]`` (in ``algorithm.episode_metrics`` order)."""
-    values = algorithm.at_episode_end(static, agent, hp)
-    names = algorithm.episode_metrics
-    return jnp.stack([jnp.asarray(values[n], jnp.float32) for n in names]) if names else (
-        jnp.zeros((0,), jnp.float32))  # fmt: skip
+    return _stacked(algorithm.at_episode_end(static, agent, hp), algorithm.episode_metrics)
 
 
 def lane_functions(algorithm, static, lanes: int | None):
