@@ -135,6 +135,15 @@ class Algorithm:
     # CPU strategy: split members unevenly over shards (5 -> 3 + 2) instead of padding
     # with phantoms, for programs whose phantoms cost a full update every step.
     uneven_shards: ClassVar[bool] = False
+    # CPU strategy: the generic fused program writes the members out one by one
+    # (``StepProgram.unrolled_step``; compile time grows with the count of members).
+    unroll_on_cpu: ClassVar[bool] = False
+    # ``observe`` never changes the policy, and ``learn`` keeps the policy parameters where
+    # its update is not finite (reporting a non-finite metric): the engine then lets a
+    # frozen member observe, and freezes a diverged one on what ``learn`` returned,
+    # instead of holding on to the agent it had (a copy of the agent, its replay buffer
+    # say, every step).
+    freezes_itself: ClassVar[bool] = False
 
     # ------------------------------------------------------------- from a configuration
     def static(self, cfg: BaseConfig, obs_dim: int, n_actions: int) -> Static:
@@ -209,6 +218,18 @@ class Algorithm:
 
     def learn(self, static: Static, agent, key, hp):
         return agent, {}
+
+    def learn_vmapped(self, static: Static, agents, keys, hp, due):
+        """``learn`` of a whole population at once (a GPU's path): ``agents``, ``keys``,
+        ``hp`` and ``due [M]`` carry a leading member axis; the members not ``due`` come
+        back as they were. Override where a batched form saves work that vmap cannot see
+        (a branch that no member takes, which vmap computes anyway)."""
+        import jax
+
+        from rlsweep.algos.common import tree_select_members  # JAX loads with a program
+
+        new, metrics = jax.vmap(lambda a, k, h: self.learn(static, a, k, h))(agents, keys, hp)
+        return tree_select_members(due, new, agents), metrics
 
     def at_episode_end(self, static: Static, agent, hp) -> dict:
         return {}

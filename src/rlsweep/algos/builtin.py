@@ -60,6 +60,8 @@ class DQN(Algorithm):
         Param("target_update", choices=(10, 50, 100)),
     )
     uneven_shards = True  # see engine.population.ShardedPopulation
+    unroll_on_cpu = True  # see engine.step.StepProgram.unrolled_step
+    freezes_itself = True  # observe only stores; an update not finite is not applied
 
     def static(self, cfg, obs_dim, n_actions):
         return _dqn().DQNStatic(
@@ -94,6 +96,9 @@ class DQN(Algorithm):
 
     def learn(self, static, agent, key, hp):
         return _dqn().learn(static, agent, key, hp)
+
+    def learn_vmapped(self, static, agents, keys, hp, due):
+        return _dqn().learn_population(static, agents, keys, hp, due)
 
     def at_episode_end(self, static, agent, hp):
         return {"charts/epsilon": agent.dqn.epsilon}

@@ -107,3 +107,13 @@ def all_finite(tree) -> jax.Array:
     """
     total = sum(jnp.sum(x * 0.0) for x in jax.tree.leaves(tree))
     return jnp.isfinite(total)
+
+
+def tree_select_members(pred: jax.Array, on_true, on_false):
+    """Per-member select: ``pred`` is [M]; leaves are [M, ...]."""
+
+    def sel(a, b):
+        p = pred.reshape(pred.shape + (1,) * (a.ndim - 1))
+        return jnp.where(p, a, b)
+
+    return jax.tree.map(sel, on_true, on_false)

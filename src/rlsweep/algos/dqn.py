@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from rlsweep.algos.common import ADAM, adam_step_if_finite, crossed
+from rlsweep.algos.common import ADAM, adam_step_if_finite, crossed, tree_select_members
 from rlsweep.networks import DuelingQNetwork, compute_dtype
 
 
@@ -227,6 +227,7 @@ def update(
     batch: Transition,
     hp: DQNHyper,
     apply: jax.Array | bool = True,
+    double: bool = True,
 ):
     """One gradient step, then the hard target copy (every ``target_update`` updates),
     then ``epsilon <- max(epsilon * decay, epsilon_min)``.
@@ -237,7 +238,7 @@ def update(
     ``(state, td_loss, applied)``. (The fused engine runs the same pieces at population
     level: see ``rlsweep.engine.programs.DQNProgram.population_update``.)
     """
-    loss, grads = loss_and_grads(static, state, batch, hp)
+    loss, grads = loss_and_grads(static, state, batch, hp, double)
     new, applied = apply_gradients(state, grads, hp, apply & jnp.isfinite(loss))
     # A real branch for one member (the copy costs nothing on the other steps); under vmap
     # JAX turns it into the per-member select.
@@ -275,9 +276,34 @@ def learn_due(static: DQNStatic, agent: Agent, hp: DQNHyper) -> jax.Array:
     )
 
 
-def learn(static: DQNStatic, agent: Agent, key: jax.Array, hp: DQNHyper):
+def learn(static: DQNStatic, agent: Agent, key: jax.Array, hp: DQNHyper, double: bool = True):
     """``update`` on a minibatch drawn with ``key``. A step that could not be applied (a
-    non-finite loss or gradient) reports a NaN loss, so the engine freezes the member."""
+    non-finite loss or gradient) reports a NaN loss, so the engine freezes the member.
+    ``double=False``: plain DQN's target whatever ``hp.double`` (``loss_and_grads``)."""
     batch = replay_sample(agent.replay, key, static.batch_size)
-    new, loss, applied = update(static, agent.dqn, batch, hp)
+    new, loss, applied = update(static, agent.dqn, batch, hp, double=double)
     return agent.replace(dqn=new), {"losses/td_loss": jnp.where(applied, loss, jnp.nan)}
+
+
+def learn_population(static: DQNStatic, agents: Agent, keys, hp: DQNHyper, due):
+    """``learn`` for a population at once (leaves ``[M, ...]``; the contract's
+    ``learn_vmapped``), applied where ``due``. The branches vmap would turn into per-member
+    selects computed every step are single branches over the population: Double DQN's
+    extra pass runs only where some member is a Double DQN member, and the target copy
+    (due every ``target_update`` updates) only on steps where some member's is due."""
+    batch = jax.vmap(lambda r, k: replay_sample(r, k, static.batch_size))(agents.replay, keys)
+
+    def loss_grads(double: bool):
+        fn = lambda a, b, h: loss_and_grads(static, a, b, h, double)  # noqa: E731
+        return lambda: jax.vmap(fn)(agents.dqn, batch, hp)
+
+    loss, grads = jax.lax.cond(jnp.any(hp.double == 1), loss_grads(True), loss_grads(False))
+    new, applied = jax.vmap(apply_gradients)(agents.dqn, grads, hp, due & jnp.isfinite(loss))
+    copy = jax.vmap(copy_due)(agents.dqn, new, hp)
+    target = jax.lax.cond(
+        jnp.any(copy),
+        lambda: tree_select_members(copy, new.params, new.target_params),
+        lambda: new.target_params,
+    )
+    new = agents.replace(dqn=new.replace(target_params=target))
+    return new, {"losses/td_loss": jnp.where(applied, loss, jnp.nan)}

@@ -460,7 +460,7 @@ def engine_path(pop) -> dict:
     same distribution, not the same draw."""
     sizes = getattr(pop, "initial_sizes", None) or [pop.padded_size]
     apart = getattr(pop.program, "members_apart", None)  # the generic step program's say
-    unrolled = apart() if apart is not None else all(unroll_members(n) for n in sizes)
+    unrolled = apart(sizes) if apart is not None else all(unroll_members(n) for n in sizes)
     return {
         "path": "fused, members written out one by one" if unrolled else "fused, vmapped",
         "backend": jax.default_backend(),

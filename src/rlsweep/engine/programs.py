@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from rlsweep.algos import dqn, reinforce
-from rlsweep.algos.common import all_finite, crossed, tree_select
+from rlsweep.algos.common import all_finite, crossed, tree_select, tree_select_members
 from rlsweep.engine import cpu
 from rlsweep.engine.cpu import one_by_one, unroll_members
 from rlsweep.envs.jax_envs import JaxEnv
@@ -701,13 +701,3 @@ class ReinforceProgram:
     @staticmethod
     def greedy(static: reinforce.ReinforceStatic):
         return lambda params, obs, hp: reinforce.greedy_action(static, params, obs)
-
-
-def tree_select_members(pred: jax.Array, on_true, on_false):
-    """Per-member select: ``pred`` is [M]; leaves are [M, ...]."""
-
-    def sel(a, b):
-        p = pred.reshape(pred.shape + (1,) * (a.ndim - 1))
-        return jnp.where(p, a, b)
-
-    return jax.tree.map(sel, on_true, on_false)

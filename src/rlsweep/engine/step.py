@@ -31,8 +31,9 @@ import jax.numpy as jnp
 from flax import struct
 
 from rlsweep.algos.base import Step
-from rlsweep.algos.common import all_finite, tree_select
-from rlsweep.engine.cpu import learns_by_member
+from rlsweep.algos.common import all_finite, tree_select, tree_select_members
+from rlsweep.engine import cpu
+from rlsweep.engine.cpu import learns_by_member, one_by_one, unroll_members
 from rlsweep.engine.programs import (
     EpisodeLog,
     _counters,
@@ -40,7 +41,6 @@ from rlsweep.engine.programs import (
     _log_init,
     bounded_loop,
     step_keys,
-    tree_select_members,
 )
 
 
@@ -91,11 +91,15 @@ def learn_population(algorithm, static, agents, keys, hp, due, by_member=None):
     if by_member is None:
         by_member = learns_by_member()
 
-    def learn_one(agent, key, h):
-        new, metrics = algorithm.learn(static, agent, key, h)
+    def checked(new, metrics):
         values = _stacked(metrics, names)
-        finite = all_finite(algorithm.policy_params(new)) & all_finite(values)
-        return new, values, finite
+        return new, values, all_finite(algorithm.policy_params(new)) & all_finite(values)
+
+    def learn_one(agent, key, h):
+        return checked(*algorithm.learn(static, agent, key, h))
+
+    def keep(finite, new, agent):
+        return new if algorithm.freezes_itself else tree_select(finite, new, agent)
 
     if by_member:
 
@@ -104,7 +108,7 @@ def learn_population(algorithm, static, agents, keys, hp, due, by_member=None):
 
             def run(agent):
                 new, values, finite = learn_one(agent, key, h)
-                return tree_select(finite, new, agent), values, finite, ~finite
+                return keep(finite, new, agent), values, finite, ~finite
 
             def skip(agent):
                 return agent, jnp.zeros((len(names),), jnp.float32), False, False
@@ -117,9 +121,13 @@ def learn_population(algorithm, static, agents, keys, hp, due, by_member=None):
     else:
 
         def run_members(agents):
-            new, values, finite = jax.vmap(learn_one)(agents, keys, hp)
+            new, values, finite = jax.vmap(checked)(
+                *algorithm.learn_vmapped(static, agents, keys, hp, due)
+            )
             keep = due & finite
-            return tree_select_members(keep, new, agents), values, keep, due & ~finite
+            if not algorithm.freezes_itself:
+                new = tree_select_members(finite, new, agents)
+            return new, values, keep, due & ~finite
 
     def skip(agents):
         return agents, jnp.zeros((m, len(names)), jnp.float32), due & False, due & False
@@ -176,9 +184,11 @@ class StepProgram:
 
     budget_unit = "steps"
 
-    @staticmethod
-    def members_apart() -> bool:
-        """Whether a member computes what it would alone (``engine_path``)."""
+    def members_apart(self, sizes) -> bool:
+        """Whether a member computes what it would alone in programs of ``sizes`` members
+        (``engine_path``)."""
+        if self.algorithm.unroll_on_cpu:
+            return all(unroll_members(n) for n in sizes)
         return learns_by_member()
 
     def __init__(self, algorithm, env, static, cfg, max_steps: int):
@@ -227,17 +237,106 @@ class StepProgram:
         done = terminated | (c.ep_length + 1 >= self.max_steps)
         step = Step(c.obs, action, reward, next_obs, terminated.astype(jnp.float32),
                     done.astype(jnp.float32))  # fmt: skip
-        observed = jax.vmap(self._observe)(c.agent, step, hp)
-        agent = jax.vmap(tree_select)(active, observed, c.agent)
+        agent = jax.vmap(self._observe)(c.agent, step, hp)
+        if not algo.freezes_itself:
+            agent = jax.vmap(tree_select)(active, agent, c.agent)
         due = active & jax.vmap(lambda a, h: algo.learn_due(static, a, h))(agent, hp)
-        agent, values, learned, bad = learn_population(algo, static, agent, k_learn, hp, due)
+        by_member = learns_by_member() and not algo.unroll_on_cpu  # else past UNROLL_MAX
+        agent, values, learned, bad = learn_population(algo, static, agent, k_learn, hp, due,
+                                                       by_member)  # fmt: skip
         at_end = jax.vmap(lambda a, h: episode_values(algo, static, a, h))(agent, hp)
         return jax.vmap(self._finish)(c.replace(agent=agent), active, next_obs, env_state,
                                       reward, done, values, learned, bad, at_end)  # fmt: skip
 
+    def unrolled_step(self, c: StepCarry, agents: list, action, hps: list, hp):
+        """``population_step`` with the agents as a list, one per member (``c.agent`` is
+        None; ``cpu.loop_as_list``), each member's observe, learn and next action written
+        out on its own (``cpu.one_by_one``), member ``i + 1``'s chained behind member
+        ``i``'s. ``action [M, E]``: this step's actions, chosen at the end of the previous
+        step (``first_actions`` at a chunk's start). Same values as the vmapped step
+        (tested bit for bit against it and against the plain loop).
+
+        On a CPU this is what makes the generic cycle as fast as a tuned program:
+
+        - no member's agent (a replay buffer, say) is sliced out of a stacked array or
+          stacked back every step;
+        - a frozen member's observe and a member's learn are real branches: a member not
+          due costs nothing, and observe writes into the agent in place;
+        - each member runs start to finish on one core with its parameters in cache;
+        - acting is software-pipelined: a member's next action (a forward pass that reads
+          every parameter for a few thousand FLOPs) is chosen right after its update,
+          while the new parameters are still in cache. It is the action the next step
+          would choose: the same agent, observation (after any reset) and key."""
+        algo, static, env = self.algorithm, self.static, self.env
+        n, names = len(agents), algo.metrics
+        active = jax.vmap(self.active)(c)
+        _, k_env, k_learn = jax.vmap(step_keys)(c.step_key, c.total_steps)
+        k_lanes = jax.vmap(lambda k: lane_keys(k, self.lanes))(k_env)
+        next_obs, env_state, reward, terminated = jax.vmap(jax.vmap(env.step))(
+            k_lanes, c.env_state, action
+        )
+        done = terminated | (c.ep_length + 1 >= self.max_steps)
+        step = Step(c.obs, action, reward, next_obs, terminated.astype(jnp.float32),
+                    done.astype(jnp.float32))  # fmt: skip
+        resets = jax.vmap(self._resets)(c, done)
+        obs_after = jnp.where(done[..., None], resets[0], next_obs)
+        k_next = jax.vmap(step_keys)(c.step_key, c.total_steps + self.n_lanes)[0]
+
+        def member(i, agent, h):
+            s = jax.tree.map(lambda x: x[i], step)
+            if algo.freezes_itself:
+                agent = self._observe(agent, s, h)
+            else:
+                agent = jax.lax.cond(
+                    active[i], lambda a: self._observe(a, s, h), lambda a: a, agent
+                )
+            due = active[i] & algo.learn_due(static, agent, h)
+
+            def run(agent):
+                new, metrics = algo.learn(static, agent, k_learn[i], h)
+                values = _stacked(metrics, names)
+                finite = all_finite(algo.policy_params(new)) & all_finite(values)
+                kept = new if algo.freezes_itself else tree_select(finite, new, agent)
+                return kept, values, finite, ~finite
+
+            def skip(agent):
+                return agent, jnp.zeros((len(names),), jnp.float32), False, False
+
+            if cpu.SKIP_IDLE:
+                agent, values, learned, bad = jax.lax.cond(due, run, skip, agent)
+            else:
+                new, values, finite, _ = run(agent)
+                agent = tree_select(due, new, agent)
+                learned, bad = due & finite, due & ~finite
+            nxt = jax.lax.cond(  # a member frozen after this step acts no more
+                active[i] & ~bad,
+                lambda: self._act(agent, obs_after[i], k_next[i], h),
+                lambda: action[i],
+            )
+            return agent, values, learned, bad, episode_values(algo, static, agent, h), nxt
+
+        outs = one_by_one(member, n, agents, hps, chain=True)
+        new = [o[0] for o in outs]
+        values, learned, bad, at_end, nxt = (jnp.stack(x) for x in list(zip(*outs))[1:])
+        c = jax.vmap(self._finish)(c, active, next_obs, env_state, reward, done,
+                                   values, learned, bad, at_end, resets)  # fmt: skip
+        return c, new, nxt
+
+    def first_actions(self, c: StepCarry, agents: list, hps: list):
+        """The actions of a chunk's first step, member by member (``unrolled_step``)."""
+        k_act = jax.vmap(step_keys)(c.step_key, c.total_steps)[0]
+        act = lambda i, a, h: self._act(a, c.obs[i], k_act[i], h)  # noqa: E731
+        return jnp.stack(one_by_one(act, len(agents), agents, hps))
+
+    def _resets(self, c: StepCarry, done):
+        """The first observation and state of the episode each lane ending here starts."""
+        rank = jnp.cumsum(done.astype(jnp.int32)) - 1  # of each ending lane, this step
+        return self._reset(c.reset_key, c.started + rank)
+
     def _finish(self, c: StepCarry, active, next_obs, env_state, reward, done, values,
-                learned, bad, at_end) -> StepCarry:  # fmt: skip
-        """One member's bookkeeping after its step: records, auto-reset, freezing."""
+                learned, bad, at_end, resets=None) -> StepCarry:  # fmt: skip
+        """One member's bookkeeping after its step: records, auto-reset (``resets``:
+        ``_resets``' result, where the caller has it), freezing."""
         ep_length, ep_return = c.ep_length + 1, c.ep_return + reward
         metric_sum = c.metric_sum + jnp.where(learned, values, 0.0)
         metric_count = c.metric_count + learned.astype(jnp.int32)
@@ -249,7 +348,7 @@ class StepProgram:
         mean = jnp.concatenate([mean, at_end])
         log = _log_write_lanes(c.log, jnp.where(record, index, self.n_episodes), ep_return,
                                ep_length, total_steps, dict(zip(self.metric_names, mean)))  # fmt: skip
-        reset_obs, reset_state = self._reset(c.reset_key, c.started + rank)
+        reset_obs, reset_state = self._resets(c, done) if resets is None else resets
         ended = jnp.any(record)
         new = c.replace(
             env_state=jax.vmap(tree_select)(done, reset_state, env_state),
@@ -270,6 +369,9 @@ class StepProgram:
     def chunk(self, carry: StepCarry, hp, budget: jax.Array, floor=0) -> StepCarry:
         """Up to ``budget`` environment steps of the population, stopping once no more than
         ``floor`` members are active (as ``DQNProgram.chunk``)."""
+        if self.algorithm.unroll_on_cpu and unroll_members(carry.episode.shape[0]):
+            return cpu.loop_as_list(self.unrolled_step, self.active, carry, hp, budget, floor,
+                                    start=self.first_actions)  # fmt: skip
         return bounded_loop(self.population_step, self.active, carry, hp, budget, floor)
 
     def policy_params(self, carry: StepCarry):
@@ -302,7 +404,9 @@ def host_functions(algorithm, static, lanes):
     def learn_all(agents, obs, action, reward, next_obs, terminated, done, valid, k_learn, hp):
         step = Step(obs, action, reward, next_obs, terminated, done)
         observed = jax.vmap(observe_lanes)(agents, step, hp)
-        agents = jax.vmap(tree_select)(valid, observed, agents)
+        if not algorithm.freezes_itself:
+            observed = jax.vmap(tree_select)(valid, observed, agents)
+        agents = observed
         due = valid & jax.vmap(lambda a, h: algorithm.learn_due(static, a, h))(agents, hp)
         agents, values, learned, bad = learn_population(algorithm, static, agents, k_learn, hp, due)
         at_end = jax.vmap(lambda a, h: episode_values(algorithm, static, a, h))(agents, hp)

@@ -75,27 +75,36 @@ def one_by_one(fn, n: int, *trees, chain: bool = False) -> list:
     return outs
 
 
-def loop_as_list(step, active, carry, hp, budget, floor):
+def loop_as_list(step, active, carry, hp, budget, floor, start=None):
     """``bounded_loop`` (``engine.programs``) for a program written out member by member:
     ``carry.agent`` travels through the loop as a list of the members' agents, split once
     per chunk and stacked back at its end (slicing and stacking them every step would copy
     every parameter). ``step(carry, agents, hps, hp) -> (carry, agents)``, with
-    ``carry.agent`` None and ``hps`` the members' hyperparameters as a list."""
+    ``carry.agent`` None and ``hps`` the members' hyperparameters as a list.
+
+    ``start(carry, agents, hps) -> extra``: values a software-pipelined step hands to the
+    next (a member's next action, chosen while its parameters are in cache), computed
+    once at the chunk's start and dropped at its end; ``step`` is then
+    ``step(carry, agents, extra, hps, hp) -> (carry, agents, extra)``."""
     n = carry.episode.shape[0]
     agents = [_member(carry.agent, i) for i in range(n)]
     hps = [_member(hp, i) for i in range(n)]
+    rest = carry.replace(agent=None)
+    extra = None if start is None else start(rest, agents, hps)
 
     def cond(state):
-        i, c, _ = state
+        i, c, _, _ = state
         return (i < budget) & (jnp.sum(jax.vmap(active)(c)) > floor)
 
     def body(state):
-        i, c, a = state
-        c, a = step(c, a, hps, hp)
-        return i + 1, c, a
+        i, c, a, x = state
+        if start is None:
+            c, a = step(c, a, hps, hp)
+        else:
+            c, a, x = step(c, a, x, hps, hp)
+        return i + 1, c, a, x
 
-    init = (jnp.int32(0), carry.replace(agent=None), agents)
-    _, rest, agents = jax.lax.while_loop(cond, body, init)
+    _, rest, agents, _ = jax.lax.while_loop(cond, body, (jnp.int32(0), rest, agents, extra))
     return rest.replace(agent=jax.tree.map(lambda *xs: jnp.stack(xs), *agents))
 
 
