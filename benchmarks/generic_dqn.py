@@ -1,14 +1,16 @@
-"""What DQN's tuned programs buy over the generic cycle that computes the same run.
+"""What DQN's tuned host driver buys over the host engine's generic cycle.
 
-    python benchmarks/generic_dqn.py [--populations 1 5] [--seconds 6] [--rounds 12]
+    python benchmarks/generic_dqn.py [--rounds 12] [--host-episodes 40]
 
-DQN implements the whole algorithm contract, so the generic step program
-(``engine.step.StepProgram``) trains it, bit for bit as its tuned ``DQNProgram`` does
-(``tests/test_dqn.py::test_dqn_on_the_generic_cycle_computes_what_its_tuned_programs_compute``).
-This prints the fused engine's environment steps per second for both, side by side in one
-run (Dueling DQN H256 B64 on CartPole-v1, ``throughput.py``'s workload), then the host
-engine's on Gymnasium's CartPole-v1: the tuned ``DQNHostDriver`` against the generic
-``LaneHostPopulation`` (vmapped, as the driver, and member by member, the CPU default).
+DQN implements the whole algorithm contract. The fused engine trains it through the
+generic step program (``engine.step.StepProgram``; its speed against the tuned program it
+replaced is ``throughput.py``'s, run at both commits: docs/scaling.md, "DQN on the
+generic cycle"). The host engine still has a tuned driver, ``DQNHostDriver``, which the
+generic ``LaneHostPopulation`` computes bit for bit
+(``tests/test_dqn.py::test_dqn_on_the_generic_cycle_computes_what_its_tuned_host_driver_computes``).
+This prints both engines' environment steps per second on Gymnasium's CartPole-v1, side
+by side in one run, alternating: the tuned driver against the generic cycle, vmapped (as
+the driver) and member by member (the CPU default).
 """
 
 from __future__ import annotations
@@ -17,20 +19,16 @@ import argparse
 import os
 import time
 
-from throughput import measure
-
 from rlsweep.algos.base import Algorithm
 from rlsweep.algos.builtin import DQN
 from rlsweep.config import make_config
-from rlsweep.engine import population as P
 from rlsweep.engine.host import HostPopulation
 
-TUNED = (DQN.program, DQN.host_driver)
+TUNED = DQN.host_driver
 
 
 def use(generic: bool) -> None:
-    DQN.program, DQN.host_driver = (Algorithm.program, Algorithm.host_driver) if generic else TUNED
-    P._PROGRAMS.clear()
+    DQN.host_driver = Algorithm.host_driver if generic else TUNED
 
 
 def host_rate(episodes: int, by_member: bool) -> float:
@@ -47,19 +45,9 @@ def host_rate(episodes: int, by_member: bool) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--populations", type=int, nargs="+", default=[1, 5])
-    ap.add_argument("--seconds", type=float, default=6.0)
     ap.add_argument("--rounds", type=int, default=12)
     ap.add_argument("--host-episodes", type=int, default=40)
     args = ap.parse_args()
-    rows = []
-    for m in args.populations:
-        rate = {}
-        for generic in (False, True, False, True):  # alternating: the machine drifts
-            use(generic)
-            r = measure("dqn", m, args.seconds, args.rounds)["steps_per_s"]
-            rate.setdefault(generic, []).append(r)
-        rows.append((f"fused, {m} member(s)", max(rate[False]), max(rate[True])))
     t0 = time.perf_counter()
     host: dict[str, list[float]] = {}
     for _ in range(args.rounds // 4):  # tuned, generic vmapped, generic by member, in turn
@@ -68,15 +56,14 @@ def main() -> None:
             host.setdefault(name, []).append(host_rate(args.host_episodes, bool(by_member)))
     use(False)
     tuned = max(host["tuned"])
-    rows.append(("host, 3 seeds, generic vmapped", tuned, max(host["vmapped"])))
-    rows.append(("host, 3 seeds, generic by member", tuned, max(host["member"])))
+    rows = [
+        ("host, 3 seeds, generic vmapped", tuned, max(host["vmapped"])),
+        ("host, 3 seeds, generic by member", tuned, max(host["member"])),
+    ]
     print(f"{'engine':<36}{'tuned steps/s':>15}{'generic steps/s':>17}{'generic/tuned':>15}")
     for name, a, b in rows:
         print(f"{name:<36}{a:>15,.0f}{b:>17,.0f}{b / a:>14.2f}x")
-    print(
-        f"\nbest of the alternating runs (fused: 2 each; host: {args.rounds // 4} each); "
-        f"host rows took {time.perf_counter() - t0:.0f} s"
-    )
+    print(f"\nbest of {args.rounds // 4} alternating runs each; {time.perf_counter() - t0:.0f} s")
 
 
 if __name__ == "__main__":

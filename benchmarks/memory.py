@@ -60,12 +60,13 @@ def tree_bytes(tree) -> int:
 
 
 def carry_breakdown(carry) -> dict[str, int]:
-    """Bytes of the carry by part. Works for both DQNCarry and ReinforceCarry."""
+    """Bytes of the carry by part: DQN's (a ``StepCarry`` of ``dqn.Agent``) or
+    REINFORCE's ``ReinforceCarry``."""
     total = tree_bytes(carry)
     parts: dict[str, int] = {}
-    if hasattr(carry, "replay"):  # DQN
-        a = carry.agent
-        parts["replay"] = tree_bytes(carry.replay)
+    if hasattr(carry.agent, "replay"):  # DQN
+        a = carry.agent.dqn
+        parts["replay"] = tree_bytes(carry.agent.replay)
         parts["params"] = tree_bytes(a.params)
         parts["target"] = tree_bytes(a.target_params)
         parts["optim"] = tree_bytes(a.opt_state)

@@ -174,7 +174,11 @@ def test_first_update_once_buffer_holds_batch_size():
     for _ in range(12):
         carry = pop.advance(carry, 1)
         seen.append(
-            (int(carry.total_steps[0]), int(carry.agent.n_updates[0]), int(carry.replay.size[0]))
+            (
+                int(carry.total_steps[0]),
+                int(carry.agent.dqn.n_updates[0]),
+                int(carry.agent.replay.size[0]),
+            )
         )
     for steps, n_updates, size in seen:
         assert size == steps
@@ -187,7 +191,7 @@ def test_train_freq_gates_updates():
     )
     carry = pop.advance(carry, 30)
     # updates at steps 6, 9, ..., 30 (multiples of 3 once the buffer holds 4)
-    assert int(carry.agent.n_updates[0]) == len([t for t in range(4, 31) if t % 3 == 0])
+    assert int(carry.agent.dqn.n_updates[0]) == len([t for t in range(4, 31) if t % 3 == 0])
 
 
 def test_truncation_stores_true_final_observation_and_is_not_terminal():
@@ -195,7 +199,7 @@ def test_truncation_stores_true_final_observation_and_is_not_terminal():
         "probe/Counter-v0", batch_size=4, buffer_size=50, max_steps=5, episodes=100
     )
     carry = pop.advance(carry, 12)
-    data = jax.device_get(carry.replay.data)
+    data = jax.device_get(carry.agent.replay.data)
     obs, nxt, term = data.obs[0, :12, 0], data.next_obs[0, :12, 0], data.terminated[0, :12]
     # Counter observations are the step index: episodes of 5 steps, truncated.
     np.testing.assert_array_equal(obs, [0, 1, 2, 3, 4, 0, 1, 2, 3, 4, 0, 1])
@@ -209,7 +213,7 @@ def test_truncation_stores_true_final_observation_and_is_not_terminal():
 def test_termination_is_stored():
     pop, carry = _population("probe/OneStepConstant-v0", batch_size=4, buffer_size=50, episodes=100)
     carry = pop.advance(carry, 6)
-    assert np.all(np.asarray(carry.replay.data.terminated[0, :6]) == 1.0)
+    assert np.all(np.asarray(carry.agent.replay.data.terminated[0, :6]) == 1.0)
     assert int(carry.episode[0]) == 6
 
 
@@ -260,18 +264,18 @@ def test_probe_action_dependent_reward(aggregation):
     "do_update", [[True, True, True], pytest.param([True, False, True], marks=pytest.mark.slow)]
 )
 def test_population_update_equals_per_member_update(do_update):
-    """The engine's population-level update (scalar conds) == vmap of dqn.update."""
+    """dqn.update_population (scalar branches over the population) == vmap of dqn.update."""
     cfgs = [
         make_config("dqn", hidden_dim=16, batch_size=5, target_update=k, eval_episodes=0)
         for k in (1, 2, 3)
     ]
     pop = Population(cfgs, [0, 1, 2])
-    prog = pop.program
-    agents = pop.init().agent
+    static = pop.program.static
+    agents = pop.init().agent.dqn
     batches = jax.vmap(lambda k: _batch(k, 4))(jax.random.split(jax.random.PRNGKey(4), 3))
     mask = jnp.array(do_update)
-    pop_update = jax.jit(prog.population_update)
-    ref_update = jax.jit(jax.vmap(lambda a, b, h, m: dqn.update(prog.static, a, b, h, apply=m)))
+    pop_update = jax.jit(lambda a, b, h, m: dqn.update_population(static, a, b, h, m))
+    ref_update = jax.jit(jax.vmap(lambda a, b, h, m: dqn.update(static, a, b, h, apply=m)))
     for _ in range(3):  # n_updates 0 -> 3: copies at different steps for k = 1, 2, 3
         got, loss, applied = pop_update(agents, batches, pop.hp, mask)
         ref, ref_loss, ref_applied = ref_update(agents, batches, pop.hp, mask)
@@ -340,22 +344,23 @@ def test_engine_steps_as_the_plain_loop_of_the_algorithm_functions(unroll, monke
             obs = next_obs
 
     assert ends >= 5 and int(agent.n_updates) == n_steps - static.batch_size + 1
-    got = jax.tree.map(lambda x: np.asarray(x[0]), carry.replay.data)
+    got = jax.tree.map(lambda x: np.asarray(x[0]), carry.agent.replay.data)
     ref = jax.tree.map(np.asarray, replay.data)
     np.testing.assert_array_equal(got.action[:n_steps], ref.action[:n_steps])
     np.testing.assert_allclose(got.obs, ref.obs, rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(got.reward, ref.reward)
     assert int(carry.episode[0]) == episode
-    for x, y in zip(jax.tree.leaves(carry.agent.params), jax.tree.leaves(agent.params)):
+    for x, y in zip(jax.tree.leaves(carry.agent.dqn.params), jax.tree.leaves(agent.params)):
         np.testing.assert_allclose(np.asarray(x)[0], np.asarray(y), rtol=1e-4, atol=1e-5)
-    # and the carried action is the one the plain loop takes next
+    # and the next chunk (whose first action is chosen afresh) goes on as the plain loop
+    carry = pop.advance(carry, 1)
     k_act = jax.random.split(jax.random.fold_in(k_step, n_steps), 3)[0]
-    assert int(carry.action[0]) == int(act(agent, obs, k_act))
+    assert int(carry.agent.replay.data.action[0, n_steps]) == int(act(agent, obs, k_act))
 
 
 def _same_run(tuned, generic):
     """Equal returns, lengths, end steps, epsilon and parameters; the TD loss equal where
-    the generic cycle logs one, and 0 in the tuned program's log where no update ran."""
+    the generic cycle logs one, and 0 in the tuned host driver's log where no update ran."""
     for f in ("returns", "lengths", "end_steps", "total_steps", "diverged"):
         np.testing.assert_array_equal(getattr(tuned, f), getattr(generic, f), err_msg=f)
     assert sorted(tuned.metrics) == sorted(generic.metrics)
@@ -370,41 +375,31 @@ def _same_run(tuned, generic):
         np.testing.assert_array_equal(x, y)
 
 
-def test_dqn_on_the_generic_cycle_computes_what_its_tuned_programs_compute(monkeypatch):
+def test_dqn_on_the_generic_cycle_computes_what_its_tuned_host_driver_computes(monkeypatch):
     """DQN implements the whole contract (``dqn.Agent``: init, act, observe, learn_due,
-    learn, at_episode_end). Driven by the generic step program, fused, and by the host
-    engine's generic cycle, it trains as its tuned fused program and host driver do, bit
-    for bit: those are optimisations of the same cycle, not other algorithms."""
+    learn, at_episode_end, learn_vmapped), and the fused engine trains it through the
+    generic step program (there is no other). The host engine's generic cycle trains it
+    bit for bit as DQN's tuned host driver does: an optimisation of the same cycle, not
+    another algorithm."""
     from rlsweep.algos.base import Algorithm
     from rlsweep.algos.builtin import DQN
-    from rlsweep.engine import population as P
     from rlsweep.engine.host import HostPopulation, LaneHostPopulation
     from rlsweep.engine.step import StepProgram
 
     cfg = make_config(
         "dqn", hidden_dim=16, batch_size=64, buffer_size=1000, episodes=20, eval_episodes=0,
-        epsilon_decay=0.9, target_update=10, lr=3e-3,
+        epsilon_decay=0.9, target_update=10, lr=3e-3, backend="host",
     )  # fmt: skip
     seeds = [0, 1]
-    tuned = Population([cfg] * 2, seeds).run()
-    host_tuned = HostPopulation([cfg.replace(backend="host")] * 2, seeds).run()
-    monkeypatch.setattr(DQN, "program", Algorithm.program)
+    assert isinstance(Population([cfg.replace(backend="fused")] * 2, seeds).program, StepProgram)
+    host_tuned = HostPopulation([cfg] * 2, seeds).run()
     monkeypatch.setattr(DQN, "host_driver", Algorithm.host_driver)
-    P._PROGRAMS.clear()
-    try:
-        pop = Population([cfg] * 2, seeds)
-        assert isinstance(pop.program, StepProgram)
-        generic = pop.run()
-        # the host driver's update is vmapped; the generic cycle's, vmapped likewise
-        monkeypatch.setenv("RLSWEEP_UNROLL", "0")
-        host_pop = HostPopulation([cfg.replace(backend="host")] * 2, seeds)
-        assert isinstance(host_pop, LaneHostPopulation)
-        host_generic = host_pop.run()
-    finally:
-        P._PROGRAMS.clear()
-    assert tuned.complete and (tuned.lengths > 0).all()
-    assert (
-        generic.metrics["losses/td_loss"][:, 0] != generic.metrics["losses/td_loss"][:, 0]
-    ).any()
-    _same_run(tuned, generic)
+    # the host driver's update is vmapped; the generic cycle's, vmapped likewise
+    monkeypatch.setenv("RLSWEEP_UNROLL", "0")
+    host_pop = HostPopulation([cfg] * 2, seeds)
+    assert isinstance(host_pop, LaneHostPopulation)
+    host_generic = host_pop.run()
+    assert host_tuned.complete and (host_tuned.lengths > 0).all()
+    loss = host_generic.metrics["losses/td_loss"][:, 0]
+    assert (loss != loss).any()  # episodes with no update yet log NaN
     _same_run(host_tuned, host_generic)

@@ -36,9 +36,10 @@ the same keys (``engine.step.StepProgram`` compiles it whole around a JAX enviro
 member whose update is not finite is frozen (diverged), as for the built-in agents.
 
 ``num_envs(cfg)`` gives a member several environment copies (lanes): ``act`` and
-``observe`` then see a leading ``[E]`` axis. PPO (``algos/ppo.py``) is written on the
-contract alone; DQN and REINFORCE implement its registry side and bring their own tuned
-fused programs (``program``). See docs/adding-an-algorithm.md for a complete agent in
+``observe`` then see a leading ``[E]`` axis. PPO (``algos/ppo.py``) and DQN
+(``algos/dqn.py``) train on the contract alone in the fused engine (DQN with the CPU
+switches ``unroll_on_cpu`` and ``freezes_itself`` and its own ``learn_vmapped``);
+REINFORCE implements the registry side and brings its own fused program (``program``). See docs/adding-an-algorithm.md for a complete agent in
 one file.
 """
 
@@ -185,7 +186,7 @@ class Algorithm:
     # ------------------------------------------------------------------------- engines
     def program(self, cfg: BaseConfig, env, obs_dim: int, n_actions: int, max_steps: int):
         """The fused engine's program. By default the generic step program
-        (``step_program``); DQN and REINFORCE bring tuned ones."""
+        (``step_program``); REINFORCE brings its own."""
         return self.step_program(cfg, env, obs_dim, n_actions, max_steps)
 
     def step_program(self, cfg: BaseConfig, env, obs_dim: int, n_actions: int, max_steps: int):

@@ -3,9 +3,9 @@ and the report need of Dueling DQN and REINFORCE.
 
 Kept apart from their maths (``algos/dqn.py``, ``algos/reinforce.py``) so that the
 registry, and with it ``rlsweep --help``, loads without JAX: each method imports its
-agent's module when it is first called. Both agents train through their own tuned fused
-programs (``engine.programs``) and host steps (``engine.host``), not the generic step
-program.
+agent's module when it is first called. DQN trains through the generic step program
+(``engine.step``) fused and its tuned host driver (``engine.host_agents``); REINFORCE
+through its own episode-synchronous fused program (``engine.programs``) and host driver.
 """
 
 from __future__ import annotations
@@ -73,10 +73,6 @@ class DQN(Algorithm):
 
     def run_name(self, cfg):
         return f"dqn-{cfg.aggregation}"
-
-    def program(self, cfg, env, obs_dim, n_actions, max_steps):
-        static = self.static(cfg, obs_dim, n_actions)
-        return _programs().DQNProgram(env, static, cfg.episodes, max_steps)
 
     # The contract's functions (an ``dqn.Agent`` per member), for the generic engines.
     def init(self, static, key, hp):

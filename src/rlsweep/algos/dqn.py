@@ -236,7 +236,7 @@ def update(
     (where they are not, the Adam moments are left holding them: the member has
     diverged and is not stepped again; see ``adam_step_if_finite``). Returns
     ``(state, td_loss, applied)``. (The fused engine runs the same pieces at population
-    level: see ``rlsweep.engine.programs.DQNProgram.population_update``.)
+    level: see ``update_population``.)
     """
     loss, grads = loss_and_grads(static, state, batch, hp, double)
     new, applied = apply_gradients(state, grads, hp, apply & jnp.isfinite(loss))
@@ -285,25 +285,32 @@ def learn(static: DQNStatic, agent: Agent, key: jax.Array, hp: DQNHyper, double:
     return agent.replace(dqn=new), {"losses/td_loss": jnp.where(applied, loss, jnp.nan)}
 
 
-def learn_population(static: DQNStatic, agents: Agent, keys, hp: DQNHyper, due):
-    """``learn`` for a population at once (leaves ``[M, ...]``; the contract's
-    ``learn_vmapped``), applied where ``due``. The branches vmap would turn into per-member
-    selects computed every step are single branches over the population: Double DQN's
-    extra pass runs only where some member is a Double DQN member, and the target copy
-    (due every ``target_update`` updates) only on steps where some member's is due."""
-    batch = jax.vmap(lambda r, k: replay_sample(r, k, static.batch_size))(agents.replay, keys)
+def update_population(static: DQNStatic, states: DQNState, batch: Transition, hp: DQNHyper,
+                      apply):  # fmt: skip
+    """``update`` for a population at once (leaves ``[M, ...]``), applied where ``apply``.
+    The branches vmap would turn into per-member selects computed every step are single
+    branches over the population: Double DQN's extra pass runs only where some member is
+    a Double DQN member, and the target copy (due every ``target_update`` updates) only
+    on steps where some member's is due. Returns ``(states, td_loss, applied)``."""
 
     def loss_grads(double: bool):
         fn = lambda a, b, h: loss_and_grads(static, a, b, h, double)  # noqa: E731
-        return lambda: jax.vmap(fn)(agents.dqn, batch, hp)
+        return lambda: jax.vmap(fn)(states, batch, hp)
 
     loss, grads = jax.lax.cond(jnp.any(hp.double == 1), loss_grads(True), loss_grads(False))
-    new, applied = jax.vmap(apply_gradients)(agents.dqn, grads, hp, due & jnp.isfinite(loss))
-    copy = jax.vmap(copy_due)(agents.dqn, new, hp)
+    new, applied = jax.vmap(apply_gradients)(states, grads, hp, apply & jnp.isfinite(loss))
+    copy = jax.vmap(copy_due)(states, new, hp)
     target = jax.lax.cond(
         jnp.any(copy),
         lambda: tree_select_members(copy, new.params, new.target_params),
         lambda: new.target_params,
     )
-    new = agents.replace(dqn=new.replace(target_params=target))
-    return new, {"losses/td_loss": jnp.where(applied, loss, jnp.nan)}
+    return new.replace(target_params=target), loss, applied
+
+
+def learn_population(static: DQNStatic, agents: Agent, keys, hp: DQNHyper, due):
+    """``learn`` for a population at once, where ``due`` (the contract's ``learn_vmapped``;
+    ``update_population``)."""
+    batch = jax.vmap(lambda r, k: replay_sample(r, k, static.batch_size))(agents.replay, keys)
+    new, loss, applied = update_population(static, agents.dqn, batch, hp, due)
+    return agents.replace(dqn=new), {"losses/td_loss": jnp.where(applied, loss, jnp.nan)}

@@ -4,8 +4,8 @@
 keeps the episode counters and the log, and asks its algorithm's host driver
 (``Algorithm.host_driver``) to set up, compile and run each population step. Any
 algorithm of the contract gets ``engine.host.LaneHostPopulation``; these two keep the tuned
-per-step functions they had, built on the fused engine's own (``DQNProgram``'s population
-update and masked replay add, ``reinforce``'s TD(0) and policy updates):
+per-step functions they had (``dqn.update_population`` and a masked replay add,
+``reinforce``'s TD(0) and policy updates):
 
 - **DQN**: per-member replay buffers (vmapped, the fused engine's masked add),
   epsilon-greedy act, then the update with its ``apply`` mask: members that are done, or
@@ -31,9 +31,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from rlsweep.algos import dqn, reinforce
-from rlsweep.algos.common import all_finite, crossed
+from rlsweep.algos.common import all_finite, crossed, tree_select_members
 from rlsweep.engine.host import HostState
-from rlsweep.engine.programs import DQNProgram, _masked_add, step_keys, tree_select_members
+from rlsweep.engine.programs import step_keys
 
 
 def policy_buckets(max_steps: int) -> tuple[int, ...]:
@@ -229,10 +229,21 @@ class ReinforceHostDriver:
 # ------------------------------------------------------------------------------------------
 
 
+def _masked_add(buf: dqn.Replay, t: dqn.Transition, valid) -> dqn.Replay:
+    """``replay_add`` that writes nothing when ``valid`` is False (frozen members)."""
+    capacity = buf.data.reward.shape[0]
+    data = jax.tree.map(
+        lambda arr, x: arr.at[buf.ptr].set(jnp.where(valid, x, arr[buf.ptr])), buf.data, t
+    )
+    inc = valid.astype(jnp.int32)
+    return dqn.Replay(
+        data=data, size=jnp.minimum(buf.size + inc, capacity), ptr=(buf.ptr + inc) % capacity
+    )
+
+
 @functools.cache
 def _dqn_functions(static: dqn.DQNStatic):
-    """(act, update) for DQN: ``dqn.act`` and the fused engine's population update."""
-    program = DQNProgram(None, static, 0, 0)  # for population_update, which needs static
+    """(act, update) for DQN: ``dqn.act`` and ``dqn.update_population``."""
 
     def act_all(agents, obs, member_step_keys, total_steps, hp):
         def one(agent, o, sk, t, h):
@@ -246,7 +257,7 @@ def _dqn_functions(static: dqn.DQNStatic):
         agents, replay, obs, action, reward, next_obs, terminated, valid, k_sample,
         total_steps, hp,
     ):  # fmt: skip
-        # as DQNProgram.member_act: store (masked), decide, sample; then the update
+        # as dqn.observe, learn_due and learn: store (masked), decide, sample, update
         t = dqn.Transition(obs, action, reward, next_obs, terminated)
         replay = jax.vmap(_masked_add)(replay, t, valid)
         do_update = (
@@ -255,7 +266,7 @@ def _dqn_functions(static: dqn.DQNStatic):
             & crossed(total_steps, total_steps + 1, hp.train_freq)
         )
         batch = jax.vmap(lambda r, k: dqn.replay_sample(r, k, static.batch_size))(replay, k_sample)
-        agents, loss, applied = program.population_update(agents, batch, hp, do_update)
+        agents, loss, applied = dqn.update_population(static, agents, batch, hp, do_update)
         return agents, replay, (loss, applied, do_update, agents.epsilon)
 
     return jax.jit(act_all), jax.jit(update_all, donate_argnums=(0, 1))

@@ -27,7 +27,6 @@ from rlsweep.engine import cpu
 from rlsweep.engine.checkpoint import CheckpointError, leaves_dict, tree_from
 from rlsweep.engine.cpu import cpu_shards, shard_bounds, unroll_members
 from rlsweep.engine.cpu.threefry import unrolled_threefry
-from rlsweep.engine.programs import DQNProgram
 from rlsweep.engine.step import StepProgram
 from rlsweep.envs import check_env, make_jax_env
 from rlsweep.progress import ChunkInfo
@@ -295,8 +294,13 @@ def _info_arrays(info: ChunkInfo) -> dict:
 
 
 def _skips_idle(part) -> bool:
+    """Whether a slot with no update due computes none (``StepProgram.unrolled_step``)."""
+    program = part.program
     return (
-        isinstance(part.program, DQNProgram) and cpu.SKIP_IDLE and unroll_members(part.padded_size)
+        isinstance(program, StepProgram)
+        and program.algorithm.unroll_on_cpu
+        and cpu.SKIP_IDLE
+        and unroll_members(part.padded_size)
     )
 
 
@@ -542,7 +546,7 @@ class ShardedPopulation:
     @staticmethod
     def _shrinks(p) -> bool:
         """Whether shard ``p`` shrinks as its members finish (see the class docstring)."""
-        vmapped_steps = isinstance(p.program, (DQNProgram, StepProgram))
+        vmapped_steps = isinstance(p.program, StepProgram)
         return REPACK and vmapped_steps and not p.skips_idle()
 
     @property

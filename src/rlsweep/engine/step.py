@@ -168,7 +168,7 @@ def lane_keys(key, lanes: int | None):
 
 
 class StepProgram:
-    """The fused program of a generic ``Algorithm`` (the interface of ``DQNProgram``).
+    """The fused program of any ``Algorithm`` (DQN's, PPO's, a user's).
     Acting and the environment are vmapped over the members; learning runs member by
     member on a CPU (``learn_population``), so there a member's results are the same
     whatever its population (``members_apart``; tested for PPO bit for bit), and on a GPU
@@ -368,7 +368,8 @@ class StepProgram:
 
     def chunk(self, carry: StepCarry, hp, budget: jax.Array, floor=0) -> StepCarry:
         """Up to ``budget`` environment steps of the population, stopping once no more than
-        ``floor`` members are active (as ``DQNProgram.chunk``)."""
+        ``floor`` members are active (the host repacks the program then: a point fixed by
+        the members' own steps, not by the clock)."""
         if self.algorithm.unroll_on_cpu and unroll_members(carry.episode.shape[0]):
             return cpu.loop_as_list(self.unrolled_step, self.active, carry, hp, budget, floor,
                                     start=self.first_actions)  # fmt: skip

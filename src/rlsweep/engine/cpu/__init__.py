@@ -9,11 +9,11 @@ algorithm's act and learn from outside; the algorithms know none of them.
 
 | strategy | chosen by | applied in |
 |---|---|---|
-| members written out one by one (DQN's update and next action, REINFORCE's action sample and policy update) | ``unroll_members(n)``, ``one_by_one`` | ``programs.DQNProgram``, ``programs.ReinforceProgram`` |
-| members chained: member ``i + 1`` starts once member ``i``'s outputs exist | ``one_by_one(chain=True)`` | ``DQNProgram.unrolled_step`` |
-| the agents carried through a chunk as a list, not a stacked array | ``loop_as_list`` | ``DQNProgram.chunk`` |
-| a member with no update due computes none (a real branch per member) | ``SKIP_IDLE`` | ``DQNProgram.unrolled_step`` |
-| members of the generic program learn one after another (``lax.map``) | ``learns_by_member()`` | ``step.learn_population`` |
+| members written out one by one (act, observe, learn of an algorithm that sets ``unroll_on_cpu``, as DQN; REINFORCE's action sample and policy update) | ``unroll_members(n)``, ``one_by_one`` | ``step.StepProgram.unrolled_step``, ``programs.ReinforceProgram`` |
+| members chained: member ``i + 1`` starts once member ``i``'s outputs exist | ``one_by_one(chain=True)`` | ``StepProgram.unrolled_step`` |
+| the agents carried through a chunk as a list, not a stacked array; the next action chosen right after the update (``start``) | ``loop_as_list`` | ``StepProgram.chunk`` |
+| a member with no update due computes none (a real branch per member) | ``SKIP_IDLE`` | ``StepProgram.unrolled_step`` |
+| members of the generic program learn one after another (``lax.map``), the others' | ``learns_by_member()`` | ``step.learn_population`` |
 | shards over the cores, one thread each | ``cpu_shards(n)`` | ``population.ShardedPopulation`` |
 | shards split unevenly (5 -> 3 + 2) instead of padded with phantoms | ``shard_bounds`` (``Algorithm.uneven_shards``) | ``population.ShardedPopulation`` |
 | Threefry lowered unrolled, as on a GPU | ``threefry.unrolled_threefry()`` | ``population.Population.compile`` |
