@@ -140,10 +140,11 @@ class Algorithm:
     # (``StepProgram.unrolled_step``; compile time grows with the count of members).
     unroll_on_cpu: ClassVar[bool] = False
     # ``observe`` never changes the policy, and ``learn`` keeps the policy parameters where
-    # its update is not finite (reporting a non-finite metric): the engine then lets a
-    # frozen member observe, and freezes a diverged one on what ``learn`` returned,
-    # instead of holding on to the agent it had (a copy of the agent, its replay buffer
-    # say, every step).
+    # its update is not finite and then reports a non-finite metric (so ``metrics`` must
+    # not be empty): the engine lets a frozen member observe, freezes a diverged one on
+    # what ``learn`` returned instead of holding on to the agent it had (a copy of the
+    # agent, its replay buffer say, every step), and reads divergence off the metrics
+    # alone (not off a pass over the parameters per update).
     freezes_itself: ClassVar[bool] = False
 
     # ------------------------------------------------------------- from a configuration

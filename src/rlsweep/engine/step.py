@@ -93,7 +93,7 @@ def learn_population(algorithm, static, agents, keys, hp, due, by_member=None):
 
     def checked(new, metrics):
         values = _stacked(metrics, names)
-        return new, values, all_finite(algorithm.policy_params(new)) & all_finite(values)
+        return new, values, _finite(algorithm, new, values)
 
     def learn_one(agent, key, h):
         return checked(*algorithm.learn(static, agent, key, h))
@@ -133,6 +133,15 @@ def learn_population(algorithm, static, agents, keys, hp, due, by_member=None):
         return agents, jnp.zeros((m, len(names)), jnp.float32), due & False, due & False
 
     return jax.lax.cond(jnp.any(due), run_members, skip, agents)
+
+
+def _finite(algorithm, agent, values) -> jax.Array:
+    """Whether an update is finite: its metrics, and its policy parameters unless the
+    algorithm ``freezes_itself`` (then its metrics say so, and checking the parameters
+    would be one more pass over them per update)."""
+    if algorithm.freezes_itself:
+        return all_finite(values)
+    return all_finite(algorithm.policy_params(agent)) & all_finite(values)
 
 
 def _stacked(metrics: dict, names) -> jax.Array:
@@ -292,27 +301,27 @@ class StepProgram:
                 )
             due = active[i] & algo.learn_due(static, agent, h)
 
-            def run(agent):
+            def act(agent):
+                return self._act(agent, obs_after[i], k_next[i], h)
+
+            def run(agent):  # learn, then choose the next action (a frozen member's unused)
                 new, metrics = algo.learn(static, agent, k_learn[i], h)
                 values = _stacked(metrics, names)
-                finite = all_finite(algo.policy_params(new)) & all_finite(values)
+                finite = _finite(algo, new, values)
                 kept = new if algo.freezes_itself else tree_select(finite, new, agent)
-                return kept, values, finite, ~finite
+                return kept, values, finite, ~finite, act(kept)
 
-            def skip(agent):
-                return agent, jnp.zeros((len(names),), jnp.float32), False, False
+            def skip(agent):  # only a member still active needs its next action
+                nxt = jax.lax.cond(active[i], act, lambda a: action[i], agent)
+                return agent, jnp.zeros((len(names),), jnp.float32), False, False, nxt
 
             if cpu.SKIP_IDLE:
-                agent, values, learned, bad = jax.lax.cond(due, run, skip, agent)
+                agent, values, learned, bad, nxt = jax.lax.cond(due, run, skip, agent)
             else:
-                new, values, finite, _ = run(agent)
+                new, values, finite, _, _ = run(agent)
                 agent = tree_select(due, new, agent)
                 learned, bad = due & finite, due & ~finite
-            nxt = jax.lax.cond(  # a member frozen after this step acts no more
-                active[i] & ~bad,
-                lambda: self._act(agent, obs_after[i], k_next[i], h),
-                lambda: action[i],
-            )
+                nxt = act(agent)
             return agent, values, learned, bad, episode_values(algo, static, agent, h), nxt
 
         outs = one_by_one(member, n, agents, hps, chain=True)
