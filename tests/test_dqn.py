@@ -358,48 +358,24 @@ def test_engine_steps_as_the_plain_loop_of_the_algorithm_functions(unroll, monke
     assert int(carry.agent.replay.data.action[0, n_steps]) == int(act(agent, obs, k_act))
 
 
-def _same_run(tuned, generic):
-    """Equal returns, lengths, end steps, epsilon and parameters; the TD loss equal where
-    the generic cycle logs one, and 0 in the tuned host driver's log where no update ran."""
-    for f in ("returns", "lengths", "end_steps", "total_steps", "diverged"):
-        np.testing.assert_array_equal(getattr(tuned, f), getattr(generic, f), err_msg=f)
-    assert sorted(tuned.metrics) == sorted(generic.metrics)
-    np.testing.assert_array_equal(
-        tuned.metrics["charts/epsilon"], generic.metrics["charts/epsilon"]
-    )
-    loss, generic_loss = tuned.metrics["losses/td_loss"], generic.metrics["losses/td_loss"]
-    logged = np.isfinite(generic_loss)
-    np.testing.assert_array_equal(loss[logged], generic_loss[logged])
-    assert (loss[~logged] == 0).all() and logged[:, -1].all()
-    for x, y in zip(jax.tree.leaves(tuned.params), jax.tree.leaves(generic.params)):
-        np.testing.assert_array_equal(x, y)
-
-
-def test_dqn_on_the_generic_cycle_computes_what_its_tuned_host_driver_computes(monkeypatch):
+def test_both_engines_train_dqn_on_the_generic_cycle_and_log_no_loss_before_an_update():
     """DQN implements the whole contract (``dqn.Agent``: init, act, observe, learn_due,
-    learn, at_episode_end, learn_vmapped), and the fused engine trains it through the
-    generic step program (there is no other). The host engine's generic cycle trains it
-    bit for bit as DQN's tuned host driver does: an optimisation of the same cycle, not
-    another algorithm."""
-    from rlsweep.algos.base import Algorithm
-    from rlsweep.algos.builtin import DQN
+    learn, at_episode_end, learn_vmapped), and both engines train it through the generic
+    cycle (there is no other). An episode that ends before the first update logs a NaN
+    TD loss (no update, no loss), in both engines; later episodes log the update's."""
     from rlsweep.engine.host import HostPopulation, LaneHostPopulation
     from rlsweep.engine.step import StepProgram
 
     cfg = make_config(
-        "dqn", hidden_dim=16, batch_size=64, buffer_size=1000, episodes=20, eval_episodes=0,
-        epsilon_decay=0.9, target_update=10, lr=3e-3, backend="host",
+        "dqn", hidden_dim=16, batch_size=64, buffer_size=1000, episodes=12, eval_episodes=0,
+        epsilon_decay=0.9, target_update=10, lr=3e-3,
     )  # fmt: skip
-    seeds = [0, 1]
-    assert isinstance(Population([cfg.replace(backend="fused")] * 2, seeds).program, StepProgram)
-    host_tuned = HostPopulation([cfg] * 2, seeds).run()
-    monkeypatch.setattr(DQN, "host_driver", Algorithm.host_driver)
-    # the host driver's update is vmapped; the generic cycle's, vmapped likewise
-    monkeypatch.setenv("RLSWEEP_UNROLL", "0")
-    host_pop = HostPopulation([cfg] * 2, seeds)
-    assert isinstance(host_pop, LaneHostPopulation)
-    host_generic = host_pop.run()
-    assert host_tuned.complete and (host_tuned.lengths > 0).all()
-    loss = host_generic.metrics["losses/td_loss"][:, 0]
-    assert (loss != loss).any()  # episodes with no update yet log NaN
-    _same_run(host_tuned, host_generic)
+    fused = Population([cfg] * 2, [0, 1])
+    host = HostPopulation([cfg.replace(backend="host")] * 2, [0, 1])
+    assert isinstance(fused.program, StepProgram) and isinstance(host, LaneHostPopulation)
+    for res in (fused.run(), host.run()):
+        loss, ends = res.metrics["losses/td_loss"], res.end_steps
+        assert res.complete and not res.diverged.any()
+        # the first update is at the 64th step: episodes ending before it have no loss
+        np.testing.assert_array_equal(np.isnan(loss), ends < 64)
+        assert (ends < 64).any() and (loss[ends >= 64] > 0).all()

@@ -184,7 +184,7 @@ def test_mountaincar_dqn_truncation_schedule_and_run_folder(tmp_path):
     assert np.isfinite(td).all() and (td > 0).all()
 
     # the replay buffer holds the TRUE final observation of each truncated episode
-    buf = jax.device_get(state.own["replay"])
+    buf = jax.device_get(state.agents.replay)
     env = gymnasium.make("MountainCar-v0").unwrapped
     for i in range(2):
         assert int(buf.size[i]) == 200

@@ -3,9 +3,9 @@ and the report need of Dueling DQN and REINFORCE.
 
 Kept apart from their maths (``algos/dqn.py``, ``algos/reinforce.py``) so that the
 registry, and with it ``rlsweep --help``, loads without JAX: each method imports its
-agent's module when it is first called. DQN trains through the generic step program
-(``engine.step``) fused and its tuned host driver (``engine.host_agents``); REINFORCE
-through its own episode-synchronous fused program (``engine.programs``) and host driver.
+agent's module when it is first called. DQN trains through the generic cycle in both
+engines (``engine.step``); REINFORCE through its own episode-synchronous fused program
+(``engine.programs``) and host driver (``engine.host_agents``).
 """
 
 from __future__ import annotations
@@ -78,9 +78,6 @@ class DQN(Algorithm):
     def init(self, static, key, hp):
         return _dqn().agent_init(static, key, hp)
 
-    def host_driver(self, program):
-        return _host().DQNHostDriver()
-
     def act(self, static, agent, obs, key, hp):
         return _dqn().act(static, agent.dqn, obs, key, hp)
 
@@ -103,8 +100,7 @@ class DQN(Algorithm):
         return _dqn().greedy_action(static, params, obs, hp.aggregation)
 
     def policy_params(self, agent):
-        # the contract's dqn.Agent, or the host driver's bare dqn.DQNState
-        return getattr(agent, "dqn", agent).params
+        return agent.dqn.params
 
 
 class Reinforce(Algorithm):

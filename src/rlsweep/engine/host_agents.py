@@ -1,22 +1,17 @@
-"""The host engine's steps of the built-in agents, DQN and REINFORCE.
+"""The host engine's step of REINFORCE.
 
 ``engine.host.HostPopulation`` knows no algorithm: it steps the Gymnasium environments,
 keeps the episode counters and the log, and asks its algorithm's host driver
 (``Algorithm.host_driver``) to set up, compile and run each population step. Any
-algorithm of the contract gets ``engine.host.LaneHostPopulation``; these two keep the tuned
-per-step functions they had (``dqn.update_population`` and a masked replay add,
-``reinforce``'s TD(0) and policy updates):
-
-- **DQN**: per-member replay buffers (vmapped, the fused engine's masked add),
-  epsilon-greedy act, then the update with its ``apply`` mask: members that are done, or
-  whose buffer holds fewer than ``batch_size`` transitions, or whose step is not a
-  ``train_freq`` step, do not update.
-- **REINFORCE**: the TD(0) value update after every step (vmapped, masked to the members
-  that stepped), and on steps where at least one member's episode ended (decided in
-  Python, so it costs nothing on the other steps) one vmapped, masked policy update from
-  the trajectories, padded to ``max_steps`` or to a shorter bucket that holds the episode
-  (``policy_buckets``; padded steps add exact zeros). Each member's bucket is its own
-  episode's, so which members finish on the same step does not change its update.
+algorithm of the contract, DQN included, gets ``engine.host.LaneHostPopulation``;
+REINFORCE, whose fused program runs episode-synchronous rounds, keeps its own step here
+(``reinforce``'s TD(0) and policy updates): the TD(0) value update after every step
+(vmapped, masked to the members that stepped), and on steps where at least one member's
+episode ended (decided in Python, so it costs nothing on the other steps) one vmapped,
+masked policy update from the trajectories, padded to ``max_steps`` or to a shorter
+bucket that holds the episode (``policy_buckets``; padded steps add exact zeros). Each
+member's bucket is its own episode's, so which members finish on the same step does not
+change its update.
 
 What a driver keeps beyond the common counters lives in ``state.own`` and is saved in
 host checkpoints with the rest.
@@ -30,10 +25,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rlsweep.algos import dqn, reinforce
-from rlsweep.algos.common import all_finite, crossed, tree_select_members
+from rlsweep.algos import reinforce
+from rlsweep.algos.common import all_finite, tree_select_members
 from rlsweep.engine.host import HostState
-from rlsweep.engine.programs import step_keys
 
 
 def policy_buckets(max_steps: int) -> tuple[int, ...]:
@@ -46,71 +40,6 @@ def policy_buckets(max_steps: int) -> tuple[int, ...]:
         out.append(b)
         b *= 4
     return tuple(out) + (max_steps,)
-
-
-class DQNHostDriver:
-    """Replay buffers and the fused engine's population update, one call per step."""
-
-    def init(self, pop, state: HostState) -> None:
-        state.agents = state.agents.dqn  # the contract's agent, less its replay: kept below
-        m = pop.padded_size
-        empty = dqn.replay_init(pop.program.static)
-        state.own = {
-            "replay": jax.tree.map(lambda x: jnp.zeros((m,) + x.shape, x.dtype), empty),
-            "loss_sum": np.zeros(m, np.float64),
-            "loss_count": np.zeros(m, np.int64),
-        }
-
-    def compile(self, pop, state: HostState) -> None:
-        m = pop.padded_size
-        valid, zeros_f = np.zeros(m, bool), np.zeros(m, np.float32)
-        act, update = _dqn_functions(pop.program.static)
-        act_args = (_dqn_acting(state.agents), state.obs, state.step_keys, state.total_steps,
-                    pop.hp)  # fmt: skip
-        pop._aot("act", act, act_args)
-        _, k_sample = jax.eval_shape(act, *act_args)
-        update_args = (
-            state.agents, state.own["replay"], state.obs, np.zeros(m, np.int32), zeros_f,
-            state.obs, zeros_f, valid, k_sample, state.total_steps, pop.hp,
-        )  # fmt: skip
-        pop._aot("update", update, update_args)
-
-    def step(self, pop, state: HostState) -> None:
-        act, update = _dqn_functions(pop.program.static)
-        own = state.own
-        active = pop._active(state)
-        actions_dev, k_sample = act(
-            _dqn_acting(state.agents), state.obs, state.step_keys, state.total_steps, pop.hp
-        )
-        actions = np.asarray(actions_dev)
-        next_obs, reward, terminated, ended = pop._step_envs(state, actions, active)
-        state.agents, own["replay"], out = update(
-            state.agents, own["replay"], state.obs, actions_dev, reward, next_obs, terminated,
-            active, k_sample, state.total_steps, pop.hp,
-        )  # fmt: skip
-        loss, applied, do_update, epsilon = jax.device_get(out)
-        state.steps += 1
-        state.diverged |= do_update & ~applied
-        own["loss_sum"] += np.where(applied, loss, 0.0)
-        own["loss_count"] += applied
-        state.total_steps += active
-        state.ep_length += active
-        state.ep_return += np.where(active, reward, 0.0)
-        state.obs = next_obs
-        for i in np.flatnonzero(active & ended):
-            e = state.episode[i]
-            pop._log(state, i, e)
-            state.log_metrics["losses/td_loss"][i, e] = own["loss_sum"][i] / max(
-                own["loss_count"][i], 1
-            )
-            state.log_metrics["charts/epsilon"][i, e] = epsilon[i]
-            state.episode[i] += 1
-            state.ep_length[i] = 0
-            state.ep_return[i] = 0.0
-            own["loss_sum"][i] = 0.0
-            own["loss_count"][i] = 0
-            if state.episode[i] < pop.n_episodes:
-                pop._reset(state, i)
 
 
 class ReinforceHostDriver:
@@ -229,49 +158,6 @@ class ReinforceHostDriver:
 # ------------------------------------------------------------------------------------------
 
 
-def _masked_add(buf: dqn.Replay, t: dqn.Transition, valid) -> dqn.Replay:
-    """``replay_add`` that writes nothing when ``valid`` is False (frozen members)."""
-    capacity = buf.data.reward.shape[0]
-    data = jax.tree.map(
-        lambda arr, x: arr.at[buf.ptr].set(jnp.where(valid, x, arr[buf.ptr])), buf.data, t
-    )
-    inc = valid.astype(jnp.int32)
-    return dqn.Replay(
-        data=data, size=jnp.minimum(buf.size + inc, capacity), ptr=(buf.ptr + inc) % capacity
-    )
-
-
-@functools.cache
-def _dqn_functions(static: dqn.DQNStatic):
-    """(act, update) for DQN: ``dqn.act`` and ``dqn.update_population``."""
-
-    def act_all(agents, obs, member_step_keys, total_steps, hp):
-        def one(agent, o, sk, t, h):
-            # the fused engine's split of the step key: action, (environment), minibatch
-            k_act, _k_env, k_sample = step_keys(sk, t)
-            return dqn.act(static, agent, o, k_act, h), k_sample
-
-        return jax.vmap(one)(agents, obs, member_step_keys, total_steps, hp)
-
-    def update_all(
-        agents, replay, obs, action, reward, next_obs, terminated, valid, k_sample,
-        total_steps, hp,
-    ):  # fmt: skip
-        # as dqn.observe, learn_due and learn: store (masked), decide, sample, update
-        t = dqn.Transition(obs, action, reward, next_obs, terminated)
-        replay = jax.vmap(_masked_add)(replay, t, valid)
-        do_update = (
-            valid
-            & (replay.size >= static.batch_size)
-            & crossed(total_steps, total_steps + 1, hp.train_freq)
-        )
-        batch = jax.vmap(lambda r, k: dqn.replay_sample(r, k, static.batch_size))(replay, k_sample)
-        agents, loss, applied = dqn.update_population(static, agents, batch, hp, do_update)
-        return agents, replay, (loss, applied, do_update, agents.epsilon)
-
-    return jax.jit(act_all), jax.jit(update_all, donate_argnums=(0, 1))
-
-
 @functools.cache
 def _rf_functions(static: reinforce.ReinforceStatic):
     """(act, td0, policy) for REINFORCE."""
@@ -322,11 +208,6 @@ def _rf_functions(static: reinforce.ReinforceStatic):
         jax.jit(td0_all, donate_argnums=(0,)),
         jax.jit(policy_all, donate_argnums=(0, 1)),
     )
-
-
-def _dqn_acting(agents: dqn.DQNState) -> dqn.DQNState:
-    """What ``dqn.act`` reads (online parameters, epsilon): fewer arrays to pass per step."""
-    return agents.replace(target_params=None, opt_state=None)
 
 
 def _rf_acting(agents: reinforce.ReinforceState) -> reinforce.ReinforceState:

@@ -418,7 +418,12 @@ def host_functions(algorithm, static, lanes):
             observed = jax.vmap(tree_select)(valid, observed, agents)
         agents = observed
         due = valid & jax.vmap(lambda a, h: algorithm.learn_due(static, a, h))(agents, hp)
-        agents, values, learned, bad = learn_population(algorithm, static, agents, k_learn, hp, due)
+        # an algorithm written out member by member where it can be (unroll_on_cpu, as
+        # DQN) learns vmapped here, where the agents stay stacked between calls: a map
+        # over members would slice each one's whole agent (its replay buffer) every step
+        by_member = learns_by_member() and not algorithm.unroll_on_cpu
+        agents, values, learned, bad = learn_population(algorithm, static, agents, k_learn, hp,
+                                                        due, by_member)  # fmt: skip
         at_end = jax.vmap(lambda a, h: episode_values(algorithm, static, a, h))(agents, hp)
         return agents, values, learned, bad, at_end
 
