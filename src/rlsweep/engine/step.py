@@ -234,18 +234,25 @@ class StepProgram:
     def active(self, c: StepCarry) -> jax.Array:
         return (c.episode < self.n_episodes) & ~c.diverged
 
-    def population_step(self, c: StepCarry, hp) -> StepCarry:
-        algo, static, env = self.algorithm, self.static, self.env
-        active = jax.vmap(self.active)(c)
-        k_act, k_env, k_learn = jax.vmap(step_keys)(c.step_key, c.total_steps)
-        action = jax.vmap(self._act)(c.agent, c.obs, k_act, hp)  # [M, E]
+    def _env_step(self, c: StepCarry, action, k_env):
+        """Every member's lanes stepped with ``action [M, E]``: the next observations,
+        states, rewards, which lanes end their episode here (termination, or truncation at
+        ``max_steps``) and the ``Step`` that ``observe`` receives."""
         k_lanes = jax.vmap(lambda k: lane_keys(k, self.lanes))(k_env)
-        next_obs, env_state, reward, terminated = jax.vmap(jax.vmap(env.step))(
+        next_obs, env_state, reward, terminated = jax.vmap(jax.vmap(self.env.step))(
             k_lanes, c.env_state, action
         )
         done = terminated | (c.ep_length + 1 >= self.max_steps)
         step = Step(c.obs, action, reward, next_obs, terminated.astype(jnp.float32),
                     done.astype(jnp.float32))  # fmt: skip
+        return next_obs, env_state, reward, done, step
+
+    def population_step(self, c: StepCarry, hp) -> StepCarry:
+        algo, static = self.algorithm, self.static
+        active = jax.vmap(self.active)(c)
+        k_act, k_env, k_learn = jax.vmap(step_keys)(c.step_key, c.total_steps)
+        action = jax.vmap(self._act)(c.agent, c.obs, k_act, hp)  # [M, E]
+        next_obs, env_state, reward, done, step = self._env_step(c, action, k_env)
         agent = jax.vmap(self._observe)(c.agent, step, hp)
         if not algo.freezes_itself:
             agent = jax.vmap(tree_select)(active, agent, c.agent)
@@ -276,17 +283,11 @@ class StepProgram:
           every parameter for a few thousand FLOPs) is chosen right after its update,
           while the new parameters are still in cache. It is the action the next step
           would choose: the same agent, observation (after any reset) and key."""
-        algo, static, env = self.algorithm, self.static, self.env
+        algo, static = self.algorithm, self.static
         n, names = len(agents), algo.metrics
         active = jax.vmap(self.active)(c)
         _, k_env, k_learn = jax.vmap(step_keys)(c.step_key, c.total_steps)
-        k_lanes = jax.vmap(lambda k: lane_keys(k, self.lanes))(k_env)
-        next_obs, env_state, reward, terminated = jax.vmap(jax.vmap(env.step))(
-            k_lanes, c.env_state, action
-        )
-        done = terminated | (c.ep_length + 1 >= self.max_steps)
-        step = Step(c.obs, action, reward, next_obs, terminated.astype(jnp.float32),
-                    done.astype(jnp.float32))  # fmt: skip
+        next_obs, env_state, reward, done, step = self._env_step(c, action, k_env)
         resets = jax.vmap(self._resets)(c, done)
         obs_after = jnp.where(done[..., None], resets[0], next_obs)
         k_next = jax.vmap(step_keys)(c.step_key, c.total_steps + self.n_lanes)[0]
