@@ -270,7 +270,8 @@ class StepProgram:
         out on its own (``cpu.one_by_one``), member ``i + 1``'s chained behind member
         ``i``'s. ``action [M, E]``: this step's actions, chosen at the end of the previous
         step (``first_actions`` at a chunk's start). Same values as the vmapped step
-        (tested bit for bit against it and against the plain loop).
+        (DQN: returns bit for bit, parameters to float32 rounding, tests/test_seeds.py) and
+        as the plain act-step-observe-learn loop (tests/test_dqn.py).
 
         On a CPU this is what makes the generic cycle as fast as a tuned program:
 
