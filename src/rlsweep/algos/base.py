@@ -37,10 +37,10 @@ member whose update is not finite is frozen (diverged), as for the built-in agen
 
 ``num_envs(cfg)`` gives a member several environment copies (lanes): ``act`` and
 ``observe`` then see a leading ``[E]`` axis. PPO (``algos/ppo.py``) and DQN
-(``algos/dqn.py``) train on the contract alone in the fused engine (DQN with the CPU
-switches ``unroll_on_cpu`` and ``freezes_itself`` and its own ``learn_vmapped``);
-REINFORCE implements the registry side and brings its own fused program (``program``). See docs/adding-an-algorithm.md for a complete agent in
-one file.
+(``algos/dqn.py``) train on the contract alone in both engines (DQN with the CPU switches
+``unroll_on_cpu`` and ``freezes_itself`` and its own ``learn_vmapped``); REINFORCE
+implements the registry side and brings its own programs (``program``,
+``host_driver``). See docs/adding-an-algorithm.md for a complete agent in one file.
 """
 
 from __future__ import annotations

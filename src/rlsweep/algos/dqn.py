@@ -282,7 +282,12 @@ def learn(static: DQNStatic, agent: Agent, key: jax.Array, hp: DQNHyper, double:
     ``double=False``: plain DQN's target whatever ``hp.double`` (``loss_and_grads``)."""
     batch = replay_sample(agent.replay, key, static.batch_size)
     new, loss, applied = update(static, agent.dqn, batch, hp, double=double)
-    return agent.replace(dqn=new), {"losses/td_loss": jnp.where(applied, loss, jnp.nan)}
+    return agent.replace(dqn=new), _learn_metrics(loss, applied)
+
+
+def _learn_metrics(loss, applied) -> dict:
+    """The TD loss as ``learn`` reports it: NaN where the update was not applied."""
+    return {"losses/td_loss": jnp.where(applied, loss, jnp.nan)}
 
 
 def update_population(static: DQNStatic, states: DQNState, batch: Transition, hp: DQNHyper,
@@ -313,4 +318,4 @@ def learn_population(static: DQNStatic, agents: Agent, keys, hp: DQNHyper, due):
     ``update_population``)."""
     batch = jax.vmap(lambda r, k: replay_sample(r, k, static.batch_size))(agents.replay, keys)
     new, loss, applied = update_population(static, agents.dqn, batch, hp, due)
-    return agents.replace(dqn=new), {"losses/td_loss": jnp.where(applied, loss, jnp.nan)}
+    return agents.replace(dqn=new), _learn_metrics(loss, applied)

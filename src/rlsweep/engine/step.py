@@ -81,25 +81,22 @@ def learn_population(algorithm, static, agents, keys, hp, due, by_member=None):
     agents, the metrics ``[M, K]`` (in ``algorithm.metrics`` order), which members learned
     and which of those diverged (a non-finite metric or policy parameter).
 
-    ``by_member`` (default: on a CPU): one member after another (``lax.map``), each behind
-    its own branch, so a member's update is the same computation in any population (bit
-    for bit: a seed's results do not depend on its population) and a member not due (or
-    finished) costs nothing. Otherwise (GPUs): vmapped, one batched update behind ONE
-    branch taken when any member is due, which is what fills a GPU."""
+    ``by_member`` (default: on a CPU, for an algorithm that does not set
+    ``unroll_on_cpu``): one member after another (``lax.map``), each behind its own branch,
+    so a member's update is the same computation in any population (bit for bit: a seed's
+    results do not depend on its population) and a member not due (or finished) costs
+    nothing. Otherwise (GPUs; an ``unroll_on_cpu`` algorithm where it is not written out,
+    as past ``UNROLL_MAX`` members or on the host, whose agents stay stacked: a map would
+    slice each member's whole agent, its replay buffer, every step): vmapped, one batched
+    update behind ONE branch taken when any member is due, which is what fills a GPU."""
     names = algorithm.metrics
     m = due.shape[0]
     if by_member is None:
-        by_member = learns_by_member()
+        by_member = learns_by_member() and not algorithm.unroll_on_cpu
 
     def checked(new, metrics):
         values = _stacked(metrics, names)
         return new, values, _finite(algorithm, new, values)
-
-    def learn_one(agent, key, h):
-        return checked(*algorithm.learn(static, agent, key, h))
-
-    def keep(finite, new, agent):
-        return new if algorithm.freezes_itself else tree_select(finite, new, agent)
 
     if by_member:
 
@@ -107,8 +104,8 @@ def learn_population(algorithm, static, agents, keys, hp, due, by_member=None):
             agent, key, h, d = x
 
             def run(agent):
-                new, values, finite = learn_one(agent, key, h)
-                return keep(finite, new, agent), values, finite, ~finite
+                new, values, finite = learn_member(algorithm, static, agent, key, h)
+                return new, values, finite, ~finite
 
             def skip(agent):
                 return agent, jnp.zeros((len(names),), jnp.float32), False, False
@@ -133,6 +130,16 @@ def learn_population(algorithm, static, agents, keys, hp, due, by_member=None):
         return agents, jnp.zeros((m, len(names)), jnp.float32), due & False, due & False
 
     return jax.lax.cond(jnp.any(due), run_members, skip, agents)
+
+
+def learn_member(algorithm, static, agent, key, h):
+    """One member's ``learn``: ``(agent, metrics [K], finite)``. A member whose update is
+    not finite keeps the agent it had (an algorithm that ``freezes_itself`` sees to that
+    in ``learn``)."""
+    new, metrics = algorithm.learn(static, agent, key, h)
+    values = _stacked(metrics, algorithm.metrics)
+    finite = _finite(algorithm, new, values)
+    return (new if algorithm.freezes_itself else tree_select(finite, new, agent)), values, finite
 
 
 def _finite(algorithm, agent, values) -> jax.Array:
@@ -257,9 +264,7 @@ class StepProgram:
         if not algo.freezes_itself:
             agent = jax.vmap(tree_select)(active, agent, c.agent)
         due = active & jax.vmap(lambda a, h: algo.learn_due(static, a, h))(agent, hp)
-        by_member = learns_by_member() and not algo.unroll_on_cpu  # else past UNROLL_MAX
-        agent, values, learned, bad = learn_population(algo, static, agent, k_learn, hp, due,
-                                                       by_member)  # fmt: skip
+        agent, values, learned, bad = learn_population(algo, static, agent, k_learn, hp, due)
         at_end = jax.vmap(lambda a, h: episode_values(algo, static, a, h))(agent, hp)
         return jax.vmap(self._finish)(c.replace(agent=agent), active, next_obs, env_state,
                                       reward, done, values, learned, bad, at_end)  # fmt: skip
@@ -307,11 +312,8 @@ class StepProgram:
                 return self._act(agent, obs_after[i], k_next[i], h)
 
             def run(agent):  # learn, then choose the next action (a frozen member's unused)
-                new, metrics = algo.learn(static, agent, k_learn[i], h)
-                values = _stacked(metrics, names)
-                finite = _finite(algo, new, values)
-                kept = new if algo.freezes_itself else tree_select(finite, new, agent)
-                return kept, values, finite, ~finite, act(kept)
+                new, values, finite = learn_member(algo, static, agent, k_learn[i], h)
+                return new, values, finite, ~finite, act(new)
 
             def skip(agent):  # only a member still active needs its next action
                 nxt = jax.lax.cond(active[i], act, lambda a: action[i], agent)
@@ -320,7 +322,7 @@ class StepProgram:
             if cpu.SKIP_IDLE:
                 agent, values, learned, bad, nxt = jax.lax.cond(due, run, skip, agent)
             else:
-                new, values, finite, _, _ = run(agent)
+                new, values, finite = learn_member(algo, static, agent, k_learn[i], h)
                 agent = tree_select(due, new, agent)
                 learned, bad = due & finite, due & ~finite
                 nxt = act(agent)
@@ -382,8 +384,8 @@ class StepProgram:
         ``floor`` members are active (the host repacks the program then: a point fixed by
         the members' own steps, not by the clock)."""
         if self.algorithm.unroll_on_cpu and unroll_members(carry.episode.shape[0]):
-            return cpu.loop_as_list(self.unrolled_step, self.active, carry, hp, budget, floor,
-                                    start=self.first_actions)  # fmt: skip
+            return cpu.loop_as_list(self.unrolled_step, self.first_actions, self.active, carry,
+                                    hp, budget, floor)  # fmt: skip
         return bounded_loop(self.population_step, self.active, carry, hp, budget, floor)
 
     def policy_params(self, carry: StepCarry):
@@ -420,12 +422,7 @@ def host_functions(algorithm, static, lanes):
             observed = jax.vmap(tree_select)(valid, observed, agents)
         agents = observed
         due = valid & jax.vmap(lambda a, h: algorithm.learn_due(static, a, h))(agents, hp)
-        # an algorithm written out member by member where it can be (unroll_on_cpu, as
-        # DQN) learns vmapped here, where the agents stay stacked between calls: a map
-        # over members would slice each one's whole agent (its replay buffer) every step
-        by_member = learns_by_member() and not algorithm.unroll_on_cpu
-        agents, values, learned, bad = learn_population(algorithm, static, agents, k_learn, hp,
-                                                        due, by_member)  # fmt: skip
+        agents, values, learned, bad = learn_population(algorithm, static, agents, k_learn, hp, due)
         at_end = jax.vmap(lambda a, h: episode_values(algorithm, static, a, h))(agents, hp)
         return agents, values, learned, bad, at_end
 

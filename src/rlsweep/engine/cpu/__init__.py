@@ -13,7 +13,7 @@ algorithm's act and learn from outside; the algorithms know none of them.
 | members chained: member ``i + 1`` starts once member ``i``'s outputs exist | ``one_by_one(chain=True)`` | ``StepProgram.unrolled_step`` |
 | the agents carried through a chunk as a list, not a stacked array; the next action chosen right after the update (``start``) | ``loop_as_list`` | ``StepProgram.chunk`` |
 | a member with no update due computes none (a real branch per member) | ``SKIP_IDLE`` | ``StepProgram.unrolled_step`` |
-| members of the generic program learn one after another (``lax.map``), the others' | ``learns_by_member()`` | ``step.learn_population`` |
+| members of an algorithm not written out (no ``unroll_on_cpu``: PPO) learn one after another (``lax.map``) | ``learns_by_member()`` | ``step.learn_population`` |
 | shards over the cores, one thread each | ``cpu_shards(n)`` | ``population.ShardedPopulation`` |
 | shards split unevenly (5 -> 3 + 2) instead of padded with phantoms | ``shard_bounds`` (``Algorithm.uneven_shards``) | ``population.ShardedPopulation`` |
 | Threefry lowered unrolled, as on a GPU | ``threefry.unrolled_threefry()`` | ``population.Population.compile`` |
@@ -75,22 +75,21 @@ def one_by_one(fn, n: int, *trees, chain: bool = False) -> list:
     return outs
 
 
-def loop_as_list(step, active, carry, hp, budget, floor, start=None):
+def loop_as_list(step, start, active, carry, hp, budget, floor):
     """``bounded_loop`` (``engine.programs``) for a program written out member by member:
     ``carry.agent`` travels through the loop as a list of the members' agents, split once
     per chunk and stacked back at its end (slicing and stacking them every step would copy
-    every parameter). ``step(carry, agents, hps, hp) -> (carry, agents)``, with
-    ``carry.agent`` None and ``hps`` the members' hyperparameters as a list.
+    every parameter). ``step(carry, agents, extra, hps, hp) -> (carry, agents, extra)``,
+    with ``carry.agent`` None and ``hps`` the members' hyperparameters as a list.
 
-    ``start(carry, agents, hps) -> extra``: values a software-pipelined step hands to the
-    next (a member's next action, chosen while its parameters are in cache), computed
-    once at the chunk's start and dropped at its end; ``step`` is then
-    ``step(carry, agents, extra, hps, hp) -> (carry, agents, extra)``."""
+    ``extra``: what a software-pipelined step hands to the next (a member's next action,
+    chosen while its parameters are in cache): ``start(carry, agents, hps)`` at the
+    chunk's start, dropped at its end."""
     n = carry.episode.shape[0]
     agents = [_member(carry.agent, i) for i in range(n)]
     hps = [_member(hp, i) for i in range(n)]
     rest = carry.replace(agent=None)
-    extra = None if start is None else start(rest, agents, hps)
+    extra = start(rest, agents, hps)
 
     def cond(state):
         i, c, _, _ = state
@@ -98,11 +97,7 @@ def loop_as_list(step, active, carry, hp, budget, floor, start=None):
 
     def body(state):
         i, c, a, x = state
-        if start is None:
-            c, a = step(c, a, hps, hp)
-        else:
-            c, a, x = step(c, a, x, hps, hp)
-        return i + 1, c, a, x
+        return (i + 1, *step(c, a, x, hps, hp))
 
     _, rest, agents, _ = jax.lax.while_loop(cond, body, (jnp.int32(0), rest, agents, extra))
     return rest.replace(agent=jax.tree.map(lambda *xs: jnp.stack(xs), *agents))
