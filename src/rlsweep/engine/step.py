@@ -321,11 +321,13 @@ class StepProgram:
 
             if cpu.SKIP_IDLE:
                 agent, values, learned, bad, nxt = jax.lax.cond(due, run, skip, agent)
-            else:
-                new, values, finite = learn_member(algo, static, agent, k_learn[i], h)
+            else:  # every slot's update computed, kept where due
+                # in a branch taken every step (a traced True), as the skipping path's,
+                # so XLA fuses and rounds the update alike: the same values bit for bit
+                new, values, finite, _, nxt = jax.lax.cond(due | ~due, run, skip, agent)
                 agent = tree_select(due, new, agent)
                 learned, bad = due & finite, due & ~finite
-                nxt = act(agent)
+                nxt = jnp.where(due, nxt, skip(agent)[-1])
             return agent, values, learned, bad, episode_values(algo, static, agent, h), nxt
 
         outs = one_by_one(member, n, agents, hps, chain=True)
