@@ -3,6 +3,7 @@
 import os
 import subprocess
 import sys
+import time
 import uuid
 
 import numpy as np
@@ -265,6 +266,62 @@ def test_two_workers_share_a_postgres_study(tmp_path):
     assert not study.get_trials(states=(TrialState.RUNNING, TrialState.WAITING))  # none lost
     # both workers did some of the work
     assert all("best of" in o for o, _ in outs)
+
+
+def _open_at_once(storage: str, n: int = 4) -> list[tuple[int, str]]:
+    """``n`` processes open ``storage`` (two study names between them) at the same instant,
+    after their imports: (exit code, output) of each."""
+    t0 = time.time() + 8  # past every process's imports, even on a loaded 2-core machine
+    code = (
+        "import sys, time; import optuna, sqlalchemy; from rlsweep.tune import open_study\n"
+        f"time.sleep(max(0.0, {t0} - time.time()))\n"
+        f"open_study({storage!r}, 'race-' + sys.argv[1], 0, 2)"
+    )
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code, str(k % 2)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for k in range(n)
+    ]
+    return [(p.wait(timeout=120), p.communicate()[0]) for p in procs]
+
+
+def test_workers_started_together_on_a_fresh_sqlite_file_all_open_it(tmp_path):
+    """Optuna creates its tables on first opening; without tune._schema_lock one of four
+    processes failed here in some runs ("table alembic_version already exists")."""
+    import optuna
+
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    for rc, out in _open_at_once(url):
+        assert rc == 0, out
+    assert sorted(optuna.get_all_study_names(url)) == ["race-0", "race-1"]
+
+
+@pytest.mark.skipif(_postgres_ok() is not None, reason=str(_postgres_ok()))
+def test_workers_started_together_on_a_fresh_postgres_database_all_open_it():
+    """Without tune._schema_lock up to three of four failed here in most runs
+    (UniqueViolation on pg_type_typname_nsp_index, DuplicateTable), as did CI's first run
+    with a server, in tests/test_study.py's two workers."""
+    import optuna
+    import sqlalchemy
+
+    db = f"race_{uuid.uuid4().hex[:8]}"
+    admin = sqlalchemy.create_engine(POSTGRES, isolation_level="AUTOCOMMIT")
+    with admin.connect() as c:
+        c.execute(sqlalchemy.text(f"CREATE DATABASE {db}"))
+    url = POSTGRES.rsplit("/", 1)[0] + "/" + db
+    try:
+        for rc, out in _open_at_once(url):
+            assert rc == 0, out
+        assert sorted(optuna.get_all_study_names(url)) == ["race-0", "race-1"]
+    finally:
+        sqlalchemy.create_engine(url).dispose()
+        with admin.connect() as c:
+            c.execute(sqlalchemy.text(f"DROP DATABASE IF EXISTS {db} WITH (FORCE)"))
+        admin.dispose()
 
 
 @pytest.mark.slow  # about 40 s

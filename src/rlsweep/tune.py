@@ -248,11 +248,62 @@ def _rdb_storage(url: str, heartbeat: int):
     import optuna
 
     kw = dict(heartbeat_interval=heartbeat, grace_period=3 * heartbeat)
-    with _experimental_ok():
+    with _experimental_ok(), _schema_lock(url):
         try:  # Optuna >= 4.9 names the callback so; older 4.x call it failed_trial_callback
             return optuna.storages.RDBStorage(url, heartbeat_stale_trial_callback=_retry_once, **kw)
         except TypeError:
             return optuna.storages.RDBStorage(url, failed_trial_callback=_retry_once, **kw)
+
+
+@contextlib.contextmanager
+def _schema_lock(url: str):
+    """Hold a lock shared by every process that opens the storage ``url`` while this one
+    opens it, so that workers started together on a fresh database do not create Optuna's
+    tables at once.
+
+    Optuna's RDBStorage checks for its tables, then creates them, then inserts its version
+    row: two processes in that window fail, one of them with PostgreSQL's
+    ``UniqueViolation`` on ``pg_type_typname_nsp_index`` or ``DuplicateTable``, or
+    SQLite's ``table alembic_version already exists`` (seen with 4 processes on a fresh
+    database, tests/test_tune.py). PostgreSQL: a session advisory lock, released when its
+    connection closes, a killed holder's too. SQLite: ``flock`` on the database's folder
+    (not the file, whose POSIX locks are SQLite's own). Other databases open unlocked."""
+    import sqlalchemy
+
+    dialect = url.split(":", 1)[0].split("+", 1)[0]
+    if dialect == "postgresql":
+        engine = sqlalchemy.create_engine(url, poolclass=sqlalchemy.pool.NullPool)
+        try:
+            with engine.connect() as conn:
+                conn.execute(sqlalchemy.text("SELECT pg_advisory_lock(:k)"), {"k": _LOCK_KEY})
+                try:
+                    yield
+                finally:
+                    conn.execute(sqlalchemy.text("SELECT pg_advisory_unlock(:k)"), {"k": _LOCK_KEY})
+        finally:
+            engine.dispose()
+        return
+    folder = None
+    if dialect == "sqlite" and url.startswith("sqlite:///"):
+        path = url[len("sqlite:///") :].split("?", 1)[0]
+        if path and path != ":memory:":
+            folder = os.path.dirname(os.path.abspath(path))
+    if folder is None or not os.path.isdir(folder):
+        yield  # in memory, or a folder that is not there: SQLite's own error follows
+        return
+    import fcntl
+
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+_LOCK_KEY = int.from_bytes(
+    hashlib.sha256(b"rlsweep optuna schema").digest()[:8], "big", signed=True
+)
 
 
 def _retry_once(study, trial) -> None:
