@@ -123,6 +123,29 @@ def test_the_fused_engine_computes_what_a_plain_loop_of_the_functions_computes(h
         np.testing.assert_array_equal(run.metrics["charts/best_return"][i], best)
 
 
+def test_an_algorithm_registered_again_trains_as_its_new_code_says(hill):
+    """A notebook's edited agent registered again under its name: the compiled-program
+    cache must not hand back the old agent's program of the same shapes."""
+    cfg = small(episodes=6, seeds=2, max_steps=50)
+    (before,) = train_together([cfg], evaluate=False)
+
+    class Lazy(type(cfg.algorithm)):  # same config, same shapes: never moves its weights
+        def learn_due(self, static, agent, hp):
+            return jnp.bool_(False)
+
+    old = cfg.algorithm
+    try:
+        register(Lazy())
+        (after,) = train_together([cfg], evaluate=False)
+    finally:
+        register(old)
+    best = after.metrics["charts/best_return"]
+    assert np.isnan(best).all()  # no learn ran, so no metric: the new code's behaviour
+    assert np.isfinite(before.metrics["charts/best_return"]).all()
+    (again,) = train_together([cfg], evaluate=False)  # the old agent is back, as it was
+    np.testing.assert_array_equal(again.returns, before.returns)
+
+
 @pytest.mark.parametrize("backend", ["fused", "host"])
 def test_a_users_algorithm_learns_through_either_engine_and_saves_a_run(hill, backend, tmp_path):
     cfg = small(backend=backend, episodes=60, eval_episodes=3, max_steps=200)

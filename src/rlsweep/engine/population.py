@@ -165,9 +165,11 @@ class Population:
         self.program = build_program(self.configs[0])
         self.padded_size, self.hp, self.keys = padded_members(self.program, configs, seeds, pad_to)
         self._phantom = jnp.arange(self.padded_size) >= len(self.configs)
-        # Programs are cached by (static key, members, backend): a sweep that trains batch
-        # after batch of the same shapes compiles once.
+        # Programs are cached by (algorithm, static key, members, backend): a sweep that
+        # trains batch after batch of the same shapes compiles once, and an algorithm
+        # registered again under its name (a notebook's edited agent) compiles afresh.
         self._cache_key = (
+            self.configs[0].algorithm,
             self.configs[0].static_key(),
             self.padded_size,
             jax.default_backend(),
