@@ -5,7 +5,7 @@ Kept apart from their maths (``algos/dqn.py``, ``algos/reinforce.py``) so that t
 registry, and with it ``rlsweep --help``, loads without JAX: each method imports its
 agent's module when it is first called. DQN trains through the generic cycle in both
 engines (``engine.step``); REINFORCE through its own episode-synchronous fused program
-(``engine.programs``) and host driver (``engine.host_agents``).
+and host driver (``algos.reinforce_rounds``).
 """
 
 from __future__ import annotations
@@ -32,16 +32,10 @@ def _ppo():
     return ppo
 
 
-def _host():
-    from rlsweep.engine import host_agents  # as _programs
+def _rounds():
+    from rlsweep.algos import reinforce_rounds  # as _dqn
 
-    return host_agents
-
-
-def _programs():
-    from rlsweep.engine import programs  # the engine builds on the agents' modules
-
-    return programs
+    return reinforce_rounds
 
 
 class DQN(Algorithm):
@@ -140,12 +134,12 @@ class Reinforce(Algorithm):
 
     def program(self, cfg, env, obs_dim, n_actions, max_steps):
         static = self.static(cfg, obs_dim, n_actions)
-        return _programs().ReinforceProgram(
+        return _rounds().ReinforceProgram(
             env, static, cfg.episodes, max_steps, cfg.grad_var_every, cfg.grad_var_episodes
         )
 
     def host_driver(self, program):
-        return _host().ReinforceHostDriver()
+        return _rounds().ReinforceHostDriver()
 
     def init(self, static, key, hp):
         return _reinforce().init(key, static)

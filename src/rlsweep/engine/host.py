@@ -13,8 +13,8 @@ no algorithm: it steps the environments, keeps the episode counters, the log, re
 checkpoints, and asks the algorithm's host driver (``Algorithm.host_driver``) what a step
 computes. Any algorithm of the contract without a host driver of its own gets
 ``LaneHostPopulation``: the fused ``StepProgram``'s cycle over the algorithm's lanes
-(``num_envs`` environments per member), with the same keys; REINFORCE keeps its own
-step (``engine.host_agents``). Either way the agents are the fused engine's own
+(``num_envs`` environments per member), with the same keys; REINFORCE brings its own
+step (``algos.reinforce_rounds``). Either way the agents are the fused engine's own
 functions: there is no second implementation of them.
 
 Checkpoints (``run(checkpoint=...)``): Gymnasium environments cannot be saved in general.
