@@ -127,8 +127,9 @@ def test_value_updated_every_step_policy_once_per_episode():
     steps = np.asarray(carry.total_steps)
     assert np.all(np.asarray(carry.episode) == 7)
     # Adam's step counters: one value step per environment step, one policy step per episode
-    np.testing.assert_array_equal(np.asarray(carry.agent.value_opt.count), steps)
-    np.testing.assert_array_equal(np.asarray(carry.agent.policy_opt.count), [7, 7])
+    learner = carry.agent.learner  # the generic cycle's reinforce.Agent (a CPU)
+    np.testing.assert_array_equal(np.asarray(learner.value_opt.count), steps)
+    np.testing.assert_array_equal(np.asarray(learner.policy_opt.count), [7, 7])
     lengths = np.asarray(carry.log.length)
     np.testing.assert_array_equal(lengths.sum(1), steps)
     assert lengths.max() <= 30
@@ -140,13 +141,13 @@ def test_probe_prefers_rewarded_action(baseline):
         "probe/ActionReward-v0", baseline, episodes=300, lr_policy=1e-2, lr_value=1e-2
     )
     logits = jax.vmap(lambda p: pop.program.static.policy.apply(p, jnp.zeros((1, 1))))(
-        carry.agent.policy_params
+        carry.agent.learner.policy_params
     )
     p_rewarded = np.asarray(jax.nn.softmax(logits, -1))[:, 0, 1]
     assert np.all(p_rewarded > 0.9), p_rewarded
     if baseline == "td0":  # V(0) -> E[r] under the (mostly rewarded) policy, between 0 and 1
         v = jax.vmap(lambda p: pop.program.static.value.apply(p, jnp.zeros((1, 1))))(
-            carry.agent.value_params
+            carry.agent.learner.value_params
         )
         assert np.all((np.asarray(v) > 0.5) & (np.asarray(v) < 1.05))
 
@@ -154,18 +155,22 @@ def test_probe_prefers_rewarded_action(baseline):
 def test_probe_two_step_value_learns_discounting():
     pop, carry = _run("probe/TwoStepDiscount-v0", "td0", episodes=400, lr_value=1e-2, gamma=0.9)
     v = jax.vmap(lambda p: pop.program.static.value.apply(p, jnp.array([[0.0], [1.0]])))(
-        carry.agent.value_params
+        carry.agent.learner.value_params
     )
     np.testing.assert_allclose(np.asarray(v)[:, :, 0], [[0.9, 1.0]] * 2, atol=0.05)
 
 
-def test_engine_runs_episodes_as_the_plain_loop_of_the_algorithm_functions():
-    """The engine's population-level episode loop (one loop over the step index for every
-    member, a running mask fused into the TD(0) Adam step) against the textbook loop of
-    each member alone, written here from the algorithm's functions: reset, then act, step,
-    record, TD(0) on the transition until the episode ends, then one policy update on the
-    whole trajectory. Members with different hyperparameters, whose episodes end at
-    different steps of a round; the same returns and lengths, the same parameters."""
+@pytest.mark.parametrize("unroll", ["1", "0"])
+def test_engine_runs_episodes_as_the_plain_loop_of_the_algorithm_functions(unroll, monkeypatch):
+    """Both fused programs of REINFORCE against the textbook loop of each member alone,
+    written here from the algorithm's functions: reset, then act, step, record, TD(0) on
+    the transition until the episode ends, then one policy update on the whole
+    trajectory. ``RLSWEEP_UNROLL=1``: the generic cycle, members written out one by one
+    (a CPU's); ``0``: the episode rounds of vmapped members (a GPU's: one loop over the
+    step index for every member, a running mask fused into the TD(0) Adam step). Members
+    with different hyperparameters, whose episodes end at different steps; the same
+    returns and lengths, the same parameters."""
+    monkeypatch.setenv("RLSWEEP_UNROLL", unroll)
     from rlsweep.engine.population import member_key
     from rlsweep.engine.programs import _keys
 
@@ -186,8 +191,9 @@ def test_engine_runs_episodes_as_the_plain_loop_of_the_algorithm_functions():
     ]
     seeds = [0, 4, 7]
     pop = Population(cfgs, seeds)
-    carry = pop.advance(pop.init(), E)
+    carry = pop.advance(pop.init(), 10**6)
     static, env = pop.program.static, pop.program.env
+    assert type(pop.program).__name__ == ("StepProgram" if unroll == "1" else "ReinforceProgram")
     assert np.all(np.asarray(carry.episode) == E)
 
     act = jax.jit(lambda a, o, k: reinforce.act(static, a, o, k))
@@ -225,7 +231,9 @@ def test_engine_runs_episodes_as_the_plain_loop_of_the_algorithm_functions():
         np.testing.assert_array_equal(np.asarray(carry.log.length[i]), lengths)
         np.testing.assert_array_equal(np.asarray(carry.log.ret[i]), returns)
         assert int(carry.total_steps[i]) == total
-        got = jax.tree.map(lambda x, i=i: np.asarray(x[i]), carry.agent)
+        got = jax.tree.map(
+            lambda x, i=i: np.asarray(x[i]), getattr(carry.agent, "learner", carry.agent)
+        )
         for g_leaf, r_leaf in zip(jax.tree.leaves(got), jax.tree.leaves(agent)):
             np.testing.assert_allclose(g_leaf, np.asarray(r_leaf), rtol=1e-5, atol=1e-6)
     lengths = np.asarray(carry.log.length)
@@ -319,3 +327,51 @@ def test_td0_truncation_zero_stops_the_bootstrap_at_the_time_limit(backend):
     # the same episodes (the value network does not act), different value targets
     np.testing.assert_array_equal(runs["bootstrap"].lengths, runs["zero"].lengths)
     assert not np.array_equal(a, b)
+
+
+def test_the_generic_cycle_computes_what_the_episode_rounds_computed():
+    """On a CPU REINFORCE trains on the generic cycle (``StepProgram``); its episode rounds
+    (``ReinforceProgram``, members written out one by one as before) computed the same
+    returns, lengths, parameters, policy losses and diagnostics bit for bit; the TD(0)
+    loss's per-episode mean and the gradient-variance probe (now rolled out per member,
+    before vmapped over the population) agree to float32 rounding. Checked over the
+    presets' full budgets too (docs/scaling.md, "REINFORCE on the generic cycle")."""
+    from rlsweep.algos import builtin, reinforce_rounds
+    from rlsweep.algos.base import register
+
+    cfg = make_config(
+        "reinforce", baseline="td0", hidden_dim=16, episodes=40, eval_episodes=0,
+        grad_var_every=10, grad_var_episodes=3, lr_policy=5e-3, lr_value=5e-3,
+    )  # fmt: skip
+    seeds = [0, 1, 2]
+    cycle = Population([cfg] * 3, seeds)
+    assert type(cycle.program).__name__ == "StepProgram"
+    new = cycle.run()
+
+    class Rounds(builtin.Reinforce):  # the episode rounds wherever the members are
+        def program(self, cfg, env, obs_dim, n_actions, max_steps, members=None):
+            static = self.static(cfg, obs_dim, n_actions)
+            return reinforce_rounds.ReinforceProgram(
+                env, static, cfg.episodes, max_steps, cfg.grad_var_every, cfg.grad_var_episodes
+            )
+
+    register(Rounds())  # a new registration: the compiled-program cache does not hold it
+    try:
+        before = Population([cfg] * 3, seeds)
+        assert type(before.program).__name__ == "ReinforceProgram"
+        old = before.run()
+    finally:
+        register(builtin.Reinforce())
+    assert (new.episodes_done == 40).all() and (old.episodes_done == 40).all()
+    np.testing.assert_array_equal(new.returns, old.returns)
+    np.testing.assert_array_equal(new.lengths, old.lengths)
+    np.testing.assert_array_equal(new.total_steps, old.total_steps)
+    for a, b in zip(jax.tree.leaves(new.params), jax.tree.leaves(old.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert sorted(new.metrics) == sorted(old.metrics)
+    for k in new.metrics:
+        if k in ("losses/value_loss", *reinforce.GRAD_VAR_METRICS):
+            np.testing.assert_allclose(new.metrics[k], old.metrics[k], rtol=1e-5, err_msg=k)
+        else:
+            np.testing.assert_array_equal(new.metrics[k], old.metrics[k], err_msg=k)
+    assert np.isfinite(new.metrics[reinforce.GRAD_VAR_METRICS[0]]).sum() == 3 * 4

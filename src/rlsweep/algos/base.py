@@ -39,8 +39,11 @@ member whose update is not finite is frozen (diverged), as for the built-in agen
 ``observe`` then see a leading ``[E]`` axis. PPO (``algos/ppo.py``) and DQN
 (``algos/dqn.py``) train on the contract alone in both engines (DQN with the CPU switches
 ``unroll_on_cpu`` and ``freezes_itself`` and its own ``learn_vmapped``); REINFORCE
-implements the registry side and brings its own programs (``program``,
-``host_driver``). See docs/adding-an-algorithm.md for a complete agent in one file.
+trains on it on a CPU and brings its own programs for vmapped members and the host
+(``program``, ``host_driver``). Optional: ``learn_metrics(static)`` where what ``learn``
+returns depends on the configuration, and ``probe_plan``/``probe`` for measurements on
+rollouts of the frozen policy every so many episodes (REINFORCE's gradient variances).
+See docs/adding-an-algorithm.md for a complete agent in one file.
 """
 
 from __future__ import annotations
@@ -90,6 +93,16 @@ class Static(Mapping):
 
     def __repr__(self) -> str:
         return "Static(" + ", ".join(f"{k}={v!r}" for k, v in self._values.items()) + ")"
+
+
+class Rollouts(NamedTuple):
+    """``K`` episodes of a member's frozen policy, padded to ``T`` steps, as ``probe``
+    receives them; ``mask`` is 1 on the real steps."""
+
+    obs: Any  # [K, T, obs_dim]
+    action: Any  # [K, T] int32
+    reward: Any  # [K, T] float32
+    mask: Any  # [K, T] float32
 
 
 class Step(NamedTuple):
@@ -185,9 +198,12 @@ class Algorithm:
         return None
 
     # ------------------------------------------------------------------------- engines
-    def program(self, cfg: BaseConfig, env, obs_dim: int, n_actions: int, max_steps: int):
-        """The fused engine's program. By default the generic step program
-        (``step_program``); REINFORCE brings its own."""
+    def program(
+        self, cfg: BaseConfig, env, obs_dim: int, n_actions: int, max_steps: int, members=None
+    ):
+        """The fused engine's program for ``members`` slots (None: not known). By default
+        the generic step program (``step_program``); REINFORCE brings its own where its
+        members are vmapped."""
         return self.step_program(cfg, env, obs_dim, n_actions, max_steps)
 
     def step_program(self, cfg: BaseConfig, env, obs_dim: int, n_actions: int, max_steps: int):
@@ -220,6 +236,23 @@ class Algorithm:
 
     def learn(self, static: Static, agent, key, hp):
         return agent, {}
+
+    def learn_metrics(self, static: Static) -> tuple[str, ...]:
+        """The names of what ``learn`` returns for programs of ``static`` (default:
+        ``metrics``; REINFORCE's depend on its baseline)."""
+        return tuple(self.metrics)
+
+    def probe_plan(self, static: Static) -> tuple[tuple[str, ...], int, int]:
+        """``(names, every, rollouts)``: after a member's every ``every``-th episode (0:
+        never) the fused engine rolls out ``rollouts`` episodes of its frozen policy
+        (``act``, keys of their own, so training draws what it would without them) and
+        logs what ``probe`` returns at that episode, NaN at the others. The host engine,
+        whose environments are not JAX functions, does not probe."""
+        return (), 0, 0
+
+    def probe(self, static: Static, agent, rollouts: Rollouts, hp) -> dict:
+        """Measurements on ``rollouts`` (``probe_plan``), scalars by name."""
+        return {}
 
     def learn_vmapped(self, static: Static, agents, keys, hp, due):
         """``learn`` of a whole population at once (a GPU's path): ``agents``, ``keys``,

@@ -4,8 +4,8 @@ and the report need of Dueling DQN and REINFORCE.
 Kept apart from their maths (``algos/dqn.py``, ``algos/reinforce.py``) so that the
 registry, and with it ``rlsweep --help``, loads without JAX: each method imports its
 agent's module when it is first called. DQN trains through the generic cycle in both
-engines (``engine.step``); REINFORCE through its own episode-synchronous fused program
-and host driver (``algos.reinforce_rounds``).
+engines (``engine.step``), and so does REINFORCE, except where its members are vmapped
+(a GPU): there it runs episode-synchronous rounds (``algos.reinforce_rounds``).
 """
 
 from __future__ import annotations
@@ -102,12 +102,17 @@ class Reinforce(Algorithm):
 
     name = "reinforce"
     config = ReinforceConfig
+    metrics = (  # with the baseline (``learn_metrics``: without it, no value loss, no v_start)
+        "losses/policy_loss", "losses/value_loss", "diagnostics/adv_mean",
+        "diagnostics/adv_std", "diagnostics/entropy", "diagnostics/grad_norm",
+        "diagnostics/v_start",
+    )  # fmt: skip
     space = (  # SPEC section 4
         Param("hidden_dim", choices=(64, 128, 256, 512)),
         Param("lr_policy", 1e-4, 1e-2, log=True),
         Param("lr_value", 1e-4, 1e-2, log=True),  # dropped without a baseline
     )
-    steps_per_chunk = 4  # a fused chunk's budget counts rounds: one episode per member
+    unroll_on_cpu = True  # see engine.step.StepProgram.unrolled_step
 
     def static(self, cfg, obs_dim, n_actions):
         return _reinforce().ReinforceStatic(
@@ -132,26 +137,81 @@ class Reinforce(Algorithm):
     def run_name(self, cfg):
         return f"reinforce-{cfg.baseline}"
 
-    def program(self, cfg, env, obs_dim, n_actions, max_steps):
+    def program(self, cfg, env, obs_dim, n_actions, max_steps, members=None):
+        """The generic cycle where the members are written out one by one (a CPU, up to
+        ``cpu.UNROLL_MAX`` per shard): each member's update behind its own branch, bit for
+        bit what its episode rounds computed, and faster (docs/scaling.md, "REINFORCE on
+        the generic cycle"). Vmapped (a GPU), the rounds: one batched update per round of
+        episodes, where the cycle would run the whole population's update whenever any
+        member's episode ends."""
+        from rlsweep.engine.cpu import unroll_members  # as _dqn
+
+        if members is not None and unroll_members(members):
+            return self.step_program(cfg, env, obs_dim, n_actions, max_steps)
         static = self.static(cfg, obs_dim, n_actions)
         return _rounds().ReinforceProgram(
             env, static, cfg.episodes, max_steps, cfg.grad_var_every, cfg.grad_var_episodes
         )
 
+    def step_program(self, cfg, env, obs_dim, n_actions, max_steps):
+        import dataclasses
+
+        from rlsweep.engine.step import StepProgram  # as _dqn
+
+        static = dataclasses.replace(
+            self.static(cfg, obs_dim, n_actions),
+            max_steps=max_steps,
+            grad_var_every=cfg.grad_var_every if cfg.baseline == "td0" else 0,
+            grad_var_episodes=cfg.grad_var_episodes,
+        )
+        return StepProgram(self, env, static, cfg, max_steps)
+
     def host_driver(self, program):
         return _rounds().ReinforceHostDriver()
 
+    # The contract's functions (a ``reinforce.Agent`` per member), for the generic cycle;
+    # the rounds' program and host driver (a static without ``max_steps``) get the bare
+    # learner (``reinforce.ReinforceState``).
     def init(self, static, key, hp):
-        return _reinforce().init(key, static)
+        if not static.max_steps:
+            return _reinforce().init(key, static)
+        return _reinforce().agent_init(static, key)
 
     def act(self, static, agent, obs, key, hp):
-        return _reinforce().act(static, agent, obs, key)
+        return _reinforce().act(static, getattr(agent, "learner", agent), obs, key)
+
+    def observe(self, static, agent, step, hp):
+        return _reinforce().observe(static, agent, step, hp)
+
+    def learn_due(self, static, agent, hp):
+        return agent.ended
+
+    def learn(self, static, agent, key, hp):
+        return _reinforce().learn(static, agent, hp)
+
+    def learn_vmapped(self, static, agents, keys, hp, due):
+        return _reinforce().learn_population(static, agents, hp, due)
+
+    def learn_metrics(self, static):
+        return _reinforce().learn_metrics(static)
+
+    def probe_plan(self, static):
+        every = static.grad_var_every
+        names = _reinforce().GRAD_VAR_METRICS if every else ()
+        return names, every, static.grad_var_episodes
+
+    def probe(self, static, agent, rollouts, hp):
+        with_b, without = _reinforce().gradient_variances(
+            static, agent.learner, _reinforce().Trajectory(*rollouts), hp.gamma
+        )
+        names = _reinforce().GRAD_VAR_METRICS
+        return {names[0]: with_b, names[1]: without}
 
     def greedy(self, static, params, obs, hp):
         return _reinforce().greedy_action(static, params, obs)
 
     def policy_params(self, agent):
-        return agent.policy_params
+        return getattr(agent, "learner", agent).policy_params  # an Agent, or the rounds'
 
 
 class PPO(Algorithm):

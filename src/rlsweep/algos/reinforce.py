@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from rlsweep.algos.common import ADAM, adam_step
+from rlsweep.algos.common import ADAM, adam_step, all_finite, tree_select_members
 from rlsweep.networks import compute_dtype, policy_network, value_network
 
 ADV_EPS = 1e-8
@@ -29,6 +29,22 @@ class ReinforceStatic:
     baseline: bool  # True: TD(0) value baseline
     zero_at_truncation: bool = False  # TD(0) target r at the time limit (the seed listing's)
     precision: str = "fp32"
+    # the generic cycle's (``Agent``): the trajectory buffer's length and the
+    # gradient-variance probe's schedule (every this many episodes, that many rollouts)
+    max_steps: int = 0
+    grad_var_every: int = 0
+    grad_var_episodes: int = 8
+
+    @property
+    def buckets(self) -> tuple[int, ...]:
+        """Padded lengths of a policy update: 16, 32, 64, ... below ``max_steps``, then
+        ``max_steps``; an episode's update runs at the first that holds it (padded steps
+        add exact zeros)."""
+        out, b = [], 16
+        while b < self.max_steps:
+            out.append(b)
+            b *= 2
+        return (*out, self.max_steps)
 
     @property
     def policy(self):
@@ -231,3 +247,121 @@ def gradient_variances(static: ReinforceStatic, state: ReinforceState, trajs: Tr
         return g.var(axis=0, ddof=1).sum()
 
     return var_of(True), var_of(False)
+
+
+# ------------------------------------------------------------------------------------------
+# The agent of the generic cycle (``engine.step.StepProgram``, ``engine.host``): one member,
+# its learner and the episode so far. ``observe`` stores each step and takes the TD(0) step
+# on it; ``learn`` is due once the episode has ended and makes the policy update from the
+# whole episode, padded to its own length's bucket.
+# ------------------------------------------------------------------------------------------
+
+GRAD_VAR_METRICS = ("diagnostics/grad_var_baseline", "diagnostics/grad_var_no_baseline")
+
+
+class Agent(struct.PyTreeNode):
+    learner: ReinforceState
+    obs: jax.Array  # [T, obs_dim] the episode's observations (rows past ``t``: stale)
+    action: jax.Array  # [T] int32
+    reward: jax.Array  # [T] float32
+    t: jax.Array  # int32: steps of the episode so far
+    v_loss_sum: jax.Array  # float32: the episode's TD(0) losses, summed
+    ended: jax.Array  # bool: the last step observed ended the episode
+
+
+def learn_metrics(static: ReinforceStatic) -> tuple[str, ...]:
+    """What ``learn`` returns, in the order the engines log it."""
+    value = ("losses/value_loss",) if static.baseline else ()
+    v_start = ("diagnostics/v_start",) if static.baseline else ()
+    return ("losses/policy_loss", *value, *DIAGNOSTICS, *v_start)
+
+
+def agent_init(static: ReinforceStatic, key) -> Agent:
+    t, d = static.max_steps, static.obs_dim
+    return Agent(
+        init(key, static),
+        jnp.zeros((t, d), jnp.float32),
+        jnp.zeros((t,), jnp.int32),
+        jnp.zeros((t,), jnp.float32),
+        jnp.int32(0),
+        jnp.float32(0.0),
+        jnp.bool_(False),
+    )
+
+
+def observe(static: ReinforceStatic, agent: Agent, step, hp: ReinforceHyper) -> Agent:
+    """Store the step; with the baseline, TD(0) on this single transition."""
+    learner, v_loss = agent.learner, jnp.float32(0.0)
+    if static.baseline:
+        # the seed listing's variant also stops the bootstrap at the time limit
+        stop = step.done if static.zero_at_truncation else step.terminated
+        learner, v_loss = td0_update(
+            static, learner, step.obs, step.reward, step.next_obs, stop, hp
+        )
+    t = agent.t
+    return Agent(
+        learner,
+        agent.obs.at[t].set(step.obs),
+        agent.action.at[t].set(step.action),
+        agent.reward.at[t].set(step.reward),
+        t + 1,
+        agent.v_loss_sum + v_loss,
+        step.done > 0,
+    )
+
+
+def episode(agent: Agent, n: int) -> Trajectory:
+    """The episode's first ``n`` (static) rows, zero past its length."""
+    mask = (jnp.arange(n) < agent.t).astype(jnp.float32)
+    return Trajectory(
+        agent.obs[:n] * mask[:, None],
+        agent.action[:n] * mask.astype(jnp.int32),
+        agent.reward[:n] * mask,
+        mask,
+    )
+
+
+def _learned(static, agent: Agent, learner, loss, diag) -> tuple[Agent, dict]:
+    """The agent after its policy update (a fresh episode) and the update's metrics. A
+    value network gone non-finite makes the loss NaN, so the engines see the update as
+    not finite (they check the metrics and the policy)."""
+    metrics = {"losses/policy_loss": loss, **diag}
+    if static.baseline:
+        ok = all_finite(learner.value_params)
+        metrics["losses/policy_loss"] = jnp.where(ok, loss, jnp.nan)
+        metrics["losses/value_loss"] = agent.v_loss_sum / jnp.maximum(agent.t, 1)
+    fresh = agent.replace(
+        learner=learner, t=jnp.int32(0), v_loss_sum=jnp.float32(0.0), ended=jnp.bool_(False)
+    )
+    return fresh, metrics
+
+
+def learn(static: ReinforceStatic, agent: Agent, hp: ReinforceHyper) -> tuple[Agent, dict]:
+    """The policy update of one member's finished episode, at its own length's bucket:
+    what it computes does not depend on any other member."""
+
+    def at(n):
+        return lambda a: policy_update(static, a.learner, episode(a, n), hp)
+
+    branch = jnp.searchsorted(jnp.asarray(static.buckets), agent.t)
+    learner, loss, diag = jax.lax.switch(branch, [at(n) for n in static.buckets], agent)
+    return _learned(static, agent, learner, loss, diag)
+
+
+def learn_population(static: ReinforceStatic, agents: Agent, hp, due) -> tuple[Agent, dict]:
+    """``learn`` of a whole population (leading member axis) at once, at the bucket of the
+    longest episode among the members ``due`` (one branch, not one per bucket, which vmap
+    of ``learn``'s switch would run); the others come back as they were."""
+
+    def at(n):
+        return lambda a: jax.vmap(lambda x, h: policy_update(static, x.learner, episode(x, n), h))(
+            a, hp
+        )
+
+    longest = jnp.max(jnp.where(due, agents.t, 0))
+    branch = jnp.searchsorted(jnp.asarray(static.buckets), longest)
+    learner, loss, diag = jax.lax.switch(branch, [at(n) for n in static.buckets], agents)
+    new, metrics = jax.vmap(lambda a, lr, x, d: _learned(static, a, lr, x, d))(
+        agents, learner, loss, diag
+    )
+    return tree_select_members(due, new, agents), metrics

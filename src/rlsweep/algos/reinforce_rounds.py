@@ -1,24 +1,27 @@
-"""REINFORCE's own programs: episode-synchronous rounds, fused and on the host.
+"""REINFORCE's own programs: episode-synchronous rounds where its members are vmapped,
+and its host step.
 
-Every other algorithm (DQN, PPO, a user's) trains through the engines' generic cycle
-(``engine.step.StepProgram``, ``engine.host.LaneHostPopulation``). REINFORCE learns once
-per episode from the whole trajectory, so it brings its own programs through the
-contract's ``Algorithm.program`` and ``Algorithm.host_driver``: in the fused engine every
-active member runs one episode per round and then learns, all members in one loop; on the
-host its driver keeps trajectory buffers and learns where an episode ends. Both are built
-from the engine's shared pieces (``engine.programs``: log, keys, chunk loop;
-``engine.cpu``: members one by one; ``engine.host.HostState``).
+On a CPU, where members are written out one by one, REINFORCE trains on the generic
+cycle like every other algorithm (``reinforce.Agent``, ``engine.step.StepProgram``), bit
+for bit what these rounds compute there. Vmapped (a GPU, or more than ``cpu.UNROLL_MAX``
+members per shard) the cycle would run the whole population's policy update whenever
+any member's episode ends; ``ReinforceProgram`` runs one episode of every active member
+per round and then ONE batched update (``builtin.Reinforce.program`` chooses). Built from
+the engine's shared pieces (``engine.programs``: log, keys, chunk loop).
 
-The host driver: ``engine.host.HostPopulation`` knows no algorithm: it steps the
-Gymnasium environments, keeps the episode counters and the log, and asks this driver to
-set up, compile and run each population step: the TD(0) value update after every step
+The host driver (``ReinforceHostDriver``): on the generic host cycle REINFORCE ran at
+half this driver's speed (docs/scaling.md, "REINFORCE on the generic cycle"), so it keeps
+its own step. ``engine.host.HostPopulation`` knows no algorithm: it steps the Gymnasium
+environments, keeps the episode counters and the log, and asks this driver to set up,
+compile and run each population step: the TD(0) value update after every step
 (vmapped, masked to the members that stepped), and on steps where at least one member's
 episode ended (decided in Python, so it costs nothing on the other steps) one vmapped,
 masked policy update from the trajectories, padded to ``max_steps`` or to a shorter
 bucket that holds the episode (``policy_buckets``; padded steps add exact zeros). Each
 member's bucket is its own episode's, so which members finish on the same step does not
 change its update. What the driver keeps beyond the common counters lives in
-``state.own`` and is saved in host checkpoints with the rest.
+``state.own`` and is saved in host checkpoints with the rest. Its agents are the bare
+learners (``reinforce.ReinforceState``), as the rounds'.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from flax import struct
 
 from rlsweep.algos import reinforce
 from rlsweep.algos.common import all_finite, tree_select_members
+from rlsweep.algos.reinforce import GRAD_VAR_METRICS
 from rlsweep.engine.cpu import one_by_one, unroll_members
 from rlsweep.engine.host import HostState
 from rlsweep.engine.programs import (
@@ -58,9 +62,6 @@ from rlsweep.envs.jax_envs import JaxEnv
 # ------------------------------------------------------------------------------------------
 
 
-GRAD_VAR_METRICS = ("diagnostics/grad_var_baseline", "diagnostics/grad_var_no_baseline")
-
-
 class ReinforceCarry(struct.PyTreeNode):
     agent: reinforce.ReinforceState
     episode: jax.Array
@@ -73,6 +74,7 @@ class ReinforceCarry(struct.PyTreeNode):
 
 class ReinforceProgram:
     budget_unit = "rounds"  # a chunk's budget: rounds of one episode per member
+    first_budget = 4  # a first chunk of 4 rounds
 
     def __init__(
         self,

@@ -14,7 +14,7 @@ checkpoints, and asks the algorithm's host driver (``Algorithm.host_driver``) wh
 computes. Any algorithm of the contract without a host driver of its own gets
 ``LaneHostPopulation``: the fused ``StepProgram``'s cycle over the algorithm's lanes
 (``num_envs`` environments per member), with the same keys; REINFORCE brings its own
-step (``algos.reinforce_rounds``). Either way the agents are the fused engine's own
+step (``algos.reinforce_rounds``, faster than the generic cycle here). Either way the agents are the fused engine's own
 functions: there is no second implementation of them.
 
 Checkpoints (``run(checkpoint=...)``): Gymnasium environments cannot be saved in general.
@@ -522,7 +522,7 @@ class LaneHostPopulation(HostPopulation):
         return host_functions(self.algorithm, self.program.static, self.lanes)
 
     def init(self) -> HostState:
-        e, k = self.n_lanes, len(self.algorithm.metrics)
+        e, k = self.n_lanes, len(self.program.learn_names)
         own = {
             "metric_sum": np.zeros((self.padded_size, k), np.float64),
             "metric_count": np.zeros(self.padded_size, np.int64),

@@ -56,19 +56,26 @@ def init_members(init, keys, hp):
 
 
 def program_for(
-    cfg: BaseConfig, env, obs_dim: int, n_actions: int, time_limit: int | None, generic=False
+    cfg: BaseConfig,
+    env,
+    obs_dim: int,
+    n_actions: int,
+    time_limit: int | None,
+    generic=False,
+    members: int | None = None,
 ):
-    """The program object of ``cfg``'s algorithm (``generic``: its generic step program,
-    not a tuned one). ``env`` is the JAX environment (None for the host engine, which uses
-    the program's static facts and functions, never ``chunk``)."""
+    """The program object of ``cfg``'s algorithm for ``members`` slots (``generic``: its
+    generic step program). ``env`` is the JAX environment (None for the host engine, which
+    uses the program's static facts and functions, never ``chunk``)."""
     max_steps = min(cfg.max_steps, time_limit or cfg.max_steps)
-    build = cfg.algorithm.step_program if generic else cfg.algorithm.program
-    return build(cfg, env, obs_dim, n_actions, max_steps)
+    if generic:
+        return cfg.algorithm.step_program(cfg, env, obs_dim, n_actions, max_steps)
+    return cfg.algorithm.program(cfg, env, obs_dim, n_actions, max_steps, members=members)
 
 
-def build_program(cfg: BaseConfig):
+def build_program(cfg: BaseConfig, members: int | None = None):
     env = make_jax_env(cfg.env)
-    return program_for(cfg, env, env.obs_dim, env.n_actions, env.time_limit)
+    return program_for(cfg, env, env.obs_dim, env.n_actions, env.time_limit, members=members)
 
 
 @dataclass
@@ -162,7 +169,7 @@ class Population:
         check_members(configs, seeds)
         check_env(configs[0].env)
         self.configs, self.seeds = list(configs), [int(s) for s in seeds]
-        self.program = build_program(self.configs[0])
+        self.program = build_program(self.configs[0], max(len(self.configs), pad_to or 0))
         self.padded_size, self.hp, self.keys = padded_members(self.program, configs, seeds, pad_to)
         self._phantom = jnp.arange(self.padded_size) >= len(self.configs)
         # Programs are cached by (algorithm, static key, members, backend): a sweep that
@@ -402,7 +409,7 @@ def _run(
     if carry is None:
         carry = pop.init()
     steps = getattr(pop.program, "budget_unit", "steps") == "steps"  # else rounds
-    first = pop.configs[0].algorithm.steps_per_chunk
+    first = getattr(pop.program, "first_budget", 0) or pop.configs[0].algorithm.steps_per_chunk
     budget = int(loop.get("budget", 0)) or initial_budget or first
     max_budget = 1_000_000 if steps else 10_000
     elapsed, chunks, complete = float(loop.get("elapsed", 0.0)), int(loop.get("chunks", 0)), False

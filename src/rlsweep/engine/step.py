@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from rlsweep.algos.base import Step
+from rlsweep.algos.base import Rollouts, Step
 from rlsweep.algos.common import all_finite, tree_select, tree_select_members
 from rlsweep.engine import cpu
 from rlsweep.engine.cpu import learns_by_member, one_by_one, unroll_members
@@ -78,7 +78,7 @@ class StepCarry(struct.PyTreeNode):
 
 def learn_population(algorithm, static, agents, keys, hp, due, by_member=None):
     """``algorithm.learn`` for the members ``due`` (others keep their agent). Returns the
-    agents, the metrics ``[M, K]`` (in ``algorithm.metrics`` order), which members learned
+    agents, the metrics ``[M, K]`` (in ``algorithm.learn_metrics`` order), which members learned
     and which of those diverged (a non-finite metric or policy parameter).
 
     ``by_member`` (default: on a CPU, for an algorithm that does not set
@@ -89,7 +89,7 @@ def learn_population(algorithm, static, agents, keys, hp, due, by_member=None):
     as past ``UNROLL_MAX`` members or on the host, whose agents stay stacked: a map would
     slice each member's whole agent, its replay buffer, every step): vmapped, one batched
     update behind ONE branch taken when any member is due, which is what fills a GPU."""
-    names = algorithm.metrics
+    names = algorithm.learn_metrics(static)
     m = due.shape[0]
     if by_member is None:
         by_member = learns_by_member() and not algorithm.unroll_on_cpu
@@ -137,7 +137,7 @@ def learn_member(algorithm, static, agent, key, h):
     not finite keeps the agent it had (an algorithm that ``freezes_itself`` sees to that
     in ``learn``)."""
     new, metrics = algorithm.learn(static, agent, key, h)
-    values = _stacked(metrics, algorithm.metrics)
+    values = _stacked(metrics, algorithm.learn_metrics(static))
     finite = _finite(algorithm, new, values)
     return (new if algorithm.freezes_itself else tree_select(finite, new, agent)), values, finite
 
@@ -210,7 +210,11 @@ class StepProgram:
     def __init__(self, algorithm, env, static, cfg, max_steps: int):
         self.algorithm, self.env, self.static = algorithm, env, static
         self.n_episodes, self.max_steps = cfg.episodes, max_steps
-        self.metric_names = tuple(algorithm.metrics) + tuple(algorithm.episode_metrics)
+        self.learn_names = algorithm.learn_metrics(static)
+        self.metric_names = self.learn_names + tuple(algorithm.episode_metrics)
+        # the probe's metrics (``Algorithm.probe_plan``), with a JAX environment only
+        names, self.probe_every, self.probe_rollouts = algorithm.probe_plan(static)
+        self.probe_names = tuple(names) if env is not None and self.probe_every else ()
         self.lanes = algorithm.num_envs(cfg)
         self.n_lanes = self.lanes or 1
         self._act, self._observe = lane_functions(algorithm, static, self.lanes)
@@ -232,10 +236,12 @@ class StepProgram:
             obs=obs,
             ep_return=jnp.zeros((e,), jnp.float32),
             ep_length=jnp.zeros((e,), jnp.int32),
-            metric_sum=jnp.zeros((len(self.algorithm.metrics),), jnp.float32),
+            metric_sum=jnp.zeros((len(self.learn_names),), jnp.float32),
             metric_count=jnp.int32(0),
             started=jnp.int32(e),
-            **_counters(k_step, k_reset, _log_init(self.n_episodes, self.metric_names)),
+            **_counters(
+                k_step, k_reset, _log_init(self.n_episodes, self.metric_names, self.probe_names)
+            ),
         )
 
     def active(self, c: StepCarry) -> jax.Array:
@@ -266,8 +272,9 @@ class StepProgram:
         due = active & jax.vmap(lambda a, h: algo.learn_due(static, a, h))(agent, hp)
         agent, values, learned, bad = learn_population(algo, static, agent, k_learn, hp, due)
         at_end = jax.vmap(lambda a, h: episode_values(algo, static, a, h))(agent, hp)
-        return jax.vmap(self._finish)(c.replace(agent=agent), active, next_obs, env_state,
-                                      reward, done, values, learned, bad, at_end)  # fmt: skip
+        out = jax.vmap(self._finish)(c.replace(agent=agent), active, next_obs, env_state,
+                                     reward, done, values, learned, bad, at_end)  # fmt: skip
+        return self._probe(c, out, out.agent, hp) if self.probe_names else out
 
     def unrolled_step(self, c: StepCarry, agents: list, action, hps: list, hp):
         """``population_step`` with the agents as a list, one per member (``c.agent`` is
@@ -290,7 +297,7 @@ class StepProgram:
           while the new parameters are still in cache. It is the action the next step
           would choose: the same agent, observation (after any reset) and key."""
         algo, static = self.algorithm, self.static
-        n, names = len(agents), algo.metrics
+        n, names = len(agents), self.learn_names
         active = jax.vmap(self.active)(c)
         _, k_env, k_learn = jax.vmap(step_keys)(c.step_key, c.total_steps)
         next_obs, env_state, reward, done, step = self._env_step(c, action, k_env)
@@ -333,9 +340,74 @@ class StepProgram:
         outs = one_by_one(member, n, agents, hps, chain=True)
         new = [o[0] for o in outs]
         values, learned, bad, at_end, nxt = (jnp.stack(x) for x in list(zip(*outs))[1:])
-        c = jax.vmap(self._finish)(c, active, next_obs, env_state, reward, done,
-                                   values, learned, bad, at_end, resets)  # fmt: skip
-        return c, new, nxt
+        out = jax.vmap(self._finish)(c, active, next_obs, env_state, reward, done,
+                                     values, learned, bad, at_end, resets)  # fmt: skip
+        if self.probe_names:
+            out = self._probe(c, out, new, hps)
+        return out, new, nxt
+
+    def _probe(self, before: StepCarry, after: StepCarry, agents, hp) -> StepCarry:
+        """The probe (``Algorithm.probe_plan``) of the members whose episode count has
+        just reached a multiple of ``probe_every``, written to the log at that episode.
+        ``agents``/``hp``: stacked (vmapped, behind one branch taken when any member is
+        due), or lists (``unrolled_step``: member by member, each behind its own)."""
+        every, names = self.probe_every, self.probe_names
+        due = after.episode // every > before.episode // every
+        nan = jnp.full((len(names),), jnp.nan, jnp.float32)
+
+        def one(agent, reset_key, episode, h):
+            r = self._rollouts(agent, reset_key, episode, h)
+            out = self.algorithm.probe(self.static, agent, r, h)
+            return jnp.stack([jnp.asarray(out[n], jnp.float32) for n in names])
+
+        if isinstance(agents, list):
+            values = jnp.stack([
+                jax.lax.cond(due[i], lambda a, i=i: one(a, after.reset_key[i],
+                             after.episode[i], hp[i]), lambda a: nan, agent)
+                for i, agent in enumerate(agents)
+            ])  # fmt: skip
+        else:
+            values = jax.lax.cond(
+                jnp.any(due),
+                lambda a: jax.vmap(one)(a, after.reset_key, after.episode, hp),
+                lambda a: jnp.broadcast_to(nan, (due.shape[0], len(names))),
+                agents,
+            )
+        row = (after.episode // every) * every - 1
+        put = jax.vmap(lambda arr, v, d, i: arr.at[i].set(jnp.where(d, v, arr[i])))
+        metrics = dict(after.log.metrics)
+        for j, name in enumerate(names):
+            metrics[name] = put(metrics[name], values[:, j], due, row)
+        return after.replace(log=after.log._replace(metrics=metrics))
+
+    def _rollouts(self, agent, reset_key, episode, h) -> Rollouts:
+        """``probe_rollouts`` episodes of one member's frozen policy, each until it
+        terminates or reaches ``max_steps``, on keys of their own (``fold_in(reset_key,
+        2**30 + episode)``, split per rollout; per step ``split(fold_in(k, t))``: act,
+        environment), so training draws exactly what it would without them."""
+        k, t_max, env = self.probe_rollouts, self.max_steps, self.env
+        keys = jax.random.split(jax.random.fold_in(reset_key, 2**30 + episode), k)
+        obs, state = jax.vmap(env.reset)(keys)
+        zeros = jnp.zeros((k, t_max), jnp.float32)
+        r0 = Rollouts(jnp.zeros((k, t_max, obs.shape[-1]), jnp.float32),
+                      jnp.zeros((k, t_max), jnp.int32), zeros, zeros)  # fmt: skip
+
+        def body(s):
+            t, running, obs, state, r = s
+            ks = jax.vmap(lambda x: jax.random.split(jax.random.fold_in(x, t)))(keys)
+            action = jax.vmap(lambda o, kk: self._act(agent, o[None], kk, h)[0])(obs, ks[:, 0])
+            nxt, state, reward, terminated = jax.vmap(env.step)(ks[:, 1], state, action)
+            m = running.astype(jnp.float32)
+            r = Rollouts(
+                r.obs.at[:, t].set(obs * m[:, None]),
+                r.action.at[:, t].set(action * running),
+                r.reward.at[:, t].set(reward * m),
+                r.mask.at[:, t].set(m),
+            )
+            return t + 1, running & ~terminated, nxt, state, r
+
+        init = (jnp.int32(0), jnp.ones((k,), bool), obs, state, r0)
+        return jax.lax.while_loop(lambda s: (s[0] < t_max) & jnp.any(s[1]), body, init)[-1]
 
     def first_actions(self, c: StepCarry, agents: list, hps: list):
         """The actions of a chunk's first step, member by member (``unrolled_step``)."""
