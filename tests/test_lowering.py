@@ -48,7 +48,7 @@ def test_the_rule_is_swapped_only_inside_the_block_and_nests():
 def test_unrolled_program_has_no_threefry_loop_and_the_same_numbers(algo, monkeypatch):
     kw = dict(hidden_dim=16, batch_size=8) if algo == "dqn" else dict(hidden_dim=16)
     cfg = make_config(algo, episodes=40, eval_episodes=0, **kw)
-    budget = 300 if algo == "dqn" else 8
+    budget = 300  # environment steps: both train on the generic cycle on a CPU
     carries, loops = [], []
     for rolled in ("1", "0"):
         monkeypatch.setenv("RLSWEEP_ROLLED_THREEFRY", rolled)
