@@ -37,14 +37,7 @@ class ReinforceStatic:
 
     @property
     def buckets(self) -> tuple[int, ...]:
-        """Padded lengths of a policy update: 16, 32, 64, ... below ``max_steps``, then
-        ``max_steps``; an episode's update runs at the first that holds it (padded steps
-        add exact zeros)."""
-        out, b = [], 16
-        while b < self.max_steps:
-            out.append(b)
-            b *= 2
-        return (*out, self.max_steps)
+        return update_buckets(self.max_steps)
 
     @property
     def policy(self):
@@ -53,6 +46,17 @@ class ReinforceStatic:
     @property
     def value(self):
         return value_network(self.hidden_dim, compute_dtype(self.precision))
+
+
+def update_buckets(max_steps: int) -> tuple[int, ...]:
+    """Padded lengths of a policy update: 16, 32, 64, ... below ``max_steps``, then
+    ``max_steps``; an episode's update runs at the first that holds it (padded steps add
+    exact zeros). The generic cycle's and the episode rounds' alike."""
+    out, b = [], 16
+    while b < max_steps:
+        out.append(b)
+        b *= 2
+    return (*out, max_steps)
 
 
 class ReinforceHyper(NamedTuple):

@@ -45,6 +45,7 @@ from rlsweep.engine.programs import (
     _log_init,
     _log_write,
     bounded_loop,
+    frozen_rollouts,
 )
 from rlsweep.envs.jax_envs import JaxEnv
 
@@ -87,21 +88,12 @@ class ReinforceProgram:
     ):
         self.env, self.static = env, static
         self.n_episodes, self.max_steps = n_episodes, max_steps
-        self.metric_names = (
-            ("losses/policy_loss",)
-            + (("losses/value_loss",) if static.baseline else ())
-            + reinforce.DIAGNOSTICS
-            + (("diagnostics/v_start",) if static.baseline else ())
-        )
+        self.metric_names = reinforce.learn_metrics(static)
         # the gradient-variance probe needs the baseline and a JAX environment
         self.grad_var_every = grad_var_every if static.baseline and env is not None else 0
         self.grad_var_episodes = grad_var_episodes
         self.sparse_metrics = GRAD_VAR_METRICS if self.grad_var_every else ()
-        buckets, b = [], 16
-        while b < max_steps:
-            buckets.append(b)
-            b *= 2
-        self.buckets = tuple(buckets) + (max_steps,)
+        self.buckets = reinforce.update_buckets(max_steps)
 
     @staticmethod
     def hyper(cfg) -> reinforce.ReinforceHyper:
@@ -310,37 +302,13 @@ class ReinforceProgram:
         keys = jax.vmap(lambda k, e: jax.random.split(jax.random.fold_in(k, 2**30 + e), K))(
             carry.reset_key, carry.episode
         )  # [M, K]
-        obs, env_state = jax.vmap(jax.vmap(env.reset))(keys)
-        traj0 = reinforce.Trajectory(
-            jnp.zeros((M, K, T, static.obs_dim), jnp.float32),
-            jnp.zeros((M, K, T), jnp.int32),
-            jnp.zeros((M, K, T), jnp.float32),
-            jnp.zeros((M, K, T), jnp.float32),
-        )
         running0 = jnp.broadcast_to(due[:, None], (M, K))
-
-        def cond(s):
-            return (s[0] < T) & jnp.any(s[1])
-
-        def body(s):
-            t, running, obs, env_state, traj = s
-            ks = jax.vmap(jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, t))))(keys)
-            action = jax.vmap(
-                lambda a, o, k: jax.vmap(lambda o1, k1: reinforce.act(static, a, o1, k1))(o, k)
-            )(carry.agent, obs, ks[:, :, 0])
-            next_obs, env_state, reward, terminated = jax.vmap(jax.vmap(env.step))(
-                ks[:, :, 1], env_state, action
-            )
-            r = running.astype(jnp.float32)
-            traj = reinforce.Trajectory(
-                traj.obs.at[:, :, t].set(obs * r[..., None]),
-                traj.action.at[:, :, t].set(action * running),
-                traj.reward.at[:, :, t].set(reward * r),
-                traj.mask.at[:, :, t].set(r),
-            )
-            return t + 1, running & ~terminated, next_obs, env_state, traj
-
-        traj = jax.lax.while_loop(cond, body, (jnp.int32(0), running0, obs, env_state, traj0))[-1]
+        act = jax.vmap(
+            lambda a, o, k: jax.vmap(lambda o1, k1: reinforce.act(static, a, o1, k1))(o, k)
+        )
+        traj = reinforce.Trajectory(
+            *frozen_rollouts(lambda o, k: act(carry.agent, o, k), env, keys, running0, T)
+        )
         with_b, without = jax.vmap(lambda a, tr, g: reinforce.gradient_variances(static, a, tr, g))(
             carry.agent, traj, hp.gamma
         )

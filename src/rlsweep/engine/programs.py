@@ -102,3 +102,36 @@ def _keys(member_key):
         jax.random.fold_in(member_key, 1),
         jax.random.fold_in(member_key, 2),
     )
+
+
+def frozen_rollouts(act, env, keys, running, t_max: int):
+    """Episodes of frozen policies for a probe, each until it terminates or reaches
+    ``t_max``: ``keys [M, K]`` (one per rollout; at step ``t`` ``split(fold_in(k, t))``
+    gives the action's and the environment's keys, so training's streams are untouched),
+    ``running [M, K]`` the rollouts to run (the others stay zero) and ``act(obs [M, K,
+    obs_dim], keys [M, K]) -> [M, K]`` the members' policies. Returns ``(obs, action,
+    reward, mask)``, each ``[M, K, t_max, ...]``, zero past each rollout's end. One loop
+    over the step index for all of them (a vmap of per-member loops would select every
+    member's whole loop state after each step)."""
+    obs, state = jax.vmap(jax.vmap(env.reset))(keys)
+    m, k = keys.shape[:2]
+    zeros = jnp.zeros((m, k, t_max), jnp.float32)
+    traj0 = (jnp.zeros((m, k, t_max, obs.shape[-1]), jnp.float32),
+             jnp.zeros((m, k, t_max), jnp.int32), zeros, zeros)  # fmt: skip
+
+    def body(s):
+        t, running, obs, state, (o_buf, a_buf, r_buf, m_buf) = s
+        ks = jax.vmap(jax.vmap(lambda x: jax.random.split(jax.random.fold_in(x, t))))(keys)
+        action = act(obs, ks[:, :, 0])
+        nxt, state, reward, terminated = jax.vmap(jax.vmap(env.step))(ks[:, :, 1], state, action)
+        r = running.astype(jnp.float32)
+        traj = (
+            o_buf.at[:, :, t].set(obs * r[..., None]),
+            a_buf.at[:, :, t].set(action * running),
+            r_buf.at[:, :, t].set(reward * r),
+            m_buf.at[:, :, t].set(r),
+        )
+        return t + 1, running & ~terminated, nxt, state, traj
+
+    init = (jnp.int32(0), running, obs, state, traj0)
+    return jax.lax.while_loop(lambda s: (s[0] < t_max) & jnp.any(s[1]), body, init)[-1]

@@ -40,6 +40,7 @@ from rlsweep.engine.programs import (
     _keys,
     _log_init,
     bounded_loop,
+    frozen_rollouts,
     step_keys,
 )
 
@@ -381,33 +382,14 @@ class StepProgram:
         return after.replace(log=after.log._replace(metrics=metrics))
 
     def _rollouts(self, agent, reset_key, episode, h) -> Rollouts:
-        """``probe_rollouts`` episodes of one member's frozen policy, each until it
-        terminates or reaches ``max_steps``, on keys of their own (``fold_in(reset_key,
-        2**30 + episode)``, split per rollout; per step ``split(fold_in(k, t))``: act,
-        environment), so training draws exactly what it would without them."""
-        k, t_max, env = self.probe_rollouts, self.max_steps, self.env
-        keys = jax.random.split(jax.random.fold_in(reset_key, 2**30 + episode), k)
-        obs, state = jax.vmap(env.reset)(keys)
-        zeros = jnp.zeros((k, t_max), jnp.float32)
-        r0 = Rollouts(jnp.zeros((k, t_max, obs.shape[-1]), jnp.float32),
-                      jnp.zeros((k, t_max), jnp.int32), zeros, zeros)  # fmt: skip
-
-        def body(s):
-            t, running, obs, state, r = s
-            ks = jax.vmap(lambda x: jax.random.split(jax.random.fold_in(x, t)))(keys)
-            action = jax.vmap(lambda o, kk: self._act(agent, o[None], kk, h)[0])(obs, ks[:, 0])
-            nxt, state, reward, terminated = jax.vmap(env.step)(ks[:, 1], state, action)
-            m = running.astype(jnp.float32)
-            r = Rollouts(
-                r.obs.at[:, t].set(obs * m[:, None]),
-                r.action.at[:, t].set(action * running),
-                r.reward.at[:, t].set(reward * m),
-                r.mask.at[:, t].set(m),
-            )
-            return t + 1, running & ~terminated, nxt, state, r
-
-        init = (jnp.int32(0), jnp.ones((k,), bool), obs, state, r0)
-        return jax.lax.while_loop(lambda s: (s[0] < t_max) & jnp.any(s[1]), body, init)[-1]
+        """``probe_rollouts`` episodes of one member's frozen policy
+        (``programs.frozen_rollouts``), on keys of their own: ``fold_in(reset_key, 2**30 +
+        episode)``, split per rollout."""
+        k = self.probe_rollouts
+        keys = jax.random.split(jax.random.fold_in(reset_key, 2**30 + episode), k)[None]
+        act = jax.vmap(jax.vmap(lambda o, kk: self._act(agent, o[None], kk, h)[0]))
+        out = frozen_rollouts(act, self.env, keys, jnp.ones((1, k), bool), self.max_steps)
+        return Rollouts(*(x[0] for x in out))
 
     def first_actions(self, c: StepCarry, agents: list, hps: list):
         """The actions of a chunk's first step, member by member (``unrolled_step``)."""
