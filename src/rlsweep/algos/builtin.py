@@ -140,8 +140,10 @@ class Reinforce(Algorithm):
     def program(self, cfg, env, obs_dim, n_actions, max_steps, members=None):
         """The generic cycle where the members are written out one by one (a CPU, up to
         ``cpu.UNROLL_MAX`` per shard): each member's update behind its own branch, bit for
-        bit what its episode rounds computed, and faster (docs/scaling.md, "REINFORCE on
-        the generic cycle"). Vmapped (a GPU), the rounds: one batched update per round of
+        bit what its episode rounds computed (tests/test_reinforce.py); faster than them in
+        total over the report's presets, slower where seeds learn in lockstep
+        (docs/scaling.md, "REINFORCE on the generic cycle"). Vmapped (a GPU), the rounds:
+        one batched update per round of
         episodes, where the cycle would run the whole population's update whenever any
         member's episode ends."""
         from rlsweep.engine.cpu import unroll_members  # as _dqn
