@@ -273,9 +273,9 @@ class StepProgram:
         due = active & jax.vmap(lambda a, h: algo.learn_due(static, a, h))(agent, hp)
         agent, values, learned, bad = learn_population(algo, static, agent, k_learn, hp, due)
         at_end = jax.vmap(lambda a, h: episode_values(algo, static, a, h))(agent, hp)
-        out = jax.vmap(self._finish)(c.replace(agent=agent), active, next_obs, env_state,
-                                     reward, done, values, learned, bad, at_end)  # fmt: skip
-        return self._probe(c, out, out.agent, hp) if self.probe_names else out
+        out = self._finish_all(c.replace(agent=agent), active, next_obs, env_state, reward,
+                               done, values, learned, bad, at_end)  # fmt: skip
+        return self._probe_if_ended(c, out, done, out.agent, hp)
 
     def unrolled_step(self, c: StepCarry, agents: list, action, hps: list, hp):
         """``population_step`` with the agents as a list, one per member (``c.agent`` is
@@ -302,7 +302,9 @@ class StepProgram:
         active = jax.vmap(self.active)(c)
         _, k_env, k_learn = jax.vmap(step_keys)(c.step_key, c.total_steps)
         next_obs, env_state, reward, done, step = self._env_step(c, action, k_env)
-        resets = jax.vmap(self._resets)(c, done)
+        resets = jax.lax.cond(  # an episode's reset only where one ends
+            jnp.any(done), lambda: jax.vmap(self._resets)(c, done), lambda: (next_obs, env_state)
+        )
         obs_after = jnp.where(done[..., None], resets[0], next_obs)
         k_next = jax.vmap(step_keys)(c.step_key, c.total_steps + self.n_lanes)[0]
 
@@ -341,11 +343,49 @@ class StepProgram:
         outs = one_by_one(member, n, agents, hps, chain=True)
         new = [o[0] for o in outs]
         values, learned, bad, at_end, nxt = (jnp.stack(x) for x in list(zip(*outs))[1:])
-        out = jax.vmap(self._finish)(c, active, next_obs, env_state, reward, done,
-                                     values, learned, bad, at_end, resets)  # fmt: skip
-        if self.probe_names:
-            out = self._probe(c, out, new, hps)
-        return out, new, nxt
+        out = self._finish_all(c, active, next_obs, env_state, reward, done, values,
+                               learned, bad, at_end, resets)  # fmt: skip
+        return self._probe_if_ended(c, out, done, new, hps), new, nxt
+
+    def _finish_all(self, c: StepCarry, active, next_obs, env_state, reward, done, values,
+                    learned, bad, at_end, resets=None) -> StepCarry:  # fmt: skip
+        """Every member's ``_finish``; in a step where no lane's episode ends and no
+        update diverged, only what such a step changes (``_advance``): the episode log,
+        the resets and the per-episode metrics are left alone behind one branch, the same
+        values with a fraction of the operations (XLA's CPU runtime pays per operation)."""
+
+        def full(c):
+            return jax.vmap(self._finish)(c, active, next_obs, env_state, reward, done,
+                                          values, learned, bad, at_end, resets)  # fmt: skip
+
+        def fast(c):
+            return jax.vmap(self._advance)(c, active, next_obs, env_state, reward, values,
+                                           learned)  # fmt: skip
+
+        return jax.lax.cond(jnp.any(done) | jnp.any(bad), full, fast, c)
+
+    def _advance(self, c: StepCarry, active, next_obs, env_state, reward, values,
+                 learned) -> StepCarry:  # fmt: skip
+        """``_finish`` of a member none of whose lanes ends its episode here."""
+        new = c.replace(
+            env_state=env_state,
+            obs=next_obs,
+            ep_return=c.ep_return + reward,
+            ep_length=c.ep_length + 1,
+            metric_sum=c.metric_sum + jnp.where(learned, values, 0.0),
+            metric_count=c.metric_count + learned.astype(jnp.int32),
+            total_steps=c.total_steps + self.n_lanes,
+        )
+        return tree_select(active, new, c).replace(log=c.log)
+
+    def _probe_if_ended(self, before: StepCarry, after: StepCarry, done, agents, hp):
+        """``_probe``, behind a branch taken only where an episode ended (the probe falls
+        due at an episode's end)."""
+        if not self.probe_names:
+            return after
+        return jax.lax.cond(
+            jnp.any(done), lambda a: self._probe(before, a, agents, hp), lambda a: a, after
+        )
 
     def _probe(self, before: StepCarry, after: StepCarry, agents, hp) -> StepCarry:
         """The probe (``Algorithm.probe_plan``) of the members whose episode count has
