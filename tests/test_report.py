@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from rlsweep.analysis.report import report_experiments, run_report
+from rlsweep.report import report_experiments, run_report
 from rlsweep.cli import main
 
 PNG = b"\x89PNG\r\n\x1a\n"

@@ -18,7 +18,8 @@ from optuna.trial import TrialState
 
 from rlsweep import study
 from rlsweep.analysis import compare
-from rlsweep.analysis.report import Experiment, report_experiments
+from rlsweep.analysis.report import Experiment
+from rlsweep.report import report_experiments
 from rlsweep.cli import main
 from rlsweep.experiment import load_run
 

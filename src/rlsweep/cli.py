@@ -379,7 +379,7 @@ def _quick_note(quick: dict) -> str:
 def cmd_report(args: argparse.Namespace) -> int:
     stop = _StopFlag()  # first: a signal during the imports below stops at chunk one
     stop.install()
-    from rlsweep.analysis.report import (  # loads JAX/SciPy/Optuna: not at --help
+    from rlsweep.report import (  # loads JAX/SciPy/Optuna: not at --help
         QUICK,
         report_experiments,
         run_report,
@@ -426,7 +426,7 @@ def cmd_study(args: argparse.Namespace) -> int:
     stop = _StopFlag()  # first: a signal during the imports below stops at chunk one
     stop.install()
     from rlsweep import study, tune  # loads JAX/SciPy/Optuna: not at --help
-    from rlsweep.analysis.report import (  # loads JAX/SciPy/Optuna: not at --help
+    from rlsweep.report import (  # loads JAX/SciPy/Optuna: not at --help
         QUICK,
         report_experiments,
     )

@@ -1,34 +1,19 @@
-"""Runs: train a configuration on N seeds, evaluate it in Gymnasium, write/read a run folder.
-
-A run folder holds::
-
-    config.toml         the resolved configuration (``rlsweep train --config`` reruns it)
-    episodes.csv        seed, episode, return, length, env_step (+ per-episode metrics)
-    summary.json        per-seed and across-seed statistics, evaluation, timings, versions
-    params/seed_S.npz   final policy parameters of seed S (flattened Flax param tree)
-    curve.png           return against episode, mean +/- std across seeds
-
-Every file is written atomically (temporary file in the same folder, then rename);
-``summary.json`` is written last, so its presence marks a finished run.
+"""Runs: train a configuration on N seeds, evaluate it in Gymnasium, save the run folder
+(its format: ``rlsweep.run_folder``, whose names are importable from here as before).
 """
 
 from __future__ import annotations
 
-import csv
 import datetime
-import io
-import json
-import os
-import platform
 import sys
 import time
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from rlsweep import run_folder
 from rlsweep.analysis import stats
 from rlsweep.analysis.plots import plot_runs
 from rlsweep.config import BaseConfig, ConfigError, from_dict, load_toml
@@ -36,62 +21,19 @@ from rlsweep.envs import check_env, has_jax_env, task_info
 from rlsweep.envs.gym_eval import evaluate_gymnasium
 from rlsweep.envs.gym_host import check_gym_env
 from rlsweep.monitor import Background, ProgressBar, TensorBoardLogger
-from rlsweep.policy import greedy_policy
 from rlsweep.progress import ChunkInfo
+from rlsweep.run_folder import (  # noqa: F401  (re-exported: rlsweep.experiment's API as before)
+    RunResult,
+    default_run_name,
+    episodes_csv,
+    is_finished_run,
+    load_run,
+    machine_info,
+    package_versions,
+    read_summary,
+)
 from rlsweep.storage import atomic_write  # noqa: F401  (re-exported)
 from rlsweep.tracking import WandbLogger, WandbSettings
-
-
-@dataclass
-class RunResult:
-    """A finished (or stopped) run, in memory. Arrays are [seeds, episodes]."""
-
-    config: BaseConfig
-    seeds: list[int]
-    returns: np.ndarray
-    lengths: np.ndarray
-    end_steps: np.ndarray
-    metrics: dict[str, np.ndarray]
-    params: list[Any]  # one Flax param tree (NumPy leaves) per seed
-    eval_returns: np.ndarray | None  # [seeds, eval_episodes] from gymnasium.make
-    summary: dict[str, Any]
-    path: Path | None = None
-    diverged: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
-
-    @property
-    def complete(self) -> bool:
-        return bool(self.summary.get("complete", False))
-
-    def policy(self, seed: int | None = None) -> Callable[[np.ndarray], int]:
-        """Greedy policy of one seed as a plain callable: observation -> action."""
-        i = 0 if seed is None else self.seeds.index(seed)
-        return greedy_policy(self.config, self.params[i])
-
-
-def package_versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {"python": platform.python_version()}
-    for name in ("rlsweep", "jax", "jaxlib", "flax", "optax", "gymnax", "gymnasium", "numpy"):
-        try:
-            out[name] = version(name)
-        except PackageNotFoundError:
-            out[name] = "not installed"
-    return out
-
-
-def machine_info() -> dict[str, Any]:
-    import jax
-
-    dev = jax.devices()[0]
-    return {
-        "backend": jax.default_backend(),
-        "device": dev.device_kind,
-        "device_count": jax.device_count(),
-        "cpu_count": os.cpu_count(),
-        "platform": platform.platform(),
-        "processor": platform.processor(),
-    }
 
 
 def train(
@@ -487,156 +429,18 @@ def _std(x: np.ndarray) -> float | None:
 
 
 # ------------------------------------------------------------------------------------------
-# Files (written through rlsweep.storage)
+# Files (the run folder's format is rlsweep.run_folder's)
 # ------------------------------------------------------------------------------------------
 
 
-def default_run_name(config: BaseConfig) -> str:
-    variant = config.algorithm.run_name(config)
-    env = config.env.replace("/", "_")
-    return f"{env}_{variant}_{config.config_hash()}"
-
-
-def episodes_csv(r: RunResult) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    names = sorted(r.metrics)
-    w.writerow(["seed", "episode", "return", "length", "env_step", *names])
-    for i, s in enumerate(r.seeds):
-        n = int(r.summary["per_seed"][i]["episodes_done"])
-        for e in range(n):
-            w.writerow(
-                [
-                    s,
-                    e + 1,
-                    repr(float(r.returns[i, e])),
-                    int(r.lengths[i, e]),
-                    int(r.end_steps[i, e]),
-                    *[repr(float(r.metrics[k][i, e])) for k in names],
-                ]
-            )
-    return buf.getvalue()
-
-
-ARRAY_KEY = "__array__"  # params.npz of an algorithm whose policy parameters are one array
-
-
-def _flatten(params) -> dict[str, np.ndarray]:
-    """One seed's policy parameters as ``params.npz`` entries: a nested dict's paths
-    joined by ``/`` (Flax's parameters), or one array."""
-    from flax.traverse_util import flatten_dict
-
-    if not isinstance(params, Mapping):
-        if not hasattr(params, "shape"):
-            raise TypeError(
-                f"policy parameters must be an array or a nested dict of arrays, not "
-                f"{type(params).__name__} (Algorithm.policy_params)"
-            )
-        return {ARRAY_KEY: np.asarray(params)}
-    return {"/".join(k): np.asarray(v) for k, v in flatten_dict(params).items()}
-
-
-def _unflatten(arrays: dict[str, np.ndarray]):
-    from flax.traverse_util import unflatten_dict
-
-    if set(arrays) == {ARRAY_KEY}:
-        return arrays[ARRAY_KEY]
-    return unflatten_dict({tuple(k.split("/")): v for k, v in arrays.items()})
-
-
 def save_run(r: RunResult, out: str | Path, *, plot: bool = True) -> Path:
-    """Write the run folder (atomically, summary last). Returns its path."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    for stale in out.rglob(".*.tmp*"):  # temporaries of a process killed mid-write
-        stale.unlink(missing_ok=True)
-    atomic_write(out / "config.toml", r.config.to_toml())
-    atomic_write(out / "episodes.csv", episodes_csv(r))
-    for s, p in zip(r.seeds, r.params):
-        buf = io.BytesIO()
-        np.savez(buf, **_flatten(p))
-        atomic_write(out / "params" / f"seed_{s}.npz", buf.getvalue())
-    if r.eval_returns is not None:
-        buf = io.StringIO()
-        w = csv.writer(buf, lineterminator="\n")
-        w.writerow(["seed", "episode", "return"])
-        for i, s in enumerate(r.seeds):
-            for j, g in enumerate(r.eval_returns[i]):
-                w.writerow([s, j + 1, repr(float(g))])
-        atomic_write(out / "eval.csv", buf.getvalue())
-    if plot:
-        plot_runs([r], out / "curve.png", title=r.config.label)
-    atomic_write(out / "summary.json", json.dumps(r.summary, indent=2) + "\n")
-    r.path = out
-    return out
+    """``run_folder.save_run`` with the run's learning curve as its ``curve.png``
+    (``plot``). Returns the folder's path."""
+    return run_folder.save_run(r, out, figure=_curve if plot else None)
 
 
-def load_run(path: str | Path, *, params: bool = True) -> RunResult:
-    """Read a run folder written by ``save_run`` back into a ``RunResult``
-    (``params=False``: without the policy parameters, ``RunResult.params`` empty)."""
-    path = Path(path)
-    if not (path / "config.toml").is_file():
-        raise ConfigError(f"{str(path)!r} is not a run folder (no config.toml)")
-    config = from_dict(load_toml(path / "config.toml"), source=str(path / "config.toml"))
-    summary = (
-        json.loads((path / "summary.json").read_text())
-        if (path / "summary.json").is_file()
-        else {"complete": False}
-    )
-    seeds = list(range(config.seed, config.seed + config.seeds))
-    n_s, n_e = len(seeds), config.episodes
-    returns = np.full((n_s, n_e), np.nan, np.float32)
-    lengths = np.zeros((n_s, n_e), np.int32)
-    end_steps = np.zeros((n_s, n_e), np.int32)
-    metrics: dict[str, np.ndarray] = {}
-    with open(path / "episodes.csv", newline="") as f:
-        reader = csv.DictReader(f)
-        names = [
-            k
-            for k in reader.fieldnames or []
-            if k not in ("seed", "episode", "return", "length", "env_step")
-        ]
-        metrics = {k: np.full((n_s, n_e), np.nan, np.float32) for k in names}
-        for row in reader:
-            i, e = seeds.index(int(row["seed"])), int(row["episode"]) - 1
-            returns[i, e] = float(row["return"])
-            lengths[i, e] = int(row["length"])
-            end_steps[i, e] = int(row["env_step"])
-            for k in names:
-                metrics[k][i, e] = float(row[k])
-    policy_params = []
-    for s in seeds if params else []:
-        with np.load(path / "params" / f"seed_{s}.npz") as z:
-            policy_params.append(_unflatten({k: z[k] for k in z.files}))
-    eval_returns = None
-    if (path / "eval.csv").is_file():
-        eval_returns = np.zeros((n_s, config.eval_episodes))
-        with open(path / "eval.csv", newline="") as f:
-            for row in csv.DictReader(f):
-                eval_returns[seeds.index(int(row["seed"])), int(row["episode"]) - 1] = float(
-                    row["return"]
-                )
-    diverged = np.array(
-        [bool(p.get("diverged", False)) for p in summary.get("per_seed", [])] or [False] * n_s
-    )
-    return RunResult(
-        config=config,
-        seeds=seeds,
-        returns=returns,
-        lengths=lengths,
-        end_steps=end_steps,
-        metrics=metrics,
-        params=policy_params,
-        eval_returns=eval_returns,
-        summary=summary,
-        path=path,
-        diverged=diverged,
-    )
-
-
-def is_finished_run(path: str | Path) -> bool:
-    summary = read_summary(Path(path))
-    return bool(summary and summary.get("complete"))
+def _curve(r: RunResult, path: Path) -> None:
+    plot_runs([r], path, title=r.config.label)
 
 
 def run_experiment(
@@ -691,11 +495,3 @@ def _same_config_file(path: Path, config: BaseConfig) -> bool:
         return from_dict(load_toml(path / "config.toml")).config_hash() == config.config_hash()
     except (ConfigError, OSError):
         return False
-
-
-def read_summary(path: Path) -> dict | None:
-    """A run folder's ``summary.json``, or None if it is missing or damaged."""
-    try:
-        return json.loads((path / "summary.json").read_text())
-    except (OSError, json.JSONDecodeError):
-        return None

@@ -34,7 +34,7 @@ from rlsweep import tune
 from rlsweep.algos.base import Param
 from rlsweep.analysis import compare
 from rlsweep.analysis.plots import parallel_coordinates_figure, plot_parallel_coordinates
-from rlsweep.analysis.report import Experiment, train_experiments, write_report
+from rlsweep.analysis.report import Experiment, write_report
 from rlsweep.config import BaseConfig, ConfigError
 from rlsweep.credentials import mask
 from rlsweep.experiment import (
@@ -44,6 +44,7 @@ from rlsweep.experiment import (
     read_summary,
     train_together,
 )
+from rlsweep.report import train_experiments
 from rlsweep.storage import atomic_write
 from rlsweep.tune import padded_members
 

@@ -1,18 +1,14 @@
-"""``rlsweep report``: rerun the seed report's grid and write a self-contained HTML report.
+"""The seed report's analysis: the results table, the verdicts on the seed's conclusions,
+the figures and the HTML page (``templates/report.html.j2``), from finished runs.
 
-The grid is the eight presets of SPEC section 5 (DQN mean / max, REINFORCE with and without
-the TD(0) baseline, on CartPole-v1 and Acrobot-v1). Runs live in ``OUT/runs/`` keyed by
-their configuration hash: a finished run is reused, so an interrupted report resumes and a
-rerun trains only what is missing. Configurations that share their static fields train
-together in one compiled program.
+It reads runs and never trains: ``rlsweep.report`` (``rlsweep report``) and
+``rlsweep.study`` (``rlsweep study``) train what is missing and call ``write_report``.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -20,27 +16,14 @@ from typing import Any
 
 import numpy as np
 
-from rlsweep import tune
 from rlsweep.analysis import compare, stats
-from rlsweep.analysis.plots import colour_for, plot_parallel_coordinates, plot_runs
-from rlsweep.config import BaseConfig, ConfigError, from_dict
+from rlsweep.analysis.plots import colour_for, plot_runs
+from rlsweep.config import BaseConfig
 from rlsweep.envs import task_info
-from rlsweep.experiment import (
-    default_run_name,
-    efficiency_line,
-    group_by_program,
-    is_finished_run,
-    load_run,
-    machine_info,
-    package_versions,
-    save_run,
-    train_together,
-)
-from rlsweep.presets import REPORT_GRID, load_preset
+from rlsweep.run_folder import machine_info, package_versions
 from rlsweep.storage import atomic_write
 
 ENV_PREFIX = {"CartPole-v1": "cartpole", "Acrobot-v1": "acrobot"}
-QUICK = dict(episodes=100, seeds=3, hidden_cap=64, eval_episodes=5)
 
 
 @dataclass
@@ -57,152 +40,6 @@ PRECISION_TEXT = {
     "fp32": "float32 matrix products",
     "bf16": "bfloat16 matrix products (float32 accumulation)",
 }
-
-
-def report_experiments(
-    envs: list[str] | None = None,
-    episodes: int | None = None,
-    seeds: int | None = None,
-    quick: bool = False,
-    eval_episodes: int | None = None,
-    precision: str = "fp32",
-) -> list[Experiment]:
-    """The grid's configurations: presets, with the budget overrides (and the matrix
-    products' precision) applied."""
-    envs = envs or list(ENV_PREFIX)
-    for e in envs:
-        if e not in ENV_PREFIX:
-            raise ConfigError(
-                f"--envs: {e!r} is not in the report's grid; choose from: {', '.join(ENV_PREFIX)}"
-            )
-    out = []
-    for name in REPORT_GRID:
-        fields = load_preset(name)
-        if fields["env"] not in envs:
-            continue
-        if quick:
-            fields.update(
-                episodes=QUICK["episodes"],
-                seeds=QUICK["seeds"],
-                eval_episodes=QUICK["eval_episodes"],
-                hidden_dim=min(fields.get("hidden_dim", 128), QUICK["hidden_cap"]),
-            )
-        if episodes is not None:
-            fields["episodes"] = episodes
-        if seeds is not None:
-            fields["seeds"] = seeds
-        if eval_episodes is not None:
-            fields["eval_episodes"] = eval_episodes
-        if precision != "fp32":
-            fields["precision"] = precision
-        out.append(Experiment(name, from_dict(fields, source=f"preset {name!r}")))
-    return out
-
-
-def run_report(
-    out: str | Path,
-    experiments: list[Experiment],
-    *,
-    band: str = "std",
-    progress: bool = True,
-    should_stop: Callable[[], bool] | None = None,
-    title_note: str = "",
-    log: Callable[[str], None] = print,
-    sweeps: list[str | Path] | None = None,
-    checkpoint_every: float = 60.0,
-    fresh: bool = False,
-    wandb=None,
-) -> Path | None:
-    """Train what is missing, then write ``OUT/index.html``. Returns its path, or None if
-    stopped before every run finished (finished runs are kept; rerun to resume).
-    ``wandb``: a ``tracking.WandbSettings`` for the runs trained (reused runs are not
-    logged again)."""
-    trained = train_experiments(
-        out,
-        experiments,
-        progress=progress,
-        should_stop=should_stop,
-        log=log,
-        checkpoint_every=checkpoint_every,
-        fresh=fresh,
-        wandb=wandb,
-    )
-    if trained is None:
-        return None
-    runs, meta = trained
-    meta["note"] = title_note
-    return write_report(Path(out), experiments, runs, band=band, meta=meta, sweeps=sweeps)
-
-
-def train_experiments(
-    out: str | Path,
-    experiments: list[Experiment],
-    *,
-    progress: bool = True,
-    should_stop: Callable[[], bool] | None = None,
-    log: Callable[[str], None] = print,
-    checkpoint_every: float = 60.0,
-    fresh: bool = False,
-    wandb=None,
-    on_program: Callable[[], Callable] | None = None,
-) -> tuple[dict[str, Any], dict[str, Any]] | None:
-    """The finished run of every experiment, by name, and the training's figures: runs
-    found in ``OUT/runs/`` are reused, the others trained, one program per shape. None if
-    stopped first. ``on_program()``: a fresh chunk callback for each program trained
-    (``rlsweep study``'s whole-study progress bar)."""
-    out = Path(out)
-    runs_dir = out / "runs"
-    runs: dict[str, Any] = {}
-    todo: list[Experiment] = []
-    for ex in experiments:
-        path = runs_dir / default_run_name(ex.config)
-        if is_finished_run(path):
-            runs[ex.name] = load_run(path)
-        else:
-            todo.append(ex)
-    if runs:
-        log(f"reusing {len(runs)} finished run(s) from {runs_dir}")
-    # two experiments of one configuration (a tuned pick equal to the preset) share a run
-    unique: dict[str, list[Experiment]] = {}
-    for ex in todo:
-        unique.setdefault(default_run_name(ex.config), []).append(ex)
-    firsts = [exs[0] for exs in unique.values()]
-    groups = group_by_program([ex.config for ex in firsts])
-    if todo:
-        log(f"training {len(firsts)} run(s) in {len(groups)} compiled program(s)")
-    t0 = time.perf_counter()
-    for g in groups:
-        exs = [firsts[i] for i in g]
-        first = default_run_name(exs[0].config)
-        results = train_together(
-            [ex.config for ex in exs],
-            progress=progress,
-            should_stop=should_stop,
-            # one checkpoint per program, beside its runs' folders
-            checkpoint=runs_dir / f"{first}.checkpoint" if checkpoint_every > 0 else None,
-            checkpoint_every=checkpoint_every,
-            fresh=fresh,
-            log=log,
-            wandb=wandb,
-            on_chunk=on_program() if on_program is not None else None,
-        )
-        for ex, r in zip(exs, results):
-            save_run(r, runs_dir / default_run_name(ex.config), plot=r.complete)
-            if r.complete:
-                for same in unique[default_run_name(ex.config)]:
-                    runs[same.name] = r
-        prog = results[0].summary.get("program", {})
-        line = efficiency_line(results[0].summary)
-        log(
-            f"  {' + '.join(prog.get('runs', []))}: {prog.get('env_steps', 0):,} env steps "
-            f"in {results[0].summary.get('train_time_s', 0):.0f} s" + (f"; {line}" if line else "")
-        )
-        if not all(r.complete for r in results):
-            return None
-        if should_stop is not None and should_stop():
-            return None
-    meta = {"training_time_s": time.perf_counter() - t0, "reused": len(experiments) - len(todo)}
-    return runs, meta
 
 
 # ------------------------------------------------------------------------------------------
@@ -436,10 +273,11 @@ def write_report(
     *,
     band: str = "std",
     meta: dict | None = None,
-    sweeps: list[str | Path] | None = None,
+    sweeps: list[dict[str, Any]] | None = None,
     study: dict[str, Any] | None = None,
 ) -> Path:
-    """Figures (PNG) and ``index.html`` from finished runs (and tune folders, if given).
+    """Figures (PNG) and ``index.html`` from finished runs (and the sweeps' sections,
+    ``rlsweep.report.sweep_section`` of each tune folder, if given).
 
     ``study`` (``rlsweep study``): ``{"sweeps": ..., "picks": ...}`` from
     ``rlsweep.study``; the runs then also hold each preset's pick as ``<name>-tuned``,
@@ -471,7 +309,7 @@ def write_report(
             )
     rows = [experiment_row(ex.name, runs[ex.name]) for ex in experiments if ex.name in runs]
     claims = check_claims(runs)
-    sweep_info = [sweep_section(Path(d), fig_dir) for d in sweeps or []]
+    sweep_info = list(sweeps or [])
     if study is not None:
         tuned = {n[: -len("-tuned")]: r for n, r in runs.items() if n.endswith("-tuned")}
         study = {**study, "claims": check_claims(tuned)}
@@ -523,35 +361,6 @@ def _num(x, fmt="{:.1f}") -> str:
     if isinstance(x, float) and math.isinf(x):
         return "∞" if x > 0 else "−∞"
     return fmt.format(x)
-
-
-def sweep_section(folder: Path, fig_dir: Path) -> dict[str, Any]:
-    """Parallel-coordinates plot and best configuration of one tune folder (``study.db``)."""
-    import optuna
-    from optuna.trial import TrialState
-
-    if not (folder / "study.db").is_file():
-        raise ConfigError(f"--with-sweeps: {str(folder)!r} is not a tune folder (no study.db)")
-    storage = f"sqlite:///{(folder / 'study.db').resolve()}"
-    out = []
-    for name in optuna.get_all_study_names(storage):
-        study = optuna.load_study(study_name=name, storage=storage)
-        complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
-        if not complete:
-            continue
-        space = tune.study_space(study)
-        slug = "sweep-" + "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
-        plot_parallel_coordinates(study, fig_dir / f"{slug}.png", space)
-        out.append(
-            {
-                "study": name,
-                "file": f"figures/{slug}.png",
-                "trials": len(complete),
-                "best_value": study.best_value,
-                "best_params": study.best_trial.params,
-            }
-        )
-    return {"folder": str(folder), "studies": out}
 
 
 TEMPLATES = Path(__file__).parent / "templates"

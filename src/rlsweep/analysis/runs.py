@@ -20,7 +20,7 @@ import numpy as np
 
 from rlsweep.analysis.compare import run_metrics
 from rlsweep.config import ConfigError, load_toml
-from rlsweep.experiment import load_run
+from rlsweep.run_folder import load_run
 
 COLUMNS = (
     "id",
