@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from rlsweep.report import report_experiments, run_report
 from rlsweep.cli import main
+from rlsweep.report import report_experiments, run_report
 
 PNG = b"\x89PNG\r\n\x1a\n"
 ARGS = ["--quick", "--episodes", "4", "--seeds", "2", "--eval-episodes", "2", "--quiet"]

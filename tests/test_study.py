@@ -19,9 +19,9 @@ from optuna.trial import TrialState
 from rlsweep import study
 from rlsweep.analysis import compare
 from rlsweep.analysis.report import Experiment
-from rlsweep.report import report_experiments
 from rlsweep.cli import main
 from rlsweep.experiment import load_run
+from rlsweep.report import report_experiments
 
 ONLY = ["cartpole-reinforce", "cartpole-reinforce-td0"]
 ARGS = [
