@@ -171,9 +171,11 @@ def test_checkpoints_of_a_users_algorithm_resume_exactly(hill, backend, tmp_path
     cfg = small(backend=backend, episodes=30)
     (whole,) = train_together([cfg], evaluate=False, chunk_seconds=0.02)
     # the host engine checkpoints where its members stand (no drain to an episode's end),
-    # so a piece advances by its two chunks only: longer chunks keep the pieces few
-    seconds = 0.02 if backend == "fused" else 0.2
-    run, pieces = train_in_pieces(cfg, tmp_path / "ckpt", chunk_seconds=seconds)
+    # so a piece advances by its two chunks only: longer chunks keep the pieces few. The
+    # fused pieces are one chunk each: with two, a faster engine finished the run in two
+    # pieces (5 or 6 with one, here)
+    seconds, chunks = (0.02, 1) if backend == "fused" else (0.2, 2)
+    run, pieces = train_in_pieces(cfg, tmp_path / "ckpt", chunk_seconds=seconds, chunks=chunks)
     assert pieces >= 3
     np.testing.assert_array_equal(run.returns, whole.returns)
     np.testing.assert_array_equal(run.metrics["charts/best_return"],
