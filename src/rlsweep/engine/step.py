@@ -350,7 +350,7 @@ class StepProgram:
     def _finish_all(self, c: StepCarry, active, next_obs, env_state, reward, done, values,
                     learned, bad, at_end, resets=None) -> StepCarry:  # fmt: skip
         """Every member's ``_finish``; in a step where no lane's episode ends and no
-        update diverged, only what such a step changes (``_advance``): the episode log,
+        update diverged, only what such a step changes (``_stepped``): the episode log,
         the resets and the per-episode metrics are left alone behind one branch, the same
         values with a fraction of the operations (XLA's CPU runtime pays per operation)."""
 
@@ -358,16 +358,19 @@ class StepProgram:
             return jax.vmap(self._finish)(c, active, next_obs, env_state, reward, done,
                                           values, learned, bad, at_end, resets)  # fmt: skip
 
-        def fast(c):
-            return jax.vmap(self._advance)(c, active, next_obs, env_state, reward, values,
-                                           learned)  # fmt: skip
+        def fast(c):  # ``_finish`` of members none of whose lanes ends its episode here
+            def one(c, active, next_obs, env_state, reward, values, learned):
+                stepped = self._stepped(c, next_obs, env_state, reward, values, learned)
+                return tree_select(active, stepped, c).replace(log=c.log)
+
+            return jax.vmap(one)(c, active, next_obs, env_state, reward, values, learned)
 
         return jax.lax.cond(jnp.any(done) | jnp.any(bad), full, fast, c)
 
-    def _advance(self, c: StepCarry, active, next_obs, env_state, reward, values,
-                 learned) -> StepCarry:  # fmt: skip
-        """``_finish`` of a member none of whose lanes ends its episode here."""
-        new = c.replace(
+    def _stepped(self, c: StepCarry, next_obs, env_state, reward, values, learned):
+        """One member's carry one step on, before any episode's end: the new observations
+        and states, returns, lengths, step count and learn-metric sums."""
+        return c.replace(
             env_state=env_state,
             obs=next_obs,
             ep_return=c.ep_return + reward,
@@ -376,7 +379,6 @@ class StepProgram:
             metric_count=c.metric_count + learned.astype(jnp.int32),
             total_steps=c.total_steps + self.n_lanes,
         )
-        return tree_select(active, new, c).replace(log=c.log)
 
     def _probe_if_ended(self, before: StepCarry, after: StepCarry, done, agents, hp):
         """``_probe``, behind a branch taken only where an episode ended (the probe falls
@@ -446,29 +448,26 @@ class StepProgram:
                 learned, bad, at_end, resets=None) -> StepCarry:  # fmt: skip
         """One member's bookkeeping after its step: records, auto-reset (``resets``:
         ``_resets``' result, where the caller has it), freezing."""
-        ep_length, ep_return = c.ep_length + 1, c.ep_return + reward
-        metric_sum = c.metric_sum + jnp.where(learned, values, 0.0)
-        metric_count = c.metric_count + learned.astype(jnp.int32)
-        total_steps = c.total_steps + self.n_lanes
+        s = self._stepped(c, next_obs, env_state, reward, values, learned)
         rank = jnp.cumsum(done.astype(jnp.int32)) - 1  # of each ending lane, this step
         index = c.episode + rank
         record = done & active & ~bad & (index < self.n_episodes)
-        mean = jnp.where(metric_count > 0, metric_sum / jnp.maximum(metric_count, 1), jnp.nan)
+        count = s.metric_count
+        mean = jnp.where(count > 0, s.metric_sum / jnp.maximum(count, 1), jnp.nan)
         mean = jnp.concatenate([mean, at_end])
-        log = _log_write_lanes(c.log, jnp.where(record, index, self.n_episodes), ep_return,
-                               ep_length, total_steps, dict(zip(self.metric_names, mean)))  # fmt: skip
+        log = _log_write_lanes(c.log, jnp.where(record, index, self.n_episodes), s.ep_return,
+                               s.ep_length, s.total_steps, dict(zip(self.metric_names, mean)))  # fmt: skip
         reset_obs, reset_state = self._resets(c, done) if resets is None else resets
         ended = jnp.any(record)
-        new = c.replace(
+        new = s.replace(
             env_state=jax.vmap(tree_select)(done, reset_state, env_state),
             obs=jnp.where(done[:, None], reset_obs, next_obs),
-            ep_return=jnp.where(done, 0.0, ep_return),
-            ep_length=jnp.where(done, 0, ep_length),
-            metric_sum=jnp.where(ended, 0.0, metric_sum),
-            metric_count=jnp.where(ended, 0, metric_count),
+            ep_return=jnp.where(done, 0.0, s.ep_return),
+            ep_length=jnp.where(done, 0, s.ep_length),
+            metric_sum=jnp.where(ended, 0.0, s.metric_sum),
+            metric_count=jnp.where(ended, 0, count),
             started=c.started + jnp.sum(done.astype(jnp.int32)),
             episode=c.episode + jnp.sum(record.astype(jnp.int32)),
-            total_steps=total_steps,
         )
         # the log is written where ``record`` holds (active and not diverged) and left out
         # of the select: selecting it whole would copy every member's log every step
