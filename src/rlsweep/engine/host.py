@@ -59,6 +59,7 @@ import numpy as np
 
 from rlsweep.config import BaseConfig
 from rlsweep.engine.checkpoint import CheckpointError, leaves_dict, tree_from
+from rlsweep.engine.cpu.threefry import unrolled_threefry
 from rlsweep.engine.population import (
     ChunkInfo,
     PopulationResult,
@@ -128,6 +129,9 @@ class HostState:
     held: np.ndarray | None = None  # [M] bool
     # ``LaneHostPopulation``: per environment, how its episode began and the actions since
     replay: list | None = None
+    # ``LaneHostPopulation``: the actions its last call chose for the next step, and their
+    # learn keys (None: act first, as at the start and after a resume)
+    pending: Any = None
     draining: bool = False
     closed: bool = False
     steps: int = 0  # population steps taken (calls of the act function)
@@ -180,7 +184,8 @@ class HostPopulation:
         every population of the same shapes, so a second one finds them compiled.)"""
         if name not in self._compiled:
             t0 = time.perf_counter()
-            fn.lower(*args).compile()
+            with unrolled_threefry():  # as the fused programs (engine.cpu.threefry)
+                fn.lower(*args).compile()
             self.compile_time_s += time.perf_counter() - t0
             self._compiled[name] = fn
 
@@ -537,58 +542,93 @@ class LaneHostPopulation(HostPopulation):
 
     def compile(self, state: HostState) -> float:
         m, e = self.padded_size, self.n_lanes
-        act, learn = self._functions()
+        act, observe_act, learn_act = self._functions()
         act_args = (state.agents, state.obs, state.step_keys, state.total_steps, self.hp)
         self._aot("act", act, act_args)
-        _, k_learn = jax.eval_shape(act, *act_args)
+        actions, k_learn = jax.eval_shape(act, *act_args)
         zeros = np.zeros((m, e), np.float32)
-        learn_args = (state.agents, state.obs, np.zeros((m, e), np.int32), zeros, state.obs,
-                      zeros, zeros, np.zeros(m, bool), k_learn, self.hp)  # fmt: skip
-        self._aot("learn", learn, learn_args)
+        packed = self._packed(state, state.obs, zeros, zeros, zeros, np.zeros(m, bool))
+        rest = (state.total_steps, state.step_keys, self.hp)
+        self._aot("observe_act", observe_act, (state.agents, packed, actions, *rest))
+        learn_args = (state.agents, np.zeros(m, bool), k_learn, packed, *rest)
+        self._aot("learn_act", learn_act, learn_args)
         return self.compile_time_s
 
-    def _reset_lane(self, state: HostState, i: int, lane: int) -> None:
+    @staticmethod
+    def _packed(state, next_obs, reward, terminated, done, valid, act_obs=None):
+        """A step as ``engine.step.host_functions`` takes it: one float32 array ``[M, E,
+        3D + 4]`` (observation, next observation, the one to act on, reward, terminated,
+        done, valid)."""
+        act_obs = next_obs if act_obs is None else act_obs
+        flags = np.stack(np.broadcast_arrays(reward, terminated, done, valid[:, None]), -1)
+        return np.concatenate([state.obs, next_obs, act_obs, flags], -1, dtype=np.float32)
+
+    def _reset_lane(self, state: HostState, i: int, lane: int, obs: np.ndarray) -> None:
         k = i * self.n_lanes + lane
         env = state.envs[k]
         state.replay[k] = {"rng": _rng_state(env), "actions": []}
         o, _ = env.reset()
-        state.obs[i, lane] = _flat(o)
+        obs[i, lane] = _flat(o)
 
     def _step(self, state: HostState) -> None:
-        """One step of every active member: act, step its lanes, observe, learn where due,
-        then ``StepProgram._finish``'s bookkeeping."""
-        act, learn = self._functions()
+        """One step of every active member: step its lanes with the actions chosen last and
+        reset the lanes whose episode ended; observe and act on the next observations, and
+        where a member is due, learn and act again (``engine.step.host_functions``); then
+        ``StepProgram._finish``'s bookkeeping."""
+        act, observe_act, learn_act = self._functions()
         active = self._active(state)
-        e = self.n_lanes
-        actions_dev, k_learn = act(
-            state.agents, state.obs, state.step_keys, state.total_steps, self.hp
-        )
-        actions = np.asarray(actions_dev)
+        e, n, k = self.n_lanes, self.n_episodes, len(self.program.learn_names)
+        if state.pending is None:
+            acts, k_learn = act(
+                state.agents, state.obs, state.step_keys, state.total_steps, self.hp
+            )
+            state.pending = acts, np.asarray(acts), k_learn
+        actions_dev, actions, k_learn = state.pending
         next_obs, reward, terminated, done = self._step_envs(state, actions, active)
-        state.agents, values, learned, bad, at_end = learn(
-            state.agents, state.obs, actions_dev, reward, next_obs, terminated,
-            done.astype(np.float32), active, k_learn, self.hp,
-        )  # fmt: skip
-        out = jax.device_get((values, learned, bad, at_end))
-        values, learned, bad, at_end = (np.asarray(x) for x in out)
+        # a member resets the lanes that ended while its episode budget lasts (one whose
+        # update diverges on this step is frozen, so what its lanes hold no longer matters)
+        act_obs, ending = next_obs, active & done.any(axis=1)
+        if ending.any():
+            act_obs = next_obs.copy()
+            for i in np.flatnonzero(ending):
+                if state.episode[i] + done[i].sum() < n:
+                    for lane in np.flatnonzero(done[i]):
+                        self._reset_lane(state, i, lane, act_obs)
+        packed = self._packed(state, next_obs, reward, terminated, done, active, act_obs)
+        rest = (state.total_steps, state.step_keys, self.hp)
+        state.agents, info, actions_dev, k_next = observe_act(
+            state.agents, packed, actions_dev, *rest
+        )
+        info = np.asarray(info)
+        due, at_end = info[:, -1] > 0, info[:, :-1]
+        values, learned, bad = np.zeros((len(due), k), np.float32), due & False, due & False
+        if due.any():
+            state.agents, info, actions_dev, k_next = learn_act(
+                state.agents, due, k_learn, packed, *rest
+            )
+            info = np.asarray(info)
+            values, at_end = info[:, :k], info[:, k:-2]
+            learned, bad = info[:, -2] > 0, info[:, -1] > 0
+        state.pending = actions_dev, np.asarray(actions_dev), k_next
         state.steps += 1
         state.diverged |= bad
         stepped = active & ~bad  # a member whose update diverged is frozen as it was
         own = state.own
-        own["metric_sum"] += np.where(learned[:, None], values, 0.0)
-        own["metric_count"] += learned
+        if learned.any():
+            own["metric_sum"] += np.where(learned[:, None], values, 0.0)
+            own["metric_count"] += learned
         state.total_steps += stepped * e
         state.ep_length += stepped[:, None]
         state.ep_return += np.where(stepped[:, None], reward, 0.0)
-        state.obs = np.where(stepped[:, None, None], next_obs, state.obs)
+        state.obs = np.where(stepped[:, None, None], act_obs, state.obs)
         for i in np.flatnonzero(stepped & done.any(axis=1)):
-            n = own["metric_count"][i]
-            mean = own["metric_sum"][i] / n if n else np.full(len(values[i]), np.nan)
+            c = own["metric_count"][i]
+            mean = own["metric_sum"][i] / c if c else np.full(k, np.nan)
             mean = np.concatenate([mean, at_end[i]])
             ended = False
             for lane in np.flatnonzero(done[i]):
                 ep = state.episode[i]
-                if ep < self.n_episodes:
+                if ep < n:
                     state.log_ret[i, ep] = state.ep_return[i, lane]
                     state.log_length[i, ep] = state.ep_length[i, lane]
                     state.log_end[i, ep] = state.total_steps[i]
@@ -599,9 +639,6 @@ class LaneHostPopulation(HostPopulation):
                 state.ep_length[i, lane], state.ep_return[i, lane] = 0, 0.0
             if ended:
                 own["metric_sum"][i], own["metric_count"][i] = 0.0, 0
-            if state.episode[i] < self.n_episodes:
-                for lane in np.flatnonzero(done[i]):
-                    self._reset_lane(state, i, lane)
 
     def drain(self, state: HostState) -> None:
         """Nothing to wait for: a checkpoint replays each lane's episode (class docstring)."""
