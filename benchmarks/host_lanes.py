@@ -5,8 +5,8 @@ against several, side by side in one run.
 
 Each row trains PPO (hidden 64, 4 epochs, 4 minibatches, rollouts of 256 transitions
 per member: 1 copy x 256 steps, 4 x 64 or 8 x 32) through ``engine.host``, where Python
-steps the environments and one jitted act call and one jitted learn call serve every
-member's lanes per population step. Prints environment steps per second of training
+steps the environments and one compiled call (observe, act) serves every member's lanes
+per population step, a second where the rollouts are full and the members learn. Prints environment steps per second of training
 (compilation excluded, all seeds together) and the mean return of each seed's last 20
 episodes; rounds alternate the rows, and the table shows the median.
 """

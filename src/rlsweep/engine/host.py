@@ -7,15 +7,17 @@ environments without a JAX port (any registered Gymnasium environment with a 1-D
 observation space and a ``Discrete`` action space, see ``rlsweep.envs.gym_host``).
 
 The members (configuration x seed) step together: one ``gymnasium.make`` environment per
-member, all stepped in one Python loop, and per environment step one jitted, vmapped act
-call and one jitted, vmapped learning call for the whole population. This module knows
-no algorithm: it steps the environments, keeps the episode counters, the log, resets and
-checkpoints, and asks the algorithm's host driver (``Algorithm.host_driver``) what a step
-computes. Any algorithm of the contract without a host driver of its own gets
-``LaneHostPopulation``: the fused ``StepProgram``'s cycle over the algorithm's lanes
-(``num_envs`` environments per member), with the same keys; REINFORCE brings its own
-step (``algos.reinforce_rounds``, faster than the generic cycle here). Either way the agents are the fused engine's own
-functions: there is no second implementation of them.
+member (per lane), all stepped in one Python loop. This module knows no algorithm: it
+steps the environments, keeps the episode counters, the log, resets and checkpoints, and
+asks the algorithm's host driver (``Algorithm.host_driver``) what a step computes. Any
+algorithm of the contract without a host driver of its own gets ``LaneHostPopulation``:
+the fused ``StepProgram``'s cycle over the algorithm's lanes (``num_envs`` environments
+per member), with the same keys, in one compiled call per step (observe, then act on the
+next observations) and a second only where a member is due to learn
+(``engine.step.host_functions``). REINFORCE brings its own step
+(``algos.reinforce_rounds``, faster than the generic cycle here; docs/scaling.md, "The
+host's cycle"). Either way the agents are the fused engine's own functions: there is no
+second implementation of them.
 
 Checkpoints (``run(checkpoint=...)``): Gymnasium environments cannot be saved in general.
 ``LaneHostPopulation`` replays each lane's current episode at a resume (its docstring);
@@ -132,6 +134,7 @@ class HostState:
     # ``LaneHostPopulation``: the actions its last call chose for the next step, and their
     # learn keys (None: act first, as at the start and after a resume)
     pending: Any = None
+    learned_last: bool = False  # a member was due on the last step (``_step``)
     draining: bool = False
     closed: bool = False
     steps: int = 0  # population steps taken (calls of the act function)
@@ -542,7 +545,7 @@ class LaneHostPopulation(HostPopulation):
 
     def compile(self, state: HostState) -> float:
         m, e = self.padded_size, self.n_lanes
-        act, observe_act, learn_act = self._functions()
+        act, observe_act, learn_act, _ = self._functions()
         act_args = (state.agents, state.obs, state.step_keys, state.total_steps, self.hp)
         self._aot("act", act, act_args)
         actions, k_learn = jax.eval_shape(act, *act_args)
@@ -575,7 +578,7 @@ class LaneHostPopulation(HostPopulation):
         reset the lanes whose episode ended; observe and act on the next observations, and
         where a member is due, learn and act again (``engine.step.host_functions``); then
         ``StepProgram._finish``'s bookkeeping."""
-        act, observe_act, learn_act = self._functions()
+        act, observe_act, learn_act, cycle = self._functions()
         active = self._active(state)
         e, n, k = self.n_lanes, self.n_episodes, len(self.program.learn_names)
         if state.pending is None:
@@ -596,19 +599,29 @@ class LaneHostPopulation(HostPopulation):
                         self._reset_lane(state, i, lane, act_obs)
         packed = self._packed(state, next_obs, reward, terminated, done, active, act_obs)
         rest = (state.total_steps, state.step_keys, self.hp)
-        state.agents, info, actions_dev, k_next = observe_act(
-            state.agents, packed, actions_dev, *rest
-        )
-        info = np.asarray(info)
-        due, at_end = info[:, -1] > 0, info[:, :-1]
-        values, learned, bad = np.zeros((len(due), k), np.float32), due & False, due & False
-        if due.any():
-            state.agents, info, actions_dev, k_next = learn_act(
-                state.agents, due, k_learn, packed, *rest
+        full = state.learned_last  # whether ``info`` is ``learn_act``'s
+        if full:  # likely due again (DQN learns every step): one call
+            cycle_args = (state.agents, packed, actions_dev, *rest, k_learn)
+            self._aot("cycle", cycle, cycle_args)  # compiled at its first use
+            state.agents, info, actions_dev, k_next = cycle(*cycle_args)
+        else:
+            state.agents, info, actions_dev, k_next = observe_act(
+                state.agents, packed, actions_dev, *rest
             )
-            info = np.asarray(info)
+            due = np.asarray(info)[:, -1] > 0
+            if due.any():
+                full = True
+                state.agents, info, actions_dev, k_next = learn_act(
+                    state.agents, due, k_learn, packed, *rest
+                )
+        info = np.asarray(info)
+        if full:
             values, at_end = info[:, :k], info[:, k:-2]
             learned, bad = info[:, -2] > 0, info[:, -1] > 0
+        else:
+            values, at_end = np.zeros((len(info), k), np.float32), info[:, :-1]
+            learned = bad = np.zeros(len(info), bool)
+        state.learned_last = bool((learned | bad).any())
         state.pending = actions_dev, np.asarray(actions_dev), k_next
         state.steps += 1
         state.diverged |= bad

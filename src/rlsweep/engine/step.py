@@ -497,10 +497,11 @@ class StepProgram:
 
 @functools.cache
 def host_functions(algorithm, static, lanes):
-    """(act, observe_act, learn_act) of a generic algorithm for the host engine
+    """(act, observe_act, learn_act, cycle) of a generic algorithm for the host engine
     (``engine.host``): the fused ``StepProgram``'s act, observe and population learn, with
     the same keys. ``act`` starts a run (or a resumed one); then each step is one call of
-    ``observe_act``, and a second, ``learn_act``, only where a member is due to learn.
+    ``observe_act``, and a second, ``learn_act``, only where a member is due to learn;
+    after a step where one was, ``cycle`` does both in one call.
     (One call that learns behind a branch costs more on a CPU: the branch copies every
     leaf of the agents that it passes through; docs/scaling.md, "The host's cycle".)
     What the host computed of a step travels as one array (``unpack``: each array
@@ -563,7 +564,21 @@ def host_functions(algorithm, static, lanes):
         info = episode_info(agents, hp, learned.astype(jnp.float32), bad.astype(jnp.float32))
         return agents, jnp.concatenate([values.astype(jnp.float32), info], 1), actions, k_next
 
-    return jax.jit(act_all), ChangedLeaves(observe_act), ChangedLeaves(learn_act)
+    def cycle(agents, packed, action, total_steps, member_step_keys, hp, k_learn):
+        """``observe_act`` and ``learn_act`` in one call, the learning behind a branch: for
+        the steps after one where a member was due (DQN's every step), where the second
+        call would cost more than the branch. Returns what ``learn_act`` does."""
+        agents, info, _, _ = observe_act(agents, packed, action, total_steps, member_step_keys, hp)
+        return learn_act(
+            agents, info[:, -1] > 0, k_learn, packed, total_steps, member_step_keys, hp
+        )
+
+    return (
+        jax.jit(act_all),
+        ChangedLeaves(observe_act),
+        ChangedLeaves(learn_act),
+        ChangedLeaves(cycle),
+    )
 
 
 def _where_members(valid, new, old):
