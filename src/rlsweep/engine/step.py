@@ -528,7 +528,7 @@ def host_functions(algorithm, static, lanes):
         return jnp.concatenate([at_end.astype(jnp.float32), jnp.stack(flags, 1)], 1)
 
     def unpack(packed):
-        """``host_step``'s one array ``[M, E, 3D + 4]``: observation, next observation,
+        """``LaneHostPopulation._packed``'s one array ``[M, E, 3D + 4]``: observation, next observation,
         the observation to act on next, reward, terminated, done, valid (per member)."""
         d = (packed.shape[-1] - 4) // 3
         obs, next_obs, act_obs = (packed[..., i * d : (i + 1) * d] for i in range(3))
@@ -544,7 +544,7 @@ def host_functions(algorithm, static, lanes):
         observed = jax.vmap(observe_lanes)(agents, step, hp)
         if not algorithm.freezes_itself:  # where a member is valid; a leaf kept stays kept
             observed = jax.tree.map(
-                lambda new, old: old if new is old else _where_members(valid, new, old),
+                lambda new, old: old if new is old else tree_select_members(valid, new, old),
                 observed,
                 agents,
             )
@@ -581,10 +581,6 @@ def host_functions(algorithm, static, lanes):
     )
 
 
-def _where_members(valid, new, old):
-    return jnp.where(valid.reshape(valid.shape + (1,) * (new.ndim - 1)), new, old)
-
-
 class ChangedLeaves:
     """``fn(agents, *rest) -> (agents, *outs)`` jitted so that only the leaves of the agents
     that ``fn`` changes cross back: those are donated and returned, the others (a leaf
@@ -612,8 +608,7 @@ class ChangedLeaves:
             changed = tuple(changed)
 
             def split_fn(moved, kept, *rest):
-                it_m, it_k = iter(moved), iter(kept)
-                agents = treedef.unflatten([next(it_m) if c else next(it_k) for c in changed])
+                agents = treedef.unflatten(_merged(changed, moved, kept))
                 new, *outs = self.fn(agents, *rest)
                 return [x for x, c in zip(jax.tree.leaves(new), changed) if c], *outs
 
@@ -630,5 +625,10 @@ class ChangedLeaves:
     def __call__(self, agents, *rest):
         treedef, changed, jitted, moved, kept = self._split(agents, rest)
         new, *outs = jitted(moved, kept, *rest)
-        it_n, it_k = iter(new), iter(kept)
-        return treedef.unflatten([next(it_n) if c else next(it_k) for c in changed]), *outs
+        return treedef.unflatten(_merged(changed, new, kept)), *outs
+
+
+def _merged(changed, moved, kept) -> list:
+    """The leaves in order: from ``moved`` where ``changed``, else from ``kept``."""
+    it_m, it_k = iter(moved), iter(kept)
+    return [next(it_m) if c else next(it_k) for c in changed]
