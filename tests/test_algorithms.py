@@ -170,7 +170,7 @@ def test_a_users_algorithm_learns_through_either_engine_and_saves_a_run(hill, ba
 def test_checkpoints_of_a_users_algorithm_resume_exactly(hill, backend, tmp_path):
     cfg = small(backend=backend, episodes=30)
     (whole,) = train_together([cfg], evaluate=False, chunk_seconds=0.02)
-    # the host engine checkpoints where its members stand (no drain to an episode's end),
+    # the host engine checkpoints where its members stand,
     # so a piece advances by its two chunks only: longer chunks keep the pieces few. The
     # fused pieces are one chunk each: with two, a faster engine finished the run in two
     # pieces (5 or 6 with one, here)

@@ -27,8 +27,8 @@ IDLER = LEARNER.replace(lr=1e-7, epsilon_decay=0.5, seed=5)
 REINFORCE = make_config(
     "reinforce", baseline="td0", hidden_dim=16, episodes=60, eval_episodes=0, seeds=3
 )
-# The host engine (Gymnasium environments stepped from Python): a checkpoint drains every
-# member to an episode boundary and saves the environments' generators.
+# The host engine (Gymnasium environments stepped from Python): a checkpoint saves where the
+# members stand, with each lane's episode start and actions, which a resume replays.
 HOST_DQN = LEARNER.replace(backend="host", episodes=40, seeds=3)
 HOST_REINFORCE = REINFORCE.replace(backend="host", episodes=30)
 
@@ -82,10 +82,10 @@ def train_in_pieces(cfg, path, chunk_seconds: float, chunks: int = 2):
     "cfgs, every",
     [
         ([IDLER, LEARNER], 1),
-        pytest.param([REINFORCE], 1, marks=pytest.mark.slow),  # PPO's resume test: fused rounds
+        pytest.param([REINFORCE], 1, marks=pytest.mark.slow),  # fused cycle: dqn's, PPO's
         ([HOST_DQN], 1),
         pytest.param([HOST_REINFORCE], 1, marks=pytest.mark.slow),
-    ],  # host drain: host-dqn
+    ],
     ids=["dqn", "reinforce", "host-dqn", "host-reinforce"],
 )
 def test_stopped_and_resumed_again_and_again_equals_uninterrupted(

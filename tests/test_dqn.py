@@ -363,7 +363,7 @@ def test_both_engines_train_dqn_on_the_generic_cycle_and_log_no_loss_before_an_u
     learn, at_episode_end, learn_vmapped), and both engines train it through the generic
     cycle (there is no other). An episode that ends before the first update logs a NaN
     TD loss (no update, no loss), in both engines; later episodes log the update's."""
-    from rlsweep.engine.host import HostPopulation, LaneHostPopulation
+    from rlsweep.engine.host import HostPopulation
     from rlsweep.engine.step import StepProgram
 
     cfg = make_config(
@@ -372,7 +372,7 @@ def test_both_engines_train_dqn_on_the_generic_cycle_and_log_no_loss_before_an_u
     )  # fmt: skip
     fused = Population([cfg] * 2, [0, 1])
     host = HostPopulation([cfg.replace(backend="host")] * 2, [0, 1])
-    assert isinstance(fused.program, StepProgram) and isinstance(host, LaneHostPopulation)
+    assert isinstance(fused.program, StepProgram) and isinstance(host.program, StepProgram)
     for res in (fused.run(), host.run()):
         loss, ends = res.metrics["losses/td_loss"], res.end_steps
         assert res.complete and not res.diverged.any()

@@ -34,20 +34,20 @@ def test_changed_leaves_returns_only_what_a_call_changes_and_keeps_the_rest_usab
 
 def test_a_host_step_computes_the_same_in_one_call_or_two():
     """``cycle`` (observe, learn, act in one call) and ``observe_act`` then ``learn_act``
-    where due: the host picks by the last step; forcing either gives the same run."""
+    where due: the host picks by the steps before; forcing either gives the same run."""
     from rlsweep.config import make_config
-    from rlsweep.engine.host import HostPopulation, LaneHostPopulation
+    from rlsweep.engine.host import HostPopulation
 
     cfg = make_config(
         "dqn", env="CartPole-v1", backend="host", hidden_dim=16, batch_size=16,
         buffer_size=500, episodes=8, seeds=2, eval_episodes=0,
     )  # fmt: skip
 
-    class Forced(LaneHostPopulation):
+    class Forced(HostPopulation):
         one_call: bool
 
         def _step(self, state):
-            state.learned_last = self.one_call
+            state.learn_streak = 2 if self.one_call else 0
             super()._step(state)
 
     runs = [HostPopulation([cfg] * 2, [0, 1]).run()]
@@ -63,3 +63,21 @@ def test_a_host_step_computes_the_same_in_one_call_or_two():
         for a, b in zip(jax.tree.leaves(res.params), jax.tree.leaves(runs[0].params)):
             np.testing.assert_array_equal(a, b)
     assert np.isfinite(runs[0].metrics["losses/td_loss"][:, -1]).all()  # it learned
+
+
+def test_a_checkpoint_of_the_retired_reinforce_host_step_is_refused_in_one_line():
+    """REINFORCE's own host step (before 2026-12-17) drained its members and saved the
+    environments' generators (``env_rng``); the generic cycle replays episodes instead,
+    so such a checkpoint gets a one-line error that says what to do, not a traceback."""
+    import pytest
+
+    from rlsweep.config import make_config
+    from rlsweep.engine.checkpoint import CheckpointError
+    from rlsweep.engine.host import HostPopulation
+
+    cfg = make_config("reinforce", env="CartPole-v1", backend="host", hidden_dim=8, episodes=2)
+    pop = HostPopulation([cfg], [0])
+    for saved, says in (({"env_rng": "[]"}, "an earlier rlsweep's"), ({}, "not a host")):
+        with pytest.raises(CheckpointError, match=says) as err:
+            pop.load_state_dict({"state": {}, "steps": 0, **saved})
+        assert "\n" not in str(err.value) and "--fresh" in str(err.value)

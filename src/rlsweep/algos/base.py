@@ -39,10 +39,11 @@ member whose update is not finite is frozen (diverged), as for the built-in agen
 ``observe`` then see a leading ``[E]`` axis. PPO (``algos/ppo.py``) and DQN
 (``algos/dqn.py``) train on the contract alone in both engines (DQN with the CPU switches
 ``unroll_on_cpu`` and ``freezes_itself`` and its own ``learn_vmapped``); REINFORCE
-trains on it on a CPU and brings its own programs for vmapped members and the host
-(``program``, ``host_driver``). Optional: ``learn_metrics(static)`` where what ``learn``
-returns depends on the configuration, and ``probe_plan``/``probe`` for measurements on
-rollouts of the frozen policy every so many episodes (REINFORCE's gradient variances).
+trains on it on a CPU and on the host, and brings its own program for vmapped members
+(``program``: episode-synchronous rounds). Optional: ``learn_metrics(static)`` where
+what ``learn`` returns depends on the configuration, and ``probe_plan``/``probe`` for
+measurements on rollouts of the frozen policy every so many episodes (REINFORCE's
+gradient variances).
 See docs/adding-an-algorithm.md for a complete agent in one file.
 """
 
@@ -207,17 +208,11 @@ class Algorithm:
         return self.step_program(cfg, env, obs_dim, n_actions, max_steps)
 
     def step_program(self, cfg: BaseConfig, env, obs_dim: int, n_actions: int, max_steps: int):
-        """The generic step program of this algorithm (``env`` None: for the host engine's
-        ``LaneHostPopulation``, which steps Gymnasium around its functions)."""
+        """The generic step program of this algorithm (``env`` None: for the host engine,
+        which steps Gymnasium around its functions)."""
         from rlsweep.engine.step import StepProgram  # the engine builds on this module
 
         return StepProgram(self, env, self.static(cfg, obs_dim, n_actions), cfg, max_steps)
-
-    def host_driver(self, program):
-        """What one step of the host engine computes (``engine.host``). None, the default:
-        the generic step program's cycle over the algorithm's lanes
-        (``engine.host.LaneHostPopulation``); the built-in agents bring tuned ones."""
-        return None
 
     # ---------------------------------------------------------------- the agent (JAX)
     def init(self, static: Static, key, hp):

@@ -4,8 +4,9 @@ and the report need of Dueling DQN and REINFORCE.
 Kept apart from their maths (``algos/dqn.py``, ``algos/reinforce.py``) so that the
 registry, and with it ``rlsweep --help``, loads without JAX: each method imports its
 agent's module when it is first called. DQN trains through the generic cycle in both
-engines (``engine.step``), and so does REINFORCE, except where its members are vmapped
-(a GPU): there it runs episode-synchronous rounds (``algos.reinforce_rounds``).
+engines (``engine.step``, ``engine.host``), and so does REINFORCE, except where its
+members are vmapped in the fused engine (a GPU): there it runs episode-synchronous rounds
+(``algos.reinforce_rounds``).
 """
 
 from __future__ import annotations
@@ -168,12 +169,9 @@ class Reinforce(Algorithm):
         )
         return StepProgram(self, env, static, cfg, max_steps)
 
-    def host_driver(self, program):
-        return _rounds().ReinforceHostDriver()
-
     # The contract's functions (a ``reinforce.Agent`` per member), for the generic cycle;
-    # the rounds' program and host driver (a static without ``max_steps``) get the bare
-    # learner (``reinforce.ReinforceState``).
+    # the rounds' program (a static without ``max_steps``) gets the bare learner
+    # (``reinforce.ReinforceState``).
     def init(self, static, key, hp):
         if not static.max_steps:
             return _reinforce().init(key, static)

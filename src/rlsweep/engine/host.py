@@ -9,27 +9,15 @@ observation space and a ``Discrete`` action space, see ``rlsweep.envs.gym_host``
 The members (configuration x seed) step together: one ``gymnasium.make`` environment per
 member (per lane), all stepped in one Python loop. This module knows no algorithm: it
 steps the environments, keeps the episode counters, the log, resets and checkpoints, and
-asks the algorithm's host driver (``Algorithm.host_driver``) what a step computes. Any
-algorithm of the contract without a host driver of its own gets ``LaneHostPopulation``:
-the fused ``StepProgram``'s cycle over the algorithm's lanes (``num_envs`` environments
-per member), with the same keys, in one compiled call per step (observe, then act on the
-next observations) and a second only where a member is due to learn
-(``engine.step.host_functions``). REINFORCE brings its own step
-(``algos.reinforce_rounds``, faster than the generic cycle here; docs/scaling.md, "The
-host's cycle"). Either way the agents are the fused engine's own functions: there is no
-second implementation of them.
+runs the fused ``StepProgram``'s cycle over the algorithm's lanes (``num_envs``
+environments per member), with the same keys, in one compiled call per step (observe,
+then act on the next observations) and a second only where a member is due to learn
+(``engine.step.host_functions``). The agents are the fused engine's own functions: there
+is no second implementation of them.
 
-Checkpoints (``run(checkpoint=...)``): Gymnasium environments cannot be saved in general.
-``LaneHostPopulation`` replays each lane's current episode at a resume (its docstring);
-for the built-in drivers a checkpoint is taken where none of the environments' state
-matters: every member at an episode boundary. When one is due the engine *drains*: a
-member that ends an episode waits (it neither acts nor learns, so its results do not
-change) until every member has ended its current one; then the whole ``HostState`` is
-saved (arrays only) with each environment's random generator (``np_random``), and the
-waiting members reset and go on. A resume makes fresh environments, restores their
-generators and resets them: what the uninterrupted run's resets give, so the resumed run
-is exact (tested). An environment that keeps other
-state across episodes, or draws from a generator of its own, resumes with that state new.
+Checkpoints (``run(checkpoint=...)``): Gymnasium environments cannot be saved in general,
+so each lane keeps how its current episode began and the actions since, and a resume
+replays them (``HostPopulation``'s docstring).
 
 Truncation: an episode ends when Gymnasium says ``terminated`` or ``truncated``, or at
 ``T_max = min(config.max_steps, spec.max_episode_steps)``; only ``terminated`` is stored as
@@ -99,43 +87,40 @@ def _env_seeds(keys: jax.Array, lanes: int = 1) -> np.ndarray:
 
 
 def build_host_program(cfg: BaseConfig, info: GymEnvInfo):
-    """The program object for ``cfg``, without a JAX environment: the algorithm's generic
-    step program where it has no host driver of its own (``LaneHostPopulation``), else its
-    fused program. The host engine uses its ``static``, ``hyper``, ``greedy`` and
-    ``metric_names``; never ``chunk``."""
-    generic = cfg.algorithm.host_driver(None) is None
-    return program_for(cfg, None, info.obs_dim, info.n_actions, info.time_limit, generic)
+    """The algorithm's generic step program for ``cfg``, without a JAX environment. The
+    host engine uses its ``static``, ``hyper``, ``greedy``, lanes and metric names; never
+    ``chunk``."""
+    return program_for(cfg, None, info.obs_dim, info.n_actions, info.time_limit, generic=True)
 
 
 @dataclass
 class HostState:
     """Everything a host population carries between steps and chunks."""
 
-    envs: list  # one gymnasium env per member
+    envs: list  # one gymnasium env per lane, member by member
     agents: Any  # the algorithm's agent state, leaves [M, ...] (device)
     step_keys: jax.Array  # [M]
-    obs: np.ndarray  # [M, obs_dim] float32, the current observation of each member
+    obs: np.ndarray  # [M, E, obs_dim] float32, the current observation of each lane
     episode: np.ndarray  # [M] int32, episodes finished
     total_steps: np.ndarray  # [M] int32
-    ep_length: np.ndarray  # [M] int32
-    ep_return: np.ndarray  # [M] float64
+    ep_length: np.ndarray  # [M, E] int32
+    ep_return: np.ndarray  # [M, E] float64
     diverged: np.ndarray  # [M] bool
     log_ret: np.ndarray  # [M, E] float32
     log_length: np.ndarray  # [M, E] int32
     log_end: np.ndarray  # [M, E] int32
     log_metrics: dict[str, np.ndarray]  # name -> [M, E] float32
-    # the driver's own arrays and trees (replay buffers, trajectories, metric sums), by
-    # name; saved in checkpoints with the rest
+    # the learn metrics' sums and counts over each member's current episode, by name;
+    # saved in checkpoints with the rest
     own: dict = field(default_factory=dict)
-    # at an episode boundary, its reset deferred until a checkpoint is saved (``drain``)
-    held: np.ndarray | None = None  # [M] bool
-    # ``LaneHostPopulation``: per environment, how its episode began and the actions since
+    # per environment, how its episode began and the actions since
     replay: list | None = None
-    # ``LaneHostPopulation``: the actions its last call chose for the next step, and their
-    # learn keys (None: act first, as at the start and after a resume)
+    # the actions the last call chose for the next step, and their learn keys (None: act
+    # first, as at the start and after a resume)
     pending: Any = None
-    learned_last: bool = False  # a member was due on the last step (``_step``)
-    draining: bool = False
+    # steps in a row on which a member learned (``_step``: two or more, and the next step
+    # is likely to learn too, as DQN's every step, so it takes ``cycle``)
+    learn_streak: int = 0
     closed: bool = False
     steps: int = 0  # population steps taken (calls of the act function)
 
@@ -149,13 +134,22 @@ class HostState:
 class HostPopulation:
     """Members sharing one set of compiled agent functions, stepped in Gymnasium from the
     host. ``configs[i]`` trains with seed ``seeds[i]``. Same interface as ``Population``.
-    An algorithm without a host step of its own (``Algorithm.host_driver`` None) gets a
-    ``LaneHostPopulation``: the generic cycle over its lanes."""
 
-    def __new__(cls, configs, seeds, pad_to=None):
-        if cls is HostPopulation and configs and configs[0].algorithm.host_driver(None) is None:
-            cls = LaneHostPopulation
-        return super().__new__(cls)
+    Each member steps ``E = algorithm.num_envs(cfg)`` Gymnasium environments (one where
+    the algorithm says None), and every population step is ``engine.step.StepProgram``'s:
+    act on the ``[M, E]`` observations, step each lane, observe the ``Step`` and learn
+    where due, with the same keys (``engine.step.host_functions``). As in the fused
+    program, every lane resets on its own, a member's lanes fill its one episode log in
+    the order they end (lanes in index order within a step), ``total_steps`` counts the
+    steps of every lane, and lane ``l`` is seeded from ``fold_in(reset_key, l)``.
+
+    Checkpoints are taken where the members stand, between any two steps. Each lane keeps
+    how its current episode began (the seed of its first reset, or its generator's state
+    before a later one) and the actions taken since; a resume resets a fresh environment
+    the same way and replays the actions, then checks that it arrives at the saved
+    observation. That is exact for an environment whose dynamics draw only on its
+    ``np_random``; one that does not is refused with a one-line ``CheckpointError``.
+    """
 
     def __init__(
         self, configs: Sequence[BaseConfig], seeds: Sequence[int], pad_to: int | None = None
@@ -168,11 +162,14 @@ class HostPopulation:
         self.configs, self.seeds = list(configs), [int(s) for s in seeds]
         self.program = build_host_program(self.configs[0], self.env_info)
         self.algorithm = self.configs[0].algorithm
-        self.driver = self.algorithm.host_driver(self.program)  # what one step computes
         self.max_steps = self.program.max_steps
         self.n_episodes = self.program.n_episodes
         self.padded_size, self.hp, self.keys = padded_members(self.program, configs, seeds, pad_to)
-        self.env_seeds = [int(s) for s in _env_seeds(self.keys)[:, 0]][: self.size]
+        self.lanes, self.n_lanes = self.program.lanes, self.program.n_lanes
+        self.lane_seeds = _env_seeds(self.keys, self.n_lanes)[: self.size].tolist()
+        # a member's environment seed; with lanes, every lane's
+        one = [lane[0] for lane in self.lane_seeds]
+        self.env_seeds = self.lane_seeds if self.lanes is not None else one
         self.compile_time_s = 0.0
         self._compiled: dict[Any, Any] = {}
 
@@ -192,119 +189,236 @@ class HostPopulation:
             self.compile_time_s += time.perf_counter() - t0
             self._compiled[name] = fn
 
+    def _functions(self):
+        return host_functions(self.algorithm, self.program.static, self.lanes)
+
     # ----------------------------------------------------------------------------- init
-    def _fresh(self, lanes: int, lane_axis: bool = False, **extra) -> HostState:
-        """Fresh members with ``lanes`` environments each (made, not reset): parameters,
-        step keys, zero counters and an empty log; ``obs``, ``ep_length`` and ``ep_return``
-        get a lane axis ``[M, lanes, ...]`` with ``lane_axis``. ``extra``: more fields."""
+    def init(self) -> HostState:
+        """Fresh members: parameters, step keys, zero counters, an empty log, and ``E``
+        environments each, reset with their seeds."""
         import gymnasium
 
-        m, n, d = self.padded_size, self.n_episodes, self.program.static.obs_dim
+        m, n, d, e = self.padded_size, self.n_episodes, self.program.static.obs_dim, self.n_lanes
         t0 = time.perf_counter()
         # jit gives every output leaf its own buffer (an agent's init may return one array
         # twice, as DQN's target network is its online network), so updates can donate them
         agents, member_step_keys = _init_fn(self.algorithm, self.program.static)(self.keys, self.hp)
         self.compile_time_s += time.perf_counter() - t0  # nearly all of it is compilation
-        per_env = (m, lanes) if lane_axis else (m,)
-        names = self.program.metric_names
-        return HostState(
-            envs=[gymnasium.make(self.configs[0].env) for _ in range(self.size * lanes)],
+        k = len(self.program.learn_names)
+        state = HostState(
+            envs=[gymnasium.make(self.configs[0].env) for _ in range(self.size * e)],
             agents=agents,
             step_keys=member_step_keys,
-            obs=np.zeros(per_env + (d,), np.float32),
+            obs=np.zeros((m, e, d), np.float32),
             episode=np.zeros(m, np.int32),
             total_steps=np.zeros(m, np.int32),
-            ep_length=np.zeros(per_env, np.int32),
-            ep_return=np.zeros(per_env, np.float64),
+            ep_length=np.zeros((m, e), np.int32),
+            ep_return=np.zeros((m, e), np.float64),
             diverged=np.arange(m) >= self.size,  # phantoms are frozen from the start
             log_ret=np.zeros((m, n), np.float32),
             log_length=np.zeros((m, n), np.int32),
             log_end=np.zeros((m, n), np.int32),
-            log_metrics={k: np.zeros((m, n), np.float32) for k in names},
-            held=np.zeros(m, bool),
-            **extra,
+            log_metrics={name: np.zeros((m, n), np.float32) for name in self.program.metric_names},
+            own={"metric_sum": np.zeros((m, k), np.float64), "metric_count": np.zeros(m, np.int64)},
+            replay=[],
         )
-
-    def init(self) -> HostState:
-        """Fresh members: parameters, environments, and the driver's own state."""
-        state = self._fresh(1)
-        for i, env in enumerate(state.envs):
-            o, _ = env.reset(seed=self.env_seeds[i])
-            state.obs[i] = _flat(o)
-        self.driver.init(self, state)
+        for j, env in enumerate(state.envs):
+            seed = self.lane_seeds[j // e][j % e]
+            o, _ = env.reset(seed=seed)
+            state.obs[j // e, j % e] = _flat(o)
+            state.replay.append({"seed": seed, "actions": []})
         return state
 
     def compile(self, state: HostState) -> float:
-        """Compile the per-step functions ahead of time; returns the seconds so far."""
-        self.driver.compile(self, state)
+        m, e = self.padded_size, self.n_lanes
+        act, observe_act, learn_act, _ = self._functions()
+        act_args = (state.agents, state.obs, state.step_keys, state.total_steps, self.hp)
+        self._aot("act", act, act_args)
+        actions, k_learn = jax.eval_shape(act, *act_args)
+        zeros = np.zeros((m, e), np.float32)
+        packed = self._packed(state, state.obs, zeros, zeros, zeros, np.zeros(m, bool))
+        rest = (state.total_steps, state.step_keys, self.hp)
+        self._aot("observe_act", observe_act, (state.agents, packed, actions, *rest))
+        learn_args = (state.agents, np.zeros(m, bool), k_learn, packed, *rest)
+        self._aot("learn_act", learn_act, learn_args)
         return self.compile_time_s
 
-    # ------------------------------------------------------------------------- stepping
-    def _unfinished(self, state: HostState) -> np.ndarray:
-        return (state.episode < self.n_episodes) & ~state.diverged
+    @staticmethod
+    def _packed(state, next_obs, reward, terminated, done, valid, act_obs=None):
+        """A step as ``engine.step.host_functions`` takes it: one float32 array ``[M, E,
+        3D + 4]`` (observation, next observation, the one to act on, reward, terminated,
+        done, valid)."""
+        act_obs = next_obs if act_obs is None else act_obs
+        d = state.obs.shape[-1]
+        out = np.empty(state.obs.shape[:-1] + (3 * d + 4,), np.float32)
+        for j, x in enumerate((state.obs, next_obs, act_obs)):
+            out[..., j * d : (j + 1) * d] = x
+        for j, x in enumerate((reward, terminated, done, valid[:, None])):
+            out[..., 3 * d + j] = x
+        return out
 
-    def _active(self, state: HostState) -> np.ndarray:
-        return self._unfinished(state) & ~state.held
-
-    def _reset(self, state: HostState, i: int) -> None:
-        if state.draining:  # wait at the episode boundary until the checkpoint is saved
-            state.held[i] = True
-            return
-        o, _ = state.envs[i].reset()
-        state.obs[i] = _flat(o)
+    def _reset_lane(self, state: HostState, i: int, lane: int, obs: np.ndarray) -> None:
+        k = i * self.n_lanes + lane
+        env = state.envs[k]
+        state.replay[k] = {"rng": _rng_state(env), "actions": []}
+        o, _ = env.reset()
+        obs[i, lane] = _flat(o)
 
     def _step(self, state: HostState) -> None:
-        """One population step: what the algorithm's host driver computes."""
-        self.driver.step(self, state)
+        """One step of every active member: step its lanes with the actions chosen last and
+        reset the lanes whose episode ended; observe and act on the next observations, and
+        where a member is due, learn and act again (``engine.step.host_functions``); then
+        ``StepProgram._finish``'s bookkeeping."""
+        act, observe_act, learn_act, cycle = self._functions()
+        active = self._active(state)
+        e, n, k = self.n_lanes, self.n_episodes, len(self.program.learn_names)
+        if state.pending is None:
+            acts, k_learn = act(
+                state.agents, state.obs, state.step_keys, state.total_steps, self.hp
+            )
+            state.pending = acts, np.asarray(acts), k_learn
+        actions_dev, actions, k_learn = state.pending
+        next_obs, reward, terminated, done = self._step_envs(state, actions, active)
+        # a member resets the lanes that ended while its episode budget lasts (one whose
+        # update diverges on this step is frozen, so what its lanes hold no longer matters)
+        act_obs, ending = next_obs, active & done.any(axis=1)
+        if ending.any():
+            act_obs = next_obs.copy()
+            for i in np.flatnonzero(ending):
+                if state.episode[i] + done[i].sum() < n:
+                    for lane in np.flatnonzero(done[i]):
+                        self._reset_lane(state, i, lane, act_obs)
+        packed = self._packed(state, next_obs, reward, terminated, done, active, act_obs)
+        rest = (state.total_steps, state.step_keys, self.hp)
+        full = state.learn_streak >= 2  # whether ``info`` is ``learn_act``'s
+        if full:  # likely due again (DQN learns every step): one call
+            cycle_args = (state.agents, packed, actions_dev, *rest, k_learn)
+            self._aot("cycle", cycle, cycle_args)  # compiled at its first use
+            state.agents, info, actions_dev, k_next = cycle(*cycle_args)
+        else:
+            state.agents, info, actions_dev, k_next = observe_act(
+                state.agents, packed, actions_dev, *rest
+            )
+            due = np.asarray(info)[:, -1] > 0
+            if due.any():
+                full = True
+                state.agents, info, actions_dev, k_next = learn_act(
+                    state.agents, due, k_learn, packed, *rest
+                )
+        info = np.asarray(info)
+        if full:
+            values, at_end = info[:, :k], info[:, k:-2]
+            learned, bad = info[:, -2] > 0, info[:, -1] > 0
+        else:
+            values, at_end = np.zeros((len(info), k), np.float32), info[:, :-1]
+            learned = bad = np.zeros(len(info), bool)
+        state.learn_streak = state.learn_streak + 1 if (learned | bad).any() else 0
+        state.pending = actions_dev, np.asarray(actions_dev), k_next
+        state.steps += 1
+        state.diverged |= bad
+        stepped = active & ~bad  # a member whose update diverged is frozen as it was
+        own = state.own
+        if learned.any():
+            own["metric_sum"] += np.where(learned[:, None], values, 0.0)
+            own["metric_count"] += learned
+        state.total_steps += stepped * e
+        state.ep_length += stepped[:, None]
+        state.ep_return += np.where(stepped[:, None], reward, 0.0)
+        state.obs = np.where(stepped[:, None, None], act_obs, state.obs)
+        for i in np.flatnonzero(stepped & done.any(axis=1)):
+            c = own["metric_count"][i]
+            mean = own["metric_sum"][i] / c if c else np.full(k, np.nan)
+            mean = np.concatenate([mean, at_end[i]])
+            ended = False
+            for lane in np.flatnonzero(done[i]):
+                ep = state.episode[i]
+                if ep < n:
+                    state.log_ret[i, ep] = state.ep_return[i, lane]
+                    state.log_length[i, ep] = state.ep_length[i, lane]
+                    state.log_end[i, ep] = state.total_steps[i]
+                    for name, x in zip(self.program.metric_names, mean):
+                        state.log_metrics[name][i, ep] = x
+                    state.episode[i] += 1
+                    ended = True
+                state.ep_length[i, lane], state.ep_return[i, lane] = 0, 0.0
+            if ended:
+                own["metric_sum"][i], own["metric_count"][i] = 0.0, 0
 
-    def drain(self, state: HostState) -> None:
-        """Step until every member is at an episode boundary: the members that end an
-        episode wait, unreset, for the others. Nothing a member computes changes."""
-        state.draining = True
-        try:
-            while self._active(state).any():
-                self._step(state)
-        finally:
-            state.draining = False
+    def state_dict(self, state: HostState) -> dict:
+        """The population where it stands, with each lane's episode start and actions."""
+        return {
+            "state": leaves_dict(self._saved_parts(state)),
+            "env_replay": json.dumps(state.replay),
+            "steps": state.steps,
+        }
 
-    def release(self, state: HostState) -> None:
-        """Reset the members that waited at their episode boundary; they go on."""
-        for i in np.flatnonzero(state.held):
-            state.held[i] = False
-            self._reset(state, i)
+    def load_state_dict(self, saved: dict) -> HostState:
+        """Fresh environments and the saved state; each unfinished member's lanes reset as
+        their episodes began and replay the actions taken since (class docstring)."""
+        if "env_replay" not in saved:  # "env_rng": REINFORCE's host step, before 2026-12-17
+            what = "an earlier rlsweep's" if "env_rng" in saved else "not a"
+            raise CheckpointError(
+                f"checkpoint: {what} host checkpoint, which this engine cannot resume; "
+                "pass --fresh to start over"
+            )
+        state = self.init()
+        parts = tree_from(self._saved_parts(state), saved["state"], "checkpoint")
+        agents, keys, own, arrays, metrics = parts
+        state.agents, state.step_keys = jax.tree.map(jnp.asarray, (agents, keys))
+        state.own = jax.tree.map(np.copy, own)
+        for k, x in arrays.items():
+            setattr(state, k, x.copy())
+        state.log_metrics = {k: x.copy() for k, x in metrics.items()}
+        state.steps = int(saved["steps"])
+        replay = json.loads(saved["env_replay"])
+        if len(replay) != len(state.envs):
+            raise CheckpointError("checkpoint: another number of environments")
+        e, unfinished = self.n_lanes, self._active(state)
+        for k, (env, r) in enumerate(zip(state.envs, replay)):
+            i, lane = divmod(k, e)
+            if not unfinished[i]:
+                continue
+            if "seed" in r:
+                o, _ = env.reset(seed=r["seed"])
+            else:
+                _set_rng_state(env, r["rng"])
+                o, _ = env.reset()
+            for a in r["actions"]:
+                o = env.step(a)[0]
+            if not np.array_equal(_flat(o), state.obs[i, lane]):
+                raise CheckpointError(
+                    f"checkpoint: {self.configs[0].env} does not replay to the saved state "
+                    "(it draws randomness outside its np_random); pass --fresh to start over"
+                )
+        state.replay = replay
+        return state
+
+    # ------------------------------------------------------------------------- stepping
+    def _active(self, state: HostState) -> np.ndarray:
+        """The members still training: episodes left, not diverged (nor frozen)."""
+        return (state.episode < self.n_episodes) & ~state.diverged
 
     def _step_envs(self, state: HostState, actions: np.ndarray, active: np.ndarray):
-        """Step every active member's environments once: ``actions`` is ``[M]`` (one per
-        member) or ``[M, E]`` (``LaneHostPopulation``'s lanes; member ``i``'s lane ``l`` is
-        environment ``i * E + l``). Returns next_obs (the TRUE next observation), reward,
-        terminated and end-of-episode, shaped as ``actions`` (float32/bool), and records
-        each action in ``state.replay`` where it is kept."""
-        m, start = self.padded_size, self.env_info.action_start
+        """Step every active member's environments once with ``actions [M, E]`` (member
+        ``i``'s lane ``l`` is environment ``i * E + l``). Returns next_obs (the TRUE next
+        observation), reward, terminated and end-of-episode, ``[M, E, ...]``
+        (float32/bool), and records each action in ``state.replay``."""
+        start, e = self.env_info.action_start, self.n_lanes
         next_obs = state.obs.copy()
         reward = np.zeros(actions.shape, np.float32)
         terminated = np.zeros(actions.shape, np.float32)
         ended = np.zeros(actions.shape, bool)
-        # [M, E, ...] views of the same arrays (E = 1 without lanes)
-        a_, o_, r_, t_, d_, n_ = (
-            x.reshape((m, -1) + x.shape[actions.ndim :])
-            for x in (actions, next_obs, reward, terminated, ended, state.ep_length)
-        )
-        e = a_.shape[1]
         for i in np.flatnonzero(active):
             for lane in range(e):
-                k, a = i * e + lane, int(a_[i, lane]) + start
+                k, a = i * e + lane, int(actions[i, lane]) + start
                 o, r, term, trunc, _ = state.envs[k].step(a)
-                if state.replay is not None:
-                    state.replay[k]["actions"].append(a)
-                o_[i, lane], r_[i, lane] = _flat(o), r
-                t_[i, lane] = float(bool(term))
-                d_[i, lane] = bool(term) or bool(trunc) or n_[i, lane] + 1 >= self.max_steps
+                state.replay[k]["actions"].append(a)
+                next_obs[i, lane], reward[i, lane] = _flat(o), r
+                terminated[i, lane] = float(bool(term))
+                ended[i, lane] = (
+                    bool(term) or bool(trunc) or state.ep_length[i, lane] + 1 >= self.max_steps
+                )
         return next_obs, reward, terminated, ended
-
-    def _log(self, state: HostState, i: int, e: int) -> None:
-        state.log_ret[i, e] = state.ep_return[i]
-        state.log_length[i, e] = state.ep_length[i]
-        state.log_end[i, e] = state.total_steps[i]
 
     def advance(self, state: HostState, budget: int | None, seconds: float) -> None:
         """One chunk: until ``budget`` population steps (if given) or ``seconds`` have
@@ -352,8 +466,8 @@ class HostPopulation:
         Chunks last about ``chunk_seconds``; ``initial_budget`` (environment steps of the
         population) sets the length of the first one. ``on_chunk`` sees a ``ChunkInfo``
         after each chunk, as with ``Population.run``. ``checkpoint(state, loop)`` is called
-        every ``checkpoint_every`` seconds and at a stop, with every member drained to an
-        episode boundary (``state_dict``); ``resume`` is such a ``loop`` dict with the
+        every ``checkpoint_every`` seconds and at a stop, with the population where it
+        stands (``state_dict``); ``resume`` is such a ``loop`` dict with the
         restored ``carry`` in it (``load_state_dict``). ``freeze(info)``, after
         ``on_chunk``: the members it names stop where they are, as in ``Population.run``.
         """
@@ -393,12 +507,7 @@ class HostPopulation:
                 stop = should_stop is not None and should_stop()
                 due = stop or time.perf_counter() - last_save >= checkpoint_every
                 if checkpoint is not None and due:
-                    timed(self.drain, state)
-                    if not self._unfinished(state).any():  # the drain finished them all
-                        complete = True
-                        break
                     checkpoint(state, {"elapsed": elapsed, "chunks": chunks})
-                    self.release(state)
                     last_save = time.perf_counter()
                 if stop:
                     break
@@ -416,55 +525,9 @@ class HostPopulation:
 
     def _saved_parts(self, state: HostState):
         """What a checkpoint holds of ``state``, as one pytree: the agents and keys, the
-        driver's own state (replay or trajectory buffers), the counters and the log."""
+        learn-metric sums, the counters and the log."""
         arrays = {k: getattr(state, k) for k in self._ARRAYS}
         return state.agents, state.step_keys, state.own, arrays, state.log_metrics
-
-    def state_dict(self, state: HostState) -> dict:
-        """A drained population (``drain``) as plain arrays, with each environment's random
-        generator state (``engine.checkpoint``)."""
-        if self._active(state).any():
-            raise RuntimeError("a host population is saved only when drained")
-        return {
-            "state": leaves_dict(self._saved_parts(state)),
-            "env_rng": json.dumps([_rng_state(e) for e in state.envs]),
-            "steps": state.steps,
-        }
-
-    def _restore(self, saved: dict, envs_key: str) -> tuple[HostState, list]:
-        """A fresh state (new environments) with the saved arrays, agents and keys, and
-        the saved list of what each environment needs (``saved[envs_key]``, JSON)."""
-        if envs_key not in saved:
-            raise CheckpointError("checkpoint: not a host checkpoint of this algorithm")
-        state = self.init()
-        parts = tree_from(self._saved_parts(state), saved["state"], "checkpoint")
-        agents, keys, own, arrays, metrics = parts
-        state.agents, state.step_keys = jax.tree.map(jnp.asarray, (agents, keys))
-        # each leaf of the driver's state goes back where it was made: device or host
-        state.own = jax.tree.map(
-            lambda fresh, x: jnp.asarray(x) if isinstance(fresh, jax.Array) else x.copy(),
-            state.own,
-            own,
-        )
-        for k, x in arrays.items():
-            setattr(state, k, x.copy())
-        state.log_metrics = {k: x.copy() for k, x in metrics.items()}
-        state.steps = int(saved["steps"])
-        per_env = json.loads(saved[envs_key])
-        if len(per_env) != len(state.envs):
-            raise CheckpointError("checkpoint: another number of environments")
-        return state, per_env
-
-    def load_state_dict(self, saved: dict) -> HostState:
-        """Fresh environments and the saved state: every unfinished member's environment
-        gets its saved generator back and is reset, as the uninterrupted run resets it."""
-        state, rng = self._restore(saved, "env_rng")
-        for env, r in zip(state.envs, rng):
-            _set_rng_state(env, r)
-        state.held = self._unfinished(state)
-        state.held[self.size :] = False
-        self.release(state)
-        return state
 
     def result(
         self, state: HostState, elapsed: float, complete: bool, chunks: int
@@ -498,198 +561,6 @@ class HostPopulation:
         hp = jax.tree.map(lambda x: x[: self.size], self.hp)
         start = self.env_info.action_start
         return jax.jit(lambda params, obs: greedy(params, obs, hp) + start)
-
-
-class LaneHostPopulation(HostPopulation):
-    """The host engine's generic cycle: any algorithm of the contract, over its lanes.
-
-    Each member steps ``E = algorithm.num_envs(cfg)`` Gymnasium environments (one where
-    the algorithm says None), and every population step is ``engine.step.StepProgram``'s:
-    act on the ``[M, E]`` observations, step each lane, observe the ``Step`` and learn
-    where due, with the same keys (``engine.step.host_functions``). As in the fused
-    program, every lane resets on its own, a member's lanes fill its one episode log in
-    the order they end (lanes in index order within a step), ``total_steps`` counts the
-    steps of every lane, and lane ``l`` is seeded from ``fold_in(reset_key, l)``.
-
-    Checkpoints need no drain (a member acts on all its lanes at once, so none of them
-    can wait at a boundary without changing what it computes). Instead each lane keeps
-    how its current episode began (the seed of its first reset, or its generator's state
-    before a later one) and the actions taken since; a resume resets a fresh environment
-    the same way and replays the actions, then checks that it arrives at the saved
-    observation. That is exact for an environment whose dynamics draw only on its
-    ``np_random``; one that does not is refused with a one-line ``CheckpointError``.
-    """
-
-    def __init__(self, configs, seeds, pad_to=None):
-        super().__init__(configs, seeds, pad_to)
-        self.lanes, self.n_lanes = self.program.lanes, self.program.n_lanes
-        self.lane_seeds = _env_seeds(self.keys, self.n_lanes)[: self.size].tolist()
-        self.env_seeds = self.lane_seeds if self.lanes is not None else self.env_seeds
-
-    def _functions(self):
-        return host_functions(self.algorithm, self.program.static, self.lanes)
-
-    def init(self) -> HostState:
-        e, k = self.n_lanes, len(self.program.learn_names)
-        own = {
-            "metric_sum": np.zeros((self.padded_size, k), np.float64),
-            "metric_count": np.zeros(self.padded_size, np.int64),
-        }
-        state = self._fresh(e, lane_axis=True, own=own, replay=[])
-        for k, env in enumerate(state.envs):
-            seed = self.lane_seeds[k // e][k % e]
-            o, _ = env.reset(seed=seed)
-            state.obs[k // e, k % e] = _flat(o)
-            state.replay.append({"seed": seed, "actions": []})
-        return state
-
-    def compile(self, state: HostState) -> float:
-        m, e = self.padded_size, self.n_lanes
-        act, observe_act, learn_act, _ = self._functions()
-        act_args = (state.agents, state.obs, state.step_keys, state.total_steps, self.hp)
-        self._aot("act", act, act_args)
-        actions, k_learn = jax.eval_shape(act, *act_args)
-        zeros = np.zeros((m, e), np.float32)
-        packed = self._packed(state, state.obs, zeros, zeros, zeros, np.zeros(m, bool))
-        rest = (state.total_steps, state.step_keys, self.hp)
-        self._aot("observe_act", observe_act, (state.agents, packed, actions, *rest))
-        learn_args = (state.agents, np.zeros(m, bool), k_learn, packed, *rest)
-        self._aot("learn_act", learn_act, learn_args)
-        return self.compile_time_s
-
-    @staticmethod
-    def _packed(state, next_obs, reward, terminated, done, valid, act_obs=None):
-        """A step as ``engine.step.host_functions`` takes it: one float32 array ``[M, E,
-        3D + 4]`` (observation, next observation, the one to act on, reward, terminated,
-        done, valid)."""
-        act_obs = next_obs if act_obs is None else act_obs
-        flags = np.stack(np.broadcast_arrays(reward, terminated, done, valid[:, None]), -1)
-        return np.concatenate([state.obs, next_obs, act_obs, flags], -1, dtype=np.float32)
-
-    def _reset_lane(self, state: HostState, i: int, lane: int, obs: np.ndarray) -> None:
-        k = i * self.n_lanes + lane
-        env = state.envs[k]
-        state.replay[k] = {"rng": _rng_state(env), "actions": []}
-        o, _ = env.reset()
-        obs[i, lane] = _flat(o)
-
-    def _step(self, state: HostState) -> None:
-        """One step of every active member: step its lanes with the actions chosen last and
-        reset the lanes whose episode ended; observe and act on the next observations, and
-        where a member is due, learn and act again (``engine.step.host_functions``); then
-        ``StepProgram._finish``'s bookkeeping."""
-        act, observe_act, learn_act, cycle = self._functions()
-        active = self._active(state)
-        e, n, k = self.n_lanes, self.n_episodes, len(self.program.learn_names)
-        if state.pending is None:
-            acts, k_learn = act(
-                state.agents, state.obs, state.step_keys, state.total_steps, self.hp
-            )
-            state.pending = acts, np.asarray(acts), k_learn
-        actions_dev, actions, k_learn = state.pending
-        next_obs, reward, terminated, done = self._step_envs(state, actions, active)
-        # a member resets the lanes that ended while its episode budget lasts (one whose
-        # update diverges on this step is frozen, so what its lanes hold no longer matters)
-        act_obs, ending = next_obs, active & done.any(axis=1)
-        if ending.any():
-            act_obs = next_obs.copy()
-            for i in np.flatnonzero(ending):
-                if state.episode[i] + done[i].sum() < n:
-                    for lane in np.flatnonzero(done[i]):
-                        self._reset_lane(state, i, lane, act_obs)
-        packed = self._packed(state, next_obs, reward, terminated, done, active, act_obs)
-        rest = (state.total_steps, state.step_keys, self.hp)
-        full = state.learned_last  # whether ``info`` is ``learn_act``'s
-        if full:  # likely due again (DQN learns every step): one call
-            cycle_args = (state.agents, packed, actions_dev, *rest, k_learn)
-            self._aot("cycle", cycle, cycle_args)  # compiled at its first use
-            state.agents, info, actions_dev, k_next = cycle(*cycle_args)
-        else:
-            state.agents, info, actions_dev, k_next = observe_act(
-                state.agents, packed, actions_dev, *rest
-            )
-            due = np.asarray(info)[:, -1] > 0
-            if due.any():
-                full = True
-                state.agents, info, actions_dev, k_next = learn_act(
-                    state.agents, due, k_learn, packed, *rest
-                )
-        info = np.asarray(info)
-        if full:
-            values, at_end = info[:, :k], info[:, k:-2]
-            learned, bad = info[:, -2] > 0, info[:, -1] > 0
-        else:
-            values, at_end = np.zeros((len(info), k), np.float32), info[:, :-1]
-            learned = bad = np.zeros(len(info), bool)
-        state.learned_last = bool((learned | bad).any())
-        state.pending = actions_dev, np.asarray(actions_dev), k_next
-        state.steps += 1
-        state.diverged |= bad
-        stepped = active & ~bad  # a member whose update diverged is frozen as it was
-        own = state.own
-        if learned.any():
-            own["metric_sum"] += np.where(learned[:, None], values, 0.0)
-            own["metric_count"] += learned
-        state.total_steps += stepped * e
-        state.ep_length += stepped[:, None]
-        state.ep_return += np.where(stepped[:, None], reward, 0.0)
-        state.obs = np.where(stepped[:, None, None], act_obs, state.obs)
-        for i in np.flatnonzero(stepped & done.any(axis=1)):
-            c = own["metric_count"][i]
-            mean = own["metric_sum"][i] / c if c else np.full(k, np.nan)
-            mean = np.concatenate([mean, at_end[i]])
-            ended = False
-            for lane in np.flatnonzero(done[i]):
-                ep = state.episode[i]
-                if ep < n:
-                    state.log_ret[i, ep] = state.ep_return[i, lane]
-                    state.log_length[i, ep] = state.ep_length[i, lane]
-                    state.log_end[i, ep] = state.total_steps[i]
-                    for name, x in zip(self.program.metric_names, mean):
-                        state.log_metrics[name][i, ep] = x
-                    state.episode[i] += 1
-                    ended = True
-                state.ep_length[i, lane], state.ep_return[i, lane] = 0, 0.0
-            if ended:
-                own["metric_sum"][i], own["metric_count"][i] = 0.0, 0
-
-    def drain(self, state: HostState) -> None:
-        """Nothing to wait for: a checkpoint replays each lane's episode (class docstring)."""
-
-    def release(self, state: HostState) -> None:
-        """Nothing waited (``drain``)."""
-
-    def state_dict(self, state: HostState) -> dict:
-        """The population where it stands, with each lane's episode start and actions."""
-        return {
-            "state": leaves_dict(self._saved_parts(state)),
-            "env_replay": json.dumps(state.replay),
-            "steps": state.steps,
-        }
-
-    def load_state_dict(self, saved: dict) -> HostState:
-        """Fresh environments and the saved state; each unfinished member's lanes reset as
-        their episodes began and replay the actions taken since (class docstring)."""
-        state, replay = self._restore(saved, "env_replay")
-        e, unfinished = self.n_lanes, self._unfinished(state)
-        for k, (env, r) in enumerate(zip(state.envs, replay)):
-            i, lane = divmod(k, e)
-            if not unfinished[i]:
-                continue
-            if "seed" in r:
-                o, _ = env.reset(seed=r["seed"])
-            else:
-                _set_rng_state(env, r["rng"])
-                o, _ = env.reset()
-            for a in r["actions"]:
-                o = env.step(a)[0]
-            if not np.array_equal(_flat(o), state.obs[i, lane]):
-                raise CheckpointError(
-                    f"checkpoint: {self.configs[0].env} does not replay to the saved state "
-                    "(it draws randomness outside its np_random); pass --fresh to start over"
-                )
-        state.replay = replay
-        return state
 
 
 # ------------------------------------------------------------------------------------------

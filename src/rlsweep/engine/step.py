@@ -491,7 +491,7 @@ class StepProgram:
 
 
 # ------------------------------------------------------------------------------------------
-# The host engine's functions of a generic algorithm (engine.host.LaneHostPopulation)
+# The host engine's functions of a generic algorithm (engine.host.HostPopulation)
 # ------------------------------------------------------------------------------------------
 
 
@@ -501,7 +501,7 @@ def host_functions(algorithm, static, lanes):
     (``engine.host``): the fused ``StepProgram``'s act, observe and population learn, with
     the same keys. ``act`` starts a run (or a resumed one); then each step is one call of
     ``observe_act``, and a second, ``learn_act``, only where a member is due to learn;
-    after a step where one was, ``cycle`` does both in one call.
+    after two steps in a row where one was, ``cycle`` does both in one call.
     (One call that learns behind a branch costs more on a CPU: the branch copies every
     leaf of the agents that it passes through; docs/scaling.md, "The host's cycle".)
     What the host computed of a step travels as one array (``unpack``: each array
@@ -528,7 +528,7 @@ def host_functions(algorithm, static, lanes):
         return jnp.concatenate([at_end.astype(jnp.float32), jnp.stack(flags, 1)], 1)
 
     def unpack(packed):
-        """``LaneHostPopulation._packed``'s one array ``[M, E, 3D + 4]``: observation, next observation,
+        """``HostPopulation._packed``'s one array ``[M, E, 3D + 4]``: observation, next observation,
         the observation to act on next, reward, terminated, done, valid (per member)."""
         d = (packed.shape[-1] - 4) // 3
         obs, next_obs, act_obs = (packed[..., i * d : (i + 1) * d] for i in range(3))
@@ -566,7 +566,7 @@ def host_functions(algorithm, static, lanes):
 
     def cycle(agents, packed, action, total_steps, member_step_keys, hp, k_learn):
         """``observe_act`` and ``learn_act`` in one call, the learning behind a branch: for
-        the steps after one where a member was due (DQN's every step), where the second
+        the steps after two where a member was due (DQN's every step), where the second
         call would cost more than the branch. Returns what ``learn_act`` does."""
         agents, info, _, _ = observe_act(agents, packed, action, total_steps, member_step_keys, hp)
         return learn_act(
@@ -592,8 +592,18 @@ class ChangedLeaves:
     def __init__(self, fn):
         self.fn, self._compiled = fn, {}
 
+    # (tree, leaves, treedef) of the agents the last call of any instance returned: the
+    # host passes them to the next call, which need not flatten them again
+    _last = None
+
+    def _flatten(self, agents):
+        last = ChangedLeaves._last
+        if last is not None and last[0] is agents:  # the agents this returned last
+            return last[1], last[2]
+        return jax.tree.flatten(agents)
+
     def _split(self, agents, rest):
-        leaves, treedef = jax.tree.flatten(agents)
+        leaves, treedef = self._flatten(agents)
         key = treedef  # which leaves change follows from the structure, not the shapes
         if key not in self._compiled:
             changed = []
@@ -625,7 +635,10 @@ class ChangedLeaves:
     def __call__(self, agents, *rest):
         treedef, changed, jitted, moved, kept = self._split(agents, rest)
         new, *outs = jitted(moved, kept, *rest)
-        return treedef.unflatten(_merged(changed, new, kept)), *outs
+        leaves = _merged(changed, new, kept)
+        tree = treedef.unflatten(leaves)
+        ChangedLeaves._last = tree, leaves, treedef
+        return tree, *outs
 
 
 def _merged(changed, moved, kept) -> list:
