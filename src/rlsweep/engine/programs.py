@@ -89,7 +89,7 @@ def bounded_loop(step, active, carry, hp, budget, floor):
 
 def step_keys(step_key, t):
     """The three keys of a member's environment step ``t``: ``(k_act, k_env, k_learn)``
-    (for DQN the third samples the minibatch). Every program and host driver draws them
+    (for DQN the third samples the minibatch). Every program and the host engine draw them
     so, so both engines give a member the same stream."""
     k = jax.random.split(jax.random.fold_in(step_key, t), 3)
     return k[0], k[1], k[2]
