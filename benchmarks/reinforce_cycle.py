@@ -4,11 +4,14 @@
         [--populations 5] [--episodes 0] [--repeats 2]
 
 On a CPU REINFORCE trains on ``engine.step.StepProgram`` (members written out one by
-one); before, it ran episode-synchronous rounds (``algos.reinforce_rounds``), which it
-still runs where its members are vmapped. This script trains each preset (its own
-budget unless ``--episodes``) with both, alternating repeat by repeat so the machine's
-drift hits both, and prints the training seconds (compilation excluded) of each and
-whether the returns are the same bit for bit (they are: tests/test_reinforce.py).
+one, up to 16 per shard); before, it ran episode-synchronous rounds
+(``algos.reinforce_rounds``), which it still runs where its members are vmapped (more
+than 16 per shard, a GPU). This script trains each preset (its own budget unless
+``--episodes``) with both, whatever the member count (``--populations 40``: 2 shards of
+20, where the cycle is vmapped), alternating repeat by repeat so the machine's drift hits
+both, and prints the training seconds (compilation excluded) of each and whether the
+returns are the same bit for bit (they are where the cycle's members are written out:
+tests/test_reinforce.py).
 """
 
 from __future__ import annotations
@@ -41,6 +44,13 @@ class Rounds(builtin.Reinforce):
         )
 
 
+class Cycle(builtin.Reinforce):
+    """REINFORCE on the generic cycle wherever its members are (vmapped past 16 a shard)."""
+
+    def program(self, cfg, env, obs_dim, n_actions, max_steps, members=None):
+        return self.step_program(cfg, env, obs_dim, n_actions, max_steps)
+
+
 def train(algo, name: str, members: int, episodes: int):
     register(algo)
     kw = {"episodes": episodes} if episodes else {}
@@ -56,7 +66,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=0, help="0: the preset's")
     ap.add_argument("--repeats", type=int, default=2)
     args = ap.parse_args()
-    cycle, rounds = builtin.Reinforce(), Rounds()
+    cycle, rounds = Cycle(), Rounds()
     print(
         f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"jax {jax.__version__} {jax.default_backend()}; training seconds per repeat"
