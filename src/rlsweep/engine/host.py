@@ -114,7 +114,7 @@ class HostState:
     # saved in checkpoints with the rest
     own: dict = field(default_factory=dict)
     # per environment, how its episode began and the actions since
-    replay: list | None = None
+    replay: list = field(default_factory=list)
     # the actions the last call chose for the next step, and their learn keys (None: act
     # first, as at the start and after a resume)
     pending: Any = None

@@ -592,18 +592,8 @@ class ChangedLeaves:
     def __init__(self, fn):
         self.fn, self._compiled = fn, {}
 
-    # (tree, leaves, treedef) of the agents the last call of any instance returned: the
-    # host passes them to the next call, which need not flatten them again
-    _last = None
-
-    def _flatten(self, agents):
-        last = ChangedLeaves._last
-        if last is not None and last[0] is agents:  # the agents this returned last
-            return last[1], last[2]
-        return jax.tree.flatten(agents)
-
     def _split(self, agents, rest):
-        leaves, treedef = self._flatten(agents)
+        leaves, treedef = jax.tree.flatten(agents)
         key = treedef  # which leaves change follows from the structure, not the shapes
         if key not in self._compiled:
             changed = []
@@ -635,10 +625,7 @@ class ChangedLeaves:
     def __call__(self, agents, *rest):
         treedef, changed, jitted, moved, kept = self._split(agents, rest)
         new, *outs = jitted(moved, kept, *rest)
-        leaves = _merged(changed, new, kept)
-        tree = treedef.unflatten(leaves)
-        ChangedLeaves._last = tree, leaves, treedef
-        return tree, *outs
+        return treedef.unflatten(_merged(changed, new, kept)), *outs
 
 
 def _merged(changed, moved, kept) -> list:
