@@ -62,7 +62,7 @@ def tree_bytes(tree) -> int:
 def carry_breakdown(carry) -> dict[str, int]:
     """Bytes of the carry by part: DQN's (a ``StepCarry`` of ``dqn.Agent``) or REINFORCE's
     (a ``StepCarry`` of ``reinforce.Agent``, whose episode's trajectory counts as
-    "replay", or the rounds' ``ReinforceCarry``)."""
+    "replay")."""
     total = tree_bytes(carry)
     parts: dict[str, int] = {}
     if hasattr(carry.agent, "replay"):  # DQN
@@ -72,13 +72,8 @@ def carry_breakdown(carry) -> dict[str, int]:
         parts["target"] = tree_bytes(a.target_params)
         parts["optim"] = tree_bytes(a.opt_state)
     else:  # REINFORCE (value network only with the TD(0) baseline)
-        a = getattr(carry.agent, "learner", carry.agent)
-        traj = (
-            (carry.agent.obs, carry.agent.action, carry.agent.reward)
-            if a is not carry.agent
-            else ()
-        )
-        parts["replay"] = tree_bytes(traj)
+        a = carry.agent.learner
+        parts["replay"] = tree_bytes((carry.agent.obs, carry.agent.action, carry.agent.reward))
         parts["params"] = tree_bytes(a.policy_params) + tree_bytes(a.value_params)
         parts["target"] = 0
         parts["optim"] = tree_bytes(a.policy_opt) + tree_bytes(a.value_opt)

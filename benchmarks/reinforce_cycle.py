@@ -1,17 +1,18 @@
-"""REINFORCE on the generic cycle against its episode rounds, side by side, full runs.
+"""REINFORCE's vmapped members learning together, against learning apart, full runs.
 
     python benchmarks/reinforce_cycle.py [--presets cartpole-reinforce-td0 ...]
-        [--populations 5] [--episodes 0] [--repeats 2]
+        [--populations 40] [--episodes 0] [--repeats 2]
 
-On a CPU REINFORCE trains on ``engine.step.StepProgram`` (members written out one by
-one, up to 16 per shard); before, it ran episode-synchronous rounds
-(``algos.reinforce_rounds``), which it still runs where its members are vmapped (more
-than 16 per shard, a GPU). This script trains each preset (its own budget unless
-``--episodes``) with both, whatever the member count (``--populations 40``: 2 shards of
-20, where the cycle is vmapped), alternating repeat by repeat so the machine's drift hits
-both, and prints the training seconds (compilation excluded) of each and whether the
-returns are the same bit for bit (they are where the cycle's members are written out:
-tests/test_reinforce.py).
+Where its members are vmapped (more than 16 per shard on a CPU, a GPU) REINFORCE sets
+``Algorithm.learns_together``: a member whose episode has ended waits, without stepping,
+until every active member's has, and one batched policy update serves them all (its
+retired episode rounds' schedule, on the generic cycle). Without it (``Apart``) the
+vmapped cycle runs the whole population's update whenever any member's episode ends.
+This script trains each preset (its own budget unless ``--episodes``) both ways,
+alternating repeat by repeat so the machine's drift hits both, and prints the training
+seconds (compilation excluded) of each. At 16 members or fewer per shard on a CPU both
+are the same program (members written out one by one), so the default is 40 (2 shards
+of 20).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import platform
 import jax
 import numpy as np
 
-from rlsweep.algos import builtin, reinforce_rounds
+from rlsweep.algos import builtin
 from rlsweep.algos.base import register
 from rlsweep.config import from_dict
 from rlsweep.experiment import train_together
@@ -34,21 +35,10 @@ PRESETS = [
 ]  # fmt: skip
 
 
-class Rounds(builtin.Reinforce):
-    """REINFORCE with its episode rounds wherever its members are."""
+class Apart(builtin.Reinforce):
+    """REINFORCE whose vmapped members learn whenever any member's episode ends."""
 
-    def program(self, cfg, env, obs_dim, n_actions, max_steps, members=None):
-        static = self.static(cfg, obs_dim, n_actions)
-        return reinforce_rounds.ReinforceProgram(
-            env, static, cfg.episodes, max_steps, cfg.grad_var_every, cfg.grad_var_episodes
-        )
-
-
-class Cycle(builtin.Reinforce):
-    """REINFORCE on the generic cycle wherever its members are (vmapped past 16 a shard)."""
-
-    def program(self, cfg, env, obs_dim, n_actions, max_steps, members=None):
-        return self.step_program(cfg, env, obs_dim, n_actions, max_steps)
+    learns_together = False
 
 
 def train(algo, name: str, members: int, episodes: int):
@@ -62,30 +52,30 @@ def train(algo, name: str, members: int, episodes: int):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--presets", nargs="+", default=PRESETS)
-    ap.add_argument("--populations", type=int, nargs="+", default=[5])
+    ap.add_argument("--populations", type=int, nargs="+", default=[40])
     ap.add_argument("--episodes", type=int, default=0, help="0: the preset's")
     ap.add_argument("--repeats", type=int, default=2)
     args = ap.parse_args()
-    cycle, rounds = Cycle(), Rounds()
+    together, apart = builtin.Reinforce(), Apart()
     print(
         f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"jax {jax.__version__} {jax.default_backend()}; training seconds per repeat"
     )
-    print("| preset | members | rounds s | cycle s | rounds / cycle | same returns |")
+    print("| preset | members | together s | apart s | apart / together | same returns |")
     print("|---|---:|---:|---:|---:|---|")
     try:
         for name in args.presets:
             for m in args.populations:
-                r_s, c_s, same = [], [], True
+                t_s, a_s, same = [], [], True
                 for _ in range(args.repeats):
-                    t, r_ret = train(rounds, name, m, args.episodes)
-                    r_s.append(t)
-                    t, c_ret = train(cycle, name, m, args.episodes)
-                    c_s.append(t)
-                    same &= bool(np.array_equal(r_ret, c_ret))
+                    t, t_ret = train(together, name, m, args.episodes)
+                    t_s.append(t)
+                    t, a_ret = train(apart, name, m, args.episodes)
+                    a_s.append(t)
+                    same &= bool(np.array_equal(t_ret, a_ret))
                 print(
-                    f"| {name} | {m} | {', '.join(f'{x:.1f}' for x in r_s)} | "
-                    f"{', '.join(f'{x:.1f}' for x in c_s)} | {sum(r_s) / sum(c_s):.2f}x | "
+                    f"| {name} | {m} | {', '.join(f'{x:.1f}' for x in t_s)} | "
+                    f"{', '.join(f'{x:.1f}' for x in a_s)} | {sum(a_s) / sum(t_s):.2f}x | "
                     f"{'yes' if same else 'no'} |",
                     flush=True,
                 )

@@ -368,3 +368,37 @@ def test_inits_hand_lapack_one_matrix_at_a_time():
             r"custom-call\(.*lapack_sgeqrf_ffi.*operand_layout_constraints=\{f32\[([\d,]+)\]", text
         )
         assert len(shapes) >= 6 and all(s.count(",") == 1 for s in shapes), shapes
+
+
+def test_learning_together_changes_nothing_where_members_fall_due_together(monkeypatch):
+    """``Algorithm.learns_together`` on an algorithm whose members fall due on the same
+    step anyway (PPO's rollouts of one length, two lanes each): vmapped, the members that
+    wait and learn together in the next round compute what they compute learning at once,
+    bit for bit, and each update's metrics land on the episodes of the lanes that ended on
+    the step it fell due (``StepProgram._rows``)."""
+    from rlsweep.algos import builtin
+    from rlsweep.algos.base import register
+
+    monkeypatch.setenv("RLSWEEP_UNROLL", "0")
+    cfg = make_config("ppo", episodes=30, eval_episodes=0, num_envs=2, num_steps=16,
+                      hidden_dim=16)  # fmt: skip
+    cfgs, seeds = [cfg, cfg.replace(lr=1e-3)], [0, 3]
+    at_once = Population(cfgs, seeds)
+    assert not at_once.program.waits(2)
+    want = at_once.run(chunk_seconds=0.2)
+
+    class Together(builtin.PPO):
+        learns_together = True
+
+    register(Together())  # a new registration: the compiled-program cache does not hold it
+    try:
+        pop = Population(cfgs, seeds)
+        assert pop.program.waits(2)
+        got = pop.run(chunk_seconds=0.2)
+    finally:
+        register(builtin.PPO())
+    assert (got.episodes_done == 30).all()
+    for a, b in zip(_leaves((got.returns, got.end_steps, got.metrics, got.params)),
+                    _leaves((want.returns, want.end_steps, want.metrics, want.params))):  # fmt: skip
+        np.testing.assert_array_equal(a, b)
+    assert np.isfinite(got.metrics["losses/policy_loss"]).any()

@@ -166,8 +166,8 @@ def test_engine_runs_episodes_as_the_plain_loop_of_the_algorithm_functions(unrol
     written here from the algorithm's functions: reset, then act, step, record, TD(0) on
     the transition until the episode ends, then one policy update on the whole
     trajectory. ``RLSWEEP_UNROLL=1``: the generic cycle, members written out one by one
-    (a CPU's); ``0``: the episode rounds of vmapped members (a GPU's: one loop over the
-    step index for every member, a running mask fused into the TD(0) Adam step). Members
+    (a CPU's); ``0``: vmapped members (a GPU's), which learn together (a member whose
+    episode has ended waits for the others, then one batched update). Members
     with different hyperparameters, whose episodes end at different steps; the same
     returns and lengths, the same parameters."""
     monkeypatch.setenv("RLSWEEP_UNROLL", unroll)
@@ -193,7 +193,7 @@ def test_engine_runs_episodes_as_the_plain_loop_of_the_algorithm_functions(unrol
     pop = Population(cfgs, seeds)
     carry = pop.advance(pop.init(), 10**6)
     static, env = pop.program.static, pop.program.env
-    assert type(pop.program).__name__ == ("StepProgram" if unroll == "1" else "ReinforceProgram")
+    assert pop.program.waits(3) == (unroll == "0")
     assert np.all(np.asarray(carry.episode) == E)
 
     act = jax.jit(lambda a, o, k: reinforce.act(static, a, o, k))
@@ -231,13 +231,39 @@ def test_engine_runs_episodes_as_the_plain_loop_of_the_algorithm_functions(unrol
         np.testing.assert_array_equal(np.asarray(carry.log.length[i]), lengths)
         np.testing.assert_array_equal(np.asarray(carry.log.ret[i]), returns)
         assert int(carry.total_steps[i]) == total
-        got = jax.tree.map(
-            lambda x, i=i: np.asarray(x[i]), getattr(carry.agent, "learner", carry.agent)
-        )
+        got = jax.tree.map(lambda x, i=i: np.asarray(x[i]), carry.agent.learner)
         for g_leaf, r_leaf in zip(jax.tree.leaves(got), jax.tree.leaves(agent)):
             np.testing.assert_allclose(g_leaf, np.asarray(r_leaf), rtol=1e-5, atol=1e-6)
     lengths = np.asarray(carry.log.length)
     assert len(set(lengths[:, 0])) > 1 or len(set(lengths[:, 1])) > 1  # ends differ in a round
+
+
+def test_observe_with_a_mask_leaves_a_member_that_did_not_step_alone():
+    """``reinforce.observe`` with ``Step.valid`` (``masks_observe``): False leaves the agent
+    as it was, leaf for leaf (the TD(0) Adam step and the trajectory row take the mask);
+    True computes what the unmasked observe computes."""
+    import dataclasses
+
+    from rlsweep.algos.base import Step
+
+    static = dataclasses.replace(STATIC, max_steps=8)
+    hp = reinforce.ReinforceHyper(jnp.float32(1e-2), jnp.float32(1e-2), jnp.float32(0.9))
+    agent = reinforce.agent_init(static, jax.random.PRNGKey(0))
+    step = Step(jnp.ones(3), jnp.int32(1), jnp.float32(1.0), jnp.full(3, 0.5),
+                jnp.float32(0.0), jnp.float32(1.0))  # fmt: skip
+    agent = reinforce.observe(static, agent, step, hp)  # one step in, so t and v move
+    plain = reinforce.observe(static, agent, step, hp)
+    masked = jax.jit(lambda a, s: reinforce.observe(static, a, s, hp))
+    kept = masked(agent, step._replace(valid=jnp.bool_(False)))
+    stepped = masked(agent, step._replace(valid=jnp.bool_(True)))
+    for a, b in zip(jax.tree.leaves(kept), jax.tree.leaves(agent)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for a, b in zip(jax.tree.leaves(stepped), jax.tree.leaves(plain)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+    assert int(stepped.t) == 2 and bool(stepped.ended) and int(kept.t) == 1
+    moved = [not np.array_equal(x, y) for x, y in zip(
+        jax.tree.leaves(stepped.learner.value_params), jax.tree.leaves(agent.learner.value_params))]  # fmt: skip
+    assert any(moved)  # the TD(0) step was taken
 
 
 def test_gradient_variances_hand_computed():
@@ -329,49 +355,68 @@ def test_td0_truncation_zero_stops_the_bootstrap_at_the_time_limit(backend):
     assert not np.array_equal(a, b)
 
 
-def test_the_generic_cycle_computes_what_the_episode_rounds_computed():
-    """On a CPU REINFORCE trains on the generic cycle (``StepProgram``); its episode rounds
-    (``ReinforceProgram``, members written out one by one as before) computed the same
-    returns, lengths, parameters, policy losses and diagnostics bit for bit; the TD(0)
-    loss's per-episode mean and the gradient-variance probe (now rolled out per member,
-    before vmapped over the population) agree to float32 rounding. Checked over the
-    presets' full budgets too (docs/scaling.md, "REINFORCE on the generic cycle")."""
-    from rlsweep.algos import builtin, reinforce_rounds
-    from rlsweep.algos.base import register
+def _learned_apart_and_together(cfgs, seeds, monkeypatch):
+    """The same population with its members written out one by one (``RLSWEEP_UNROLL=1``,
+    each member's update on its own episode) and vmapped (``0``: members that learn
+    together, ``StepProgram.waits``)."""
+    out = {}
+    for unroll in ("1", "0"):
+        monkeypatch.setenv("RLSWEEP_UNROLL", unroll)
+        pop = Population(cfgs, seeds)
+        assert pop.program.waits(len(seeds)) == (unroll == "0")
+        out[unroll] = pop.run(chunk_seconds=0.2)
+    return out["1"], out["0"]
 
+
+def test_members_that_learn_together_log_what_members_learning_apart_log(monkeypatch):
+    """Vmapped, a REINFORCE member whose episode has ended waits, without stepping, until
+    every active member's has, and then they all make their policy updates in one batch
+    (``Algorithm.learns_together``). It plays the same episodes as a member written out
+    on its own; each update's metrics land on the episode it learned from, the
+    gradient-variance probe measures the updated policy at the same episodes, the last
+    episode's update is made, and a member whose update diverges is frozen with the same
+    record. Where they differ is rounding: a batched update pads every episode to the
+    round's longest."""
     cfg = make_config(
         "reinforce", baseline="td0", hidden_dim=16, episodes=40, eval_episodes=0,
         grad_var_every=10, grad_var_episodes=3, lr_policy=5e-3, lr_value=5e-3,
     )  # fmt: skip
-    seeds = [0, 1, 2]
-    cycle = Population([cfg] * 3, seeds)
-    assert type(cycle.program).__name__ == "StepProgram"
-    new = cycle.run()
+    cfgs = [cfg, cfg, cfg.replace(lr_policy=2e-2), cfg.replace(lr_policy=1e30)]
+    apart, together = _learned_apart_and_together(cfgs, [0, 1, 2, 0], monkeypatch)
+    assert together.diverged.tolist() == apart.diverged.tolist() == [False] * 3 + [True]
+    assert (together.episodes_done[:3] == 40).all() and together.episodes_done[3] < 40
+    np.testing.assert_array_equal(together.episodes_done, apart.episodes_done)
+    np.testing.assert_array_equal(together.total_steps, apart.total_steps)
+    np.testing.assert_array_equal(together.returns, apart.returns)
+    np.testing.assert_array_equal(together.lengths, apart.lengths)
+    assert sorted(together.metrics) == sorted(apart.metrics)
+    for k, got in together.metrics.items():
+        want = apart.metrics[k][:3]
+        np.testing.assert_array_equal(np.isnan(got[:3]), np.isnan(want), err_msg=k)
+        scale = np.nanmax(np.abs(want))
+        np.testing.assert_allclose(got[:3], want, rtol=1e-4, atol=1e-4 * scale, err_msg=k)
+    assert np.isfinite(together.metrics[reinforce.GRAD_VAR_METRICS[0]]).sum() == 3 * 4
+    assert not np.isnan(together.metrics["losses/policy_loss"][:3]).any()  # the last one too
+    for a, b in zip(jax.tree.leaves(together.params), jax.tree.leaves(apart.params)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
 
-    class Rounds(builtin.Reinforce):  # the episode rounds wherever the members are
-        def program(self, cfg, env, obs_dim, n_actions, max_steps, members=None):
-            static = self.static(cfg, obs_dim, n_actions)
-            return reinforce_rounds.ReinforceProgram(
-                env, static, cfg.episodes, max_steps, cfg.grad_var_every, cfg.grad_var_episodes
-            )
 
-    register(Rounds())  # a new registration: the compiled-program cache does not hold it
-    try:
-        before = Population([cfg] * 3, seeds)
-        assert type(before.program).__name__ == "ReinforceProgram"
-        old = before.run()
-    finally:
-        register(builtin.Reinforce())
-    assert (new.episodes_done == 40).all() and (old.episodes_done == 40).all()
-    np.testing.assert_array_equal(new.returns, old.returns)
-    np.testing.assert_array_equal(new.lengths, old.lengths)
-    np.testing.assert_array_equal(new.total_steps, old.total_steps)
-    for a, b in zip(jax.tree.leaves(new.params), jax.tree.leaves(old.params)):
+def test_a_chunk_of_members_that_learn_together_ends_with_none_waiting(monkeypatch):
+    """Chunks of a few steps each: every chunk ends with no member waiting for its update
+    (so a chunk's end is a point where members can be moved between programs, saved or
+    stopped), and the run is the one-chunk run bit for bit."""
+    monkeypatch.setenv("RLSWEEP_UNROLL", "0")
+    cfg = make_config("reinforce", baseline="none", hidden_dim=16, episodes=12, eval_episodes=0)
+    cfgs, seeds = [cfg, cfg.replace(lr_policy=3e-2), cfg], [0, 1, 5]
+    whole = Population(cfgs, seeds)
+    one = whole.advance(whole.init(), 10**6)
+    pop = Population(cfgs, seeds)
+    carry, chunks = pop.init(), 0
+    due = jax.jit(jax.vmap(lambda a: pop.program.algorithm.learn_due(pop.program.static, a, None)))
+    while pop.active(carry):
+        carry = pop.advance(carry, 7)
+        chunks += 1
+        assert not np.asarray(due(carry.agent)).any()
+    assert chunks >= 6  # a chunk ends between rounds (of an episode per member)
+    for a, b in zip(jax.tree.leaves(carry), jax.tree.leaves(one)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert sorted(new.metrics) == sorted(old.metrics)
-    for k in new.metrics:
-        if k in ("losses/value_loss", *reinforce.GRAD_VAR_METRICS):
-            np.testing.assert_allclose(new.metrics[k], old.metrics[k], rtol=1e-5, err_msg=k)
-        else:
-            np.testing.assert_array_equal(new.metrics[k], old.metrics[k], err_msg=k)
-    assert np.isfinite(new.metrics[reinforce.GRAD_VAR_METRICS[0]]).sum() == 3 * 4

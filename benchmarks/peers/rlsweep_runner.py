@@ -9,8 +9,8 @@ with ``eval_episodes=0``, driven through the Python API as benchmarks/throughput
 ``make_population(configs, seeds)`` (on a multi-core CPU, shards of the population run in
 one thread per core), ``init``, ``compile`` (timed apart), then ``advance``. For
 DQN ``advance``'s budget counts environment steps of every member (the members step in
-lockstep), for REINFORCE rounds of one episode per member, for PPO steps of every
-member's ``num_envs`` copies. PPO runs rlsweep's defaults (workload C, ``common.PPO``),
+lockstep), for PPO steps of every member's ``num_envs`` copies; REINFORCE runs until
+each member has its episodes. PPO runs rlsweep's defaults (workload C, ``common.PPO``),
 the learning rate annealed over the step budget. Prints one ``@@RESULT`` line.
 """
 
@@ -51,7 +51,7 @@ def main() -> None:
         # its step budget: no CartPole episode is shorter than one step.
         episodes, budget = args.steps, args.steps
     else:
-        episodes, budget = args.episodes, args.episodes
+        episodes, budget = args.episodes, 2**31 - 1  # the episode budget ends it
     cfg = make_config(**{**fields, "episodes": episodes, "eval_episodes": 0})
     seeds = list(range(args.seeds))
     pop = make_population([cfg] * len(seeds), seeds)  # sharded over the cores on a CPU

@@ -57,8 +57,8 @@ FULL_STUDY = dict(trials=16, tune_seeds=3)
 # the trials per hour of batch 1 at 60 episodes (trials of one shape share a program and
 # its compilation), but 0.80x at 20 episodes, where compiling the batch's programs of
 # several member counts outweighs the training; so below CPU_BATCH_EPISODES (between the
-# two budgets measured) DQN keeps batch 1. REINFORCE batches ran 0.82-0.84x (a batch's
-# episode-synchronous rounds wait for its longest episode). On an accelerator, where a
+# two budgets measured) DQN keeps batch 1. REINFORCE batches ran 0.82-0.84x (measured on its
+# retired episode-synchronous rounds, which waited for a batch's longest episode). On an accelerator, where a
 # program of 16 trials' members costs about what one does, 16 (unmeasured until a GPU is
 # lent: benchmarks/gpu_tune.sh).
 CPU_BATCH = {"dqn": 4}

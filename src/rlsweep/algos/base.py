@@ -37,11 +37,10 @@ member whose update is not finite is frozen (diverged), as for the built-in agen
 
 ``num_envs(cfg)`` gives a member several environment copies (lanes): ``act`` and
 ``observe`` then see a leading ``[E]`` axis. PPO (``algos/ppo.py``) and DQN
-(``algos/dqn.py``) train on the contract alone in both engines (DQN with the CPU switches
-``unroll_on_cpu`` and ``freezes_itself`` and its own ``learn_vmapped``); REINFORCE
-trains on it on a CPU and on the host, and brings its own program for vmapped members
-(``program``: episode-synchronous rounds). Optional: ``learn_metrics(static)`` where
-what ``learn`` returns depends on the configuration, and ``probe_plan``/``probe`` for
+(``algos/dqn.py``) and REINFORCE train on the contract alone in both engines (DQN with
+the CPU switches ``unroll_on_cpu`` and ``freezes_itself`` and its own ``learn_vmapped``;
+REINFORCE with ``learns_together`` where its members are vmapped). Optional:
+``learn_metrics(static)`` where what ``learn`` returns depends on the configuration, and ``probe_plan``/``probe`` for
 measurements on rollouts of the frozen policy every so many episodes (REINFORCE's
 gradient variances).
 See docs/adding-an-algorithm.md for a complete agent in one file.
@@ -115,6 +114,9 @@ class Step(NamedTuple):
     next_obs: Any  # [obs_dim] the step's true next observation (before any reset)
     terminated: Any  # float32 1.0 at a terminal state (not at a time limit)
     done: Any  # float32 1.0 when the episode ends here (terminated, truncated or T_max)
+    # None, or (for an algorithm that sets ``masks_observe``) bool: False where the member
+    # did not step (frozen, or waiting to learn) and ``observe`` must leave its agent as is
+    valid: Any = None
 
 
 @dataclass(frozen=True)
@@ -160,6 +162,19 @@ class Algorithm:
     # agent, its replay buffer say, every step), and reads divergence off the metrics
     # alone (not off a pass over the parameters per update).
     freezes_itself: ClassVar[bool] = False
+    # Where the engine vmaps the members' learning (a GPU; past ``cpu.UNROLL_MAX`` members
+    # per shard for an ``unroll_on_cpu`` algorithm), a member due to learn waits, without
+    # stepping, until every active member is due; then they all learn in ONE batched
+    # update. For an update that falls due at different steps per member (REINFORCE's
+    # episode ends), which vmapped would otherwise run for the whole population whenever
+    # any member is due. ``learn`` must leave ``learn_due`` false. The update's metrics are
+    # logged with the episodes that ended on the step it fell due, as if it had run there
+    # (``engine.step.StepProgram.waits``).
+    learns_together: ClassVar[bool] = False
+    # ``observe`` reads ``Step.valid`` and leaves the agent as it was where it is False, so
+    # a vmapped engine passes the mask in instead of selecting the whole agent (its
+    # buffers, its optimiser state) after every step; without it ``valid`` is None.
+    masks_observe: ClassVar[bool] = False
 
     # ------------------------------------------------------------- from a configuration
     def static(self, cfg: BaseConfig, obs_dim: int, n_actions: int) -> Static:
@@ -199,17 +214,9 @@ class Algorithm:
         return None
 
     # ------------------------------------------------------------------------- engines
-    def program(
-        self, cfg: BaseConfig, env, obs_dim: int, n_actions: int, max_steps: int, members=None
-    ):
-        """The fused engine's program for ``members`` slots (None: not known). By default
-        the generic step program (``step_program``); REINFORCE brings its own where its
-        members are vmapped."""
-        return self.step_program(cfg, env, obs_dim, n_actions, max_steps)
-
     def step_program(self, cfg: BaseConfig, env, obs_dim: int, n_actions: int, max_steps: int):
-        """The generic step program of this algorithm (``env`` None: for the host engine,
-        which steps Gymnasium around its functions)."""
+        """The step program of this algorithm, for both engines (``env`` None: for the host
+        engine, which steps Gymnasium around its functions)."""
         from rlsweep.engine.step import StepProgram  # the engine builds on this module
 
         return StepProgram(self, env, self.static(cfg, obs_dim, n_actions), cfg, max_steps)

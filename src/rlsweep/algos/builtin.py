@@ -3,10 +3,8 @@ and the report need of Dueling DQN and REINFORCE.
 
 Kept apart from their maths (``algos/dqn.py``, ``algos/reinforce.py``) so that the
 registry, and with it ``rlsweep --help``, loads without JAX: each method imports its
-agent's module when it is first called. DQN trains through the generic cycle in both
-engines (``engine.step``, ``engine.host``), and so does REINFORCE, except where its
-members are vmapped in the fused engine (a GPU): there it runs episode-synchronous rounds
-(``algos.reinforce_rounds``).
+agent's module when it is first called. Every agent trains through the generic cycle in
+both engines (``engine.step``, ``engine.host``).
 """
 
 from __future__ import annotations
@@ -31,12 +29,6 @@ def _ppo():
     from rlsweep.algos import ppo  # as _dqn
 
     return ppo
-
-
-def _rounds():
-    from rlsweep.algos import reinforce_rounds  # as _dqn
-
-    return reinforce_rounds
 
 
 class DQN(Algorithm):
@@ -114,6 +106,10 @@ class Reinforce(Algorithm):
         Param("lr_value", 1e-4, 1e-2, log=True),  # dropped without a baseline
     )
     unroll_on_cpu = True  # see engine.step.StepProgram.unrolled_step
+    # vmapped, one batched update per round of episodes, not the whole population's update
+    # whenever any member's episode ends (docs/scaling.md, "REINFORCE on the generic cycle")
+    learns_together = True
+    masks_observe = True  # its TD(0) step and trajectory row take the mask
 
     def static(self, cfg, obs_dim, n_actions):
         return _reinforce().ReinforceStatic(
@@ -138,24 +134,6 @@ class Reinforce(Algorithm):
     def run_name(self, cfg):
         return f"reinforce-{cfg.baseline}"
 
-    def program(self, cfg, env, obs_dim, n_actions, max_steps, members=None):
-        """The generic cycle where the members are written out one by one (a CPU, up to
-        ``cpu.UNROLL_MAX`` per shard): each member's update behind its own branch, bit for
-        bit what its episode rounds computed (tests/test_reinforce.py); faster than them in
-        total over the report's presets, slower where seeds learn in lockstep
-        (docs/scaling.md, "REINFORCE on the generic cycle"). Vmapped (a GPU), the rounds:
-        one batched update per round of
-        episodes, where the cycle would run the whole population's update whenever any
-        member's episode ends."""
-        from rlsweep.engine.cpu import unroll_members  # as _dqn
-
-        if members is not None and unroll_members(members):
-            return self.step_program(cfg, env, obs_dim, n_actions, max_steps)
-        static = self.static(cfg, obs_dim, n_actions)
-        return _rounds().ReinforceProgram(
-            env, static, cfg.episodes, max_steps, cfg.grad_var_every, cfg.grad_var_episodes
-        )
-
     def step_program(self, cfg, env, obs_dim, n_actions, max_steps):
         import dataclasses
 
@@ -169,16 +147,12 @@ class Reinforce(Algorithm):
         )
         return StepProgram(self, env, static, cfg, max_steps)
 
-    # The contract's functions (a ``reinforce.Agent`` per member), for the generic cycle;
-    # the rounds' program (a static without ``max_steps``) gets the bare learner
-    # (``reinforce.ReinforceState``).
+    # The contract's functions, over a ``reinforce.Agent`` per member.
     def init(self, static, key, hp):
-        if not static.max_steps:
-            return _reinforce().init(key, static)
         return _reinforce().agent_init(static, key)
 
     def act(self, static, agent, obs, key, hp):
-        return _reinforce().act(static, getattr(agent, "learner", agent), obs, key)
+        return _reinforce().act(static, agent.learner, obs, key)
 
     def observe(self, static, agent, step, hp):
         return _reinforce().observe(static, agent, step, hp)
@@ -211,7 +185,7 @@ class Reinforce(Algorithm):
         return _reinforce().greedy_action(static, params, obs)
 
     def policy_params(self, agent):
-        return getattr(agent, "learner", agent).policy_params  # an Agent, or the rounds'
+        return agent.learner.policy_params
 
 
 class PPO(Algorithm):

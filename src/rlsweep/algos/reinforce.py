@@ -51,7 +51,7 @@ class ReinforceStatic:
 def update_buckets(max_steps: int) -> tuple[int, ...]:
     """Padded lengths of a policy update: 16, 32, 64, ... below ``max_steps``, then
     ``max_steps``; an episode's update runs at the first that holds it (padded steps add
-    exact zeros). The generic cycle's and the episode rounds' alike."""
+    exact zeros)."""
     out, b = [], 16
     while b < max_steps:
         out.append(b)
@@ -294,23 +294,34 @@ def agent_init(static: ReinforceStatic, key) -> Agent:
 
 
 def observe(static: ReinforceStatic, agent: Agent, step, hp: ReinforceHyper) -> Agent:
-    """Store the step; with the baseline, TD(0) on this single transition."""
+    """Store the step; with the baseline, TD(0) on this single transition. Where
+    ``step.valid`` is False (a vmapped member that did not step) the agent is left as it
+    was: the mask goes into the TD(0) Adam step and the one trajectory row written, not
+    over the whole agent."""
+    valid = step.valid
     learner, v_loss = agent.learner, jnp.float32(0.0)
     if static.baseline:
         # the seed listing's variant also stops the bootstrap at the time limit
         stop = step.done if static.zero_at_truncation else step.terminated
         learner, v_loss = td0_update(
-            static, learner, step.obs, step.reward, step.next_obs, stop, hp
+            static, learner, step.obs, step.reward, step.next_obs, stop, hp, applied=valid
         )
-    t = agent.t
+    t, ended = agent.t, step.done > 0
+    if valid is None:
+        row = lambda buf, x: buf.at[t].set(x)  # noqa: E731
+        steps = jnp.int32(1)
+    else:
+        row = lambda buf, x: buf.at[t].set(jnp.where(valid, x, buf[t]))  # noqa: E731
+        steps, ended = valid.astype(jnp.int32), jnp.where(valid, ended, agent.ended)
+        v_loss = jnp.where(valid, v_loss, 0.0)
     return Agent(
         learner,
-        agent.obs.at[t].set(step.obs),
-        agent.action.at[t].set(step.action),
-        agent.reward.at[t].set(step.reward),
-        t + 1,
+        row(agent.obs, step.obs),
+        row(agent.action, step.action),
+        row(agent.reward, step.reward),
+        t + steps,
         agent.v_loss_sum + v_loss,
-        step.done > 0,
+        ended,
     )
 
 

@@ -90,7 +90,7 @@ def build_host_program(cfg: BaseConfig, info: GymEnvInfo):
     """The algorithm's generic step program for ``cfg``, without a JAX environment. The
     host engine uses its ``static``, ``hyper``, ``greedy``, lanes and metric names; never
     ``chunk``."""
-    return program_for(cfg, None, info.obs_dim, info.n_actions, info.time_limit, generic=True)
+    return program_for(cfg, None, info.obs_dim, info.n_actions, info.time_limit)
 
 
 @dataclass

@@ -55,27 +55,17 @@ def init_members(init, keys, hp):
     return jax.lax.map(lambda x: init(*x), (keys, hp))
 
 
-def program_for(
-    cfg: BaseConfig,
-    env,
-    obs_dim: int,
-    n_actions: int,
-    time_limit: int | None,
-    generic=False,
-    members: int | None = None,
-):
-    """The program object of ``cfg``'s algorithm for ``members`` slots (``generic``: its
-    generic step program). ``env`` is the JAX environment (None for the host engine, which
-    uses the program's static facts and functions, never ``chunk``)."""
+def program_for(cfg: BaseConfig, env, obs_dim: int, n_actions: int, time_limit: int | None):
+    """The step program of ``cfg``'s algorithm. ``env`` is the JAX environment (None for
+    the host engine, which uses the program's static facts and functions, never
+    ``chunk``)."""
     max_steps = min(cfg.max_steps, time_limit or cfg.max_steps)
-    if generic:
-        return cfg.algorithm.step_program(cfg, env, obs_dim, n_actions, max_steps)
-    return cfg.algorithm.program(cfg, env, obs_dim, n_actions, max_steps, members=members)
+    return cfg.algorithm.step_program(cfg, env, obs_dim, n_actions, max_steps)
 
 
-def build_program(cfg: BaseConfig, members: int | None = None):
+def build_program(cfg: BaseConfig):
     env = make_jax_env(cfg.env)
-    return program_for(cfg, env, env.obs_dim, env.n_actions, env.time_limit, members=members)
+    return program_for(cfg, env, env.obs_dim, env.n_actions, env.time_limit)
 
 
 @dataclass
@@ -169,7 +159,7 @@ class Population:
         check_members(configs, seeds)
         check_env(configs[0].env)
         self.configs, self.seeds = list(configs), [int(s) for s in seeds]
-        self.program = build_program(self.configs[0], max(len(self.configs), pad_to or 0))
+        self.program = build_program(self.configs[0])
         self.padded_size, self.hp, self.keys = padded_members(self.program, configs, seeds, pad_to)
         self._phantom = jnp.arange(self.padded_size) >= len(self.configs)
         # Programs are cached by (algorithm, static key, members, backend): a sweep that
@@ -218,7 +208,7 @@ class Population:
         return self.compile_time_s
 
     def advance(self, carry, budget: int):
-        """One chunk: up to ``budget`` steps (DQN) or rounds (REINFORCE). Consumes carry."""
+        """One chunk: up to ``budget`` environment steps. Consumes carry."""
         self.compile(carry)
         return self._chunk(carry, self.hp, jnp.int32(budget), jnp.int32(self.floor))
 
@@ -408,27 +398,24 @@ def _run(
         carry = loop.pop("carry")
     if carry is None:
         carry = pop.init()
-    steps = getattr(pop.program, "budget_unit", "steps") == "steps"  # else rounds
-    first = getattr(pop.program, "first_budget", 0) or pop.configs[0].algorithm.steps_per_chunk
+    first = pop.configs[0].algorithm.steps_per_chunk
     budget = int(loop.get("budget", 0)) or initial_budget or first
-    max_budget = 1_000_000 if steps else 10_000
     elapsed, chunks, complete = float(loop.get("elapsed", 0.0)), int(loop.get("chunks", 0)), False
-    eff = Efficiency() if steps else None
-    if eff and "efficiency" in loop:
+    eff = Efficiency()
+    if "efficiency" in loop:
         eff.load(loop["efficiency"])
     last_save = time.perf_counter()
     while True:
         parts = getattr(pop, "parts", [pop])
         pop.compile(carry)  # a repacked program's first chunk: compiling is not training
         t0 = time.perf_counter()
-        before = pop.slot_steps(carry) if eff else None
+        before = pop.slot_steps(carry)
         carry = pop.advance(carry, budget)
         info_active = pop.active(carry)
         dt = time.perf_counter() - t0
         elapsed += dt
         chunks += 1
-        if eff:
-            eff.add(parts, before, pop.slot_steps(carry))
+        eff.add(parts, before, pop.slot_steps(carry))
         if on_chunk is not None or freeze is not None:
             info = pop.view(carry, elapsed)
             if on_chunk is not None:
@@ -446,27 +433,25 @@ def _run(
         carry = pop.rebalance(carry, eff)
         # Aim each chunk at ~chunk_seconds; chunk boundaries never change results.
         scale = chunk_seconds / max(dt, 1e-3)
-        budget = int(np.clip(budget * min(max(scale, 0.25), 4.0), 1, max_budget))
+        budget = int(np.clip(budget * min(max(scale, 0.25), 4.0), 1, 1_000_000))
         due = stop or time.perf_counter() - last_save >= checkpoint_every
         if checkpoint is not None and due:  # a stop saves too: the rerun resumes from here
             state = {"elapsed": elapsed, "chunks": chunks, "budget": budget}
-            if eff:
-                state["efficiency"] = eff.state()
+            state["efficiency"] = eff.state()
             checkpoint(carry, state)
             last_save = time.perf_counter()
         if stop:
             break
     res = pop.result(carry, elapsed, complete, chunks)
-    if eff:
-        res.extra["efficiency"] = eff.summary()
+    res.extra["efficiency"] = eff.summary()
     return res
 
 
 def engine_path(pop) -> dict:
     """Which code path trains ``pop`` and what it promises (recorded in summary.json).
 
-    On a CPU, programs of up to ``cpu.UNROLL_MAX`` members write each member's update (and
-    REINFORCE's action samples) out one by one: a member computes exactly what it would
+    On a CPU, programs of up to ``cpu.UNROLL_MAX`` members write each member's update out
+    one by one: a member computes exactly what it would
     alone, so its results are bit-identical whatever its population (tested over the full
     budget). Vmapped programs (GPUs, larger CPU programs) batch members into one kernel
     whose rounding can depend on the batch; there a member's results are a draw from the

@@ -1,8 +1,7 @@
 """What every compiled program shares: the episode log, the key streams, the chunk loop.
 
-A program (``engine.step.StepProgram`` for any algorithm of the contract, or an
-algorithm's own through ``Algorithm.program``, as REINFORCE's episode rounds in
-``algos.reinforce_rounds``) exposes ``init(member_key, hp) -> carry`` (one member) and
+A program (``engine.step.StepProgram``, for any algorithm of the contract) exposes
+``init(member_key, hp) -> carry`` (one member) and
 ``chunk(carry, hp, budget) -> carry`` (the whole population, already batched): a bounded
 ``while_loop`` that advances every member, stops early when no member is left active, and
 returns to the host so it can report progress, save and stop between chunks.

@@ -15,6 +15,10 @@ of the population,
    updates since the member's previous episode ended (NaN with none), the
    ``at_episode_end`` metrics of the agent as this step leaves it, auto-reset.
 
+Where the learning is vmapped, an algorithm that ``learns_together`` moves step 4 out of
+the step: its members step in rounds until every active one is due, then learn in one
+batch (``StepProgram._chunk_together``), with the same keys and the same log.
+
 Keys: ``(k_act, k_env, k_learn) = split(fold_in(step_key, t), 3)`` at member step ``t``
 (``t`` counts the steps of every lane),
 with the parameter, step and reset streams of ``programs._keys``: the host engine draws
@@ -199,8 +203,6 @@ class StepProgram:
     started (lane ``l`` starts episode ``l``), so one lane is the single-environment
     program exactly."""
 
-    budget_unit = "steps"
-
     def members_apart(self, sizes) -> bool:
         """Whether a member computes what it would alone in programs of ``sizes`` members
         (``engine_path``)."""
@@ -261,21 +263,135 @@ class StepProgram:
                     done.astype(jnp.float32))  # fmt: skip
         return next_obs, env_state, reward, done, step
 
-    def population_step(self, c: StepCarry, hp) -> StepCarry:
+    def waits(self, m: int) -> bool:
+        """Whether the members of a program of ``m`` slots learn together
+        (``Algorithm.learns_together``): where their learning is vmapped."""
+        algo = self.algorithm
+        if not algo.learns_together:
+            return False
+        return not (unroll_members(m) if algo.unroll_on_cpu else learns_by_member())
+
+    def _due(self, c: StepCarry, hp) -> jax.Array:
+        """Which members are due to learn, as their agents stand (``learn_due``)."""
+        due = jax.vmap(lambda a, h: self.algorithm.learn_due(self.static, a, h))(c.agent, hp)
+        return due & ~c.diverged
+
+    def population_step(self, c: StepCarry, hp, together: bool = False) -> StepCarry:
+        """One environment step of every active member. ``together`` (``waits``): a member
+        due to learn waits, without stepping (``_chunk_together``)."""
         algo, static = self.algorithm, self.static
         active = jax.vmap(self.active)(c)
+        stepping = active & ~self._due(c, hp) if together else active
         k_act, k_env, k_learn = jax.vmap(step_keys)(c.step_key, c.total_steps)
         action = jax.vmap(self._act)(c.agent, c.obs, k_act, hp)  # [M, E]
         next_obs, env_state, reward, done, step = self._env_step(c, action, k_env)
+        if algo.masks_observe:  # the algorithm leaves a member that did not step alone
+            step = step._replace(valid=jnp.broadcast_to(stepping[:, None], done.shape))
         agent = jax.vmap(self._observe)(c.agent, step, hp)
-        if not algo.freezes_itself:
-            agent = jax.vmap(tree_select)(active, agent, c.agent)
-        due = active & jax.vmap(lambda a, h: algo.learn_due(static, a, h))(agent, hp)
-        agent, values, learned, bad = learn_population(algo, static, agent, k_learn, hp, due)
+        if not (algo.freezes_itself or algo.masks_observe):
+            agent = jax.vmap(tree_select)(stepping, agent, c.agent)
+        due = stepping & jax.vmap(lambda a, h: algo.learn_due(static, a, h))(agent, hp)
+        if together:  # the members due wait: their update comes with the others'
+            values = jnp.zeros(due.shape + (len(self.learn_names),), jnp.float32)
+            learned = bad = due & False
+        else:
+            agent, values, learned, bad = learn_population(algo, static, agent, k_learn, hp, due)
         at_end = jax.vmap(lambda a, h: episode_values(algo, static, a, h))(agent, hp)
-        out = self._finish_all(c.replace(agent=agent), active, next_obs, env_state, reward,
-                               done, values, learned, bad, at_end)  # fmt: skip
-        return self._probe_if_ended(c, out, done, out.agent, hp)
+        out = self._finish_all(c.replace(agent=agent), stepping, next_obs, env_state, reward,
+                               done, values, learned, bad, at_end,
+                               keep=due if together else None)  # fmt: skip
+        # a member now waiting is probed after its update (``_learn_together``)
+        before = c if not together else c.replace(episode=jnp.where(due, out.episode, c.episode))
+        return self._probe_if_ended(before, out, done, out.agent, hp)
+
+    def _chunk_together(self, carry: StepCarry, hp, budget, floor) -> StepCarry:
+        """``chunk`` for members that learn together, in rounds: the members step until
+        every active one waits to learn (``population_step(together=True)``), then they
+        learn in one batch (``_learn_together``). ``budget`` counts steps; a chunk ends
+        between rounds, with no member waiting (there members can be moved between
+        programs, saved or stopped). No branch over the agents per step: on a CPU a
+        branch copies what it passes through."""
+
+        def stepping(state):
+            _, c = state
+            return jnp.any(jax.vmap(self.active)(c) & ~self._due(c, hp))
+
+        def step(state):
+            i, c = state
+            return i + 1, self.population_step(c, hp, together=True)
+
+        def round_(state):
+            i, c = jax.lax.while_loop(stepping, step, state)
+            return i, self._learn_together(c, hp)
+
+        def more(state):
+            i, c = state
+            return (i < budget) & (jnp.sum(jax.vmap(self.active)(c)) > floor)
+
+        return jax.lax.while_loop(more, round_, (jnp.int32(0), carry))[1]
+
+    def _learn_together(self, c: StepCarry, hp) -> StepCarry:
+        """The update of the waiting members: one batched ``learn_population`` on the
+        learn keys of the step each fell due on (its last). Each update's metrics (and
+        ``at_episode_end``'s, of the agent it leaves) go to the log rows of the episodes
+        that ended on that step, as if it had run there; a member whose update diverged is
+        frozen with the agent it had, and those episodes are taken out of its log again,
+        as a step whose update diverges records none."""
+        algo, static = self.algorithm, self.static
+        pending = self._due(c, hp)
+        k_learn = jax.vmap(step_keys)(c.step_key, c.total_steps - self.n_lanes)[2]
+        agent, values, learned, bad = learn_population(algo, static, c.agent, k_learn, hp, pending)
+        at_end = jax.vmap(lambda a, h: episode_values(algo, static, a, h))(agent, hp)
+        out = jax.vmap(self._learned)(c.replace(agent=agent), values, learned, bad, at_end)
+        before = self._rows_before(out, learned)
+        return self._probe_if(jnp.any(learned), before, out, agent, hp)
+
+    def _rows(self, c: StepCarry) -> jax.Array:
+        """``[E]`` the log rows of the episodes that ended on a member's last step (the
+        log's size where none): the last ``E`` rows whose end step is its step count."""
+        rows = c.episode - self.n_lanes + jnp.arange(self.n_lanes)
+        ok = (rows >= 0) & (c.log.end_step[jnp.maximum(rows, 0)] == c.total_steps)
+        return jnp.where(ok & (c.total_steps > 0), rows, self.n_episodes)
+
+    def _rows_before(self, c: StepCarry, learned) -> StepCarry:
+        """The carry with the episode count of the members that ``learned`` as it was
+        before their last step's episodes (the probe's ``before``)."""
+        n = jax.vmap(lambda x: jnp.sum(self._rows(x) < self.n_episodes))(c)
+        return c.replace(episode=c.episode - jnp.where(learned, n, 0).astype(c.episode.dtype))
+
+    def _learned(self, c: StepCarry, values, learned, bad, at_end) -> StepCarry:
+        """One member's bookkeeping after an update it waited for (``_learn_together``)."""
+        rows = self._rows(c)
+        recorded = rows < self.n_episodes
+        ended = jnp.any(recorded)
+        s = c.metric_sum + jnp.where(learned, values, 0.0)
+        count = c.metric_count + learned.astype(jnp.int32)
+        mean = jnp.where(count > 0, s / jnp.maximum(count, 1), jnp.nan)
+        mean = jnp.concatenate([mean, at_end])
+        write = jnp.where(learned & recorded, rows, self.n_episodes)
+        log = c.log
+        metrics = dict(log.metrics)
+        for j, name in enumerate(self.metric_names):
+            metrics[name] = metrics[name].at[write].set(mean[j], mode="drop")
+        clear = jnp.where(bad & recorded, rows, self.n_episodes)  # back to ``_log_init``'s
+        log = EpisodeLog(
+            log.ret.at[clear].set(0.0, mode="drop"),
+            log.length.at[clear].set(0, mode="drop"),
+            log.end_step.at[clear].set(0, mode="drop"),
+            {
+                k: v.at[clear].set(jnp.nan if k in self.probe_names else 0.0, mode="drop")
+                for k, v in metrics.items()
+            },
+        )
+        reset = learned & ended
+        return c.replace(
+            metric_sum=jnp.where(reset, 0.0, s),
+            metric_count=jnp.where(reset, 0, count),
+            episode=c.episode - jnp.where(bad, jnp.sum(recorded), 0).astype(c.episode.dtype),
+            total_steps=c.total_steps - jnp.where(bad, self.n_lanes, 0),
+            diverged=c.diverged | bad,
+            log=log,
+        )
 
     def unrolled_step(self, c: StepCarry, agents: list, action, hps: list, hp):
         """``population_step`` with the agents as a list, one per member (``c.agent`` is
@@ -348,15 +464,19 @@ class StepProgram:
         return self._probe_if_ended(c, out, done, new, hps), new, nxt
 
     def _finish_all(self, c: StepCarry, active, next_obs, env_state, reward, done, values,
-                    learned, bad, at_end, resets=None) -> StepCarry:  # fmt: skip
+                    learned, bad, at_end, resets=None, keep=None) -> StepCarry:  # fmt: skip
         """Every member's ``_finish``; in a step where no lane's episode ends and no
         update diverged, only what such a step changes (``_stepped``): the episode log,
         the resets and the per-episode metrics are left alone behind one branch, the same
-        values with a fraction of the operations (XLA's CPU runtime pays per operation)."""
+        values with a fraction of the operations (XLA's CPU runtime pays per operation).
+        The agents stay out of the branch (neither side changes them): a branch copies
+        what it passes through."""
+        agent = c.agent
 
         def full(c):
+            k = jnp.zeros_like(active) if keep is None else keep
             return jax.vmap(self._finish)(c, active, next_obs, env_state, reward, done,
-                                          values, learned, bad, at_end, resets)  # fmt: skip
+                                          values, learned, bad, at_end, resets, k)  # fmt: skip
 
         def fast(c):  # ``_finish`` of members none of whose lanes ends its episode here
             def one(c, active, next_obs, env_state, reward, values, learned):
@@ -365,7 +485,8 @@ class StepProgram:
 
             return jax.vmap(one)(c, active, next_obs, env_state, reward, values, learned)
 
-        return jax.lax.cond(jnp.any(done) | jnp.any(bad), full, fast, c)
+        out = jax.lax.cond(jnp.any(done) | jnp.any(bad), full, fast, c.replace(agent=None))
+        return out.replace(agent=agent)
 
     def _stepped(self, c: StepCarry, next_obs, env_state, reward, values, learned):
         """One member's carry one step on, before any episode's end: the new observations
@@ -383,11 +504,23 @@ class StepProgram:
     def _probe_if_ended(self, before: StepCarry, after: StepCarry, done, agents, hp):
         """``_probe``, behind a branch taken only where an episode ended (the probe falls
         due at an episode's end)."""
-        if not self.probe_names:
+        return self._probe_if(jnp.any(done), before, after, agents, hp)
+
+    def _probe_if(self, pred, before: StepCarry, after: StepCarry, agents, hp):
+        """``_probe`` behind a branch taken where ``pred`` holds. Only the probe's columns
+        of the log pass through the branch: a branch copies what it passes through."""
+        names = self.probe_names
+        if not names:
             return after
-        return jax.lax.cond(
-            jnp.any(done), lambda a: self._probe(before, a, agents, hp), lambda a: a, after
-        )
+
+        def probe(columns):
+            metrics = self._probe(before, after, agents, hp).log.metrics
+            return {k: metrics[k] for k in names}
+
+        columns = {k: after.log.metrics[k] for k in names}
+        columns = jax.lax.cond(pred, probe, lambda m: m, columns)
+        metrics = {**after.log.metrics, **columns}
+        return after.replace(log=after.log._replace(metrics=metrics))
 
     def _probe(self, before: StepCarry, after: StepCarry, agents, hp) -> StepCarry:
         """The probe (``Algorithm.probe_plan``) of the members whose episode count has
@@ -445,9 +578,10 @@ class StepProgram:
         return self._reset(c.reset_key, c.started + rank)
 
     def _finish(self, c: StepCarry, active, next_obs, env_state, reward, done, values,
-                learned, bad, at_end, resets=None) -> StepCarry:  # fmt: skip
+                learned, bad, at_end, resets=None, keep=False) -> StepCarry:  # fmt: skip
         """One member's bookkeeping after its step: records, auto-reset (``resets``:
-        ``_resets``' result, where the caller has it), freezing."""
+        ``_resets``' result, where the caller has it), freezing. ``keep``: the member waits
+        to learn, so the learn metrics' sums stay for the update it waits for."""
         s = self._stepped(c, next_obs, env_state, reward, values, learned)
         rank = jnp.cumsum(done.astype(jnp.int32)) - 1  # of each ending lane, this step
         index = c.episode + rank
@@ -464,8 +598,8 @@ class StepProgram:
             obs=jnp.where(done[:, None], reset_obs, next_obs),
             ep_return=jnp.where(done, 0.0, s.ep_return),
             ep_length=jnp.where(done, 0, s.ep_length),
-            metric_sum=jnp.where(ended, 0.0, s.metric_sum),
-            metric_count=jnp.where(ended, 0, count),
+            metric_sum=jnp.where(ended & ~keep, 0.0, s.metric_sum),
+            metric_count=jnp.where(ended & ~keep, 0, count),
             started=c.started + jnp.sum(done.astype(jnp.int32)),
             episode=c.episode + jnp.sum(record.astype(jnp.int32)),
         )
@@ -481,6 +615,8 @@ class StepProgram:
         if self.algorithm.unroll_on_cpu and unroll_members(carry.episode.shape[0]):
             return cpu.loop_as_list(self.unrolled_step, self.first_actions, self.active, carry,
                                     hp, budget, floor)  # fmt: skip
+        if self.waits(carry.episode.shape[0]):
+            return self._chunk_together(carry, hp, budget, floor)
         return bounded_loop(self.population_step, self.active, carry, hp, budget, floor)
 
     def policy_params(self, carry: StepCarry):

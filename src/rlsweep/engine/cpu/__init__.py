@@ -9,7 +9,7 @@ algorithm's act and learn from outside; the algorithms know none of them.
 
 | strategy | chosen by | applied in |
 |---|---|---|
-| members written out one by one (act, observe, learn of an algorithm that sets ``unroll_on_cpu``, as DQN; REINFORCE's action sample and policy update) | ``unroll_members(n)``, ``one_by_one`` | ``step.StepProgram.unrolled_step`` (DQN, REINFORCE), ``algos.reinforce_rounds.ReinforceProgram`` (its per-member action samples and updates where it runs on a CPU: a test's forced rounds) |
+| members written out one by one (act, observe, learn of an algorithm that sets ``unroll_on_cpu``, as DQN and REINFORCE) | ``unroll_members(n)``, ``one_by_one`` | ``step.StepProgram.unrolled_step`` |
 | members chained: member ``i + 1`` starts once member ``i``'s outputs exist | ``one_by_one(chain=True)`` | ``StepProgram.unrolled_step`` |
 | the agents carried through a chunk as a list, not a stacked array; the next action chosen right after the update (``start``) | ``loop_as_list`` | ``StepProgram.chunk`` |
 | a member with no update due computes none (a real branch per member) | ``SKIP_IDLE`` | ``StepProgram.unrolled_step`` |
