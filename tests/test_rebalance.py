@@ -200,3 +200,25 @@ def test_the_run_summary_line_reports_the_efficiency():
     )
     assert efficiency_line({"program": {"efficiency": None}}) is None  # REINFORCE
     assert efficiency_line({}) is None  # a run folder from before
+
+
+@pytest.mark.parametrize("unroll", [None, "0"])
+def test_members_that_learn_together_shrink_only_into_a_program_where_they_still_do(
+    unroll, monkeypatch
+):
+    """Two shards of 20, vmapped: DQN's shrink when half their slots have finished
+    (``floor`` 10). REINFORCE's members learn together and finish in the same round; on a
+    CPU the next program down (16, written out one by one) would not learn together and
+    compiles for long in the background, so they do not shrink. Where every program is
+    vmapped (``RLSWEEP_UNROLL=0``, as on a GPU) they do."""
+    if unroll is None:
+        monkeypatch.delenv("RLSWEEP_UNROLL", raising=False)
+    else:
+        monkeypatch.setenv("RLSWEEP_UNROLL", unroll)
+    floors = {}
+    for algo in ("dqn", "reinforce"):
+        cfg = make_config(algo, episodes=10, eval_episodes=0)
+        pop = ShardedPopulation([cfg] * 40, list(range(40)), shards=2)
+        floors[algo] = [p.floor for p in pop.parts]
+    assert floors["dqn"] == [10, 10]
+    assert floors["reinforce"] == ([0, 0] if unroll is None else [10, 10])

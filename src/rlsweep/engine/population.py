@@ -539,9 +539,16 @@ class ShardedPopulation:
 
     @staticmethod
     def _shrinks(p) -> bool:
-        """Whether shard ``p`` shrinks as its members finish (see the class docstring)."""
-        vmapped_steps = isinstance(p.program, StepProgram)
-        return REPACK and vmapped_steps and not p.skips_idle()
+        """Whether shard ``p`` shrinks as its members finish (see the class docstring).
+        Members that learn together (``StepProgram.waits``) shrink only into a program
+        where they still do: they finish in the same round, and on a CPU the program of 16
+        or fewer members written out one by one takes long to compile, in a background
+        thread that competes with the training (5x slower at 2 shards of 20, measured)."""
+        if not (REPACK and isinstance(p.program, StepProgram) and not p.skips_idle()):
+            return False
+        size = p.padded_size
+        target = 1 << (max(size // 2, 1) - 1).bit_length()
+        return not p.program.waits(size) or p.program.waits(target)
 
     @property
     def size(self) -> int:
