@@ -316,3 +316,18 @@ def test_a_report_killed_inside_a_program_resumes_it_and_ends_with_the_same_runs
         assert _episodes(killed / "runs" / name) == _episodes(whole / "runs" / name)
         a, b = (d / "runs" / name / "eval.csv" for d in (whole, killed))
         assert a.read_text() == b.read_text()
+
+
+def test_a_checkpoint_of_another_program_shape_is_refused_with_the_way_out():
+    """A carry saved by another program (an older rlsweep's REINFORCE rounds, say) has
+    other arrays: refused in one line that says to pass --fresh."""
+    from rlsweep.engine.checkpoint import CheckpointError, leaves_dict, tree_from
+
+    template = {"a": np.zeros(3, np.float32), "b": np.zeros((2, 2), np.int32)}
+    with pytest.raises(CheckpointError, match="2 arrays saved, the program has 3.*--fresh"):
+        tree_from({**template, "c": np.zeros(1)}, leaves_dict(template), "checkpoint shard 0")
+    other = leaves_dict({"a": np.zeros(4, np.float32), "b": np.zeros((2, 2), np.int32)})
+    with pytest.raises(CheckpointError, match=r"float32\[4\], the program's float32\[3\].*--fresh"):
+        tree_from(template, other, "checkpoint shard 0")
+    back = tree_from(template, leaves_dict(template), "checkpoint shard 0")
+    np.testing.assert_array_equal(back["b"], template["b"])

@@ -58,14 +58,17 @@ def tree_from(template, leaves: dict[str, Any], what: str):
     """``template``'s structure with the saved leaves, checked leaf by leaf."""
     ref, treedef = jax.tree.flatten(template)
     if len(leaves) != len(ref):
-        raise CheckpointError(f"{what}: {len(leaves)} arrays saved, the program has {len(ref)}")
+        raise CheckpointError(
+            f"{what}: {len(leaves)} arrays saved, the program has {len(ref)} (saved by "
+            "another rlsweep version?); pass --fresh to discard it"
+        )
     out = []
     for i, r in enumerate(ref):
         x = np.asarray(leaves[str(i)])
         if x.shape != r.shape or x.dtype != r.dtype:
             raise CheckpointError(
                 f"{what}: array {i} is {x.dtype}{list(x.shape)}, the program's "
-                f"{r.dtype}{list(r.shape)}"
+                f"{r.dtype}{list(r.shape)}; pass --fresh to discard it"
             )
         out.append(x)
     return jax.tree.unflatten(treedef, out)

@@ -322,7 +322,9 @@ class StepProgram:
 
         def round_(state):
             i, c = jax.lax.while_loop(stepping, step, state)
-            return i, self._learn_together(c, hp)
+            # a round counts one step at least (a ``learn`` that left ``learn_due`` true,
+            # against the contract, would otherwise never end the chunk)
+            return jnp.maximum(i, state[0] + 1), self._learn_together(c, hp)
 
         def more(state):
             i, c = state
