@@ -39,10 +39,10 @@ member whose update is not finite is frozen (diverged), as for the built-in agen
 ``observe`` then see a leading ``[E]`` axis. PPO (``algos/ppo.py``) and DQN
 (``algos/dqn.py``) and REINFORCE train on the contract alone in both engines (DQN with
 the CPU switches ``unroll_on_cpu`` and ``freezes_itself`` and its own ``learn_vmapped``;
-REINFORCE with ``learns_together`` where its members are vmapped). Optional:
-``learn_metrics(static)`` where what ``learn`` returns depends on the configuration, and ``probe_plan``/``probe`` for
-measurements on rollouts of the frozen policy every so many episodes (REINFORCE's
-gradient variances).
+REINFORCE with ``learns_together`` and ``masks_observe`` where its members are
+vmapped). Optional: ``learn_metrics(static)`` where what ``learn`` returns depends on the
+configuration, and ``probe_plan``/``probe`` for measurements on rollouts of the frozen
+policy every so many episodes (REINFORCE's gradient variances).
 See docs/adding-an-algorithm.md for a complete agent in one file.
 """
 

@@ -27,7 +27,6 @@ from rlsweep.engine import cpu
 from rlsweep.engine.checkpoint import CheckpointError, leaves_dict, tree_from
 from rlsweep.engine.cpu import cpu_shards, shard_bounds, unroll_members
 from rlsweep.engine.cpu.threefry import unrolled_threefry
-from rlsweep.engine.step import StepProgram
 from rlsweep.envs import check_env, make_jax_env
 from rlsweep.progress import ChunkInfo
 
@@ -246,7 +245,7 @@ class Population:
         """Train until every member has spent its episode budget (or ``should_stop``)."""
         return _run(self, **kwargs)
 
-    def rebalance(self, carry, eff=None):
+    def rebalance(self, carry, eff: Efficiency):
         return carry  # one program: nothing to balance
 
     def freeze(self, carry, members: Sequence[int]):
@@ -294,12 +293,8 @@ def _info_arrays(info: ChunkInfo) -> dict:
 
 def _skips_idle(part) -> bool:
     """Whether a slot with no update due computes none (``StepProgram.unrolled_step``)."""
-    program = part.program
     return (
-        isinstance(program, StepProgram)
-        and program.algorithm.unroll_on_cpu
-        and cpu.SKIP_IDLE
-        and unroll_members(part.padded_size)
+        part.program.algorithm.unroll_on_cpu and cpu.SKIP_IDLE and unroll_members(part.padded_size)
     )
 
 
@@ -544,7 +539,7 @@ class ShardedPopulation:
         where they still do: they finish in the same round, and on a CPU the program of 16
         or fewer members written out one by one takes long to compile, in a background
         thread that competes with the training (5x slower at 2 shards of 20, measured)."""
-        if not (REPACK and isinstance(p.program, StepProgram) and not p.skips_idle()):
+        if not REPACK or p.skips_idle():
             return False
         size = p.padded_size
         target = 1 << (max(size // 2, 1) - 1).bit_length()
@@ -643,7 +638,7 @@ class ShardedPopulation:
     def run(self, **kwargs) -> PopulationResult:
         return _run(self, **kwargs)
 
-    def rebalance(self, carry, eff: Efficiency | None = None):
+    def rebalance(self, carry, eff: Efficiency):
         """Swap slots so that the shards' counts of members still training differ by at
         most one (where the idler shard has a finished slot to give). A swapped member
         takes its whole carry and its hyperparameters along; both shards keep their
@@ -665,8 +660,7 @@ class ShardedPopulation:
                 active[k] = np.asarray(
                     jax.device_get(jax.vmap(self.parts[k].program.active)(carry[k]))
                 )
-                if eff is not None:
-                    eff.shrinks += 1
+                eff.shrinks += 1
         # swaps only between member-by-member shards (see the class docstring)
         movable = [k for k, p in enumerate(self.parts) if p.skips_idle()]
         swaps = [
@@ -683,9 +677,8 @@ class ShardedPopulation:
             self.owner[i][s], self.owner[j][t] = self.owner[j][t], self.owner[i][s]
         for p, h in zip(self.parts, hps):
             p.hp = h
-        if eff is not None:
-            eff.rebalances += 1
-            eff.moved += len(swaps)
+        eff.rebalances += 1
+        eff.moved += len(swaps)
         return carry
 
     def freeze(self, carry, members: Sequence[int]):

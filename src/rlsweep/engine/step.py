@@ -344,8 +344,12 @@ class StepProgram:
         k_learn = jax.vmap(step_keys)(c.step_key, c.total_steps - self.n_lanes)[2]
         agent, values, learned, bad = learn_population(algo, static, c.agent, k_learn, hp, pending)
         at_end = jax.vmap(lambda a, h: episode_values(algo, static, a, h))(agent, hp)
-        out = jax.vmap(self._learned)(c.replace(agent=agent), values, learned, bad, at_end)
-        before = self._rows_before(out, learned)
+        rows = jax.vmap(self._rows)(c)
+        out = jax.vmap(self._learned)(c.replace(agent=agent), rows, values, learned, bad, at_end)
+        # the probe's ``before``: the episode count of the members that learned as it was
+        # before the episodes of the step they fell due on
+        n = jnp.sum(rows < self.n_episodes, axis=1).astype(c.episode.dtype)
+        before = out.replace(episode=out.episode - jnp.where(learned, n, 0))
         return self._probe_if(jnp.any(learned), before, out, agent, hp)
 
     def _rows(self, c: StepCarry) -> jax.Array:
@@ -355,15 +359,9 @@ class StepProgram:
         ok = (rows >= 0) & (c.log.end_step[jnp.maximum(rows, 0)] == c.total_steps)
         return jnp.where(ok & (c.total_steps > 0), rows, self.n_episodes)
 
-    def _rows_before(self, c: StepCarry, learned) -> StepCarry:
-        """The carry with the episode count of the members that ``learned`` as it was
-        before their last step's episodes (the probe's ``before``)."""
-        n = jax.vmap(lambda x: jnp.sum(self._rows(x) < self.n_episodes))(c)
-        return c.replace(episode=c.episode - jnp.where(learned, n, 0).astype(c.episode.dtype))
-
-    def _learned(self, c: StepCarry, values, learned, bad, at_end) -> StepCarry:
-        """One member's bookkeeping after an update it waited for (``_learn_together``)."""
-        rows = self._rows(c)
+    def _learned(self, c: StepCarry, rows, values, learned, bad, at_end) -> StepCarry:
+        """One member's bookkeeping after an update it waited for (``_learn_together``;
+        ``rows``: ``_rows``)."""
         recorded = rows < self.n_episodes
         ended = jnp.any(recorded)
         s = c.metric_sum + jnp.where(learned, values, 0.0)
