@@ -27,6 +27,7 @@ import numpy as np
 import pytest
 from gymnasium import spaces
 
+from rlsweep.algos import reinforce
 from rlsweep.analysis.stats import mean_ci
 from rlsweep.config import ConfigError, make_config
 from rlsweep.engine.host import HostPopulation, env_seed
@@ -105,7 +106,7 @@ def test_host_learns_cartpole_as_the_fused_engine_does(cartpole_host):
         assert res.complete and not res.diverged.any()
         assert (res.episodes_done == cfg.episodes).all()
     # the same per-episode metrics; the gradient-variance probe is the fused engine's only
-    probe = {"diagnostics/grad_var_baseline", "diagnostics/grad_var_no_baseline"}
+    probe = set(reinforce.GRAD_VAR_METRICS)
     assert sorted(host.metrics) == sorted(set(fused.metrics) - probe)
     assert sorted(host.metrics) == [
         "diagnostics/adv_mean", "diagnostics/adv_std", "diagnostics/entropy",

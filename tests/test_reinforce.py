@@ -268,25 +268,47 @@ def test_observe_with_a_mask_leaves_a_member_that_did_not_step_alone():
 
 def test_gradient_variances_hand_computed():
     """The variance of the per-episode gradient estimate, with and without the baseline,
-    against the same computed one episode at a time in NumPy terms."""
+    standardised (as training) and raw, and the raw signal-to-noise ratio, against the
+    same computed one episode at a time in NumPy terms."""
     state = reinforce.init(jax.random.PRNGKey(0), STATIC)
     trajs = jax.tree.map(
         lambda *xs: jnp.stack(xs), *[_traj(jax.random.PRNGKey(k)) for k in range(4)]
     )
-    with_b, without = reinforce.gradient_variances(STATIC, state, trajs, 0.9)
+    got = reinforce.gradient_variances(STATIC, state, trajs, 0.9)
+    assert set(got) == set(reinforce.GRAD_VAR_METRICS)
 
-    def grad(traj, baseline):
+    def grad(traj, baseline, standardised):
         g = np.asarray(reinforce.discounted_returns(traj.reward * traj.mask, 0.9))
         if baseline:
             g = g - np.asarray(reinforce.value(STATIC, state.value_params, traj.obs))
-        adv = reinforce.standardise(jnp.asarray(g), traj.mask)
+        g = jnp.asarray(g) * traj.mask
+        adv = reinforce.standardise(g, traj.mask) if standardised else g
         gr = jax.grad(reinforce.policy_loss, argnums=1)(STATIC, state.policy_params, traj, adv)
         return np.concatenate([np.asarray(x).ravel() for x in jax.tree.leaves(gr)])
 
-    for got, baseline in ((with_b, True), (without, False)):
-        g = np.stack([grad(jax.tree.map(lambda x, k=k: x[k], trajs), baseline) for k in range(4)])
-        np.testing.assert_allclose(float(got), g.var(axis=0, ddof=1).sum(), rtol=1e-4)
-    assert float(with_b) != float(without)
+    def estimates(baseline, standardised):
+        return np.stack([
+            grad(jax.tree.map(lambda x, k=k: x[k], trajs), baseline, standardised)
+            for k in range(4)
+        ])  # fmt: skip
+
+    for baseline, tag in ((True, "baseline"), (False, "no_baseline")):
+        g = estimates(baseline, True)
+        np.testing.assert_allclose(
+            float(got[f"diagnostics/grad_var_{tag}"]), g.var(axis=0, ddof=1).sum(), rtol=1e-4
+        )
+        g = estimates(baseline, False)
+        var = g.var(axis=0, ddof=1).sum()
+        np.testing.assert_allclose(float(got[f"diagnostics/grad_var_raw_{tag}"]), var, rtol=1e-4)
+        snr = (g.mean(axis=0) ** 2).sum() / var
+        np.testing.assert_allclose(float(got[f"diagnostics/grad_snr_raw_{tag}"]), snr, rtol=1e-4)
+    assert float(got["diagnostics/grad_var_baseline"]) != float(
+        got["diagnostics/grad_var_no_baseline"]
+    )
+    # standardising changes the estimate: the raw and standardised variances differ
+    assert float(got["diagnostics/grad_var_raw_no_baseline"]) != pytest.approx(
+        float(got["diagnostics/grad_var_no_baseline"]), rel=1e-3
+    )
 
 
 @pytest.mark.slow  # about 50 s
@@ -303,7 +325,7 @@ def test_gradient_variance_probe_changes_no_training_result():
     np.testing.assert_array_equal(on.lengths, off.lengths)
     for a, b in zip(jax.tree.leaves(on.params), jax.tree.leaves(off.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    for k in ("diagnostics/grad_var_baseline", "diagnostics/grad_var_no_baseline"):
+    for k in reinforce.GRAD_VAR_METRICS:
         v = on.metrics[k]
         measured = np.isfinite(v)
         assert measured[:, [3, 7, 11]].all() and measured.sum() == 6, v

@@ -175,11 +175,9 @@ class Reinforce(Algorithm):
         return names, every, static.grad_var_episodes
 
     def probe(self, static, agent, rollouts, hp):
-        with_b, without = _reinforce().gradient_variances(
+        return _reinforce().gradient_variances(
             static, agent.learner, _reinforce().Trajectory(*rollouts), hp.gamma
         )
-        names = _reinforce().GRAD_VAR_METRICS
-        return {names[0]: with_b, names[1]: without}
 
     def greedy(self, static, params, obs, hp):
         return _reinforce().greedy_action(static, params, obs)

@@ -232,25 +232,53 @@ def episode_diagnostics(static, params, traj: Trajectory, raw_adv, grads) -> dic
     }
 
 
-def gradient_variances(static: ReinforceStatic, state: ReinforceState, trajs: Trajectory, gamma):
-    """Variance of the per-episode policy-gradient estimate with the learned baseline and
-    without it, for the same frozen policy and the same K episodes ``trajs`` [K, T]: the
-    trace of each estimator's covariance over the episodes, ``sum_i Var_k(g_k,i)``
-    (ddof=1). Both estimators standardise their advantages as training does, so the
-    comparison isolates what subtracting ``V(s_t)`` changes."""
+# The probe's columns, in ``gradient_variances``' order: standardised variances (as training
+# standardises), raw variances and raw signal-to-noise ratios, each with / without V.
+GRAD_VAR_METRICS = (
+    "diagnostics/grad_var_baseline",
+    "diagnostics/grad_var_no_baseline",
+    "diagnostics/grad_var_raw_baseline",
+    "diagnostics/grad_var_raw_no_baseline",
+    "diagnostics/grad_snr_raw_baseline",
+    "diagnostics/grad_snr_raw_no_baseline",
+)
 
-    def grad_of(traj, with_baseline: bool):
+
+def gradient_variances(static: ReinforceStatic, state: ReinforceState, trajs: Trajectory, gamma):
+    """The per-episode policy-gradient estimate with the learned baseline and without it,
+    for the same frozen policy and the same K episodes ``trajs`` [K, T], measured two ways.
+
+    *Raw* (``G_t - V(s_t)`` against ``G_t``, unstandardised): the estimator the baseline
+    theory is about. Its variance is the trace of the covariance over the episodes,
+    ``sum_i Var_k(g_k,i)`` (ddof=1), and its signal-to-noise ratio is
+    ``||mean_k g_k||^2 / sum_i Var_k(g_k,i)``.
+
+    *Standardised* (each episode's advantages standardised, as training does): the
+    estimator training uses. Standardising subtracts each episode's mean advantage, which
+    is itself a constant baseline, so the "no baseline" arm of this pair already has one:
+    it measures what ``V(s_t)`` adds beyond that, and can read either way when the raw
+    variance falls.
+
+    Returns a dict keyed by ``GRAD_VAR_METRICS``."""
+
+    def grad_of(traj, with_baseline: bool, standardised: bool):
         v_params = state.value_params if with_baseline else None
         raw, _, _ = raw_advantages(static, v_params, traj, gamma)
-        adv = standardise(raw, traj.mask)
+        adv = standardise(raw, traj.mask) if standardised else raw * traj.mask
         g = jax.grad(policy_loss, argnums=1)(static, state.policy_params, traj, adv)
         return jnp.concatenate([x.ravel() for x in jax.tree.leaves(g)])
 
-    def var_of(with_baseline: bool):
-        g = jax.vmap(lambda t: grad_of(t, with_baseline))(trajs)  # [K, P]
-        return g.var(axis=0, ddof=1).sum()
+    def moments(with_baseline: bool, standardised: bool):
+        g = jax.vmap(lambda t: grad_of(t, with_baseline, standardised))(trajs)  # [K, P]
+        var = g.var(axis=0, ddof=1).sum()
+        return var, jnp.sum(g.mean(axis=0) ** 2) / var
 
-    return var_of(True), var_of(False)
+    var_b, _ = moments(True, True)
+    var_n, _ = moments(False, True)
+    raw_b, snr_b = moments(True, False)
+    raw_n, snr_n = moments(False, False)
+    values = (var_b, var_n, raw_b, raw_n, snr_b, snr_n)
+    return dict(zip(GRAD_VAR_METRICS, values))
 
 
 # ------------------------------------------------------------------------------------------
@@ -259,8 +287,6 @@ def gradient_variances(static: ReinforceStatic, state: ReinforceState, trajs: Tr
 # on it; ``learn`` is due once the episode has ended and makes the policy update from the
 # whole episode, padded to its own length's bucket.
 # ------------------------------------------------------------------------------------------
-
-GRAD_VAR_METRICS = ("diagnostics/grad_var_baseline", "diagnostics/grad_var_no_baseline")
 
 
 class Agent(struct.PyTreeNode):
