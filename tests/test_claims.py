@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from rlsweep.analysis import stats
 from rlsweep.analysis.compare import compare_runs, format_comparison
 from rlsweep.analysis.report import check_claims
 from rlsweep.config import make_config
@@ -105,43 +106,105 @@ def test_diverged_seed_is_left_out_named_and_reload_gives_the_same_verdicts(tmp_
     assert "seeds [4] diverged, left out" in in_memory[0]["detail"]
 
 
-def _reinforce_runs(rng, log_ratio, jumpy_none, n=5):
+def _reinforce_runs(rng, log_ratio, centres, n=5, stuck_none=0, noise_none=5.0):
+    """Both tasks' REINFORCE pair: ``centres`` (td0, none) of the learning curves; the
+    first ``stuck_none`` seeds without the baseline never learn."""
     out = {}
     for env, prefix, lo, hi in (("CartPole-v1", "cartpole", 0, 500),
                                 ("Acrobot-v1", "acrobot", -500, -80)):  # fmt: skip
         cfg = make_config("reinforce", env=env, episodes=E)
-        none = _curve(rng, 250, lo, hi, n, noise=60.0 if jumpy_none else 5.0)
-        td0 = _curve(rng, 250, lo, hi, n, noise=5.0)
-        gv_with = np.full((n, E), np.nan, np.float32)
-        gv_without = np.full((n, E), np.nan, np.float32)
+        none = _curve(rng, centres[1], lo, hi, n, noise=noise_none)
+        none[:stuck_none] = lo
+        td0 = _curve(rng, centres[0], lo, hi, n)
         every = slice(49, E, 50)
+        metrics = {}
         base = rng.lognormal(3, 1, size=(n, 10))
         r = log_ratio[env] + rng.normal(0, 0.1, size=(n, 10))
-        gv_without[:, every], gv_with[:, every] = base, base * np.exp(r)
-        metrics = {
-            "diagnostics/grad_var_baseline": gv_with,
-            "diagnostics/grad_var_no_baseline": gv_without,
-        }
+        for reading, scale in (("", 0.3), ("_raw", 1.0)):
+            with_b, without = (np.full((n, E), np.nan, np.float32) for _ in range(2))
+            without[:, every], with_b[:, every] = base, base * np.exp(scale * r)
+            metrics[f"diagnostics/grad_var{reading}_baseline"] = with_b
+            metrics[f"diagnostics/grad_var{reading}_no_baseline"] = without
         out[f"{prefix}-reinforce"] = _run(cfg, none)
         out[f"{prefix}-reinforce-td0"] = _run(cfg.replace(baseline="td0"), td0, metrics=metrics)
     return out
 
 
-def test_baseline_claims_measure_gradient_variance_and_stability():
+def test_baseline_claims_each_test_what_the_seed_says():
+    """At 10 seeds a baseline that learns 350 episodes sooner, with seeds that jump less
+    around the run's median curve, is 'much better' in final return and regret on both
+    tasks, the raw gradient variance falls, the trend is consistent, and the spread across
+    seeds is smaller."""
     rng = np.random.default_rng(3)
-    runs = _reinforce_runs(rng, {"CartPole-v1": -0.2, "Acrobot-v1": -1.5}, jumpy_none=True)
+    runs = _reinforce_runs(rng, {"CartPole-v1": -0.2, "Acrobot-v1": -1.5}, (100, 450), n=10,
+                           noise_none=60.0)  # fmt: skip
     claims = check_claims(runs)
-    assert _verdicts(claims, "The TD(0) baseline reduces") == ["supported", "supported"]
-    assert _verdicts(claims, "... and learns more stably") == ["supported", "supported"]
-    assert _verdicts(claims, "... most clearly") == ["supported"]
-    gv = [c for c in claims if c["claim"].startswith("The TD(0)")]
-    assert gv[1]["estimate"] == pytest.approx(-1.5, abs=0.1)  # the mean log ratio
-    # the baseline increases the variance, on CartPole-v1 more: contradicted, every row
-    runs = _reinforce_runs(rng, {"CartPole-v1": 1.0, "Acrobot-v1": 0.3}, jumpy_none=False)
+    assert _verdicts(claims, "The TD(0) baseline makes") == ["supported"] * 4
+    better = [c for c in claims if c["claim"].startswith("The TD(0) baseline makes")]
+    assert [c["metric"].split(" ")[0] for c in better] == ["final"] * 2 + ["regret"] * 2
+    assert all(c["superiority"] > 0.9 for c in better)
+    assert _verdicts(claims, "The TD(0) baseline reduces") == ["supported"] * 2
+    gv = [c for c in claims if c["claim"].startswith("The TD(0) baseline reduces")]
+    assert gv[1]["estimate"] == pytest.approx(-1.5, abs=0.15)  # the median raw log ratio
+    assert "standardised" in gv[1]["detail"]  # the training's reading, shown, not tested
+    assert _verdicts(claims, "... and leads to more stable") == ["supported"] * 2
+    assert _verdicts(claims, "Performance trends are consistent") == ["supported"]
+    # Holm's adjusted p is never below the raw one, and decides the verdict
+    for c in claims:
+        if c["p"] is not None:
+            assert c["p_holm"] >= c["p"] and c["q_bh"] <= c["p_holm"] + 1e-12
+
+
+def test_the_interaction_row_tests_the_difference_of_effects_on_a_common_scale():
+    """'especially on Acrobot-v1': the effect on Acrobot-v1 minus the effect on
+    CartPole-v1, each as a fraction of its task's return range. Equal curves on both tasks
+    give equal normalised effects: undecided; a baseline that helps only on Acrobot-v1 is
+    decided in the claim's favour."""
+    rng = np.random.default_rng(7)
+    runs = _reinforce_runs(rng, {"CartPole-v1": -0.2, "Acrobot-v1": -0.2}, (100, 450), n=10)
+    row = [c for c in check_claims(runs) if c["claim"] == "... especially on Acrobot-v1"]
+    assert len(row) == 1 and row[0]["verdict"] == "inconclusive", row
+    assert abs(row[0]["estimate"]) < 0.1
+    runs["cartpole-reinforce-td0"] = _run(
+        runs["cartpole-reinforce-td0"].config, runs["cartpole-reinforce"].returns
+    )
+    row = [c for c in check_claims(runs) if c["claim"] == "... especially on Acrobot-v1"][0]
+    assert row["verdict"] == "supported" and row["estimate"] > 0.2, row
+
+
+def test_opposite_trends_on_the_two_tasks_contradict_consistency():
+    rng = np.random.default_rng(8)
+    runs = _reinforce_runs(rng, {"CartPole-v1": -0.2, "Acrobot-v1": -0.2}, (100, 450), n=10)
+    acro = runs["acrobot-reinforce-td0"]
+    runs["acrobot-reinforce-td0"] = _run(acro.config, runs["acrobot-reinforce"].returns)
+    runs["acrobot-reinforce"] = _run(runs["acrobot-reinforce"].config, acro.returns)
     claims = check_claims(runs)
-    assert _verdicts(claims, "The TD(0) baseline reduces") == ["contradicted"] * 2
-    assert _verdicts(claims, "... most clearly") == ["contradicted"]
-    assert _verdicts(claims, "... and learns more stably") == ["inconclusive"] * 2
+    assert _verdicts(claims, "Performance trends are consistent") == ["contradicted"]
+    # final return, then regret; CartPole-v1, then Acrobot-v1
+    assert _verdicts(claims, "The TD(0) baseline makes") == ["supported", "contradicted"] * 2
+
+
+def test_at_five_seeds_the_family_cannot_decide_and_every_row_says_what_it_would_need():
+    """Ten rows at 5 against 5 seeds: the smallest p of an exact two-run test, 2/252,
+    cannot pass Holm's first step (0.05 / rows), the sign and binomial tests cannot go
+    below 1/16; so nothing is decided, the family says so, and every undecided row states
+    what it could have detected and the seeds it would need."""
+    from rlsweep.analysis.claims import family_summary
+
+    rng = np.random.default_rng(9)
+    runs = _reinforce_runs(rng, {"CartPole-v1": -0.2, "Acrobot-v1": -1.5}, (100, 450))
+    claims = check_claims(runs)
+    fam = family_summary(claims)
+    assert fam["tested"] >= 7 and fam["decided"] == 0
+    assert fam["first_step"] < stats.smallest_p(5, 5)
+    pairs = [c for c in claims if c["kind"] == "pair"]
+    assert pairs and not any(c["decidable"] for c in pairs)
+    assert all(c["verdict"] in ("inconclusive",) for c in pairs)
+    for c in pairs:  # the raw test rejects; the family does not let it decide
+        assert c["mde"] > 0 and c["seeds_needed"] >= 6
+    gv = [c for c in claims if c["kind"] == "paired"]
+    assert [c["verdict"] for c in gv] == ["too few seeds (n=5)"] * 2
+    assert all(c["seeds_needed"] >= 6 for c in gv)
 
 
 def test_compare_any_runs_and_its_readings():

@@ -62,29 +62,32 @@ def test_exact_permutation_p_hand_computed():
     t = stats.compare_means([1, 2, 3, 4, 5], [6, 7, 8, 9, 10], "x")
     assert t.p == pytest.approx(2 / 252)
     assert t.estimate == -5.0 and t.direction == -1
-    # the permutation distribution is SciPy's
-    a, b = np.array([1.0, 2, 3, 4, 50]), np.array([0.0, 1, 2, 3, 4])
+    # each half against SciPy: Welch's t, and the permutation distribution of the
+    # Brunner-Munzel statistic (SciPy's own statistic, every relabelling)
+    a, b = np.array([1.0, 2, 3, 4, 50]), np.array([0.0, 1, 2, 3.5, 4.5])
     ref = sps.permutation_test(
-        (a, b), lambda x, y, axis: x.mean(axis) - y.mean(axis), vectorized=True,
-        n_resamples=np.inf,
+        (a, b), lambda x, y: sps.brunnermunzel(y, x).statistic, n_resamples=np.inf,
     )  # fmt: skip
+    assert stats.superiority_p(a, b) == pytest.approx(ref.pvalue)
+    assert stats.welch(a, b)[0] == pytest.approx(sps.ttest_ind(a, b, equal_var=False).pvalue)
     t = stats.compare_means(a, b, "x")
-    assert t.p == pytest.approx(ref.pvalue) and t.direction == 0
+    assert t.p == pytest.approx(max(ref.pvalue, stats.welch(a, b)[0])) and t.direction == 0
+    assert t.superiority == pytest.approx(stats.superiority(a, b))
 
 
-def test_interval_inverts_the_test():
-    """The interval holds exactly the shifts the test does not reject: its edges sit on the
-    5% boundary, and it excludes 0 exactly when the verdict is decided."""
+def test_a_verdict_needs_both_tests():
+    """Decided exactly when Welch's t and the superiority test both reject and agree; the
+    interval is Welch's, so it excludes 0 exactly when Welch's test rejects."""
     rng = np.random.default_rng(5)
-    welch = stats._Welch(5, 5, 0)
     for k in range(30):
-        a, b = rng.normal(1.0, 1.0, 5), rng.normal(0.0, 2.0, 5)
-        lo, hi = stats.shift_ci(a, b)
-        assert lo < a.mean() - b.mean() < hi
-        for edge, out in ((lo, -1e-6), (hi, 1e-6)):
-            assert welch.p(a, b, edge) > 0.05 >= welch.p(a, b, edge + out * (hi - lo))
+        a, b = rng.normal(1.5, 1.0, 5), rng.normal(0.0, 2.0, 5)
         t = stats.compare_means(a, b, "x", rng=k)
-        assert t.decided == (not lo <= 0.0 <= hi)
+        p_w, ci, _, _ = stats.welch(a, b)
+        p_s = stats.superiority_p(a, b)
+        assert (p_w < 0.05) == (not ci[0] <= 0.0 <= ci[1])
+        agree = np.sign(a.mean() - b.mean()) == np.sign(stats.superiority(a, b) - 0.5)
+        assert t.decided == (p_w < 0.05 and p_s < 0.05 and agree)
+        assert t.p == pytest.approx(max(p_w, p_s))
 
 
 def test_censored_threshold_times():
@@ -99,21 +102,26 @@ def test_censored_threshold_times():
     assert t.estimate == pytest.approx((3 + 3 + 0) / 9)
 
 
-def test_proportion_is_clopper_pearson():
+def test_proportion_is_clopper_pearson_with_a_two_sided_test():
     t = stats.proportion(5, 5, "x")
     assert t.ci[0] == pytest.approx(0.025 ** (1 / 5))  # exact lower bound for 5/5
-    assert t.p == pytest.approx(1 / 32) and t.direction == 1
-    assert stats.proportion(0, 5, "x").direction == -1
-    assert stats.proportion(3, 5, "x").direction == 0
-    assert stats.proportion(3, 3, "x").note == "too few seeds (n=3)"
+    # 5/5 is p = 2/32 two-sided: no verdict at 5 seeds, and it says 6 would do
+    assert t.p is None and t.direction == 0 and t.note.startswith("too few seeds (n=5)")
+    assert t.seeds_needed == 6
+    t = stats.proportion(6, 6, "x")
+    assert t.p == pytest.approx(2 / 64) and t.direction == 1
+    assert stats.proportion(0, 6, "x").direction == -1
+    assert stats.proportion(4, 6, "x").direction == 0
 
 
-def test_one_sample_t():
-    x = np.array([-0.5, -0.7, -0.2, -0.9, -0.4])
+def test_one_sample_is_the_exact_sign_test_with_the_interval_of_the_median():
+    x = np.array([-0.5, -0.7, -0.2, -0.9, -0.4, -0.1, -0.3])
     t = stats.one_sample(x, "log ratio")
-    ref = sps.ttest_1samp(x, 0.0)
-    assert t.p == pytest.approx(ref.pvalue) and t.direction == -1
-    assert stats.one_sample([1.0, 2.0], "x").note == "too few seeds (n=2)"
+    assert t.p == pytest.approx(2 / 128) and t.direction == -1
+    assert t.estimate == pytest.approx(np.median(x))
+    assert t.ci == (-0.9, -0.1)  # n = 7: the extremes (P(B <= 0) = 1/128 <= 0.025)
+    few = stats.one_sample(x[:5], "x")
+    assert few.p is None and few.note.startswith("too few seeds (n=5)") and few.seeds_needed == 6
 
 
 # -- calibration on synthetic data with a known truth ---------------------------------------
@@ -164,7 +172,8 @@ def test_a_real_effect_is_detected_at_the_stated_rate():
 
 
 def _shifted(rng, kind, n):
-    """Two samples whose distributions differ by a shift of 30, of three shapes."""
+    """Two samples (``n`` a size or a shape) whose distributions differ by a shift of 30,
+    of three shapes."""
     if kind == "normal":
         draw = lambda: rng.normal(0.0, 40.0, n)  # noqa: E731
     elif kind == "lognormal":  # skewed, like regrets
@@ -174,22 +183,32 @@ def _shifted(rng, kind, n):
     return draw() + 30.0, draw()
 
 
-@pytest.mark.parametrize("n, reps", [(5, 400), pytest.param(10, 100, marks=pytest.mark.slow)])
-def test_intervals_cover_at_their_nominal_level(n, reps):
+@pytest.mark.parametrize("n", [5, 10])
+def test_intervals_cover_at_their_nominal_level(n):
     """Nominal 95% intervals cover the true value at least 93% of the time (less the Monte
-    Carlo error of ``reps`` repetitions): a difference of means (the inverted permutation
-    test) on normal, skewed and bimodal runs, the mean (Student t), and a fraction
-    (Clopper-Pearson)."""
+    Carlo error): Welch's interval of a difference of means on normal, skewed and bimodal
+    runs shifted by 30, with spreads 3:1, and where the runs differ in their fraction of
+    stuck seeds (0.2 against 0.6, the interval that inverts the permutation test covered
+    87% there); the mean (Student t); a fraction (Clopper-Pearson)."""
     rng = np.random.default_rng(3 + n)
-    slack = 2 * math.sqrt(0.05 * 0.95 / reps)
-    for kind in ("normal", "lognormal", "bimodal"):
-        cover = total = 0
-        for _ in range(reps):
-            ci = stats.shift_ci(*_shifted(rng, kind, n))
-            if ci is not None:  # None only if neither sample varies (bimodal, rarely)
-                cover += ci[0] <= 30.0 <= ci[1]
-                total += 1
-        assert cover / total >= 0.93 - slack, (kind, cover / total)
+    reps = 2000
+    slack = _slack(reps)
+    cases = {kind: _shifted(rng, kind, (reps, n)) + (30.0,)
+             for kind in ("normal", "lognormal", "bimodal")}  # fmt: skip
+    cases["3:1"] = (rng.normal(30, 3, (reps, n)), rng.normal(0, 1, (reps, n)), 30.0)
+    cases["stuck 0.2 vs 0.6"] = (
+        _stuck_mixture(rng, (reps, n), 0.2),
+        _stuck_mixture(rng, (reps, n), 0.6),
+        0.4 * 400,
+    )
+    for kind, (a, b, truth) in cases.items():
+        ok = (a.std(axis=1) > 0) | (b.std(axis=1) > 0)
+        lo, hi = sps.ttest_ind(a[ok], b[ok], axis=1, equal_var=False).confidence_interval(0.95)
+        cover = np.mean((lo <= truth) & (truth <= hi))
+        assert cover >= 0.93 - slack, (kind, cover)
+    ci = stats.welch(a[0], b[0])[1]  # the library's interval is SciPy's
+    ref = sps.ttest_ind(a[0], b[0], equal_var=False).confidence_interval(0.95)
+    assert ci == pytest.approx((ref.low, ref.high))
     cover_mean = cover_prop = 0
     for _ in range(1000):
         lo, hi = stats.mean_ci(rng.normal(10.0, 3.0, n))
@@ -235,3 +254,90 @@ def test_equivalence_tost_size_at_the_margin_and_power_inside_it():
             assert t.direction == 0
     few = equivalence([1.0, 2.0], [1.5, 2.5], 5.0, "x")  # 2 seeds: TOST cannot reach 0.05
     assert few.direction == 0 and few.p is None
+
+
+# -- the worst cases of benchmarks/calibration.py: sizes on RL's outcomes --------------------
+
+
+def _slack(reps: int, level: float = 0.05) -> float:
+    return 2 * math.sqrt(level * (1 - level) / reps)
+
+
+def _stuck_mixture(rng, n, stuck, lo=-500.0, mu=-100.0, sd=25.0):
+    return np.where(rng.random(n) < stuck, lo, rng.normal(mu, sd, n))
+
+
+@pytest.mark.parametrize("n_wide, n_narrow", [(4, 6), (6, 4), (5, 5)])
+def test_unequal_spreads_keep_the_size(n_wide, n_narrow):
+    """Equal means, spreads 3:1 (the permutation test of Welch's t alone decided 10% at
+    4 wide against 6 narrow seeds): a verdict either way at most 5%."""
+    rng = np.random.default_rng(11)
+    reps = 400
+    decided = sum(
+        stats.compare_means(rng.normal(0, 3, n_wide), rng.normal(0, 1, n_narrow), rng=k).decided
+        for k in range(reps)
+    )
+    assert decided / reps <= 0.05 + _slack(reps), decided
+
+
+def test_a_stuck_and_learning_run_against_a_unimodal_one_keeps_the_size():
+    """30% of A's seeds stuck at -500, its learners at -100; B unimodal, placed so that a
+    seed of A beats a seed of B half the time (the null of the superiority half). Welch's
+    t alone decided 16% where the means were equal; the row reads 'A better' only where
+    both tests agree, at most 5% here."""
+    rng = np.random.default_rng(12)
+    z = sps.norm.ppf(0.5 / 0.7)  # P(A > B) = 0.7 P(learner > B) = 1/2
+    reps = 400
+    decided = sum(
+        stats.compare_means(
+            _stuck_mixture(rng, 5, 0.3), rng.normal(-100 - z * math.hypot(25, 25), 25, 5), rng=k
+        ).decided
+        for k in range(reps)
+    )
+    assert decided / reps <= 0.05 + _slack(reps), decided
+
+
+def test_the_sign_test_keeps_its_size_on_skewed_and_mixed_effects():
+    """Per-seed effects with median 0, skewed (a centred lognormal) and a stuck/learner
+    mixture: the one-sample t test decided 18% and 10% on such data; the sign test at most
+    5% (it is exact for any continuous distribution with median 0)."""
+    rng = np.random.default_rng(13)
+    reps = 1000
+    for draw in (
+        lambda: rng.lognormal(0, 1, 10) - 1.0,  # the lognormal's median is 1
+        lambda: np.where(
+            rng.random(10) < 0.5, rng.normal(0.01, 0.005, 10), -rng.lognormal(-2, 1, 10)
+        ),  # fmt: skip
+    ):
+        x = [draw() for _ in range(reps)]
+        decided = sum(stats.one_sample(v, "x").decided for v in x)
+        assert decided / reps <= 0.05 + _slack(reps), decided
+
+
+def test_the_power_formula_matches_the_simulated_power_of_welchs_test():
+    """At the minimum detectable effect the formula gives (80% power), Welch's test
+    detects it in 0.80 +- 0.03 of simulated normal runs, equal and unequal spreads."""
+    rng = np.random.default_rng(14)
+    reps = 4000
+    for sa, sb, na, nb in ((1.0, 1.0, 5, 5), (3.0, 1.0, 5, 5), (1.0, 2.0, 10, 8)):
+        d = stats.welch_mde(sa, sb, na, nb)
+        a = rng.normal(d, sa, (reps, na))
+        b = rng.normal(0, sb, (reps, nb))
+        power = np.mean(sps.ttest_ind(a, b, axis=1, equal_var=False).pvalue < 0.05)
+        assert abs(power - 0.8) <= 0.03, (sa, sb, na, nb, d, power)
+    # the seeds needed for one standard deviation, about 17 per run
+    assert stats.welch_seeds_needed(1.0, 1.0, 1.0) == 17
+    assert stats.welch_mde(1.0, 1.0, 5, 5) == pytest.approx(2.0, abs=0.05)
+
+
+def test_holm_holds_the_family_wise_error_where_ten_unadjusted_rows_do_not():
+    """Ten independent null rows at 5% each: at least one decided in about 40% of
+    families unadjusted; Holm's adjusted p-values keep it at 5%."""
+    rng = np.random.default_rng(15)
+    reps = 2000
+    ps = rng.random((reps, 10))  # exact tests' p under the null: uniform
+    raw = np.mean((ps < 0.05).any(axis=1))
+    holm = np.mean([min(stats.holm(list(p))) < 0.05 for p in ps])
+    assert raw > 0.35 and holm <= 0.05 + _slack(reps), (raw, holm)
+    # and the adjustment is Holm's: sorted p times (m - rank), made monotone
+    assert stats.holm([0.01, 0.04, 0.03, None]) == [0.03, 0.06, 0.06, None]

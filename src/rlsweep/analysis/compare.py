@@ -18,7 +18,13 @@ from rlsweep.analysis import stats
 from rlsweep.config import ConfigError
 from rlsweep.envs import task_info
 
-GRAD_VAR_KEYS = ("diagnostics/grad_var_baseline", "diagnostics/grad_var_no_baseline")
+# the probe's columns (REINFORCE + TD(0)): (with V, without V) for each reading
+GRAD_VAR_KEYS = {
+    "raw": ("diagnostics/grad_var_raw_baseline", "diagnostics/grad_var_raw_no_baseline"),
+    "standardised": ("diagnostics/grad_var_baseline", "diagnostics/grad_var_no_baseline"),
+    # the signal-to-noise ratio, inverted so that below 0 reads "better with V" as well
+    "snr": ("diagnostics/grad_snr_raw_no_baseline", "diagnostics/grad_snr_raw_baseline"),
+}
 
 
 @dataclass(frozen=True)
@@ -37,9 +43,13 @@ METRICS = {
                      "lower regret", "higher regret"),
     "threshold": Metric("threshold", "episodes to the threshold (censored at the budget)",
                         False, "reaches the threshold earlier", "reaches the threshold later"),
-    "instability": Metric("instability", "instability (RMS of returns around their "
+    "spread": Metric("spread", "spread across seeds (mean |return - the run's median curve|, "
+                     "as a fraction of the task's return range)", False,
+                     "learns more consistently across seeds",
+                     "learns less consistently across seeds"),
+    "instability": Metric("instability", "within-seed jumps (RMS of returns around their "
                           f"{stats.STABILITY_WINDOW}-episode moving average)", False,
-                          "learns more stably", "learns less stably"),
+                          "jumps less within a seed", "jumps more within a seed"),
 }  # fmt: skip
 
 
@@ -60,7 +70,11 @@ class RunMetrics:
     threshold_episodes: list[int | None]
     instability: np.ndarray
     iqm: float
-    grad_var_log_ratio: np.ndarray | None = None  # per seed, where the run measured it
+    spread: np.ndarray | None = None  # per seed, ``stats.spread``, over the task's range
+    # per seed, where the run measured it: the mean over the probe's checkpoints of
+    # log(with V / without V), for each reading of ``GRAD_VAR_KEYS``
+    grad_var: dict[str, np.ndarray] = field(default_factory=dict)
+    g_range: float | None = None  # the task's G_max - G_min (normalises across tasks)
     extra: dict[str, Any] = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
@@ -93,8 +107,9 @@ class RunMetrics:
                 "episodes": self.threshold_episodes,
                 "median_of_reached": float(np.median(reached)) if reached else None,
             },
+            "spread": ms(self.spread),
             "instability": ms(self.instability),
-            "grad_var_log_ratio": ms(self.grad_var_log_ratio),
+            "grad_var_log_ratio": {k: ms(v) for k, v in self.grad_var.items()},
         }
 
 
@@ -112,14 +127,17 @@ def run_metrics(run, name: str | None = None) -> RunMetrics:
     budget = run.config.episodes
     n_last = min(100, budget)
     window = min(100, budget)
-    gv = None
-    if all(k in run.metrics for k in GRAD_VAR_KEYS):
-        with_b, without = (np.asarray(run.metrics[k], np.float64)[ok] for k in GRAD_VAR_KEYS)
+    grad_var = {}
+    for reading, keys in GRAD_VAR_KEYS.items():
+        if not all(k in run.metrics for k in keys):
+            continue
+        num, den = (np.asarray(run.metrics[k], np.float64)[ok] for k in keys)
         with np.errstate(divide="ignore", invalid="ignore"):
-            lr = np.log(with_b) - np.log(without)
+            lr = np.log(num) - np.log(den)
         lr = np.where(np.isfinite(lr), lr, np.nan)
-        if np.isfinite(lr).any(axis=1).all():
-            gv = np.nanmean(lr, axis=1)  # mean over the checkpoints of each seed
+        if len(lr) and np.isfinite(lr).any(axis=1).all():
+            grad_var[reading] = np.nanmean(lr, axis=1)  # mean over each seed's checkpoints
+    g_range = info.g_max - info.g_min if info.g_max is not None and info.g_min is not None else None
     return RunMetrics(
         name=name or (run.path.name if getattr(run, "path", None) else run.config.label),
         env=run.config.env,
@@ -134,7 +152,9 @@ def run_metrics(run, name: str | None = None) -> RunMetrics:
         threshold_episodes=[stats.threshold_episode(r, info.threshold, window) for r in returns],
         instability=stats.instability(returns) if len(returns) else np.zeros(0),
         iqm=stats.iqm(returns[:, -n_last:]) if len(returns) else math.nan,
-        grad_var_log_ratio=gv,
+        spread=stats.spread(returns) / g_range if g_range and len(returns) else None,
+        grad_var=grad_var,
+        g_range=g_range,
     )
 
 
@@ -150,8 +170,10 @@ def compare_pair(a: RunMetrics, b: RunMetrics, metric: str, *, rng: int = 0) -> 
     if x is None or y is None:
         return stats.Test(m.title, "", (0, 0), math.nan, None, None, 0, "not defined here")
     t = stats.compare_means(x, y, m.title, rng=rng)
-    if not m.higher_is_better:
+    if not m.higher_is_better:  # "better" is lower: the direction and P(A better) flip
         t.direction = -t.direction
+        if t.superiority is not None:
+            t.superiority = 1.0 - t.superiority
     return t
 
 
@@ -165,11 +187,23 @@ def reading(test: stats.Test, a: str, b: str, metric: str) -> str:
         return f"{a} {_verb(m.word_better)} than {b} (p = {test.p:.3g})"
     if test.direction < 0:
         return f"{a} {_verb(m.word_worse)} than {b} (p = {test.p:.3g})"
-    return f"no difference detected at {n} seeds (p = {test.p:.3g})"
+    return f"no difference detected at {n} seeds (p = {test.p:.3g}){power_note(test)}"
+
+
+def power_note(test: stats.Test, fmt: str = "{:,.3g}") -> str:
+    """'; could detect >= X; N seeds per run would detect the observed effect'."""
+    out = ""
+    if test.mde is not None:
+        out += f"; could detect >= {fmt.format(test.mde)} (80% power)"
+    if test.seeds_needed is not None:
+        out += f"; {test.seeds_needed} seeds per run would detect the observed one"
+    elif test.p is not None and not test.decided and test.estimate:
+        out += f"; not even {stats.MAX_SEEDS:,} seeds per run would detect the observed one"
+    return out
 
 
 def _verb(phrase: str) -> str:
-    return phrase if phrase.startswith(("reaches", "learns")) else "has " + phrase
+    return phrase if phrase.startswith(("reaches", "learns", "jumps")) else "has " + phrase
 
 
 EQUIVALENCE_METRICS = ("final", "regret")
@@ -265,11 +299,13 @@ def format_comparison(data: dict[str, Any]) -> str:
             lines.append(f"  {key + ' ≈':<12} {est:>34}  {verdict}")
     lines += [
         "",
-        "final, regret, instability: difference of means (first run minus second), its 95% "
-        "interval (the shifts the test does not reject), p from a permutation test of "
-        "Welch's t (exact up to 50,000 relabellings, else 9,999 random ones); threshold: "
-        "P(first run reaches it earlier), Gehan-Wilcoxon permutation test, unreached seeds "
-        "censored at the budget. docs/statistics.md explains each.",
+        "final, regret, spread, instability: difference of means (first run minus second) "
+        "with Welch's 95% interval; a difference is read only when Welch's t test and the "
+        "studentised permutation test of P(first > second) both reject at 5% (p: the larger "
+        "of the two). threshold: P(first run reaches it earlier), unreached seeds censored "
+        "at the budget, studentised permutation test. 'could detect': the smallest "
+        "difference found 80% of the time at these seeds, and the seeds per run that would "
+        "find the observed one. docs/statistics.md explains each.",
     ]
     if any("equivalence" in p for p in data["pairs"]):
         lines.append(

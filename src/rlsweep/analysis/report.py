@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from rlsweep.analysis import claims as claims_mod
 from rlsweep.analysis import compare, stats
 from rlsweep.analysis.plots import colour_for, plot_runs
 from rlsweep.config import BaseConfig
@@ -23,7 +24,7 @@ from rlsweep.envs import task_info
 from rlsweep.run_folder import machine_info, package_versions
 from rlsweep.storage import atomic_write
 
-ENV_PREFIX = {"CartPole-v1": "cartpole", "Acrobot-v1": "acrobot"}
+ENV_PREFIX = claims_mod.ENV_PREFIX
 
 
 @dataclass
@@ -88,154 +89,9 @@ def experiment_row(name: str, run) -> dict[str, Any]:
     return row
 
 
-def verdict(test: stats.Test, claim_sign: int) -> str:
-    """``supported`` when the test decides in the claim's direction (``claim_sign`` is the
-    test direction the claim predicts), ``contradicted`` when it decides the other way,
-    ``inconclusive`` when it detects no difference; ``too few seeds (n=..)`` when the
-    test could not decide at any data, ``not tested`` when there is nothing to test."""
-    if test.note.startswith("too few"):
-        return test.note
-    if test.p is None:
-        return "not tested"
-    if test.direction == 0:
-        return "inconclusive"
-    return "supported" if test.direction == claim_sign else "contradicted"
-
-
-def _claim(claim, env, test: stats.Test, claim_sign: int, detail: str, **kw) -> dict[str, Any]:
-    return {
-        "claim": claim,
-        "env": env,
-        "metric": test.metric,
-        "test": test.test,
-        "n": list(test.n),
-        "estimate": test.estimate,
-        "ci": test.ci,
-        "p": test.p,
-        "verdict": kw.pop("verdict", None) or verdict(test, claim_sign),
-        "detail": " ".join(x for x in (detail, test.note) if x and not x.startswith("too few")),
-        **kw,
-    }
-
-
-def _left_out(*ms: compare.RunMetrics) -> str:
-    out = [f"{m.name}: seeds {m.diverged} diverged, left out" for m in ms if m.diverged]
-    return "; ".join(out)
-
-
 def check_claims(runs: dict[str, Any]) -> list[dict[str, Any]]:
-    """The seed's conclusions (SPEC section 6), each a row of the comparison machinery
-    (``analysis.compare``): which metric, which direction, which test."""
-    claims = []
-    metrics = {name: compare.run_metrics(run, name) for name, run in runs.items()}
-    for env, prefix in ENV_PREFIX.items():
-        mean, mx = metrics.get(f"{prefix}-dqn-mean"), metrics.get(f"{prefix}-dqn-max")
-        if mean is None or mx is None:
-            continue
-        claim = "Max aggregation converges earlier than mean aggregation"
-        t = compare.compare_pair(mx, mean, "threshold")
-        claims.append(
-            _claim(
-                claim, env, t, +1,
-                f"threshold episodes (moving average of {mx.window} episodes >= "
-                f"{mx.threshold:g}; – never): max {_fmt_eps(mx.threshold_episodes)}, mean "
-                f"{_fmt_eps(mean.threshold_episodes)}. Estimate: P(a max seed reaches it "
-                f"before a mean seed). {_left_out(mx, mean)}",
-            )
-        )  # fmt: skip
-        t = compare.compare_pair(mx, mean, "regret")
-        claims.append(
-            _claim(
-                claim, env, t, +1,
-                "regret is the area between the learning curve and G_max, defined whether "
-                "or not a seed reaches the threshold. Estimate: max minus mean.",
-            )
-        )  # fmt: skip
-    mean = metrics.get("acrobot-dqn-mean")
-    if mean is not None:
-        k, n = sum(t is not None for t in mean.threshold_episodes), len(mean.seeds)
-        t = stats.proportion(k, n, f"fraction of seeds reaching -100 within {mean.budget}")
-        kw = {}
-        if mean.budget < 500 and t.direction < 0:
-            kw["verdict"] = "inconclusive"  # a shorter run cannot contradict "within 500"
-        claims.append(
-            _claim(
-                "Mean aggregation also converges within 500 episodes on Acrobot-v1",
-                "Acrobot-v1", t, +1,
-                f"{k} of {n} seeds (episodes {_fmt_eps(mean.threshold_episodes)}); "
-                "supported when significantly more than half of the seeds converge"
-                + ("" if mean.budget >= 500 else
-                   f"; this run's budget is {mean.budget} episodes, the claim is about 500"),
-                **kw,
-            )
-        )  # fmt: skip
-    log_ratios = {}
-    for env, prefix in ENV_PREFIX.items():
-        none, td0 = metrics.get(f"{prefix}-reinforce"), metrics.get(f"{prefix}-reinforce-td0")
-        if td0 is not None:
-            x = td0.grad_var_log_ratio
-            if x is None:
-                t = stats.Test(
-                    "log gradient-variance ratio",
-                    "",
-                    (0,),
-                    math.nan,
-                    None,
-                    None,
-                    0,
-                    "not measured (the run has no gradient-variance diagnostics)",
-                )
-            else:
-                t = stats.one_sample(
-                    x, "log(variance of the policy gradient with / without the baseline)"
-                )
-                log_ratios[env] = x
-            claims.append(
-                _claim(
-                    "The TD(0) baseline reduces the variance of the policy gradient", env, t,
-                    -1,
-                    "at every 50th episode the policy is frozen and a batch of episodes is "
-                    "rolled out; per-episode gradient estimates with the learned baseline and "
-                    "without it (same episodes) give two variances; per seed, the mean log "
-                    f"ratio over the checkpoints (< 0: less variance). Ratio "
-                    f"{_num(math.exp(t.estimate) if math.isfinite(t.estimate) else None, '{:.2f}')}"
-                    f". {_left_out(td0)}",
-                )
-            )  # fmt: skip
-        if none is None or td0 is None:
-            continue
-        t = compare.compare_pair(td0, none, "instability")
-        claims.append(
-            _claim(
-                "... and learns more stably", env, t, +1,
-                "per seed, the RMS deviation of its returns from their "
-                f"{stats.STABILITY_WINDOW}-episode moving average; estimate: with minus "
-                f"without the baseline. {_left_out(td0, none)}",
-            )
-        )  # fmt: skip
-    if len(log_ratios) == 2:
-        t = stats.compare_means(
-            log_ratios["Acrobot-v1"], log_ratios["CartPole-v1"],
-            "log gradient-variance ratio, Acrobot-v1 minus CartPole-v1",
-        )  # fmt: skip
-        acrobot = stats.one_sample(log_ratios["Acrobot-v1"], "")
-        kw = {}
-        if verdict(acrobot, -1) == "contradicted":  # no reduction at all there: not "most"
-            kw["verdict"] = "contradicted"
-        claims.append(
-            _claim(
-                "... most clearly on Acrobot-v1", "both", t, -1,
-                "the difference between the two environments' effects (mean log ratios); "
-                "< 0: the baseline reduces the variance more on Acrobot-v1 (contradicted "
-                "wherever it increases the variance on Acrobot-v1)",
-                **kw,
-            )
-        )  # fmt: skip
-    return claims
-
-
-def _fmt_eps(ts: list[int | None]) -> str:
-    return "[" + ", ".join("–" if t is None else str(t) for t in ts) + "]"
+    """The seed's conclusions (``claims.SEED_CLAIMS``), tested as one family."""
+    return claims_mod.evaluate(claims_mod.SEED_CLAIMS, runs)
 
 
 # ------------------------------------------------------------------------------------------

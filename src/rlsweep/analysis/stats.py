@@ -84,6 +84,16 @@ def instability(returns: np.ndarray, window: int = STABILITY_WINDOW) -> np.ndarr
     return np.sqrt(((r - trend) ** 2).mean(axis=1))
 
 
+def spread(returns: np.ndarray) -> np.ndarray:
+    """Per seed: the mean over episodes of ``|G_ie - median_j G_je|``, its distance from
+    the run's median learning curve. [S, E] -> [S]. Small when the seeds learn alike (the
+    narrow band of the seed report's figures), large for a seed stuck while the others
+    learn; a flat failure is not rewarded unless every seed fails alike. Comparing two
+    runs' values is the Brown-Forsythe comparison of spreads, applied to whole curves."""
+    r = np.atleast_2d(np.asarray(returns, dtype=np.float64))
+    return np.abs(r - np.median(r, axis=0, keepdims=True)).mean(axis=1)
+
+
 # ------------------------------------------------------------------------------------------
 # Comparisons
 # ------------------------------------------------------------------------------------------
@@ -103,6 +113,14 @@ class Test:
     p: float | None
     direction: int
     note: str = ""
+    # the probability of superiority P(a seed of A beats one of B) + P(tie)/2, where the
+    # test has one
+    superiority: float | None = None
+    # what an undecided test could have seen: the smallest effect it detects with 80%
+    # power at these seeds (the estimate's units), and the seeds per arm (or per run) it
+    # would need to detect the effect it observed (None: no number of seeds would)
+    mde: float | None = None
+    seeds_needed: int | None = None
 
     @property
     def decided(self) -> bool:
@@ -257,86 +275,375 @@ def _direction(p: float | None, estimate: float, alpha: float) -> int:
     return 1 if estimate > 0 else -1
 
 
+def superiority(a, b) -> float:
+    """P(a seed of A scores above a seed of B) + P(tie) / 2: the probability of
+    superiority (rliable's "probability of improvement" for one task). 0.5: neither."""
+    a, b = _finite(a), _finite(b)
+    if not (len(a) and len(b)):
+        return math.nan
+    return float(((a[:, None] > b[None, :]) + 0.5 * (a[:, None] == b[None, :])).mean())
+
+
+def _bm_statistics(z: np.ndarray, split: np.ndarray) -> np.ndarray:
+    """The Brunner-Munzel statistic ``(p - 1/2) / se`` of every assignment ``split`` [P, n]
+    of the values ``z`` [n]: ``p`` the superiority of the first sample, ``se`` from the
+    variances of the two samples' placements (the DeLong / Brunner-Munzel estimate). A
+    complete separation (se = 0) is +-inf."""
+    n_a = int(split[0].sum())
+    order = np.argsort(~split, axis=1, kind="stable")  # first-sample indices first
+    x, y = z[order[:, :n_a]], z[order[:, n_a:]]  # [P, n_a], [P, n_b]
+    gt = (x[:, :, None] > y[:, None, :]) + 0.5 * (x[:, :, None] == y[:, None, :])
+    place_x, place_y = gt.mean(axis=2), 1.0 - gt.mean(axis=1)  # [P, n_a], [P, n_b]
+    p = place_x.mean(axis=1)
+    se = np.sqrt(place_x.var(axis=1, ddof=1) / n_a + place_y.var(axis=1, ddof=1) / y.shape[1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (p - 0.5) / se
+    inf = np.where(p > 0.5, np.inf, np.where(p < 0.5, -np.inf, 0.0))
+    return np.where(se > 0, t, inf)
+
+
+def superiority_p(a, b, *, rng: int = 0) -> float:
+    """Two-sided p of "P(A > B) + P(tie)/2 = 1/2": the studentised permutation test of
+    the Brunner-Munzel statistic (Neubert and Brunner, 2007): every relabelling up to
+    ``EXACT_LIMIT``, else ``N_RESAMPLES`` random ones. Exact under exchangeability, and
+    asymptotically valid where the two distributions differ in spread or shape."""
+    a, b = _finite(a), _finite(b)
+    split = _splits(len(a), len(b), rng)
+    t = _bm_statistics(np.concatenate([a, b]), split)
+    t0 = t[0]
+    if not np.isfinite(t0):
+        tail = np.mean(t == t0)
+    else:
+        tol = 1e-9 * max(1.0, abs(t0))
+        tail = min(np.mean(t >= t0 - tol), np.mean(t <= t0 + tol))
+    return float(min(1.0, 2 * tail))
+
+
+def welch(a, b, *, alpha: float = ALPHA):
+    """Welch's t test of ``mean(a) - mean(b)`` (SciPy's ``ttest_ind(equal_var=False)``):
+    ``(p, interval, se, df)``, or Nones where neither sample varies."""
+    a, b = _finite(a), _finite(b)
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    if va + vb == 0:
+        return None, None, 0.0, math.nan
+    res = sps.ttest_ind(a, b, equal_var=False)
+    ci = tuple(float(v) for v in res.confidence_interval(1 - alpha))
+    df = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
+    return float(res.pvalue), ci, math.sqrt(va + vb), float(df)
+
+
 def compare_means(a, b, metric: str = "metric", *, alpha: float = ALPHA, rng: int = 0) -> Test:
-    """Difference of means ``mean(a) - mean(b)`` over seeds: an exact (or Monte Carlo)
-    two-sided permutation test of Welch's t statistic, and the interval that inverts it
-    (``shift_ci``). Too few seeds for the test to reach ``alpha`` gives no interval and no
-    verdict, and says so."""
+    """Is A better than B? An intersection-union test: decided in one direction only when
+    Welch's t test of the difference of means AND the studentised permutation test of the
+    probability of superiority (``superiority_p``) both reject at ``alpha`` and agree in
+    direction; its p is the larger of the two.
+
+    Each half keeps its size where the other does not on the outcomes RL produces
+    (``benchmarks/calibration.py``): Welch's t where the spreads differ (3:1, with 4
+    against 6 seeds), the superiority test where a run is a mixture of stuck and learning
+    seeds. So the verdict reads "A's mean is higher and a seed of A beats a seed of B more
+    often than not", and its rate under either null is at most ``alpha``.
+
+    The estimate is the difference of means with Welch's interval; ``superiority`` is
+    P(A > B). ``mde`` and ``seeds_needed`` are Welch's (``welch_power``): the superiority
+    half can only lower the power, by the amount docs/statistics.md measures."""
     a, b = _finite(a), _finite(b)
     n = (len(a), len(b))
     est = float(a.mean() - b.mean()) if min(n) else math.nan
-    test = "exact permutation test of Welch's t, and the interval that inverts it"
+    test = "Welch's t and the studentised permutation test of P(A > B), both required"
     if min(n) < 2 or smallest_p(*n) >= alpha:
-        return Test(metric, test, n, est, None, None, 0, f"too few seeds (n={min(n)})")
-    p = _Welch(len(a), len(b), rng).p(a, b)
-    ci = shift_ci(a, b, alpha=alpha, rng=rng)
-    note = "" if ci is not None else "no spread across seeds in either run"
-    return Test(metric, test, n, est, ci, p, _direction(p, est, alpha), note)
+        return Test(metric, test, n, est, None, None, 0, f"too few seeds (n={min(n)})",
+                    superiority=superiority(a, b))  # fmt: skip
+    p_w, ci, se, df = welch(a, b, alpha=alpha)
+    sup = superiority(a, b)
+    if p_w is None:
+        return Test(metric, test, n, est, None, None, 0, "no spread across seeds in either run",
+                    superiority=sup)  # fmt: skip
+    p_s = superiority_p(a, b, rng=rng)
+    p = max(p_w, p_s)
+    agree = np.sign(est) == np.sign(sup - 0.5)
+    direction = _direction(p, est, alpha) if agree else 0
+    t = Test(metric, test, n, est, ci, p, direction, superiority=sup)
+    if not direction:
+        sa, sb = float(a.std(ddof=1)), float(b.std(ddof=1))
+        t.mde = welch_mde(sa, sb, *n, alpha=alpha)
+        t.seeds_needed = welch_seeds_needed(abs(est), sa, sb, alpha=alpha)
+    return t
+
+
+# ------------------------------------------------------------------------------------------
+# Power: what an undecided test could have seen
+# ------------------------------------------------------------------------------------------
+
+POWER = 0.8
+MAX_SEEDS = 10_000  # "seeds needed" beyond this reads "more than 10,000"
+
+
+def welch_power(delta: float, se: float, df: float, *, alpha: float = ALPHA) -> float:
+    """Power of the two-sided Welch t test at a true difference ``delta``, for a standard
+    error ``se`` and ``df`` degrees of freedom (the noncentral t distribution)."""
+    if se <= 0 or not math.isfinite(df):
+        return 1.0 if delta else alpha
+    crit = sps.t.ppf(1 - alpha / 2, df)
+    nc = abs(delta) / se
+    power = float(sps.nct.sf(crit, df, nc) + sps.nct.cdf(-crit, df, nc))
+    return power if math.isfinite(power) else 1.0  # SciPy's nct overflows far in the tail
+
+
+def _welch_solve(se: float, df: float, alpha: float, power: float) -> float:
+    """The difference at which Welch's test reaches ``power`` (doubling, then Brent)."""
+    from scipy.optimize import brentq
+
+    hi = se
+    while welch_power(hi, se, df, alpha=alpha) < power:
+        hi *= 2
+    return float(brentq(lambda d: welch_power(d, se, df, alpha=alpha) - power, 0.0, hi))
+
+
+def _welch_se_df(sa: float, sb: float, na: int, nb: int) -> tuple[float, float]:
+    va, vb = sa * sa / na, sb * sb / nb
+    if va + vb == 0:
+        return 0.0, math.inf
+    return math.sqrt(va + vb), (va + vb) ** 2 / (va**2 / (na - 1) + vb**2 / (nb - 1))
+
+
+def welch_mde(sa: float, sb: float, na: int, nb: int, *, alpha: float = ALPHA,
+              power: float = POWER) -> float | None:  # fmt: skip
+    """The smallest difference of means Welch's test detects with ``power`` at these
+    spreads and seeds (the spreads taken as the truth)."""
+    se, df = _welch_se_df(sa, sb, na, nb)
+    if se == 0:
+        return None
+    return _welch_solve(se, df, alpha, power)
+
+
+def welch_seeds_needed(delta: float, sa: float, sb: float, *, alpha: float = ALPHA,
+                       power: float = POWER) -> int | None:  # fmt: skip
+    """Seeds per run for Welch's test to detect ``delta`` with ``power`` (the spreads
+    taken as the truth); None beyond ``MAX_SEEDS`` or for no difference."""
+    if not delta or not math.isfinite(delta):
+        return None
+
+    def enough(n):
+        se, df = _welch_se_df(sa, sb, n, n)
+        return welch_power(delta, se, df, alpha=alpha) >= power
+
+    return _smallest(enough, 2)
+
+
+def _smallest(enough, lo: int) -> int | None:
+    """The smallest n >= lo with ``enough(n)`` (monotone), or None past MAX_SEEDS."""
+    if not enough(MAX_SEEDS):
+        return None
+    hi = lo
+    while not enough(hi):
+        lo, hi = hi + 1, hi * 2
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if enough(mid):
+            hi = mid
+        else:
+            lo = mid + 1
+    return hi
+
+
+@functools.lru_cache(maxsize=4096)
+def _binomial_cut(n: int, alpha: float) -> int:
+    """The largest count c the two-sided exact binomial test of 1/2 rejects at (it rejects
+    c or fewer, and n - c or more); -1 where it rejects nothing."""
+    k = np.arange(n // 2 + 1)
+    ok = 2 * sps.binom.cdf(k, n, 0.5) < alpha
+    return int(k[ok].max()) if ok.any() else -1
+
+
+def binomial_power(q: float, n: int, *, alpha: float = ALPHA) -> float:
+    """Power of the two-sided exact binomial test of 1/2 at ``n`` trials when the true
+    fraction is ``q``."""
+    c = _binomial_cut(n, alpha)
+    if c < 0:
+        return 0.0
+    return float(sps.binom.cdf(c, n, q) + sps.binom.sf(n - c - 1, n, q))
+
+
+@functools.lru_cache(maxsize=1024)
+def binomial_mde(n: int, *, alpha: float = ALPHA, power: float = POWER) -> float | None:
+    """The smallest fraction above 1/2 the two-sided binomial test detects with ``power``
+    at ``n``; None where it cannot reject at all (n <= 5)."""
+    if binomial_power(1.0, n, alpha=alpha) < power:
+        return None
+    from scipy.optimize import brentq
+
+    return float(brentq(lambda q: binomial_power(q, n, alpha=alpha) - power, 0.5, 1.0))
+
+
+def binomial_seeds_needed(q: float, *, alpha: float = ALPHA, power: float = POWER):
+    """Seeds for the two-sided binomial test to detect a true fraction ``q``."""
+    q = max(q, 1 - q)
+    if q <= 0.5:
+        return None
+    # the power is not monotone in n for a discrete test: the first n that reaches it,
+    # searched from below the normal approximation's answer
+    z = sps.norm.ppf(1 - alpha / 2) + sps.norm.ppf(power)
+    guess = (z * 0.5 / (q - 0.5)) ** 2
+    if guess > MAX_SEEDS:
+        return None
+    for n in range(max(1, int(guess * 0.5) - 10), int(guess * 2) + 20):
+        if binomial_power(q, n, alpha=alpha) >= power:
+            return n
+    return None
 
 
 def compare_censored(
     a, b, budget: int, metric: str = "episodes to threshold", *, alpha: float = ALPHA, rng=0
 ) -> Test:
     """Times to an event where a seed that never reaches it is censored at ``budget``
-    (``None`` or NaN in ``a``/``b``). With one censoring time for all seeds, Gehan's
-    generalised Wilcoxon statistic is the Mann-Whitney statistic with the censored seeds
-    tied after every observed time. The estimate is P(an A seed reaches it before a B seed)
-    + P(tie)/2 (0.5: no difference); the p-value an exact permutation test of it. Positive
-    direction: A earlier."""
+    (``None`` or NaN in ``a``/``b``). With one censoring time for all seeds, the censored
+    seeds tie after every observed time (Gehan's scores). The estimate is P(an A seed
+    reaches it before a B seed) + P(tie)/2 (0.5: no difference); the p-value the
+    studentised permutation test of it (``superiority_p``: exact under exchangeability,
+    and keeps its size where the runs' spreads differ). Positive direction: A earlier."""
 
     def prep(x):
         return np.array([budget + 1 if t is None or not np.isfinite(t) else t for t in x], float)
 
     a, b = prep(a), prep(b)
     n = (len(a), len(b))
-    test = "Gehan-Wilcoxon (censored at the budget); exact permutation test"
-
-    def poi(x, y, axis=-1):
-        x, y = np.moveaxis(x, axis, -1)[..., :, None], np.moveaxis(y, axis, -1)[..., None, :]
-        return ((x < y) + 0.5 * (x == y)).mean(axis=(-2, -1))
-
-    est = float(poi(a, b)) if min(n) else math.nan
+    test = "Gehan's scores (censored at the budget), studentised permutation test"
+    est = superiority(-a, -b) if min(n) else math.nan
     if min(n) < 2 or smallest_p(*n) >= alpha:
-        return Test(metric, test, n, est, None, None, 0, f"too few seeds (n={min(n)})")
+        return Test(metric, test, n, est, None, None, 0, f"too few seeds (n={min(n)})",
+                    superiority=est)  # fmt: skip
     if (a > budget).all() and (b > budget).all():
-        return Test(metric, test, n, est, None, 1.0, 0, "no seed of either run reached it")
-    p = permutation_p(a, b, poi, rng=rng)
-    return Test(metric, test, n, est, None, p, _direction(p, est - 0.5, alpha))
+        return Test(metric, test, n, est, None, 1.0, 0, "no seed of either run reached it",
+                    superiority=est)  # fmt: skip
+    p = superiority_p(-a, -b, rng=rng)
+    return Test(metric, test, n, est, None, p, _direction(p, est - 0.5, alpha), superiority=est)
+
+
+def median_ci(x, *, alpha: float = ALPHA) -> tuple[float, float] | None:
+    """Distribution-free interval of the median: the order statistics ``x_(k)`` and
+    ``x_(n-k+1)`` with the largest k for which ``P(Binomial(n, 1/2) < k) <= alpha / 2``
+    (coverage at least ``1 - alpha`` for any continuous distribution); None where no k
+    exists (n <= 5 at 95%)."""
+    x = np.sort(_finite(x))
+    n = len(x)
+    k = _binomial_cut(n, alpha) + 1  # P(B <= k - 1) <= alpha / 2
+    if k < 1:
+        return None
+    return float(x[k - 1]), float(x[n - k])
 
 
 def one_sample(x, metric: str, *, null: float = 0.0, alpha: float = ALPHA) -> Test:
-    """Mean of per-seed values against ``null``: Student's t interval and test (a paired
-    comparison within each seed; the exact sign-flip test cannot go below p = 2 / 2^n, 1/16
-    at 5 seeds). Positive direction: mean above ``null``."""
+    """Per-seed paired effects against ``null``: the exact two-sided sign test (the
+    binomial test of how many seeds lie above ``null``), with the distribution-free
+    interval of the median (``median_ci``). Exact for any continuous distribution of the
+    effects, skewed or a mixture of stuck and learning seeds; it tests the median ("more
+    than half of the seeds"), not the mean. At 5 seeds it cannot reach p < 0.05 (its
+    smallest p is 2/32); 6 seeds can (2/64). Positive direction: the median above
+    ``null``. The estimate is the median."""
     x = _finite(x)
     n = (len(x),)
-    est = float(x.mean()) if len(x) else math.nan
-    test = "Student t interval and test over seeds"
-    if len(x) < 3:
-        return Test(metric, test, n, est, None, None, 0, f"too few seeds (n={len(x)})")
-    if x.var() == 0:
-        return Test(metric, test, n, est, None, None, 0, "no spread across seeds")
-    res = sps.ttest_1samp(x, null)
-    ci = tuple(float(v) for v in res.confidence_interval(1 - alpha))
-    p = float(res.pvalue)
-    return Test(metric, test, n, est, ci, p, _direction(p, est - null, alpha))
+    est = float(np.median(x)) if len(x) else math.nan
+    test = "exact sign test over seeds (binomial), interval of the median"
+    d = x - null
+    above, below = int((d > 0).sum()), int((d < 0).sum())
+    m = above + below
+    frac = above / m if m else math.nan
+    if _binomial_cut(len(x), alpha) < 0:
+        note = f"too few seeds (n={len(x)}): the sign test needs at least 6"
+        t = Test(metric, test, n, est, None, None, 0, note, superiority=frac)
+        t.seeds_needed = binomial_seeds_needed(frac) if m else None
+        return t
+    p = float(sps.binomtest(above, m, 0.5).pvalue) if m else 1.0
+    direction = _direction(p, frac - 0.5, alpha) if m else 0
+    t = Test(metric, test, n, est, median_ci(x, alpha=alpha), p, direction, superiority=frac)
+    if not direction:
+        t.mde = binomial_mde(len(x), alpha=alpha)
+        t.seeds_needed = binomial_seeds_needed(frac) if m else None
+    return t
 
 
 def proportion(k: int, n: int, metric: str, *, alpha: float = ALPHA) -> Test:
-    """Fraction of seeds ``k / n`` with its exact (Clopper-Pearson) interval, and one-sided
-    exact binomial tests of "more than half" (direction +1) and "fewer than half" (-1),
-    each at ``alpha``: under any true fraction only one of them can be wrong."""
-    test = "exact binomial (Clopper-Pearson interval; one-sided tests against 1/2)"
+    """Fraction of seeds ``k / n`` with its exact (Clopper-Pearson) interval and the exact
+    two-sided binomial test of 1/2 at ``alpha``. At 5 seeds the test cannot decide (5/5
+    gives p = 2/32); 6 can."""
+    test = "exact binomial test of 1/2 (two-sided), Clopper-Pearson interval"
     if n == 0:
         return Test(metric, test, (0,), math.nan, None, None, 0, "no seeds")
     res = sps.binomtest(k, n, 0.5, alternative="two-sided")
     ci = res.proportion_ci(1 - alpha, method="exact")
-    p_more = sps.binomtest(k, n, 0.5, alternative="greater").pvalue
-    p_less = sps.binomtest(k, n, 0.5, alternative="less").pvalue
-    direction = 1 if p_more < alpha else (-1 if p_less < alpha else 0)
-    p = float(p_more if k / n >= 0.5 else p_less)
-    note = "" if 0.5**n < alpha else f"too few seeds (n={n})"
-    return Test(metric, test, (n,), k / n, (ci.low, ci.high), p, direction, note)
+    p = float(res.pvalue)
+    if _binomial_cut(n, alpha) < 0:
+        note = f"too few seeds (n={n}): the binomial test needs at least 6"
+        t = Test(metric, test, (n,), k / n, (ci.low, ci.high), None, 0, note)
+        t.seeds_needed = binomial_seeds_needed(k / n)
+        return t
+    t = Test(metric, test, (n,), k / n, (ci.low, ci.high), p, _direction(p, k / n - 0.5, alpha))
+    if not t.direction:
+        t.mde = binomial_mde(n, alpha=alpha)
+        t.seeds_needed = binomial_seeds_needed(k / n)
+    return t
+
+
+def contrast(groups, weights, metric: str, *, alpha: float = ALPHA) -> Test:
+    """A linear contrast ``sum_i w_i mean(x_i)`` of independent runs (an interaction: the
+    effect on one task minus the effect on another, each on its own scale through the
+    weights): Welch-Satterthwaite t test and interval. Positive direction: above 0."""
+    xs = [_finite(x) for x in groups]
+    n = tuple(len(x) for x in xs)
+    test = "Welch-Satterthwaite t test of the contrast"
+    if min(n) < 2:
+        return Test(metric, test, n, math.nan, None, None, 0, f"too few seeds (n={min(n)})")
+    est = float(sum(w * x.mean() for w, x in zip(weights, xs)))
+    parts = [w * w * x.var(ddof=1) / len(x) for w, x in zip(weights, xs)]
+    var = sum(parts)
+    if var == 0:
+        return Test(metric, test, n, est, None, None, 0, "no spread across seeds")
+    df = var**2 / sum(v * v / (len(x) - 1) for v, x in zip(parts, xs) if v > 0)
+    se = math.sqrt(var)
+    p = float(2 * sps.t.sf(abs(est) / se, df))
+    half = float(sps.t.ppf(1 - alpha / 2, df) * se)
+    t = Test(metric, test, n, est, (est - half, est + half), p, _direction(p, est, alpha))
+    if not t.direction:
+        t.mde = _welch_solve(se, df, alpha, POWER)
+        k = min(n)
+
+        def enough(m):  # every run at m seeds, the per-seed spreads as measured
+            v = sum(part * len(x) / m for part, x in zip(parts, xs))
+            d = v**2 / sum((part * len(x) / m) ** 2 / (m - 1) for part, x in zip(parts, xs) if part)
+            return welch_power(abs(est), math.sqrt(v), d, alpha=alpha) >= POWER
+
+        t.seeds_needed = _smallest(enough, max(2, k)) if est else None
+    return t
+
+
+# ------------------------------------------------------------------------------------------
+# A family of tests
+# ------------------------------------------------------------------------------------------
+
+
+def holm(ps) -> list[float | None]:
+    """Holm's step-down adjusted p-values (family-wise error at most alpha for any
+    dependence between the tests); None stays None and is not counted."""
+    idx = [i for i, p in enumerate(ps) if p is not None]
+    m = len(idx)
+    out: list[float | None] = [None] * len(ps)
+    running = 0.0
+    for rank, i in enumerate(sorted(idx, key=lambda i: ps[i])):
+        running = max(running, min(1.0, (m - rank) * ps[i]))
+        out[i] = running
+    return out
+
+
+def bh(ps) -> list[float | None]:
+    """Benjamini-Hochberg q-values (SciPy's ``false_discovery_control``); None stays None."""
+    idx = [i for i, p in enumerate(ps) if p is not None]
+    out: list[float | None] = [None] * len(ps)
+    if idx:
+        q = sps.false_discovery_control([ps[i] for i in idx], method="bh")
+        for i, v in zip(idx, q):
+            out[i] = float(v)
+    return out
 
 
 def mean_ci(x, *, alpha: float = ALPHA) -> tuple[float, float] | None:
