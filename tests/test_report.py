@@ -87,12 +87,20 @@ def test_report_table_rows_are_finite(report):
     claims = json.loads((report / "report.json").read_text())["claims"]
     # 2 seeds: no two-run comparison can be decided, and the page says so; 4 episodes: no
     # gradient-variance checkpoint (every 50th episode), so that claim is not tested
-    verdicts = {c["verdict"] for c in claims}
-    assert verdicts == {"too few seeds (n=2)", "not tested"}, verdicts
-    assert len(claims) == 9
+    # (the interaction row is a parametric contrast: it has a p at 2 seeds, and no verdict)
+    verdicts = {c["verdict"] for c in claims if c["kind"] != "interaction"}
+    assert verdicts <= {"too few seeds (n=2)", "not tested"}, verdicts
+    assert "too few seeds (n=2)" in verdicts
+    assert [c["verdict"] for c in claims if c["kind"] == "interaction"] == ["inconclusive"]
+    assert len(claims) == 16
     assert all(c["metric"] and c["test"] is not None for c in claims)
+    family = json.loads((report / "report.json").read_text())["family"]
+    assert family["decided"] == 0 and family["rows"] == 16
     page = (report / "index.html").read_text()
     assert "cannot reach p &lt; 0.05" in page
+    # nothing decidable: the page says so first, the figures come before the folded rows
+    assert "0 of the seed&#39;s 16 claim rows are decided at 2 seeds per run" in page
+    assert page.index("Learning curves") < page.index("<details id='claims-folded'>")
 
 
 @pytest.mark.xdist_group("report")

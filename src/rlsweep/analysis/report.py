@@ -188,6 +188,7 @@ def write_report(
     data = {
         "rows": rows,
         "claims": claims,
+        "family": claims_mod.family_summary(claims),
         "figures": figures,
         "band": band,
         "sweeps": sweep_info,
@@ -201,6 +202,35 @@ def write_report(
     atomic_write(out / "report.json", json.dumps(data, indent=2, default=_json_default) + "\n")
     atomic_write(out / "index.html", page)
     return out / "index.html"
+
+
+def lead_sentence(family: dict, seeds: int, training_s: float | None) -> str:
+    """The page's first sentence: how many of the claims' rows these seeds could decide,
+    and what more seeds would take."""
+    m, k, d = family["tested"], family["decidable"], family["decided"]
+    if not family["rows"]:
+        return "No claim of the seed can be checked with the runs selected."
+    out = (
+        f"{d} of the seed's {family['rows']} claim rows are decided at {seeds} seeds per run, "
+        f"and {k} could have been: tested as one family of {m}, a row needs p below "
+        f"{family['first_step']:.2g} at Holm's first step"
+    )
+    if seeds >= 2:
+        out += f", and an exact test of {seeds} against {seeds} seeds cannot go below " + (
+            f"{stats.smallest_p(seeds, seeds):.2g}"
+        )
+    if family["too_few"]:
+        out += f"; {family['too_few']} rows' tests (sign, binomial) need at least 6 seeds"
+    needed = family["seeds_needed"]
+    if needed:
+        mid = needed[len(needed) // 2]
+        out += f". The median row would detect the effect it observed at {mid} seeds per run"
+        if training_s and seeds:
+            out += (
+                f" (--seeds {mid}: about {training_s * mid / seeds / 60:,.0f} min of training "
+                "on this machine, the runs' time scaled by the seeds)"
+            )
+    return out + "."
 
 
 def _json_default(x):
@@ -240,10 +270,19 @@ def render_html(
         value = _num(c["estimate"], fmt) + (
             f" [{_num(ci[0], fmt)}, {_num(ci[1], fmt)}]" if ci else ""
         )
+        power = []
+        if c.get("mde") is not None:
+            power.append(f"could detect ≥ {_num(c['mde'], '{:,.3g}')}")
+        if c.get("seeds_needed") is not None:
+            power.append(f"{c['seeds_needed']} seeds per run would detect the observed effect")
         return {
             **c,
             "value": value,
             "p": _num(c["p"], "{:.3g}"),
+            "p_holm": _num(c.get("p_holm"), "{:.3g}"),
+            "q_bh": _num(c.get("q_bh"), "{:.3g}"),
+            "power": "; ".join(power),
+            "note": c.get("note", ""),
             "seeds": " vs ".join(str(k) for k in c["n"]),
             "cls": c["verdict"].split(" ")[0].replace("too", "few"),
         }
@@ -306,6 +345,7 @@ def render_html(
         values = ", ".join(f"{k} = {v}" for k, v in d.items() if k not in ("algo", "env"))
         hyper.append({"label": ex.config.label, "name": ex.name, "settings": values})
     training = meta.get("training_time_s")
+    family = claims_mod.family_summary(claims)
     env = jinja2.Environment(
         loader=jinja2.FileSystemLoader(TEMPLATES),
         autoescape=True,
@@ -321,6 +361,8 @@ def render_html(
         now=datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         note=meta.get("note") or "",
         claims=[claim(c) for c in claims],
+        lead=lead_sentence(family, cfg.seeds if cfg is not None else 0, training),
+        decidable=family["decided"] > 0,  # nothing decided: figures first, rows folded
         few_seeds=cfg.seeds if cfg is not None and cfg.seeds < 4 else 0,
         spread="95% t interval of the mean" if band == "ci" else "± 1 std",
         figures=figures,
