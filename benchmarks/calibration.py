@@ -1,88 +1,144 @@
-"""How well rlsweep's tests and intervals hold their stated levels, on synthetic runs with a
-known truth (no training). Prints one table; docs/statistics.md quotes it.
+"""How well rlsweep's verdict tests hold their level on the outcomes RL produces: synthetic
+per-seed results with a known truth, no training. Prints one table; docs/statistics.md
+quotes it.
 
-    python benchmarks/calibration.py [--reps 1000]
+    python benchmarks/calibration.py [--reps 1000] [--family]
 
-Rows: for 3, 5 and 10 seeds per run and three shapes of per-seed results (normal;
-lognormal, skewed like regrets; bimodal, 40% of seeds stuck at -500 as on Acrobot-v1):
-- null: two runs from the same distribution; how often ``compare_means`` decides either
-  way (the nominal rate is at most 5%);
-- power: a shift of one standard deviation (normal), how often it is detected;
-- coverage of the 95% interval of the difference (``shift_ci``, the inverted permutation
-  test) under a pure shift, and under unequal spreads (normal, sd 3:1);
-- for contrast, the percentile bootstrap of the mean over seeds (what rliable's and the
-  earlier report's intervals were) and the Student t interval of the mean.
+Rows, each under the null of the row's own test (rate of a verdict either way; nominal at
+most 0.05) or as the coverage of its 95% interval (nominal at least 0.95):
+- two runs (``stats.compare_means``: Welch's t and the superiority test both required),
+  against the permutation test of Welch's t alone (the statistic rlsweep used before)
+  and Welch's t alone: equal spreads, spreads 3:1 at 5 v 5 and 4 v 6 both ways, a run
+  with 30% stuck seeds against a unimodal run (placed so that P(A > B) = 1/2), skewed
+  (lognormal) runs;
+- Welch's interval of a difference of means: a shift, spreads 3:1, stuck fractions 0.2
+  against 0.6 and 0 against 0.4;
+- censored times to threshold (``compare_censored``), a third of the seeds censored;
+- one run's paired per-seed effect (``one_sample``, the sign test) against the one-sample
+  t test, at 10 seeds: skewed with median 0, a stuck/learner mixture with median 0;
+- ``--family``: ten independent null rows, the chance that any is decided, unadjusted
+  against Holm's adjusted p-values.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import time
 
 import numpy as np
+from scipy import stats as sps
 
 from rlsweep.analysis import stats
 
 
-def draw(rng, kind: str, n: int) -> np.ndarray:
-    if kind == "normal":
-        return rng.normal(0.0, 40.0, n)
-    if kind == "lognormal":
-        return 40 * rng.lognormal(0.0, 1.0, n)
-    return np.where(rng.random(n) < 0.4, -500.0, rng.normal(-100, 10, n))
+def stuck_mixture(rng, shape, stuck, lo=-500.0, mu=-100.0, sd=25.0):
+    return np.where(rng.random(shape) < stuck, lo, rng.normal(mu, sd, shape))
+
+
+def two_run_nulls(rng):
+    z = sps.norm.ppf(0.5 / 0.7)  # B placed so that 0.7 P(learner > B) = 1/2
+    return {
+        "normal, 5 v 5": lambda: (rng.normal(0, 1, 5), rng.normal(0, 1, 5)),
+        "sd 3:1, 5 v 5": lambda: (rng.normal(0, 3, 5), rng.normal(0, 1, 5)),
+        "sd 3:1, 4 (wide) v 6": lambda: (rng.normal(0, 3, 4), rng.normal(0, 1, 6)),
+        "sd 3:1, 6 (wide) v 4": lambda: (rng.normal(0, 3, 6), rng.normal(0, 1, 4)),
+        "sd 3:1, 4 (wide) v 5": lambda: (rng.normal(0, 3, 4), rng.normal(0, 1, 5)),
+        "30% stuck v unimodal, P(A>B) = 1/2": lambda: (
+            stuck_mixture(rng, 5, 0.3),
+            rng.normal(-100 - z * math.hypot(25, 25), 25, 5),
+        ),
+        "lognormal, 5 v 5": lambda: (rng.lognormal(0, 1, 5), rng.lognormal(0, 1, 5)),
+        "40% stuck v 40% stuck": lambda: (stuck_mixture(rng, 5, 0.4), stuck_mixture(rng, 5, 0.4)),
+    }
+
+
+def rate(k: int, reps: int) -> str:
+    return f"{k / reps:.3f} ± {2 * math.sqrt(max(k, 1) / reps * (1 - k / reps) / reps):.3f}"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--reps", type=int, default=1000)
+    ap.add_argument("--family", action="store_true", help="also the family-wise error rates")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     reps = args.reps
-    print(f"{reps} repetitions per cell; intervals 95%, tests two-sided at 5%\n")
-    head = (
-        f"{'seeds':>5} {'shape':<10} {'null decided':>12} {'power (1 sd)':>12} "
-        f"{'cover shift':>11} {'cover 3:1 sd':>12} {'pct boot':>9} {'t mean':>7}"
-    )
-    print(head)
-    print("-" * len(head))
     t0 = time.perf_counter()
-    for n in (3, 5, 10):
-        for kind in ("normal", "lognormal", "bimodal"):
-            null = power = cov = cov_sd = pct = tmean = total = total_sd = 0
-            sd = np.std(draw(np.random.default_rng(1), kind, 100_000))
-            truth = {"normal": 0.0, "lognormal": 40 * np.exp(0.5), "bimodal": -0.4 * 500 - 60}
-            for _ in range(reps):
-                a, b = draw(rng, kind, n), draw(rng, kind, n)
-                null += stats.compare_means(a, b).decided
-                power += stats.compare_means(a + sd, b).direction == 1
-                ci = stats.shift_ci(a + 30.0, b)
-                if ci is not None:
-                    cov += ci[0] <= 30.0 <= ci[1]
-                    total += 1
-                if kind == "normal":
-                    ci = stats.shift_ci(rng.normal(30.0, 3.0, n), rng.normal(0.0, 1.0, n))
-                    if ci is not None:
-                        cov_sd += ci[0] <= 30.0 <= ci[1]
-                        total_sd += 1
-                boot = a[rng.integers(0, n, size=(2000, n))].mean(axis=1)
-                lo, hi = np.quantile(boot, [0.025, 0.975])
-                pct += lo <= truth[kind] <= hi
-                m = stats.mean_ci(a)
-                tmean += m is not None and m[0] <= truth[kind] <= m[1]
-
-            def frac(k, m=reps):
-                return f"{k / m:.3f}" if m else "–"
-
-            print(
-                f"{n:>5} {kind:<10} {frac(null):>12} {frac(power):>12} "
-                f"{frac(cov, total):>11} {frac(cov_sd, total_sd) if kind == 'normal' else '':>12}"
-                f" {frac(pct):>9} {frac(tmean):>7}"
-            )
-    print(f"\n{time.perf_counter() - t0:.0f} s")
-    print(
-        "At 3 vs 3 seeds the exact test cannot reach p < 0.05 (smallest p = 0.1): "
-        "compare_means says 'too few seeds' and gives no interval, hence 0 and '–'."
+    print(f"{reps} repetitions per row; tests two-sided at 5%; ± two standard errors\n")
+    head = (
+        f"{'two runs, equal in the null':<38} {'rlsweep':>14} {'perm. Welch':>14} {'Welch t':>14}"
     )
+    print(head + "\n" + "-" * len(head))
+    for name, draw in two_run_nulls(rng).items():
+        ours = perm = welch = 0
+        for k in range(reps):
+            a, b = draw()
+            ours += stats.compare_means(a, b, rng=k).decided
+            perm += stats._Welch(len(a), len(b), k).p(a, b) < 0.05
+            welch += sps.ttest_ind(a, b, equal_var=False).pvalue < 0.05
+        print(f"{name:<38} {rate(ours, reps):>14} {rate(perm, reps):>14} {rate(welch, reps):>14}")
+
+    print(f"\n{'coverage of the 95% interval of a difference':<48} {'Welch':>14}")
+    cases = {
+        "shift of 1 sd, normal, 5 v 5": (rng.normal(1, 1, (reps, 5)), rng.normal(0, 1, (reps, 5)), 1),
+        "sd 3:1, 4 (wide) v 6": (rng.normal(0, 3, (reps, 4)), rng.normal(0, 1, (reps, 6)), 0),
+        "stuck 0.2 v 0.6, 5 v 5": (
+            stuck_mixture(rng, (reps, 5), 0.2), stuck_mixture(rng, (reps, 5), 0.6), 160
+        ),
+        "stuck 0 v 0.4, 5 v 5": (
+            stuck_mixture(rng, (reps, 5), 0.0), stuck_mixture(rng, (reps, 5), 0.4), 160
+        ),
+    }  # fmt: skip
+    for name, (a, b, truth) in cases.items():
+        lo, hi = sps.ttest_ind(a, b, axis=1, equal_var=False).confidence_interval(0.95)
+        k = int(np.sum((lo <= truth) & (truth <= hi)))
+        print(f"{name:<48} {rate(k, reps):>14}")
+
+    print(f"\n{'censored times, equal in the null':<38} {'rlsweep':>14}")
+
+    def times(n, spread=300):
+        t = rng.integers(100, 100 + 2 * spread, size=n).astype(float)
+        return [None if v > 500 else v for v in t]
+
+    for name, draw in {
+        "a third censored, 5 v 5": lambda: (times(5), times(5)),
+        "a third censored, 4 v 6": lambda: (times(4), times(6)),
+    }.items():
+        k = sum(stats.compare_censored(*draw(), 500, rng=i).decided for i in range(reps))
+        print(f"{name:<38} {rate(k, reps):>14}")
+
+    print(f"\n{'one run, paired effect, median 0':<38} {'sign test':>14} {'one-sample t':>14}")
+    for name, draw in {
+        "skewed (lognormal - 1), 10 seeds": lambda: rng.lognormal(0, 1, 10) - 1.0,
+        "stuck/learner mixture, 10 seeds": lambda: np.where(
+            rng.random(10) < 0.5, rng.normal(0.01, 0.005, 10), -rng.lognormal(-2, 1, 10)
+        ),
+    }.items():
+        ours = t = 0
+        for _ in range(reps):
+            x = draw()
+            ours += stats.one_sample(x, "x").decided
+            t += sps.ttest_1samp(x, 0.0).pvalue < 0.05
+        print(f"{name:<38} {rate(ours, reps):>14} {rate(t, reps):>14}")
+
+    print(f"\n{'power on normal runs, 5 v 5':<38} {'rlsweep':>14} {'Welch t':>14}")
+    for d in (1.0, 2.0, stats.welch_mde(1.0, 1.0, 5, 5)):
+        ours = welch = 0
+        for k in range(reps):
+            a, b = rng.normal(d, 1, 5), rng.normal(0, 1, 5)
+            ours += stats.compare_means(a, b, rng=k).direction == 1
+            welch += sps.ttest_ind(a, b, equal_var=False).pvalue < 0.05
+        print(f"{f'shift of {d:.2f} sd':<38} {rate(ours, reps):>14} {rate(welch, reps):>14}")
+
+    if args.family:
+        print(f"\n{'ten null rows (exact tests)':<38} {'any decided':>14}")
+        ps = rng.random((max(reps, 2000), 10))
+        raw = int(np.sum((ps < 0.05).any(axis=1)))
+        holm = int(sum(min(stats.holm(list(p))) < 0.05 for p in ps))
+        print(f"{'unadjusted, 5% each':<38} {rate(raw, len(ps)):>14}")
+        print(f"{'Holm-adjusted':<38} {rate(holm, len(ps)):>14}")
+    print(f"\n{time.perf_counter() - t0:.0f} s")
 
 
 if __name__ == "__main__":
