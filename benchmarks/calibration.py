@@ -7,7 +7,7 @@ quotes it.
 Rows, each under the null of the row's own test (rate of a verdict either way; nominal at
 most 0.05) or as the coverage of its 95% interval (nominal at least 0.95):
 - two runs (``stats.compare_means``: Welch's t and the superiority test both required),
-  against the permutation test of Welch's t alone (the statistic rlsweep used before)
+  against the permutation test of Welch's t alone
   and Welch's t alone: equal spreads, spreads 3:1 at 5 v 5 and 4 v 6 both ways, a run
   with 30% stuck seeds against a unimodal run (placed so that P(A > B) = 1/2), skewed
   (lognormal) runs;
