@@ -69,6 +69,12 @@ def test_exact_permutation_p_hand_computed():
         (a, b), lambda x, y: sps.brunnermunzel(y, x).statistic, n_resamples=np.inf,
     )  # fmt: skip
     assert stats.superiority_p(a, b) == pytest.approx(ref.pvalue)
+    # tie-free values take the rank path: the same p as SciPy's statistic
+    a2, b2 = a + 0.25, b  # no value shared
+    ref2 = sps.permutation_test(
+        (a2, b2), lambda x, y: sps.brunnermunzel(y, x).statistic, n_resamples=np.inf,
+    )  # fmt: skip
+    assert stats.superiority_p(a2, b2) == pytest.approx(ref2.pvalue)
     assert stats.welch(a, b)[0] == pytest.approx(sps.ttest_ind(a, b, equal_var=False).pvalue)
     t = stats.compare_means(a, b, "x")
     assert t.p == pytest.approx(max(ref.pvalue, stats.welch(a, b)[0])) and t.direction == 0
@@ -107,7 +113,8 @@ def test_proportion_is_clopper_pearson_with_a_two_sided_test():
     assert t.ci[0] == pytest.approx(0.025 ** (1 / 5))  # exact lower bound for 5/5
     # 5/5 is p = 2/32 two-sided: no verdict at 5 seeds, and it says 6 would do
     assert t.p is None and t.direction == 0 and t.note.startswith("too few seeds (n=5)")
-    assert t.seeds_needed == 6
+    t.power_at(0.05)
+    assert t.seeds_needed == 6 and t.mde is None
     t = stats.proportion(6, 6, "x")
     assert t.p == pytest.approx(2 / 64) and t.direction == 1
     assert stats.proportion(0, 6, "x").direction == -1
@@ -121,6 +128,7 @@ def test_one_sample_is_the_exact_sign_test_with_the_interval_of_the_median():
     assert t.estimate == pytest.approx(np.median(x))
     assert t.ci == (-0.9, -0.1)  # n = 7: the extremes (P(B <= 0) = 1/128 <= 0.025)
     few = stats.one_sample(x[:5], "x")
+    few.power_at(0.05)
     assert few.p is None and few.note.startswith("too few seeds (n=5)") and few.seeds_needed == 6
 
 
@@ -328,6 +336,33 @@ def test_the_power_formula_matches_the_simulated_power_of_welchs_test():
     # the seeds needed for one standard deviation, about 17 per run
     assert stats.welch_seeds_needed(1.0, 1.0, 1.0) == 17
     assert stats.welch_mde(1.0, 1.0, 5, 5) == pytest.approx(2.0, abs=0.05)
+
+
+def test_the_minimum_detectable_effect_is_compare_means_own():
+    """The rows' MDE is that of the test they run (Welch's t and the permutation test of
+    P(A > B), both required), found by a vectorised simulation of it (``means_power``):
+    compare_means itself, run on fresh normal pairs at that difference, decides for the
+    larger run 0.80 +- 0.03 of the time (plus the simulation's own two standard errors),
+    equal and 3:1 spreads. Welch's formula alone would overstate the power (its MDE is
+    smaller), and the seeds needed for one standard deviation are more than its 17."""
+    rng = np.random.default_rng(21)
+    for sa, sb, n, reps in ((1.0, 1.0, 5, 600), (3.0, 1.0, 6, 400)):
+        d = stats.means_mde(sa, sb, n, n)
+        assert d > stats.welch_mde(sa, sb, n, n)
+        hits = sum(
+            stats.compare_means(rng.normal(d, sa, n), rng.normal(0, sb, n), "x").direction > 0
+            for _ in range(reps)
+        )
+        assert abs(hits / reps - 0.8) <= 0.03 + _slack(reps, 0.8), (sa, sb, n, d, hits / reps)
+    assert stats.means_seeds_needed(1.0, 1.0, 1.0) > stats.welch_seeds_needed(1.0, 1.0, 1.0)
+    # the rank statistic the simulation uses is the permutation test's, split by split
+    z = rng.normal(size=9)
+    split = stats._splits(4, 5, 0)
+    assert np.allclose(
+        stats._bm_from_labels(split[:, np.argsort(z)]), stats._bm_statistics(z, split)
+    )
+    # below the smallest p the seeds allow, nothing is detectable
+    assert stats.means_mde(1.0, 1.0, 5, 5, alpha=0.005) is None
 
 
 def test_holm_holds_the_family_wise_error_where_ten_unadjusted_rows_do_not():

@@ -32,7 +32,7 @@ import numpy as np
 
 from rlsweep import tune
 from rlsweep.algos.base import Param
-from rlsweep.analysis import compare
+from rlsweep.analysis import compare, stats
 from rlsweep.analysis.plots import parallel_coordinates_figure, plot_parallel_coordinates
 from rlsweep.analysis.report import Experiment, write_report
 from rlsweep.config import BaseConfig, ConfigError
@@ -632,6 +632,8 @@ def picks_compared(pairs: list[tuple[str, Any, Any]]) -> list[dict[str, Any]]:
         a, b = compare.run_metrics(tuned, f"{name}-tuned"), compare.run_metrics(preset, name)
         for metric in ("regret", "final"):
             t = compare.compare_pair(a, b, metric)
+            if not t.decided:
+                t.power_at(stats.ALPHA)
             rows.append(
                 {
                     "experiment": name,

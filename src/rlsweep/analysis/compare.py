@@ -197,7 +197,7 @@ def power_note(test: stats.Test, fmt: str = "{:,.3g}") -> str:
         out += f"; could detect >= {fmt.format(test.mde)} (80% power)"
     if test.seeds_needed is not None:
         out += f"; {test.seeds_needed} seeds per run would detect the observed one"
-    elif test.p is not None and not test.decided and test.estimate:
+    elif test.power is not None and test.p is not None and not test.decided and test.estimate:
         out += f"; not even {stats.MAX_SEEDS:,} seeds per run would detect the observed one"
     return out
 
@@ -246,6 +246,8 @@ def compare_runs(
             if key == "regret" and a.regret is None:
                 continue
             t = compare_pair(a, b, key)
+            if not t.decided:
+                t.power_at(stats.ALPHA)
             tests[key] = {**t.to_dict(), "reading": reading(t, a.name, b.name, key)}
         pair = {"a": a.name, "b": b.name, "tests": tests}
         if equivalence is not None:

@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import asdict, dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
 from itertools import combinations
 
 import numpy as np
-from scipy import ndimage
 from scipy import stats as sps
 
 ALPHA = 0.05  # two-sided level of every verdict; intervals are (1 - ALPHA)
@@ -80,6 +80,8 @@ def instability(returns: np.ndarray, window: int = STABILITY_WINDOW) -> np.ndarr
     run jumps from episode to episode around its own trend (0: a smooth curve), whatever
     the trend; lower is more stable."""
     r = np.atleast_2d(np.asarray(returns, dtype=np.float64))
+    from scipy import ndimage  # 0.25 s of import, needed by this function alone
+
     trend = ndimage.uniform_filter1d(r, size=min(window, r.shape[1]), axis=1, mode="nearest")
     return np.sqrt(((r - trend) ** 2).mean(axis=1))
 
@@ -116,18 +118,35 @@ class Test:
     # the probability of superiority P(a seed of A beats one of B) + P(tie)/2, where the
     # test has one
     superiority: float | None = None
-    # what an undecided test could have seen: the smallest effect it detects with 80%
-    # power at these seeds (the estimate's units), and the seeds per arm (or per run) it
-    # would need to detect the effect it observed (None: no number of seeds would)
+    # what an undecided test could have seen (set by ``power_at``, on demand: the power of
+    # compare_means is simulated): the smallest effect it detects with 80% power at these
+    # seeds (the estimate's units), and the seeds per arm (or per run) it would need to
+    # detect the effect it observed (None: no number of seeds would)
     mde: float | None = None
     seeds_needed: int | None = None
+    # the smallest p the test can give at these seeds (0: no floor): an exact test of 5
+    # against 5 seeds cannot go below 2/252, whatever the data
+    floor: float = 0.0
+    # ``alpha -> (mde, seeds_needed)`` at that level, where the test knows its power
+    power: Callable[[float], tuple[float | None, int | None]] | None = field(
+        default=None, repr=False, compare=False
+    )
 
     @property
     def decided(self) -> bool:
         return self.direction != 0
 
+    def power_at(self, alpha: float) -> None:
+        """Set ``mde`` and ``seeds_needed`` at level ``alpha`` (a family's step asks for
+        less than 5%). The minimum detectable effect is None where the test cannot reach
+        ``alpha`` at these seeds at all."""
+        if self.power is not None:
+            self.mde, self.seeds_needed = self.power(alpha)
+            if self.floor >= alpha:
+                self.mde = None
+
     def to_dict(self) -> dict:
-        d = asdict(self)
+        d = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "power"}
         d["ci"] = None if self.ci is None else [float(v) for v in self.ci]
         return d
 
@@ -309,7 +328,11 @@ def superiority_p(a, b, *, rng: int = 0) -> float:
     asymptotically valid where the two distributions differ in spread or shape."""
     a, b = _finite(a), _finite(b)
     split = _splits(len(a), len(b), rng)
-    t = _bm_statistics(np.concatenate([a, b]), split)
+    z = np.concatenate([a, b])
+    if len(np.unique(z)) == len(z):  # no ties: the same statistic from ranks, O(n) a split
+        t = _bm_from_labels(split[:, np.argsort(z, kind="stable")])
+    else:
+        t = _bm_statistics(z, split)
     t0 = t[0]
     if not np.isfinite(t0):
         tail = np.mean(t == t0)
@@ -345,30 +368,41 @@ def compare_means(a, b, metric: str = "metric", *, alpha: float = ALPHA, rng: in
     often than not", and its rate under either null is at most ``alpha``.
 
     The estimate is the difference of means with Welch's interval; ``superiority`` is
-    P(A > B). ``mde`` and ``seeds_needed`` are Welch's (``welch_power``): the superiority
-    half can only lower the power, by the amount docs/statistics.md measures."""
+    P(A > B). ``power_at(alpha)`` gives this test's own smallest effect found 80% of the
+    time and the seeds per run it would need for the observed one (``means_mde``,
+    ``means_seeds_needed``: simulated normal runs with the measured spreads, both halves
+    required), not Welch's alone, which overstates what the pair can detect."""
     a, b = _finite(a), _finite(b)
     n = (len(a), len(b))
     est = float(a.mean() - b.mean()) if min(n) else math.nan
     test = "Welch's t and the studentised permutation test of P(A > B), both required"
-    if min(n) < 2 or smallest_p(*n) >= alpha:
+    floor = smallest_p(*n) if min(n) else 1.0
+    power = _means_power(a, b) if min(n) >= 2 else None
+    if min(n) < 2 or floor >= alpha:
         return Test(metric, test, n, est, None, None, 0, f"too few seeds (n={min(n)})",
-                    superiority=superiority(a, b))  # fmt: skip
+                    superiority=superiority(a, b), floor=floor, power=power)  # fmt: skip
     p_w, ci, se, df = welch(a, b, alpha=alpha)
     sup = superiority(a, b)
     if p_w is None:
         return Test(metric, test, n, est, None, None, 0, "no spread across seeds in either run",
-                    superiority=sup)  # fmt: skip
+                    superiority=sup, floor=floor)  # fmt: skip
     p_s = superiority_p(a, b, rng=rng)
     p = max(p_w, p_s)
     agree = np.sign(est) == np.sign(sup - 0.5)
     direction = _direction(p, est, alpha) if agree else 0
-    t = Test(metric, test, n, est, ci, p, direction, superiority=sup)
-    if not direction:
-        sa, sb = float(a.std(ddof=1)), float(b.std(ddof=1))
-        t.mde = welch_mde(sa, sb, *n, alpha=alpha)
-        t.seeds_needed = welch_seeds_needed(abs(est), sa, sb, alpha=alpha)
-    return t
+    return Test(metric, test, n, est, ci, p, direction, superiority=sup, floor=floor, power=power)
+
+
+def _means_power(a: np.ndarray, b: np.ndarray):
+    """``compare_means``'s power at ``alpha``: ``means_mde`` and ``means_seeds_needed``,
+    normal runs with the spreads measured taken as the truth."""
+    sa, sb = float(a.std(ddof=1)), float(b.std(ddof=1))
+    na, nb, est = len(a), len(b), abs(float(a.mean() - b.mean()))
+
+    def power(alpha: float) -> tuple[float | None, int | None]:
+        return means_mde(sa, sb, na, nb, alpha=alpha), means_seeds_needed(est, sa, sb, alpha=alpha)
+
+    return power
 
 
 # ------------------------------------------------------------------------------------------
@@ -493,6 +527,144 @@ def binomial_seeds_needed(q: float, *, alpha: float = ALPHA, power: float = POWE
     return None
 
 
+# ------------------------------------------------------------------------------------------
+# The power of compare_means, by simulation of the test itself
+# ------------------------------------------------------------------------------------------
+#
+# Both halves of compare_means are location-scale invariant, and for tie-free data the
+# permutation distribution of the Brunner-Munzel statistic depends on the seeds' ranks
+# alone: it is one distribution per (n_a, n_b), computed once (``_bm_null``). So the
+# power of the whole test at a difference d, for normal runs of spreads sa and sb, is a
+# vectorised simulation of Welch's t and of the rank statistic against that
+# distribution: the same decisions compare_means takes, without one permutation test per
+# simulated pair. Common random numbers make the simulated power a smooth function of d.
+
+POWER_REPS = 2000  # simulated pairs per power evaluation (standard error 0.009 at 80%)
+SIMULATED_SEEDS = 400  # above this, Welch's formula scaled by the rank test's efficiency
+RANK_EFFICIENCY = 3 / math.pi  # Pitman efficiency of rank tests against t on normal data
+
+
+def _bm_from_labels(lab: np.ndarray) -> np.ndarray:
+    """The Brunner-Munzel statistic of every row of ``lab`` [R, n] (True: the first
+    sample), the columns in increasing order of value, no ties: ``_bm_statistics`` from
+    ranks, in O(n) per row."""
+    n_a = int(lab[0].sum())
+    n_b = lab.shape[1] - n_a
+    la = lab.astype(np.float64)
+    below_b = np.cumsum(1.0 - la, axis=1) / n_b  # an A seed's placement: B seeds below it
+    below_a = np.cumsum(la, axis=1) / n_a  # a B seed's placement: A seeds below it
+    px, py = la * below_b, (1.0 - la) * below_a
+    mx = px.sum(axis=1) / n_a
+    my = py.sum(axis=1) / n_b
+    vx = ((la * (below_b - mx[:, None]) ** 2).sum(axis=1)) / (n_a - 1)
+    vy = (((1.0 - la) * (below_a - my[:, None]) ** 2).sum(axis=1)) / (n_b - 1)
+    se = np.sqrt(vx / n_a + vy / n_b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (mx - 0.5) / se
+    inf = np.where(mx > 0.5, np.inf, np.where(mx < 0.5, -np.inf, 0.0))
+    return np.where(se > 0, t, inf)
+
+
+@functools.lru_cache(maxsize=256)
+def _bm_null(n_a: int, n_b: int) -> np.ndarray:
+    """The sorted permutation distribution of the Brunner-Munzel statistic for tie-free
+    data of n_a against n_b seeds (the splits ``superiority_p`` uses)."""
+    null = np.sort(_bm_from_labels(_splits(n_a, n_b, 0)))
+    null.flags.writeable = False
+    return null
+
+
+def _superiority_p_of(t0: np.ndarray, null: np.ndarray) -> np.ndarray:
+    """``superiority_p``'s two-sided p for observed statistics ``t0`` against ``null``."""
+    fin = np.isfinite(t0)
+    tol = np.where(fin, 1e-9 * np.maximum(1.0, np.abs(np.where(fin, t0, 0.0))), 0.0)
+    upper = (len(null) - np.searchsorted(null, t0 - tol, side="left")) / len(null)
+    lower = np.searchsorted(null, t0 + tol, side="right") / len(null)
+    return np.minimum(1.0, 2 * np.minimum(upper, lower))
+
+
+@functools.lru_cache(maxsize=64)
+def _normal_draws(n_a: int, n_b: int, reps: int) -> tuple[np.ndarray, np.ndarray]:
+    gen = np.random.default_rng(n_a * 100_003 + n_b)
+    return gen.standard_normal((reps, n_a)), gen.standard_normal((reps, n_b))
+
+
+def means_power(delta: float, sa: float, sb: float, n_a: int, n_b: int, *,
+                alpha: float = ALPHA, reps: int = POWER_REPS) -> float:  # fmt: skip
+    """The fraction of simulated normal runs (means ``delta`` apart, spreads ``sa`` and
+    ``sb``) in which ``compare_means`` decides for the larger one: Welch's t and the
+    studentised permutation test of P(A > B) both rejecting and agreeing."""
+    za, zb = _normal_draws(n_a, n_b, reps)
+    a, b = delta + sa * za, sb * zb
+    va, vb = a.var(axis=1, ddof=1) / n_a, b.var(axis=1, ddof=1) / n_b
+    est = a.mean(axis=1) - b.mean(axis=1)
+    df = (va + vb) ** 2 / (va**2 / (n_a - 1) + vb**2 / (n_b - 1))
+    p_w = 2 * sps.t.sf(np.abs(est) / np.sqrt(va + vb), df)
+    z = np.concatenate([a, b], axis=1)
+    lab = np.argsort(z, axis=1, kind="stable") < n_a  # the labels in increasing order
+    t0 = _bm_from_labels(lab)
+    p_s = _superiority_p_of(t0, _bm_null(n_a, n_b))
+    sup_hi = t0 > 0  # P(A > B) above 1/2 exactly when the statistic is positive
+    hit = (p_w < alpha) & (p_s < alpha) & (est > 0) & sup_hi
+    return float(hit.mean())
+
+
+def means_mde(sa: float, sb: float, n_a: int, n_b: int, *, alpha: float = ALPHA,
+              power: float = POWER) -> float | None:  # fmt: skip
+    """The smallest difference of means ``compare_means`` detects with ``power`` at these
+    seeds, for normal runs of spreads ``sa`` and ``sb`` (``means_power``); None where it
+    cannot reach ``alpha`` at these seeds or neither run varies."""
+    if smallest_p(n_a, n_b) >= alpha or sa + sb == 0 or min(n_a, n_b) < 2:
+        return None
+    if max(n_a, n_b) > SIMULATED_SEEDS:
+        w = welch_mde(sa, sb, n_a, n_b, alpha=alpha, power=power)
+        return None if w is None else w / math.sqrt(RANK_EFFICIENCY)
+    from scipy.optimize import brentq
+
+    def gap(d):
+        return means_power(d, sa, sb, n_a, n_b, alpha=alpha) - power
+
+    hi = welch_mde(sa, sb, n_a, n_b, alpha=alpha, power=power) or (sa + sb)
+    for _ in range(30):
+        if gap(hi) >= 0:
+            break
+        hi *= 1.5
+    else:
+        return None
+    return float(brentq(gap, 0.0, hi, xtol=1e-3 * hi))
+
+
+def means_seeds_needed(delta: float, sa: float, sb: float, *, alpha: float = ALPHA,
+                       power: float = POWER) -> int | None:  # fmt: skip
+    """Seeds per run at which ``compare_means`` detects ``delta`` with ``power`` (normal
+    runs of spreads ``sa``, ``sb``; ``means_power`` up to ``SIMULATED_SEEDS``, Welch's
+    formula scaled by the rank test's efficiency above); None beyond ``MAX_SEEDS``."""
+    if not delta or not math.isfinite(delta):
+        return None
+    if sa + sb == 0:
+        return next(k for k in range(2, 100) if smallest_p(k, k) < alpha)
+    welch_n = welch_seeds_needed(delta, sa, sb, alpha=alpha, power=power)
+    if welch_n is None:
+        return None
+    guess = math.ceil(welch_n / RANK_EFFICIENCY)
+    if guess > SIMULATED_SEEDS:
+        return guess if guess <= MAX_SEEDS else None
+    floor = next(k for k in range(2, 100) if smallest_p(k, k) < alpha)
+
+    def enough(k):
+        return k >= floor and means_power(delta, sa, sb, k, k, alpha=alpha) >= power
+
+    lo = max(floor, welch_n)  # the test needs at least what Welch's t alone needs
+    k = lo
+    while not enough(k):
+        k = k + max(1, k // 4)
+        if k > SIMULATED_SEEDS:
+            return guess
+    while k > lo and enough(k - 1):  # the power steps unevenly in k: the first k that does
+        k -= 1
+    return k
+
+
 def compare_censored(
     a, b, budget: int, metric: str = "episodes to threshold", *, alpha: float = ALPHA, rng=0
 ) -> Test:
@@ -510,14 +682,16 @@ def compare_censored(
     n = (len(a), len(b))
     test = "Gehan's scores (censored at the budget), studentised permutation test"
     est = superiority(-a, -b) if min(n) else math.nan
-    if min(n) < 2 or smallest_p(*n) >= alpha:
+    floor = smallest_p(*n) if min(n) else 1.0
+    if min(n) < 2 or floor >= alpha:
         return Test(metric, test, n, est, None, None, 0, f"too few seeds (n={min(n)})",
-                    superiority=est)  # fmt: skip
+                    superiority=est, floor=floor)  # fmt: skip
     if (a > budget).all() and (b > budget).all():
         return Test(metric, test, n, est, None, 1.0, 0, "no seed of either run reached it",
-                    superiority=est)  # fmt: skip
+                    superiority=est, floor=floor)  # fmt: skip
     p = superiority_p(-a, -b, rng=rng)
-    return Test(metric, test, n, est, None, p, _direction(p, est - 0.5, alpha), superiority=est)
+    return Test(metric, test, n, est, None, p, _direction(p, est - 0.5, alpha), superiority=est,
+                floor=floor)  # fmt: skip
 
 
 def median_ci(x, *, alpha: float = ALPHA) -> tuple[float, float] | None:
@@ -549,18 +723,27 @@ def one_sample(x, metric: str, *, null: float = 0.0, alpha: float = ALPHA) -> Te
     above, below = int((d > 0).sum()), int((d < 0).sum())
     m = above + below
     frac = above / m if m else math.nan
+    power = _binomial_power(len(x), frac if m else math.nan)
+    floor = 2 * 0.5 ** len(x)
     if _binomial_cut(len(x), alpha) < 0:
         note = f"too few seeds (n={len(x)}): the sign test needs at least 6"
-        t = Test(metric, test, n, est, None, None, 0, note, superiority=frac)
-        t.seeds_needed = binomial_seeds_needed(frac) if m else None
-        return t
+        return Test(metric, test, n, est, None, None, 0, note, superiority=frac, floor=floor,
+                    power=power)  # fmt: skip
     p = float(sps.binomtest(above, m, 0.5).pvalue) if m else 1.0
     direction = _direction(p, frac - 0.5, alpha) if m else 0
-    t = Test(metric, test, n, est, median_ci(x, alpha=alpha), p, direction, superiority=frac)
-    if not direction:
-        t.mde = binomial_mde(len(x), alpha=alpha)
-        t.seeds_needed = binomial_seeds_needed(frac) if m else None
-    return t
+    return Test(metric, test, n, est, median_ci(x, alpha=alpha), p, direction,
+                superiority=frac, floor=floor, power=power)  # fmt: skip
+
+
+def _binomial_power(n: int, frac: float):
+    """The binomial tests' power (``one_sample``, ``proportion``) at ``n`` seeds, and the
+    seeds that would detect the fraction ``frac`` observed (NaN: none observed)."""
+
+    def power(alpha: float) -> tuple[float | None, int | None]:
+        need = binomial_seeds_needed(frac, alpha=alpha) if math.isfinite(frac) else None
+        return binomial_mde(n, alpha=alpha), need
+
+    return power
 
 
 def proportion(k: int, n: int, metric: str, *, alpha: float = ALPHA) -> Test:
@@ -573,16 +756,12 @@ def proportion(k: int, n: int, metric: str, *, alpha: float = ALPHA) -> Test:
     res = sps.binomtest(k, n, 0.5, alternative="two-sided")
     ci = res.proportion_ci(1 - alpha, method="exact")
     p = float(res.pvalue)
+    kw = dict(floor=2 * 0.5**n, power=_binomial_power(n, k / n))
     if _binomial_cut(n, alpha) < 0:
         note = f"too few seeds (n={n}): the binomial test needs at least 6"
-        t = Test(metric, test, (n,), k / n, (ci.low, ci.high), None, 0, note)
-        t.seeds_needed = binomial_seeds_needed(k / n)
-        return t
-    t = Test(metric, test, (n,), k / n, (ci.low, ci.high), p, _direction(p, k / n - 0.5, alpha))
-    if not t.direction:
-        t.mde = binomial_mde(n, alpha=alpha)
-        t.seeds_needed = binomial_seeds_needed(k / n)
-    return t
+        return Test(metric, test, (n,), k / n, (ci.low, ci.high), None, 0, note, **kw)
+    direction = _direction(p, k / n - 0.5, alpha)
+    return Test(metric, test, (n,), k / n, (ci.low, ci.high), p, direction, **kw)
 
 
 def contrast(groups, weights, metric: str, *, alpha: float = ALPHA) -> Test:
@@ -603,18 +782,18 @@ def contrast(groups, weights, metric: str, *, alpha: float = ALPHA) -> Test:
     se = math.sqrt(var)
     p = float(2 * sps.t.sf(abs(est) / se, df))
     half = float(sps.t.ppf(1 - alpha / 2, df) * se)
-    t = Test(metric, test, n, est, (est - half, est + half), p, _direction(p, est, alpha))
-    if not t.direction:
-        t.mde = _welch_solve(se, df, alpha, POWER)
-        k = min(n)
 
+    def power(level: float) -> tuple[float | None, int | None]:
         def enough(m):  # every run at m seeds, the per-seed spreads as measured
             v = sum(part * len(x) / m for part, x in zip(parts, xs))
             d = v**2 / sum((part * len(x) / m) ** 2 / (m - 1) for part, x in zip(parts, xs) if part)
-            return welch_power(abs(est), math.sqrt(v), d, alpha=alpha) >= POWER
+            return welch_power(abs(est), math.sqrt(v), d, alpha=level) >= POWER
 
-        t.seeds_needed = _smallest(enough, max(2, k)) if est else None
-    return t
+        need = _smallest(enough, max(2, min(n))) if est else None
+        return _welch_solve(se, df, level, POWER), need
+
+    ci = (est - half, est + half)
+    return Test(metric, test, n, est, ci, p, _direction(p, est, alpha), power=power)
 
 
 # ------------------------------------------------------------------------------------------

@@ -1,11 +1,25 @@
-"""Environments: JAX ports for the fused engine, facts about tasks, Gymnasium checks."""
+"""Environments: JAX ports for the fused engine, facts about tasks, Gymnasium checks.
+
+The facts about tasks (``task_info``) import no JAX, so that reading runs
+(``rlsweep compare``, the report's analysis) starts in a second; the ports
+(``make_jax_env`` and the rest of ``jax_envs``) load JAX on first use.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 from rlsweep.config import ConfigError
-from rlsweep.envs.jax_envs import GYMNAX_PORTS, PROBES, JaxEnv, has_jax_env, make_jax_env
+
+_PORTS = ("GYMNAX_PORTS", "PROBES", "JaxEnv", "has_jax_env", "make_jax_env")
+
+
+def __getattr__(name: str):
+    if name in _PORTS:
+        from rlsweep.envs import jax_envs
+
+        return getattr(jax_envs, name)
+    raise AttributeError(f"module 'rlsweep.envs' has no attribute {name!r}")
 
 
 @dataclass(frozen=True)
@@ -29,6 +43,8 @@ def task_info(env_id: str) -> TaskInfo:
 
 def check_env(env_id: str) -> None:
     """Refuse, with a one-line ConfigError, an environment the engine cannot train."""
+    from rlsweep.envs.jax_envs import GYMNAX_PORTS, has_jax_env
+
     if has_jax_env(env_id):
         return
     import gymnasium
