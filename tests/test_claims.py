@@ -200,8 +200,8 @@ def test_at_five_seeds_the_family_cannot_decide_and_every_row_says_what_it_would
     pairs = [c for c in claims if c["kind"] == "pair"]
     assert pairs and not any(c["decidable"] for c in pairs)
     assert all(c["verdict"] in ("inconclusive",) for c in pairs)
-    for c in pairs:  # the raw test rejects; the family does not let it decide
-        assert c["mde"] > 0 and c["seeds_needed"] >= 6
+    for c in pairs:  # no effect is detectable at the family's level; 6 seeds would do
+        assert c["mde"] is None and c["seeds_needed"] >= 6
     gv = [c for c in claims if c["kind"] == "paired"]
     assert [c["verdict"] for c in gv] == ["too few seeds (n=5)"] * 2
     assert all(c["seeds_needed"] >= 6 for c in gv)
@@ -248,3 +248,41 @@ def test_compare_command(tmp_path, capsys):
         assert main(["compare", *argv]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("rlsweep: error:") and "\n" not in err, err
+
+
+def test_controls_separate_the_aggregation_from_the_tuning():
+    """``report --controls``: each aggregation with the other preset's tuned values. The
+    control runs are the other preset with the aggregation changed, train in the presets'
+    compiled programs, and add one row per preset's values and task to the family; the
+    presets' row names the fields they differ in. Here the aggregation does nothing and the
+    learning rate everything: the presets' rows read 'supported', the controls' do not."""
+    from rlsweep.experiment import group_by_program
+    from rlsweep.presets import load_preset
+    from rlsweep.report import report_experiments
+
+    exps = report_experiments(["CartPole-v1"], episodes=E, controls=True)
+    by = {ex.name: ex.config for ex in exps}
+    assert len(exps) == 6
+    ctl = by["cartpole-dqn-mean-on-max-hp"]
+    assert ctl.aggregation == "mean" and ctl.lr == load_preset("cartpole-dqn-max")["lr"]
+    assert by["cartpole-dqn-max-on-mean-hp"].replace(aggregation="mean") == by["cartpole-dqn-mean"]
+    dqn = [c for n, c in by.items() if "dqn" in n]
+    assert len(group_by_program(dqn)) == len(group_by_program(dqn[:2]))
+
+    rng = np.random.default_rng(30)
+    n = 10
+    runs = {}
+    for name, cfg in by.items():
+        if "dqn" not in name:
+            continue
+        lr_of_max = cfg.lr == by["cartpole-dqn-max"].lr  # the max preset's values learn sooner
+        runs[name] = _run(cfg, _curve(rng, 100 if lr_of_max else 400, 0, 500, n))
+    claims = check_claims(runs)
+    main = [c for c in claims if c["claim"] == "Max aggregation converges earlier than mean "
+            "aggregation"]  # fmt: skip
+    assert [c["verdict"] for c in main] == ["supported", "supported"]
+    assert "lr (" in main[1]["note"] and "target_update (50 / 10)" in main[1]["note"]
+    controls = [c for c in claims if c["claim"].endswith("at fixed hyperparameters")]
+    assert len(controls) == 2 and all(c["verdict"] == "inconclusive" for c in controls)
+    assert all("differ in the aggregation alone" in c["note"] for c in controls)
+    assert len(check_claims({k: v for k, v in runs.items() if "-on-" not in k})) == len(claims) - 2

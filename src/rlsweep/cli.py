@@ -390,7 +390,13 @@ def cmd_report(args: argparse.Namespace) -> int:
         if not (Path(d) / "study.db").is_file():
             raise ConfigError(f"--with-sweeps: {d!r} is not a tune folder (no study.db)")
     experiments = report_experiments(
-        args.envs, args.episodes, args.seeds, args.quick, args.eval_episodes, args.precision
+        args.envs,
+        args.episodes,
+        args.seeds,
+        args.quick,
+        args.eval_episodes,
+        args.precision,
+        controls=args.controls,
     )
     wandb = _wandb_settings(args)
     out = Path(args.out or ("reports/quick" if args.quick else "reports/seed"))
@@ -535,10 +541,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         compare_runs,
         format_comparison,
     )
-    from rlsweep.experiment import (  # loads JAX/SciPy/Optuna: not at --help
-        is_finished_run,
-        load_run,
-    )
+    from rlsweep.run_folder import is_finished_run, load_run  # no JAX: compare starts fast
 
     for p in args.runs:
         if not is_finished_run(p):
@@ -549,7 +552,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
         )
     if args.equivalence is not None and not 0 < args.equivalence < 1:
         raise ConfigError(f"--equivalence {args.equivalence}: give a fraction in (0, 1)")
-    data = compare_runs([load_run(p) for p in args.runs], args.names, args.equivalence)
+    runs = [load_run(p, params=False) for p in args.runs]  # the tests need no parameters
+    data = compare_runs(runs, args.names, args.equivalence)
     print(json.dumps(data, indent=2, default=float) if args.json else format_comparison(data))
     return 0
 
@@ -752,6 +756,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="fp32",
         help="matrix products of every run: fp32 (default) or bf16 (bfloat16 inputs, "
         "float32 accumulation); the page says which",
+    )
+    rp.add_argument(
+        "--controls",
+        action="store_true",
+        help="also train each DQN aggregation with the other's tuned hyperparameters (4 "
+        "more runs, in the presets' compiled programs), so that the aggregation's effect is "
+        "tested at fixed hyperparameters as well as between the tuned presets",
     )
     rp.add_argument("--quiet", action="store_true", help="no progress bars")
     _add_checkpoint_options(rp)

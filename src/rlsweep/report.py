@@ -32,6 +32,25 @@ from rlsweep.presets import REPORT_GRID, load_preset
 
 QUICK = dict(episodes=100, seeds=3, hidden_cap=64, eval_episodes=5)
 
+# ``--controls``: each DQN aggregation trained with the other's tuned hyperparameters, so
+# that the aggregation's effect can be read at fixed hyperparameters (claims.SEED_CLAIMS
+# names them): (the control's suffix, the preset whose fields it takes, its aggregation)
+CONTROLS = (
+    ("dqn-max-on-mean-hp", "dqn-mean", "max"),
+    ("dqn-mean-on-max-hp", "dqn-max", "mean"),
+)
+
+
+def control_presets(envs: list[str]) -> list[tuple[str, dict]]:
+    """The control runs' names and fields, for each task of ``envs``."""
+    out = []
+    for env in envs:
+        prefix = ENV_PREFIX[env]
+        for suffix, source, aggregation in CONTROLS:
+            fields = {**load_preset(f"{prefix}-{source}"), "aggregation": aggregation}
+            out.append((f"{prefix}-{suffix}", fields))
+    return out
+
 
 def report_experiments(
     envs: list[str] | None = None,
@@ -40,9 +59,11 @@ def report_experiments(
     quick: bool = False,
     eval_episodes: int | None = None,
     precision: str = "fp32",
+    controls: bool = False,
 ) -> list[Experiment]:
     """The grid's configurations: presets, with the budget overrides (and the matrix
-    products' precision) applied."""
+    products' precision) applied. ``controls``: and each DQN aggregation with the other's
+    tuned hyperparameters (``CONTROLS``), after the grid."""
     envs = envs or list(ENV_PREFIX)
     for e in envs:
         if e not in ENV_PREFIX:
@@ -50,8 +71,10 @@ def report_experiments(
                 f"--envs: {e!r} is not in the report's grid; choose from: {', '.join(ENV_PREFIX)}"
             )
     out = []
-    for name in REPORT_GRID:
-        fields = load_preset(name)
+    grid = [(name, load_preset(name)) for name in REPORT_GRID]
+    if controls:
+        grid += control_presets(envs)
+    for name, fields in grid:
         if fields["env"] not in envs:
             continue
         if quick:
@@ -69,7 +92,7 @@ def report_experiments(
             fields["eval_episodes"] = eval_episodes
         if precision != "fp32":
             fields["precision"] = precision
-        out.append(Experiment(name, from_dict(fields, source=f"preset {name!r}")))
+        out.append(Experiment(name, from_dict(fields, source=f"report run {name!r}")))
     return out
 
 

@@ -41,17 +41,19 @@ class Claim:
     metric: str = "final"
     sign: int = 1
     envs: tuple[str, ...] = ("CartPole-v1", "Acrobot-v1")
-    note: str = ""  # said on the row (what the runs differ in besides the claim)
+    # said on the row (what the runs differ in besides the claim); "{differs}" stands for
+    # the configuration fields the two runs differ in, with their values
+    note: str = ""
     secondary: tuple[str, ...] = ()  # further readings shown in the row, not tested
 
 
 ENV_PREFIX = {"CartPole-v1": "cartpole", "Acrobot-v1": "acrobot"}
 
 _TUNED_APART = (
-    "The two presets were tuned apart and differ in learning rate, epsilon decay and "
-    "target period as well as in the aggregation (report --controls trains each "
-    "aggregation with the other's hyperparameters)."
+    "The two presets were tuned apart: besides the aggregation they differ in {differs} "
+    "(report --controls trains each aggregation with the other's hyperparameters)."
 )
+_CONTROL = "A control: the two runs differ in the aggregation alone ({hp})."
 
 # The seed report's conclusions, each as it states it.
 SEED_CLAIMS: tuple[Claim, ...] = (
@@ -59,6 +61,13 @@ SEED_CLAIMS: tuple[Claim, ...] = (
           "{env}-dqn-max", "{env}-dqn-mean", "threshold", note=_TUNED_APART),
     Claim("Max aggregation converges earlier than mean aggregation", "pair",
           "{env}-dqn-max", "{env}-dqn-mean", "regret", note=_TUNED_APART),
+    # with report --controls: the aggregation at fixed hyperparameters, each preset's
+    Claim("Max aggregation converges earlier than mean aggregation, at fixed "
+          "hyperparameters", "pair", "{env}-dqn-max-on-mean-hp", "{env}-dqn-mean", "regret",
+          note=_CONTROL.format(hp="the mean preset's tuned values")),
+    Claim("Max aggregation converges earlier than mean aggregation, at fixed "
+          "hyperparameters", "pair", "{env}-dqn-max", "{env}-dqn-mean-on-max-hp", "regret",
+          note=_CONTROL.format(hp="the max preset's tuned values")),
     Claim("Mean aggregation also converges within 500 episodes on Acrobot-v1", "fraction",
           "{env}-dqn-mean", envs=("Acrobot-v1",)),
     Claim("The TD(0) baseline makes REINFORCE much better", "pair",
@@ -93,6 +102,15 @@ class Row:
     detail: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
     verdict_override: str | None = None  # a verdict the test alone cannot give
+    note: str = ""  # the claim's note, filled in for the runs compared
+
+
+def _differences(a, b, besides: tuple[str, ...] = ("aggregation",)) -> str:
+    """The configuration fields two runs differ in, with their values: 'lr (0.003181 /
+    0.0001773), target_update (10 / 50)'."""
+    da, db = a.config.to_dict(), b.config.to_dict()
+    keys = [k for k in da if k not in besides and da.get(k) != db.get(k)]
+    return ", ".join(f"{k} ({da[k]} / {db.get(k)})" for k in keys) or "nothing else"
 
 
 def _name(pattern: str, env: str) -> str:
@@ -176,9 +194,9 @@ def _rows(c: Claim, metrics: dict[str, RunMetrics]) -> list[Row]:
             p,
             0 if p is None else (1 if same else -1),
             note,
+            floor=max(x.floor for x in tests),
+            power=_consistent_power(tests),
         )
-        needed = [t.seeds_needed for t in tests]
-        t.seeds_needed = None if None in needed else max(needed)
         detail = "; ".join(
             f"{e}: {x.estimate:,.4g} (p = {x.p:.3g})" if x.p is not None else f"{e}: {x.note}"
             for e, x in zip(c.envs, tests)
@@ -240,42 +258,17 @@ def _verdict(test: stats.Test, sign: int, p_adj: float | None, alpha: float) -> 
     return "supported" if test.direction == sign else "contradicted"
 
 
-def _attainable(test: stats.Test) -> float:
-    """The smallest p the row's test could give at its seeds (0: no floor)."""
-    t = test.test
-    if t.startswith("Welch's t and") or t.startswith("Gehan"):
-        return stats.smallest_p(*test.n[:2])
-    if t.startswith("exact sign") or t.startswith("exact binomial"):
-        return 2 * 0.5 ** test.n[0]
-    if t.startswith("both tasks"):
-        return max(stats.smallest_p(*test.n[i : i + 2]) for i in range(0, len(test.n), 2))
-    return 0.0
+def _consistent_power(tests: list[stats.Test]):
+    """Both tasks' tests must decide: the seeds the harder one needs (no MDE: the row
+    tests a sign on each task, not one effect)."""
+    if any(t.power is None for t in tests):
+        return None
 
+    def power(alpha: float) -> tuple[float | None, int | None]:
+        needed = [t.power(alpha)[1] for t in tests]
+        return None, None if None in needed else max(needed)
 
-def _power_at(row: Row, metrics: dict[str, RunMetrics], alpha: float) -> None:
-    """The row's ``mde`` and ``seeds_needed`` at the family's first-step level."""
-    t, c = row.test, row.claim
-    if t.p is None and not t.note.startswith("too few"):
-        return
-    if c.kind == "pair" and c.metric != "threshold":
-        a, b = metrics[_name(c.a, row.env)], metrics[_name(c.b, row.env)]
-        x, y = getattr(a, c.metric), getattr(b, c.metric)
-        if x is None or y is None or len(x) < 2 or len(y) < 2:
-            return
-        sa, sb = float(np.std(x, ddof=1)), float(np.std(y, ddof=1))
-        t.mde = stats.welch_mde(sa, sb, len(x), len(y), alpha=alpha)
-        need = stats.welch_seeds_needed(abs(t.estimate), sa, sb, alpha=alpha)
-        floor = next(n for n in range(2, 100) if stats.smallest_p(n, n) < alpha)
-        t.seeds_needed = None if need is None else max(need, floor)
-    elif c.kind in ("paired", "fraction"):
-        n = t.n[0]
-        frac = t.superiority if c.kind == "paired" else t.estimate
-        t.mde = stats.binomial_mde(n, alpha=alpha)
-        t.seeds_needed = (
-            stats.binomial_seeds_needed(frac, alpha=alpha)
-            if frac is not None and math.isfinite(frac)
-            else None
-        )
+    return power
 
 
 def evaluate(
@@ -286,13 +279,18 @@ def evaluate(
     an undecided row what it could have detected."""
     metrics = {name: compare.run_metrics(run, name) for name, run in runs.items()}
     rows = [r for c in claims for r in _rows(c, metrics)]
+    for r in rows:
+        r.note = r.claim.note
+        if "{differs}" in r.note and r.env in ENV_PREFIX:
+            a, b = runs[_name(r.claim.a, r.env)], runs[_name(r.claim.b, r.env)]
+            r.note = r.note.format(differs=_differences(a, b))
     ps = [r.test.p for r in rows]
     holm, q = stats.holm(ps), stats.bh(ps)
     family = sum(p is not None for p in ps)
     first_step = alpha / max(family, 1)
     for r, p_adj in zip(rows, holm):
         if p_adj is None or not p_adj < alpha or r.test.direction == 0:
-            _power_at(r, metrics, first_step)
+            r.test.power_at(first_step)
         else:
             r.test.mde = r.test.seeds_needed = None  # decided: nothing to add
     out = []
@@ -314,10 +312,12 @@ def evaluate(
                 "p_holm": p_adj,
                 "q_bh": q_val,
                 "verdict": verdict,
-                "decidable": _attainable(t) < first_step if t.p is not None else False,
+                "decidable": t.floor < first_step if t.p is not None else False,
+                "floor": t.floor if t.p is not None else None,
+                "first_step": first_step,
                 "mde": t.mde,
                 "seeds_needed": t.seeds_needed,
-                "note": r.claim.note,
+                "note": r.note,
                 "detail": " ".join(
                     x for x in (r.detail, t.note) if x and not x.startswith("too few")
                 ),

@@ -61,12 +61,14 @@ def plot_runs(
     band: str = "std",
     threshold: float | None = None,
     x: str = "episode",
+    styles: Sequence[str] | None = None,
 ) -> Path:
     """Return against episode (``x="steps"``: against environment steps, ``on_steps``):
     mean across seeds with a shaded band, one line per run.
 
     ``band="std"``: +/- 1 std across seeds (ddof=1); ``band="ci"``: 95% Student t
     interval of the mean over seeds, per episode. ``threshold`` draws the task's "solved" level as a dashed line.
+    ``styles``: a Matplotlib line style per run (runs of one variant told apart).
     """
     import matplotlib
 
@@ -93,7 +95,8 @@ def plot_runs(
         n_div = int(np.sum(run.diverged)) if len(run.diverged) else 0
         label += f" (n={r.shape[0]} seeds" + (f", {n_div} diverged)" if n_div else ")")
         colour = colour_for(run.config.variant, k)
-        ax.plot(xs, mean, color=colour, lw=1.6, label=label)
+        ls = styles[k] if styles else "-"
+        ax.plot(xs, mean, color=colour, lw=1.6, ls=ls, label=label)
         ax.fill_between(xs, lo, hi, color=colour, alpha=0.2, lw=0)
     if threshold is not None:
         ax.axhline(threshold, color="#555555", lw=1, ls="--", alpha=0.7)

@@ -122,6 +122,21 @@ FIGURES = [
 ]
 
 
+# ``report --controls``: per task, both aggregations at each preset's hyperparameters
+# (solid: the mean preset's, dashed: the max preset's), drawn where the controls ran
+CONTROL_FIGURES = [
+    (
+        f"{prefix}-dqn-controls",
+        f"Figure {k}c: Dueling DQN, mean vs max at fixed hyperparameters, {env}",
+        [f"{prefix}-dqn-mean", f"{prefix}-dqn-max-on-mean-hp",
+         f"{prefix}-dqn-mean-on-max-hp", f"{prefix}-dqn-max"],
+        ["mean, the mean preset's values", "max, the mean preset's values",
+         "mean, the max preset's values", "max, the max preset's values"],
+    )
+    for k, (prefix, env) in enumerate((("cartpole", "CartPole-v1"), ("acrobot", "Acrobot-v1")), 1)
+]  # fmt: skip
+
+
 def write_report(
     out: Path,
     experiments: list[Experiment],
@@ -163,6 +178,20 @@ def write_report(
                     "runs": [n + suffix for n in names],
                 }
             )
+    for slug, caption, names, labels in CONTROL_FIGURES:
+        if not all(n in runs for n in names):
+            continue
+        chosen = [runs[n] for n in names]
+        plot_runs(
+            chosen,
+            fig_dir / f"{slug}.png",
+            title=caption.split(": ", 1)[1],
+            labels=labels,
+            styles=["-", "-", "--", "--"],
+            band=band,
+            threshold=task_info(chosen[0].config.env).threshold,
+        )
+        figures.append({"file": f"figures/{slug}.png", "caption": caption, "runs": names})
     rows = [experiment_row(ex.name, runs[ex.name]) for ex in experiments if ex.name in runs]
     claims = check_claims(runs)
     sweep_info = list(sweeps or [])
@@ -271,6 +300,11 @@ def render_html(
             f" [{_num(ci[0], fmt)}, {_num(ci[1], fmt)}]" if ci else ""
         )
         power = []
+        if c.get("floor") is not None and not c.get("decidable", True):
+            power.append(
+                f"its test cannot reach p < {c['first_step']:.2g} at these seeds "
+                f"(smallest p {c['floor']:.2g})"
+            )
         if c.get("mde") is not None:
             power.append(f"could detect ≥ {_num(c['mde'], '{:,.3g}')}")
         if c.get("seeds_needed") is not None:
