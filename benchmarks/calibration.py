@@ -16,6 +16,10 @@ most 0.05) or as the coverage of its 95% interval (nominal at least 0.95):
 - censored times to threshold (``compare_censored``), a third of the seeds censored;
 - one run's paired per-seed effect (``one_sample``, the sign test) against the one-sample
   t test, at 10 seeds: skewed with median 0, a stuck/learner mixture with median 0;
+- power: ``compare_means`` on normal runs shifted 1 and 2 sd, and at the minimum
+  detectable effect an undecided row reports (``means_mde``, the verdict's own test)
+  against Welch's formula alone (``welch_mde``), at 5 v 5, 10 v 10 with spreads 3:1 and
+  20 v 20;
 - ``--family``: ten independent null rows, the chance that any is decided, unadjusted
   against Holm's adjusted p-values.
 """
@@ -123,13 +127,34 @@ def main() -> None:
         print(f"{name:<38} {rate(ours, reps):>14} {rate(t, reps):>14}")
 
     print(f"\n{'power on normal runs, 5 v 5':<38} {'rlsweep':>14} {'Welch t':>14}")
-    for d in (1.0, 2.0, stats.welch_mde(1.0, 1.0, 5, 5)):
+    for d in (1.0, 2.0):
         ours = welch = 0
         for k in range(reps):
             a, b = rng.normal(d, 1, 5), rng.normal(0, 1, 5)
             ours += stats.compare_means(a, b, rng=k).direction == 1
             welch += sps.ttest_ind(a, b, equal_var=False).pvalue < 0.05
         print(f"{f'shift of {d:.2f} sd':<38} {rate(ours, reps):>14} {rate(welch, reps):>14}")
+
+    # what an undecided row reports: the verdict's test at the effect it says it could detect
+    print(
+        f"\n{'power of the verdict at the reported MDE':<38} {'means_mde':>14} {'welch_mde':>14}"
+        "   (nominal 0.80)"
+    )
+    for name, (sa, sb, n) in {
+        "5 v 5, equal spreads": (1.0, 1.0, 5),
+        "10 v 10, spreads 3:1": (3.0, 1.0, 10),
+        "20 v 20, equal spreads": (1.0, 1.0, 20),
+    }.items():
+        r = reps if n < 20 else max(reps // 4, 100)  # 20 v 20 resamples: 4x fewer draws
+        row = []
+        for mde in (stats.means_mde(sa, sb, n, n), stats.welch_mde(sa, sb, n, n)):
+            k = sum(
+                stats.compare_means(rng.normal(mde, sa, n), rng.normal(0, sb, n), rng=i).direction
+                == 1
+                for i in range(r)
+            )
+            row.append(f"{mde:.2f}: {rate(k, r)}")
+        print(f"{name + (f' ({r} reps)' if r != reps else ''):<38} {row[0]:>20} {row[1]:>20}")
 
     if args.family:
         print(f"\n{'ten null rows (exact tests)':<38} {'any decided':>14}")

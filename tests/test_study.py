@@ -156,7 +156,7 @@ def test_estimate_is_throughput_times_budget(tmp_path):
 
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="the CPU defaults")
 def test_batched_dqn_trials_are_the_default_only_at_budgets_where_they_measured_faster():
-    # README "Tuning throughput": batch 4 ran 0.80x batch 1 at 20 episodes, 1.24x at 60
+    # docs/benchmarks.md "Tuning throughput": batch 4 ran 0.80x batch 1 at 20 episodes, 1.24x at 60
     assert study.default_batch("dqn", 20) == 1
     assert study.default_batch("dqn", study.CPU_BATCH_EPISODES - 1) == 1
     assert study.default_batch("dqn", 60) == study.default_batch("dqn") == 4
