@@ -365,6 +365,30 @@ def test_the_minimum_detectable_effect_is_compare_means_own():
     assert stats.means_mde(1.0, 1.0, 5, 5, alpha=0.005) is None
 
 
+def test_seeds_needed_above_the_permutation_range():
+    """Above ``PERMUTATION_NULL_SEEDS`` per run the rank half's null is Student's t and the
+    search extrapolates the power's sqrt(k) law. At 61 per run the t null rejects as
+    often as the permutation null at 5%, 1% and 0.5% (within 3 of the null's Monte Carlo
+    standard errors); at the seeds returned, a simulation on other draws finds 0.80 +-
+    0.03, for 3:1 and equal spreads, where the efficiency-scaled Welch formula would
+    fall short."""
+    k = stats.PERMUTATION_NULL_SEEDS + 1
+    null = stats._bm_null(k, k)
+    for alpha in (0.05, 0.01, 0.005):
+        rate = np.mean(np.abs(null) > sps.t.ppf(1 - alpha / 2, 2 * k - 2))
+        assert abs(rate - alpha) <= 3 * math.sqrt(alpha * (1 - alpha) / len(null)), (alpha, rate)
+    for sa, sb, d in ((1.0, 3.0, 0.4), (1.0, 1.0, 0.3)):
+        delta = d * math.sqrt((sa * sa + sb * sb) / 2)
+        n = stats.means_seeds_needed(delta, sa, sb)
+        assert n > stats.PERMUTATION_NULL_SEEDS
+        got = stats.means_power(delta, sa, sb, n, n, reps=4000)  # draws the search did not use
+        assert abs(got - 0.8) <= 0.03, (sa, sb, d, n, got)
+    # a 3:1 spread needs more than Welch's formula scaled by the rank test's efficiency
+    delta = 0.4 * math.sqrt(5)
+    scaled = math.ceil(stats.welch_seeds_needed(delta, 1.0, 3.0) / stats.RANK_EFFICIENCY)
+    assert stats.means_seeds_needed(delta, 1.0, 3.0) > 1.1 * scaled
+
+
 def test_holm_holds_the_family_wise_error_where_ten_unadjusted_rows_do_not():
     """Ten independent null rows at 5% each: at least one decided in about 40% of
     families unadjusted; Holm's adjusted p-values keep it at 5%."""

@@ -540,7 +540,8 @@ def binomial_seeds_needed(q: float, *, alpha: float = ALPHA, power: float = POWE
 # simulated pair. Common random numbers make the simulated power a smooth function of d.
 
 POWER_REPS = 2000  # simulated pairs per power evaluation (standard error 0.009 at 80%)
-SIMULATED_SEEDS = 400  # above this, Welch's formula scaled by the rank test's efficiency
+SIMULATED_SEEDS = 400  # seeds per run simulated at most; beyond, the power's sqrt(k) law
+PERMUTATION_NULL_SEEDS = 60  # per run; above, the rank statistic's null is Student's t
 RANK_EFFICIENCY = 3 / math.pi  # Pitman efficiency of rank tests against t on normal data
 
 
@@ -603,7 +604,10 @@ def means_power(delta: float, sa: float, sb: float, n_a: int, n_b: int, *,
     z = np.concatenate([a, b], axis=1)
     lab = np.argsort(z, axis=1, kind="stable") < n_a  # the labels in increasing order
     t0 = _bm_from_labels(lab)
-    p_s = _superiority_p_of(t0, _bm_null(n_a, n_b))
+    if min(n_a, n_b) > PERMUTATION_NULL_SEEDS:  # the permutation null is t's to Monte Carlo error
+        p_s = 2 * sps.t.sf(np.abs(t0), n_a + n_b - 2)
+    else:
+        p_s = _superiority_p_of(t0, _bm_null(n_a, n_b))
     sup_hi = t0 > 0  # P(A > B) above 1/2 exactly when the statistic is positive
     hit = (p_w < alpha) & (p_s < alpha) & (est > 0) & sup_hi
     return float(hit.mean())
@@ -637,8 +641,15 @@ def means_mde(sa: float, sb: float, n_a: int, n_b: int, *, alpha: float = ALPHA,
 def means_seeds_needed(delta: float, sa: float, sb: float, *, alpha: float = ALPHA,
                        power: float = POWER) -> int | None:  # fmt: skip
     """Seeds per run at which ``compare_means`` detects ``delta`` with ``power`` (normal
-    runs of spreads ``sa``, ``sb``; ``means_power`` up to ``SIMULATED_SEEDS``, Welch's
-    formula scaled by the rank test's efficiency above); None beyond ``MAX_SEEDS``."""
+    runs of spreads ``sa``, ``sb``); None beyond ``MAX_SEEDS``.
+
+    Up to ``PERMUTATION_NULL_SEEDS`` per run, the first k at which ``means_power`` reaches
+    ``power`` (the power steps unevenly in k there, with the permutation test's
+    discreteness). Above, where both halves of the test are close to normal, the power is
+    Phi(c sqrt(k) - z) to good accuracy: one simulation at a guess gives c, the law gives k,
+    and a simulation there corrects it (at most ``SIMULATED_SEEDS`` simulated per run).
+    Where even ``SIMULATED_SEEDS`` reach less than 30% power, Welch's seeds divided by the
+    rank test's efficiency."""
     if not delta or not math.isfinite(delta):
         return None
     if sa + sb == 0:
@@ -646,22 +657,33 @@ def means_seeds_needed(delta: float, sa: float, sb: float, *, alpha: float = ALP
     welch_n = welch_seeds_needed(delta, sa, sb, alpha=alpha, power=power)
     if welch_n is None:
         return None
-    guess = math.ceil(welch_n / RANK_EFFICIENCY)
-    if guess > SIMULATED_SEEDS:
-        return guess if guess <= MAX_SEEDS else None
     floor = next(k for k in range(2, 100) if smallest_p(k, k) < alpha)
 
     def enough(k):
         return k >= floor and means_power(delta, sa, sb, k, k, alpha=alpha) >= power
 
-    lo = max(floor, welch_n)  # the test needs at least what Welch's t alone needs
-    k = lo
-    while not enough(k):
-        k = k + max(1, k // 4)
-        if k > SIMULATED_SEEDS:
-            return guess
-    while k > lo and enough(k - 1):  # the power steps unevenly in k: the first k that does
-        k -= 1
+    k = lo = max(floor, welch_n)  # the test needs at least what Welch's t alone needs
+    while k <= PERMUTATION_NULL_SEEDS and not enough(k):
+        k += max(1, k // 8)
+    if k <= PERMUTATION_NULL_SEEDS:
+        while k > lo and enough(k - 1):  # the first k that does
+            k -= 1
+        return k
+    z_a, z_p = sps.norm.ppf(1 - alpha / 2), sps.norm.ppf(power)
+    k = max(k, math.ceil(welch_n / RANK_EFFICIENCY))
+    for _ in range(3):
+        at = min(k, SIMULATED_SEEDS)
+        got = min(means_power(delta, sa, sb, at, at, alpha=alpha), 0.998)
+        if got < 0.3:  # far beyond what is simulated: a slope from there is mostly noise
+            guess = math.ceil(welch_n / RANK_EFFICIENCY)
+            return guess if guess <= MAX_SEEDS else None
+        c = (z_a + sps.norm.ppf(got)) / math.sqrt(at)  # the law's slope, measured at `at`
+        new = max(PERMUTATION_NULL_SEEDS + 1, math.ceil(((z_a + z_p) / c) ** 2))
+        if new > MAX_SEEDS:
+            return None
+        if abs(new - k) <= max(1, k // 50) or at == SIMULATED_SEEDS < new:
+            return new
+        k = new
     return k
 
 
