@@ -7,18 +7,15 @@ Each row lowers the init of a 2-member population once and compiles it ``--repea
 times at each level, alternating (the persistent cache off, so every compile is real);
 the table shows the median seconds and the ratio.
 
-History: -O1 inits were tried (f8f9c93) and reverted (7213386) because this table said
-REINFORCE + TD(0)'s state at H128 differed. That was this script's mistake, found
-2026-12-17: the state holds a log whose unwritten rows are NaN, and ``np.array_equal``
-without ``equal_nan`` calls NaN unequal to itself, so even two runs of one executable
-"differed". Compared properly, every row is the same state at both levels. -O1 stays off
-all the same: it made no visible difference to the quick study or the suite. Lowering
-inits with ``engine.cpu.threefry.unrolled_threefry``, as the chunks are, was also tried
-then: 1.1-2.1x faster to compile and the same state for DQN and REINFORCE; not adopted.
+Compare states with ``equal_nan``: a state holds a log whose unwritten rows are NaN, and
+``np.array_equal`` without it calls two runs of one executable different. Compared so,
+every row is the same state at both levels. The engine keeps the default level: -O1
+makes no visible difference to the quick study or the suite (docs/benchmarks.md,
+"Compilation").
 
 PPO's init, vmapped over members, sometimes never finished running on jaxlib 0.10.2's CPU
-runtime (4 of 10 runs of this script, then once through the engine's own call): LAPACK's
-batched QR waits on XLA's thread pool for tasks no free thread can run. The engine now
+runtime (4 of 10 runs of this script, and once through the engine's own call): LAPACK's
+batched QR waits on XLA's thread pool for tasks no free thread can run. The engine
 initialises members one at a time (``population.init_members``), as this script does.
 """
 

@@ -5,9 +5,9 @@
 
 Trains each workload twice, each time in a fresh process, side by side in one run:
 
-- **before**: the engine as it was (``RLSWEEP_SKIP_IDLE=0 RLSWEEP_REPACK=0``): every
-  member's update computed every step and masked once it has finished, members fixed to
-  their shard;
+- **before**: the engine without its two economies
+  (``EngineOptions(skip_idle=False, repack=False)``): every member's update computed
+  every step and masked once it has finished, members fixed to their shard;
 - **after**: the default: a member with no update due skips it, shards rebalance as
   members finish (vmapped programs shrink).
 
@@ -16,7 +16,7 @@ Workloads (the fused engine, this machine's shards):
 - ``acrobot``: the report's Acrobot-v1 DQN program, presets acrobot-dqn-mean + -max, 5
   seeds each (10 members, hidden 512, batch 128);
 - ``cartpole``: the report's CartPole-v1 DQN program (hidden 256, batch 64);
-- ``tune``: a batched tune group, 8 CartPole-v1 DQN trials drawn from the SPEC's search
+- ``tune``: a batched tune group, 8 CartPole-v1 DQN trials drawn from the seed study's search
   space (fixed draw) x 2 seeds, padded to 16 members as ``rlsweep tune --batch 8`` does.
 
 Prints one table: training wall time (compilation excluded), useful and computed
@@ -126,13 +126,10 @@ def child(workload: str, episodes: int) -> None:
 
 
 def measure(workload: str, episodes: int, mode: str, steady: int = 0) -> dict:
-    env = dict(os.environ)
-    if mode == "before":
-        env.update(RLSWEEP_SKIP_IDLE="0", RLSWEEP_REPACK="0")
     extra = ["--steady", str(steady)] if steady else []
+    extra += ["--before"] if mode == "before" else []
     out = subprocess.run(
         [sys.executable, __file__, "--child", workload, "--episodes", str(episodes), *extra],
-        env=env,
         check=True,
         capture_output=True,
         text=True,
@@ -154,11 +151,16 @@ def main() -> None:
     )
     ap.add_argument("--rounds", type=int, default=3, help="rounds for --steady")
     ap.add_argument("--child", help=argparse.SUPPRESS)
+    ap.add_argument("--before", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
-        if args.steady:
-            return steady_child(args.child, args.steady)
-        return child(args.child, args.episodes)
+        from rlsweep.engine.options import EngineOptions, engine_options
+
+        options = EngineOptions(skip_idle=not args.before, repack=not args.before)
+        with engine_options(options):
+            if args.steady:
+                return steady_child(args.child, args.steady)
+            return child(args.child, args.episodes)
 
     import platform
 

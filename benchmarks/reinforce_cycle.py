@@ -4,7 +4,7 @@
         [--populations 40] [--episodes 0] [--repeats 2]
 
 Where its members are vmapped (more than 16 per shard on a CPU, a GPU) REINFORCE sets
-``Algorithm.learns_together``: a member whose episode has ended waits, without stepping,
+``EngineHints.learns_together``: a member whose episode has ended waits, without stepping,
 until every active member's has, and one batched policy update serves them all (its
 retired episode rounds' schedule, on the generic cycle). Without it (``Apart``) the
 vmapped cycle runs the whole population's update whenever any member's episode ends.
@@ -18,6 +18,7 @@ of 20).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import platform
 
@@ -38,7 +39,7 @@ PRESETS = [
 class Apart(builtin.Reinforce):
     """REINFORCE whose vmapped members learn whenever any member's episode ends."""
 
-    learns_together = False
+    hints = dataclasses.replace(builtin.Reinforce.hints, learns_together=False)
 
 
 def train(algo, name: str, members: int, episodes: int):

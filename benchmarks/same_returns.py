@@ -3,7 +3,7 @@
     python benchmarks/same_returns.py            # prints one JSON line; run it at both commits
 
 Trains the report's presets on short budgets through every engine path (the CPU's
-member-by-member programs, the vmapped programs with ``RLSWEEP_UNROLL=0``, and the host
+member-by-member programs, the vmapped programs (``EngineOptions(unroll=False)``), and the host
 engine) and prints, per run, a hash of its returns and trained parameters with its mean
 return. A refactor that claims to change nothing must print the same line before and
 after.
@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import subprocess
 import sys
 
@@ -48,15 +47,20 @@ def digest() -> dict:
 
 
 def main() -> None:
-    if os.environ.get("_SAME_RETURNS_CHILD"):
-        print(json.dumps(digest()))
+    if len(sys.argv) > 2 and sys.argv[1] == "--child":
+        from rlsweep.engine.options import EngineOptions, engine_options
+
+        with engine_options(EngineOptions(unroll=sys.argv[2] == "1")):
+            print(json.dumps(digest()))
         return
     result = {}
-    for unroll in ("1", "0"):  # each path in its own process (the choice is read at import)
-        env = {**os.environ, "RLSWEEP_UNROLL": unroll, "_SAME_RETURNS_CHILD": "1"}
+    for unroll in ("1", "0"):  # each path in a fresh process
         line = (
             subprocess.run(
-                [sys.executable, __file__], env=env, check=True, capture_output=True, text=True
+                [sys.executable, __file__, "--child", unroll],
+                check=True,
+                capture_output=True,
+                text=True,
             )
             .stdout.strip()
             .splitlines()[-1]

@@ -6,7 +6,7 @@ pruning, on the same budget.
 
 Every row runs the same study budget in a fresh SQLite study, with TPE seeded identically:
 REINFORCE + TD(0) on CartPole-v1 (``--algo reinforce``), or the seed's DQN sweep at its
-sizes (``--algo dqn``: the cartpole-dqn-mean preset, SPEC section 4's space over
+sizes (``--algo dqn``: the cartpole-dqn-mean preset, the seed study's space over
 batch_size, epsilon_decay, hidden_dim 64-512, lr and target_update). The table shows wall
 time (compilation included: that is what a user waits for), trials per hour, the ratio to
 batch 1 without pruning, the trials pruned and the best regret found, all measured in this

@@ -64,6 +64,12 @@ def test_register_refuses_what_is_not_an_algorithm(hill):
     with pytest.raises(ConfigError, match="not an rlsweep Algorithm"):
         register(object())
 
+    # an engine hint set where the engine would never read it is refused, not ignored
+    with pytest.raises(TypeError, match=r"learns_together belong in hints = EngineHints"):
+
+        class Stray(Algorithm):
+            learns_together = True
+
 
 def test_a_users_config_is_declared_once_validated_and_recorded(hill):
     cfg = small(noise=0.2)

@@ -8,9 +8,9 @@ import subprocess
 import sys
 import time
 
-import jax
 import numpy as np
 import pytest
+from helpers import cli, leaves
 
 from rlsweep.cli import main
 from rlsweep.config import make_config
@@ -33,10 +33,6 @@ HOST_DQN = LEARNER.replace(backend="host", episodes=40, seeds=3)
 HOST_REINFORCE = REINFORCE.replace(backend="host", episodes=30)
 
 
-def _leaves(tree):
-    return [np.asarray(x) for x in jax.tree.leaves(tree)]
-
-
 def _same(a, b):
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x.returns, y.returns)
@@ -45,7 +41,7 @@ def _same(a, b):
         for k in x.metrics:
             np.testing.assert_array_equal(x.metrics[k], y.metrics[k])
         for p, q in zip(x.params, y.params):
-            for u, v in zip(_leaves(p), _leaves(q)):
+            for u, v in zip(leaves(p), leaves(q)):
                 np.testing.assert_array_equal(u, v)
 
 
@@ -88,10 +84,8 @@ def train_in_pieces(cfg, path, chunk_seconds: float, chunks: int = 2):
     ],
     ids=["dqn", "reinforce", "host-dqn", "host-reinforce"],
 )
-def test_stopped_and_resumed_again_and_again_equals_uninterrupted(
-    tmp_path, cfgs, every, monkeypatch
-):
-    monkeypatch.setenv("RLSWEEP_SHARDS", "2")
+def test_stopped_and_resumed_again_and_again_equals_uninterrupted(tmp_path, cfgs, every, engine):
+    engine(shards=2)
     whole = train_together(cfgs, evaluate=False, chunk_seconds=0.05)
     path = tmp_path / "ckpt"
     pieces, resumed = 0, []
@@ -129,6 +123,14 @@ def test_a_checkpoint_of_other_members_is_refused(tmp_path):
     assert runs[0].complete and not path.exists()
 
 
+# `rlsweep` with its population in two shards whatever the machine's cores
+TWO_SHARDS = (
+    "import sys\n"
+    "from rlsweep.cli import main\n"
+    "from rlsweep.engine.options import EngineOptions, engine_options\n"
+    "with engine_options(EngineOptions(shards=2)):\n"
+    "    sys.exit(main(sys.argv[1:]))\n"
+)
 TRAIN = [
     "train", "--algo", "dqn", "--hidden-dim", "32", "--batch-size", "16",
     "--buffer-size", "2000", "--episodes", "40", "--eval-episodes", "0", "--seeds", "3",
@@ -171,11 +173,11 @@ def test_sigkill_at_random_moments_then_rerun_gives_the_uninterrupted_files(tmp_
     its first checkpoint: during chunks, between them, during checkpoint writes), then
     rerun to the end: episodes.csv, eval.csv and every parameter file equal an
     uninterrupted run's, and the summary's metrics too."""
-    cmd = [sys.executable, "-m", "rlsweep.cli"] + TRAIN + ["--checkpoint-every", "0.3"]
+    cmd = [sys.executable, "-c", TWO_SHARDS] + TRAIN + ["--checkpoint-every", "0.3"]
     # about 15 s of training: long enough to be killed three times
     for flag, value in (("--eval-episodes", "2"), ("--hidden-dim", "128"), ("--batch-size", "64")):
         cmd[cmd.index(flag) + 1] = value
-    env = {**os.environ, "RLSWEEP_SHARDS": "2"}
+    env = dict(os.environ)
     whole, killed = tmp_path / "whole", tmp_path / "killed"
     subprocess.run(cmd + ["--out", str(whole)], check=True, env=env, capture_output=True)
     rng = random.Random(20261215)
@@ -233,7 +235,7 @@ def test_a_tune_worker_killed_mid_trial_resumes_the_trial_from_its_checkpoint(tm
     retry resumes from the checkpoint, scoring what an uninterrupted trial scores."""
     import optuna
 
-    cmd = [sys.executable, "-m", "rlsweep.cli", "tune", "--algo", "reinforce", "--baseline"]
+    cmd = cli("tune", "--algo", "reinforce", "--baseline")
     cmd += ["td0", "--episodes", "400", "--seeds", "2", "--trials", "1", "--heartbeat", "1"]
     cmd += ["--checkpoint-every", "0.5", "--quiet"]
     space = tmp_path / "space.toml"
@@ -300,7 +302,7 @@ def test_tensorboard_after_a_kill_shows_every_episode_once(tmp_path):
 
 @pytest.mark.slow  # about 2 min: three report processes
 def test_a_report_killed_inside_a_program_resumes_it_and_ends_with_the_same_runs(tmp_path):
-    cmd = [sys.executable, "-m", "rlsweep.cli", "report", "--quick", "--envs", "CartPole-v1"]
+    cmd = cli("report", "--quick", "--envs", "CartPole-v1")
     cmd += ["--episodes", "60", "--seeds", "2", "--eval-episodes", "2", "--quiet"]
     cmd += ["--checkpoint-every", "0.5"]
     whole, killed = tmp_path / "whole", tmp_path / "killed"

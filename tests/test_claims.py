@@ -9,9 +9,9 @@ import pytest
 
 from rlsweep.analysis import stats
 from rlsweep.analysis.compare import compare_runs, format_comparison
-from rlsweep.analysis.report import check_claims
 from rlsweep.config import make_config
 from rlsweep.experiment import RunResult, load_run, save_run
+from rlsweep.seedreport.page import check_claims
 
 E = 500
 
@@ -189,7 +189,7 @@ def test_at_five_seeds_the_family_cannot_decide_and_every_row_says_what_it_would
     cannot pass Holm's first step (0.05 / rows), the sign and binomial tests cannot go
     below 1/16; so nothing is decided, the family says so, and every undecided row states
     what it could have detected and the seeds it would need."""
-    from rlsweep.analysis.claims import family_summary
+    from rlsweep.seedreport.claims import family_summary
 
     rng = np.random.default_rng(9)
     runs = _reinforce_runs(rng, {"CartPole-v1": -0.2, "Acrobot-v1": -1.5}, (100, 450))
@@ -258,7 +258,7 @@ def test_controls_separate_the_aggregation_from_the_tuning():
     learning rate everything: the presets' rows read 'supported', the controls' do not."""
     from rlsweep.experiment import group_by_program
     from rlsweep.presets import load_preset
-    from rlsweep.report import report_experiments
+    from rlsweep.seedreport.report import report_experiments
 
     exps = report_experiments(["CartPole-v1"], episodes=E, controls=True)
     by = {ex.name: ex.config for ex in exps}

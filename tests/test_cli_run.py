@@ -3,10 +3,10 @@
 import csv
 import json
 import subprocess
-import sys
 
 import numpy as np
 import pytest
+from helpers import cli
 
 from rlsweep.cli import main
 from rlsweep.experiment import load_run
@@ -214,8 +214,26 @@ def test_console_script_malformed_toml(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("algo = 'dqn'\nlr = \n")
     p = subprocess.run(
-        [sys.executable, "-m", "rlsweep.cli", "train", "--config", str(bad)],
+        cli("train", "--config", str(bad)),
         capture_output=True,
         text=True,
     )
     assert p.returncode == 2 and "is not valid TOML" in p.stderr
+
+
+@pytest.mark.parametrize("command", ["train", "tune"])
+def test_the_help_of_one_algorithm_lists_its_own_options(command, capsys):
+    """``--algo ppo --help`` shows PPO's options and no other algorithm's; without
+    ``--algo`` every algorithm's, each marked with the algorithms it belongs to."""
+
+    def help_of(*argv):
+        with pytest.raises(SystemExit) as e:
+            main([command, *argv, "--help"])
+        assert e.value.code == 0
+        return capsys.readouterr().out
+
+    ppo, dqn, every = help_of("--algo", "ppo"), help_of("--algo=dqn"), help_of()
+    assert "--clip-coef" in ppo and "--lr-policy" not in ppo and "--epsilon-decay" not in ppo
+    assert "--epsilon-decay" in dqn and "--clip-coef" not in dqn
+    assert all(o in every for o in ("--clip-coef", "--lr-policy", "--epsilon-decay"))
+    assert "--seeds" in ppo and "--episodes" in dqn  # the run's options stay

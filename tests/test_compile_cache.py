@@ -18,7 +18,7 @@ jax.monitoring.register_event_listener(
 import numpy as np
 import rlsweep
 from rlsweep.config import make_config
-from rlsweep.engine import compile_cache
+from rlsweep import compile_cache
 
 cfg = make_config("dqn", env="CartPole-v1", episodes=6, seeds=2, hidden_dim=32,
                   batch_size=16, eval_episodes=0)
@@ -62,3 +62,17 @@ def test_a_second_process_loads_the_program_and_trains_the_same(tmp_path):
     assert off["dir"] in (None, "") and off["hits"] == 0
     assert not (tmp_path / "home" / "rlsweep").exists()  # (matplotlib may cache there)
     assert off["returns"] == first["returns"]
+
+
+def test_importing_the_engine_leaves_jax_configuration_alone(tmp_path):
+    """Only training turns the cache on; importing the engine changes nothing global."""
+    code = (
+        "import jax, rlsweep.engine.population, rlsweep.engine.host, rlsweep.experiment\n"
+        "print(repr(jax.config.jax_compilation_cache_dir))"
+    )
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path)}
+    env.pop("RLSWEEP_COMPILE_CACHE", None)
+    run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert run.stdout.strip() in ("None", "''")
+    assert not (tmp_path / "rlsweep").exists()

@@ -69,7 +69,6 @@ def test_fields_added_later_keep_older_runs_hashes():
     a finished run is still found and reused."""
     import hashlib
     import json
-
     import tomllib
 
     from rlsweep.cli import _config_from_args, build_parser

@@ -2,9 +2,9 @@
 
 import os
 import subprocess
-import sys
 
 import pytest
+from helpers import cli
 
 from rlsweep.cli import main
 from rlsweep.config import ConfigError
@@ -130,7 +130,7 @@ def test_no_output_log_or_file_holds_the_password(tmp_path):
 
     def rlsweep(*argv: str) -> None:
         p = subprocess.run(
-            [sys.executable, "-m", "rlsweep.cli", *argv],
+            cli(*argv),
             capture_output=True,
             text=True,
             env=env,

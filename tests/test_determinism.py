@@ -3,10 +3,10 @@ a fresh process; and the run folder records what is needed to repeat it."""
 
 import json
 import subprocess
-import sys
 
 import numpy as np
 import pytest
+from helpers import cli
 
 from rlsweep.config import from_dict, load_toml
 
@@ -32,7 +32,7 @@ CASES = {
 
 
 def _train(args, out):
-    cmd = [sys.executable, "-m", "rlsweep.cli", "train", *args, "--episodes", "12"]
+    cmd = cli("train", *args, "--episodes", "12")
     cmd += ["--eval-episodes", "2", "--quiet", "--out", str(out)]
     r = subprocess.run(cmd, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr

@@ -1,4 +1,4 @@
-"""Rule-by-rule checks of Dueling DQN (SPEC section 1) and probe environments."""
+"""Rule-by-rule checks of Dueling DQN and probe environments."""
 
 import jax
 import jax.numpy as jnp
@@ -93,7 +93,7 @@ def test_double_dqn_target_is_the_target_net_at_the_online_argmax(aggregation):
 
 
 @pytest.mark.slow  # about 30 s; the Double DQN target is pinned by its unit test
-def test_plain_and_double_dqn_train_in_one_program_each_as_alone(monkeypatch):
+def test_plain_and_double_dqn_train_in_one_program_each_as_alone(engine):
     """A traced flag: one compiled program holds both; on a CPU each member computes exactly
     what it computes alone, and the double member learns otherwise than the plain one."""
     import tomllib
@@ -101,7 +101,7 @@ def test_plain_and_double_dqn_train_in_one_program_each_as_alone(monkeypatch):
     from rlsweep.config import from_dict
     from rlsweep.experiment import group_by_program
 
-    monkeypatch.setenv("RLSWEEP_SHARDS", "1")
+    engine(shards=1)
     plain = make_config(
         "dqn",
         hidden_dim=16,
@@ -288,7 +288,7 @@ def test_population_update_equals_per_member_update(do_update):
 
 
 @pytest.mark.parametrize("unroll", ["0", pytest.param("1", marks=pytest.mark.slow)])
-def test_engine_steps_as_the_plain_loop_of_the_algorithm_functions(unroll, monkeypatch):
+def test_engine_steps_as_the_plain_loop_of_the_algorithm_functions(unroll, engine):
     """The fused engine (which chooses each action at the end of the previous step, right
     after the update, and carries it) against the textbook loop written here from the
     algorithm's functions: act, step, store, sample, update, reset on episode end. Same
@@ -297,7 +297,7 @@ def test_engine_steps_as_the_plain_loop_of_the_algorithm_functions(unroll, monke
     from rlsweep.engine.population import member_key
     from rlsweep.engine.programs import _keys
 
-    monkeypatch.setenv("RLSWEEP_UNROLL", unroll)
+    engine(unroll=unroll == "1")
     cfg = make_config(
         "dqn",
         hidden_dim=16,

@@ -30,7 +30,7 @@ from gymnasium import spaces
 from rlsweep.algos import reinforce
 from rlsweep.analysis.stats import mean_ci
 from rlsweep.config import ConfigError, make_config
-from rlsweep.engine.host import HostPopulation, env_seed
+from rlsweep.engine.host import HostPopulation
 from rlsweep.engine.population import ChunkInfo, Population
 from rlsweep.envs.gym_eval import evaluate_gymnasium
 from rlsweep.envs.gym_host import check_gym_env, import_env_modules
@@ -207,7 +207,7 @@ def test_mountaincar_dqn_truncation_schedule_and_run_folder(tmp_path):
     np.testing.assert_array_equal(again.metrics["losses/td_loss"], td)
     for a, b in zip(jax.tree.leaves(again.params), jax.tree.leaves(res.params)):
         np.testing.assert_array_equal(a, b)
-    assert env_seed(0) != env_seed(1)
+    assert len(set(again.extra["env_seeds"])) == 2  # each member its own Gymnasium seed
 
     # a normal run folder, read back
     run = as_run(cfg, res)

@@ -3,15 +3,14 @@
 half-written file is left, and rerunning the same command completes the work."""
 
 import json
-import os
 import random
 import signal
 import subprocess
-import sys
 import time
 import uuid
 
 import pytest
+from helpers import POSTGRES, cli, postgres_unreachable
 from optuna.trial import TrialState
 
 REPORT = [
@@ -29,10 +28,6 @@ REPORT = [
 ]
 
 
-def _cli(*args):
-    return [sys.executable, "-m", "rlsweep.cli", *args]
-
-
 def _run_csvs(report_dir):
     return {
         p.parent.name: p.read_text() for p in sorted((report_dir / "runs").glob("*/episodes.csv"))
@@ -46,7 +41,7 @@ def _no_temporaries(folder):
 @pytest.fixture(scope="module")
 def reference_report(tmp_path_factory):
     out = tmp_path_factory.mktemp("ref") / "report"
-    r = subprocess.run(_cli(*REPORT, "--out", str(out)), capture_output=True, text=True)
+    r = subprocess.run(cli(*REPORT, "--out", str(out)), capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     return out
 
@@ -66,12 +61,12 @@ def _wait_for(predicate, timeout: float, proc=None) -> bool:
 def test_report_sigkilled_at_random_resumes_to_identical_runs(reference_report, tmp_path):
     out = tmp_path / "report"
     p = subprocess.Popen(
-        _cli(*REPORT, "--out", str(out)), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        cli(*REPORT, "--out", str(out)), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )
     time.sleep(random.Random().uniform(2.0, 20.0))
     p.send_signal(signal.SIGKILL)
     p.wait()
-    r = subprocess.run(_cli(*REPORT, "--out", str(out)), capture_output=True, text=True)
+    r = subprocess.run(cli(*REPORT, "--out", str(out)), capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert _run_csvs(out) == _run_csvs(reference_report)
     assert len(_run_csvs(out)) == 4
@@ -85,7 +80,7 @@ def test_report_sigterm_stops_at_a_chunk_keeps_finished_runs_and_resumes(
 ):
     out = tmp_path / "report"
     p = subprocess.Popen(
-        _cli(*REPORT, "--out", str(out)),
+        cli(*REPORT, "--out", str(out)),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -110,7 +105,7 @@ def test_report_sigterm_stops_at_a_chunk_keeps_finished_runs_and_resumes(
     for name in finished:  # a finished run is complete and equal to the reference's
         ref = reference_report / "runs" / name / "episodes.csv"
         assert (out / "runs" / name / "episodes.csv").read_text() == ref.read_text()
-    r = subprocess.run(_cli(*REPORT, "--out", str(out)), capture_output=True, text=True)
+    r = subprocess.run(cli(*REPORT, "--out", str(out)), capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert _run_csvs(out) == _run_csvs(reference_report)
     for name, mtime in finished.items():  # finished runs were reused, not retrained
@@ -122,11 +117,11 @@ def test_train_sigterm_stops_keeps_partial_results_and_rerun_completes(tmp_path)
     args = ["train", "--algo", "reinforce", "--baseline", "td0", "--hidden-dim", "32"]
     args += ["--episodes", "400", "--seeds", "2", "--eval-episodes", "0"]
     ref, run = tmp_path / "ref", tmp_path / "run"
-    r = subprocess.run(_cli(*args, "--quiet", "--out", str(ref)), capture_output=True, text=True)
+    r = subprocess.run(cli(*args, "--quiet", "--out", str(ref)), capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     # with the progress bar on, the first chunk has been reported once stderr shows it
     p = subprocess.Popen(
-        _cli(*args, "--out", str(run)), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        cli(*args, "--out", str(run)), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
     time.sleep(random.Random().uniform(4.0, 8.0))
     p.send_signal(signal.SIGTERM)
@@ -140,7 +135,7 @@ def test_train_sigterm_stops_keeps_partial_results_and_rerun_completes(tmp_path)
         assert 0 < n_rows < 800
     else:  # the run finished before the signal landed
         assert p.returncode == 0, err
-    r = subprocess.run(_cli(*args, "--quiet", "--out", str(run)), capture_output=True, text=True)
+    r = subprocess.run(cli(*args, "--quiet", "--out", str(run)), capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert (run / "episodes.csv").read_text() == (ref / "episodes.csv").read_text()
     assert json.loads((run / "summary.json").read_text())["complete"] is True
@@ -150,23 +145,9 @@ def test_train_sigterm_stops_keeps_partial_results_and_rerun_completes(tmp_path)
 # Sweeps
 # ------------------------------------------------------------------------------------------
 
-POSTGRES = os.environ.get(
-    "RLSWEEP_TEST_POSTGRES", "postgresql://postgres:rlsweep@127.0.0.1:5432/rlsweep_test"
-)
-
-
-def _postgres_ok() -> bool:
-    try:
-        import sqlalchemy
-
-        sqlalchemy.create_engine(POSTGRES).connect().close()
-        return True
-    except Exception:  # noqa: BLE001
-        return False
-
 
 def _tune_cmd(storage, name, out, trials=3):
-    return _cli(
+    return cli(
         "tune",
         "--algo",
         "reinforce",
@@ -221,7 +202,7 @@ STORAGES = [
     pytest.param(
         "postgresql",
         marks=pytest.mark.skipif(
-            not _postgres_ok(), reason="no PostgreSQL server (.ci/run starts one)"
+            postgres_unreachable() is not None, reason=str(postgres_unreachable())
         ),
     ),
 ]

@@ -45,13 +45,13 @@ def test_the_rule_is_swapped_only_inside_the_block_and_nests():
     "algo",
     ["dqn", pytest.param("reinforce", marks=pytest.mark.slow)],  # one rule, both
 )
-def test_unrolled_program_has_no_threefry_loop_and_the_same_numbers(algo, monkeypatch):
+def test_unrolled_program_has_no_threefry_loop_and_the_same_numbers(algo, engine):
     kw = dict(hidden_dim=16, batch_size=8) if algo == "dqn" else dict(hidden_dim=16)
     cfg = make_config(algo, episodes=40, eval_episodes=0, **kw)
     budget = 300  # environment steps: both train on the generic cycle on a CPU
     carries, loops = [], []
     for rolled in ("1", "0"):
-        monkeypatch.setenv("RLSWEEP_ROLLED_THREEFRY", rolled)
+        engine(unrolled_threefry=rolled == "0")
         P._PROGRAMS.clear()  # compile afresh under each lowering
         pop = P.Population([cfg] * 2, [0, 1])
         carry = pop.advance(pop.init(), budget)

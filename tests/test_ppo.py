@@ -9,14 +9,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from gymnasium import spaces
+from helpers import leaves
 
 from rlsweep.algos import ppo
 from rlsweep.config import ConfigError, make_config
 from rlsweep.engine.population import Population
-
-
-def _leaves(tree):
-    return [np.asarray(x) for x in jax.tree.leaves(tree)]
 
 
 def test_gae_by_hand_through_a_termination_and_a_truncation():
@@ -132,7 +129,7 @@ def test_a_member_alone_equals_the_member_in_a_population():
     alone = Population([other], [1]).run(chunk_seconds=0.5)
     np.testing.assert_array_equal(alone.returns[0], three.returns[2])
     np.testing.assert_array_equal(alone.end_steps[0], three.end_steps[2])
-    for a, b in zip(_leaves(alone.member_params(0)), _leaves(three.member_params(2))):
+    for a, b in zip(leaves(alone.member_params(0)), leaves(three.member_params(2))):
         np.testing.assert_array_equal(a, b)
 
 
@@ -273,7 +270,7 @@ def test_the_host_engine_steps_lanes_as_the_fused_engine_does(twins):
     np.testing.assert_array_equal(host.total_steps, fused.total_steps)
     for k in fused.metrics:  # NaN where no update came between two episode ends
         np.testing.assert_allclose(host.metrics[k], fused.metrics[k], rtol=1e-4, atol=1e-6)
-    for a, b in zip(_leaves(host.member_params(1)), _leaves(fused.member_params(1))):
+    for a, b in zip(leaves(host.member_params(1)), leaves(fused.member_params(1))):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
 
 
@@ -310,7 +307,7 @@ def test_a_member_whose_update_blows_up_is_frozen_and_the_others_do_not_notice()
     alone = Population([cfg], [0]).run(chunk_seconds=0.5)
     np.testing.assert_array_equal(alone.returns[0], pop.returns[0])
     # the frozen member keeps the last finite parameters
-    assert all(np.isfinite(x).all() for x in _leaves(pop.member_params(1)))
+    assert all(np.isfinite(x).all() for x in leaves(pop.member_params(1)))
 
 
 def test_the_cli_trains_ppo_with_its_own_defaults_and_says_so(capsys):
@@ -347,7 +344,7 @@ def test_a_member_alone_equals_the_member_in_a_population_over_the_full_budget()
     assert (alone.episodes_done == 500).all() and three.complete
     np.testing.assert_array_equal(alone.returns[0], three.returns[2])
     np.testing.assert_array_equal(alone.end_steps[0], three.end_steps[2])
-    for a, b in zip(_leaves(alone.member_params(0)), _leaves(three.member_params(2))):
+    for a, b in zip(leaves(alone.member_params(0)), leaves(three.member_params(2))):
         np.testing.assert_array_equal(a, b)
 
 
@@ -370,16 +367,16 @@ def test_inits_hand_lapack_one_matrix_at_a_time():
         assert len(shapes) >= 6 and all(s.count(",") == 1 for s in shapes), shapes
 
 
-def test_learning_together_changes_nothing_where_members_fall_due_together(monkeypatch):
-    """``Algorithm.learns_together`` on an algorithm whose members fall due on the same
+def test_learning_together_changes_nothing_where_members_fall_due_together(engine):
+    """``EngineHints.learns_together`` on an algorithm whose members fall due on the same
     step anyway (PPO's rollouts of one length, two lanes each): vmapped, the members that
     wait and learn together in the next round compute what they compute learning at once,
     bit for bit, and each update's metrics land on the episodes of the lanes that ended on
     the step it fell due (``StepProgram._rows``)."""
     from rlsweep.algos import builtin
-    from rlsweep.algos.base import register
+    from rlsweep.algos.base import EngineHints, register
 
-    monkeypatch.setenv("RLSWEEP_UNROLL", "0")
+    engine(unroll=False)
     cfg = make_config("ppo", episodes=30, eval_episodes=0, num_envs=2, num_steps=16,
                       hidden_dim=16)  # fmt: skip
     cfgs, seeds = [cfg, cfg.replace(lr=1e-3)], [0, 3]
@@ -388,7 +385,7 @@ def test_learning_together_changes_nothing_where_members_fall_due_together(monke
     want = at_once.run(chunk_seconds=0.2)
 
     class Together(builtin.PPO):
-        learns_together = True
+        hints = EngineHints(learns_together=True)
 
     register(Together())  # a new registration: the compiled-program cache does not hold it
     try:
@@ -398,7 +395,7 @@ def test_learning_together_changes_nothing_where_members_fall_due_together(monke
     finally:
         register(builtin.PPO())
     assert (got.episodes_done == 30).all()
-    for a, b in zip(_leaves((got.returns, got.end_steps, got.metrics, got.params)),
-                    _leaves((want.returns, want.end_steps, want.metrics, want.params))):  # fmt: skip
+    for a, b in zip(leaves((got.returns, got.end_steps, got.metrics, got.params)),
+                    leaves((want.returns, want.end_steps, want.metrics, want.params))):  # fmt: skip
         np.testing.assert_array_equal(a, b)
     assert np.isfinite(got.metrics["losses/policy_loss"]).any()

@@ -96,7 +96,7 @@ def test_precision_is_a_static_key_recorded_and_never_reused(tmp_path):
 
 
 def test_report_experiments_carry_the_precision():
-    from rlsweep.report import report_experiments
+    from rlsweep.seedreport.report import report_experiments
 
     exps = report_experiments(["CartPole-v1"], episodes=3, seeds=1, precision="bf16")
     assert len(exps) == 4 and {e.config.precision for e in exps} == {"bf16"}

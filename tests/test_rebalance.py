@@ -1,9 +1,9 @@
 """Finished members cost nothing: shards rebalance as members finish, and a member's
 results do not change when it moves."""
 
-import jax
 import numpy as np
 import pytest
+from helpers import leaves
 
 from rlsweep.config import make_config
 from rlsweep.engine.population import (
@@ -20,10 +20,6 @@ LEARNER = make_config(
     lr=3e-3, epsilon_decay=0.9, target_update=10,
 )  # fmt: skip
 IDLER = LEARNER.replace(lr=1e-7, epsilon_decay=0.5)
-
-
-def _leaves(tree):
-    return [np.asarray(x) for x in jax.tree.leaves(tree)]
 
 
 def test_plan_swaps_evens_out_active_counts():
@@ -64,7 +60,7 @@ def test_a_moved_member_trains_exactly_as_it_would_alone():
         np.testing.assert_array_equal(res.returns[i], alone.returns[0])
         np.testing.assert_array_equal(res.lengths[i], alone.lengths[0])
         np.testing.assert_array_equal(res.end_steps[i], alone.end_steps[0])
-        for x, y in zip(_leaves(res.member_params(i)), _leaves(alone.member_params(0))):
+        for x, y in zip(leaves(res.member_params(i)), leaves(alone.member_params(0))):
             np.testing.assert_array_equal(x, y)
 
 
@@ -90,22 +86,18 @@ def test_efficiency_counts_what_each_path_computes():
 
 
 @pytest.mark.slow  # about 40 s; benchmarks/population_efficiency.py measures it
-def test_a_finished_member_computes_no_update(monkeypatch):
+def test_a_finished_member_computes_no_update(engine):
     """The member-by-member DQN step skips the update of a member with none due (its
     branch is not taken) and computes exactly what the masked update did; the efficiency
     figures say which work each one counted."""
-    from rlsweep.engine import cpu, population
-
     cfgs, seeds = [IDLER, LEARNER], [0, 1]
     out = {}
     for skip in (False, True):
-        monkeypatch.setattr(cpu, "SKIP_IDLE", skip)
-        population._PROGRAMS.clear()  # the cache does not know the flag
+        engine(skip_idle=skip)
         out[skip] = Population(cfgs, seeds).run(chunk_seconds=0.05)
-    population._PROGRAMS.clear()
     masked, skipped = out[False], out[True]
     np.testing.assert_array_equal(masked.returns, skipped.returns)
-    for x, y in zip(_leaves(masked.params), _leaves(skipped.params)):
+    for x, y in zip(leaves(masked.params), leaves(skipped.params)):
         np.testing.assert_array_equal(x, y)
     e0, e1 = masked.extra["efficiency"], skipped.extra["efficiency"]
     assert e0["useful_member_steps"] == e1["useful_member_steps"] == masked.total_steps.sum()
@@ -145,21 +137,18 @@ def test_the_progress_bar_eta_follows_remaining_steps_not_episodes():
     assert bar.remaining_seconds(info(60.0, [9000, 9000], [500, 500], shards=1)) == 0.0
 
 
-def test_a_vmapped_program_shrinks_at_points_fixed_by_the_members(monkeypatch):
+def test_a_vmapped_program_shrinks_at_points_fixed_by_the_members(engine):
     """On the vmapped path (a GPU; here forced on the CPU) a finished slot computes as much
     as a running one, so the program shrinks: once half its slots are still active, the
     finished members retire and the rest go on in a program half the size. The point is
     fixed by the members' own steps, so the results do not depend on chunk sizes; members
     that finished before the first shrink are exactly what they are without repacking;
     every member's results come back in its own row."""
-    from rlsweep.engine import population
-
-    monkeypatch.setenv("RLSWEEP_UNROLL", "0")
     cfgs = [IDLER, IDLER, IDLER, LEARNER]
     seeds = [0, 1, 2, 3]
 
     def run(repack, chunk_seconds, budget):
-        monkeypatch.setattr(population, "REPACK", repack)
+        engine(unroll=False, repack=repack)
         pop = ShardedPopulation(cfgs, seeds, shards=1)
         return pop.run(chunk_seconds=chunk_seconds, initial_budget=budget), pop
 
@@ -173,7 +162,7 @@ def test_a_vmapped_program_shrinks_at_points_fixed_by_the_members(monkeypatch):
     assert pop.parts[0].padded_size < 4 and len(pop.retired) >= 1
     for x, y in ((a.returns, b.returns), (a.lengths, b.lengths), (a.end_steps, b.end_steps)):
         np.testing.assert_array_equal(x, y)
-    for x, y in zip(_leaves(a.params), _leaves(b.params)):
+    for x, y in zip(leaves(a.params), leaves(b.params)):
         np.testing.assert_array_equal(x, y)
     # the members that retired at the first shrink trained in the 4-slot program only
     first = pop.retired[0][0]
@@ -198,23 +187,18 @@ def test_the_run_summary_line_reports_the_efficiency():
         "population efficiency 90% (useful / computed member-steps), core utilisation 75%, "
         "3 member move(s) between shards"
     )
-    assert efficiency_line({"program": {"efficiency": None}}) is None  # REINFORCE
+    assert efficiency_line({"program": {"efficiency": None}}) is None  # none recorded
     assert efficiency_line({}) is None  # a run folder from before
 
 
 @pytest.mark.parametrize("unroll", [None, "0"])
-def test_members_that_learn_together_shrink_only_into_a_program_where_they_still_do(
-    unroll, monkeypatch
-):
+def test_members_that_learn_together_shrink_only_into_a_program_where_they_still_do(unroll, engine):
     """Two shards of 20, vmapped: DQN's shrink when half their slots have finished
     (``floor`` 10). REINFORCE's members learn together and finish in the same round; on a
     CPU the next program down (16, written out one by one) would not learn together and
     compiles for long in the background, so they do not shrink. Where every program is
-    vmapped (``RLSWEEP_UNROLL=0``, as on a GPU) they do."""
-    if unroll is None:
-        monkeypatch.delenv("RLSWEEP_UNROLL", raising=False)
-    else:
-        monkeypatch.setenv("RLSWEEP_UNROLL", unroll)
+    vmapped (``EngineOptions(unroll=False)``, as on a GPU) they do."""
+    engine(unroll=None if unroll is None else unroll == "1")
     floors = {}
     for algo in ("dqn", "reinforce"):
         cfg = make_config(algo, episodes=10, eval_episodes=0)

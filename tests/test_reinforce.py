@@ -1,4 +1,4 @@
-"""Rule-by-rule checks of Monte-Carlo REINFORCE and its TD(0) baseline (SPEC section 1)."""
+"""Rule-by-rule checks of Monte-Carlo REINFORCE and its TD(0) baseline."""
 
 import jax
 import jax.numpy as jnp
@@ -161,16 +161,16 @@ def test_probe_two_step_value_learns_discounting():
 
 
 @pytest.mark.parametrize("unroll", ["1", "0"])
-def test_engine_runs_episodes_as_the_plain_loop_of_the_algorithm_functions(unroll, monkeypatch):
+def test_engine_runs_episodes_as_the_plain_loop_of_the_algorithm_functions(unroll, engine):
     """Both fused programs of REINFORCE against the textbook loop of each member alone,
     written here from the algorithm's functions: reset, then act, step, record, TD(0) on
     the transition until the episode ends, then one policy update on the whole
-    trajectory. ``RLSWEEP_UNROLL=1``: the generic cycle, members written out one by one
-    (a CPU's); ``0``: vmapped members (a GPU's), which learn together (a member whose
+    trajectory. ``unroll`` "1": the generic cycle, members written out one by one
+    (a CPU's); "0": vmapped members (a GPU's), which learn together (a member whose
     episode has ended waits for the others, then one batched update). Members
     with different hyperparameters, whose episodes end at different steps; the same
     returns and lengths, the same parameters."""
-    monkeypatch.setenv("RLSWEEP_UNROLL", unroll)
+    engine(unroll=unroll == "1")
     from rlsweep.engine.population import member_key
     from rlsweep.engine.programs import _keys
 
@@ -377,23 +377,23 @@ def test_td0_truncation_zero_stops_the_bootstrap_at_the_time_limit(backend):
     assert not np.array_equal(a, b)
 
 
-def _learned_apart_and_together(cfgs, seeds, monkeypatch):
-    """The same population with its members written out one by one (``RLSWEEP_UNROLL=1``,
-    each member's update on its own episode) and vmapped (``0``: members that learn
-    together, ``StepProgram.waits``)."""
+def _learned_apart_and_together(cfgs, seeds, engine):
+    """The same population with its members written out one by one (each member's
+    update on its own episode) and vmapped (members that learn together,
+    ``StepProgram.waits``)."""
     out = {}
     for unroll in ("1", "0"):
-        monkeypatch.setenv("RLSWEEP_UNROLL", unroll)
+        engine(unroll=unroll == "1")
         pop = Population(cfgs, seeds)
         assert pop.program.waits(len(seeds)) == (unroll == "0")
         out[unroll] = pop.run(chunk_seconds=0.2)
     return out["1"], out["0"]
 
 
-def test_members_that_learn_together_log_what_members_learning_apart_log(monkeypatch):
+def test_members_that_learn_together_log_what_members_learning_apart_log(engine):
     """Vmapped, a REINFORCE member whose episode has ended waits, without stepping, until
     every active member's has, and then they all make their policy updates in one batch
-    (``Algorithm.learns_together``). It plays the same episodes as a member written out
+    (``EngineHints.learns_together``). It plays the same episodes as a member written out
     on its own; each update's metrics land on the episode it learned from, the
     gradient-variance probe measures the updated policy at the same episodes, the last
     episode's update is made, and a member whose update diverges is frozen with the same
@@ -404,7 +404,7 @@ def test_members_that_learn_together_log_what_members_learning_apart_log(monkeyp
         grad_var_every=10, grad_var_episodes=3, lr_policy=5e-3, lr_value=5e-3,
     )  # fmt: skip
     cfgs = [cfg, cfg, cfg.replace(lr_policy=2e-2), cfg.replace(lr_policy=1e30)]
-    apart, together = _learned_apart_and_together(cfgs, [0, 1, 2, 0], monkeypatch)
+    apart, together = _learned_apart_and_together(cfgs, [0, 1, 2, 0], engine)
     assert together.diverged.tolist() == apart.diverged.tolist() == [False] * 3 + [True]
     assert (together.episodes_done[:3] == 40).all() and together.episodes_done[3] < 40
     np.testing.assert_array_equal(together.episodes_done, apart.episodes_done)
@@ -423,11 +423,11 @@ def test_members_that_learn_together_log_what_members_learning_apart_log(monkeyp
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
 
 
-def test_a_chunk_of_members_that_learn_together_ends_with_none_waiting(monkeypatch):
+def test_a_chunk_of_members_that_learn_together_ends_with_none_waiting(engine):
     """Chunks of a few steps each: every chunk ends with no member waiting for its update
     (so a chunk's end is a point where members can be moved between programs, saved or
     stopped), and the run is the one-chunk run bit for bit."""
-    monkeypatch.setenv("RLSWEEP_UNROLL", "0")
+    engine(unroll=False)
     cfg = make_config("reinforce", baseline="none", hidden_dim=16, episodes=12, eval_episodes=0)
     cfgs, seeds = [cfg, cfg.replace(lr_policy=3e-2), cfg], [0, 1, 5]
     whole = Population(cfgs, seeds)

@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 
 from rlsweep.cli import main
-from rlsweep.report import report_experiments, run_report
+from rlsweep.seedreport.report import report_experiments, run_report
 
 PNG = b"\x89PNG\r\n\x1a\n"
 ARGS = ["--quick", "--episodes", "4", "--seeds", "2", "--eval-episodes", "2", "--quiet"]

@@ -3,13 +3,10 @@
 import jax
 import numpy as np
 import pytest
+from helpers import leaves
 
 from rlsweep.config import make_config
 from rlsweep.engine.population import Population
-
-
-def _leaves(tree):
-    return [np.asarray(x) for x in jax.tree.leaves(tree)]
 
 
 def _train(cfgs, seeds):
@@ -42,7 +39,7 @@ def test_seeds_population_and_determinism(algo):
     pop, res = _train([cfg, cfg, other], [0, 1, 1])
     init = pop.init()
     p0, p1 = (
-        _leaves(jax.tree.map(lambda x, i=i: x[i], pop.program.policy_params(init))) for i in (0, 1)
+        leaves(jax.tree.map(lambda x, i=i: x[i], pop.program.policy_params(init))) for i in (0, 1)
     )
     # different seeds: different initial parameters and different returns
     assert any(not np.array_equal(a, b) for a, b in zip(p0, p1))
@@ -52,18 +49,18 @@ def test_seeds_population_and_determinism(algo):
         _, alone = _train([c], [s])
         np.testing.assert_array_equal(alone.returns[0], res.returns[i])
         np.testing.assert_array_equal(alone.lengths[0], res.lengths[i])
-        for a, b in zip(_leaves(alone.member_params(0)), _leaves(res.member_params(i))):
+        for a, b in zip(leaves(alone.member_params(0)), leaves(res.member_params(i))):
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
     # same seed, same config: identical results (bit for bit), whatever the chunking
     pop2 = Population([cfg, cfg, other], [0, 1, 1])
     again = pop2.run(chunk_seconds=5.0, initial_budget=3)
     np.testing.assert_array_equal(again.returns, res.returns)
-    for a, b in zip(_leaves(again.params), _leaves(res.params)):
+    for a, b in zip(leaves(again.params), leaves(res.params)):
         np.testing.assert_array_equal(a, b)
     # members with the same seed but other traced values really train differently
     assert not np.array_equal(res.returns[1], res.returns[2]) or any(
         not np.array_equal(a, b)
-        for a, b in zip(_leaves(res.member_params(1)), _leaves(res.member_params(2)))
+        for a, b in zip(leaves(res.member_params(1)), leaves(res.member_params(2)))
     )
 
 
@@ -73,11 +70,11 @@ def test_frozen_members_stop_while_others_finish():
     carry = pop.init()
     carry = pop.advance(carry, 1000)
     assert np.all(np.asarray(carry.episode) == 15)
-    before = _leaves(pop.program.policy_params(carry))
+    before = leaves(pop.program.policy_params(carry))
     steps = np.asarray(carry.total_steps).copy()
     carry = pop.advance(carry, 5)  # nothing left to do: members stay frozen
     np.testing.assert_array_equal(np.asarray(carry.total_steps), steps)
-    for a, b in zip(before, _leaves(pop.program.policy_params(carry))):
+    for a, b in zip(before, leaves(pop.program.policy_params(carry))):
         np.testing.assert_array_equal(a, b)
 
 
@@ -93,7 +90,7 @@ def test_phantom_padding_changes_nothing():
     assert not padded.diverged.any()
 
 
-def test_unrolled_and_vmapped_dqn_updates_agree(monkeypatch):
+def test_unrolled_and_vmapped_dqn_updates_agree(engine):
     """The CPU path (members' updates written out one by one) and the vmapped path (GPUs,
     large populations) train the same members: returns bit for bit, parameters to
     float32 rounding, with different traced values side by side."""
@@ -101,11 +98,11 @@ def test_unrolled_and_vmapped_dqn_updates_agree(monkeypatch):
     cfgs = [cfg, cfg.replace(lr=1e-3, target_update=3), cfg.replace(aggregation="max")]
     results = {}
     for mode in ("1", "0"):
-        monkeypatch.setenv("RLSWEEP_UNROLL", mode)
+        engine(unroll=mode == "1")
         _, results[mode] = _train(cfgs, [0, 1, 2])
     np.testing.assert_array_equal(results["1"].returns, results["0"].returns)
     np.testing.assert_array_equal(results["1"].lengths, results["0"].lengths)
-    for a, b in zip(_leaves(results["1"].params), _leaves(results["0"].params)):
+    for a, b in zip(leaves(results["1"].params), leaves(results["0"].params)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
@@ -139,7 +136,7 @@ def test_sharded_population_equals_one_program(algo, pad_to):
     np.testing.assert_array_equal(res.returns, one.returns)
     np.testing.assert_array_equal(res.lengths, one.lengths)
     np.testing.assert_array_equal(res.episodes_done, one.episodes_done)
-    for a, b in zip(_leaves(res.params), _leaves(one.params)):
+    for a, b in zip(leaves(res.params), leaves(one.params)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
@@ -192,7 +189,7 @@ def test_a_seed_does_not_depend_on_its_population_over_the_full_budget(name):
     for res, i in ((three, 1), (twelve, 2)):
         np.testing.assert_array_equal(res.returns[i], alone.returns[0])
         np.testing.assert_array_equal(res.lengths[i], alone.lengths[0])
-        for a, b in zip(_leaves(res.member_params(i)), _leaves(alone.member_params(0))):
+        for a, b in zip(leaves(res.member_params(i)), leaves(alone.member_params(0))):
             if name == "dqn":
                 np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
             else:

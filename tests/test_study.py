@@ -14,14 +14,17 @@ import jax
 import numpy as np
 import optuna
 import pytest
+from helpers import POSTGRES, postgres_unreachable
 from optuna.trial import TrialState
 
-from rlsweep import study
+from rlsweep import tune
 from rlsweep.analysis import compare
-from rlsweep.analysis.report import Experiment
 from rlsweep.cli import main
+from rlsweep.envs import task_info
 from rlsweep.experiment import load_run
-from rlsweep.report import report_experiments
+from rlsweep.seedreport import study
+from rlsweep.seedreport.page import Experiment
+from rlsweep.seedreport.report import report_experiments
 
 ONLY = ["cartpole-reinforce", "cartpole-reinforce-td0"]
 ARGS = [
@@ -120,8 +123,8 @@ def test_estimate_is_throughput_times_budget(tmp_path):
     cache.write_text(json.dumps(rates))
     costs = study.estimate(sweeps, exps, 16, cache, log=lambda s: pytest.fail(s))
     dqn, reinforce, f1, f2 = costs
-    assert dqn.env_steps == 16 * 3 * 500 * study.ASSUMED_LENGTH["CartPole-v1"]
-    assert reinforce.members == 3 * study.default_batch("reinforce")
+    assert dqn.env_steps == 16 * 3 * 500 * task_info("CartPole-v1").typical_length
+    assert reinforce.members == 3 * tune.default_batch("reinforce")
     shapes = [(h, b) for h in (64, 128, 256, 512) for b in (32, 64, 128)]
     base = sweeps[0].base
     ratio = study._step_cost(base, base.hidden_dim, base.batch_size) / np.mean(
@@ -157,10 +160,10 @@ def test_estimate_is_throughput_times_budget(tmp_path):
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="the CPU defaults")
 def test_batched_dqn_trials_are_the_default_only_at_budgets_where_they_measured_faster():
     # docs/benchmarks.md "Tuning throughput": batch 4 ran 0.80x batch 1 at 20 episodes, 1.24x at 60
-    assert study.default_batch("dqn", 20) == 1
-    assert study.default_batch("dqn", study.CPU_BATCH_EPISODES - 1) == 1
-    assert study.default_batch("dqn", 60) == study.default_batch("dqn") == 4
-    assert study.default_batch("reinforce", 500) == study.default_batch("ppo", 500) == 1
+    assert tune.default_batch("dqn", 20) == 1
+    assert tune.default_batch("dqn", tune.CPU_BATCH_EPISODES - 1) == 1
+    assert tune.default_batch("dqn", 60) == tune.default_batch("dqn") == 4
+    assert tune.default_batch("reinforce", 500) == tune.default_batch("ppo", 500) == 1
     short = study.sweeps_for(
         [ex for ex in report_experiments() if ex.name == "cartpole-dqn-mean"],
         tune_seeds=2,
@@ -261,26 +264,11 @@ def test_a_probe_measures_and_is_cached(tmp_path):
     assert again[0].steps_per_s == cost.steps_per_s
 
 
-def _postgres_ok():
-    url = os.environ.get("RLSWEEP_TEST_POSTGRES")
-    if not url:
-        return None
-    try:
-        import sqlalchemy
-
-        sqlalchemy.create_engine(url).connect().close()
-    except Exception:
-        return None
-    return url
-
-
-@pytest.mark.skipif(
-    _postgres_ok() is None, reason="set RLSWEEP_TEST_POSTGRES to a reachable server"
-)
+@pytest.mark.skipif(postgres_unreachable() is not None, reason=str(postgres_unreachable()))
 def test_two_workers_share_the_study_through_postgres(tmp_path):
     """Two `study --sweeps-only` workers on one PostgreSQL storage: each sweep ends with
     exactly its trials, both workers ran some; a third process trains the finals."""
-    url = _postgres_ok()
+    url = POSTGRES
     prefix = f"s{uuid.uuid4().hex[:6]}"
     args = [a for a in ARGS if a != "--quiet"]
     env = {**os.environ, "RLSWEEP_STORAGE": url}

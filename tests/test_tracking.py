@@ -6,7 +6,6 @@ import io
 import json
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +15,8 @@ from rlsweep.cli import main
 from rlsweep.monitor import read_tensorboard_scalars
 
 pytest.importorskip("wandb")
+from helpers import cli
+
 from rlsweep.tracking import read_offline_run  # noqa: E402
 
 TINY = ["--env", "CartPole-v1", "--seeds", "2", "--episodes", "12", "--eval-episodes", "2"]
@@ -113,7 +114,7 @@ def _cli(args, env_extra, cwd):
     env = {k: v for k, v in os.environ.items() if not k.startswith("WANDB_")}
     env.update(env_extra)
     return subprocess.run(
-        [sys.executable, "-m", "rlsweep.cli", *args],
+        cli(*args),
         capture_output=True,
         text=True,
         env=env,

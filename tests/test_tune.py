@@ -1,6 +1,5 @@
 """Optuna sweeps: regret objective, batched trials, export, and many workers."""
 
-import os
 import subprocess
 import sys
 import time
@@ -8,6 +7,7 @@ import uuid
 
 import numpy as np
 import pytest
+from helpers import POSTGRES, cli, postgres_unreachable
 from optuna.trial import TrialState
 
 from rlsweep import tune
@@ -196,32 +196,14 @@ def test_bad_search_space(tmp_path):
         tune.search_space(base, {"lr": {"low": 0.0, "high": 1e-2, "log": True}})
 
 
-POSTGRES = os.environ.get(
-    "RLSWEEP_TEST_POSTGRES", "postgresql://postgres:rlsweep@127.0.0.1:5432/rlsweep_test"
-)
-
-
-def _postgres_ok() -> str | None:
-    try:
-        import sqlalchemy
-
-        sqlalchemy.create_engine(POSTGRES).connect().close()
-        return None
-    except Exception as e:  # noqa: BLE001
-        return f"PostgreSQL not reachable at {POSTGRES} ({type(e).__name__}); .ci/run starts one"
-
-
-@pytest.mark.skipif(_postgres_ok() is not None, reason=str(_postgres_ok()))
+@pytest.mark.skipif(postgres_unreachable() is not None, reason=str(postgres_unreachable()))
 def test_two_workers_share_a_postgres_study(tmp_path):
     import optuna
 
     name = f"test-{uuid.uuid4().hex[:8]}"
     space = tmp_path / "space.toml"
     space.write_text("hidden_dim = 32\n")
-    cmd = [
-        sys.executable,
-        "-m",
-        "rlsweep.cli",
+    cmd = cli(
         "tune",
         "--algo",
         "reinforce",
@@ -242,7 +224,7 @@ def test_two_workers_share_a_postgres_study(tmp_path):
         "--study",
         name,
         "--quiet",
-    ]
+    )
     procs = [
         subprocess.Popen(
             [*cmd, "--out", str(tmp_path / f"w{k}")],
@@ -300,7 +282,7 @@ def test_workers_started_together_on_a_fresh_sqlite_file_all_open_it(tmp_path):
     assert sorted(optuna.get_all_study_names(url)) == ["race-0", "race-1"]
 
 
-@pytest.mark.skipif(_postgres_ok() is not None, reason=str(_postgres_ok()))
+@pytest.mark.skipif(postgres_unreachable() is not None, reason=str(postgres_unreachable()))
 def test_workers_started_together_on_a_fresh_postgres_database_all_open_it():
     """Without tune._schema_lock up to three of four failed here in most runs
     (UniqueViolation on pg_type_typname_nsp_index, DuplicateTable), as did CI's first run

@@ -19,7 +19,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 
-# Workload A: the rlsweep preset cartpole-dqn-mean.toml (SPEC section 1).
+# Workload A: the rlsweep preset cartpole-dqn-mean.toml.
 DQN = dict(
     hidden_dim=256,
     batch_size=64,

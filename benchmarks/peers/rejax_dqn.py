@@ -84,7 +84,7 @@ class EpisodeStats:
 
 
 class SpecDuelingQNetwork(nn.Module):
-    """Workload A's dueling network (rlsweep's, SPEC section 1) with rejax's interface:
+    """Workload A's dueling network (rlsweep's) with rejax's interface:
     torso obs->H->ReLU->H->ReLU; value H->H/2->ReLU->1; advantage H->H/2->ReLU->|A|.
     Flax's default initialisation, as rejax's own networks. Used with ``--net spec``."""
 

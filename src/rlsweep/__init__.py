@@ -12,7 +12,8 @@ Python API::
 """
 
 import rlsweep.algos  # noqa: F401  (registers the built-in algorithms)
-from rlsweep.algos.base import Algorithm, Param, Static, Step, register
+from rlsweep._version import __version__  # noqa: F401  (rlsweep.__version__)
+from rlsweep.algos.base import Algorithm, EngineHints, Param, Static, Step, register
 from rlsweep.config import (
     BaseConfig,
     ConfigError,
@@ -23,8 +24,6 @@ from rlsweep.config import (
     load_toml,
     make_config,
 )
-
-__version__ = "0.1.0"
 
 # Training and run folders load JAX; they are imported on first use, so that the registry
 # and the command line's `--help` do not wait for it.
@@ -45,6 +44,7 @@ def __getattr__(name: str):
 
 __all__ = [
     "Algorithm",
+    "EngineHints",
     "Param",
     "Static",
     "Step",

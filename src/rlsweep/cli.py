@@ -1,4 +1,5 @@
-"""Command line: ``rlsweep train | plot``.
+"""Command line: ``rlsweep train | tune | tune-plot | presets | report | study | eval |
+compare | runs | plot`` (``rlsweep COMMAND --help``).
 
 Every configuration field is an option (``--batch-size``, ``--lr-policy``...). Precedence:
 defaults < ``--config FILE.toml`` < options given on the command line.
@@ -71,10 +72,12 @@ def _flag(text: str) -> bool:
     return value[text.lower()]
 
 
-def _add_config_options(p: argparse.ArgumentParser) -> None:
+def _add_config_options(p: argparse.ArgumentParser, help_algo: str | None = None) -> None:
     common = p.add_argument_group("run")
-    hyper = p.add_argument_group("hyperparameters (SPEC section 1)")
+    hyper = p.add_argument_group("hyperparameters")
     for name, (f, algos) in _config_fields().items():
+        if help_algo is not None and help_algo not in algos:
+            continue  # the help of one algorithm lists its own options
         group = common if name in ("env", "seeds", "seed", "episodes", "eval_episodes") else hyper
         kind = {"int": int, "float": float, "str": str, "bool": _flag}[field_type(f)]
         only = "" if len(algos) == len(CONFIG_CLASSES) else f" [{'/'.join(algos)}]"
@@ -247,7 +250,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
 def _tune(args, tune, cfg, name, out, storage, space, stop, wandb) -> int:
     if args.batch is None:
-        from rlsweep.study import default_batch  # loads JAX/SciPy/Optuna: not at --help
+        from rlsweep.tune import default_batch  # loads JAX/SciPy/Optuna: not at --help
 
         args.batch = default_batch(cfg.algo, cfg.episodes)
     study = tune.run_study(
@@ -379,7 +382,7 @@ def _quick_note(quick: dict) -> str:
 def cmd_report(args: argparse.Namespace) -> int:
     stop = _StopFlag()  # first: a signal during the imports below stops at chunk one
     stop.install()
-    from rlsweep.report import (  # loads JAX/SciPy/Optuna: not at --help
+    from rlsweep.seedreport.report import (  # loads JAX/SciPy/Optuna: not at --help
         QUICK,
         report_experiments,
         run_report,
@@ -431,8 +434,9 @@ def _given(value, default):
 def cmd_study(args: argparse.Namespace) -> int:
     stop = _StopFlag()  # first: a signal during the imports below stops at chunk one
     stop.install()
-    from rlsweep import study, tune  # loads JAX/SciPy/Optuna: not at --help
-    from rlsweep.report import (  # loads JAX/SciPy/Optuna: not at --help
+    from rlsweep import tune
+    from rlsweep.seedreport import study  # loads JAX/SciPy/Optuna: not at --help
+    from rlsweep.seedreport.report import (  # loads JAX/SciPy/Optuna: not at --help
         QUICK,
         report_experiments,
     )
@@ -604,7 +608,11 @@ def _add_trial_options(p: argparse.ArgumentParser) -> None:
     )
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(help_algo: str | None = None) -> argparse.ArgumentParser:
+    """The command line, one function per subcommand. ``help_algo``: list only that
+    algorithm's configuration options (``rlsweep train --algo ppo --help``); parsing
+    always knows every algorithm's, so that one given to another algorithm gets its own
+    one-line error."""
     p = argparse.ArgumentParser(
         prog="rlsweep",
         description=(
@@ -613,7 +621,57 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _train_parser(sub, help_algo)
+    _tune_parser(sub, help_algo)
+    _tune_plot_parser(sub)
+    _presets_parser(sub)
+    _report_parser(sub)
+    _study_parser(sub)
+    _eval_parser(sub)
+    _compare_parser(sub)
+    _runs_parser(sub)
+    _plot_parser(sub)
+    return p
 
+
+def _add_env_module_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--env-module",
+        action="append",
+        metavar="MODULE",
+        help="import MODULE first, to register its Gymnasium environments (repeatable)",
+    )
+
+
+def _add_wandb_options(parser: argparse.ArgumentParser, per_trial: bool) -> None:
+    w = parser.add_argument_group("Weights & Biases (pip install 'rlsweep[wandb]')")
+    w.add_argument(
+        "--wandb",
+        metavar="PROJECT",
+        help="also log to this W&B project: one W&B run per seed"
+        + (" per trial" if per_trial else "")
+        + " (WANDB_MODE=offline: no account or network; `wandb sync` later)",
+    )
+    w.add_argument("--wandb-entity", metavar="ENTITY", help="W&B entity (team or user)")
+    w.add_argument(
+        "--wandb-group",
+        metavar="GROUP",
+        help="W&B group (default: the rlsweep run's folder name; tune: the study)",
+    )
+
+
+def _add_algo_module_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--algo-module",
+        action="append",
+        metavar="MODULE",
+        help="import MODULE first, to register its algorithms (repeatable; "
+        "docs/adding-an-algorithm.md)",
+    )
+
+
+def _train_parser(sub, help_algo: str | None = None) -> None:
+    """``rlsweep train``: one configuration on N seeds."""
     t = sub.add_parser(
         "train",
         help="train one configuration on N seeds",
@@ -640,13 +698,19 @@ def build_parser() -> argparse.ArgumentParser:
     _add_checkpoint_options(t)
     t.add_argument("--tensorboard", metavar="DIR", help="also write TensorBoard event files")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
-    _add_config_options(t)
+    _add_config_options(t, help_algo)
     t.set_defaults(func=cmd_train)
+    _add_env_module_option(t)
+    _add_wandb_options(t, per_trial=False)
+    _add_algo_module_option(t)
 
+
+def _tune_parser(sub, help_algo: str | None = None) -> None:
+    """``rlsweep tune``: an Optuna study over the algorithm's search space."""
     tn = sub.add_parser(
         "tune",
         help="tune hyperparameters with Optuna (regret objective, batched trials)",
-        description="Run, resume or join an Optuna study over SPEC section 4's search space "
+        description="Run, resume or join an Optuna study over the algorithm's search space "
         "(TPE, seeded). The objective is the regret averaged over seeds. --batch K trains K "
         "trials at a time, grouped by shape into one compiled program each.",
     )
@@ -704,9 +768,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="write the best configuration as a preset for `train --config` / `report`",
     )
     tn.add_argument("--quiet", action="store_true")
-    _add_config_options(tn)
+    _add_config_options(tn, help_algo)
     tn.set_defaults(func=cmd_tune)
+    _add_env_module_option(tn)
+    _add_wandb_options(tn, per_trial=True)
+    _add_algo_module_option(tn)
 
+
+def _tune_plot_parser(sub) -> None:
+    """``rlsweep tune-plot``: a study's parallel coordinates."""
     tp = sub.add_parser("tune-plot", help="parallel-coordinates plot of a study")
     tp.add_argument(
         "study",
@@ -720,9 +790,15 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--out", help="PNG file (default STUDY/parallel_coordinates.png)")
     tp.set_defaults(func=cmd_tune_plot)
 
+
+def _presets_parser(sub) -> None:
+    """``rlsweep presets``."""
     pr = sub.add_parser("presets", help="list the shipped presets with their values")
     pr.set_defaults(func=cmd_presets)
 
+
+def _report_parser(sub) -> None:
+    """``rlsweep report``: the seed study's grid and its page."""
     rp = sub.add_parser(
         "report",
         help="rerun the seed report's grid and write an HTML report",
@@ -773,7 +849,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="add the parallel-coordinates plots and best configurations of these tune folders",
     )
     rp.set_defaults(func=cmd_report)
+    _add_wandb_options(rp, per_trial=False)
+    _add_algo_module_option(rp)
 
+
+def _study_parser(sub) -> None:
+    """``rlsweep study``: the seed study's whole procedure."""
     st = sub.add_parser(
         "study",
         help="the seed report's whole study: 8 sweeps, their picks trained, one HTML report",
@@ -835,6 +916,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_checkpoint_options(st)
     st.set_defaults(func=cmd_study)
 
+
+def _eval_parser(sub) -> None:
+    """``rlsweep eval``: a run's greedy policies in Gymnasium."""
     ev = sub.add_parser(
         "eval",
         help="evaluate a run's greedy policies in Gymnasium; record a video",
@@ -850,38 +934,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--max-steps", type=int, help="cut episodes at this many steps")
     ev.add_argument("--video", metavar="OUT.gif|OUT.mp4", help="record one greedy episode")
     ev.set_defaults(func=cmd_eval)
+    _add_env_module_option(ev)
+    _add_algo_module_option(ev)
 
-    for parser in (t, tn, ev):
-        parser.add_argument(
-            "--env-module",
-            action="append",
-            metavar="MODULE",
-            help="import MODULE first, to register its Gymnasium environments (repeatable)",
-        )
-    for parser in (t, tn, rp):
-        w = parser.add_argument_group("Weights & Biases (pip install 'rlsweep[wandb]')")
-        w.add_argument(
-            "--wandb",
-            metavar="PROJECT",
-            help="also log to this W&B project: one W&B run per seed"
-            + (" per trial" if parser is tn else "")
-            + " (WANDB_MODE=offline: no account or network; `wandb sync` later)",
-        )
-        w.add_argument("--wandb-entity", metavar="ENTITY", help="W&B entity (team or user)")
-        w.add_argument(
-            "--wandb-group",
-            metavar="GROUP",
-            help="W&B group (default: the rlsweep run's folder name; tune: the study)",
-        )
-    for parser in (t, tn, ev, rp):
-        parser.add_argument(
-            "--algo-module",
-            action="append",
-            metavar="MODULE",
-            help="import MODULE first, to register its algorithms (repeatable; "
-            "docs/adding-an-algorithm.md)",
-        )
 
+def _compare_parser(sub) -> None:
+    """``rlsweep compare``: finished runs of one task, every pair tested."""
     cp = sub.add_parser(
         "compare",
         help="compare finished runs of one task: metrics and a test for every pair",
@@ -901,6 +959,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cp.set_defaults(func=cmd_compare)
 
+
+def _runs_parser(sub) -> None:
+    """``rlsweep runs``: the finished runs under folders."""
     rn = sub.add_parser(
         "runs",
         help="list the finished runs under folders: one row each",
@@ -916,6 +977,9 @@ def build_parser() -> argparse.ArgumentParser:
     rn.add_argument("--sort", default="path", help="column to sort by (default path)")
     rn.set_defaults(func=cmd_runs)
 
+
+def _plot_parser(sub) -> None:
+    """``rlsweep plot``: learning curves of runs."""
     pl = sub.add_parser(
         "plot",
         help="plot return against episode for runs",
@@ -933,7 +997,6 @@ def build_parser() -> argparse.ArgumentParser:
         "agents sample for sample (PPO against DQN)",
     )
     pl.set_defaults(func=cmd_plot)
-    return p
 
 
 def _checkpoint_every(text: str) -> float:
@@ -978,6 +1041,18 @@ def _algo_modules_in(argv: list[str]) -> list[str]:
     return out
 
 
+def _help_algo(argv: list[str]) -> str | None:
+    """The ``--algo`` of a ``--help`` request (its help lists that algorithm's options)."""
+    if not any(a in ("-h", "--help") for a in argv):
+        return None
+    for i, a in enumerate(argv):
+        name = argv[i + 1] if a == "--algo" and i + 1 < len(argv) else None
+        name = a.split("=", 1)[1] if a.startswith("--algo=") else name
+        if name in CONFIG_CLASSES:
+            return name
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     if hasattr(signal, "SIGPIPE"):  # `rlsweep presets | head` ends quietly
         signal.signal(signal.SIGPIPE, signal.SIG_DFL)
@@ -986,7 +1061,8 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         print(f"rlsweep: error: {e}", file=sys.stderr)
         return 2
-    parser = build_parser()
+    words = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(_help_algo(words))
     args = parser.parse_args(argv)
     try:
         if getattr(args, "env_module", None):

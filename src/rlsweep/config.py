@@ -16,13 +16,13 @@ import json
 import math
 import os
 import sys
+import tomllib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
 import tomli_w
-import tomllib
 
 
 class ConfigError(ValueError):
@@ -289,7 +289,7 @@ class BaseConfig:
 
 @dataclass(frozen=True)
 class DQNConfig(BaseConfig):
-    """Dueling DQN (SPEC section 1). The report's tuned values are shipped as presets."""
+    """Dueling DQN (docs/algorithms.md). The seed study's tuned values are shipped as presets."""
 
     algo: ClassVar[str] = "dqn"
 
@@ -367,7 +367,7 @@ class ReinforceConfig(BaseConfig):
     td0_truncation: str = _f(
         "bootstrap",
         "static",
-        "TD(0) target at the time limit: bootstrap from V(s_T) (SPEC) or zero it, as the "
+        "TD(0) target at the time limit: bootstrap from V(s_T) (the default) or zero it, as the "
         "seed report's listing does",
         choices=("bootstrap", "zero"),
     )

@@ -1,5 +1,5 @@
 """Runs: train a configuration on N seeds, evaluate it in Gymnasium, save the run folder
-(its format: ``rlsweep.run_folder``, whose names are importable from here as before).
+(its format: ``rlsweep.run_folder``, whose names are importable from here too).
 """
 
 from __future__ import annotations
@@ -21,8 +21,7 @@ from rlsweep.envs import check_env, has_jax_env, task_info
 from rlsweep.envs.gym_eval import evaluate_gymnasium
 from rlsweep.envs.gym_host import check_gym_env
 from rlsweep.monitor import Background, ProgressBar, TensorBoardLogger
-from rlsweep.progress import ChunkInfo
-from rlsweep.run_folder import (  # noqa: F401  (re-exported: rlsweep.experiment's API as before)
+from rlsweep.run_folder import (  # noqa: F401  (re-exported: part of rlsweep.experiment's API)
     RunResult,
     default_run_name,
     episodes_csv,
@@ -95,20 +94,6 @@ def member_slices(configs: list[BaseConfig]) -> list[list[int]]:
     return out
 
 
-def _slice_info(info, idx: list[int]):
-
-    return ChunkInfo(
-        info.episodes_done[idx],
-        info.total_steps[idx],
-        info.returns[idx],
-        info.lengths[idx],
-        info.end_steps[idx],
-        {k: v[idx] for k, v in info.metrics.items()},
-        info.diverged[idx],
-        info.elapsed_s,
-    )
-
-
 def train_together(
     configs: list[BaseConfig],
     *,
@@ -146,66 +131,28 @@ def train_together(
         check_trainable(c)
     if wandb is not None:
         wandb.check()
-    engines = {engine_for(c) for c in configs}
-    if len(engines) > 1:
-        raise ConfigError("configurations trained together must use one engine (backend)")
-    engine = engines.pop()
     t_start = time.perf_counter()
+    engine, pop = _build_population(configs, pad_to)
     slices = member_slices(configs)
-    member_cfgs = [c for c in configs for _ in range(c.seeds)]
     member_seeds = [s for c in configs for s in range(c.seed, c.seed + c.seeds)]
-    # the engine (Flax, Optax: 0.4 s) loads when training, not when a run is only read
-    from rlsweep.engine.host import HostPopulation
-    from rlsweep.engine.population import engine_path, make_population
-
-    if engine == "host":
-        pop = HostPopulation(member_cfgs, member_seeds, pad_to=pad_to)
-    else:
-        pop = make_population(member_cfgs, member_seeds, pad_to=pad_to)
-    callbacks: list[Callable] = [on_chunk] if on_chunk is not None else []
-    closers: list[Callable] = []
-    if progress:
-        label = description or (
-            configs[0].label
-            if len(configs) == 1
-            else " + ".join(c.variant for c in configs) + f" · {configs[0].env}"
-        )
-        bar = ProgressBar(sum(c.episodes * c.seeds for c in configs), label)
-        callbacks.append(bar)
-        closers.append(bar.close)
     ckpt_kwargs: dict[str, Any] = {}
     if checkpoint is not None:
+        member_cfgs = [c for c in configs for _ in range(c.seeds)]
         ckpt_kwargs = _checkpointing(
             pop, Path(checkpoint), member_cfgs, member_seeds, pad_to, checkpoint_every, fresh, log
         )
-    writers: list[Callable] = []  # TensorBoard and W&B: run beside the next chunk
-    writer_closers: list[Callable] = []
-    if tensorboard is not None:
-        start = None  # a resumed run writes on from its checkpoint, not from episode 0
-        if "resume" in ckpt_kwargs:
-            start = pop.view(ckpt_kwargs["resume"]["carry"], 0.0)
-        for c, idx in zip(configs, slices):
-            tb = TensorBoardLogger(
-                tensorboard,
-                [member_seeds[i] for i in idx],
-                default_run_name(c),
-                start=None if start is None else _slice_info(start, idx),
-            )
-            writers.append(lambda info, tb=tb, idx=idx: tb(_slice_info(info, idx)))
-            writer_closers.append(tb.close)
-    trackers = []
-    if wandb is not None:
-        for c, idx in zip(configs, slices):
-            wl = WandbLogger(wandb, c, [member_seeds[i] for i in idx], default_run_name(c))
-            trackers.append(wl)
-            writers.append(lambda info, wl=wl, idx=idx: wl(_slice_info(info, idx)))
-    if writers:  # beside the next chunk, in a thread of their own (monitor.Background)
-        background = Background(writers)
-        callbacks.append(background)
-        closers += [background.close, *writer_closers]
+    start = None  # a resumed run's TensorBoard writes on from its checkpoint
+    if tensorboard is not None and "resume" in ckpt_kwargs:
+        start = pop.view(ckpt_kwargs["resume"]["carry"], 0.0)
+    callbacks, closers, trackers = _wire_writers(
+        pop, configs, slices, member_seeds, progress=progress, description=description,
+        tensorboard=tensorboard, wandb=wandb, start=start,
+    )  # fmt: skip
+    if on_chunk is not None:
+        callbacks.insert(0, on_chunk)
     host_s = [0.0]  # what the chunk loop waited for the host between chunks
 
-    def on_chunk(info) -> None:
+    def every_chunk(info) -> None:
         t0 = time.perf_counter()
         for cb in callbacks:
             cb(info)
@@ -214,7 +161,7 @@ def train_together(
     try:
         try:
             res = pop.run(
-                on_chunk=on_chunk,
+                on_chunk=every_chunk,
                 should_stop=should_stop,
                 chunk_seconds=chunk_seconds,
                 freeze=freeze,
@@ -232,7 +179,81 @@ def train_together(
     eval_all, eval_time = None, 0.0
     if evaluate and res.complete and max(c.eval_episodes for c in configs) > 0:
         eval_all, eval_time = _evaluate(pop, res, max(c.eval_episodes for c in configs))
-    wall = time.perf_counter() - t_start
+    times = dict(eval_time=eval_time, wall_time=time.perf_counter() - t_start)
+    results = _split_results(configs, slices, member_seeds, res, pop, engine, eval_all, times,
+                             host_s[0])  # fmt: skip
+    for wl, r in zip(trackers, results):
+        wl.finish(r.summary)
+    return results
+
+
+def _build_population(configs: list[BaseConfig], pad_to: int | None):
+    """``(engine, population)`` of the members configurations x seeds, in order."""
+    engines = {engine_for(c) for c in configs}
+    if len(engines) > 1:
+        raise ConfigError("configurations trained together must use one engine (backend)")
+    engine = engines.pop()
+    member_cfgs = [c for c in configs for _ in range(c.seeds)]
+    member_seeds = [s for c in configs for s in range(c.seed, c.seed + c.seeds)]
+    # the engine (Flax, Optax: 0.4 s) loads when training, not when a run is only read
+    from rlsweep import compile_cache
+    from rlsweep.engine.host import HostPopulation
+    from rlsweep.engine.population import make_population
+
+    compile_cache.enable()  # a program compiled by an earlier process loads from disk
+    if engine == "host":
+        return engine, HostPopulation(member_cfgs, member_seeds, pad_to=pad_to)
+    return engine, make_population(member_cfgs, member_seeds, pad_to=pad_to)
+
+
+def _wire_writers(pop, configs, slices, member_seeds, *, progress, description, tensorboard,
+                  wandb, start):  # fmt: skip
+    """``(callbacks, closers, trackers)``: the progress bar, and TensorBoard and W&B
+    writers (one per run) handed each chunk in a thread of their own beside the next
+    chunk (``monitor.Background``). ``start``: a resumed run's view at its checkpoint,
+    from which TensorBoard writes on."""
+    callbacks: list[Callable] = []
+    closers: list[Callable] = []
+    if progress:
+        label = description or (
+            configs[0].label
+            if len(configs) == 1
+            else " + ".join(c.variant for c in configs) + f" · {configs[0].env}"
+        )
+        bar = ProgressBar(sum(c.episodes * c.seeds for c in configs), label)
+        callbacks.append(bar)
+        closers.append(bar.close)
+    writers: list[Callable] = []
+    writer_closers: list[Callable] = []
+    if tensorboard is not None:
+        for c, idx in zip(configs, slices):
+            tb = TensorBoardLogger(
+                tensorboard,
+                [member_seeds[i] for i in idx],
+                default_run_name(c),
+                start=None if start is None else start.take(idx),
+            )
+            writers.append(lambda info, tb=tb, idx=idx: tb(info.take(idx)))
+            writer_closers.append(tb.close)
+    trackers = []
+    if wandb is not None:
+        for c, idx in zip(configs, slices):
+            wl = WandbLogger(wandb, c, [member_seeds[i] for i in idx], default_run_name(c))
+            trackers.append(wl)
+            writers.append(lambda info, wl=wl, idx=idx: wl(info.take(idx)))
+    if writers:
+        background = Background(writers)
+        callbacks.append(background)
+        closers += [background.close, *writer_closers]
+    return callbacks, closers, trackers
+
+
+def _split_results(configs, slices, member_seeds, res, pop, engine, eval_all, times: dict,
+                   host_s: float) -> list[RunResult]:  # fmt: skip
+    """One ``RunResult`` per configuration from the population's result, each with its
+    summary and what it shared the program with."""
+    from rlsweep.engine.population import engine_path
+
     names = [default_run_name(c) for c in configs]
     if engine == "host":
         path = {"path": "host", "backend": "cpu", "independent_of_population": False}
@@ -261,9 +282,8 @@ def train_together(
             total_steps=res.total_steps[idx],
             compile_time=res.compile_time_s,
             train_time=res.train_time_s,
-            eval_time=eval_time,
-            wall_time=wall,
             complete=res.complete,
+            **times,
         )
         program_steps = int(res.total_steps.sum())
         r.summary["program"] = {
@@ -277,14 +297,12 @@ def train_together(
             "env_steps_per_s": program_steps / res.train_time_s if res.train_time_s else None,
             # seconds the chunk loop waited between chunks for the progress bar and for
             # handing the writers (TensorBoard, W&B) their copy of the chunk
-            "host_callbacks_s": host_s[0],
-            # what the program computed beside what its members needed (DQN; see
+            "host_callbacks_s": host_s,
+            # what the program computed beside what its members needed (see
             # docs/scaling.md, "Members that finish early")
             "efficiency": res.extra.get("efficiency"),
         }
         results.append(r)
-    for wl, r in zip(trackers, results):
-        wl.finish(r.summary)
     return results
 
 
@@ -412,7 +430,7 @@ def summarise(
         "train_time_s": train_time,
         "eval_time_s": eval_time,
         "env_steps_per_s": env_steps / train_time if train_time > 0 else None,
-        "finished_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "finished_at": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "versions": package_versions(),
         "machine": machine_info(),
     }

@@ -1,4 +1,4 @@
-"""Networks of SPEC section 1, in Flax.
+"""The agents' networks (docs/algorithms.md), in Flax.
 
 Layers are initialised as PyTorch's ``nn.Linear`` (weights and biases uniform in
 ``±1/sqrt(fan_in)``), so the report's tuned hyperparameters, found with PyTorch,

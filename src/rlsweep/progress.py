@@ -21,3 +21,17 @@ class ChunkInfo:
     diverged: np.ndarray  # [M] bool
     elapsed_s: float  # training wall time so far (compilation excluded)
     shards: int = 1  # programs running side by side (cores busy at once, at most)
+
+    def take(self, rows, shards: int = 1) -> ChunkInfo:
+        """The rows ``rows`` of every per-member array (members, in that order)."""
+        return ChunkInfo(
+            self.episodes_done[rows],
+            self.total_steps[rows],
+            self.returns[rows],
+            self.lengths[rows],
+            self.end_steps[rows],
+            {k: v[rows] for k, v in self.metrics.items()},
+            self.diverged[rows],
+            self.elapsed_s,
+            shards,
+        )

@@ -3,7 +3,7 @@
 A *batch* of K trials is asked from Optuna at once (ask-and-tell), grouped by their
 shape-setting hyperparameters (hidden_dim, batch_size), and every group trains in ONE
 compiled, vmapped program whose members are trials x seeds; each trial is then told its
-objective: the regret ``sum_e (G_max - G_e)`` averaged over seeds (SPEC section 4).
+objective: the regret ``sum_e (G_max - G_e)`` averaged over seeds (docs/guide.md, "Tune").
 
 Storage is an Optuna RDB URL: an SQLite file by default (nothing to set up), or
 ``postgresql://...`` so that any number of workers on any number of machines run the same
@@ -58,9 +58,34 @@ HEARTBEAT_S = 10  # a running trial's heartbeat period; stale after 3 missed bea
 WORKER = f"{socket.gethostname()}:{os.getpid()}"  # recorded on every trial this process asks
 
 
+# Trials trained at once when --batch is not given (tune and study), from
+# benchmarks/tune.py on a 2-core CPU (docs/benchmarks.md, "Tuning throughput"): DQN batch
+# 4 ran 1.24x the trials per hour of batch 1 at 60 episodes (trials of one shape share a
+# program and its compilation), but 0.80x at 20 episodes, where compiling the batch's
+# programs of several member counts outweighs the training; so below CPU_BATCH_EPISODES
+# (between the two budgets measured) DQN keeps batch 1. REINFORCE keeps batch 1 on a CPU:
+# its batches of 4 and 16 ran 0.51x and 0.55x at 100 episodes, their programs of several
+# members taking longer to compile than the training saves. On an accelerator, where a
+# program of 16 trials' members costs about what one does, 16 (not measured until a GPU
+# is lent: benchmarks/gpu_tune.sh).
+CPU_BATCH = {"dqn": 4}
+CPU_BATCH_EPISODES = 50
+
+
+def default_batch(algo: str, episodes: int | None = None) -> int:
+    """``--batch``'s default for trials of ``algo`` at ``episodes`` each (None: long)."""
+    import jax
+
+    if jax.default_backend() != "cpu":
+        return 16
+    if episodes is not None and episodes < CPU_BATCH_EPISODES:
+        return 1
+    return CPU_BATCH.get(algo, 1)
+
+
 def search_space(base: BaseConfig, overrides: dict[str, Any] | None = None) -> list[Param]:
-    """The algorithm's default space for ``base`` (SPEC section 4 for the built-in
-    agents), with overrides from a TOML table: ``name = {low = .., high = .., log =
+    """The algorithm's default space for ``base`` (``Algorithm.space``; the seed study's
+    for the built-in agents), with overrides from a TOML table: ``name = {low = .., high = .., log =
     true}``, ``name = {choices = [..]}``, or ``name = value`` to fix a value (then it is
     not searched). Int fields are searched over ints."""
     space = {p.name: p for p in base.algorithm.search_space(base)}
@@ -178,7 +203,7 @@ def trial_seeded_tpe(seed: int, **kwargs):
             super().before_trial(study, trial)
             state = np.random.SeedSequence([seed, trial.number]).generate_state(2)
             # TPE's own draws, and its start-up trials' (Optuna's private generators: if a
-            # version moves them, sweeps still run, seeded per process as before, and
+            # version moves them, sweeps still run, seeded once per process, and
             # tests/test_tune.py's resumed-sweep test fails)
             for owner, s in ((self, state[0]), (getattr(self, "_random_sampler", None), state[1])):
                 rng = getattr(getattr(owner, "_rng", None), "rng", None)

@@ -37,10 +37,11 @@ member whose update is not finite is frozen (diverged), as for the built-in agen
 
 ``num_envs(cfg)`` gives a member several environment copies (lanes): ``act`` and
 ``observe`` then see a leading ``[E]`` axis. PPO (``algos/ppo.py``) and DQN
-(``algos/dqn.py``) and REINFORCE train on the contract alone in both engines (DQN with
-the CPU switches ``unroll_on_cpu`` and ``freezes_itself`` and its own ``learn_vmapped``;
-REINFORCE with ``learns_together`` and ``masks_observe`` where its members are
-vmapped). Optional: ``learn_metrics(static)`` where what ``learn`` returns depends on the
+(``algos/dqn.py``) and REINFORCE train on the contract alone in both engines; what an
+algorithm promises the engine so that it may train it faster is one optional value,
+``hints = EngineHints(...)`` (DQN: written out on a CPU, freezes itself, uneven shards,
+and its own ``learn_vmapped``; REINFORCE: written out on a CPU, learns together and
+masks observe where its members are vmapped). Optional: ``learn_metrics(static)`` where what ``learn`` returns depends on the
 configuration, and ``probe_plan``/``probe`` for measurements on rollouts of the frozen
 policy every so many episodes (REINFORCE's gradient variances).
 See docs/adding-an-algorithm.md for a complete agent in one file.
@@ -139,6 +140,43 @@ class Param:
         return trial.suggest_float(self.name, float(self.low), float(self.high), log=self.log)
 
 
+@dataclasses.dataclass(frozen=True)
+class EngineHints:
+    """What an algorithm promises the engine so that it may train it faster; each is off
+    by default, and off is always correct (docs/adding-an-algorithm.md, "Engine hints").
+
+    - ``uneven_shards``: on a CPU, split the members unevenly over shards (5 -> 3 + 2)
+      instead of padding with phantoms, for programs whose phantoms cost a full update
+      every step.
+    - ``unroll_on_cpu``: on a CPU, the fused program writes the members out one by one
+      (``StepProgram.unrolled_step``; compile time grows with the count of members).
+    - ``freezes_itself``: ``observe`` never changes the policy, and ``learn`` keeps the
+      policy parameters where its update is not finite and then reports a non-finite
+      metric (so ``metrics`` must not be empty): the engine lets a frozen member observe,
+      freezes a diverged one on what ``learn`` returned instead of holding on to the
+      agent it had (a copy of the agent, its replay buffer say, every step), and reads
+      divergence off the metrics alone (not off a pass over the parameters per update).
+    - ``learns_together``: where the engine vmaps the members' learning (a GPU; past
+      ``cpu.UNROLL_MAX`` members per shard for an ``unroll_on_cpu`` algorithm), a member
+      due to learn waits, without stepping, until every active member is due; then they
+      all learn in ONE batched update. For an update that falls due at different steps
+      per member (REINFORCE's episode ends), which vmapped would otherwise run for the
+      whole population whenever any member is due. ``learn`` must leave ``learn_due``
+      false. The update's metrics are logged with the episodes that ended on the step it
+      fell due, as if it had run there (``engine.step.StepProgram.waits``).
+    - ``masks_observe``: ``observe`` reads ``Step.valid`` and leaves the agent as it was
+      where it is False, so a vmapped engine passes the mask in instead of selecting the
+      whole agent (its buffers, its optimiser state) after every step; without it
+      ``valid`` is None.
+    """
+
+    uneven_shards: bool = False
+    unroll_on_cpu: bool = False
+    freezes_itself: bool = False
+    learns_together: bool = False
+    masks_observe: bool = False
+
+
 class Algorithm:
     """The contract. Subclass it, set ``name`` and ``config`` (and ``metrics``, ``space``),
     write the five functions, and ``register`` an instance. See the module docstring."""
@@ -149,35 +187,22 @@ class Algorithm:
     episode_metrics: ClassVar[tuple[str, ...]] = ()  # what ``at_episode_end`` returns
     space: ClassVar[tuple[Param, ...]] = ()  # tune's default search space
     steps_per_chunk: ClassVar[int] = 256  # a fused chunk's first budget (environment steps)
-    # CPU strategy: split members unevenly over shards (5 -> 3 + 2) instead of padding
-    # with phantoms, for programs whose phantoms cost a full update every step.
-    uneven_shards: ClassVar[bool] = False
-    # CPU strategy: the generic fused program writes the members out one by one
-    # (``StepProgram.unrolled_step``; compile time grows with the count of members).
-    unroll_on_cpu: ClassVar[bool] = False
-    # ``observe`` never changes the policy, and ``learn`` keeps the policy parameters where
-    # its update is not finite and then reports a non-finite metric (so ``metrics`` must
-    # not be empty): the engine lets a frozen member observe, freezes a diverged one on
-    # what ``learn`` returned instead of holding on to the agent it had (a copy of the
-    # agent, its replay buffer say, every step), and reads divergence off the metrics
-    # alone (not off a pass over the parameters per update).
-    freezes_itself: ClassVar[bool] = False
-    # Where the engine vmaps the members' learning (a GPU; past ``cpu.UNROLL_MAX`` members
-    # per shard for an ``unroll_on_cpu`` algorithm), a member due to learn waits, without
-    # stepping, until every active member is due; then they all learn in ONE batched
-    # update. For an update that falls due at different steps per member (REINFORCE's
-    # episode ends), which vmapped would otherwise run for the whole population whenever
-    # any member is due. ``learn`` must leave ``learn_due`` false. The update's metrics are
-    # logged with the episodes that ended on the step it fell due, as if it had run there
-    # (``engine.step.StepProgram.waits``).
-    learns_together: ClassVar[bool] = False
-    # ``observe`` reads ``Step.valid`` and leaves the agent as it was where it is False, so
-    # a vmapped engine passes the mask in instead of selecting the whole agent (its
-    # buffers, its optimiser state) after every step; without it ``valid`` is None.
-    masks_observe: ClassVar[bool] = False
+    hints: ClassVar[EngineHints] = EngineHints()  # what it promises the engine (all optional)
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        stray = [f.name for f in dataclasses.fields(EngineHints) if f.name in vars(cls)]
+        if stray:
+            raise TypeError(
+                f"{cls.__name__}: {', '.join(stray)} belong in "
+                f"hints = EngineHints({', '.join(f'{n}=...' for n in stray)})"
+            )
 
     # ------------------------------------------------------------- from a configuration
     def static(self, cfg: BaseConfig, obs_dim: int, n_actions: int) -> Static:
+        """What sets the program's shapes and structure: the static fields (not the run's)
+        and the task's dimensions. The engine passes ``cfg`` with ``max_steps`` bounded by
+        the task's time limit: the longest episode the program will see."""
         values = {
             f.name: getattr(cfg, f.name)
             for f in dataclasses.fields(cfg)
@@ -212,14 +237,6 @@ class Algorithm:
         it without a lane axis; an int E: ``act`` gets ``obs [E, obs_dim]`` and returns
         ``[E]`` actions, ``observe`` a ``Step`` of ``[E, ...]`` leaves."""
         return None
-
-    # ------------------------------------------------------------------------- engines
-    def step_program(self, cfg: BaseConfig, env, obs_dim: int, n_actions: int, max_steps: int):
-        """The step program of this algorithm, for both engines (``env`` None: for the host
-        engine, which steps Gymnasium around its functions)."""
-        from rlsweep.engine.step import StepProgram  # the engine builds on this module
-
-        return StepProgram(self, env, self.static(cfg, obs_dim, n_actions), cfg, max_steps)
 
     # ---------------------------------------------------------------- the agent (JAX)
     def init(self, static: Static, key, hp):

@@ -9,7 +9,7 @@ both engines (``engine.step``, ``engine.host``).
 
 from __future__ import annotations
 
-from rlsweep.algos.base import Algorithm, Param, register
+from rlsweep.algos.base import Algorithm, EngineHints, Param, register
 from rlsweep.config import DQNConfig, PPOConfig, ReinforceConfig
 
 
@@ -32,23 +32,23 @@ def _ppo():
 
 
 class DQN(Algorithm):
-    """Dueling DQN (SPEC section 1), mean (Type-1) or max (Type-2) aggregation, plain or
+    """Dueling DQN (docs/algorithms.md), mean (Type-1) or max (Type-2) aggregation, plain or
     Double DQN's target."""
 
     name = "dqn"
     config = DQNConfig
     metrics = ("losses/td_loss",)
     episode_metrics = ("charts/epsilon",)
-    space = (  # SPEC section 4
+    space = (  # the seed study's
         Param("batch_size", choices=(32, 64, 128)),
         Param("epsilon_decay", 0.98, 0.999),
         Param("hidden_dim", choices=(64, 128, 256, 512)),
         Param("lr", 1e-5, 1e-2, log=True),
         Param("target_update", choices=(10, 50, 100)),
     )
-    uneven_shards = True  # see engine.population.ShardedPopulation
-    unroll_on_cpu = True  # see engine.step.StepProgram.unrolled_step
-    freezes_itself = True  # observe only stores; an update not finite is not applied
+    # uneven shards: engine.population.ShardedPopulation; unrolled: StepProgram.unrolled_step;
+    # it freezes itself: observe only stores, and an update not finite is not applied
+    hints = EngineHints(uneven_shards=True, unroll_on_cpu=True, freezes_itself=True)
 
     def static(self, cfg, obs_dim, n_actions):
         return _dqn().DQNStatic(
@@ -100,16 +100,15 @@ class Reinforce(Algorithm):
         "diagnostics/adv_std", "diagnostics/entropy", "diagnostics/grad_norm",
         "diagnostics/v_start",
     )  # fmt: skip
-    space = (  # SPEC section 4
+    space = (  # the seed study's
         Param("hidden_dim", choices=(64, 128, 256, 512)),
         Param("lr_policy", 1e-4, 1e-2, log=True),
         Param("lr_value", 1e-4, 1e-2, log=True),  # dropped without a baseline
     )
-    unroll_on_cpu = True  # see engine.step.StepProgram.unrolled_step
     # vmapped, one batched update per round of episodes, not the whole population's update
-    # whenever any member's episode ends (docs/scaling.md, "REINFORCE on the generic cycle")
-    learns_together = True
-    masks_observe = True  # its TD(0) step and trajectory row take the mask
+    # whenever any member's episode ends (docs/scaling.md, "REINFORCE on the generic cycle");
+    # its TD(0) step and trajectory row take the mask
+    hints = EngineHints(unroll_on_cpu=True, learns_together=True, masks_observe=True)
 
     def static(self, cfg, obs_dim, n_actions):
         return _reinforce().ReinforceStatic(
@@ -119,6 +118,9 @@ class Reinforce(Algorithm):
             cfg.baseline == "td0",
             cfg.td0_truncation == "zero",
             cfg.precision,
+            max_steps=cfg.max_steps,  # the trajectory buffer: the longest episode
+            grad_var_every=cfg.grad_var_every if cfg.baseline == "td0" else 0,
+            grad_var_episodes=cfg.grad_var_episodes,
         )
 
     def hyper(self, cfg):
@@ -133,19 +135,6 @@ class Reinforce(Algorithm):
 
     def run_name(self, cfg):
         return f"reinforce-{cfg.baseline}"
-
-    def step_program(self, cfg, env, obs_dim, n_actions, max_steps):
-        import dataclasses
-
-        from rlsweep.engine.step import StepProgram  # as _dqn
-
-        static = dataclasses.replace(
-            self.static(cfg, obs_dim, n_actions),
-            max_steps=max_steps,
-            grad_var_every=cfg.grad_var_every if cfg.baseline == "td0" else 0,
-            grad_var_episodes=cfg.grad_var_episodes,
-        )
-        return StepProgram(self, env, static, cfg, max_steps)
 
     # The contract's functions, over a ``reinforce.Agent`` per member.
     def init(self, static, key, hp):

@@ -1,4 +1,4 @@
-"""Dueling DQN as pure functions (SPEC section 1).
+"""Dueling DQN as pure functions (docs/algorithms.md, "Dueling DQN").
 
 State is explicit (``DQNState``, ``Replay``); hyperparameters that may differ across the
 members of one vmapped population are traced arrays in ``DQNHyper``; shape-setting ones

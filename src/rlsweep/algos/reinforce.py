@@ -1,6 +1,6 @@
 """Monte-Carlo REINFORCE with an optional TD(0) value baseline, as pure functions.
 
-Per SPEC section 1: one policy update per finished episode from the whole trajectory,
+As docs/algorithms.md states it: one policy update per finished episode from the whole trajectory,
 advantage ``G_t`` or ``G_t - V(s_t)`` (V held fixed), standardised with the unbiased std
 when the episode has more than one step, loss ``-sum_t log pi(a_t|s_t) adv_t``; the value
 network is trained after EVERY environment step by TD(0) on that single transition.

@@ -67,7 +67,7 @@ def _date(path: Path, summary: dict) -> str:
     if when:
         return str(when)
     mtime = (path / "summary.json").stat().st_mtime  # runs written before finished_at
-    return dt.datetime.fromtimestamp(mtime, dt.timezone.utc).isoformat(timespec="seconds")
+    return dt.datetime.fromtimestamp(mtime, dt.UTC).isoformat(timespec="seconds")
 
 
 def run_row(path: str | Path) -> dict[str, Any]:

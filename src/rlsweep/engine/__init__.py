@@ -1,9 +1,6 @@
 """The engines: the fused (compiled) population, the host loop, and their parts.
 
-Importing the package turns on JAX's persistent compilation cache (``compile_cache``), so
-that a program compiled once on this machine (a report's, a study's probe, a resumed run's)
-loads in a fraction of its compile time in the next process."""
-
-from rlsweep.engine import compile_cache
-
-compile_cache.enable()
+Importing the package changes no global state: the persistent compilation cache is turned
+on where training starts (``rlsweep.compile_cache.enable``, called by
+``experiment.train_together``, through which the command line and the API train), and
+the layout options are ``engine.options.EngineOptions``."""

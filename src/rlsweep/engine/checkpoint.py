@@ -24,7 +24,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from rlsweep import __version__
+from rlsweep._version import __version__
 from rlsweep.config import ConfigError
 from rlsweep.storage import atomic_write
 

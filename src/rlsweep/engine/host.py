@@ -39,7 +39,7 @@ from __future__ import annotations
 import functools
 import json
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -50,12 +50,12 @@ import numpy as np
 from rlsweep.config import BaseConfig
 from rlsweep.engine.checkpoint import CheckpointError, leaves_dict, tree_from
 from rlsweep.engine.cpu.threefry import unrolled_threefry
+from rlsweep.engine.loop import run_chunks
 from rlsweep.engine.population import (
     ChunkInfo,
     PopulationResult,
     check_members,
     init_members,
-    member_key,
     padded_members,
     program_for,
 )
@@ -64,11 +64,6 @@ from rlsweep.engine.step import host_functions
 from rlsweep.envs.gym_host import GymEnvInfo, check_gym_env
 
 ENV_SEED_HIGH = 2**31 - 1
-
-
-def env_seed(seed: int) -> int:
-    """The Gymnasium seed of member ``seed``'s environment (its first ``reset``)."""
-    return int(_env_seeds(jnp.stack([member_key(int(seed))]))[0, 0])
 
 
 @functools.partial(jax.jit, static_argnums=1)
@@ -355,7 +350,7 @@ class HostPopulation:
     def load_state_dict(self, saved: dict) -> HostState:
         """Fresh environments and the saved state; each unfinished member's lanes reset as
         their episodes began and replay the actions taken since (class docstring)."""
-        if "env_replay" not in saved:  # "env_rng": REINFORCE's host step, before 2026-12-17
+        if "env_replay" not in saved:  # "env_rng": an older host checkpoint's format
             what = "an earlier rlsweep's" if "env_rng" in saved else "not a"
             raise CheckpointError(
                 f"checkpoint: {what} host checkpoint, which this engine cannot resume; "
@@ -448,74 +443,47 @@ class HostPopulation:
             elapsed,
         )
 
-    def run(
-        self,
-        *,
-        on_chunk: Callable[[ChunkInfo], None] | None = None,
-        should_stop: Callable[[], bool] | None = None,
-        chunk_seconds: float = 1.0,
-        initial_budget: int | None = None,
-        carry: HostState | None = None,
-        checkpoint: Callable[[HostState, dict], None] | None = None,
-        checkpoint_every: float = 60.0,
-        resume: dict | None = None,
-        freeze: Callable[[ChunkInfo], Sequence[int]] | None = None,
-    ) -> PopulationResult:
-        """Train until every member has spent its episode budget (or ``should_stop``).
+    def run(self, **kwargs) -> PopulationResult:
+        """Train until every member has spent its episode budget (``loop.run_chunks``).
+        A chunk lasts ``chunk_seconds`` of stepping; ``initial_budget`` (population steps)
+        sets the length of the first one."""
+        return run_chunks(self, **kwargs)
 
-        Chunks last about ``chunk_seconds``; ``initial_budget`` (environment steps of the
-        population) sets the length of the first one. ``on_chunk`` sees a ``ChunkInfo``
-        after each chunk, as with ``Population.run``. ``checkpoint(state, loop)`` is called
-        every ``checkpoint_every`` seconds and at a stop, with the population where it
-        stands (``state_dict``); ``resume`` is such a ``loop`` dict with the
-        restored ``carry`` in it (``load_state_dict``). ``freeze(info)``, after
-        ``on_chunk``: the members it names stop where they are, as in ``Population.run``.
-        """
-        loop = dict(resume or {})
-        if resume is not None:
-            carry = loop.pop("carry")
-        state = carry if carry is not None else self.init()
-        self.compile(state)
-        elapsed, chunks, complete = (
-            float(loop.get("elapsed", 0.0)),
-            int(loop.get("chunks", 0)),
-            False,
-        )
-        budget = initial_budget
-        last_save = time.perf_counter()
+    # The chunk methods of ``engine.loop.Engine``.
+    def loop_start(self, loop: dict, initial_budget: int | None):
+        return initial_budget, None
 
-        def timed(fn, *args) -> None:
-            nonlocal elapsed
-            t0, c0 = time.perf_counter(), self.compile_time_s
-            fn(*args)
-            # first-use compilation of a policy-update bucket is not training time
-            elapsed += time.perf_counter() - t0 - (self.compile_time_s - c0)
+    def chunk(self, state: HostState, budget: int | None, chunk_seconds: float, eff):
+        if not self._compiled:
+            self.compile(state)
+        t0, c0 = time.perf_counter(), self.compile_time_s
+        self.advance(state, budget, chunk_seconds)
+        # first-use compilation of a policy-update bucket is not training time
+        seconds = time.perf_counter() - t0 - (self.compile_time_s - c0)
+        return state, seconds, bool(self._active(state).any())
 
-        try:
-            while True:
-                timed(self.advance, state, budget, chunk_seconds)
-                chunks += 1
-                if on_chunk is not None or freeze is not None:
-                    info = self.view(state, elapsed)
-                    if on_chunk is not None:
-                        on_chunk(info)
-                    for i in freeze(info) if freeze is not None else ():
-                        state.diverged[i] = True  # frozen: never stepped again
-                if not self._active(state).any():
-                    complete = True
-                    break
-                stop = should_stop is not None and should_stop()
-                due = stop or time.perf_counter() - last_save >= checkpoint_every
-                if checkpoint is not None and due:
-                    checkpoint(state, {"elapsed": elapsed, "chunks": chunks})
-                    last_save = time.perf_counter()
-                if stop:
-                    break
-                budget = None
-        finally:
-            if complete:
-                state.close()
-        return self.result(state, elapsed, complete, chunks)
+    def active(self, state: HostState) -> bool:
+        return bool(self._active(state).any())
+
+    def freeze(self, state: HostState, members) -> HostState:
+        for i in members:
+            state.diverged[i] = True  # frozen: never stepped again
+        return state
+
+    def rebalance(self, state: HostState, eff) -> HostState:
+        return state  # one process steps every member
+
+    @staticmethod
+    def next_budget(budget, seconds: float, chunk_seconds: float) -> None:
+        return None  # after the first chunk, chunks are timed
+
+    @staticmethod
+    def loop_state(budget, eff) -> dict:
+        return {}
+
+    def finish(self, state: HostState, complete: bool) -> None:
+        if complete:
+            state.close()
 
     # ----------------------------------------------------------------------- checkpoints
     _ARRAYS = (

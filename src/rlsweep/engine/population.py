@@ -11,9 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
@@ -23,10 +22,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from rlsweep.config import BaseConfig, ConfigError
-from rlsweep.engine import cpu
 from rlsweep.engine.checkpoint import CheckpointError, leaves_dict, tree_from
 from rlsweep.engine.cpu import cpu_shards, shard_bounds, unroll_members
 from rlsweep.engine.cpu.threefry import unrolled_threefry
+from rlsweep.engine.loop import run_chunks
+from rlsweep.engine.options import current as current_options
+from rlsweep.engine.step import StepProgram
 from rlsweep.envs import check_env, make_jax_env
 from rlsweep.progress import ChunkInfo
 
@@ -59,7 +60,9 @@ def program_for(cfg: BaseConfig, env, obs_dim: int, n_actions: int, time_limit: 
     the host engine, which uses the program's static facts and functions, never
     ``chunk``)."""
     max_steps = min(cfg.max_steps, time_limit or cfg.max_steps)
-    return cfg.algorithm.step_program(cfg, env, obs_dim, n_actions, max_steps)
+    algo = cfg.algorithm  # it sees the episode limit the engine applies
+    static = algo.static(cfg.replace(max_steps=max_steps), obs_dim, n_actions)
+    return StepProgram(algo, env, static, cfg, max_steps)
 
 
 def build_program(cfg: BaseConfig):
@@ -147,7 +150,48 @@ def padded_members(program, configs, seeds, pad_to: int | None):
     return len(all_cfgs), hp, jnp.stack([member_key(s) for s in all_seeds])
 
 
-class Population:
+class FusedLoop:
+    """``engine.loop.Engine``'s chunk methods for the fused populations: a chunk is a
+    number of environment steps, scaled after each chunk so that the next lasts about
+    ``chunk_seconds``, and the loop counts what the programs computed (``Efficiency``)."""
+
+    def run(self, **kwargs) -> PopulationResult:
+        """Train until every member has spent its episode budget (``loop.run_chunks``)."""
+        return run_chunks(self, **kwargs)
+
+    def loop_start(self, loop: dict, initial_budget: int | None):
+        first = self.configs[0].algorithm.steps_per_chunk
+        eff = Efficiency()
+        if "efficiency" in loop:
+            eff.load(loop["efficiency"])
+        return int(loop.get("budget", 0)) or initial_budget or first, eff
+
+    def chunk(self, carry, budget: int, chunk_seconds: float, eff):
+        parts = getattr(self, "parts", [self])
+        self.compile(carry)  # a repacked program's first chunk: compiling is not training
+        t0 = time.perf_counter()
+        before = self.slot_steps(carry)
+        carry = self.advance(carry, budget)
+        active = self.active(carry)
+        seconds = time.perf_counter() - t0
+        eff.add(parts, before, self.slot_steps(carry))
+        return carry, seconds, active
+
+    @staticmethod
+    def next_budget(budget: int, seconds: float, chunk_seconds: float) -> int:
+        """Aim the next chunk at ``chunk_seconds``; chunk boundaries never change results."""
+        scale = chunk_seconds / max(seconds, 1e-3)
+        return int(np.clip(budget * min(max(scale, 0.25), 4.0), 1, 1_000_000))
+
+    @staticmethod
+    def loop_state(budget: int, eff) -> dict:
+        return {"budget": budget, "efficiency": eff.state()}
+
+    def finish(self, carry, complete: bool) -> None:
+        pass
+
+
+class Population(FusedLoop):
     """Members sharing one compiled program. ``configs[i]`` trains with seed ``seeds[i]``."""
 
     def __init__(
@@ -169,7 +213,7 @@ class Population:
             self.configs[0].static_key(),
             self.padded_size,
             jax.default_backend(),
-            unroll_members(self.padded_size),
+            current_options(),
         )
         cached = _PROGRAMS.get(self._cache_key)
         if cached is not None:
@@ -212,7 +256,7 @@ class Population:
         return self._chunk(carry, self.hp, jnp.int32(budget), jnp.int32(self.floor))
 
     def view(self, carry, elapsed: float) -> ChunkInfo:
-        return _take(self.slot_view(carry, elapsed), np.arange(self.size))
+        return self.slot_view(carry, elapsed).take(np.arange(self.size))
 
     def slot_view(self, carry, elapsed: float = 0.0) -> ChunkInfo:
         """``view`` of every slot of the program, phantoms included."""
@@ -234,16 +278,12 @@ class Population:
         return [np.asarray(jax.device_get(carry.total_steps))]
 
     def skips_idle(self) -> bool:
-        """Whether a slot with no update due computes no update (``SKIP_IDLE``): on the
-        member-by-member DQN path a finished member then costs almost nothing."""
+        """Whether a slot with no update due computes no update: on the member-by-member
+        DQN path a finished member then costs almost nothing."""
         return _skips_idle(self)
 
     def active(self, carry) -> bool:
         return bool(jax.device_get(jnp.any(jax.vmap(self.program.active)(carry))))
-
-    def run(self, **kwargs) -> PopulationResult:
-        """Train until every member has spent its episode budget (or ``should_stop``)."""
-        return _run(self, **kwargs)
 
     def rebalance(self, carry, eff: Efficiency):
         return carry  # one program: nothing to balance
@@ -269,21 +309,6 @@ class Population:
         return jax.jit(lambda params, obs: greedy(params, obs, hp))
 
 
-def _take(info: ChunkInfo, rows: np.ndarray, shards: int = 1) -> ChunkInfo:
-    """The rows ``rows`` of ``info`` (members, in order)."""
-    return ChunkInfo(
-        info.episodes_done[rows],
-        info.total_steps[rows],
-        info.returns[rows],
-        info.lengths[rows],
-        info.end_steps[rows],
-        {k: v[rows] for k, v in info.metrics.items()},
-        info.diverged[rows],
-        info.elapsed_s,
-        shards,
-    )
-
-
 def _info_arrays(info: ChunkInfo) -> dict:
     """``info``'s per-member arrays (not its clock or shard count), for a checkpoint."""
     d = dataclasses.asdict(info)
@@ -294,7 +319,9 @@ def _info_arrays(info: ChunkInfo) -> dict:
 def _skips_idle(part) -> bool:
     """Whether a slot with no update due computes none (``StepProgram.unrolled_step``)."""
     return (
-        part.program.algorithm.unroll_on_cpu and cpu.SKIP_IDLE and unroll_members(part.padded_size)
+        part.program.algorithm.hints.unroll_on_cpu
+        and current_options().skip_idle
+        and unroll_members(part.padded_size)
     )
 
 
@@ -311,8 +338,7 @@ class Efficiency:
       steps: what the cores could have done in the time the chunk took.
 
     ``population_efficiency`` = useful / computed, ``core_utilisation`` = useful /
-    capacity (the figure that sets wall time). DQN only: a REINFORCE round's cost is not a
-    count of steps.
+    capacity (the figure that sets wall time).
     """
 
     def __init__(self):
@@ -367,81 +393,6 @@ def _result(pop, info, params, complete: bool, chunks: int, extra=None) -> Popul
     )
 
 
-def _run(
-    pop,
-    *,
-    on_chunk: Callable[[ChunkInfo], None] | None = None,
-    should_stop: Callable[[], bool] | None = None,
-    chunk_seconds: float = 1.0,
-    initial_budget: int | None = None,
-    carry=None,
-    checkpoint: Callable[[Any, dict], None] | None = None,
-    checkpoint_every: float = 60.0,
-    resume: dict | None = None,
-    freeze: Callable[[ChunkInfo], Sequence[int]] | None = None,
-) -> PopulationResult:
-    """The chunk loop of ``Population.run`` and ``ShardedPopulation.run``.
-
-    ``checkpoint(carry, loop)`` is called between chunks every ``checkpoint_every``
-    seconds with the carry and the loop's counters; ``resume`` is such a ``loop`` dict
-    with the restored ``carry`` in it (``ShardedPopulation.load_state_dict``).
-    ``freeze(info)``: called after ``on_chunk`` with the same view; the members it names
-    stop where they are (a pruned trial), like a diverged member, and repacking drops
-    them as it drops finished ones."""
-    loop = dict(resume or {})
-    if resume is not None:
-        carry = loop.pop("carry")
-    if carry is None:
-        carry = pop.init()
-    first = pop.configs[0].algorithm.steps_per_chunk
-    budget = int(loop.get("budget", 0)) or initial_budget or first
-    elapsed, chunks, complete = float(loop.get("elapsed", 0.0)), int(loop.get("chunks", 0)), False
-    eff = Efficiency()
-    if "efficiency" in loop:
-        eff.load(loop["efficiency"])
-    last_save = time.perf_counter()
-    while True:
-        parts = getattr(pop, "parts", [pop])
-        pop.compile(carry)  # a repacked program's first chunk: compiling is not training
-        t0 = time.perf_counter()
-        before = pop.slot_steps(carry)
-        carry = pop.advance(carry, budget)
-        info_active = pop.active(carry)
-        dt = time.perf_counter() - t0
-        elapsed += dt
-        chunks += 1
-        eff.add(parts, before, pop.slot_steps(carry))
-        if on_chunk is not None or freeze is not None:
-            info = pop.view(carry, elapsed)
-            if on_chunk is not None:
-                on_chunk(info)
-            stopped = list(freeze(info)) if freeze is not None else []
-            if stopped:
-                carry = pop.freeze(carry, stopped)
-                info_active = pop.active(carry)
-        if not info_active:
-            complete = True
-            break
-        stop = should_stop is not None and should_stop()
-        # Move members between programs so that no core idles while another has work,
-        # and shrink programs whose members have finished.
-        carry = pop.rebalance(carry, eff)
-        # Aim each chunk at ~chunk_seconds; chunk boundaries never change results.
-        scale = chunk_seconds / max(dt, 1e-3)
-        budget = int(np.clip(budget * min(max(scale, 0.25), 4.0), 1, 1_000_000))
-        due = stop or time.perf_counter() - last_save >= checkpoint_every
-        if checkpoint is not None and due:  # a stop saves too: the rerun resumes from here
-            state = {"elapsed": elapsed, "chunks": chunks, "budget": budget}
-            state["efficiency"] = eff.state()
-            checkpoint(carry, state)
-            last_save = time.perf_counter()
-        if stop:
-            break
-    res = pop.result(carry, elapsed, complete, chunks)
-    res.extra["efficiency"] = eff.summary()
-    return res
-
-
 def engine_path(pop) -> dict:
     """Which code path trains ``pop`` and what it promises (recorded in summary.json).
 
@@ -452,8 +403,7 @@ def engine_path(pop) -> dict:
     whose rounding can depend on the batch; there a member's results are a draw from the
     same distribution, not the same draw."""
     sizes = getattr(pop, "initial_sizes", None) or [pop.padded_size]
-    apart = getattr(pop.program, "members_apart", None)  # the generic step program's say
-    unrolled = apart(sizes) if apart is not None else all(unroll_members(n) for n in sizes)
+    unrolled = pop.program.members_apart(sizes)
     return {
         "path": "fused, members written out one by one" if unrolled else "fused, vmapped",
         "backend": jax.default_backend(),
@@ -468,10 +418,7 @@ def make_population(configs, seeds, pad_to: int | None = None):
     return ShardedPopulation(configs, seeds, pad_to=pad_to, shards=cpu_shards(total))
 
 
-REPACK = os.environ.get("RLSWEEP_REPACK", "1") != "0"  # 0: for side-by-side benchmarks
-
-
-class ShardedPopulation:
+class ShardedPopulation(FusedLoop):
     """A population split into ``shards`` sub-populations that run side by side, one
     thread each, between the same chunk boundaries.
 
@@ -508,7 +455,7 @@ class ShardedPopulation:
         check_members(configs, seeds)
         self.configs, self.seeds = list(configs), [int(s) for s in seeds]
         n = len(self.configs)
-        bounds = shard_bounds(n, shards, pad_to, self.configs[0].algorithm.uneven_shards)
+        bounds = shard_bounds(n, shards, pad_to, self.configs[0].algorithm.hints.uneven_shards)
         self.parts = [
             Population(self.configs[a:b], self.seeds[a:b], pad_to=pad) for a, b, pad in bounds
         ]
@@ -539,7 +486,7 @@ class ShardedPopulation:
         where they still do: they finish in the same round, and on a CPU the program of 16
         or fewer members written out one by one takes long to compile, in a background
         thread that competes with the training (5x slower at 2 shards of 20, measured)."""
-        if not REPACK or p.skips_idle():
+        if not current_options().repack or p.skips_idle():
             return False
         size = p.padded_size
         target = 1 << (max(size // 2, 1) - 1).bit_length()
@@ -627,7 +574,7 @@ class ShardedPopulation:
             cat([v.diverged for v in views]),
             elapsed,
         )
-        return _take(slots, self._member_rows(), shards=len(self.parts))
+        return slots.take(self._member_rows(), shards=len(self.parts))
 
     def slot_steps(self, carry) -> list[np.ndarray]:
         return [np.asarray(x) for x in jax.device_get([c.total_steps for c in carry])]
@@ -635,17 +582,14 @@ class ShardedPopulation:
     def active(self, carry) -> bool:
         return any(p.active(c) for p, c in zip(self.parts, carry))
 
-    def run(self, **kwargs) -> PopulationResult:
-        return _run(self, **kwargs)
-
     def rebalance(self, carry, eff: Efficiency):
         """Swap slots so that the shards' counts of members still training differ by at
         most one (where the idler shard has a finished slot to give). A swapped member
         takes its whole carry and its hyperparameters along; both shards keep their
         compiled programs. Returns the new carry (the old one is consumed).
-        Vmapped DQN shards shrink first (``_shrink``). ``RLSWEEP_REPACK=0`` turns both
-        off."""
-        if not REPACK:
+        Vmapped DQN shards shrink first (``_shrink``). ``EngineOptions(repack=False)``
+        turns both off."""
+        if not current_options().repack:
             return carry
         active = [
             np.asarray(a)
@@ -702,7 +646,7 @@ class ShardedPopulation:
             self.retired.append(
                 (
                     owner[gone],
-                    _take(p.slot_view(carry), gone),
+                    p.slot_view(carry).take(gone),
                     jax.tree.map(lambda x: x[gone], params),
                 )
             )

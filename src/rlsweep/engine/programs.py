@@ -42,22 +42,6 @@ def _log_init(
     )
 
 
-def _log_write(log: EpisodeLog, index, record, ret, length, end_step, metrics) -> EpisodeLog:
-    """Write row ``index`` only where ``record``; otherwise leave the log as it was."""
-    n = log.ret.shape[0]
-    i = jnp.minimum(index, n - 1)
-
-    def put(arr, value):
-        return arr.at[i].set(jnp.where(record, value.astype(arr.dtype), arr[i]))
-
-    return EpisodeLog(
-        put(log.ret, ret),
-        put(log.length, length),
-        put(log.end_step, end_step),
-        {k: put(v, metrics[k]) if k in metrics else v for k, v in log.metrics.items()},
-    )
-
-
 def _counters(k_step, k_reset, log: EpisodeLog) -> dict:
     """The bookkeeping every program's member starts with: no episode finished, no step
     taken, not diverged, its step and reset streams, an empty log."""

@@ -38,6 +38,7 @@ from rlsweep.algos.base import Rollouts, Step
 from rlsweep.algos.common import all_finite, tree_select, tree_select_members
 from rlsweep.engine import cpu
 from rlsweep.engine.cpu import learns_by_member, one_by_one, unroll_members
+from rlsweep.engine.options import current as current_options
 from rlsweep.engine.programs import (
     EpisodeLog,
     _counters,
@@ -97,7 +98,7 @@ def learn_population(algorithm, static, agents, keys, hp, due, by_member=None):
     names = algorithm.learn_metrics(static)
     m = due.shape[0]
     if by_member is None:
-        by_member = learns_by_member() and not algorithm.unroll_on_cpu
+        by_member = learns_by_member() and not algorithm.hints.unroll_on_cpu
 
     def checked(new, metrics):
         values = _stacked(metrics, names)
@@ -127,7 +128,7 @@ def learn_population(algorithm, static, agents, keys, hp, due, by_member=None):
                 *algorithm.learn_vmapped(static, agents, keys, hp, due)
             )
             keep = due & finite
-            if not algorithm.freezes_itself:
+            if not algorithm.hints.freezes_itself:
                 new = tree_select_members(finite, new, agents)
             return new, values, keep, due & ~finite
 
@@ -144,14 +145,18 @@ def learn_member(algorithm, static, agent, key, h):
     new, metrics = algorithm.learn(static, agent, key, h)
     values = _stacked(metrics, algorithm.learn_metrics(static))
     finite = _finite(algorithm, new, values)
-    return (new if algorithm.freezes_itself else tree_select(finite, new, agent)), values, finite
+    return (
+        (new if algorithm.hints.freezes_itself else tree_select(finite, new, agent)),
+        values,
+        finite,
+    )
 
 
 def _finite(algorithm, agent, values) -> jax.Array:
     """Whether an update is finite: its metrics, and its policy parameters unless the
     algorithm ``freezes_itself`` (then its metrics say so, and checking the parameters
     would be one more pass over them per update)."""
-    if algorithm.freezes_itself:
+    if algorithm.hints.freezes_itself:
         return all_finite(values)
     return all_finite(algorithm.policy_params(agent)) & all_finite(values)
 
@@ -206,7 +211,7 @@ class StepProgram:
     def members_apart(self, sizes) -> bool:
         """Whether a member computes what it would alone in programs of ``sizes`` members
         (``engine_path``)."""
-        if self.algorithm.unroll_on_cpu:
+        if self.algorithm.hints.unroll_on_cpu:
             return all(unroll_members(n) for n in sizes)
         return learns_by_member()
 
@@ -265,11 +270,11 @@ class StepProgram:
 
     def waits(self, m: int) -> bool:
         """Whether the members of a program of ``m`` slots learn together
-        (``Algorithm.learns_together``): where their learning is vmapped."""
+        (``EngineHints.learns_together``): where their learning is vmapped."""
         algo = self.algorithm
-        if not algo.learns_together:
+        if not algo.hints.learns_together:
             return False
-        return not (unroll_members(m) if algo.unroll_on_cpu else learns_by_member())
+        return not (unroll_members(m) if algo.hints.unroll_on_cpu else learns_by_member())
 
     def _due(self, c: StepCarry, hp) -> jax.Array:
         """Which members are due to learn, as their agents stand (``learn_due``)."""
@@ -285,10 +290,10 @@ class StepProgram:
         k_act, k_env, k_learn = jax.vmap(step_keys)(c.step_key, c.total_steps)
         action = jax.vmap(self._act)(c.agent, c.obs, k_act, hp)  # [M, E]
         next_obs, env_state, reward, done, step = self._env_step(c, action, k_env)
-        if algo.masks_observe:  # the algorithm leaves a member that did not step alone
+        if algo.hints.masks_observe:  # the algorithm leaves a member that did not step alone
             step = step._replace(valid=jnp.broadcast_to(stepping[:, None], done.shape))
         agent = jax.vmap(self._observe)(c.agent, step, hp)
-        if not (algo.freezes_itself or algo.masks_observe):
+        if not (algo.hints.freezes_itself or algo.hints.masks_observe):
             agent = jax.vmap(tree_select)(stepping, agent, c.agent)
         due = stepping & jax.vmap(lambda a, h: algo.learn_due(static, a, h))(agent, hp)
         if together:  # the members due wait: their update comes with the others'
@@ -426,7 +431,7 @@ class StepProgram:
 
         def member(i, agent, h):
             s = jax.tree.map(lambda x: x[i], step)
-            if algo.freezes_itself:
+            if algo.hints.freezes_itself:
                 agent = self._observe(agent, s, h)
             else:
                 agent = jax.lax.cond(
@@ -445,9 +450,9 @@ class StepProgram:
                 nxt = jax.lax.cond(active[i], act, lambda a: action[i], agent)
                 return agent, jnp.zeros((len(names),), jnp.float32), False, False, nxt
 
-            if cpu.SKIP_IDLE:
+            if current_options().skip_idle:
                 agent, values, learned, bad, nxt = jax.lax.cond(due, run, skip, agent)
-            else:  # every slot's update computed, kept where due
+            else:  # every slot's update computed, kept where due: the tests' reference
                 # in a branch taken every step (a traced True), as the skipping path's,
                 # so XLA fuses and rounds the update alike: the same values bit for bit
                 new, values, finite, _, nxt = jax.lax.cond(due | ~due, run, skip, agent)
@@ -612,7 +617,7 @@ class StepProgram:
         """Up to ``budget`` environment steps of the population, stopping once no more than
         ``floor`` members are active (the host repacks the program then: a point fixed by
         the members' own steps, not by the clock)."""
-        if self.algorithm.unroll_on_cpu and unroll_members(carry.episode.shape[0]):
+        if self.algorithm.hints.unroll_on_cpu and unroll_members(carry.episode.shape[0]):
             return cpu.loop_as_list(self.unrolled_step, self.first_actions, self.active, carry,
                                     hp, budget, floor)  # fmt: skip
         if self.waits(carry.episode.shape[0]):
@@ -678,7 +683,7 @@ def host_functions(algorithm, static, lanes):
         obs, next_obs, act_obs, reward, terminated, done, valid = unpack(packed)
         step = Step(obs, action, reward, next_obs, terminated, done)
         observed = jax.vmap(observe_lanes)(agents, step, hp)
-        if not algorithm.freezes_itself:  # where a member is valid; a leaf kept stays kept
+        if not algorithm.hints.freezes_itself:  # where a member is valid; a leaf kept stays kept
             observed = jax.tree.map(
                 lambda new, old: old if new is old else tree_select_members(valid, new, old),
                 observed,

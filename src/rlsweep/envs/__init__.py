@@ -24,16 +24,23 @@ def __getattr__(name: str):
 
 @dataclass(frozen=True)
 class TaskInfo:
-    """What the statistics need to know about a task."""
+    """What rlsweep knows of a task without building it: the statistics' scale, and the
+    shapes and episode lengths a cost estimate assumes before anything has trained."""
 
     g_max: float | None  # best return the task allows (regret = sum_e g_max - G_e)
     threshold: float | None  # "solved" level of the 100-episode moving average
     g_min: float | None = None  # worst return of a full-length episode (for plot limits)
+    short: str | None = None  # a short name (presets and run names: "cartpole-dqn-mean")
+    obs_dim: int | None = None
+    n_actions: int | None = None
+    # mean episode length of a learning agent over a run: CartPole-v1's lengthen to 500,
+    # Acrobot-v1's shorten from 500; the seed study's tuned runs averaged 200-300 on both
+    typical_length: int | None = None
 
 
 TASKS: dict[str, TaskInfo] = {
-    "CartPole-v1": TaskInfo(g_max=500.0, threshold=475.0, g_min=0.0),
-    "Acrobot-v1": TaskInfo(g_max=0.0, threshold=-100.0, g_min=-500.0),
+    "CartPole-v1": TaskInfo(500.0, 475.0, 0.0, "cartpole", 4, 2, typical_length=250),
+    "Acrobot-v1": TaskInfo(0.0, -100.0, -500.0, "acrobot", 6, 3, typical_length=250),
 }
 
 

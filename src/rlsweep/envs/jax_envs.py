@@ -6,7 +6,8 @@ The engine needs three things from an environment, all pure and jittable:
     step(key, state, action) -> (next_obs, next_state, reward, terminated)
 
 ``step`` never resets and never truncates: the engine counts steps itself, truncates at
-``max_steps`` and keeps the true final observation for bootstrapping (SPEC section 1).
+``max_steps`` and keeps the true final observation for bootstrapping (docs/algorithms.md,
+"Truncation and termination").
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The seed report's tuned configurations (SPEC section 5), addressable by name."""
+"""The seed report's tuned configurations (docs/seed-report.md), addressable by name."""
 
 from __future__ import annotations
 

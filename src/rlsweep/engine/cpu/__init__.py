@@ -4,18 +4,18 @@ XLA's CPU backend runs the small operations of an RL step one after another on o
 runs a vmapped matrix product at about half the rate of the same products one by one, and
 pays for every loop iteration it dispatches. So on a CPU the engine trains a population
 differently from a GPU, with the same arithmetic per member. Each strategy is chosen here
-(with an environment variable to switch it for side-by-side benchmarks) and wraps an
-algorithm's act and learn from outside; the algorithms know none of them.
+(``engine.options.EngineOptions`` switches them for side-by-side benchmarks and tests)
+and wraps an algorithm's act and learn from outside; the algorithms know none of them.
 
 | strategy | chosen by | applied in |
 |---|---|---|
 | members written out one by one (act, observe, learn of an algorithm that sets ``unroll_on_cpu``, as DQN and REINFORCE) | ``unroll_members(n)``, ``one_by_one`` | ``step.StepProgram.unrolled_step`` |
 | members chained: member ``i + 1`` starts once member ``i``'s outputs exist | ``one_by_one(chain=True)`` | ``StepProgram.unrolled_step`` |
 | the agents carried through a chunk as a list, not a stacked array; the next action chosen right after the update (``start``) | ``loop_as_list`` | ``StepProgram.chunk`` |
-| a member with no update due computes none (a real branch per member) | ``SKIP_IDLE`` | ``StepProgram.unrolled_step`` |
+| a member with no update due computes none (a real branch per member) | ``EngineOptions.skip_idle`` | ``StepProgram.unrolled_step`` |
 | members of an algorithm not written out (no ``unroll_on_cpu``: PPO) learn one after another (``lax.map``) | ``learns_by_member()`` | ``step.learn_population`` |
 | shards over the cores, one thread each | ``cpu_shards(n)`` | ``population.ShardedPopulation`` |
-| shards split unevenly (5 -> 3 + 2) instead of padded with phantoms | ``shard_bounds`` (``Algorithm.uneven_shards``) | ``population.ShardedPopulation`` |
+| shards split unevenly (5 -> 3 + 2) instead of padded with phantoms | ``shard_bounds`` (``EngineHints.uneven_shards``) | ``population.ShardedPopulation`` |
 | Threefry lowered unrolled, as on a GPU | ``threefry.unrolled_threefry()`` | ``population.Population.compile`` |
 
 Written out one by one, a member computes exactly what it computes alone, so its results
@@ -31,25 +31,26 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rlsweep.engine.options import current
+
 UNROLL_MAX = 16  # members written out one by one on a CPU (compile time grows with the count)
-SKIP_IDLE = os.environ.get("RLSWEEP_SKIP_IDLE", "1") == "1"
 
 
 def unroll_members(n: int | None) -> bool:
     """Whether a population of ``n`` members is written out member by member rather than
     vmapped: on a CPU, up to ``UNROLL_MAX`` members; on a GPU never, where one batched
-    kernel per layer is what fills the device. ``RLSWEEP_UNROLL=0|1`` overrides.
+    kernel per layer is what fills the device. ``EngineOptions.unroll`` overrides.
     ``n`` None: no limit on the count (a ``lax.map`` over members compiles one member)."""
-    forced = os.environ.get("RLSWEEP_UNROLL")
+    forced = current().unroll
     if forced is not None:
-        return forced == "1"
+        return forced
     return jax.default_backend() == "cpu" and (n is None or n <= UNROLL_MAX)
 
 
 def learns_by_member() -> bool:
     """Whether ``step.learn_population`` runs members one after another: on a CPU (no
     limit on the count: ``lax.map`` compiles one member's update whatever the population),
-    not on a GPU. ``RLSWEEP_UNROLL=0|1`` overrides, as for ``unroll_members``."""
+    not on a GPU. ``EngineOptions.unroll`` overrides, as for ``unroll_members``."""
     return unroll_members(None)
 
 
@@ -106,10 +107,10 @@ def loop_as_list(step, start, active, carry, hp, budget, floor):
 def cpu_shards(members: int) -> int:
     """How many shards (threads) a population of ``members`` runs in: on a CPU, one per
     core this process may use (at most one per member); elsewhere one.
-    ``RLSWEEP_SHARDS=K`` overrides."""
-    forced = os.environ.get("RLSWEEP_SHARDS")
+    ``EngineOptions.shards`` overrides."""
+    forced = current().shards
     if forced is not None:
-        return max(1, min(int(forced), members))
+        return max(1, min(forced, members))
     if jax.default_backend() != "cpu":
         return 1
     try:

@@ -15,14 +15,15 @@ JAX's own lowering). The choice is scoped: ``unrolled_threefry()`` swaps JAX's C
 for its generic one only while a program of the engine is being lowered, and puts it
 back after, so code around rlsweep in the same process lowers as JAX chose. If a JAX
 version moves the internals this relies on, the engine falls back to JAX's lowering
-(slower, same values). ``RLSWEEP_ROLLED_THREEFRY=1`` keeps JAX's lowering.
+(slower, same values). ``EngineOptions(unrolled_threefry=False)`` keeps JAX's lowering.
 """
 
 from __future__ import annotations
 
 import contextlib
-import os
 import threading
+
+from rlsweep.engine.options import current
 
 _lock = threading.Lock()
 _depth = 0  # programs being lowered right now (the shards lower side by side)
@@ -43,7 +44,7 @@ def _threefry_cpu_rule():
 
 def available() -> bool:
     """Whether ``unrolled_threefry`` will change anything in this process."""
-    return os.environ.get("RLSWEEP_ROLLED_THREEFRY") != "1" and _threefry_cpu_rule() is not None
+    return current().unrolled_threefry and _threefry_cpu_rule() is not None
 
 
 @contextlib.contextmanager

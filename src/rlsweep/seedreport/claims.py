@@ -27,6 +27,7 @@ import numpy as np
 
 from rlsweep.analysis import compare, stats
 from rlsweep.analysis.compare import RunMetrics
+from rlsweep.envs import TASKS
 
 
 @dataclass(frozen=True)
@@ -47,7 +48,8 @@ class Claim:
     secondary: tuple[str, ...] = ()  # further readings shown in the row, not tested
 
 
-ENV_PREFIX = {"CartPole-v1": "cartpole", "Acrobot-v1": "acrobot"}
+GRID_ENVS = ("CartPole-v1", "Acrobot-v1")  # the seed study's tasks
+ENV_PREFIX = {env: TASKS[env].short for env in GRID_ENVS}  # their presets' prefixes
 
 _TUNED_APART = (
     "The two presets were tuned apart: besides the aggregation they differ in {differs} "

@@ -1,10 +1,10 @@
 """``rlsweep report``: rerun the seed report's grid and write a self-contained HTML report.
 
-The grid is the eight presets of SPEC section 5 (DQN mean / max, REINFORCE with and without
+The grid is the seed study's eight presets (``rlsweep.presets``: DQN mean / max, REINFORCE with and without
 the TD(0) baseline, on CartPole-v1 and Acrobot-v1). Runs live in ``OUT/runs/`` keyed by
 their configuration hash: a finished run is reused, so an interrupted report resumes and a
 rerun trains only what is missing. Configurations that share their static fields train
-together in one compiled program. The page itself is ``rlsweep.analysis.report``'s, which
+together in one compiled program. The page itself is ``rlsweep.seedreport.page``'s, which
 reads runs and never trains.
 """
 
@@ -17,7 +17,6 @@ from typing import Any
 
 from rlsweep import tune
 from rlsweep.analysis.plots import plot_parallel_coordinates
-from rlsweep.analysis.report import ENV_PREFIX, Experiment, write_report
 from rlsweep.config import ConfigError, from_dict
 from rlsweep.experiment import (
     default_run_name,
@@ -29,6 +28,7 @@ from rlsweep.experiment import (
     train_together,
 )
 from rlsweep.presets import REPORT_GRID, load_preset
+from rlsweep.seedreport.page import ENV_PREFIX, Experiment, write_report
 
 QUICK = dict(episodes=100, seeds=3, hidden_cap=64, eval_episodes=5)
 

@@ -1,7 +1,7 @@
 """``rlsweep study``: the seed report's whole study in one command.
 
-1. **Sweeps.** One Optuna study per experiment of the report's grid (SPEC section 4's
-   search space, the regret objective, TPE seeded), on tuning seeds 10000.. that never
+1. **Sweeps.** One Optuna study per experiment of the report's grid (the algorithms'
+   search spaces, the regret objective, TPE seeded), on tuning seeds 10000.. that never
    overlap the report's seeds 0.. . All eight live in one storage (``OUT/sweeps/study.db``,
    or ``--storage postgresql://...``, where any number of workers on any number of
    machines share them: each worker takes the next trial of whichever sweep still needs
@@ -34,9 +34,9 @@ from rlsweep import tune
 from rlsweep.algos.base import Param
 from rlsweep.analysis import compare, stats
 from rlsweep.analysis.plots import parallel_coordinates_figure, plot_parallel_coordinates
-from rlsweep.analysis.report import Experiment, write_report
 from rlsweep.config import BaseConfig, ConfigError
 from rlsweep.credentials import mask
+from rlsweep.envs import task_info
 from rlsweep.experiment import (
     default_run_name,
     group_by_program,
@@ -44,7 +44,8 @@ from rlsweep.experiment import (
     read_summary,
     train_together,
 )
-from rlsweep.report import train_experiments
+from rlsweep.seedreport.page import Experiment, write_report
+from rlsweep.seedreport.report import train_experiments
 from rlsweep.storage import atomic_write
 from rlsweep.tune import padded_members
 
@@ -52,35 +53,9 @@ QUICK_STUDY = dict(trials=4, tune_seeds=2, tune_episodes=50)
 FULL_STUDY = dict(trials=16, tune_seeds=3)
 
 
-# Trials trained at once when --batch is not given (tune and study), from
-# benchmarks/tune.py on a 2-core CPU (README, "Tuning throughput"): DQN batch 4 ran 1.24x
-# the trials per hour of batch 1 at 60 episodes (trials of one shape share a program and
-# its compilation), but 0.80x at 20 episodes, where compiling the batch's programs of
-# several member counts outweighs the training; so below CPU_BATCH_EPISODES (between the
-# two budgets measured) DQN keeps batch 1. REINFORCE batches ran 0.82-0.84x (measured on its
-# retired episode-synchronous rounds, which waited for a batch's longest episode). On an accelerator, where a
-# program of 16 trials' members costs about what one does, 16 (unmeasured until a GPU is
-# lent: benchmarks/gpu_tune.sh).
-CPU_BATCH = {"dqn": 4}
-CPU_BATCH_EPISODES = 50
-
-
-def default_batch(algo: str, episodes: int | None = None) -> int:
-    """``--batch``'s default for trials of ``algo`` at ``episodes`` each (None: long)."""
-    import jax
-
-    if jax.default_backend() != "cpu":
-        return 16
-    if episodes is not None and episodes < CPU_BATCH_EPISODES:
-        return 1
-    return CPU_BATCH.get(algo, 1)
-
-
 # Mean episode length the estimate assumes where the study has trained nothing like it yet
-# (a learning agent's episodes lengthen on CartPole-v1, up to 500, and shorten on
-# Acrobot-v1, from 500): the seed report's tuned runs averaged about 200-300 on both over
-# 500 episodes. ``EpisodeLengths`` replaces it with what finished trials and runs show.
-ASSUMED_LENGTH = {"CartPole-v1": 250, "Acrobot-v1": 250}
+# (``TaskInfo.typical_length``, else this); ``EpisodeLengths`` replaces it with what
+# finished trials and runs show.
 DEFAULT_LENGTH = 250
 
 
@@ -132,7 +107,7 @@ def sweeps_for(
             searched = {p.name for p in tune.search_space(base)}
             overrides.update({n: getattr(base, n) for n in SHAPE_AXES if n in searched})
         space = tune.search_space(base, overrides)
-        k = batch if batch is not None else default_batch(base.algo, base.episodes)
+        k = batch if batch is not None else tune.default_batch(base.algo, base.episodes)
         name = (f"{prefix}-" if prefix else "") + ex.name + suffix
         out.append(Sweep(ex, base, space, name, k))
     return out
@@ -162,11 +137,10 @@ def _step_cost(cfg: BaseConfig, hidden: int, batch: int) -> float:
     return rows(batch) * params(hidden) + rows(32) * params(64)
 
 
-DIMS = {"CartPole-v1": (4, 2), "Acrobot-v1": (6, 3)}  # observation size, actions
-
-
 def task_dims(env: str) -> tuple[int, int]:
-    return DIMS.get(env, (8, 4))
+    """Observation size and actions of ``env`` (``envs.TASKS``; else a guess of 8 and 4)."""
+    t = task_info(env)
+    return (t.obs_dim or 8, t.n_actions or 4)
 
 
 def _shape_speedup(sw: Sweep) -> float:
@@ -207,7 +181,7 @@ def measure_rate(
     the first calls of the host's small helpers). The probe trains the very program a
     sweep's batch of trials trains (same budget, same padded members), so the compiled
     program is reused by the sweep that follows (in this process, and through
-    ``engine.compile_cache`` in the next): the probe's compile is not paid twice."""
+    ``rlsweep.compile_cache`` in the next): the probe's compile is not paid twice."""
     seen: list[tuple[float, float]] = []  # (training seconds, env steps) after each chunk
 
     def on_chunk(info) -> None:
@@ -234,7 +208,7 @@ class EpisodeLengths:
     study, or a worker joining others): a sweep's from its finished trials, a final run's
     from finished runs of the same task, algorithm, variant and budget in the study's
     ``runs`` folder (the preset beside its pick share all four), else from its sweep's
-    trials (a shorter budget), else ``ASSUMED_LENGTH``. Empty (``EpisodeLengths()``),
+    trials (a shorter budget), else the task's typical length. Empty (``EpisodeLengths()``),
     everything is assumed."""
 
     def __init__(self) -> None:
@@ -281,7 +255,7 @@ class EpisodeLengths:
         return Length(sum(s for s, _ in rows) / episodes, f"{len(rows)} {what}")
 
     def assumed(self, cfg: BaseConfig) -> Length:
-        return Length(float(ASSUMED_LENGTH.get(cfg.env, DEFAULT_LENGTH)), "assumed")
+        return Length(float(task_info(cfg.env).typical_length or DEFAULT_LENGTH), "assumed")
 
     def sweep(self, sw: Sweep) -> Length:
         return self._mean(self.trials.get(sw.name, []), "trials") or self.assumed(sw.base)
@@ -331,7 +305,7 @@ def estimate(
     ``cache``; searched shapes scaled by their FLOPs (``_step_cost``); the finals,
     one row per program, from the measured rate of the same shape at the nearest member
     count (probed only if no sweep measured that shape); and episode lengths from
-    ``lengths`` (what the study trained already; ``ASSUMED_LENGTH`` where nothing)."""
+    ``lengths`` (what the study trained already; the task's typical length where nothing)."""
     rates: dict[str, list[float]] = json.loads(cache.read_text()) if cache.is_file() else {}
     measured: set[str] = set()
     lengths = lengths or EpisodeLengths()
@@ -717,14 +691,7 @@ def run(
         [] if sweeps_only else _finals_to_train(out, sweeps, experiments, storage, done, trials)
     )
     if estimate_cost and (finals or min(done) < trials):
-        todo = [(sw, trials - d) for sw, d in zip(sweeps, done) if d < trials]
-        lengths = EpisodeLengths.learn(out / "runs", sweeps, studies)
-        costs = estimate(
-            [sw for sw, _ in todo], finals, 1, out / "throughput.json", log, lengths=lengths
-        )
-        for c, (_, n) in zip(costs, todo):
-            c.trials, c.env_steps = n, c.env_steps * n
-        log(format_estimate(costs))
+        log(format_estimate(_costs(out, sweeps, studies, done, finals, trials, log)))
     total = sum((trials - d) * sw.base.seeds * sw.base.episodes for sw, d in zip(sweeps, done))
     total += sum(ex.config.seeds * ex.config.episodes for ex in finals)
     bar = StudyProgress(total, enabled=progress and total > 0)
@@ -753,16 +720,34 @@ def run(
         return None
     runs, meta = trained
     meta["note"] = note
-    summaries = sweep_summaries(sweeps, storage, out / "figures")
-    picks = picks_compared(
-        [(ex.name, runs[f"{ex.name}-tuned"], runs[ex.name]) for ex in experiments]
+    info = _study_info(out, sweeps, experiments, runs, storage, trials, pruner, sampler_seed)
+    return write_report(out, grid, runs, band=band, meta=meta, study=info)
+
+
+def _costs(out: Path, sweeps, studies, done, finals, trials: int, log) -> list[Cost]:
+    """The estimated cost of what is left: each unfinished sweep's trials, then the
+    finals, at the throughput measured on this machine (``estimate``)."""
+    todo = [(sw, trials - d) for sw, d in zip(sweeps, done) if d < trials]
+    lengths = EpisodeLengths.learn(out / "runs", sweeps, studies)
+    costs = estimate(
+        [sw for sw, _ in todo], finals, 1, out / "throughput.json", log, lengths=lengths
     )
-    info = {
-        "sweeps": summaries,
-        "picks": picks,
+    for c, (_, n) in zip(costs, todo):
+        c.trials, c.env_steps = n, c.env_steps * n
+    return costs
+
+
+def _study_info(out: Path, sweeps, experiments, runs, storage: str, trials: int, pruner: str,
+                sampler_seed: int) -> dict[str, Any]:  # fmt: skip
+    """The page's study section: the sweeps' summaries and figures, each pick against its
+    preset, and how the sweeps ran."""
+    return {
+        "sweeps": sweep_summaries(sweeps, storage, out / "figures"),
+        "picks": picks_compared(
+            [(ex.name, runs[f"{ex.name}-tuned"], runs[ex.name]) for ex in experiments]
+        ),
         "trials": trials,
         "pruner": pruner,
         "storage": mask(storage),
         "note": f"{trials} trials per sweep, pruner {pruner}, TPE seeded with {sampler_seed}.",
     }
-    return write_report(out, grid, runs, band=band, meta=meta, study=info)

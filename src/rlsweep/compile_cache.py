@@ -1,6 +1,7 @@
 """JAX's persistent compilation cache for rlsweep's programs.
 
-A fused program takes 10-30 s to compile on a 2-core CPU, and the same program is
+A fused program takes seconds to tens of seconds to compile on a 2-core CPU
+(docs/benchmarks.md, "Compilation"), and the same program is
 compiled again by every process that trains it: a rerun, a resumed run, a study's
 throughput probe and then its training, each worker of a sweep, each test process. JAX
 can keep compiled executables on disk, keyed by the lowered program, the compile options,
@@ -12,7 +13,9 @@ executable is the one XLA produced for that very program (tested:
   ``MAX_BYTES`` (least recently used entries are evicted; the ``filelock`` package guards
   it against concurrent workers). Only compilations over a second are kept.
 - ``RLSWEEP_COMPILE_CACHE=DIR`` moves it; ``RLSWEEP_COMPILE_CACHE=0`` turns it off.
-- A ``jax_compilation_cache_dir`` the user set before importing rlsweep is left alone.
+- A ``jax_compilation_cache_dir`` the user set before training is left alone.
+- Nothing turns it on at import: ``enable()`` is called by ``experiment.train_together``,
+  through which every command and API call trains.
 """
 
 from __future__ import annotations

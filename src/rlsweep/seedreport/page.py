@@ -1,8 +1,8 @@
 """The seed report's analysis: the results table, the verdicts on the seed's conclusions,
 the figures and the HTML page (``templates/report.html.j2``), from finished runs.
 
-It reads runs and never trains: ``rlsweep.report`` (``rlsweep report``) and
-``rlsweep.study`` (``rlsweep study``) train what is missing and call ``write_report``.
+It reads runs and never trains: ``rlsweep.seedreport.report`` (``rlsweep report``) and
+``rlsweep.seedreport.study`` (``rlsweep study``) train what is missing and call ``write_report``.
 """
 
 from __future__ import annotations
@@ -10,18 +10,18 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from rlsweep.analysis import claims as claims_mod
 from rlsweep.analysis import compare, stats
 from rlsweep.analysis.plots import colour_for, plot_runs
 from rlsweep.config import BaseConfig
 from rlsweep.envs import task_info
 from rlsweep.run_folder import machine_info, package_versions
+from rlsweep.seedreport import claims as claims_mod
 from rlsweep.storage import atomic_write
 
 ENV_PREFIX = claims_mod.ENV_PREFIX
@@ -148,10 +148,10 @@ def write_report(
     study: dict[str, Any] | None = None,
 ) -> Path:
     """Figures (PNG) and ``index.html`` from finished runs (and the sweeps' sections,
-    ``rlsweep.report.sweep_section`` of each tune folder, if given).
+    ``rlsweep.seedreport.report.sweep_section`` of each tune folder, if given).
 
     ``study`` (``rlsweep study``): ``{"sweeps": ..., "picks": ...}`` from
-    ``rlsweep.study``; the runs then also hold each preset's pick as ``<name>-tuned``,
+    ``rlsweep.seedreport.study``; the runs then also hold each preset's pick as ``<name>-tuned``,
     drawn in figures of their own and checked against the seed's conclusions too."""
     out = Path(out)
     fig_dir = out / "figures"
@@ -392,7 +392,7 @@ def render_html(
         budget=f"{cfg.episodes} episodes x {cfg.seeds} seeds · {PRECISION_TEXT[cfg.precision]}"
         if cfg is not None
         else "",
-        now=datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        now=datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
         note=meta.get("note") or "",
         claims=[claim(c) for c in claims],
         lead=lead_sentence(family, cfg.seeds if cfg is not None else 0, training),
