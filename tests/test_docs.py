@@ -40,4 +40,9 @@ def test_every_relative_link_resolves(page):
 
 @pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
 def test_pages_do_not_point_outside_the_repository(page):
-    assert "../shared" not in page.read_text()
+    outside = []
+    for target in re.findall(r"\]\(([^)\s#]+)", page.read_text()):
+        web = target.startswith(("http://", "https://", "mailto:"))
+        if not web and not (page.parent / target).resolve().is_relative_to(ROOT):
+            outside.append(target)
+    assert not outside, outside

@@ -1029,28 +1029,29 @@ def _algo_help() -> str:
     return " or ".join(algorithm_names()) + " (more with --algo-module)"
 
 
+def _values_of(flag: str, argv: list[str]) -> list[str]:
+    """The values ``argv`` gives ``flag`` (``--flag V`` or ``--flag=V``), read before the
+    parser exists."""
+    out = []
+    for i, a in enumerate(argv):
+        if a == flag and i + 1 < len(argv):
+            out.append(argv[i + 1])
+        elif a.startswith(flag + "="):
+            out.append(a.split("=", 1)[1])
+    return out
+
+
 def _algo_modules_in(argv: list[str]) -> list[str]:
     """The ``--algo-module`` values of ``argv``: imported before the parser is built, so
     that the algorithms they register have their ``--algo`` choice and options."""
-    out = []
-    for i, a in enumerate(argv):
-        if a == "--algo-module" and i + 1 < len(argv):
-            out.append(argv[i + 1])
-        elif a.startswith("--algo-module="):
-            out.append(a.split("=", 1)[1])
-    return out
+    return _values_of("--algo-module", argv)
 
 
 def _help_algo(argv: list[str]) -> str | None:
     """The ``--algo`` of a ``--help`` request (its help lists that algorithm's options)."""
     if not any(a in ("-h", "--help") for a in argv):
         return None
-    for i, a in enumerate(argv):
-        name = argv[i + 1] if a == "--algo" and i + 1 < len(argv) else None
-        name = a.split("=", 1)[1] if a.startswith("--algo=") else name
-        if name in CONFIG_CLASSES:
-            return name
-    return None
+    return next((n for n in _values_of("--algo", argv) if n in CONFIG_CLASSES), None)
 
 
 def main(argv: list[str] | None = None) -> int:

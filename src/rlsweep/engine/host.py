@@ -460,7 +460,7 @@ class HostPopulation:
         self.advance(state, budget, chunk_seconds)
         # first-use compilation of a policy-update bucket is not training time
         seconds = time.perf_counter() - t0 - (self.compile_time_s - c0)
-        return state, seconds, bool(self._active(state).any())
+        return state, seconds, self.active(state)
 
     def active(self, state: HostState) -> bool:
         return bool(self._active(state).any())
