@@ -36,7 +36,7 @@ from pathlib import Path
 def cost(rows: list[list[str]]) -> None:
     import jax
 
-    from rlsweep.config import from_dict
+    from rlsweep import from_dict
     from rlsweep.engine import checkpoint as ckpt
     from rlsweep.engine.population import make_population
     from rlsweep.presets import load_preset

@@ -17,7 +17,7 @@ from __future__ import annotations
 import argparse
 import statistics
 
-from rlsweep.config import make_config
+from rlsweep import make_config
 from rlsweep.engine.host import HostPopulation
 
 ROWS = {

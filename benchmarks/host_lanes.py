@@ -18,7 +18,7 @@ import statistics
 
 import numpy as np
 
-from rlsweep.config import make_config
+from rlsweep import make_config
 from rlsweep.engine.host import HostPopulation
 
 ROWS = [(1, 256), (4, 64), (8, 32)]  # (num_envs, num_steps): 256 transitions a rollout

@@ -30,7 +30,7 @@ os.environ["RLSWEEP_COMPILE_CACHE"] = "0"  # every compilation is a real one
 import jax
 import numpy as np
 
-from rlsweep.config import make_config
+from rlsweep import make_config
 from rlsweep.engine.population import Population, init_members
 
 # LLVM at -O1: tried for inits (they run once, so only their compile time matters); not

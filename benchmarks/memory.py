@@ -29,7 +29,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from rlsweep.config import make_config
+from rlsweep import make_config
 from rlsweep.engine.population import Population
 
 WORKLOADS = {

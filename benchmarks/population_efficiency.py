@@ -41,7 +41,7 @@ TUNE_TRIALS, TUNE_SEEDS = 8, 2
 
 
 def configs(workload: str, episodes: int):
-    from rlsweep.config import from_dict
+    from rlsweep import from_dict
     from rlsweep.presets import load_preset
 
     def preset(name, **kw):
@@ -83,7 +83,7 @@ def steady_child(workload: str, steps: int) -> None:
     warm-up chunk: no member finishes within the measurement."""
     import jax
 
-    from rlsweep.config import from_dict
+    from rlsweep import from_dict
     from rlsweep.engine.population import make_population
     from rlsweep.presets import load_preset
 

@@ -37,7 +37,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from rlsweep.config import from_dict, make_config
+from rlsweep import from_dict, make_config
 from rlsweep.engine.population import make_population
 from rlsweep.presets import load_preset
 

@@ -19,8 +19,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from rlsweep import from_dict
 from rlsweep.analysis.compare import compare_runs
-from rlsweep.config import from_dict
 from rlsweep.experiment import run_experiment
 from rlsweep.presets import REPORT_GRID, load_preset
 

@@ -25,9 +25,9 @@ import platform
 import jax
 import numpy as np
 
+from rlsweep import from_dict
 from rlsweep.algos import builtin
 from rlsweep.algos.base import register
-from rlsweep.config import from_dict
 from rlsweep.experiment import train_together
 from rlsweep.presets import load_preset
 

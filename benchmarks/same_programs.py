@@ -17,7 +17,7 @@ import json
 import jax
 import jax.numpy as jnp
 
-from rlsweep.config import make_config
+from rlsweep import make_config
 from rlsweep.engine.cpu.threefry import unrolled_threefry
 from rlsweep.engine.population import Population
 

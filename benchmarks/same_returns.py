@@ -30,7 +30,7 @@ def digest() -> dict:
     import jax
     import numpy as np
 
-    from rlsweep.config import from_dict
+    from rlsweep import from_dict
     from rlsweep.experiment import train_together
     from rlsweep.presets import load_preset
 

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rlsweep.config import make_config
+from rlsweep import make_config
 from rlsweep.engine.population import make_population
 
 DQN = dict(hidden_dim=256, batch_size=64, lr=0.003181, epsilon_decay=0.9962, target_update=10)

@@ -48,7 +48,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=5)
     args = ap.parse_args()
 
-    from rlsweep.config import from_dict
+    from rlsweep import from_dict
     from rlsweep.experiment import train_together
     from rlsweep.monitor import TensorBoardLogger
     from rlsweep.presets import load_preset

@@ -27,8 +27,7 @@ import jax
 os.environ.setdefault("RLSWEEP_COMPILE_CACHE", "0")
 from optuna.trial import TrialState
 
-from rlsweep import tune
-from rlsweep.config import from_dict, make_config
+from rlsweep import from_dict, make_config, tune
 from rlsweep.engine import population
 from rlsweep.presets import load_preset
 

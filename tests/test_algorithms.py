@@ -16,8 +16,8 @@ from test_checkpoint import train_in_pieces
 
 import rlsweep
 from rlsweep import tune
-from rlsweep.algos.base import Algorithm, Step, register
-from rlsweep.config import ConfigError, algorithm_names, from_dict, make_config
+from rlsweep.algos.base import Algorithm, Step, algorithm_names, from_dict, make_config, register
+from rlsweep.config import ConfigError
 from rlsweep.engine.population import member_key
 from rlsweep.engine.programs import _keys
 from rlsweep.engine.step import step_keys

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from helpers import cli, leaves
 
+from rlsweep import make_config
 from rlsweep.cli import main
-from rlsweep.config import make_config
 from rlsweep.engine import checkpoint as ckpt
 from rlsweep.experiment import default_run_name, train_together
 
@@ -257,8 +257,7 @@ def test_a_tune_worker_killed_mid_trial_resumes_the_trial_from_its_checkpoint(tm
     assert len(done) == 1 and done[0].user_attrs["retry_of"] == trials[0].number
     # the same parameters, never interrupted
     whole.mkdir()
-    from rlsweep import tune
-    from rlsweep.config import make_config
+    from rlsweep import make_config, tune
 
     base = make_config(
         "reinforce", baseline="td0", episodes=400, seeds=2, seed=tune.TUNING_SEED_BASE,

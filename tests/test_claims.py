@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
+from rlsweep import make_config
 from rlsweep.analysis import stats
 from rlsweep.analysis.compare import compare_runs, format_comparison
-from rlsweep.config import make_config
 from rlsweep.experiment import RunResult, load_run, save_run
 from rlsweep.seedreport.page import check_claims
 

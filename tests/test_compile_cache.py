@@ -17,7 +17,7 @@ jax.monitoring.register_event_listener(
 )
 import numpy as np
 import rlsweep
-from rlsweep.config import make_config
+from rlsweep import make_config
 from rlsweep import compile_cache
 
 cfg = make_config("dqn", env="CartPole-v1", episodes=6, seeds=2, hidden_dim=32,

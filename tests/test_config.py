@@ -1,13 +1,7 @@
 import pytest
 
-from rlsweep.config import (
-    ConfigError,
-    DQNConfig,
-    ReinforceConfig,
-    from_dict,
-    load_toml,
-    make_config,
-)
+from rlsweep import from_dict, make_config
+from rlsweep.config import ConfigError, DQNConfig, ReinforceConfig, load_toml
 
 
 def test_defaults_follow_spec():

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from helpers import cli
 
-from rlsweep.config import from_dict, load_toml
+from rlsweep import from_dict
+from rlsweep.config import load_toml
 
 CASES = {
     # the fused engine (JAX port), sharded over the cores on this CPU

@@ -5,11 +5,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from rlsweep import make_config
 from rlsweep.algos import dqn
-from rlsweep.config import make_config
 from rlsweep.engine.population import Population
 
-STATIC = dqn.DQNStatic(obs_dim=3, n_actions=2, hidden_dim=16, batch_size=5, buffer_size=20)
+CFG = make_config("dqn", hidden_dim=16, batch_size=5, buffer_size=20)
+STATIC = CFG.algorithm.static(CFG, obs_dim=3, n_actions=2)
 
 
 def _hp(**kw):
@@ -25,17 +26,8 @@ def _hp(**kw):
         double=0,
     )
     base.update(kw)
-    return dqn.DQNHyper(
-        *[
-            jnp.asarray(
-                base[k],
-                jnp.int32
-                if k in ("target_update", "train_freq", "aggregation", "double")
-                else jnp.float32,
-            )
-            for k in dqn.DQNHyper._fields
-        ]
-    )
+    ints = ("target_update", "train_freq", "aggregation", "double")
+    return {k: jnp.asarray(v, jnp.int32 if k in ints else jnp.float32) for k, v in base.items()}
 
 
 def _batch(key, obs_dim=3):
@@ -57,8 +49,8 @@ def test_td_loss_matches_hand_computation(aggregation):
     target_params = jax.tree.map(lambda x: x * 1.3, state.params)  # a different target net
     b = _batch(jax.random.PRNGKey(1))
     # the target network uses the same aggregation as the online one
-    q = np.asarray(STATIC.network.apply(state.params, b.obs, aggregation))
-    q_next = np.asarray(STATIC.network.apply(target_params, b.next_obs, aggregation))
+    q = np.asarray(dqn.network(STATIC).apply(state.params, b.obs, aggregation))
+    q_next = np.asarray(dqn.network(STATIC).apply(target_params, b.next_obs, aggregation))
     target = np.asarray(b.reward) + 0.9 * (1 - np.asarray(b.terminated)) * q_next.max(1)
     expected = np.mean((q[np.arange(5), np.asarray(b.action)] - target) ** 2)
     got = dqn.td_loss(STATIC, state.params, target_params, b, jnp.float32(0.9), jnp.int32(code))
@@ -72,8 +64,8 @@ def test_double_dqn_target_is_the_target_net_at_the_online_argmax(aggregation):
     state = dqn.init(jax.random.PRNGKey(0), STATIC, _hp(aggregation=code))
     target_params = jax.tree.map(lambda x: -0.7 * x, state.params)  # they disagree on a'
     b = _batch(jax.random.PRNGKey(1))
-    q_online = np.asarray(STATIC.network.apply(state.params, b.next_obs, aggregation))
-    q_target = np.asarray(STATIC.network.apply(target_params, b.next_obs, aggregation))
+    q_online = np.asarray(dqn.network(STATIC).apply(state.params, b.next_obs, aggregation))
+    q_target = np.asarray(dqn.network(STATIC).apply(target_params, b.next_obs, aggregation))
     assert (q_online.argmax(1) != q_target.argmax(1)).any()  # the two targets differ here
     not_done = 0.9 * (1 - np.asarray(b.terminated))
     double = q_target[np.arange(5), q_online.argmax(1)]
@@ -84,7 +76,7 @@ def test_double_dqn_target_is_the_target_net_at_the_online_argmax(aggregation):
         )  # fmt: skip
         np.testing.assert_allclose(np.asarray(got), np.asarray(b.reward) + not_done * q_next, 1e-5)
     # the update uses it: the loss of a double member is the TD error against that target
-    q = np.asarray(STATIC.network.apply(state.params, b.obs, aggregation))
+    q = np.asarray(dqn.network(STATIC).apply(state.params, b.obs, aggregation))
     y = np.asarray(b.reward) + not_done * double
     loss, _ = dqn.loss_and_grads(
         STATIC, state.replace(target_params=target_params), b, _hp(aggregation=code, double=1)
@@ -98,7 +90,7 @@ def test_plain_and_double_dqn_train_in_one_program_each_as_alone(engine):
     what it computes alone, and the double member learns otherwise than the plain one."""
     import tomllib
 
-    from rlsweep.config import from_dict
+    from rlsweep import from_dict
     from rlsweep.experiment import group_by_program
 
     engine(shards=1)
@@ -236,7 +228,7 @@ def _train_probe(env, aggregation="mean", episodes=600, **kw):
     )
     pop = Population([cfg] * 2, [0, 1])
     res = pop.run()
-    net = pop.program.static.network
+    net = dqn.network(pop.program.static)
     return lambda obs: np.asarray(
         jax.vmap(lambda p: net.apply(p, jnp.asarray(obs, jnp.float32), aggregation))(res.params)
     )
@@ -333,7 +325,9 @@ def test_engine_steps_as_the_plain_loop_of_the_algorithm_functions(unroll, engin
             replay,
             dqn.Transition(obs, action, reward, next_obs, terminated.astype(jnp.float32)),
         )
-        do_update = (int(replay.size) >= static.batch_size) & bool(crossed(t, t + 1, hp.train_freq))
+        do_update = (int(replay.size) >= static.batch_size) & bool(
+            crossed(t, t + 1, hp["train_freq"])
+        )
         batch = dqn.replay_sample(replay, k_sample, static.batch_size)
         agent, _, _ = update(agent, batch, jnp.bool_(do_update))
         ep_length += 1

@@ -27,9 +27,10 @@ import numpy as np
 import pytest
 from gymnasium import spaces
 
+from rlsweep import make_config
 from rlsweep.algos import reinforce
 from rlsweep.analysis.stats import mean_ci
-from rlsweep.config import ConfigError, make_config
+from rlsweep.config import ConfigError
 from rlsweep.engine.host import HostPopulation
 from rlsweep.engine.population import ChunkInfo, Population
 from rlsweep.envs.gym_eval import evaluate_gymnasium

@@ -1,4 +1,4 @@
-"""The host engine's compiled calls (``engine.step.host_functions``)."""
+"""The host engine's compiled calls (``engine.host_step.host_functions``)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rlsweep.engine.step import ChangedLeaves
+from rlsweep.engine.host_step import ChangedLeaves
 
 
 def test_changed_leaves_returns_only_what_a_call_changes_and_keeps_the_rest_usable():
@@ -35,7 +35,7 @@ def test_changed_leaves_returns_only_what_a_call_changes_and_keeps_the_rest_usab
 def test_a_host_step_computes_the_same_in_one_call_or_two():
     """``cycle`` (observe, learn, act in one call) and ``observe_act`` then ``learn_act``
     where due: the host picks by the steps before; forcing either gives the same run."""
-    from rlsweep.config import make_config
+    from rlsweep import make_config
     from rlsweep.engine.host import HostPopulation
 
     cfg = make_config(
@@ -71,7 +71,7 @@ def test_a_checkpoint_of_the_retired_reinforce_host_step_is_refused_in_one_line(
     so such a checkpoint gets a one-line error that says what to do, not a traceback."""
     import pytest
 
-    from rlsweep.config import make_config
+    from rlsweep import make_config
     from rlsweep.engine.checkpoint import CheckpointError
     from rlsweep.engine.host import HostPopulation
 

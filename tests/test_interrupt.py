@@ -190,7 +190,7 @@ def _training(storage, name):
     """Running trials with every parameter of the search space drawn: past the ask and
     suggest steps, so the worker is training them. (A worker killed before that is
     tests/test_tune.py's beat-less case; its retry can keep only the drawn parameters.)"""
-    from rlsweep.config import make_config
+    from rlsweep import make_config
     from rlsweep.tune import search_space
 
     names = {p.name for p in search_space(make_config("reinforce", baseline="td0"))}

@@ -9,7 +9,7 @@ episodes' returns must exceed 150 (a random policy scores about 22).
 import numpy as np
 import pytest
 
-from rlsweep.config import make_config
+from rlsweep import make_config
 from rlsweep.engine.population import Population
 
 THRESHOLD = 150.0

@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from rlsweep.config import make_config
+from rlsweep import make_config
 from rlsweep.engine import population as P
 from rlsweep.engine.cpu import threefry as lowering
 

@@ -11,8 +11,9 @@ import pytest
 from gymnasium import spaces
 from helpers import leaves
 
+from rlsweep import make_config
 from rlsweep.algos import ppo
-from rlsweep.config import ConfigError, make_config
+from rlsweep.config import ConfigError
 from rlsweep.engine.population import Population
 
 
@@ -114,7 +115,7 @@ def test_lanes_fill_one_log_and_count_every_lanes_steps():
 
 def test_a_member_alone_equals_the_member_in_a_population():
     """Bit for bit on a CPU, where the population learns member by member
-    (``engine.step.learn_population``)."""
+    (``engine.cycle.learn_population``)."""
     from rlsweep.engine.population import engine_path
 
     # 3 lanes x 2 actions: a member's rows do not fill whole vector registers, where a

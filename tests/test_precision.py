@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rlsweep.config import ConfigError, from_dict, make_config
+from rlsweep import from_dict, make_config
+from rlsweep.config import ConfigError
 from rlsweep.networks import DuelingQNetwork, matmul, policy_network
 
 # Stated tolerances, for these networks at initialisation (measured: whole gradient 2.5%

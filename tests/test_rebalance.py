@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from helpers import leaves
 
-from rlsweep.config import make_config
+from rlsweep import make_config
 from rlsweep.engine.population import (
     Efficiency,
     Population,

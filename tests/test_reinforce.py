@@ -5,11 +5,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from rlsweep import make_config
 from rlsweep.algos import reinforce
-from rlsweep.config import make_config
 from rlsweep.engine.population import Population
 
-STATIC = reinforce.ReinforceStatic(obs_dim=3, n_actions=2, hidden_dim=16, baseline=True)
+CFG = make_config("reinforce", hidden_dim=16, baseline="td0", grad_var_every=0)
+STATIC = CFG.algorithm.static(CFG, obs_dim=3, n_actions=2)
+
+
+def _hp(lr_policy, lr_value, gamma):
+    return dict(lr_policy=jnp.float32(lr_policy), lr_value=jnp.float32(lr_value),
+                gamma=jnp.float32(gamma))  # fmt: skip
 
 
 def test_returns_computed_backwards_match_numpy_loop():
@@ -58,17 +64,17 @@ def test_policy_loss_and_advantage_with_fixed_baseline():
     for t in reversed(range(n)):
         acc = rew[t] + 0.9 * acc
         g[t] = acc
-    v = np.asarray(STATIC.value.apply(state.value_params, obs))[:, 0]
+    v = np.asarray(reinforce._value(STATIC).apply(state.value_params, obs))[:, 0]
     a = g - v
     a = (a - a.mean()) / (a.std(ddof=1) + 1e-8)
     np.testing.assert_allclose(np.asarray(adv)[:n], a, rtol=1e-4, atol=1e-5)
-    logits = np.asarray(STATIC.policy.apply(state.policy_params, obs))
+    logits = np.asarray(reinforce._policy(STATIC).apply(state.policy_params, obs))
     logp = logits - np.log(np.exp(logits).sum(1, keepdims=True))
     loss = -(logp[np.arange(n), act] * a).sum()
     got = reinforce.policy_loss(STATIC, state.policy_params, traj, adv)
     np.testing.assert_allclose(float(got), loss, rtol=1e-4)
     # the diagnostics: advantages before standardisation, entropy, V(s_0), gradient norm
-    hp = reinforce.ReinforceHyper(jnp.float32(1e-2), jnp.float32(1e-2), jnp.float32(0.9))
+    hp = _hp(1e-2, 1e-2, 0.9)
     _, _, diag = reinforce.policy_update(STATIC, state, traj, hp)
     np.testing.assert_allclose(float(diag["diagnostics/adv_mean"]), (g - v).mean(), rtol=1e-5)
     np.testing.assert_allclose(float(diag["diagnostics/adv_std"]), (g - v).std(ddof=1), rtol=1e-5)
@@ -81,7 +87,7 @@ def test_policy_loss_and_advantage_with_fixed_baseline():
     norm = np.sqrt(sum(float(jnp.sum(x * x)) for x in jax.tree.leaves(grads)))
     np.testing.assert_allclose(float(diag["diagnostics/grad_norm"]), norm, rtol=1e-5)
     # V is held fixed: the policy gradient does not reach the value network.
-    hp = reinforce.ReinforceHyper(jnp.float32(1e-2), jnp.float32(1e-2), jnp.float32(0.9))
+    hp = _hp(1e-2, 1e-2, 0.9)
     new, _, diag = reinforce.policy_update(STATIC, state, traj, hp)
     assert all(
         jax.tree.leaves(
@@ -94,9 +100,9 @@ def test_policy_loss_and_advantage_with_fixed_baseline():
 
 def test_td0_target_and_truncation_bootstrap():
     state = reinforce.init(jax.random.PRNGKey(0), STATIC)
-    hp = reinforce.ReinforceHyper(jnp.float32(1e-2), jnp.float32(1e-2), jnp.float32(0.9))
+    hp = _hp(1e-2, 1e-2, 0.9)
     s, s2 = jnp.ones(3), -jnp.ones(3)
-    v = lambda p, x: float(STATIC.value.apply(p, x[None])[0, 0])  # noqa: E731
+    v = lambda p, x: float(reinforce._value(STATIC).apply(p, x[None])[0, 0])  # noqa: E731
     for terminated, target in [(0.0, 0.5 + 0.9 * v(state.value_params, s2)), (1.0, 0.5)]:
         _, loss = reinforce.td0_update(
             STATIC, state, s, jnp.float32(0.5), s2, jnp.float32(terminated), hp
@@ -140,13 +146,13 @@ def test_probe_prefers_rewarded_action(baseline):
     pop, carry = _run(
         "probe/ActionReward-v0", baseline, episodes=300, lr_policy=1e-2, lr_value=1e-2
     )
-    logits = jax.vmap(lambda p: pop.program.static.policy.apply(p, jnp.zeros((1, 1))))(
+    logits = jax.vmap(lambda p: reinforce._policy(pop.program.static).apply(p, jnp.zeros((1, 1))))(
         carry.agent.learner.policy_params
     )
     p_rewarded = np.asarray(jax.nn.softmax(logits, -1))[:, 0, 1]
     assert np.all(p_rewarded > 0.9), p_rewarded
     if baseline == "td0":  # V(0) -> E[r] under the (mostly rewarded) policy, between 0 and 1
-        v = jax.vmap(lambda p: pop.program.static.value.apply(p, jnp.zeros((1, 1))))(
+        v = jax.vmap(lambda p: reinforce._value(pop.program.static).apply(p, jnp.zeros((1, 1))))(
             carry.agent.learner.value_params
         )
         assert np.all((np.asarray(v) > 0.5) & (np.asarray(v) < 1.05))
@@ -154,9 +160,9 @@ def test_probe_prefers_rewarded_action(baseline):
 
 def test_probe_two_step_value_learns_discounting():
     pop, carry = _run("probe/TwoStepDiscount-v0", "td0", episodes=400, lr_value=1e-2, gamma=0.9)
-    v = jax.vmap(lambda p: pop.program.static.value.apply(p, jnp.array([[0.0], [1.0]])))(
-        carry.agent.learner.value_params
-    )
+    v = jax.vmap(
+        lambda p: reinforce._value(pop.program.static).apply(p, jnp.array([[0.0], [1.0]]))
+    )(carry.agent.learner.value_params)
     np.testing.assert_allclose(np.asarray(v)[:, :, 0], [[0.9, 1.0]] * 2, atol=0.05)
 
 
@@ -242,12 +248,11 @@ def test_observe_with_a_mask_leaves_a_member_that_did_not_step_alone():
     """``reinforce.observe`` with ``Step.valid`` (``masks_observe``): False leaves the agent
     as it was, leaf for leaf (the TD(0) Adam step and the trajectory row take the mask);
     True computes what the unmasked observe computes."""
-    import dataclasses
 
     from rlsweep.algos.base import Step
 
-    static = dataclasses.replace(STATIC, max_steps=8)
-    hp = reinforce.ReinforceHyper(jnp.float32(1e-2), jnp.float32(1e-2), jnp.float32(0.9))
+    static = CFG.algorithm.static(CFG.replace(max_steps=8), obs_dim=3, n_actions=2)
+    hp = _hp(1e-2, 1e-2, 0.9)
     agent = reinforce.agent_init(static, jax.random.PRNGKey(0))
     step = Step(jnp.ones(3), jnp.int32(1), jnp.float32(1.0), jnp.full(3, 0.5),
                 jnp.float32(0.0), jnp.float32(1.0))  # fmt: skip
@@ -338,7 +343,7 @@ def test_td0_truncation_zero_stops_the_bootstrap_at_the_time_limit(backend):
     """``td0_truncation = "zero"`` (the seed listing's TD(0) target): on a task that is
     never terminated, only truncated, the value of the last state before the limit is
     fitted to r alone, not r + gamma V(s_T). With the default it bootstraps."""
-    from rlsweep.config import make_config as mk
+    from rlsweep import make_config as mk
     from rlsweep.engine.population import program_for
     from rlsweep.envs import make_jax_env
 
@@ -348,11 +353,11 @@ def test_td0_truncation_zero_stops_the_bootstrap_at_the_time_limit(backend):
         cfg = mk("reinforce", baseline="td0", hidden_dim=16, max_steps=5, episodes=1,
                  td0_truncation=mode)  # fmt: skip
         prog = program_for(cfg, env, env.obs_dim, env.n_actions, env.time_limit)
-        assert prog.static.zero_at_truncation == (mode == "zero")
+        assert (prog.static.td0_truncation == "zero") == (mode == "zero")
         vals[mode] = prog
     # the engines pass "terminated" at the limit: check the TD target it implies
     state = reinforce.init(jax.random.PRNGKey(0), vals["zero"].static)
-    hp = reinforce.ReinforceHyper(jnp.float32(1e-3), jnp.float32(0.5), jnp.float32(0.9))
+    hp = _hp(1e-3, 0.5, 0.9)
     obs, nxt = jnp.ones(4) * 0.1, jnp.ones(4) * 0.2
     v_next = float(reinforce.value(vals["zero"].static, state.value_params, nxt))
     v_now = float(reinforce.value(vals["zero"].static, state.value_params, obs))

@@ -7,8 +7,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from rlsweep import from_dict
 from rlsweep.cli import main
-from rlsweep.config import ConfigError, from_dict
+from rlsweep.config import ConfigError
 from rlsweep.engine.population import Population
 
 

@@ -75,7 +75,8 @@ def test_train_logs_one_wandb_run_per_seed(tracked):
 
 @pytest.mark.xdist_group("wandb")
 def test_wandb_config_is_the_resolved_configuration(tracked):
-    from rlsweep.config import from_dict, load_toml
+    from rlsweep import from_dict
+    from rlsweep.config import load_toml
 
     cfg = from_dict(load_toml(tracked / "run" / "config.toml")).to_dict()
     runs = _offline_runs(tracked)
@@ -253,7 +254,7 @@ def test_report_logs_every_trained_run(tmp_path, monkeypatch):
 def test_resumed_run_logs_every_episode_to_new_wandb_runs(tmp_path, monkeypatch):
     """Stopped at its first chunk boundary and resumed from the checkpoint: the resuming
     process's W&B run holds every episode from the first, once."""
-    from rlsweep.config import make_config
+    from rlsweep import make_config
     from rlsweep.experiment import train_together
     from rlsweep.tracking import WandbSettings
 

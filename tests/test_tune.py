@@ -10,9 +10,9 @@ import pytest
 from helpers import POSTGRES, cli, postgres_unreachable
 from optuna.trial import TrialState
 
-from rlsweep import tune
+from rlsweep import from_dict, make_config, tune
 from rlsweep.cli import main
-from rlsweep.config import from_dict, load_toml, make_config
+from rlsweep.config import load_toml
 
 BASE = dict(baseline="td0", episodes=6, seeds=2, eval_episodes=0, seed=tune.TUNING_SEED_BASE)
 

@@ -23,7 +23,7 @@ import jax
 import numpy as np
 from common import LAST_N, PPO, emit
 
-from rlsweep.config import make_config
+from rlsweep import make_config
 from rlsweep.engine.population import make_population
 from rlsweep.presets import load_preset
 

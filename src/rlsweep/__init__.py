@@ -13,16 +13,23 @@ Python API::
 
 import rlsweep.algos  # noqa: F401  (registers the built-in algorithms)
 from rlsweep._version import __version__  # noqa: F401  (rlsweep.__version__)
-from rlsweep.algos.base import Algorithm, EngineHints, Param, Static, Step, register
+from rlsweep.algos.base import (
+    Algorithm,
+    EngineHints,
+    Param,
+    Static,
+    Step,
+    from_dict,
+    make_config,
+    register,
+)
 from rlsweep.config import (
     BaseConfig,
     ConfigError,
     DQNConfig,
     ReinforceConfig,
     config_field,
-    from_dict,
     load_toml,
-    make_config,
 )
 
 # Training and run folders load JAX; they are imported on first use, so that the registry

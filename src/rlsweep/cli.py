@@ -8,7 +8,9 @@ defaults < ``--config FILE.toml`` < options given on the command line.
 from __future__ import annotations
 
 import argparse
+import csv
 import dataclasses
+import json
 import signal
 import sys
 from pathlib import Path
@@ -16,16 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from rlsweep.config import (
-    CONFIG_CLASSES,
-    ConfigError,
-    algorithm_names,
-    field_type,
-    from_dict,
-    get_algorithm,
-    import_algo_modules,
-    load_toml,
-)
+from rlsweep.algos.base import ALGORITHMS, algorithm_names, from_dict, get_algorithm
+from rlsweep.config import ConfigError, field_type, import_algo_modules, load_toml
 from rlsweep.credentials import ENV_VAR, mask, password, redact, resolve_storage
 from rlsweep.presets import load_preset, preset_description, preset_names
 from rlsweep.tracking import WandbSettings
@@ -54,8 +48,8 @@ def _opt(name: str) -> str:
 def _config_fields() -> dict[str, tuple[dataclasses.Field, list[str]]]:
     """Every config field of every algorithm -> (field, algos it belongs to)."""
     out: dict[str, tuple[dataclasses.Field, list[str]]] = {}
-    for algo, cls in CONFIG_CLASSES.items():
-        for f in dataclasses.fields(cls):
+    for algo, algorithm in ALGORITHMS.items():
+        for f in dataclasses.fields(algorithm.config):
             if f.metadata["kind"] == "meta":  # recorded from other options (--env-module)
                 continue
             if f.name in out:
@@ -80,7 +74,7 @@ def _add_config_options(p: argparse.ArgumentParser, help_algo: str | None = None
             continue  # the help of one algorithm lists its own options
         group = common if name in ("env", "seeds", "seed", "episodes", "eval_episodes") else hyper
         kind = {"int": int, "float": float, "str": str, "bool": _flag}[field_type(f)]
-        only = "" if len(algos) == len(CONFIG_CLASSES) else f" [{'/'.join(algos)}]"
+        only = "" if len(algos) == len(ALGORITHMS) else f" [{'/'.join(algos)}]"
         md = f.metadata
         group.add_argument(
             _opt(name),
@@ -105,7 +99,7 @@ def _defaults_text(name: str, f: dataclasses.Field, algos: list[str]) -> str:
 
     text = f"default: {show(f.default)}"
     for algo in algos[1:]:
-        own = {g.name: g.default for g in dataclasses.fields(CONFIG_CLASSES[algo])}[name]
+        own = {g.name: g.default for g in dataclasses.fields(ALGORITHMS[algo].config)}[name]
         if own != f.default:
             text += f"; {algo}: {show(own)}"
     return text
@@ -271,7 +265,7 @@ def _tune(args, tune, cfg, name, out, storage, space, stop, wandb) -> int:
         wandb=wandb,
         pruner=args.pruner,
     )
-    from optuna.trial import TrialState
+    from optuna.trial import TrialState  # Optuna loads with the sweep, not at `rlsweep --help`
 
     complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
     if not complete:
@@ -309,7 +303,7 @@ def _tune(args, tune, cfg, name, out, storage, space, stop, wandb) -> int:
 
 
 def cmd_tune_plot(args: argparse.Namespace) -> int:
-    import optuna
+    import optuna  # as _tune
 
     from rlsweep import tune  # loads JAX/SciPy/Optuna: not at --help
     from rlsweep.analysis.plots import (
@@ -434,7 +428,7 @@ def _given(value, default):
 def cmd_study(args: argparse.Namespace) -> int:
     stop = _StopFlag()  # first: a signal during the imports below stops at chunk one
     stop.install()
-    from rlsweep import tune
+    from rlsweep import tune  # as cmd_report
     from rlsweep.seedreport import study  # loads JAX/SciPy/Optuna: not at --help
     from rlsweep.seedreport.report import (  # loads JAX/SciPy/Optuna: not at --help
         QUICK,
@@ -539,7 +533,6 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    import json
 
     from rlsweep.analysis.compare import (  # loads JAX/SciPy/Optuna: not at --help
         compare_runs,
@@ -563,8 +556,6 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_runs(args: argparse.Namespace) -> int:
-    import csv
-    import json
 
     from rlsweep.analysis.runs import (  # loads JAX/SciPy/Optuna: not at --help
         COLUMNS,
@@ -1051,7 +1042,7 @@ def _help_algo(argv: list[str]) -> str | None:
     """The ``--algo`` of a ``--help`` request (its help lists that algorithm's options)."""
     if not any(a in ("-h", "--help") for a in argv):
         return None
-    return next((n for n in _values_of("--algo", argv) if n in CONFIG_CLASSES), None)
+    return next((n for n in _values_of("--algo", argv) if n in ALGORITHMS), None)
 
 
 def main(argv: list[str] | None = None) -> int:

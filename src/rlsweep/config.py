@@ -70,34 +70,6 @@ def import_algo_modules(names: Iterable[str] | None, *, recorded: bool = False) 
     import_env_modules(names, recorded=recorded, field="algo_modules")
 
 
-# ------------------------------------------------------------------------------ registry
-# name -> Algorithm (rlsweep.algos.base). The built-in agents register on `import rlsweep`;
-# a user's module registers its own (--algo-module). Every list of algorithms reads this.
-ALGORITHMS: dict[str, Any] = {}
-
-
-def register_algorithm(algorithm: Any) -> None:
-    """Enter ``algorithm`` (checked by ``rlsweep.algos.base.register``) in the registry."""
-    ALGORITHMS[algorithm.name] = algorithm
-    CONFIG_CLASSES[algorithm.name] = algorithm.config
-
-
-def algorithm_names() -> list[str]:
-    return list(ALGORITHMS)
-
-
-def get_algorithm(name: str) -> Any:
-    """The registered algorithm ``name``, or a one-line ConfigError naming the others."""
-    if name not in ALGORITHMS:
-        hint = difflib.get_close_matches(str(name), list(ALGORITHMS), n=1)
-        extra = f"; did you mean {hint[0]!r}?" if hint else ""
-        raise ConfigError(
-            f"algo={name!r} is not allowed; choose one of: {', '.join(ALGORITHMS)}{extra}"
-            " (or register one with --algo-module)"
-        )
-    return ALGORITHMS[name]
-
-
 def field_type(f: dataclasses.Field) -> str:
     """A config field's type as a name (``"int"``, ``"float"``, ...), whether or not its
     module uses ``from __future__ import annotations``."""
@@ -222,10 +194,40 @@ class BaseConfig:
         import_env_modules(self.env_modules, recorded=True)
         return self
 
+    # The ``Algorithm`` registered with this class (``rlsweep.algos.base.register`` sets it).
+    registered: ClassVar[Any] = None
+
     @property
     def algorithm(self) -> Any:
         """The registered ``Algorithm`` of this configuration."""
-        return get_algorithm(self.algo)
+        if type(self).registered is None:
+            raise ConfigError(f"{type(self).__name__} is the config of no registered algorithm")
+        return type(self).registered
+
+    @classmethod
+    def from_values(
+        cls, data: dict[str, Any], *, source: str = "configuration", elsewhere=None
+    ) -> BaseConfig:
+        """Build and validate a ``cls`` from a flat mapping of its fields (no ``algo``):
+        an unknown key is a one-line error with the nearest name (or, from
+        ``elsewhere(key)``, the algorithm it belongs to); a TOML or JSON int where a float
+        is meant (``lr = 1``) is taken as a float."""
+        data, names = dict(data), cls.field_names()
+        for key in data:
+            if key not in names:
+                hint = difflib.get_close_matches(key, names, n=1)
+                other = elsewhere(key) if elsewhere and not hint else None
+                msg = f"{source}: unknown key {key!r} for algo {cls.algo!r}"
+                if hint:
+                    msg += f"; did you mean {hint[0]!r}?"
+                elif other:
+                    msg += f" (it belongs to algo {other!r})"
+                raise ConfigError(msg)
+        for f in dataclasses.fields(cls):
+            value = data.get(f.name)
+            if field_type(f) == "float" and isinstance(value, int) and not isinstance(value, bool):
+                data[f.name] = float(value)
+        return cls(**data).validate()
 
     def _validate_extra(self) -> None:
         pass
@@ -275,7 +277,9 @@ class BaseConfig:
         return hashlib.sha256(blob).hexdigest()[:12]
 
     def replace(self, **changes: Any) -> BaseConfig:
-        return from_dict({**self.to_dict(), **changes})
+        data = {**self.to_dict(), **changes}
+        data.pop("algo")
+        return type(self).from_values(data)
 
     @property
     def variant(self) -> str:
@@ -432,10 +436,6 @@ class PPOConfig(BaseConfig):
         return "PPO"
 
 
-# name -> config class, kept in step with ALGORITHMS by register_algorithm
-CONFIG_CLASSES: dict[str, type[BaseConfig]] = {}
-
-
 def _check_field(f: dataclasses.Field, value: Any) -> None:
     name, md = f.name, f.metadata
     ftype = field_type(f)
@@ -474,48 +474,6 @@ def _range_text(md: dict) -> str:
     return f"{md['low']} {lo} value {hi} {md['high']}"
 
 
-def from_dict(data: dict[str, Any], *, source: str = "configuration") -> BaseConfig:
-    """Build and validate a config from a flat mapping with an ``algo`` key."""
-    data = dict(data)
-    algo = data.pop("algo", None)
-    modules = data.get("algo_modules")
-    if modules:  # a user's algorithm registers on import; a list of names is checked here
-        if isinstance(modules, str) or not all(isinstance(m, str) for m in modules):
-            raise ConfigError(f"algo_modules={modules!r} is not a list of module names")
-        import_algo_modules(modules, recorded=True)
-    if algo is None:
-        raise ConfigError(
-            f"{source}: missing 'algo'; choose one of: {', '.join(algorithm_names())}"
-        )
-    algorithm = get_algorithm(algo)
-    cls = algorithm.config
-    home = type(algorithm).__module__
-    if "algo_modules" not in data and home.split(".")[0] not in ("rlsweep", "__main__"):
-        # recorded, so that a run folder of a user's algorithm reloads in a new process
-        data["algo_modules"] = [home]
-    names = cls.field_names()
-    for key in data:
-        if key not in names:
-            hint = difflib.get_close_matches(key, names, n=1)
-            other = [a for a, c in CONFIG_CLASSES.items() if key in c.field_names()]
-            msg = f"{source}: unknown key {key!r} for algo {algo!r}"
-            if hint:
-                msg += f"; did you mean {hint[0]!r}?"
-            elif other:
-                msg += f" (it belongs to algo {other[0]!r})"
-            raise ConfigError(msg)
-    # TOML and JSON give ints where a float is meant (lr = 1): accept them as floats.
-    for f in dataclasses.fields(cls):
-        if (
-            f.name in data
-            and field_type(f) == "float"
-            and isinstance(data[f.name], int)
-            and not isinstance(data[f.name], bool)
-        ):
-            data[f.name] = float(data[f.name])
-    return cls(**data).validate()
-
-
 def load_toml(path: str | Path) -> dict[str, Any]:
     """Read a TOML config file into a flat dict (a ``[config]`` table is also accepted)."""
     path = Path(path)
@@ -537,10 +495,3 @@ def load_toml(path: str | Path) -> dict[str, Any]:
                 f"config file {str(path)!r}: unexpected table [{key}]; write keys at the top level"
             )
     return data
-
-
-def make_config(algo: str | None = None, **kwargs: Any) -> BaseConfig:
-    """Python API: ``make_config("dqn", aggregation="max", lr=3e-3)``."""
-    if algo is not None:
-        kwargs["algo"] = algo
-    return from_dict(kwargs)

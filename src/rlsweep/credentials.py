@@ -29,7 +29,9 @@ _USERINFO = re.compile(r"(?P<head>[a-zA-Z][a-zA-Z0-9+.\-]*://[^:/@\s]*:)(?P<pw>[
 def password(url: str) -> str | None:
     """The password in ``url`` (decoded), or None."""
     try:
-        from sqlalchemy.engine import make_url
+        from sqlalchemy.engine import (
+            make_url,
+        )  # the CLI imports this module; SQLAlchemy only for a URL
 
         pw = make_url(url).password
         return None if pw is None else str(pw)
@@ -43,7 +45,7 @@ def mask(url: str) -> str:
     if password(url) is None:
         return url
     try:
-        from sqlalchemy.engine import make_url
+        from sqlalchemy.engine import make_url  # as password
 
         return make_url(url).render_as_string(hide_password=True)
     except Exception:

@@ -14,6 +14,7 @@ import os
 import warnings
 from pathlib import Path
 
+import gymnasium
 import numpy as np
 
 from rlsweep.config import ConfigError
@@ -80,7 +81,6 @@ def check_video_path(path: str | Path) -> Path:
 
 
 def _render(env, env_id: str) -> np.ndarray:
-    import gymnasium
 
     try:
         frame = env.render()
@@ -99,7 +99,6 @@ def render_episode(
 ) -> tuple[list[np.ndarray], float]:
     """The frames of one greedy episode (the first evaluation episode of ``seed``): the
     reset frame and one after every step, so ``steps + 1`` frames. Returns (frames, fps)."""
-    import gymnasium
 
     if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
         raise ConfigError(f"--max-steps {max_steps!r} is out of range; must be >= 1")
@@ -140,7 +139,7 @@ def write_gif(frames: list[np.ndarray], path: str | Path, fps: float) -> None:
     """Write an animated GIF atomically. Consecutive identical frames are merged by the
     encoder into one frame shown for their summed duration, so the play time is always
     ``len(frames) * gif_frame_ms(fps)``."""
-    from PIL import Image
+    from PIL import Image  # video only: Pillow loads when a GIF is written
 
     images = [Image.fromarray(f) for f in frames]
     buf = io.BytesIO()
@@ -158,7 +157,7 @@ def write_gif(frames: list[np.ndarray], path: str | Path, fps: float) -> None:
 def write_mp4(frames: list[np.ndarray], path: str | Path, fps: float) -> None:
     """Write an H.264 MP4 (imageio + imageio-ffmpeg) atomically."""
     try:
-        import imageio.v2 as imageio
+        import imageio.v2 as imageio  # video only, as write_gif
         import imageio_ffmpeg  # noqa: F401  (the ffmpeg binary imageio's writer needs)
     except ImportError:
         raise ConfigError(

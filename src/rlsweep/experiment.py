@@ -14,9 +14,10 @@ from typing import Any
 import numpy as np
 
 from rlsweep import run_folder
+from rlsweep.algos.base import from_dict
 from rlsweep.analysis import stats
 from rlsweep.analysis.plots import plot_runs
-from rlsweep.config import BaseConfig, ConfigError, from_dict, load_toml
+from rlsweep.config import BaseConfig, ConfigError, load_toml
 from rlsweep.envs import check_env, has_jax_env, task_info
 from rlsweep.envs.gym_eval import evaluate_gymnasium
 from rlsweep.envs.gym_host import check_gym_env
@@ -252,7 +253,7 @@ def _split_results(configs, slices, member_seeds, res, pop, engine, eval_all, ti
                    host_s: float) -> list[RunResult]:  # fmt: skip
     """One ``RunResult`` per configuration from the population's result, each with its
     summary and what it shared the program with."""
-    from rlsweep.engine.population import engine_path
+    from rlsweep.engine.population import engine_path  # as _build_population
 
     names = [default_run_name(c) for c in configs]
     if engine == "host":
@@ -308,7 +309,7 @@ def _split_results(configs, slices, member_seeds, res, pop, engine, eval_all, ti
 
 def _checkpointing(pop, path: Path, cfgs, seeds, pad_to, every: float, fresh: bool, log):
     """``Population.run`` keywords that save to ``path`` and resume from it."""
-    from rlsweep.engine import checkpoint as ckpt  # as train_together's engine import
+    from rlsweep.engine import checkpoint as ckpt  # as _build_population
 
     key = ckpt.population_key(cfgs, seeds, pad_to)
     out: dict[str, Any] = {
@@ -349,7 +350,7 @@ def efficiency_line(summary: dict) -> str | None:
 
 
 def _evaluate(pop, res, episodes: int) -> tuple[np.ndarray | None, float]:
-    import gymnasium
+    import gymnasium  # as _build_population: a run is read without it
 
     env_id = pop.configs[0].env
     # probe environments have no Gymnasium twin ("module:Env-v0" ids: the id after the colon)

@@ -4,6 +4,7 @@ files, W&B) that run beside the next chunk in a thread of their own (``Backgroun
 from __future__ import annotations
 
 import queue
+import struct
 import sys
 import threading
 import time
@@ -11,6 +12,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from rlsweep.progress import ChunkInfo
 
@@ -22,7 +24,6 @@ class ProgressBar:
     def __init__(
         self, total_episodes: int, description: str, enabled: bool = True, recent: int = 10
     ):
-        from tqdm.auto import tqdm
 
         self.recent = recent
         self.history: list[tuple[float, int, int]] = []  # (elapsed, steps, active members)
@@ -153,7 +154,7 @@ class TensorBoardLogger:
         are not written again, and each seed's new event file starts with a purge at the
         checkpoint's step (TensorBoard's ``purge_step``), so that what a killed process
         wrote after its last checkpoint is shown once, not twice."""
-        from tensorboardX import SummaryWriter
+        from tensorboardX import SummaryWriter  # only a run that writes events loads it
 
         self.root = Path(logdir) / run_name
         self.written = np.zeros(len(seeds), dtype=np.int64)
@@ -189,9 +190,7 @@ def read_tensorboard_scalars(path: str | Path) -> dict[str, list[tuple[int, floa
     """Read the scalars of every event file under ``path`` (no TensorFlow needed), as
     TensorBoard shows them: in each folder, a file's ``SessionLog.START`` at step s (a
     ``purge_step``) drops the earlier files' events at steps >= s."""
-    import struct
-
-    from tensorboardX.proto import event_pb2
+    from tensorboardX.proto import event_pb2  # as TensorBoardLogger
 
     out: dict[str, list[tuple[int, float]]] = {}
     folders: dict[Path, list[Path]] = {}

@@ -5,6 +5,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from rlsweep.config import BaseConfig
@@ -19,8 +21,6 @@ def greedy_policy(config: BaseConfig, params: Any) -> Callable[[np.ndarray], int
     Works on a single observation [obs_dim] (returns an int) or a batch [N, obs_dim]
     (returns an int array). Knows nothing about the population used in training.
     """
-    import jax
-    import jax.numpy as jnp
 
     obs_dim, n_actions = env_dims(config.env)  # the JAX port's, or Gymnasium's spaces
     algo = config.algorithm

@@ -17,12 +17,14 @@ import os
 import platform
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from rlsweep.config import BaseConfig, ConfigError, from_dict, load_toml
+from rlsweep.algos.base import from_dict
+from rlsweep.config import BaseConfig, ConfigError, load_toml
 from rlsweep.storage import atomic_write
 
 
@@ -55,7 +57,6 @@ class RunResult:
 
 
 def package_versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
 
     out = {"python": platform.python_version()}
     for name in ("rlsweep", "jax", "jaxlib", "flax", "optax", "gymnax", "gymnasium", "numpy"):
@@ -67,7 +68,7 @@ def package_versions() -> dict[str, str]:
 
 
 def machine_info() -> dict[str, Any]:
-    import jax
+    import jax  # analysis reads run folders without JAX
 
     dev = jax.devices()[0]
     return {
@@ -113,7 +114,7 @@ ARRAY_KEY = "__array__"  # params.npz of an algorithm whose policy parameters ar
 def _flatten(params) -> dict[str, np.ndarray]:
     """One seed's policy parameters as ``params.npz`` entries: a nested dict's paths
     joined by ``/`` (Flax's parameters), or one array."""
-    from flax.traverse_util import flatten_dict
+    from flax.traverse_util import flatten_dict  # as machine_info
 
     if not isinstance(params, Mapping):
         if not hasattr(params, "shape"):
@@ -126,7 +127,7 @@ def _flatten(params) -> dict[str, np.ndarray]:
 
 
 def _unflatten(arrays: dict[str, np.ndarray]):
-    from flax.traverse_util import unflatten_dict
+    from flax.traverse_util import unflatten_dict  # as machine_info
 
     if set(arrays) == {ARRAY_KEY}:
         return arrays[ARRAY_KEY]

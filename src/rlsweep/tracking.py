@@ -23,6 +23,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import struct
 import time
@@ -54,7 +55,7 @@ class WandbSettings:
         if not self.project or "/" in self.project:
             raise ConfigError(f"--wandb {self.project!r}: give a W&B project name")
         try:
-            import wandb
+            import wandb  # the optional wandb extra; the CLI imports this module
         except ImportError:
             raise ConfigError(
                 "--wandb needs the wandb package: pip install 'rlsweep[wandb]'"
@@ -75,7 +76,7 @@ class WandbSettings:
 
 
 def _init(settings: WandbSettings, **kw):
-    import wandb
+    import wandb  # as _check
 
     # W&B reads its environment once per process; read WANDB_DIR and WANDB_MODE at every
     # run instead, so that they mean the same in a long-lived process (a notebook, tests)
@@ -197,9 +198,8 @@ def _records(path: Path) -> list[bytes]:
 def read_offline_run(folder: str | Path) -> dict[str, Any]:
     """An offline W&B run folder (``wandb/offline-run-*``) as ``{"name", "group",
     "job_type", "config", "history": [row dicts], "summary"}``."""
-    import json
 
-    from wandb.proto import wandb_internal_pb2 as pb
+    from wandb.proto import wandb_internal_pb2 as pb  # as _check (the wandb extra)
 
     folder = Path(folder)
     files = sorted(folder.glob("run-*.wandb"))

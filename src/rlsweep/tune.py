@@ -37,16 +37,24 @@ import os
 import socket
 import threading
 import time
+import tomllib
 import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
+import optuna
+import sqlalchemy
+import sqlalchemy.exc
+import tomli_w
+from optuna.trial import TrialState
+from sqlalchemy import orm
 
-from rlsweep.algos.base import Param
+from rlsweep.algos.base import Param, from_dict
 from rlsweep.analysis import stats
-from rlsweep.config import BaseConfig, ConfigError, field_type, from_dict
+from rlsweep.config import BaseConfig, ConfigError, field_type
 from rlsweep.credentials import mask, redact
 from rlsweep.envs import task_info
 from rlsweep.experiment import group_by_program, member_slices, train_together
@@ -74,7 +82,6 @@ CPU_BATCH_EPISODES = 50
 
 def default_batch(algo: str, episodes: int | None = None) -> int:
     """``--batch``'s default for trials of ``algo`` at ``episodes`` each (None: long)."""
-    import jax
 
     if jax.default_backend() != "cpu":
         return 16
@@ -128,7 +135,6 @@ def load_space_file(path: str | Path) -> tuple[dict[str, Any], dict[str, Any]]:
 
 
 def load_toml_tables(path: str | Path) -> dict[str, Any]:
-    import tomllib
 
     try:
         return tomllib.loads(Path(path).read_text())
@@ -181,7 +187,6 @@ def default_study_name(base: BaseConfig) -> str:
 @contextlib.contextmanager
 def _experimental_ok():
     """Optuna 4 warns that constant_liar and the RDB heartbeat are experimental: we know."""
-    import optuna
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
@@ -196,7 +201,6 @@ def trial_seeded_tpe(seed: int, **kwargs):
     (every random start-up trial repeated). Seeded by the trial's number instead (each
     number is taken once in a storage), no two trials share a draw, and a sweep stopped
     and resumed asks the same points as one run through."""
-    import optuna
 
     class TrialSeededTPE(optuna.samplers.TPESampler):
         def before_trial(self, study, trial) -> None:
@@ -221,7 +225,6 @@ def open_study(
     heartbeat: int = HEARTBEAT_S,
     pruner=None,
 ):
-    import optuna
 
     with _experimental_ok():
         # constant_liar: trials asked together (a batch, or other workers' running trials)
@@ -257,9 +260,6 @@ def storage_errors(storage: str):
     except ConfigError:
         raise
     except Exception as e:
-        import optuna
-        import sqlalchemy.exc
-
         if not isinstance(
             e, (sqlalchemy.exc.SQLAlchemyError, optuna.exceptions.StorageInternalError)
         ):
@@ -270,7 +270,6 @@ def storage_errors(storage: str):
 
 def _rdb_storage(url: str, heartbeat: int):
     """An RDB storage whose running trials beat every ``heartbeat`` s and go stale after 3."""
-    import optuna
 
     kw = dict(heartbeat_interval=heartbeat, grace_period=3 * heartbeat)
     with _experimental_ok(), _schema_lock(url):
@@ -293,7 +292,6 @@ def _schema_lock(url: str):
     database, tests/test_tune.py). PostgreSQL: a session advisory lock, released when its
     connection closes, a killed holder's too. SQLite: ``flock`` on the database's folder
     (not the file, whose POSIX locks are SQLite's own). Other databases open unlocked."""
-    import sqlalchemy
 
     dialect = url.split(":", 1)[0].split("+", 1)[0]
     if dialect == "postgresql":
@@ -316,7 +314,7 @@ def _schema_lock(url: str):
     if folder is None or not os.path.isdir(folder):
         yield  # in memory, or a folder that is not there: SQLite's own error follows
         return
-    import fcntl
+    import fcntl  # POSIX only
 
     fd = os.open(folder, os.O_RDONLY)
     try:
@@ -347,7 +345,6 @@ def _requeue(study, trial, reason: str) -> None:
 def _tell(study, trial, log, *args, **kwargs) -> bool:
     """``study.tell`` that survives the trial having been failed meanwhile by another
     worker (this one stopped beating for longer than the grace period)."""
-    import optuna
 
     try:
         study.tell(trial, *args, **kwargs)
@@ -365,8 +362,6 @@ def _fail_stale(study, beatless: dict[int, float], grace: float) -> None:
     worker killed between ``ask`` and its first beat would otherwise leave every other
     worker waiting for that trial forever. The worker's own clock, not the trial's start
     time, so that clocks and time zones of other machines do not matter."""
-    import optuna
-    from optuna.trial import TrialState
 
     with _experimental_ok():
         optuna.storages.fail_stale_trials(study)
@@ -391,15 +386,12 @@ def _fail_stale(study, beatless: dict[int, float], grace: float) -> None:
 def _beatless_running_ids(study) -> list[int]:
     """Ids of the study's running trials with no heartbeat record ([] for a storage
     without heartbeats, or if Optuna's storage internals are not as expected)."""
-    import optuna
-    from optuna.trial import TrialState
 
     storage = getattr(study._storage, "_backend", study._storage)  # Optuna's cache wraps it
     if not isinstance(storage, optuna.storages.RDBStorage) or not storage.heartbeat_interval:
         return []
     try:
-        from optuna.storages._rdb import models
-        from sqlalchemy import orm
+        from optuna.storages._rdb import models  # no public Optuna API lists trials that never beat
 
         session = storage.scoped_session()
         try:
@@ -460,7 +452,6 @@ def _counts(study) -> tuple[int, list[int]]:
     """(finished trials: complete or pruned, numbers of the finished and running ones). A
     pruned trial counts against ``--trials`` as in Optuna's ``n_trials``; a surplus trial
     (asked, then not wanted) does not."""
-    from optuna.trial import TrialState
 
     trials = [
         t
@@ -491,7 +482,6 @@ def make_pruner(name: str, episodes: int):
       first fifth of the budget (RL Zoo's MedianPruner settings, in episodes);
     - ``hyperband``: Hyperband over the episode budget, from one report interval up.
     """
-    import optuna
 
     if name == "none":
         return optuna.pruners.NopPruner()
@@ -525,8 +515,6 @@ class _Pruning:
         self.pruned: set[int] = set()
 
     def __call__(self, info) -> list[int]:
-        import optuna
-        from optuna.trial import TrialState
 
         out = []
         for k, (t, cfg, idx) in enumerate(zip(self.trials, self.configs, self.members)):
@@ -599,8 +587,6 @@ def run_study(
     ``checkpoint_dir``: where running trials checkpoint (module docstring); ``fresh``
     discards the checkpoints found there first.
     """
-    import optuna
-    from optuna.trial import TrialState
 
     if trials < 1 or batch < 1:
         raise ConfigError("--trials and --batch must be >= 1")
@@ -703,7 +689,6 @@ def _train_and_tell(
 ) -> int:  # fmt: skip
     """Train the wanted trials (one program per shape group) and tell each its result;
     returns how many failed. ``saving``: ``{"dir", "every"}`` for trial checkpoints."""
-    from optuna.trial import TrialState
 
     failures = 0
     for group in group_by_program(configs):
@@ -777,7 +762,6 @@ def export_preset(cfg: BaseConfig, path: str | Path, note: str = "") -> None:
     for k in ("seeds", "seed"):  # a preset describes the configuration, not the seeds
         d.pop(k, None)
     header = f"# {note}\n" if note else ""
-    import tomli_w
 
     atomic_write(Path(path), header + tomli_w.dumps(d))
 

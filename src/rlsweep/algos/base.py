@@ -50,14 +50,16 @@ See docs/adding-an-algorithm.md for a complete agent in one file.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar, NamedTuple
 
-from rlsweep.config import BaseConfig, ConfigError, field_type, register_algorithm
+from rlsweep.config import BaseConfig, ConfigError, field_type, import_algo_modules
 
-# Run-level static fields: they do not shape an agent, so they stay out of ``Static``.
-RUN_FIELDS = ("env", "seeds", "seed", "episodes", "max_steps", "eval_episodes", "backend")
+# Run-level static fields: they do not shape an agent, so they stay out of ``Static``
+# (``max_steps`` stays in: the longest episode a program sees, a trajectory buffer's length).
+RUN_FIELDS = ("env", "seeds", "seed", "episodes", "eval_episodes", "backend")
 
 
 class Static(Mapping):
@@ -249,7 +251,7 @@ class Algorithm:
         return agent
 
     def learn_due(self, static: Static, agent, hp):
-        import jax.numpy as jnp
+        import jax.numpy as jnp  # as hyper
 
         return jnp.bool_(True)
 
@@ -278,7 +280,7 @@ class Algorithm:
         ``hp`` and ``due [M]`` carry a leading member axis; the members not ``due`` come
         back as they were. Override where a batched form saves work that vmap cannot see
         (a branch that no member takes, which vmap computes anyway)."""
-        import jax
+        import jax  # as hyper
 
         from rlsweep.algos.common import tree_select_members  # JAX loads with a program
 
@@ -296,6 +298,12 @@ class Algorithm:
         return agent["params"] if isinstance(agent, Mapping) else agent.params
 
 
+# ------------------------------------------------------------------------------ registry
+# name -> Algorithm. The built-in agents register on `import rlsweep`; a user's module
+# registers its own (--algo-module). Every list of algorithms reads this.
+ALGORITHMS: dict[str, Algorithm] = {}
+
+
 def register(algorithm: Algorithm) -> Algorithm:
     """Make ``algorithm`` known by its name to the CLI, configs, tune and the report.
     Registering a name again replaces the entry (a module imported twice)."""
@@ -311,5 +319,55 @@ def register(algorithm: Algorithm) -> Algorithm:
             f"register: {algorithm.name!r}'s config class says algo={cfg.algo!r}; "
             "set its ClassVar algo to the algorithm's name"
         )
-    register_algorithm(algorithm)
+    ALGORITHMS[algorithm.name] = algorithm
+    cfg.registered = algorithm  # ``BaseConfig.algorithm``
     return algorithm
+
+
+def algorithm_names() -> list[str]:
+    return list(ALGORITHMS)
+
+
+def get_algorithm(name: str) -> Algorithm:
+    """The registered algorithm ``name``, or a one-line ConfigError naming the others."""
+    if name not in ALGORITHMS:
+        hint = difflib.get_close_matches(str(name), list(ALGORITHMS), n=1)
+        extra = f"; did you mean {hint[0]!r}?" if hint else ""
+        raise ConfigError(
+            f"algo={name!r} is not allowed; choose one of: {', '.join(ALGORITHMS)}{extra}"
+            " (or register one with --algo-module)"
+        )
+    return ALGORITHMS[name]
+
+
+def from_dict(data: dict[str, Any], *, source: str = "configuration") -> BaseConfig:
+    """Build and validate a config from a flat mapping with an ``algo`` key
+    (``BaseConfig.from_values`` of the algorithm's config class)."""
+    data = dict(data)
+    algo = data.pop("algo", None)
+    modules = data.get("algo_modules")
+    if modules:  # a user's algorithm registers on import; a list of names is checked here
+        if isinstance(modules, str) or not all(isinstance(m, str) for m in modules):
+            raise ConfigError(f"algo_modules={modules!r} is not a list of module names")
+        import_algo_modules(modules, recorded=True)
+    if algo is None:
+        raise ConfigError(
+            f"{source}: missing 'algo'; choose one of: {', '.join(algorithm_names())}"
+        )
+    algorithm = get_algorithm(algo)
+    home = type(algorithm).__module__
+    if "algo_modules" not in data and home.split(".")[0] not in ("rlsweep", "__main__"):
+        # recorded, so that a run folder of a user's algorithm reloads in a new process
+        data["algo_modules"] = [home]
+
+    def elsewhere(key: str) -> str | None:
+        return next((n for n, a in ALGORITHMS.items() if key in a.config.field_names()), None)
+
+    return algorithm.config.from_values(data, source=source, elsewhere=elsewhere)
+
+
+def make_config(algo: str | None = None, **kwargs: Any) -> BaseConfig:
+    """Python API: ``make_config("dqn", aggregation="max", lr=3e-3)``."""
+    if algo is not None:
+        kwargs["algo"] = algo
+    return from_dict(kwargs)

@@ -50,14 +50,6 @@ class DQN(Algorithm):
     # it freezes itself: observe only stores, and an update not finite is not applied
     hints = EngineHints(uneven_shards=True, unroll_on_cpu=True, freezes_itself=True)
 
-    def static(self, cfg, obs_dim, n_actions):
-        return _dqn().DQNStatic(
-            obs_dim, n_actions, cfg.hidden_dim, cfg.batch_size, cfg.buffer_size, cfg.precision
-        )
-
-    def hyper(self, cfg):
-        return _dqn().hyper(cfg.traced_values())
-
     def run_name(self, cfg):
         return f"dqn-{cfg.aggregation}"
 
@@ -84,7 +76,7 @@ class DQN(Algorithm):
         return {"charts/epsilon": agent.dqn.epsilon}
 
     def greedy(self, static, params, obs, hp):
-        return _dqn().greedy_action(static, params, obs, hp.aggregation)
+        return _dqn().greedy_action(static, params, obs, hp["aggregation"])
 
     def policy_params(self, agent):
         return agent.dqn.params
@@ -109,25 +101,6 @@ class Reinforce(Algorithm):
     # whenever any member's episode ends (docs/scaling.md, "REINFORCE on the generic cycle");
     # its TD(0) step and trajectory row take the mask
     hints = EngineHints(unroll_on_cpu=True, learns_together=True, masks_observe=True)
-
-    def static(self, cfg, obs_dim, n_actions):
-        return _reinforce().ReinforceStatic(
-            obs_dim,
-            n_actions,
-            cfg.hidden_dim,
-            cfg.baseline == "td0",
-            cfg.td0_truncation == "zero",
-            cfg.precision,
-            max_steps=cfg.max_steps,  # the trajectory buffer: the longest episode
-            grad_var_every=cfg.grad_var_every if cfg.baseline == "td0" else 0,
-            grad_var_episodes=cfg.grad_var_episodes,
-        )
-
-    def hyper(self, cfg):
-        import jax.numpy as jnp  # as _dqn
-
-        values, hyper = cfg.traced_values(), _reinforce().ReinforceHyper
-        return hyper(**{k: jnp.float32(values[k]) for k in hyper._fields})
 
     def search_space(self, cfg):
         space = super().search_space(cfg)
@@ -159,13 +132,13 @@ class Reinforce(Algorithm):
         return _reinforce().learn_metrics(static)
 
     def probe_plan(self, static):
-        every = static.grad_var_every
+        every = static.grad_var_every if _reinforce().has_baseline(static) else 0
         names = _reinforce().GRAD_VAR_METRICS if every else ()
         return names, every, static.grad_var_episodes
 
     def probe(self, static, agent, rollouts, hp):
         return _reinforce().gradient_variances(
-            static, agent.learner, _reinforce().Trajectory(*rollouts), hp.gamma
+            static, agent.learner, _reinforce().Trajectory(*rollouts), hp["gamma"]
         )
 
     def greedy(self, static, params, obs, hp):

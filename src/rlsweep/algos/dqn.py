@@ -1,59 +1,27 @@
 """Dueling DQN as pure functions (docs/algorithms.md, "Dueling DQN").
 
-State is explicit (``DQNState``, ``Replay``); hyperparameters that may differ across the
-members of one vmapped population are traced arrays in ``DQNHyper``; shape-setting ones
-live in ``DQNStatic``.
+State is explicit (``DQNState``, ``Replay``). As for every algorithm of the contract
+(``rlsweep.algos.base``), ``static`` is the ``Static`` of ``DQNConfig``'s static fields
+and ``hp`` the dict of its traced fields as arrays (``hp["aggregation"]``: 0 = mean, 1 = max).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
+from rlsweep.algos.base import Static
 from rlsweep.algos.common import ADAM, adam_step_if_finite, crossed, tree_select_members
 from rlsweep.networks import DuelingQNetwork, compute_dtype
 
 
-@dataclass(frozen=True)
-class DQNStatic:
-    obs_dim: int
-    n_actions: int
-    hidden_dim: int
-    batch_size: int
-    buffer_size: int
-    precision: str = "fp32"
-
-    @property
-    def network(self) -> DuelingQNetwork:
-        return DuelingQNetwork(self.hidden_dim, self.n_actions, dtype=compute_dtype(self.precision))
-
-
-class DQNHyper(NamedTuple):
-    """Traced hyperparameters (scalars per member)."""
-
-    lr: jax.Array
-    gamma: jax.Array
-    epsilon_start: jax.Array
-    epsilon_min: jax.Array
-    epsilon_decay: jax.Array
-    target_update: jax.Array  # int32
-    train_freq: jax.Array  # int32
-    aggregation: jax.Array  # int32 code: 0 = mean (Type-1), 1 = max (Type-2)
-    double: jax.Array  # int32: 1 = Double DQN's target (the online network picks a')
-
-
-def hyper(values: dict[str, int | float]) -> DQNHyper:
-    """``DQNHyper`` from a configuration's traced values (``BaseConfig.traced_values``):
-    int32 where the value is an int (counts, a choice's index, a flag), else float32."""
-    return DQNHyper(
-        **{
-            k: jnp.asarray(values[k], jnp.int32 if isinstance(values[k], int) else jnp.float32)
-            for k in DQNHyper._fields
-        }
+def network(static: Static) -> DuelingQNetwork:
+    """The Q network of ``static`` (its ``hidden_dim``, ``n_actions`` and ``precision``)."""
+    return DuelingQNetwork(
+        static.hidden_dim, static.n_actions, dtype=compute_dtype(static.precision)
     )
 
 
@@ -81,18 +49,18 @@ class Replay(struct.PyTreeNode):
     ptr: jax.Array  # next row to write (int32)
 
 
-def init(key: jax.Array, static: DQNStatic, hp: DQNHyper) -> DQNState:
-    params = static.network.init(key, jnp.zeros((1, static.obs_dim), jnp.float32))
+def init(key: jax.Array, static: Static, hp: dict) -> DQNState:
+    params = network(static).init(key, jnp.zeros((1, static.obs_dim), jnp.float32))
     return DQNState(
         params=params,
         target_params=params,
         opt_state=ADAM.init(params),
-        epsilon=jnp.asarray(hp.epsilon_start, jnp.float32),
+        epsilon=jnp.asarray(hp["epsilon_start"], jnp.float32),
         n_updates=jnp.int32(0),
     )
 
 
-def replay_init(static: DQNStatic) -> Replay:
+def replay_init(static: Static) -> Replay:
     n, d = static.buffer_size, static.obs_dim
     data = Transition(
         jnp.zeros((n, d), jnp.float32),
@@ -116,29 +84,27 @@ def replay_sample(buf: Replay, key: jax.Array, batch_size: int) -> Transition:
     return jax.tree.map(lambda arr: arr[idx], buf.data)
 
 
-def q_values(static: DQNStatic, params, obs: jax.Array, aggregation) -> jax.Array:
-    return static.network.apply(params, obs, aggregation)
+def q_values(static: Static, params, obs: jax.Array, aggregation) -> jax.Array:
+    return network(static).apply(params, obs, aggregation)
 
 
-def act(
-    static: DQNStatic, state: DQNState, obs: jax.Array, key: jax.Array, hp: DQNHyper
-) -> jax.Array:
+def act(static: Static, state: DQNState, obs: jax.Array, key: jax.Array, hp: dict) -> jax.Array:
     """Epsilon-greedy action for one observation [obs_dim] -> int32."""
     k_explore, k_action = jax.random.split(key)
-    q = q_values(static, state.params, obs[None], hp.aggregation)[0]
+    q = q_values(static, state.params, obs[None], hp["aggregation"])[0]
     greedy = jnp.argmax(q).astype(jnp.int32)
     random_action = jax.random.randint(k_action, (), 0, static.n_actions, jnp.int32)
     explore = jax.random.uniform(k_explore) < state.epsilon
     return jnp.where(explore, random_action, greedy)
 
 
-def greedy_action(static: DQNStatic, params, obs: jax.Array, aggregation) -> jax.Array:
+def greedy_action(static: Static, params, obs: jax.Array, aggregation) -> jax.Array:
     """Greedy actions for a batch of observations [..., obs_dim]."""
     return jnp.argmax(q_values(static, params, obs, aggregation), axis=-1).astype(jnp.int32)
 
 
 def td_target(
-    static: DQNStatic, target_params, batch: Transition, gamma, aggregation, double=0, params=None
+    static: Static, target_params, batch: Transition, gamma, aggregation, double=0, params=None
 ):
     """``r + gamma (1 - terminated) max_a' Q_target(s', a')`` (the target network uses the
     same aggregation as the online one).
@@ -162,25 +128,23 @@ def td_target(
     return batch.reward + gamma * (1.0 - batch.terminated) * q_next
 
 
-def _td_error_loss(static: DQNStatic, params, batch: Transition, target, aggregation):
+def _td_error_loss(static: Static, params, batch: Transition, target, aggregation):
     q = q_values(static, params, batch.obs, aggregation)  # [B, A]
     q_taken = jnp.take_along_axis(q, batch.action[:, None], axis=1)[:, 0]
     return jnp.mean((q_taken - jax.lax.stop_gradient(target)) ** 2)
 
 
-def td_loss(
-    static: DQNStatic, params, target_params, batch: Transition, gamma, aggregation, double=0
-):
+def td_loss(static: Static, params, target_params, batch: Transition, gamma, aggregation, double=0):
     """Mean squared TD error against ``td_target`` (no gradient through the target)."""
     target = td_target(static, target_params, batch, gamma, aggregation, double, params)
     return _td_error_loss(static, params, batch, target, aggregation)
 
 
 def loss_and_grads(
-    static: DQNStatic, state: DQNState, batch: Transition, hp: DQNHyper, double: bool = True
+    static: Static, state: DQNState, batch: Transition, hp: dict, double: bool = True
 ):
     """TD loss of the online network and its gradient. ``double=False``: no member is a
-    Double DQN member (``hp.double`` is ignored), so the target is plain DQN's without a
+    Double DQN member (``hp["double"]`` is ignored), so the target is plain DQN's without a
     branch (under vmap a branch computes both sides).
 
     The target network's forward pass comes first, then the online forward and backward
@@ -190,23 +154,23 @@ def loss_and_grads(
     the CPU code looks the way it does").
     """
     target = td_target(
-        static, state.target_params, batch, hp.gamma, hp.aggregation, hp.double,
+        static, state.target_params, batch, hp["gamma"], hp["aggregation"], hp["double"],
         state.params if double else None,
     )  # fmt: skip
     params, target = jax.lax.optimization_barrier((state.params, target))
     return jax.value_and_grad(_td_error_loss, argnums=1)(
-        static, params, batch, target, hp.aggregation
+        static, params, batch, target, hp["aggregation"]
     )
 
 
-def apply_gradients(state: DQNState, grads, hp: DQNHyper, apply: jax.Array):
+def apply_gradients(state: DQNState, grads, hp: dict, apply: jax.Array):
     """Adam step and epsilon decay where ``apply`` holds and the gradients are finite
     (``adam_step_if_finite``); the target network is left alone. Returns
     ``(state, applied)``."""
     params, opt_state, applied = adam_step_if_finite(
-        state.params, state.opt_state, grads, hp.lr, apply
+        state.params, state.opt_state, grads, hp["lr"], apply
     )
-    decayed = jnp.maximum(state.epsilon * hp.epsilon_decay, hp.epsilon_min)
+    decayed = jnp.maximum(state.epsilon * hp["epsilon_decay"], hp["epsilon_min"])
     new = state.replace(
         params=params,
         opt_state=opt_state,
@@ -216,16 +180,16 @@ def apply_gradients(state: DQNState, grads, hp: DQNHyper, apply: jax.Array):
     return new, applied
 
 
-def copy_due(before: DQNState, after: DQNState, hp: DQNHyper) -> jax.Array:
+def copy_due(before: DQNState, after: DQNState, hp: dict) -> jax.Array:
     """Hard target copy every ``target_update`` gradient updates (fires on crossing)."""
-    return crossed(before.n_updates, after.n_updates, hp.target_update)
+    return crossed(before.n_updates, after.n_updates, hp["target_update"])
 
 
 def update(
-    static: DQNStatic,
+    static: Static,
     state: DQNState,
     batch: Transition,
-    hp: DQNHyper,
+    hp: dict,
     apply: jax.Array | bool = True,
     double: bool = True,
 ):
@@ -259,7 +223,7 @@ class Agent(struct.PyTreeNode):
     steps: jax.Array  # environment steps observed (int32)
 
 
-def agent_init(static: DQNStatic, key: jax.Array, hp: DQNHyper) -> Agent:
+def agent_init(static: Static, key: jax.Array, hp: dict) -> Agent:
     return Agent(init(key, static, hp), replay_init(static), jnp.int32(0))
 
 
@@ -269,17 +233,17 @@ def observe(agent: Agent, step) -> Agent:
     return agent.replace(replay=replay_add(agent.replay, t), steps=agent.steps + 1)
 
 
-def learn_due(static: DQNStatic, agent: Agent, hp: DQNHyper) -> jax.Array:
+def learn_due(static: Static, agent: Agent, hp: dict) -> jax.Array:
     """One gradient step per ``train_freq`` environment steps, once the buffer holds a batch."""
     return (agent.replay.size >= static.batch_size) & crossed(
-        agent.steps - 1, agent.steps, hp.train_freq
+        agent.steps - 1, agent.steps, hp["train_freq"]
     )
 
 
-def learn(static: DQNStatic, agent: Agent, key: jax.Array, hp: DQNHyper, double: bool = True):
+def learn(static: Static, agent: Agent, key: jax.Array, hp: dict, double: bool = True):
     """``update`` on a minibatch drawn with ``key``. A step that could not be applied (a
     non-finite loss or gradient) reports a NaN loss, so the engine freezes the member.
-    ``double=False``: plain DQN's target whatever ``hp.double`` (``loss_and_grads``)."""
+    ``double=False``: plain DQN's target whatever ``hp["double"]`` (``loss_and_grads``)."""
     batch = replay_sample(agent.replay, key, static.batch_size)
     new, loss, applied = update(static, agent.dqn, batch, hp, double=double)
     return agent.replace(dqn=new), _learn_metrics(loss, applied)
@@ -290,7 +254,7 @@ def _learn_metrics(loss, applied) -> dict:
     return {"losses/td_loss": jnp.where(applied, loss, jnp.nan)}
 
 
-def update_population(static: DQNStatic, states: DQNState, batch: Transition, hp: DQNHyper,
+def update_population(static: Static, states: DQNState, batch: Transition, hp: dict,
                       apply):  # fmt: skip
     """``update`` for a population at once (leaves ``[M, ...]``), applied where ``apply``.
     The branches vmap would turn into per-member selects computed every step are single
@@ -302,7 +266,7 @@ def update_population(static: DQNStatic, states: DQNState, batch: Transition, hp
         fn = lambda a, b, h: loss_and_grads(static, a, b, h, double)  # noqa: E731
         return lambda: jax.vmap(fn)(states, batch, hp)
 
-    loss, grads = jax.lax.cond(jnp.any(hp.double == 1), loss_grads(True), loss_grads(False))
+    loss, grads = jax.lax.cond(jnp.any(hp["double"] == 1), loss_grads(True), loss_grads(False))
     new, applied = jax.vmap(apply_gradients)(states, grads, hp, apply & jnp.isfinite(loss))
     copy = jax.vmap(copy_due)(states, new, hp)
     target = jax.lax.cond(
@@ -313,7 +277,7 @@ def update_population(static: DQNStatic, states: DQNState, batch: Transition, hp
     return new.replace(target_params=target), loss, applied
 
 
-def learn_population(static: DQNStatic, agents: Agent, keys, hp: DQNHyper, due):
+def learn_population(static: Static, agents: Agent, keys, hp: dict, due):
     """``learn`` for a population at once, where ``due`` (the contract's ``learn_vmapped``;
     ``update_population``)."""
     batch = jax.vmap(lambda r, k: replay_sample(r, k, static.batch_size))(agents.replay, keys)

@@ -8,44 +8,35 @@ network is trained after EVERY environment step by TD(0) on that single transiti
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
+from rlsweep.algos.base import Static
 from rlsweep.algos.common import ADAM, adam_step, all_finite, tree_select_members
 from rlsweep.networks import compute_dtype, policy_network, value_network
 
 ADV_EPS = 1e-8
 
 
-@dataclass(frozen=True)
-class ReinforceStatic:
-    obs_dim: int
-    n_actions: int
-    hidden_dim: int
-    baseline: bool  # True: TD(0) value baseline
-    zero_at_truncation: bool = False  # TD(0) target r at the time limit (the seed listing's)
-    precision: str = "fp32"
-    # the generic cycle's (``Agent``): the trajectory buffer's length and the
-    # gradient-variance probe's schedule (every this many episodes, that many rollouts)
-    max_steps: int = 0
-    grad_var_every: int = 0
-    grad_var_episodes: int = 8
+def has_baseline(static: Static) -> bool:
+    """Whether ``static`` trains the TD(0) value baseline (``baseline="td0"``)."""
+    return static.baseline == "td0"
 
-    @property
-    def buckets(self) -> tuple[int, ...]:
-        return update_buckets(self.max_steps)
 
-    @property
-    def policy(self):
-        return policy_network(self.hidden_dim, self.n_actions, compute_dtype(self.precision))
+def buckets(static: Static) -> tuple[int, ...]:
+    """The policy update's padded lengths for episodes of at most ``static.max_steps``."""
+    return update_buckets(static.max_steps)
 
-    @property
-    def value(self):
-        return value_network(self.hidden_dim, compute_dtype(self.precision))
+
+def _policy(static: Static):
+    return policy_network(static.hidden_dim, static.n_actions, compute_dtype(static.precision))
+
+
+def _value(static: Static):
+    return value_network(static.hidden_dim, compute_dtype(static.precision))
 
 
 def update_buckets(max_steps: int) -> tuple[int, ...]:
@@ -57,12 +48,6 @@ def update_buckets(max_steps: int) -> tuple[int, ...]:
         out.append(b)
         b *= 2
     return (*out, max_steps)
-
-
-class ReinforceHyper(NamedTuple):
-    lr_policy: jax.Array
-    lr_value: jax.Array
-    gamma: jax.Array
 
 
 class ReinforceState(struct.PyTreeNode):
@@ -81,21 +66,21 @@ class Trajectory(NamedTuple):
     mask: jax.Array  # [T] float32
 
 
-def init(key: jax.Array, static: ReinforceStatic) -> ReinforceState:
+def init(key: jax.Array, static: Static) -> ReinforceState:
     k_pi, k_v = jax.random.split(key)
     dummy = jnp.zeros((1, static.obs_dim), jnp.float32)
-    pi = static.policy.init(k_pi, dummy)
-    if not static.baseline:
+    pi = _policy(static).init(k_pi, dummy)
+    if not has_baseline(static):
         return ReinforceState(pi, ADAM.init(pi), None, None)
-    v = static.value.init(k_v, dummy)
+    v = _value(static).init(k_v, dummy)
     return ReinforceState(pi, ADAM.init(pi), v, ADAM.init(v))
 
 
-def logits(static: ReinforceStatic, params, obs: jax.Array) -> jax.Array:
-    return static.policy.apply(params, obs)
+def logits(static: Static, params, obs: jax.Array) -> jax.Array:
+    return _policy(static).apply(params, obs)
 
 
-def act(static: ReinforceStatic, state: ReinforceState, obs: jax.Array, key) -> jax.Array:
+def act(static: Static, state: ReinforceState, obs: jax.Array, key) -> jax.Array:
     """Sample a ~ pi(.|obs) for one observation [obs_dim]."""
     return sample(logits(static, state.policy_params, obs), key)
 
@@ -105,40 +90,40 @@ def sample(logits_: jax.Array, key) -> jax.Array:
     return jax.random.categorical(key, logits_).astype(jnp.int32)
 
 
-def greedy_action(static: ReinforceStatic, params, obs: jax.Array) -> jax.Array:
+def greedy_action(static: Static, params, obs: jax.Array) -> jax.Array:
     return jnp.argmax(logits(static, params, obs), axis=-1).astype(jnp.int32)
 
 
-def value(static: ReinforceStatic, params, obs: jax.Array) -> jax.Array:
-    return static.value.apply(params, obs)[..., 0]
+def value(static: Static, params, obs: jax.Array) -> jax.Array:
+    return _value(static).apply(params, obs)[..., 0]
 
 
 def td0_update(
-    static: ReinforceStatic,
+    static: Static,
     state: ReinforceState,
     obs,
     reward,
     next_obs,
     terminated,
-    hp: ReinforceHyper,
+    hp: dict,
     applied: jax.Array | None = None,
 ):
     """TD(0) on one transition: target ``r + gamma V(s') (1 - terminated)``, squared error.
 
     ``next_obs`` is the true next observation; truncation is not termination, so it
     bootstraps (the seed's listing zeroes it there, which the engines do for
-    ``static.zero_at_truncation`` by passing ``terminated`` true at the time limit; see
+    ``static.td0_truncation == "zero"`` by passing ``terminated`` true at the time limit; see
     docs/algorithms.md). Where
     ``applied`` is False the value network and its Adam state are left as they were.
     """
     v_next = value(static, state.value_params, next_obs)
-    target = jax.lax.stop_gradient(reward + hp.gamma * v_next * (1.0 - terminated))
+    target = jax.lax.stop_gradient(reward + hp["gamma"] * v_next * (1.0 - terminated))
 
     def loss_fn(p):
         return (value(static, p, obs) - target) ** 2
 
     loss, grads = jax.value_and_grad(loss_fn)(state.value_params)
-    v_params, v_opt = adam_step(state.value_params, state.value_opt, grads, hp.lr_value, applied)
+    v_params, v_opt = adam_step(state.value_params, state.value_opt, grads, hp["lr_value"], applied)
     return state.replace(value_params=v_params, value_opt=v_opt), loss
 
 
@@ -169,7 +154,7 @@ def standardise(adv: jax.Array, mask: jax.Array) -> jax.Array:
     return jnp.where(n > 1, normed, adv) * mask
 
 
-def raw_advantages(static: ReinforceStatic, value_params, traj: Trajectory, gamma):
+def raw_advantages(static: Static, value_params, traj: Trajectory, gamma):
     """``(adv, G, V)`` before standardisation: ``adv = G_t - V(s_t)`` with V held fixed,
     or ``G_t`` (and V None) when ``value_params`` is None."""
     returns = discounted_returns(traj.reward * traj.mask, gamma)
@@ -179,34 +164,32 @@ def raw_advantages(static: ReinforceStatic, value_params, traj: Trajectory, gamm
     return returns - v, returns, v
 
 
-def advantages(static: ReinforceStatic, state: ReinforceState, traj: Trajectory, gamma):
+def advantages(static: Static, state: ReinforceState, traj: Trajectory, gamma):
     raw, returns, _ = raw_advantages(
-        static, state.value_params if static.baseline else None, traj, gamma
+        static, state.value_params if has_baseline(static) else None, traj, gamma
     )
     return standardise(raw, traj.mask), returns
 
 
-def policy_loss(static: ReinforceStatic, params, traj: Trajectory, adv: jax.Array):
+def policy_loss(static: Static, params, traj: Trajectory, adv: jax.Array):
     logp = jax.nn.log_softmax(logits(static, params, traj.obs))
     logp_taken = jnp.take_along_axis(logp, traj.action[:, None], axis=1)[:, 0]
     return -(logp_taken * adv * traj.mask).sum()
 
 
-def policy_update(
-    static: ReinforceStatic, state: ReinforceState, traj: Trajectory, hp: ReinforceHyper
-):
+def policy_update(static: Static, state: ReinforceState, traj: Trajectory, hp: dict):
     """One Adam step on ``-sum_t log pi(a_t|s_t) adv_t``. Returns (state, loss, diagnostics):
     the advantages' mean and std (ddof=1) before standardisation, the policy's mean
     entropy over the episode, the gradient's global L2 norm and, with the baseline,
     ``V(s_0)``."""
     raw, _, v = raw_advantages(
-        static, state.value_params if static.baseline else None, traj, hp.gamma
+        static, state.value_params if has_baseline(static) else None, traj, hp["gamma"]
     )
     adv = standardise(raw, traj.mask)
     loss, grads = jax.value_and_grad(policy_loss, argnums=1)(static, state.policy_params, traj, adv)
-    pi, pi_opt = adam_step(state.policy_params, state.policy_opt, grads, hp.lr_policy)
+    pi, pi_opt = adam_step(state.policy_params, state.policy_opt, grads, hp["lr_policy"])
     diag = episode_diagnostics(static, state.policy_params, traj, raw, grads)
-    if static.baseline:
+    if has_baseline(static):
         diag["diagnostics/v_start"] = v[0]
     return state.replace(policy_params=pi, policy_opt=pi_opt), loss, diag
 
@@ -244,7 +227,7 @@ GRAD_VAR_METRICS = (
 )
 
 
-def gradient_variances(static: ReinforceStatic, state: ReinforceState, trajs: Trajectory, gamma):
+def gradient_variances(static: Static, state: ReinforceState, trajs: Trajectory, gamma):
     """The per-episode policy-gradient estimate with the learned baseline and without it,
     for the same frozen policy and the same K episodes ``trajs`` [K, T], measured two ways.
 
@@ -299,14 +282,14 @@ class Agent(struct.PyTreeNode):
     ended: jax.Array  # bool: the last step observed ended the episode
 
 
-def learn_metrics(static: ReinforceStatic) -> tuple[str, ...]:
+def learn_metrics(static: Static) -> tuple[str, ...]:
     """What ``learn`` returns, in the order the engines log it."""
-    value = ("losses/value_loss",) if static.baseline else ()
-    v_start = ("diagnostics/v_start",) if static.baseline else ()
+    value = ("losses/value_loss",) if has_baseline(static) else ()
+    v_start = ("diagnostics/v_start",) if has_baseline(static) else ()
     return ("losses/policy_loss", *value, *DIAGNOSTICS, *v_start)
 
 
-def agent_init(static: ReinforceStatic, key) -> Agent:
+def agent_init(static: Static, key) -> Agent:
     t, d = static.max_steps, static.obs_dim
     return Agent(
         init(key, static),
@@ -319,16 +302,16 @@ def agent_init(static: ReinforceStatic, key) -> Agent:
     )
 
 
-def observe(static: ReinforceStatic, agent: Agent, step, hp: ReinforceHyper) -> Agent:
+def observe(static: Static, agent: Agent, step, hp: dict) -> Agent:
     """Store the step; with the baseline, TD(0) on this single transition. Where
     ``step.valid`` is False (a vmapped member that did not step) the agent is left as it
     was: the mask goes into the TD(0) Adam step and the one trajectory row written, not
     over the whole agent."""
     valid = step.valid
     learner, v_loss = agent.learner, jnp.float32(0.0)
-    if static.baseline:
+    if has_baseline(static):
         # the seed listing's variant also stops the bootstrap at the time limit
-        stop = step.done if static.zero_at_truncation else step.terminated
+        stop = step.done if static.td0_truncation == "zero" else step.terminated
         learner, v_loss = td0_update(
             static, learner, step.obs, step.reward, step.next_obs, stop, hp, applied=valid
         )
@@ -367,7 +350,7 @@ def _learned(static, agent: Agent, learner, loss, diag) -> tuple[Agent, dict]:
     value network gone non-finite makes the loss NaN, so the engines see the update as
     not finite (they check the metrics and the policy)."""
     metrics = {"losses/policy_loss": loss, **diag}
-    if static.baseline:
+    if has_baseline(static):
         ok = all_finite(learner.value_params)
         metrics["losses/policy_loss"] = jnp.where(ok, loss, jnp.nan)
         metrics["losses/value_loss"] = agent.v_loss_sum / jnp.maximum(agent.t, 1)
@@ -377,19 +360,19 @@ def _learned(static, agent: Agent, learner, loss, diag) -> tuple[Agent, dict]:
     return fresh, metrics
 
 
-def learn(static: ReinforceStatic, agent: Agent, hp: ReinforceHyper) -> tuple[Agent, dict]:
+def learn(static: Static, agent: Agent, hp: dict) -> tuple[Agent, dict]:
     """The policy update of one member's finished episode, at its own length's bucket:
     what it computes does not depend on any other member."""
 
     def at(n):
         return lambda a: policy_update(static, a.learner, episode(a, n), hp)
 
-    branch = jnp.searchsorted(jnp.asarray(static.buckets), agent.t)
-    learner, loss, diag = jax.lax.switch(branch, [at(n) for n in static.buckets], agent)
+    branch = jnp.searchsorted(jnp.asarray(buckets(static)), agent.t)
+    learner, loss, diag = jax.lax.switch(branch, [at(n) for n in buckets(static)], agent)
     return _learned(static, agent, learner, loss, diag)
 
 
-def learn_population(static: ReinforceStatic, agents: Agent, hp, due) -> tuple[Agent, dict]:
+def learn_population(static: Static, agents: Agent, hp, due) -> tuple[Agent, dict]:
     """``learn`` of a whole population (leading member axis) at once, at the bucket of the
     longest episode among the members ``due`` (one branch, not one per bucket, which vmap
     of ``learn``'s switch would run); the others come back as they were."""
@@ -400,8 +383,8 @@ def learn_population(static: ReinforceStatic, agents: Agent, hp, due) -> tuple[A
         )
 
     longest = jnp.max(jnp.where(due, agents.t, 0))
-    branch = jnp.searchsorted(jnp.asarray(static.buckets), longest)
-    learner, loss, diag = jax.lax.switch(branch, [at(n) for n in static.buckets], agents)
+    branch = jnp.searchsorted(jnp.asarray(buckets(static)), longest)
+    learner, loss, diag = jax.lax.switch(branch, [at(n) for n in buckets(static)], agents)
     new, metrics = jax.vmap(lambda a, lr, x, d: _learned(static, a, lr, x, d))(
         agents, learner, loss, diag
     )

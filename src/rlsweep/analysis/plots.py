@@ -70,10 +70,10 @@ def plot_runs(
     interval of the mean over seeds, per episode. ``threshold`` draws the task's "solved" level as a dashed line.
     ``styles``: a Matplotlib line style per run (runs of one variant told apart).
     """
-    import matplotlib
+    import matplotlib  # a run trains without matplotlib; it loads with the first figure
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # as matplotlib
 
     fig, ax = plt.subplots(figsize=(8, 4.5), dpi=120)
     for k, run in enumerate(runs):
@@ -154,8 +154,8 @@ def parallel_coordinates_figure(study, space=None):
     """Optuna's own interactive parallel-coordinates plot of ``study`` (a plotly figure,
     ``optuna.visualization.plot_parallel_coordinate``). Axes: the searched
     hyperparameters and the regret."""
-    import optuna.visualization as vis
-    from optuna.trial import TrialState
+    import optuna.visualization as vis  # a run trains without Optuna
+    from optuna.trial import TrialState  # as optuna.visualization
 
     if not study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
         raise ValueError("the study has no complete trial to plot")
@@ -179,11 +179,11 @@ def plot_parallel_coordinates(
 ) -> Path:
     """One axis per hyperparameter (log axis for log-scaled ones) and one for the objective;
     one line per complete trial, coloured by the objective; the best trial highlighted."""
-    import matplotlib
+    import matplotlib  # as plot_runs
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from optuna.trial import TrialState
+    import matplotlib.pyplot as plt  # as plot_runs
+    from optuna.trial import TrialState  # as parallel_coordinates_figure
 
     trials = [t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))]
     if not trials:

@@ -9,6 +9,7 @@ diverged seeds are left out of every statistic (and counted in ``diverged``).
 
 from __future__ import annotations
 
+import csv
 import datetime as dt
 import json
 import math
@@ -146,7 +147,6 @@ def load_runs(*dirs: str | Path, numpy: bool = False):
 
     Returns a pandas DataFrame (``pip install pandas``), or with ``numpy=True`` a dict of
     equal-length NumPy columns that needs no pandas."""
-    import csv
 
     paths = find_runs(dirs or (".",))
     columns: dict[str, list] = {}
@@ -182,7 +182,7 @@ def load_runs(*dirs: str | Path, numpy: bool = False):
     if numpy:
         return {k: _as_array(v) for k, v in columns.items()}
     try:
-        import pandas as pd
+        import pandas as pd  # pandas only for the DataFrame; `rlsweep runs` reads without it
     except ImportError:
         raise ConfigError(
             "load_runs needs pandas (pip install pandas), or pass numpy=True"

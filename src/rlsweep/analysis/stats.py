@@ -19,6 +19,7 @@ from itertools import combinations
 
 import numpy as np
 from scipy import stats as sps
+from scipy.optimize import brentq
 
 ALPHA = 0.05  # two-sided level of every verdict; intervals are (1 - ALPHA)
 EXACT_LIMIT = 50_000  # enumerate every permutation up to this many, else Monte Carlo
@@ -79,8 +80,9 @@ def instability(returns: np.ndarray, window: int = STABILITY_WINDOW) -> np.ndarr
     moving average of ``window`` episodes around it. [S, E] -> [S]. It measures how much a
     run jumps from episode to episode around its own trend (0: a smooth curve), whatever
     the trend; lower is more stable."""
-    r = np.atleast_2d(np.asarray(returns, dtype=np.float64))
     from scipy import ndimage  # 0.25 s of import, needed by this function alone
+
+    r = np.atleast_2d(np.asarray(returns, dtype=np.float64))
 
     trend = ndimage.uniform_filter1d(r, size=min(window, r.shape[1]), axis=1, mode="nearest")
     return np.sqrt(((r - trend) ** 2).mean(axis=1))
@@ -426,7 +428,6 @@ def welch_power(delta: float, se: float, df: float, *, alpha: float = ALPHA) -> 
 
 def _welch_solve(se: float, df: float, alpha: float, power: float) -> float:
     """The difference at which Welch's test reaches ``power`` (doubling, then Brent)."""
-    from scipy.optimize import brentq
 
     hi = se
     while welch_power(hi, se, df, alpha=alpha) < power:
@@ -505,7 +506,6 @@ def binomial_mde(n: int, *, alpha: float = ALPHA, power: float = POWER) -> float
     at ``n``; None where it cannot reject at all (n <= 5)."""
     if binomial_power(1.0, n, alpha=alpha) < power:
         return None
-    from scipy.optimize import brentq
 
     return float(brentq(lambda q: binomial_power(q, n, alpha=alpha) - power, 0.5, 1.0))
 
@@ -623,7 +623,6 @@ def means_mde(sa: float, sb: float, n_a: int, n_b: int, *, alpha: float = ALPHA,
     if max(n_a, n_b) > SIMULATED_SEEDS:
         w = welch_mde(sa, sb, n_a, n_b, alpha=alpha, power=power)
         return None if w is None else w / math.sqrt(RANK_EFFICIENCY)
-    from scipy.optimize import brentq
 
     def gap(d):
         return means_power(d, sa, sb, n_a, n_b, alpha=alpha) - power

@@ -23,6 +23,7 @@ from typing import Any
 
 import jax
 import numpy as np
+from flax import serialization
 
 from rlsweep._version import __version__
 from rlsweep.config import ConfigError
@@ -75,7 +76,6 @@ def tree_from(template, leaves: dict[str, Any], what: str):
 
 
 def save(path: str | Path, key: str, state: dict) -> None:
-    from flax import serialization
 
     blob = {"key": key, "format": FORMAT, "rlsweep": __version__, **state}
     atomic_write(Path(path), serialization.msgpack_serialize(blob))
@@ -83,7 +83,6 @@ def save(path: str | Path, key: str, state: dict) -> None:
 
 def load(path: str | Path, key: str) -> dict:
     """The saved state, or ``CheckpointError`` with a one-line reason."""
-    from flax import serialization
 
     try:
         blob = serialization.msgpack_restore(Path(path).read_bytes())

@@ -12,7 +12,7 @@ steps the environments, keeps the episode counters, the log, resets and checkpoi
 runs the fused ``StepProgram``'s cycle over the algorithm's lanes (``num_envs``
 environments per member), with the same keys, in one compiled call per step (observe,
 then act on the next observations) and a second only where a member is due to learn
-(``engine.step.host_functions``). The agents are the fused engine's own functions: there
+(``engine.host_step.host_functions``). The agents are the fused engine's own functions: there
 is no second implementation of them.
 
 Checkpoints (``run(checkpoint=...)``): Gymnasium environments cannot be saved in general,
@@ -43,6 +43,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import gymnasium
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -50,6 +51,7 @@ import numpy as np
 from rlsweep.config import BaseConfig
 from rlsweep.engine.checkpoint import CheckpointError, leaves_dict, tree_from
 from rlsweep.engine.cpu.threefry import unrolled_threefry
+from rlsweep.engine.host_step import host_functions
 from rlsweep.engine.loop import run_chunks
 from rlsweep.engine.population import (
     ChunkInfo,
@@ -60,7 +62,6 @@ from rlsweep.engine.population import (
     program_for,
 )
 from rlsweep.engine.programs import _keys
-from rlsweep.engine.step import host_functions
 from rlsweep.envs.gym_host import GymEnvInfo, check_gym_env
 
 ENV_SEED_HIGH = 2**31 - 1
@@ -133,7 +134,7 @@ class HostPopulation:
     Each member steps ``E = algorithm.num_envs(cfg)`` Gymnasium environments (one where
     the algorithm says None), and every population step is ``engine.step.StepProgram``'s:
     act on the ``[M, E]`` observations, step each lane, observe the ``Step`` and learn
-    where due, with the same keys (``engine.step.host_functions``). As in the fused
+    where due, with the same keys (``engine.host_step.host_functions``). As in the fused
     program, every lane resets on its own, a member's lanes fill its one episode log in
     the order they end (lanes in index order within a step), ``total_steps`` counts the
     steps of every lane, and lane ``l`` is seeded from ``fold_in(reset_key, l)``.
@@ -191,7 +192,6 @@ class HostPopulation:
     def init(self) -> HostState:
         """Fresh members: parameters, step keys, zero counters, an empty log, and ``E``
         environments each, reset with their seeds."""
-        import gymnasium
 
         m, n, d, e = self.padded_size, self.n_episodes, self.program.static.obs_dim, self.n_lanes
         t0 = time.perf_counter()
@@ -240,7 +240,7 @@ class HostPopulation:
 
     @staticmethod
     def _packed(state, next_obs, reward, terminated, done, valid, act_obs=None):
-        """A step as ``engine.step.host_functions`` takes it: one float32 array ``[M, E,
+        """A step as ``engine.host_step.host_functions`` takes it: one float32 array ``[M, E,
         3D + 4]`` (observation, next observation, the one to act on, reward, terminated,
         done, valid)."""
         act_obs = next_obs if act_obs is None else act_obs
@@ -262,7 +262,7 @@ class HostPopulation:
     def _step(self, state: HostState) -> None:
         """One step of every active member: step its lanes with the actions chosen last and
         reset the lanes whose episode ended; observe and act on the next observations, and
-        where a member is due, learn and act again (``engine.step.host_functions``); then
+        where a member is due, learn and act again (``engine.host_step.host_functions``); then
         ``StepProgram._finish``'s bookkeeping."""
         act, observe_act, learn_act, cycle = self._functions()
         active = self._active(state)

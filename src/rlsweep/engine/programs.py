@@ -12,10 +12,11 @@ carry is selected unchanged while the others go on.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 
 class EpisodeLog(NamedTuple):
@@ -25,6 +26,23 @@ class EpisodeLog(NamedTuple):
     length: jax.Array  # [E] int32
     end_step: jax.Array  # [E] int32 member's environment step at which it ended
     metrics: dict  # name -> [E] float32, e.g. losses/td_loss (mean over the episode)
+
+
+class StepCarry(struct.PyTreeNode):
+    agent: Any
+    env_state: Any  # leaves [E, ...]: one state per environment copy (lane)
+    obs: jax.Array  # [E, obs_dim]
+    ep_return: jax.Array  # [E] float32
+    ep_length: jax.Array  # [E] int32
+    metric_sum: jax.Array  # [K] float32, the learn metrics summed since the last episode end
+    metric_count: jax.Array  # int32: updates since the last episode end
+    started: jax.Array  # int32: episodes started (resets drawn), over the lanes
+    episode: jax.Array
+    total_steps: jax.Array  # int32: environment steps, over the lanes
+    diverged: jax.Array
+    step_key: jax.Array
+    reset_key: jax.Array
+    log: EpisodeLog
 
 
 def _log_init(

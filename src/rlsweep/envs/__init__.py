@@ -7,6 +7,7 @@ The facts about tasks (``task_info``) import no JAX, so that reading runs
 
 from __future__ import annotations
 
+import difflib
 from dataclasses import dataclass
 
 from rlsweep.config import ConfigError
@@ -16,7 +17,7 @@ _PORTS = ("GYMNAX_PORTS", "PROBES", "JaxEnv", "has_jax_env", "make_jax_env")
 
 def __getattr__(name: str):
     if name in _PORTS:
-        from rlsweep.envs import jax_envs
+        from rlsweep.envs import jax_envs  # the ports load JAX and gymnax; task facts do not
 
         return getattr(jax_envs, name)
     raise AttributeError(f"module 'rlsweep.envs' has no attribute {name!r}")
@@ -50,16 +51,14 @@ def task_info(env_id: str) -> TaskInfo:
 
 def check_env(env_id: str) -> None:
     """Refuse, with a one-line ConfigError, an environment the engine cannot train."""
-    from rlsweep.envs.jax_envs import GYMNAX_PORTS, has_jax_env
+    from rlsweep.envs.jax_envs import GYMNAX_PORTS, has_jax_env  # as __getattr__
 
     if has_jax_env(env_id):
         return
-    import gymnasium
+    import gymnasium  # Gymnasium only for an id that has no port
 
     ported = ", ".join(sorted(GYMNAX_PORTS))
     if env_id not in gymnasium.registry:
-        import difflib
-
         hint = difflib.get_close_matches(env_id, list(gymnasium.registry), n=1)
         extra = f"; did you mean {hint[0]!r}?" if hint else ""
         raise ConfigError(f"env={env_id!r} is not a registered Gymnasium environment{extra}")

@@ -25,7 +25,7 @@ def evaluate_gymnasium(
     ``policy(obs [M, N, obs_dim]) -> actions [M, N]`` acts for every member and episode at
     once (one call per time step). Returns undiscounted returns [M, N].
     """
-    import gymnasium
+    import gymnasium  # as gym_host.check_gym_env
 
     m, n = len(member_seeds), episodes
     envs = [[gymnasium.make(env_id) for _ in range(n)] for _ in range(m)]

@@ -15,13 +15,8 @@ from __future__ import annotations
 import difflib
 from dataclasses import dataclass
 
-from rlsweep.config import (
-    ConfigError,
-    _one_line,
-    get_algorithm,
-    import_env_module,
-    import_env_modules,
-)
+from rlsweep.algos.base import get_algorithm
+from rlsweep.config import ConfigError, _one_line, import_env_module, import_env_modules
 
 __all__ = ["GymEnvInfo", "check_gym_env", "import_env_module", "import_env_modules"]
 
@@ -59,8 +54,8 @@ def check_gym_env(env_id: str, algo: str | None = None) -> GymEnvInfo:
     ``GymEnvInfo``. ``algo`` (a registered algorithm's name) is checked when given; every
     agent needs these spaces.
     """
-    import gymnasium
-    from gymnasium import spaces
+    import gymnasium  # the CLI imports this module for --env-module before any
+    from gymnasium import spaces  # environment is made; Gymnasium loads with the first
 
     if algo is not None:
         get_algorithm(algo)  # a one-line error for an unknown one

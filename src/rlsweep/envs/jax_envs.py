@@ -12,6 +12,7 @@ The engine needs three things from an environment, all pure and jittable:
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -33,7 +34,6 @@ class JaxEnv:
 
 
 def _gymnax_env(env_id: str, cls_path: str) -> JaxEnv:
-    import importlib
 
     module_name, cls_name = cls_path.rsplit(".", 1)
     env = getattr(importlib.import_module(module_name), cls_name)()

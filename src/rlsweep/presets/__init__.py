@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import difflib
 from importlib import resources
 from typing import Any
 
@@ -29,8 +30,6 @@ def load_preset(name: str) -> dict[str, Any]:
     """The preset's fields as a flat dict (an ``algo`` key included)."""
     names = preset_names()
     if name not in names:
-        import difflib
-
         hint = difflib.get_close_matches(name, names, n=1)
         extra = f"; did you mean {hint[0]!r}?" if hint else f"; known: {', '.join(names)}"
         raise ConfigError(f"unknown preset {name!r}{extra}")

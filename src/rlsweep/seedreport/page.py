@@ -14,7 +14,10 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import jinja2
+import markupsafe
 import numpy as np
+import plotly.offline
 
 from rlsweep.analysis import compare, stats
 from rlsweep.analysis.plots import colour_for, plot_runs
@@ -198,7 +201,6 @@ def write_report(
     if study is not None:
         tuned = {n[: -len("-tuned")]: r for n, r in runs.items() if n.endswith("-tuned")}
         study = {**study, "claims": check_claims(tuned)}
-        import plotly.offline
 
         atomic_write(fig_dir / "plotly.min.js", plotly.offline.get_plotlyjs())
     page = render_html(
@@ -287,8 +289,6 @@ def render_html(
 ) -> str:  # fmt: skip
     """``index.html`` from ``templates/report.html.j2`` (Jinja2, autoescaped): the numbers
     are formatted here, the page's structure and text live in the template."""
-    import jinja2
-    import markupsafe
 
     first = next(iter(runs.values())) if runs else None
     cfg = first.config if first is not None else None

@@ -15,9 +15,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import optuna
+from optuna.trial import TrialState
+
 from rlsweep import tune
+from rlsweep.algos.base import from_dict
 from rlsweep.analysis.plots import plot_parallel_coordinates
-from rlsweep.config import ConfigError, from_dict
+from rlsweep.config import ConfigError
 from rlsweep.experiment import (
     default_run_name,
     efficiency_line,
@@ -206,8 +210,6 @@ def train_experiments(
 
 def sweep_section(folder: Path, fig_dir: Path) -> dict[str, Any]:
     """Parallel-coordinates plot and best configuration of one tune folder (``study.db``)."""
-    import optuna
-    from optuna.trial import TrialState
 
     if not (folder / "study.db").is_file():
         raise ConfigError(f"--with-sweeps: {str(folder)!r} is not a tune folder (no study.db)")

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -29,6 +30,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import optuna
+from optuna.trial import TrialState
+from tqdm.auto import tqdm
 
 from rlsweep import tune
 from rlsweep.algos.base import Param
@@ -222,7 +226,6 @@ class EpisodeLengths:
 
     @classmethod
     def learn(cls, runs_dir: Path, sweeps: list[Sweep], studies: list) -> EpisodeLengths:
-        from optuna.trial import TrialState
 
         self = cls()
         for sw, st in zip(sweeps, studies):
@@ -413,10 +416,6 @@ class StudyProgress:
     remaining episodes count as done), with tqdm's time left from the study's own rate."""
 
     def __init__(self, total: int, enabled: bool = True):
-        import sys
-
-        from tqdm.auto import tqdm
-
         self.bar = tqdm(
             total=total, desc="study", unit="ep", disable=not enabled, file=sys.stderr,
             dynamic_ncols=True, smoothing=0.05,
@@ -451,7 +450,6 @@ class StudyProgress:
 def _open(sw: Sweep, storage: str, sampler_seed: int):
     """The sweep's Optuna study; refuses one made for another base configuration (the
     same name in a storage shared with another study)."""
-    import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = tune.open_study(storage, sw.name, sampler_seed, sw.batch)
@@ -560,7 +558,6 @@ def sweep_summaries(sweeps: list[Sweep], storage: str, fig_dir: Path) -> list[di
     """Figures 5-12 and the best trial of each sweep: a PNG, an interactive plotly figure
     (Optuna's ``plot_parallel_coordinate``; the page loads plotly.js from its own folder),
     and the seed's values beside the pick."""
-    from optuna.trial import TrialState
 
     out = []
     order = sorted(sweeps, key=lambda sw: SWEEP_FIGURES.get(sw.experiment.name, 99))

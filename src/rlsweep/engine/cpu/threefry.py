@@ -33,8 +33,10 @@ _saved = None  # JAX's CPU rule while ours is in place
 def _threefry_cpu_rule():
     """(table, primitive, generic rule entry), or None if JAX's internals moved."""
     try:
-        from jax._src.interpreters import mlir
-        from jax._src.random import threefry2x32 as tf
+        from jax._src.interpreters import mlir  # JAX's private lowering table: no public API sets a
+        from jax._src.random import (
+            threefry2x32 as tf,
+        )  # primitive's CPU rule (a moved internal gives None)
 
         entry = mlir.LoweringRuleEntry(tf._threefry2x32_lowering_rule, False)
         return mlir._platform_specific_lowerings["cpu"], tf.threefry2x32_p, entry
