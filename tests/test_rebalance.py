@@ -206,3 +206,61 @@ def test_members_that_learn_together_shrink_only_into_a_program_where_they_still
         floors[algo] = [p.floor for p in pop.parts]
     assert floors["dqn"] == [10, 10]
     assert floors["reinforce"] == ([0, 0] if unroll is None else [10, 10])
+
+
+def test_swapping_rows_trades_exactly_those_rows_and_nothing_else():
+    """``_swap_rows`` (NumPy, no compiling): row ``s`` of every leaf of one carry and row
+    ``t`` of the other's trade places; every other row stays, bit for bit."""
+    import jax.numpy as jnp
+
+    from rlsweep.engine.population import _swap_rows
+
+    rng = np.random.default_rng(0)
+    a = {"w": jnp.asarray(rng.normal(size=(3, 4, 2)).astype(np.float32)),
+         "n": jnp.arange(3, dtype=jnp.int32)}  # fmt: skip
+    b = {"w": jnp.asarray(rng.normal(size=(2, 4, 2)).astype(np.float32)),
+         "n": jnp.arange(10, 12, dtype=jnp.int32)}  # fmt: skip
+    na, nb = _swap_rows(a, 2, b, 0)
+    for k in a:
+        want_a, want_b = np.array(a[k]), np.array(b[k])
+        want_a[2], want_b[0] = np.array(b[k])[0], np.array(a[k])[2]
+        np.testing.assert_array_equal(np.asarray(na[k]), want_a)
+        np.testing.assert_array_equal(np.asarray(nb[k]), want_b)
+        assert na[k].dtype == a[k].dtype and nb[k].shape == b[k].shape
+
+
+def test_the_progress_bar_says_while_a_compilation_runs_and_for_how_long():
+    """``progress.compiling`` around a compilation: the bar's postfix names it with its
+    seconds while it runs (overlapping compilations: the first's), and goes back to the
+    chunk's figures when the last one ends; a closed bar stops listening."""
+    import io
+    import threading
+    import time
+
+    from rlsweep import progress
+    from rlsweep.monitor import ProgressBar
+
+    bar = ProgressBar(10, "test")
+    bar.bar.fp = io.StringIO()  # tqdm's stream: the test reads the postfix, not a terminal
+    release, inner = threading.Event(), threading.Event()
+
+    def second():
+        with progress.compiling("the other program"):
+            inner.set()
+            release.wait(5)
+
+    with progress.compiling("the x program (3 members)"):
+        t = threading.Thread(target=second)
+        t.start()
+        inner.wait(5)
+        time.sleep(1.3)  # the ticker writes every half second
+        shown = bar.bar.postfix
+        release.set()
+        t.join()
+    assert shown.startswith("compiling the x program (3 members), ")
+    assert int(shown.rsplit(", ", 1)[1].split()[0]) >= 1
+    assert "compiling" not in (bar.bar.postfix or "")
+    bar.close()
+    with progress.compiling("after close"):
+        time.sleep(0.6)
+    assert "compiling" not in (bar.bar.postfix or "")

@@ -14,18 +14,23 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from rlsweep.progress import ChunkInfo
+from rlsweep.progress import ChunkInfo, listen
 
 
 class ProgressBar:
     """Episodes done (all seeds), mean recent return, environment steps per second and the
-    time left (``remaining_seconds``)."""
+    time left (``remaining_seconds``). While the run waits for a compilation
+    (``progress.compiling``) the bar says so, with its seconds, every half second."""
 
     def __init__(
         self, total_episodes: int, description: str, enabled: bool = True, recent: int = 10
     ):
-
         self.recent = recent
+        self._post = ""  # what the last chunk showed
+        self._compiling: tuple[str, float] | None = None
+        self._closed = threading.Event()
+        self._ticker: threading.Thread | None = None
+        self._unlisten = listen(self._on_compile) if enabled else (lambda: None)
         self.history: list[tuple[float, int, int]] = []  # (elapsed, steps, active members)
         self.bar = tqdm(
             total=total_episodes,
@@ -49,8 +54,26 @@ class ProgressBar:
         left = self.remaining_seconds(info)
         eta = "<?" if left is None else "<" + _clock(left)
         post = f"return={np.mean(recent):.1f}" if recent else "return=–"
-        self.bar.set_postfix_str(f"{eta}, {post}, {sps:,.0f} steps/s", refresh=False)
+        self._post = f"{eta}, {post}, {sps:,.0f} steps/s"
+        if self._compiling is None:
+            self.bar.set_postfix_str(self._post, refresh=False)
         self.bar.update(done - self.bar.n)
+
+    def _on_compile(self, what: str | None, started: float | None) -> None:
+        self._compiling = None if what is None else (what, started)
+        if what is None:
+            self.bar.set_postfix_str(self._post)
+        elif self._ticker is None:
+            self._ticker = threading.Thread(target=self._tick, daemon=True)
+            self._ticker.start()
+
+    def _tick(self) -> None:
+        """While a compilation runs: "compiling <what>, N s" in the bar."""
+        while not self._closed.wait(0.5):
+            now = self._compiling
+            if now is not None:
+                what, started = now
+                self.bar.set_postfix_str(f"compiling {what}, {time.perf_counter() - started:.0f} s")
 
     def remaining_seconds(self, info: ChunkInfo, window_s: float = 30.0) -> float | None:
         """Time left, from the members' remaining steps rather than episodes: a member's
@@ -82,6 +105,10 @@ class ProgressBar:
         return float(max(remaining.sum() / info.shards, remaining.max()) / per_core)
 
     def close(self) -> None:
+        self._unlisten()
+        self._closed.set()
+        if self._ticker is not None:
+            self._ticker.join()
         self.bar.close()
 
 

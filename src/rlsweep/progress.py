@@ -3,6 +3,10 @@ monitor (progress bars, TensorBoard) and the files layer import without the engi
 
 from __future__ import annotations
 
+import contextlib
+import threading
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,3 +39,54 @@ class ChunkInfo:
             self.elapsed_s,
             shards,
         )
+
+
+# ------------------------------------------------------------------ compilation notices
+# The engines announce each compilation they wait for (``compiling``); a progress bar
+# listens (``listen``) and shows it with its seconds, so that a terminal is never silent
+# while XLA works. A compilation made in the background, while training goes on, is not
+# announced.
+_listeners: list = []
+_lock = threading.Lock()
+
+
+def listen(fn) -> Callable[[], None]:
+    """Call ``fn(what, started)`` when a compilation starts (``started`` its
+    ``time.perf_counter``) and ``fn(None, None)`` when none is left running. Returns the
+    function that stops listening."""
+    with _lock:
+        _listeners.append(fn)
+
+    def stop() -> None:
+        with _lock:
+            if fn in _listeners:
+                _listeners.remove(fn)
+
+    return stop
+
+
+_running: list[tuple[str, float]] = []
+
+
+@contextlib.contextmanager
+def compiling(what: str):
+    """Around a compilation the run waits for: ``what`` names it ("DQN chunk program, 3
+    members"). Compilations in threads side by side overlap; listeners hear of the
+    first start and of the last end."""
+    with _lock:
+        _running.append(entry := (what, time.perf_counter()))
+        first = len(_running) == 1
+        fns = list(_listeners)
+    if first:
+        for fn in fns:
+            fn(what, entry[1])
+    try:
+        yield
+    finally:
+        with _lock:
+            _running.remove(entry)
+            last = not _running
+            fns = list(_listeners)
+        if last:
+            for fn in fns:
+                fn(None, None)

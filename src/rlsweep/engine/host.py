@@ -63,6 +63,7 @@ from rlsweep.engine.population import (
 )
 from rlsweep.engine.programs import _keys
 from rlsweep.envs.gym_host import GymEnvInfo, check_gym_env
+from rlsweep.progress import compiling
 
 ENV_SEED_HIGH = 2**31 - 1
 
@@ -180,7 +181,9 @@ class HostPopulation:
         every population of the same shapes, so a second one finds them compiled.)"""
         if name not in self._compiled:
             t0 = time.perf_counter()
-            with unrolled_threefry():  # as the fused programs (engine.cpu.threefry)
+            what = f"the {self.algorithm.name} host step ({self.padded_size} members)"
+            # Threefry lowered as the fused programs lower it (engine.cpu.threefry)
+            with compiling(what), unrolled_threefry():
                 fn.lower(*args).compile()
             self.compile_time_s += time.perf_counter() - t0
             self._compiled[name] = fn
@@ -197,7 +200,10 @@ class HostPopulation:
         t0 = time.perf_counter()
         # jit gives every output leaf its own buffer (an agent's init may return one array
         # twice, as DQN's target network is its online network), so updates can donate them
-        agents, member_step_keys = _init_fn(self.algorithm, self.program.static)(self.keys, self.hp)
+        with compiling(f"{self.algorithm.name}'s init ({m} members)"):  # at its first call
+            agents, member_step_keys = _init_fn(self.algorithm, self.program.static)(
+                self.keys, self.hp
+            )
         self.compile_time_s += time.perf_counter() - t0  # nearly all of it is compilation
         k = len(self.program.learn_names)
         state = HostState(

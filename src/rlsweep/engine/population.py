@@ -9,6 +9,7 @@ member exactly as it would be computed alone (``engine_path``).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import time
@@ -29,7 +30,7 @@ from rlsweep.engine.loop import run_chunks
 from rlsweep.engine.options import current as current_options
 from rlsweep.engine.step import StepProgram
 from rlsweep.envs import check_env, make_jax_env
-from rlsweep.progress import ChunkInfo
+from rlsweep.progress import ChunkInfo, compiling
 
 ROOT_SEED = 0x5EED
 
@@ -205,15 +206,17 @@ class Population(FusedLoop):
         self.program = build_program(self.configs[0])
         self.padded_size, self.hp, self.keys = padded_members(self.program, configs, seeds, pad_to)
         self._phantom = jnp.arange(self.padded_size) >= len(self.configs)
-        # Programs are cached by (algorithm, static key, members, backend): a sweep that
-        # trains batch after batch of the same shapes compiles once, and an algorithm
-        # registered again under its name (a notebook's edited agent) compiles afresh.
+        # Programs are cached by (algorithm, static key, members, backend, the engine
+        # options that shape a program; not the count of shards, which only says how many
+        # programs run side by side): a sweep that trains batch after batch of the same
+        # shapes compiles once, and an algorithm registered again under its name (a
+        # notebook's edited agent) compiles afresh.
         self._cache_key = (
             self.configs[0].algorithm,
             self.configs[0].static_key(),
             self.padded_size,
             jax.default_backend(),
-            current_options(),
+            dataclasses.replace(current_options(), shards=None),
         )
         cached = _PROGRAMS.get(self._cache_key)
         if cached is not None:
@@ -229,17 +232,21 @@ class Population(FusedLoop):
         return len(self.configs)
 
     def init(self):
-        carry = self._init(self.keys, self.hp)
+        with compiling(f"{self.program.algorithm.name}'s init ({self.padded_size} members)"):
+            carry = self._init(self.keys, self.hp)  # compiled at its first call
         # phantom members are frozen from the start (never active) and never reported
         return carry.replace(diverged=carry.diverged | self._phantom)
 
-    def compile(self, carry) -> float:
-        """Compile the chunk program ahead of time; returns the seconds it took."""
+    def compile(self, carry, announce: bool = True) -> float:
+        """Compile the chunk program ahead of time; returns the seconds it took.
+        ``announce``: tell a progress bar (``progress.compiling``); False for a compile in
+        the background while the run trains."""
         if self._chunk is None and self._cache_key in _PROGRAMS:  # compiled meanwhile
             self.program, self._init, self._chunk = _PROGRAMS[self._cache_key]
         if self._chunk is None:
             t0 = time.perf_counter()
-            with unrolled_threefry():
+            what = f"the {self.program.algorithm.name} program ({self.padded_size} members)"
+            with compiling(what) if announce else contextlib.nullcontext(), unrolled_threefry():
                 lowered = jax.jit(self.program.chunk, donate_argnums=(0,)).lower(
                     carry, self.hp, jnp.int32(1), jnp.int32(0)
                 )
@@ -501,7 +508,15 @@ class ShardedPopulation(FusedLoop):
         return self._compile_s
 
     def init(self):
-        return [p.init() for p in self.parts]
+        """Every shard's members, the inits of shards of different sizes compiled side by
+        side in the shard threads; shards of one size share one compiled init."""
+        first: dict[int, Population] = {}
+        for p in self.parts:
+            q = first.setdefault(p.padded_size, p)
+            p._init = q._init
+        firsts = list(first.values())
+        done = dict(zip(map(id, firsts), self._pool.map(lambda p: p.init(), firsts)))
+        return [done[id(p)] if id(p) in done else p.init() for p in self.parts]
 
     def compile(self, carry) -> float:
         """Compile each distinct shard program once, side by side in the shard threads
@@ -512,9 +527,13 @@ class ShardedPopulation(FusedLoop):
                 todo.setdefault(p.padded_size, (p, c))
         if todo:
             t0 = time.perf_counter()
-            list(self._pool.map(lambda pc: pc[0].compile(pc[1]), todo.values()))
-            for p, c in zip(self.parts, carry):
-                p.compile(c)
+            sizes = " and ".join(str(n) for n in todo)
+            name = self.configs[0].algo
+            what = f"the {name} program{'s' * (len(todo) > 1)} ({sizes} members)"
+            with compiling(what):  # one notice for the programs compiled side by side
+                list(self._pool.map(lambda pc: pc[0].compile(pc[1]), todo.values()))
+                for p, c in zip(self.parts, carry):
+                    p.compile(c)
             self._compile_s += time.perf_counter() - t0
         for k, (p, c) in enumerate(zip(self.parts, carry)):
             if p.floor > 0:
@@ -539,7 +558,7 @@ class ShardedPopulation(FusedLoop):
         spec = jax.tree.map(lambda x: jax.ShapeDtypeStruct((size,) + x.shape[1:], x.dtype), carry)
         if self._background is None:
             self._background = ThreadPoolExecutor(1, thread_name_prefix="rlsweep-compile")
-        self._precompiling[key] = self._background.submit(pop.compile, spec)
+        self._precompiling[key] = self._background.submit(pop.compile, spec, announce=False)
 
     def advance(self, carry, budget: int):
         self.compile(carry)
@@ -762,12 +781,16 @@ def plan_swaps(active: list[np.ndarray]) -> list[tuple[tuple[int, int], tuple[in
 
 
 def _swap_rows(tree_a, s: int, tree_b, t: int):
-    """Row ``s`` of every leaf of ``tree_a`` traded with row ``t`` of ``tree_b``."""
+    """Row ``s`` of every leaf of ``tree_a`` traded with row ``t`` of ``tree_b``, in NumPy:
+    swaps happen between the CPU's member-by-member shards, where a carry is host memory,
+    and JAX's eager indexing would compile a small program per leaf and slot (seconds of
+    compiling at a run's first swap)."""
     leaves_a, treedef = jax.tree.flatten(tree_a)
-    leaves_b = jax.tree.leaves(tree_b)
-    out_a, out_b = [], []
-    for a, b in zip(leaves_a, leaves_b):
-        ra, rb = a[s], b[t]
-        out_a.append(a.at[s].set(rb))
-        out_b.append(b.at[t].set(ra))
-    return jax.tree.unflatten(treedef, out_a), jax.tree.unflatten(treedef, out_b)
+    out_a, out_b = (
+        [np.array(x) for x in jax.device_get(leaves)]
+        for leaves in (leaves_a, jax.tree.leaves(tree_b))
+    )
+    for a, b in zip(out_a, out_b):
+        a[s], b[t] = b[t].copy(), a[s].copy()
+    unflat = lambda leaves: jax.tree.unflatten(treedef, [jnp.asarray(x) for x in leaves])  # noqa: E731
+    return unflat(out_a), unflat(out_b)
