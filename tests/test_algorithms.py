@@ -74,6 +74,9 @@ def test_register_refuses_what_is_not_an_algorithm(hill):
 def test_a_users_config_is_declared_once_validated_and_recorded(hill):
     cfg = small(noise=0.2)
     assert cfg.algo_modules == ("hill_climb",)  # recorded: the run folder reloads
+    # a config built from its class directly records it at its first replace
+    direct = type(cfg)(noise=0.2)
+    assert direct.algo_modules == () and direct.replace(seeds=2).algo_modules == ("hill_climb",)
     static = cfg.algorithm.static(cfg, 4, 2)
     assert (static.obs_dim, static.n_actions, static.hidden_dim) == (4, 2, 128)
     hp = cfg.algorithm.hyper(cfg)

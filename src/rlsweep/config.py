@@ -211,8 +211,12 @@ class BaseConfig:
         """Build and validate a ``cls`` from a flat mapping of its fields (no ``algo``):
         an unknown key is a one-line error with the nearest name (or, from
         ``elsewhere(key)``, the algorithm it belongs to); a TOML or JSON int where a float
-        is meant (``lr = 1``) is taken as a float."""
+        is meant (``lr = 1``) is taken as a float. The module of a user's algorithm is
+        recorded in ``algo_modules``, so that its run folder reloads in a new process."""
         data, names = dict(data), cls.field_names()
+        home = type(cls.registered).__module__ if cls.registered is not None else "rlsweep"
+        if "algo_modules" not in data and home.split(".")[0] not in ("rlsweep", "__main__"):
+            data["algo_modules"] = [home]
         for key in data:
             if key not in names:
                 hint = difflib.get_close_matches(key, names, n=1)

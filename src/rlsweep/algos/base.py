@@ -355,10 +355,6 @@ def from_dict(data: dict[str, Any], *, source: str = "configuration") -> BaseCon
             f"{source}: missing 'algo'; choose one of: {', '.join(algorithm_names())}"
         )
     algorithm = get_algorithm(algo)
-    home = type(algorithm).__module__
-    if "algo_modules" not in data and home.split(".")[0] not in ("rlsweep", "__main__"):
-        # recorded, so that a run folder of a user's algorithm reloads in a new process
-        data["algo_modules"] = [home]
 
     def elsewhere(key: str) -> str | None:
         return next((n for n, a in ALGORITHMS.items() if key in a.config.field_names()), None)
