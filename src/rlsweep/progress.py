@@ -70,8 +70,8 @@ _running: list[tuple[str, float]] = []
 
 @contextlib.contextmanager
 def compiling(what: str):
-    """Around a compilation the run waits for: ``what`` names it ("DQN chunk program, 3
-    members"). Compilations in threads side by side overlap; listeners hear of the
+    """Around a compilation the run waits for: ``what`` names it ("the dqn program (3
+    members)"). Compilations in threads side by side overlap; listeners hear of the
     first start and of the last end."""
     with _lock:
         _running.append(entry := (what, time.perf_counter()))

@@ -41,9 +41,10 @@ member whose update is not finite is frozen (diverged), as for the built-in agen
 algorithm promises the engine so that it may train it faster is one optional value,
 ``hints = EngineHints(...)`` (DQN: written out on a CPU, freezes itself, uneven shards,
 and its own ``learn_vmapped``; REINFORCE: written out on a CPU, learns together and
-masks observe where its members are vmapped). Optional: ``learn_metrics(static)`` where what ``learn`` returns depends on the
-configuration, and ``probe_plan``/``probe`` for measurements on rollouts of the frozen
-policy every so many episodes (REINFORCE's gradient variances).
+masks observe where its members are vmapped). Optional: ``learn_metrics(static)`` where
+what ``learn`` returns depends on the configuration, and ``probe_plan``/``probe`` for
+measurements on rollouts of the frozen policy every so many episodes (REINFORCE's
+gradient variances).
 See docs/adding-an-algorithm.md for a complete agent in one file.
 """
 

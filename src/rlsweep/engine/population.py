@@ -508,15 +508,11 @@ class ShardedPopulation(FusedLoop):
         return self._compile_s
 
     def init(self):
-        """Every shard's members, the inits of shards of different sizes compiled side by
-        side in the shard threads; shards of one size share one compiled init."""
-        first: dict[int, Population] = {}
+        """Every shard's members; shards of one size share one compiled init."""
+        by_size: dict[int, Any] = {}
         for p in self.parts:
-            q = first.setdefault(p.padded_size, p)
-            p._init = q._init
-        firsts = list(first.values())
-        done = dict(zip(map(id, firsts), self._pool.map(lambda p: p.init(), firsts)))
-        return [done[id(p)] if id(p) in done else p.init() for p in self.parts]
+            p._init = by_size.setdefault(p.padded_size, p._init)
+        return [p.init() for p in self.parts]
 
     def compile(self, carry) -> float:
         """Compile each distinct shard program once, side by side in the shard threads
