@@ -1,12 +1,17 @@
-"""Compile time of one shard's chunk program against its count of members.
+"""Compile time against the count of members.
 
     python benchmarks/compile_members.py [--members 1,5,16,32] [--algos dqn,reinforce,ppo]
 
 For each algorithm (DQN H256 B64, REINFORCE + TD(0) H128, PPO's defaults, on CartPole-v1)
-and each count of members, lowers the chunk program of ONE shard holding that many
-members, as the engine lowers it (``unrolled_threefry``), and compiles it with the
-persistent cache off, so every compilation is a real one. Prints the seconds spent
-lowering and compiling and the StableHLO's size in operations.
+and each count of members, with the persistent cache off and the engine's cache of
+compiled programs emptied, so every compilation is a real one:
+
+- the population as the engine lays it out on this machine (``make_population``: on a
+  CPU one program per member): how many programs, how many distinct ones, and the
+  seconds its chunk programs take to lower and compile (``compile``) beside its init's;
+- ONE program holding all the members (``Population``), lowered as the engine lowers it
+  (``unrolled_threefry``): the seconds spent lowering and compiling and the StableHLO's
+  size in operations.
 """
 
 from __future__ import annotations
@@ -20,8 +25,9 @@ import jax
 import jax.numpy as jnp
 
 from rlsweep import make_config
+from rlsweep.engine import population
 from rlsweep.engine.cpu.threefry import unrolled_threefry
-from rlsweep.engine.population import Population
+from rlsweep.engine.population import Population, make_population
 
 WORKLOADS = {
     "dqn": ("DQN H256 B64", dict(hidden_dim=256, batch_size=64)),
@@ -30,7 +36,22 @@ WORKLOADS = {
 }
 
 
-def measure(algo: str, kw: dict, members: int) -> tuple[float, float, int]:
+def engine_layout(algo: str, kw: dict, members: int) -> tuple[int, int, float, float]:
+    """(programs, distinct programs, init seconds, chunk compile seconds) of the
+    population ``make_population`` builds."""
+    population._PROGRAMS.clear()
+    cfg = make_config(algo, env="CartPole-v1", episodes=20, eval_episodes=0, **kw)
+    pop = make_population([cfg] * members, list(range(members)))
+    t0 = time.perf_counter()
+    carry = pop.init()
+    init_s = time.perf_counter() - t0
+    compile_s = pop.compile(carry)
+    parts = getattr(pop, "parts", [pop])
+    return len(parts), len({p.padded_size for p in parts}), init_s, compile_s
+
+
+def one_program(algo: str, kw: dict, members: int) -> tuple[float, float, int]:
+    population._PROGRAMS.clear()
     cfg = make_config(algo, env="CartPole-v1", episodes=20, eval_episodes=0, **kw)
     pop = Population([cfg] * members, list(range(members)))
     carry = pop.init()
@@ -54,12 +75,21 @@ def main() -> None:
     jax.config.update("jax_enable_compilation_cache", False)
     counts = [int(x) for x in args.members.split(",")]
     print(f"JAX {jax.__version__} on {jax.default_backend()}, {os.cpu_count()} cores")
-    print(f"{'program':<26}{'members':>8}{'lower s':>9}{'compile s':>11}{'HLO ops':>9}")
+    print(f"{'':<26}{'':>8} | {'as the engine lays it out':<34} | {'one program of them all':<29}")
+    print(
+        f"{'program':<26}{'members':>8} | {'programs':>9}{'distinct':>9}{'init s':>8}"
+        f"{'chunk s':>8} | {'lower s':>9}{'compile s':>11}{'HLO ops':>9}"
+    )
     for algo in args.algos.split(","):
         name, kw = WORKLOADS[algo]
         for m in counts:
-            lower_s, compile_s, ops = measure(algo, kw, m)
-            print(f"{name:<26}{m:>8}{lower_s:>9.2f}{compile_s:>11.2f}{ops:>9}", flush=True)
+            n, distinct, init_s, chunk_s = engine_layout(algo, kw, m)
+            lower_s, compile_s, ops = one_program(algo, kw, m)
+            print(
+                f"{name:<26}{m:>8} | {n:>9}{distinct:>9}{init_s:>8.2f}{chunk_s:>8.2f} | "
+                f"{lower_s:>9.2f}{compile_s:>11.2f}{ops:>9}",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -164,8 +164,10 @@ def test_a_users_algorithm_learns_through_either_engine_and_saves_a_run(hill, ba
     assert (np.diff(best, axis=1) >= 0).all()  # the kept weights never get worse
     # the hill climber finds good weights on CartPole within 60 episodes
     assert best[:, -1].min() >= 150 and best[:, -1].max() > best[:, 0].max()
-    if backend == "fused":  # its vmapped shards shrink as members finish
-        assert run.summary["program"]["efficiency"]["programs_shrunk"] >= 1
+    if backend == "fused":  # a program per member on a CPU: a finished one computes nothing
+        program = run.summary["program"]
+        assert program["shards"] == 3
+        assert program["efficiency"]["population_efficiency"] == 1.0
     rlsweep.save_run(run, tmp_path / "run")
     back = load_run(tmp_path / "run")
     np.testing.assert_array_equal(back.returns, run.returns)

@@ -85,6 +85,32 @@ def test_efficiency_counts_what_each_path_computes():
     assert s["population_efficiency"] == 1.0 and s["core_utilisation"] == 1.0
 
 
+def test_efficiency_of_more_programs_than_cores(monkeypatch):
+    """One program per member on 2 cores: the cores could have done the busiest
+    program's steps twice, or all the programs' steps where those are more."""
+    import rlsweep.engine.population as population
+
+    monkeypatch.setattr(population, "cores", lambda: 2)
+
+    class Part:
+        padded_size = 1
+
+        def skips_idle(self):
+            return True
+
+    z = lambda *x: np.array(x)  # noqa: E731
+    eff = Efficiency()
+    five = [Part() for _ in range(5)]
+    eff.add(five, [z(0)] * 5, [z(10), z(10), z(10), z(10), z(10)])
+    assert (eff.useful, eff.capacity) == (50, 50)  # every core busy all the chunk
+    eff = Efficiency()
+    eff.add(five, [z(0)] * 5, [z(40), z(1), z(1), z(1), z(1)])
+    assert (eff.useful, eff.capacity) == (44, 2 * 40)  # one straggler: a core idles
+    eff = Efficiency()
+    eff.add(five[:1], [z(0)], [z(10)])  # one program uses one core
+    assert eff.summary()["core_utilisation"] == 1.0
+
+
 @pytest.mark.slow  # about 40 s; benchmarks/population_efficiency.py measures it
 def test_a_finished_member_computes_no_update(engine):
     """The member-by-member DQN step skips the update of a member with none due (its
@@ -113,13 +139,13 @@ def test_the_progress_bar_eta_follows_remaining_steps_not_episodes():
     from rlsweep.engine.population import ChunkInfo
     from rlsweep.monitor import ProgressBar
 
-    def info(t, steps, done, shards=2):
+    def info(t, steps, done, cores=2):
         lengths = np.zeros((2, 500), np.int32)
         lengths[0], lengths[1] = 500, 20
         z = np.zeros((2, 500), np.float32)
         return ChunkInfo(
             np.array(done), np.array(steps), z, lengths, lengths, {}, np.zeros(2, bool),
-            t, shards,
+            t, cores,
         )  # fmt: skip
 
     bar = ProgressBar(1000, "test", enabled=False)
@@ -130,11 +156,11 @@ def test_the_progress_bar_eta_follows_remaining_steps_not_episodes():
     assert left == pytest.approx(max((50_000 + 1_000) / 2, 50_000) / 100)
     # on one core the two share it
     bar = ProgressBar(1000, "test", enabled=False)
-    bar.remaining_seconds(info(10.0, [0, 0], [0, 0], shards=1))
-    left = bar.remaining_seconds(info(50.0, [4000, 4000], [400, 450], shards=1))
+    bar.remaining_seconds(info(10.0, [0, 0], [0, 0], cores=1))
+    left = bar.remaining_seconds(info(50.0, [4000, 4000], [400, 450], cores=1))
     assert left == pytest.approx(51_000 / 200)
     # all done: nothing left
-    assert bar.remaining_seconds(info(60.0, [9000, 9000], [500, 500], shards=1)) == 0.0
+    assert bar.remaining_seconds(info(60.0, [9000, 9000], [500, 500], cores=1)) == 0.0
 
 
 def test_a_vmapped_program_shrinks_at_points_fixed_by_the_members(engine):

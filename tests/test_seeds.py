@@ -116,10 +116,10 @@ def test_unrolled_and_vmapped_dqn_updates_agree(engine):
     ],
 )
 def test_sharded_population_equals_one_program(algo, pad_to):
-    """A population split into shards that run in threads (the multi-core CPU path)
-    trains every member exactly as one program does: uneven shards padded to one size,
-    sharing one program (a sweep's ``pad_to``; REINFORCE always), or for DQN without
-    ``pad_to``, shards of their own sizes, two programs."""
+    """A population split into shards that run in threads (the CPU path) trains every
+    member exactly as one program does: uneven shards padded to one size, sharing one
+    program (a sweep's ``pad_to``), or without ``pad_to``, shards of their own sizes, two
+    programs."""
     from rlsweep.engine.population import ShardedPopulation
 
     cfg = CASES[algo]
@@ -128,7 +128,7 @@ def test_sharded_population_equals_one_program(algo, pad_to):
     one = Population(cfgs, seeds).run(chunk_seconds=0.2)
     sharded = ShardedPopulation(cfgs, seeds, pad_to=pad_to, shards=2)
     assert [p.size for p in sharded.parts] == [2, 1]
-    padded = pad_to or algo != "dqn"
+    padded = bool(pad_to)
     assert [p.padded_size for p in sharded.parts] == ([2, 2] if padded else [2, 1])
     assert sharded.padded_size == (4 if padded else 3)
     res = sharded.run(chunk_seconds=0.2)
@@ -138,6 +138,31 @@ def test_sharded_population_equals_one_program(algo, pad_to):
     np.testing.assert_array_equal(res.episodes_done, one.episodes_done)
     for a, b in zip(leaves(res.params), leaves(one.params)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the CPU's layout")
+@pytest.mark.parametrize("algo", ["dqn", "reinforce"])
+def test_a_cpu_population_runs_one_program_per_member(algo):
+    """On a CPU the engine runs every member as a program of its own, all of them one
+    compiled executable (a sweep's ``pad_to`` adds no phantom), and each member trains
+    exactly as it does in one program of them all."""
+    from rlsweep.engine.population import make_population
+
+    cfg = CASES[algo]
+    other = cfg.replace(**({"lr": 1e-3} if algo == "dqn" else {"lr_policy": 1e-2}))
+    cfgs, seeds = [cfg, other, cfg], [0, 1, 2]
+    for pad_to in (None, 4):
+        pop = make_population(cfgs, seeds, pad_to=pad_to)
+        assert [p.padded_size for p in pop.parts] == [1, 1, 1]
+    pop.compile(pop.init())
+    assert len({id(p._chunk) for p in pop.parts}) == 1
+    res = pop.run(chunk_seconds=0.2)
+    one = Population(cfgs, seeds).run(chunk_seconds=0.2)
+    assert res.complete and res.extra["shards"] == 3
+    np.testing.assert_array_equal(res.returns, one.returns)
+    np.testing.assert_array_equal(res.lengths, one.lengths)
+    for a, b in zip(leaves(res.params), leaves(one.params)):
+        np.testing.assert_array_equal(a, b)
 
 
 FULL = {

@@ -291,7 +291,7 @@ def _split_results(configs, slices, member_seeds, res, pop, engine, eval_all, ti
             "members": pop.size,
             "engine": engine,
             "engine_path": path,
-            "shards": res.extra.get("shards", 1),  # threads it ran in (a multi-core CPU)
+            "shards": res.extra.get("shards", 1),  # programs it ran as (a CPU: one per member)
             "runs": names,
             "shared_with": [n for j, n in enumerate(names) if j != k],
             "env_steps": program_steps,

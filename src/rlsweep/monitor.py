@@ -79,7 +79,7 @@ class ProgressBar:
         """Time left, from the members' remaining steps rather than episodes: a member's
         remaining episodes times the mean length of its last ``recent`` ones, run at the
         rate (member-steps per second per busy core) of the last ``window_s`` seconds.
-        Members run side by side on ``info.shards`` cores, one member on one core at a
+        Members run side by side on ``info.cores`` cores, one member on one core at a
         time, so the time left is the larger of the total over all cores and the longest
         single member's remaining steps."""
         steps = int(info.total_steps.sum())
@@ -90,7 +90,7 @@ class ProgressBar:
         t0, s0, a0 = past[-1] if past else self.history[0]
         if info.elapsed_s <= t0 or steps <= s0:
             return None
-        busy = max(1, min(info.shards, a0))
+        busy = max(1, min(info.cores, a0))
         per_core = (steps - s0) / (info.elapsed_s - t0) / busy
         remaining = []
         for m in np.flatnonzero(active):
@@ -102,7 +102,7 @@ class ProgressBar:
         if not remaining:
             return 0.0
         remaining = np.asarray(remaining)
-        return float(max(remaining.sum() / info.shards, remaining.max()) / per_core)
+        return float(max(remaining.sum() / info.cores, remaining.max()) / per_core)
 
     def close(self) -> None:
         self._unlisten()
@@ -165,7 +165,7 @@ def _copy(info: ChunkInfo) -> ChunkInfo:
         {k: np.array(v) for k, v in info.metrics.items()},
         np.array(info.diverged),
         info.elapsed_s,
-        info.shards,
+        info.cores,
     )
 
 

@@ -24,9 +24,9 @@ class ChunkInfo:
     metrics: dict[str, np.ndarray]
     diverged: np.ndarray  # [M] bool
     elapsed_s: float  # training wall time so far (compilation excluded)
-    shards: int = 1  # programs running side by side (cores busy at once, at most)
+    cores: int = 1  # cores busy at once, at most (programs side by side, up to the cores)
 
-    def take(self, rows, shards: int = 1) -> ChunkInfo:
+    def take(self, rows, cores: int = 1) -> ChunkInfo:
         """The rows ``rows`` of every per-member array (members, in that order)."""
         return ChunkInfo(
             self.episodes_done[rows],
@@ -37,7 +37,7 @@ class ChunkInfo:
             {k: v[rows] for k, v in self.metrics.items()},
             self.diverged[rows],
             self.elapsed_s,
-            shards,
+            cores,
         )
 
 

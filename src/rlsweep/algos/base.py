@@ -39,8 +39,8 @@ member whose update is not finite is frozen (diverged), as for the built-in agen
 ``observe`` then see a leading ``[E]`` axis. PPO (``algos/ppo.py``) and DQN
 (``algos/dqn.py``) and REINFORCE train on the contract alone in both engines; what an
 algorithm promises the engine so that it may train it faster is one optional value,
-``hints = EngineHints(...)`` (DQN: written out on a CPU, freezes itself, uneven shards,
-and its own ``learn_vmapped``; REINFORCE: written out on a CPU, learns together and
+``hints = EngineHints(...)`` (DQN: written out on a CPU, freezes itself, and its own
+``learn_vmapped``; REINFORCE: written out on a CPU, learns together and
 masks observe where its members are vmapped). Optional: ``learn_metrics(static)`` where
 what ``learn`` returns depends on the configuration, and ``probe_plan``/``probe`` for
 measurements on rollouts of the frozen policy every so many episodes (REINFORCE's
@@ -148,9 +148,6 @@ class EngineHints:
     """What an algorithm promises the engine so that it may train it faster; each is off
     by default, and off is always correct (docs/adding-an-algorithm.md, "Engine hints").
 
-    - ``uneven_shards``: on a CPU, split the members unevenly over shards (5 -> 3 + 2)
-      instead of padding with phantoms, for programs whose phantoms cost a full update
-      every step.
     - ``unroll_on_cpu``: on a CPU, the fused program writes the members out one by one
       (``StepProgram.unrolled_step``; compile time grows with the count of members).
     - ``freezes_itself``: ``observe`` never changes the policy, and ``learn`` keeps the
@@ -173,7 +170,6 @@ class EngineHints:
       ``valid`` is None.
     """
 
-    uneven_shards: bool = False
     unroll_on_cpu: bool = False
     freezes_itself: bool = False
     learns_together: bool = False

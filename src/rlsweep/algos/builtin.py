@@ -46,9 +46,9 @@ class DQN(Algorithm):
         Param("lr", 1e-5, 1e-2, log=True),
         Param("target_update", choices=(10, 50, 100)),
     )
-    # uneven shards: engine.population.ShardedPopulation; unrolled: StepProgram.unrolled_step;
-    # it freezes itself: observe only stores, and an update not finite is not applied
-    hints = EngineHints(uneven_shards=True, unroll_on_cpu=True, freezes_itself=True)
+    # unrolled: StepProgram.unrolled_step; it freezes itself: observe only stores, and an
+    # update not finite is not applied
+    hints = EngineHints(unroll_on_cpu=True, freezes_itself=True)
 
     def run_name(self, cfg):
         return f"dqn-{cfg.aggregation}"

@@ -25,7 +25,8 @@ import threading
 class EngineOptions:
     """``unroll``: write the members of a program out one by one (True) or vmap them
     (False); None: on a CPU up to ``cpu.UNROLL_MAX`` members, never elsewhere.
-    ``shards``: threads a population runs in on a CPU; None: one per core.
+    ``shards``: programs a population runs as on a CPU, each from a thread of its own;
+    None: one per member.
     ``unrolled_threefry``: lower Threefry unrolled on a CPU, as on a GPU (the same values,
     ``engine.cpu.threefry``); False keeps JAX's rolled loop.
 

@@ -24,7 +24,7 @@ import numpy as np
 
 from rlsweep.config import BaseConfig, ConfigError
 from rlsweep.engine.checkpoint import CheckpointError, leaves_dict, tree_from
-from rlsweep.engine.cpu import cpu_shards, shard_bounds, unroll_members
+from rlsweep.engine.cpu import MAX_THREADS, cores, cpu_shards, shard_bounds, unroll_members
 from rlsweep.engine.cpu.threefry import unrolled_threefry
 from rlsweep.engine.loop import run_chunks
 from rlsweep.engine.options import current as current_options
@@ -265,10 +265,13 @@ class Population(FusedLoop):
     def view(self, carry, elapsed: float) -> ChunkInfo:
         return self.slot_view(carry, elapsed).take(np.arange(self.size))
 
-    def slot_view(self, carry, elapsed: float = 0.0) -> ChunkInfo:
-        """``view`` of every slot of the program, phantoms included."""
-        c = jax.device_get((carry.episode, carry.total_steps, carry.log, carry.diverged))
-        episode, total_steps, log, diverged = c
+    def slot_view(self, carry, elapsed: float = 0.0, fetched=None) -> ChunkInfo:
+        """``view`` of every slot of the program, phantoms included. ``fetched``:
+        ``jax.device_get`` of ``view_leaves(carry)``, where the caller fetched many
+        programs' at once."""
+        if fetched is None:
+            fetched = jax.device_get(self.view_leaves(carry))
+        episode, total_steps, log, diverged = fetched
         return ChunkInfo(
             np.asarray(episode),
             np.asarray(total_steps),
@@ -280,6 +283,11 @@ class Population(FusedLoop):
             elapsed,
         )
 
+    @staticmethod
+    def view_leaves(carry):
+        """What ``slot_view`` reads of a carry."""
+        return carry.episode, carry.total_steps, carry.log, carry.diverged
+
     def slot_steps(self, carry) -> list[np.ndarray]:
         """Environment steps of every slot, one array per program (here one)."""
         return [np.asarray(jax.device_get(carry.total_steps))]
@@ -290,7 +298,7 @@ class Population(FusedLoop):
         return _skips_idle(self)
 
     def active(self, carry) -> bool:
-        return bool(jax.device_get(jnp.any(jax.vmap(self.program.active)(carry))))
+        return bool(np.any(jax.device_get(self.program.active_slots(carry))))
 
     def rebalance(self, carry, eff: Efficiency):
         return carry  # one program: nothing to balance
@@ -317,9 +325,9 @@ class Population(FusedLoop):
 
 
 def _info_arrays(info: ChunkInfo) -> dict:
-    """``info``'s per-member arrays (not its clock or shard count), for a checkpoint."""
+    """``info``'s per-member arrays (not its clock or core count), for a checkpoint."""
     d = dataclasses.asdict(info)
-    del d["elapsed_s"], d["shards"]
+    del d["elapsed_s"], d["cores"]
     return d
 
 
@@ -341,8 +349,10 @@ class Efficiency:
       every slot of a program for as long as its loop runs (the longest member's steps in
       the chunk), finished and phantom slots included; on the member-by-member DQN path
       only the active members' steps, since a slot with no update due skips it;
-    - *capacity*: per chunk, the number of programs times the busiest one's computed
-      steps: what the cores could have done in the time the chunk took.
+    - *capacity*: per chunk, what the cores could have done in the time the chunk took:
+      the busiest program's computed steps on every core the programs could use (one
+      per program, up to the machine's cores), or all the programs' computed steps
+      where more programs than cores share them.
 
     ``population_efficiency`` = useful / computed, ``core_utilisation`` = useful /
     capacity (the figure that sets wall time).
@@ -353,7 +363,7 @@ class Efficiency:
         self.rebalances = self.moved = self.shrinks = 0
 
     def add(self, parts, before: list[np.ndarray], after: list[np.ndarray]) -> None:
-        busiest, n = 0, 0
+        busiest, total = 0, 0
         for part, b, a in zip(parts, before, after):
             d = (a - b).astype(np.int64)
             useful = int(d.sum())
@@ -362,8 +372,8 @@ class Efficiency:
             computed = useful if part.skips_idle() else int(d.max()) * part.padded_size
             self.useful += useful
             self.computed += computed
-            busiest, n = max(busiest, computed), n + 1
-        self.capacity += busiest * len(parts)
+            busiest, total = max(busiest, computed), total + computed
+        self.capacity += max(busiest * min(len(parts), cores()), total)
 
     FIELDS = ("useful", "computed", "capacity", "rebalances", "moved", "shrinks")
 
@@ -418,6 +428,12 @@ def engine_path(pop) -> dict:
     }
 
 
+def _threads(programs: int) -> ThreadPoolExecutor:
+    """The threads that call ``programs`` programs side by side (one each, up to
+    ``cpu.MAX_THREADS``)."""
+    return ThreadPoolExecutor(min(programs, MAX_THREADS), thread_name_prefix="rlsweep-shard")
+
+
 def make_population(configs, seeds, pad_to: int | None = None):
     """The fused engine's population: one program, or on a multi-core CPU, shards; either
     way it rebalances and repacks as members finish (``ShardedPopulation``)."""
@@ -426,43 +442,42 @@ def make_population(configs, seeds, pad_to: int | None = None):
 
 
 class ShardedPopulation(FusedLoop):
-    """A population split into ``shards`` sub-populations that run side by side, one
-    thread each, between the same chunk boundaries.
+    """A population split into ``shards`` programs that run side by side, each called
+    from a thread of its own (up to ``cpu.MAX_THREADS``), between the same chunk
+    boundaries.
 
     Why: XLA's CPU backend runs the small operations of an RL step one after another on
-    one core, so one program uses one core however many members it holds. Separate
-    executables called from separate threads (JAX releases the GIL while they run) use
-    them all. Members are independent, so a member's results do not depend on its shard
-    (tested).
+    one core, so one program uses one core however many members it holds. Separate calls
+    from separate threads (JAX releases the GIL while they run) use them all. On a CPU the
+    engine makes one program per member (``cpu.cpu_shards``): every member runs the same
+    compiled program, so a population compiles what one member does, and the OS shares
+    the cores among the calls. Members are independent, so a member's results do not
+    depend on its shard (tested). On a GPU there is one shard, vmapped.
 
-    Shards are padded with phantoms to one size so that they share one compiled
-    program, except for DQN without ``pad_to``: there the members are split as evenly
-    as they go (5 -> 3 + 2), one program per distinct shard size. A DQN phantom still
-    runs a full update every step on the vmapped path, and although the larger shard
-    sets the pace, that work competes with it for memory bandwidth and cache
-    (docs/scaling.md, "Why the CPU code looks the way it does"); the second
-    compile (a few seconds) is small beside DQN's training time. REINFORCE's fused
-    training usually takes less time than a second compile, and a sweep (``pad_to``)
-    wants one program for batches of varying size, so those keep the padding.
+    ``EngineOptions(shards=K)`` forces K shards of several members each (tests and
+    benchmarks compare the layouts): they split as evenly as they go (5 -> 3 + 2), one
+    program per distinct size, or with ``pad_to`` (a sweep's batches of varying size)
+    padded with phantoms to one size so that they share one program.
 
-    Members finish at different times (DQN episodes end when they end). Between chunks,
-    ``rebalance`` moves members still training from the busiest shard into the slots of
+    Members finish at different times (DQN episodes end when they end). A shard whose
+    members have all finished returns at once. Between chunks, ``rebalance`` moves
+    members still training from the busiest of several-member shards into the slots of
     finished members of the idlest one, so that every core keeps work while there is
     work for it; slots are swapped, programs keep their shapes and nothing recompiles.
     That is for shards on the member-by-member path, where a finished member costs
-    nothing and a member computes the same in any program. A vmapped DQN program (a GPU,
-    or more than ``cpu.UNROLL_MAX`` members) computes every slot every step, so it shrinks
-    instead: its chunk stops when half its slots are still active (``floor``), the
-    finished members' results are kept on the host (``retired``) and the others go on in
-    a program of the next power of two down (the compiled-program cache holds each
-    size). ``owner`` says which member each slot holds (-1: a phantom).
+    nothing and a member computes the same in any program. A vmapped DQN program (a GPU)
+    computes every slot every step, so it shrinks instead: its chunk stops when half its
+    slots are still active (``floor``), the finished members' results are kept on the
+    host (``retired``) and the others go on in a program of the next power of two down
+    (the compiled-program cache holds each size). ``owner`` says which member each slot
+    holds (-1: a phantom).
     """
 
     def __init__(self, configs, seeds, pad_to: int | None = None, shards: int = 2):
         check_members(configs, seeds)
         self.configs, self.seeds = list(configs), [int(s) for s in seeds]
         n = len(self.configs)
-        bounds = shard_bounds(n, shards, pad_to, self.configs[0].algorithm.hints.uneven_shards)
+        bounds = shard_bounds(n, shards, pad_to)
         self.parts = [
             Population(self.configs[a:b], self.seeds[a:b], pad_to=pad) for a, b, pad in bounds
         ]
@@ -477,7 +492,7 @@ class ShardedPopulation(FusedLoop):
         self.program = self.parts[0].program
         self.padded_size = sum(p.padded_size for p in self.parts)
         self.initial_sizes = [p.padded_size for p in self.parts]  # before any repacking
-        self._pool = ThreadPoolExecutor(len(self.parts), thread_name_prefix="rlsweep-shard")
+        self._pool = _threads(len(self.parts))
         self._compile_s = 0.0
         # members that have left the programs: (owners, their ChunkInfo rows, params rows)
         self.retired: list[tuple[np.ndarray, ChunkInfo, Any]] = []
@@ -576,7 +591,8 @@ class ShardedPopulation(FusedLoop):
         return rows
 
     def view(self, carry, elapsed: float) -> ChunkInfo:
-        views = [p.slot_view(c, elapsed) for p, c in zip(self.parts, carry)]
+        fetched = jax.device_get([p.view_leaves(c) for p, c in zip(self.parts, carry)])
+        views = [p.slot_view(c, elapsed, f) for p, c, f in zip(self.parts, carry, fetched)]
         views += [r[1] for r in self.retired]
         cat = lambda xs: np.concatenate(xs)  # noqa: E731
         slots = ChunkInfo(
@@ -589,13 +605,18 @@ class ShardedPopulation(FusedLoop):
             cat([v.diverged for v in views]),
             elapsed,
         )
-        return slots.take(self._member_rows(), shards=len(self.parts))
+        return slots.take(self._member_rows(), cores=min(len(self.parts), cores()))
 
     def slot_steps(self, carry) -> list[np.ndarray]:
         return [np.asarray(x) for x in jax.device_get([c.total_steps for c in carry])]
 
     def active(self, carry) -> bool:
-        return any(p.active(c) for p, c in zip(self.parts, carry))
+        return any(a.any() for a in self._active_slots(carry))
+
+    def _active_slots(self, carry) -> list[np.ndarray]:
+        """Which slots of each shard still train, fetched in one transfer."""
+        got = jax.device_get([p.program.active_slots(c) for p, c in zip(self.parts, carry)])
+        return [np.asarray(a) for a in got]
 
     def rebalance(self, carry, eff: Efficiency):
         """Swap slots so that the shards' counts of members still training differ by at
@@ -606,19 +627,12 @@ class ShardedPopulation(FusedLoop):
         turns both off."""
         if not current_options().repack:
             return carry
-        active = [
-            np.asarray(a)
-            for a in jax.device_get(
-                [jax.vmap(p.program.active)(c) for p, c in zip(self.parts, carry)]
-            )
-        ]
+        active = self._active_slots(carry)
         carry = list(carry)
         for k, (p, a) in enumerate(zip(self.parts, active)):
             if self._shrinks(p) and p.padded_size > 1 and 0 < a.sum() <= p.floor:
                 carry[k] = self._shrink(k, carry[k], a)
-                active[k] = np.asarray(
-                    jax.device_get(jax.vmap(self.parts[k].program.active)(carry[k]))
-                )
+                active[k] = np.asarray(jax.device_get(self.parts[k].program.active_slots(carry[k])))
                 eff.shrinks += 1
         # swaps only between member-by-member shards (see the class docstring)
         movable = [k for k, p in enumerate(self.parts) if p.skips_idle()]
@@ -734,8 +748,8 @@ class ShardedPopulation(FusedLoop):
             raise CheckpointError("checkpoint: its slots do not hold each member exactly once")
         self.parts, self.owner, self.retired = parts, owners, retired
         self.program = parts[0].program
-        if len(parts) != self._pool._max_workers:
-            self._pool = ThreadPoolExecutor(len(parts), thread_name_prefix="rlsweep-shard")
+        if min(len(parts), MAX_THREADS) != self._pool._max_workers:
+            self._pool = _threads(len(parts))
         return [jax.tree.map(jnp.asarray, c) for c in carry]
 
     def result(self, carry, elapsed: float, complete: bool, chunks: int) -> PopulationResult:

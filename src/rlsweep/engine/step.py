@@ -33,6 +33,8 @@ the same keys (``engine.host``), so both engines give a member the same random s
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -131,6 +133,12 @@ class StepProgram(UnrolledSteps, LearnTogether):
 
     def active(self, c: StepCarry) -> jax.Array:
         return (c.episode < self.n_episodes) & ~c.diverged
+
+    @functools.cached_property
+    def active_slots(self):
+        """``active`` of every slot of a carry, jitted: the host asks after every chunk,
+        for every program, and an eager ``vmap`` over the carry costs milliseconds."""
+        return jax.jit(jax.vmap(self.active))
 
     def _env_step(self, c: StepCarry, action, k_env):
         """Every member's lanes stepped with ``action [M, E]``: the next observations,

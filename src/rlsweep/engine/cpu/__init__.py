@@ -14,8 +14,8 @@ and wraps an algorithm's act and learn from outside; the algorithms know none of
 | the agents carried through a chunk as a list, not a stacked array; the next action chosen right after the update (``start``) | ``loop_as_list`` | ``StepProgram.chunk`` |
 | a member with no update due computes none (a real branch per member) | ``EngineOptions.skip_idle`` | ``StepProgram.unrolled_step`` |
 | members of an algorithm not written out (no ``unroll_on_cpu``: PPO) learn one after another (``lax.map``) | ``learns_by_member()`` | ``step.learn_population`` |
-| shards over the cores, one thread each | ``cpu_shards(n)`` | ``population.ShardedPopulation`` |
-| shards split unevenly (5 -> 3 + 2) instead of padded with phantoms | ``shard_bounds`` (``EngineHints.uneven_shards``) | ``population.ShardedPopulation`` |
+| one program per member, each called from a thread of its own (at most ``MAX_THREADS``) | ``cpu_shards(n)`` | ``population.ShardedPopulation`` |
+| forced shards (``EngineOptions.shards``) split as evenly as they go (5 -> 3 + 2), padded only for a sweep (``pad_to``) | ``shard_bounds`` | ``population.ShardedPopulation`` |
 | Threefry lowered unrolled, as on a GPU | ``threefry.unrolled_threefry()`` | ``population.Population.compile`` |
 
 Written out one by one, a member computes exactly what it computes alone, so its results
@@ -104,29 +104,45 @@ def loop_as_list(step, start, active, carry, hp, budget, floor):
     return rest.replace(agent=jax.tree.map(lambda *xs: jnp.stack(xs), *agents))
 
 
+def cores() -> int:
+    """The cores this process may use."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
 def cpu_shards(members: int) -> int:
-    """How many shards (threads) a population of ``members`` runs in: on a CPU, one per
-    core this process may use (at most one per member); elsewhere one.
-    ``EngineOptions.shards`` overrides."""
+    """How many programs (shards) a population of ``members`` runs as: on a CPU one per
+    member, each its own call from a thread of its own; elsewhere one program of them all.
+    ``EngineOptions.shards`` overrides.
+
+    One member per program on a CPU: every member runs the same compiled program, so
+    the compile is one member's whatever the population; each call keeps one member's
+    parameters, optimiser state and replay in cache for the whole chunk; and the OS
+    spreads the calls over the cores, with no core waiting for a busier shard at the
+    chunk's end. Measured faster for every algorithm and population the benchmarks run
+    (docs/scaling.md, "Why the CPU code looks the way it does")."""
     forced = current().shards
     if forced is not None:
         return max(1, min(forced, members))
     if jax.default_backend() != "cpu":
         return 1
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        cores = os.cpu_count() or 1
-    return max(1, min(cores, members))
+    return max(1, members)
 
 
-def shard_bounds(n: int, shards: int, pad_to: int | None, uneven: bool):
-    """``(start, stop, pad)`` of each shard of ``n`` members: padded with phantoms to one
-    size (``pad``) so that the shards share one compiled program, or, for an algorithm
-    whose phantoms cost a full update every step (``uneven``) and without ``pad_to``,
-    split as evenly as they go (5 -> 3 + 2; ``pad`` None), one program per distinct size."""
-    if pad_to or not uneven:
-        per = -(-max(n, pad_to or 0) // shards)
+MAX_THREADS = 64  # threads that call a population's programs; more programs queue for them
+
+
+def shard_bounds(n: int, shards: int, pad_to: int | None):
+    """``(start, stop, pad)`` of each shard of ``n`` members. With ``pad_to`` (a sweep's
+    batches of varying size) every shard is padded with phantoms to one size (``pad``) so
+    that they share one compiled program; without it the members split as evenly as they
+    go (5 over 2: 3 + 2; ``pad`` None), one program per distinct size, since a phantom
+    can cost a full update every step. One member per shard (a CPU's default) is the
+    same either way: ``n`` shards of one."""
+    if pad_to:
+        per = -(-max(n, pad_to) // shards)
         return [(i, min(i + per, n), per) for i in range(0, n, per)]
     sizes = [len(r) for r in np.array_split(np.arange(n), min(shards, n))]
     starts = np.cumsum([0] + sizes[:-1])
