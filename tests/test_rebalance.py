@@ -213,6 +213,9 @@ def test_the_run_summary_line_reports_the_efficiency():
         "population efficiency 90% (useful / computed member-steps), core utilisation 75%, "
         "3 member move(s) between shards"
     )
+    eff.moved = 0  # one program per member: nothing moves, and the line says nothing of it
+    line = efficiency_line({"program": {"efficiency": eff.summary()}})
+    assert line.endswith("core utilisation 75%")
     assert efficiency_line({"program": {"efficiency": None}}) is None  # none recorded
     assert efficiency_line({}) is None  # a run folder from before
 

@@ -342,11 +342,12 @@ def efficiency_line(summary: dict) -> str | None:
     e = (summary.get("program") or {}).get("efficiency")
     if not e or e.get("population_efficiency") is None:
         return None
-    return (
+    line = (
         f"population efficiency {e['population_efficiency']:.0%} (useful / computed "
-        f"member-steps), core utilisation {e['core_utilisation']:.0%}, "
-        f"{e['members_moved']} member move(s) between shards"
+        f"member-steps), core utilisation {e['core_utilisation']:.0%}"
     )
+    moved = e.get("members_moved", 0)  # members that changed shards: forced shards only
+    return line + f", {moved} member move(s) between shards" if moved else line
 
 
 def _evaluate(pop, res, episodes: int) -> tuple[np.ndarray | None, float]:

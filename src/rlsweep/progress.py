@@ -41,6 +41,11 @@ class ChunkInfo:
         )
 
 
+def n_members(n: int) -> str:
+    """``"1 member"``, ``"5 members"``: a compilation notice's count."""
+    return f"{n} member{'s' * (n != 1)}"
+
+
 # ------------------------------------------------------------------ compilation notices
 # The engines announce each compilation they wait for (``compiling``); a progress bar
 # listens (``listen``) and shows it with its seconds, so that a terminal is never silent

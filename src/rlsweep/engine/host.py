@@ -63,7 +63,7 @@ from rlsweep.engine.population import (
 )
 from rlsweep.engine.programs import _keys
 from rlsweep.envs.gym_host import GymEnvInfo, check_gym_env
-from rlsweep.progress import compiling
+from rlsweep.progress import compiling, n_members
 
 ENV_SEED_HIGH = 2**31 - 1
 
@@ -181,7 +181,7 @@ class HostPopulation:
         every population of the same shapes, so a second one finds them compiled.)"""
         if name not in self._compiled:
             t0 = time.perf_counter()
-            what = f"the {self.algorithm.name} host step ({self.padded_size} members)"
+            what = f"the {self.algorithm.name} host step ({n_members(self.padded_size)})"
             # Threefry lowered as the fused programs lower it (engine.cpu.threefry)
             with compiling(what), unrolled_threefry():
                 fn.lower(*args).compile()
@@ -200,7 +200,7 @@ class HostPopulation:
         t0 = time.perf_counter()
         # jit gives every output leaf its own buffer (an agent's init may return one array
         # twice, as DQN's target network is its online network), so updates can donate them
-        with compiling(f"{self.algorithm.name}'s init ({m} members)"):  # at its first call
+        with compiling(f"{self.algorithm.name}'s init ({n_members(m)})"):  # at its first call
             agents, member_step_keys = _init_fn(self.algorithm, self.program.static)(
                 self.keys, self.hp
             )

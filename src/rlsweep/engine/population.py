@@ -30,7 +30,7 @@ from rlsweep.engine.loop import run_chunks
 from rlsweep.engine.options import current as current_options
 from rlsweep.engine.step import StepProgram
 from rlsweep.envs import check_env, make_jax_env
-from rlsweep.progress import ChunkInfo, compiling
+from rlsweep.progress import ChunkInfo, compiling, n_members
 
 ROOT_SEED = 0x5EED
 
@@ -232,7 +232,7 @@ class Population(FusedLoop):
         return len(self.configs)
 
     def init(self):
-        with compiling(f"{self.program.algorithm.name}'s init ({self.padded_size} members)"):
+        with compiling(f"{self.program.algorithm.name}'s init ({n_members(self.padded_size)})"):
             carry = self._init(self.keys, self.hp)  # compiled at its first call
         # phantom members are frozen from the start (never active) and never reported
         return carry.replace(diverged=carry.diverged | self._phantom)
@@ -245,7 +245,7 @@ class Population(FusedLoop):
             self.program, self._init, self._chunk = _PROGRAMS[self._cache_key]
         if self._chunk is None:
             t0 = time.perf_counter()
-            what = f"the {self.program.algorithm.name} program ({self.padded_size} members)"
+            what = f"the {self.program.algorithm.name} program ({n_members(self.padded_size)})"
             with compiling(what) if announce else contextlib.nullcontext(), unrolled_threefry():
                 lowered = jax.jit(self.program.chunk, donate_argnums=(0,)).lower(
                     carry, self.hp, jnp.int32(1), jnp.int32(0)
