@@ -435,8 +435,9 @@ def _threads(programs: int) -> ThreadPoolExecutor:
 
 
 def make_population(configs, seeds, pad_to: int | None = None):
-    """The fused engine's population: one program, or on a multi-core CPU, shards; either
-    way it rebalances and repacks as members finish (``ShardedPopulation``)."""
+    """The fused engine's population (``ShardedPopulation``): on a CPU one program per
+    member, all of them one compiled executable; on a GPU one vmapped program of them
+    all, which shrinks as members finish."""
     total = max(len(configs), pad_to or 0)
     return ShardedPopulation(configs, seeds, pad_to=pad_to, shards=cpu_shards(total))
 
