@@ -1,4 +1,4 @@
-"""rlsweep's fused engine: every seed one member of one vmapped, compiled population.
+"""rlsweep's fused engine: every seed one member of one compiled population.
 
     python rlsweep_runner.py --algo dqn --seeds 5 --steps 50000
     python rlsweep_runner.py --algo reinforce --seeds 5 --episodes 300
@@ -6,8 +6,8 @@
 
 The configuration is the rlsweep preset itself (cartpole-dqn-mean / cartpole-reinforce-td0)
 with ``eval_episodes=0``, driven through the Python API as benchmarks/throughput.py does:
-``make_population(configs, seeds)`` (on a multi-core CPU, shards of the population run in
-one thread per core), ``init``, ``compile`` (timed apart), then ``advance``. For
+``make_population(configs, seeds)`` (on a CPU one program per member, one thread each, all
+of them one compiled executable), ``init``, ``compile`` (timed apart), then ``advance``. For
 DQN ``advance``'s budget counts environment steps of every member (the members step in
 lockstep), for PPO steps of every member's ``num_envs`` copies; REINFORCE runs until
 each member has its episodes. PPO runs rlsweep's defaults (workload C, ``common.PPO``),

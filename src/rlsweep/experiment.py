@@ -47,8 +47,9 @@ def train(
 ) -> RunResult:
     """Train ``config`` on seeds ``config.seed .. config.seed + config.seeds - 1`` at once.
 
-    One compiled program trains every seed (vmapped); the final greedy policies are then
-    evaluated in ``gymnasium.make(config.env)`` for ``config.eval_episodes`` episodes each.
+    One compiled program trains every seed (vmapped on a GPU, one call per seed on a CPU);
+    the final greedy policies are then evaluated in ``gymnasium.make(config.env)`` for
+    ``config.eval_episodes`` episodes each.
     """
     return train_together(
         [config],
