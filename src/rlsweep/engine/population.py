@@ -151,6 +151,26 @@ def padded_members(program, configs, seeds, pad_to: int | None):
     return len(all_cfgs), hp, jnp.stack([member_key(s) for s in all_seeds])
 
 
+def view_leaves(carry):
+    """What a view reads of a program's carry (``slot_info`` makes it a ``ChunkInfo``)."""
+    return carry.episode, carry.total_steps, carry.log, carry.diverged
+
+
+def slot_info(fetched, elapsed: float) -> ChunkInfo:
+    """Every slot's ``ChunkInfo`` from ``jax.device_get(view_leaves(carry))``."""
+    episode, total_steps, log, diverged = fetched
+    return ChunkInfo(
+        np.asarray(episode),
+        np.asarray(total_steps),
+        np.asarray(log.ret),
+        np.asarray(log.length),
+        np.asarray(log.end_step),
+        {k: np.asarray(v) for k, v in log.metrics.items()},
+        np.asarray(diverged),
+        elapsed,
+    )
+
+
 class FusedLoop:
     """``engine.loop.Engine``'s chunk methods for the fused populations: a chunk is a
     number of environment steps, scaled after each chunk so that the next lasts about
@@ -265,28 +285,9 @@ class Population(FusedLoop):
     def view(self, carry, elapsed: float) -> ChunkInfo:
         return self.slot_view(carry, elapsed).take(np.arange(self.size))
 
-    def slot_view(self, carry, elapsed: float = 0.0, fetched=None) -> ChunkInfo:
-        """``view`` of every slot of the program, phantoms included. ``fetched``:
-        ``jax.device_get`` of ``view_leaves(carry)``, where the caller fetched many
-        programs' at once."""
-        if fetched is None:
-            fetched = jax.device_get(self.view_leaves(carry))
-        episode, total_steps, log, diverged = fetched
-        return ChunkInfo(
-            np.asarray(episode),
-            np.asarray(total_steps),
-            np.asarray(log.ret),
-            np.asarray(log.length),
-            np.asarray(log.end_step),
-            {k: np.asarray(v) for k, v in log.metrics.items()},
-            np.asarray(diverged),
-            elapsed,
-        )
-
-    @staticmethod
-    def view_leaves(carry):
-        """What ``slot_view`` reads of a carry."""
-        return carry.episode, carry.total_steps, carry.log, carry.diverged
+    def slot_view(self, carry, elapsed: float = 0.0) -> ChunkInfo:
+        """``view`` of every slot of the program, phantoms included."""
+        return slot_info(jax.device_get(view_leaves(carry)), elapsed)
 
     def slot_steps(self, carry) -> list[np.ndarray]:
         """Environment steps of every slot, one array per program (here one)."""
@@ -592,8 +593,8 @@ class ShardedPopulation(FusedLoop):
         return rows
 
     def view(self, carry, elapsed: float) -> ChunkInfo:
-        fetched = jax.device_get([p.view_leaves(c) for p, c in zip(self.parts, carry)])
-        views = [p.slot_view(c, elapsed, f) for p, c, f in zip(self.parts, carry, fetched)]
+        fetched = jax.device_get([view_leaves(c) for c in carry])  # one transfer
+        views = [slot_info(f, elapsed) for f in fetched]
         views += [r[1] for r in self.retired]
         cat = lambda xs: np.concatenate(xs)  # noqa: E731
         slots = ChunkInfo(
