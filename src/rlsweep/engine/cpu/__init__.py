@@ -121,8 +121,9 @@ def cpu_shards(members: int) -> int:
     the compile is one member's whatever the population; each call keeps one member's
     parameters, optimiser state and replay in cache for the whole chunk; and the OS
     spreads the calls over the cores, with no core waiting for a busier shard at the
-    chunk's end. Measured as fast or faster for every algorithm and population the
-    benchmarks run (docs/scaling.md, "Several cores of one CPU")."""
+    chunk's end. Measured as fast or faster, within the machine's noise, for every
+    algorithm and population the benchmarks run (``benchmarks/layouts.py``;
+    docs/scaling.md, "Several cores of one CPU")."""
     forced = current().shards
     if forced is not None:
         return max(1, min(forced, members))
