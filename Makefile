@@ -13,12 +13,15 @@ all: install
 report-full: install
 	$(BIN)/rlsweep report
 
+# uv resolves and installs the same packages as pip, in parallel (docs/benchmarks.md,
+# "Quick start and the full report"); pip does it where uv is not to be had.
 $(BIN)/python:
 	$(PY) -m venv $(VENV) || python3 -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet uv || $(BIN)/python -m pip install --quiet --upgrade pip
 
 install: $(BIN)/python
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m uv pip install --quiet --python $(BIN)/python -e '.[test]' \
+	  || $(BIN)/python -m pip install --quiet -e '.[test]'
 
 # Install and run the default test suite (the one CI runs).
 test: install

@@ -145,8 +145,10 @@ def test_sharded_population_equals_one_program(algo, pad_to):
 def test_a_cpu_population_runs_one_program_per_member(algo):
     """On a CPU the engine runs every member as a program of its own, all of them one
     compiled executable (a sweep's ``pad_to`` adds no phantom), and each member trains
-    exactly as it does in one program of them all."""
-    from rlsweep.engine.population import make_population
+    exactly as it does in one program of them all; the compilation notice names one
+    member's program."""
+    from rlsweep import progress
+    from rlsweep.engine.population import _PROGRAMS, make_population
 
     cfg = CASES[algo]
     other = cfg.replace(**({"lr": 1e-3} if algo == "dqn" else {"lr_policy": 1e-2}))
@@ -154,7 +156,14 @@ def test_a_cpu_population_runs_one_program_per_member(algo):
     for pad_to in (None, 4):
         pop = make_population(cfgs, seeds, pad_to=pad_to)
         assert [p.padded_size for p in pop.parts] == [1, 1, 1]
-    pop.compile(pop.init())
+    _PROGRAMS.clear()  # compiled here, so that its notice is heard
+    heard = []
+    stop = progress.listen(lambda what, _t: heard.append(what))
+    try:
+        pop.compile(pop.init())
+    finally:
+        stop()
+    assert f"the {algo} program (1 member)" in heard
     assert len({id(p._chunk) for p in pop.parts}) == 1
     res = pop.run(chunk_seconds=0.2)
     one = Population(cfgs, seeds).run(chunk_seconds=0.2)

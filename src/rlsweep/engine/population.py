@@ -542,7 +542,8 @@ class ShardedPopulation(FusedLoop):
             t0 = time.perf_counter()
             sizes = " and ".join(str(n) for n in todo)
             name = self.configs[0].algo
-            what = f"the {name} program{'s' * (len(todo) > 1)} ({sizes} members)"
+            count = n_members(next(iter(todo))) if len(todo) == 1 else f"{sizes} members"
+            what = f"the {name} program{'s' * (len(todo) > 1)} ({count})"
             with compiling(what):  # one notice for the programs compiled side by side
                 list(self._pool.map(lambda pc: pc[0].compile(pc[1]), todo.values()))
                 for p, c in zip(self.parts, carry):
