@@ -22,6 +22,8 @@ CASES = {
         "td0",
         "--env",
         "MountainCar-v0",
+        "--backend",
+        "host",
         "--max-steps",
         "60",
         "--hidden-dim",

@@ -1,4 +1,6 @@
-"""The engine's JAX ports of CartPole-v1 and Acrobot-v1 against Gymnasium's reference envs.
+"""gymnax's classic-control ports against Gymnasium's reference envs: CartPole-v1,
+Acrobot-v1 and MountainCar-v0 (the one-step dynamics, time limits and resets; the float64
+formula check for the first two).
 
 What is checked, per task:
 
@@ -52,7 +54,9 @@ CARTPOLE_THETA_THRESHOLD = 12 * 2 * math.pi / 360
 FIELDS = {
     "CartPole-v1": ("x", "x_dot", "theta", "theta_dot"),
     "Acrobot-v1": ("joint_angle1", "joint_angle2", "velocity_1", "velocity_2"),
+    "MountainCar-v0": ("position", "velocity"),
 }
+MOUNTAINCAR_GOAL = 0.5
 
 
 # --- helpers ------------------------------------------------------------------------------
@@ -87,6 +91,14 @@ def _acrobot_pumping_policy(env, rng, episode):
     return 2 if env.unwrapped.state[3] > 0 else 0
 
 
+def _mountaincar_pumping_policy(env, rng, episode):
+    """Push along the velocity (energy pumping), 20% random actions: random actions never
+    reach the flag in 200 steps, this policy does in about 100-150."""
+    if rng.random() < 0.2:
+        return int(env.action_space.sample())
+    return 2 if env.unwrapped.state[1] >= 0 else 0
+
+
 def _collect_states(env_id: str, n: int, policy, seed: int):
     """States visited by a real Gymnasium rollout (pre-step states, never terminal)."""
     env = gym.make(env_id)
@@ -118,7 +130,7 @@ def _gym_step_all(env_id: str, states32: np.ndarray, n_actions: int):
     obs = np.empty((n, n_actions, u.observation_space.shape[0]), np.float32)
     rew = np.empty((n, n_actions), np.float64)
     term = np.empty((n, n_actions), bool)
-    next_state = np.empty((n, n_actions, 4), np.float64)
+    next_state = np.empty((n, n_actions, states32.shape[1]), np.float64)
     for i, s in enumerate(states32):
         for a in range(n_actions):
             u.state = s.astype(np.float64)  # a fresh float64 ndarray, as gymnasium keeps it
@@ -160,7 +172,7 @@ def _port_step_all(jenv, env_id: str, states32: np.ndarray, times: np.ndarray):
         np.asarray(obs).reshape(n, n_act, -1),
         np.asarray(rew).reshape(n, n_act),
         np.asarray(term).reshape(n, n_act),
-        next_state.reshape(n, n_act, 4),
+        next_state.reshape(n, n_act, len(FIELDS[env_id])),
         np.asarray(ns.time).reshape(n, n_act),
     )
 
@@ -172,6 +184,8 @@ def _near_threshold(env_id: str, next_state: np.ndarray) -> np.ndarray:
         return (np.abs(np.abs(x) - CARTPOLE_X_THRESHOLD) < THRESHOLD_EPS) | (
             np.abs(np.abs(theta) - CARTPOLE_THETA_THRESHOLD) < THRESHOLD_EPS
         )
+    if env_id == "MountainCar-v0":
+        return np.abs(next_state[..., 0] - MOUNTAINCAR_GOAL) < THRESHOLD_EPS
     a1, a2 = next_state[..., 0], next_state[..., 1]
     height = -np.cos(a1) - np.cos(a1 + a2)
     return np.abs(height - 1.0) < THRESHOLD_EPS
@@ -183,6 +197,7 @@ def _near_threshold(env_id: str, next_state: np.ndarray) -> np.ndarray:
 DYNAMICS_CASES = [
     ("CartPole-v1", [(_random_policy, 3000, 0), (_cartpole_drive_off_policy, 2000, 1)], 100),
     ("Acrobot-v1", [(_random_policy, 2000, 0), (_acrobot_pumping_policy, 2000, 1)], 30),
+    ("MountainCar-v0", [(_random_policy, 2000, 0), (_mountaincar_pumping_policy, 2000, 1)], 10),
 ]
 
 
@@ -245,6 +260,10 @@ def test_one_step_dynamics_match_gymnasium(env_id, rollouts, min_terminal):
     assert min_terminal <= n_term < int(keep.sum())
     if env_id == "Acrobot-v1":
         assert set(np.unique(g_rew[keep])) == {-1.0, 0.0}
+    elif env_id == "MountainCar-v0":
+        assert set(np.unique(g_rew[keep])) == {-1.0}
+        # the left wall stops the car: some compared steps hit it
+        assert int((g_next[..., 0] == -1.2).sum()) >= 5
     else:
         assert set(np.unique(g_rew[keep])) == {1.0}  # every collected state is non-terminal
         # both thresholds, on both sides, decide some of the compared terminations
@@ -468,3 +487,24 @@ def test_reset_distribution_matches_gymnasium(env_id):
     # the port's reset observation follows Gymnasium's observation formula
     expected = np.stack([_gym_obs_formula(env_id, s) for s in P.astype(np.float64)])
     np.testing.assert_allclose(p_obs, expected, rtol=0, atol=1e-6)
+
+
+def test_mountaincar_time_limit_and_reset_match_gymnasium():
+    """MountainCar-v0: Gymnasium's limit of 200 steps is the port's ``time_limit``, and the
+    port's resets follow Gymnasium's: position uniform on [-0.6, -0.4], velocity 0, the
+    observation the state."""
+    env_id = "MountainCar-v0"
+    jenv = make_jax_env(env_id)
+    assert gym.spec(env_id).max_episode_steps == 200 == jenv.time_limit
+    n = 2000
+    p_obs, p_state = jax.jit(jax.vmap(jenv.reset))(jax.random.split(jax.random.PRNGKey(3), n))
+    pos, vel = np.asarray(p_state.position), np.asarray(p_state.velocity)
+    np.testing.assert_array_equal(np.asarray(p_obs), np.stack([pos, vel], axis=1))
+    np.testing.assert_array_equal(vel, np.zeros(n))
+    assert pos.min() >= -0.6 and pos.max() <= -0.4
+    env = gym.make(env_id)
+    env.reset(seed=3)
+    g = [env.unwrapped.state[0]] + [env.reset()[0][0] for _ in range(n - 1)]
+    env.close()
+    q = np.linspace(0.1, 0.9, 9)
+    assert np.abs(np.quantile(pos, q) - np.quantile(g, q)).max() < 0.015  # 0.2-wide box

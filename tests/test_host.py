@@ -7,7 +7,7 @@
   the last 20 episodes overlap, and both means are above 100 (a random policy scores
   about 22). The two engines draw different environment randomness (Gymnasium's
   generator against the JAX port's), so only the distributions can agree.
-- MountainCar-v0 (no JAX port), DQN, a small budget: truncation at min(max_steps, 200)
+- MountainCar-v0 on the host engine (backend host), DQN, a small budget: truncation at min(max_steps, 200)
   with the true final observation in the replay buffer, the update schedule (epsilon),
   reproducibility, progress callbacks, and a run folder written and read back.
 - A saved run's policy, its evaluation and a GIF of it; environments of the user's own
@@ -141,7 +141,7 @@ def test_host_learns_cartpole_as_the_fused_engine_does(cartpole_host):
 
 
 # --------------------------------------------------------------------------------------
-# (2) MountainCar-v0: no JAX port, trained by the host engine
+# (2) MountainCar-v0 on the host engine (``backend = "host"``; gymnax has a port too)
 # --------------------------------------------------------------------------------------
 
 MOUNTAINCAR = dict(
@@ -448,6 +448,8 @@ def test_cli_train_and_eval_on_a_task_without_a_port(tmp_path, capsys):
                 "dqn",
                 "--env",
                 "MountainCar-v0",
+                "--backend",
+                "host",
                 "--episodes",
                 "2",
                 "--seeds",

@@ -153,10 +153,10 @@ def test_a_cpu_population_runs_one_program_per_member(algo):
     cfg = CASES[algo]
     other = cfg.replace(**({"lr": 1e-3} if algo == "dqn" else {"lr_policy": 1e-2}))
     cfgs, seeds = [cfg, other, cfg], [0, 1, 2]
+    _PROGRAMS.clear()  # compiled here, so that its notice is heard
     for pad_to in (None, 4):
         pop = make_population(cfgs, seeds, pad_to=pad_to)
         assert [p.padded_size for p in pop.parts] == [1, 1, 1]
-    _PROGRAMS.clear()  # compiled here, so that its notice is heard
     heard = []
     stop = progress.listen(lambda what, _t: heard.append(what))
     try:

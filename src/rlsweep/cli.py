@@ -200,8 +200,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         print(f"  regret: {s['mean_regret']:.0f} ± {s['std_regret']:.0f}")
     if s.get("eval"):
         e = s["eval"]
+        where = "Gymnasium" if e.get("env", "gymnasium.make") == "gymnasium.make" else "its JAX env"
         print(
-            f"  greedy evaluation in Gymnasium ({e['episodes_per_seed']} episodes x seed): "
+            f"  greedy evaluation in {where} ({e['episodes_per_seed']} episodes x seed): "
             f"{e['mean_return']:.2f} ± {e['std_return']:.2f}"
         )
     if s.get("diverged_seeds"):
@@ -909,11 +910,12 @@ def _study_parser(sub) -> None:
 
 
 def _eval_parser(sub) -> None:
-    """``rlsweep eval``: a run's greedy policies in Gymnasium."""
+    """``rlsweep eval``: a run's greedy policies in Gymnasium (or the run's JAX env)."""
     ev = sub.add_parser(
         "eval",
         help="evaluate a run's greedy policies in Gymnasium; record a video",
-        description="Replay each seed's greedy policy in gymnasium.make(env) (the evaluation "
+        description="Replay each seed's greedy policy in gymnasium.make(env), or in the run's "
+        "JAX environment where Gymnasium has no such task (the evaluation "
         "seeds of training's own evaluation) and print the returns; --video renders one "
         "episode to a GIF, or an MP4 with pip install 'rlsweep[video]'.",
     )

@@ -126,7 +126,8 @@ class BaseConfig:
     eval_episodes: int = _f(
         20,
         "static",
-        "greedy evaluation episodes per seed in Gymnasium after training (0 disables)",
+        "greedy evaluation episodes per seed after training, in Gymnasium (in the JAX "
+        "environment where Gymnasium has no such task; 0 disables)",
         low=0,
     )
     backend: str = _f(

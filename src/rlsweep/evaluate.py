@@ -1,7 +1,8 @@
-"""Evaluate a trained run in Gymnasium and record videos of its greedy policy.
+"""Evaluate a trained run and record videos of its greedy policy.
 
-``evaluate_run(run)`` replays each seed's greedy policy in ``gymnasium.make(env)``, with the
-same evaluation seeds as the evaluation that ends training (``rlsweep.envs.gym_eval``),
+``evaluate_run(run)`` replays each seed's greedy policy in ``gymnasium.make(env)`` (in
+the run's JAX environment where Gymnasium has no such task: MinAtar, bsuite, a user's
+own), with the same evaluation seeds as the evaluation that ends training (``rlsweep.envs.gym_eval``),
 so on a loaded run it reproduces ``eval.csv``. ``record_video(run, seed, "out.gif")``
 renders one greedy episode (the first evaluation episode of that seed) to a GIF (Pillow)
 or an MP4 (``pip install 'rlsweep[video]'``: imageio and imageio-ffmpeg).
@@ -18,7 +19,7 @@ import gymnasium
 import numpy as np
 
 from rlsweep.config import ConfigError
-from rlsweep.envs.gym_eval import eval_seed, evaluate_gymnasium
+from rlsweep.envs.gym_eval import eval_seed, evaluate, has_gymnasium_twin
 from rlsweep.storage import atomic_path, atomic_write
 
 VIDEO_FORMATS = (".gif", ".mp4")
@@ -39,7 +40,8 @@ def _seed_index(run, seed: int | None) -> int:
 def evaluate_run(
     run, seed: int | None = None, episodes: int = 20, max_steps: int | None = None
 ) -> np.ndarray:
-    """Greedy returns of a (loaded) run in ``gymnasium.make(run.config.env)``.
+    """Greedy returns of a (loaded) run in ``gymnasium.make(run.config.env)``, or in its
+    JAX environment where Gymnasium has no such task (``gym_eval.evaluate``).
 
     ``seed=None``: every seed of the run, returns ``[seeds, episodes]``; a seed: that seed
     only, returns ``[episodes]``. Episode ``j`` of seed ``s`` starts from Gymnasium seed
@@ -56,7 +58,7 @@ def evaluate_run(
     def act(obs: np.ndarray) -> np.ndarray:  # [M, N, obs_dim] -> [M, N]
         return np.stack([np.asarray(p(o)) for p, o in zip(policies, obs)])
 
-    returns = evaluate_gymnasium(run.config.env, act, seeds, episodes, max_steps=max_steps)
+    returns = evaluate(run.config.env, act, seeds, episodes, max_steps=max_steps)
     return returns if seed is None else returns[0]
 
 
@@ -105,6 +107,11 @@ def render_episode(
     s = run.seeds[_seed_index(run, seed)]
     policy = run.policy(s)
     env_id = run.config.env
+    if not has_gymnasium_twin(env_id):
+        raise ConfigError(
+            f"env={env_id!r} is a JAX environment with no Gymnasium twin to render; "
+            "--video needs a Gymnasium task"
+        )
     # pygame renders off-screen; keep it from looking for a display or a sound card
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     os.environ.setdefault("SDL_AUDIODRIVER", "dummy")

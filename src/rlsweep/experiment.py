@@ -19,7 +19,7 @@ from rlsweep.analysis import stats
 from rlsweep.analysis.plots import plot_runs
 from rlsweep.config import BaseConfig, ConfigError, load_toml
 from rlsweep.envs import check_env, has_jax_env, task_info
-from rlsweep.envs.gym_eval import evaluate_gymnasium
+from rlsweep.envs.gym_eval import evaluate, has_gymnasium_twin
 from rlsweep.envs.gym_host import check_gym_env
 from rlsweep.monitor import Background, ProgressBar, TensorBoardLogger
 from rlsweep.run_folder import (  # noqa: F401  (re-exported: part of rlsweep.experiment's API)
@@ -352,16 +352,17 @@ def efficiency_line(summary: dict) -> str | None:
 
 
 def _evaluate(pop, res, episodes: int) -> tuple[np.ndarray | None, float]:
-    import gymnasium  # as _build_population: a run is read without it
+    """Greedy returns after training: in Gymnasium where it has the task, else in the
+    JAX environment trained on (``gym_eval.evaluate``); none for the probes."""
+    from rlsweep.envs import PROBES  # as _build_population: a run is read without JAX
 
     env_id = pop.configs[0].env
-    # probe environments have no Gymnasium twin ("module:Env-v0" ids: the id after the colon)
-    if env_id.rpartition(":")[2] not in gymnasium.registry:
+    if env_id in PROBES:
         return None, 0.0
     t0 = time.perf_counter()
     greedy = pop.greedy_fn()
     params = res.params
-    returns = evaluate_gymnasium(env_id, lambda obs: greedy(params, obs), pop.seeds, episodes)
+    returns = evaluate(env_id, lambda obs: greedy(params, obs), pop.seeds, episodes)
     return returns, time.perf_counter() - t0
 
 
@@ -423,7 +424,7 @@ def summarise(
         if r.eval_returns is None
         else {
             "episodes_per_seed": int(r.eval_returns.shape[1]),
-            "env": "gymnasium.make",
+            "env": "gymnasium.make" if has_gymnasium_twin(r.config.env) else "jax",
             "mean_return": float(r.eval_returns[ok].mean()) if ok.any() else None,
             "std_return": _std(r.eval_returns[ok].ravel()) if ok.any() else None,
         },

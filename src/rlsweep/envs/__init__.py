@@ -10,9 +10,9 @@ from __future__ import annotations
 import difflib
 from dataclasses import dataclass
 
-from rlsweep.config import ConfigError
+from rlsweep.config import ConfigError, _one_line
 
-_PORTS = ("GYMNAX_PORTS", "PROBES", "JaxEnv", "has_jax_env", "make_jax_env")
+_PORTS = ("PROBES", "JaxEnv", "fused_ids", "gymnax_ids", "has_jax_env", "make_jax_env", "register")
 
 
 def __getattr__(name: str):
@@ -42,6 +42,8 @@ class TaskInfo:
 TASKS: dict[str, TaskInfo] = {
     "CartPole-v1": TaskInfo(500.0, 475.0, 0.0, "cartpole", 4, 2, typical_length=250),
     "Acrobot-v1": TaskInfo(0.0, -100.0, -500.0, "acrobot", 6, 3, typical_length=250),
+    # Gymnasium's reward threshold; the best return depends on the start state
+    "MountainCar-v0": TaskInfo(None, -110.0, -200.0, "mountaincar", 2, 3, typical_length=200),
 }
 
 
@@ -50,29 +52,46 @@ def task_info(env_id: str) -> TaskInfo:
 
 
 def check_env(env_id: str) -> None:
-    """Refuse, with a one-line ConfigError, an environment the engine cannot train."""
-    from rlsweep.envs.jax_envs import GYMNAX_PORTS, has_jax_env  # as __getattr__
+    """Refuse, with a one-line ConfigError, an environment the fused engine cannot train:
+    one it has no JAX environment for (every gymnax task is one, and any registered with
+    ``rlsweep.envs.register``), one that cannot be built, and continuous actions, which
+    rlsweep's agents do not take."""
+    from rlsweep.envs.jax_envs import gymnax_ids, has_jax_env, make_jax_env  # as __getattr__
 
     if has_jax_env(env_id):
+        try:
+            env = make_jax_env(env_id)
+        except Exception as e:  # a gymnax task that downloads its data, a user's bug
+            raise ConfigError(f"env={env_id!r} cannot be created: {_one_line(e)}") from None
+        if not env.discrete:
+            raise ConfigError(
+                f"env={env_id!r} has a continuous (Box) action space, shape "
+                f"{env.action_shape}; rlsweep's agents need a Discrete one"
+            )
         return
     import gymnasium  # Gymnasium only for an id that has no port
 
-    ported = ", ".join(sorted(GYMNAX_PORTS))
     if env_id not in gymnasium.registry:
-        hint = difflib.get_close_matches(env_id, list(gymnasium.registry), n=1)
+        hint = difflib.get_close_matches(env_id, list(gymnasium.registry) + list(gymnax_ids()), n=1)
         extra = f"; did you mean {hint[0]!r}?" if hint else ""
-        raise ConfigError(f"env={env_id!r} is not a registered Gymnasium environment{extra}")
-    raise ConfigError(f"env={env_id!r} has no JAX port; the fused engine trains: {ported}")
+        raise ConfigError(f"env={env_id!r} is neither a gymnax nor a Gymnasium environment{extra}")
+    raise ConfigError(
+        f"env={env_id!r} has no JAX environment, so the fused engine cannot train it "
+        "(the host engine can: backend 'auto' or 'host'); the fused engine trains every "
+        "gymnax task and those registered with rlsweep.envs.register"
+    )
 
 
 __all__ = [
-    "GYMNAX_PORTS",
     "PROBES",
     "JaxEnv",
     "TaskInfo",
     "TASKS",
     "check_env",
+    "fused_ids",
+    "gymnax_ids",
     "has_jax_env",
     "make_jax_env",
+    "register",
     "task_info",
 ]

@@ -1,4 +1,6 @@
-"""Greedy evaluation of trained policies in the real Gymnasium environment."""
+"""Greedy evaluation of trained policies: in the real Gymnasium environment where
+Gymnasium has the task, else in the JAX environment the run trained on (MinAtar, bsuite,
+a user's own)."""
 
 from __future__ import annotations
 
@@ -54,3 +56,59 @@ def evaluate_gymnasium(
         for e in row:
             e.close()
     return returns
+
+
+def has_gymnasium_twin(env_id: str) -> bool:
+    """Whether Gymnasium registers ``env_id`` (``"module:Env-v0"``: the id after the colon)."""
+    import gymnasium
+
+    return env_id.rpartition(":")[2] in gymnasium.registry
+
+
+def evaluate_jax(
+    env_id: str,
+    policy: Callable[[np.ndarray], np.ndarray],
+    member_seeds: list[int],
+    episodes: int,
+    max_steps: int | None = None,
+) -> np.ndarray:
+    """``evaluate_gymnasium`` in the JAX environment ``make_jax_env(env_id)``: episode
+    ``j`` of seed ``s`` starts from key ``PRNGKey(eval_seed(s, j))`` and ends where it
+    terminates or at the task's time limit (or ``max_steps``). Every member and episode
+    steps in one jitted call per time step; ``policy`` is called on the host, as there."""
+    import jax
+
+    from rlsweep.envs.jax_envs import make_jax_env
+
+    env = make_jax_env(env_id)
+    limit = min(env.time_limit, max_steps or env.time_limit)
+    m, n = len(member_seeds), episodes
+    seeds = np.array([[eval_seed(s, j) for j in range(n)] for s in member_seeds])
+    keys = jax.vmap(jax.vmap(lambda s: jax.random.split(jax.random.PRNGKey(s))))(seeds)
+    k_reset, k_step = keys[:, :, 0], keys[:, :, 1]
+    obs, state = jax.jit(jax.vmap(jax.vmap(env.reset)))(k_reset)
+    step_keys = jax.jit(jax.vmap(jax.vmap(jax.random.fold_in, (0, None)), (0, None)))
+    step = jax.jit(jax.vmap(jax.vmap(env.step)))
+    returns = np.zeros((m, n), np.float64)
+    running = np.ones((m, n), bool)
+    for t in range(limit):
+        actions = np.asarray(policy(np.asarray(obs)), np.int32).reshape(m, n)
+        obs, state, reward, terminated = step(step_keys(k_step, t), state, actions)
+        returns += np.where(running, np.asarray(reward, np.float64), 0.0)
+        running &= ~np.asarray(terminated, bool)
+        if not running.any():
+            break
+    return returns
+
+
+def evaluate(
+    env_id: str,
+    policy: Callable[[np.ndarray], np.ndarray],
+    member_seeds: list[int],
+    episodes: int,
+    max_steps: int | None = None,
+) -> np.ndarray:
+    """Greedy returns [M, N]: in Gymnasium where it has the task, else in the JAX
+    environment (``evaluate_jax``)."""
+    fn = evaluate_gymnasium if has_gymnasium_twin(env_id) else evaluate_jax
+    return fn(env_id, policy, member_seeds, episodes, max_steps=max_steps)

@@ -1,4 +1,4 @@
-"""JAX environments for the fused engine: gymnax ports and probe environments.
+"""JAX environments for the fused engine: every gymnax task, a user's own, and probes.
 
 The engine needs three things from an environment, all pure and jittable:
 
@@ -12,7 +12,8 @@ The engine needs three things from an environment, all pure and jittable:
 
 from __future__ import annotations
 
-import importlib
+import functools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -23,7 +24,13 @@ import jax.numpy as jnp
 
 @dataclass(frozen=True)
 class JaxEnv:
-    """A pure environment: functions plus the facts the engine and the reports need."""
+    """A pure environment: functions plus the facts the engine and the reports need.
+
+    Observations reach the agents as float32 vectors of ``obs_dim``: a gymnax task's
+    observation of any shape is flattened (``obs_shape`` keeps its own shape), a
+    ``Discrete`` observation one-hot encoded. ``n_actions`` is the size of a ``Discrete``
+    action space; a continuous (``Box``) one has ``n_actions == 0`` and its shape in
+    ``action_shape``."""
 
     env_id: str
     obs_dim: int
@@ -31,26 +38,61 @@ class JaxEnv:
     reset: Callable[[jax.Array], tuple[jax.Array, Any]]
     step: Callable[[jax.Array, Any, jax.Array], tuple[jax.Array, Any, jax.Array, jax.Array]]
     time_limit: int  # the task's own episode limit (Gymnasium's max_episode_steps)
+    obs_shape: tuple[int, ...] | None = None  # None: (obs_dim,)
+    action_shape: tuple[int, ...] = ()  # a continuous action's shape
+
+    @property
+    def discrete(self) -> bool:
+        return self.n_actions > 0
 
 
-def _gymnax_env(env_id: str, cls_path: str) -> JaxEnv:
+def from_gymnax(env_id: str, env, params=None) -> JaxEnv:
+    """The engine's view of a gymnax ``Environment`` (its ``default_params`` unless
+    ``params`` is given): ``reset_env`` and ``step_env``, which neither reset nor truncate
+    (gymnax 1.0 reports the time limit apart, as ``is_truncated``; the engine applies its
+    own at ``time_limit``), observations flattened to float32 (``JaxEnv``)."""
+    from gymnax.environments import spaces
 
-    module_name, cls_name = cls_path.rsplit(".", 1)
-    env = getattr(importlib.import_module(module_name), cls_name)()
-    params = env.default_params
+    params = env.default_params if params is None else params
     time_limit = int(params.max_steps_in_episode)
+    obs_space, act_space = env.observation_space(params), env.action_space(params)
+    if isinstance(obs_space, spaces.Discrete):
+        n_obs, shape = int(obs_space.n), ()
+
+        def as_vector(obs):
+            return jax.nn.one_hot(obs, n_obs, dtype=jnp.float32)
+
+        obs_dim = n_obs
+    else:
+        shape = tuple(int(d) for d in obs_space.shape)
+        obs_dim = int(math.prod(shape))
+
+        def as_vector(obs):
+            return jnp.reshape(obs.astype(jnp.float32), (obs_dim,))
+
+    if isinstance(act_space, spaces.Discrete):
+        n_actions, action_shape = int(act_space.n), ()
+    else:
+        n_actions, action_shape = 0, tuple(int(d) for d in act_space.shape)
 
     def reset(key):
         obs, state = env.reset_env(key, params)
-        return obs.astype(jnp.float32), state
+        return as_vector(obs), state
 
     def step(key, state, action):
-        # gymnax >= 1.0: step_env returns `terminated` only; the time limit is separate
-        # (is_truncated), and we apply our own, so the state's `time` is just a counter.
         obs, state, reward, terminated, _ = env.step_env(key, state, action, params)
-        return obs.astype(jnp.float32), state, reward.astype(jnp.float32), terminated
+        return as_vector(obs), state, jnp.asarray(reward, jnp.float32), terminated
 
-    return JaxEnv(env_id, int(env.obs_shape[0]), int(env.num_actions), reset, step, time_limit)
+    return JaxEnv(
+        env_id, obs_dim, n_actions, reset, step, time_limit, shape or (obs_dim,), action_shape
+    )
+
+
+def _gymnax_env(env_id: str) -> JaxEnv:
+    import gymnax
+
+    env, params = gymnax.make(env_id)
+    return from_gymnax(env_id, env, params)
 
 
 # --- probe environments (analytic answers, for tests) -------------------------------------
@@ -92,20 +134,62 @@ PROBES: dict[str, Callable[[], JaxEnv]] = {
     "probe/Counter-v0": lambda: _probe("probe/Counter-v0", 2, 1_000_000, lambda t, a: jnp.ones(())),
 }
 
-GYMNAX_PORTS: dict[str, str] = {
-    "CartPole-v1": "gymnax.environments.classic_control.cartpole.CartPole",
-    "Acrobot-v1": "gymnax.environments.classic_control.acrobot.Acrobot",
-}
+
+@functools.cache
+def gymnax_ids() -> tuple[str, ...]:
+    """Every environment gymnax registers, by its gymnax id (the classic-control tasks
+    share Gymnasium's: CartPole-v1, Acrobot-v1, MountainCar-v0, Pendulum-v1, ...).
+    Importing gymnax takes seconds, so it happens at the first question."""
+    import gymnax
+
+    return tuple(gymnax.registered_envs)
+
+
+# a user's own JAX environments (``register``), by id
+REGISTERED: dict[str, Callable[[], Any]] = {}
+
+
+def register(env_id: str, make: Callable[[], Any]) -> None:
+    """Register a JAX environment for the fused engine under ``env_id``.
+
+    ``make()`` returns a ``JaxEnv`` (the protocol at the top of this module), a gymnax
+    ``Environment`` (its default parameters) or a gymnax ``(environment, params)`` pair.
+    Register from a module that ``--env-module`` imports (the run's ``config.toml``
+    keeps it, so the folder reruns in a new process)."""
+    if not isinstance(env_id, str) or not env_id.strip():
+        raise ValueError(f"register: {env_id!r} is not an environment id")
+    if not callable(make):
+        raise TypeError(f"register({env_id!r}, make): make must be callable")
+    REGISTERED[env_id] = make
+
+
+def fused_ids() -> list[str]:
+    """The ids the fused engine trains: gymnax's, the registered ones, the probes."""
+    return sorted(gymnax_ids()) + sorted(REGISTERED) + sorted(PROBES)
 
 
 def has_jax_env(env_id: str) -> bool:
-    return env_id in GYMNAX_PORTS or env_id in PROBES
+    return env_id in REGISTERED or env_id in PROBES or env_id in gymnax_ids()
+
+
+def _registered(env_id: str) -> JaxEnv:
+    made = REGISTERED[env_id]()
+    if isinstance(made, JaxEnv):
+        return made
+    env, params = made if isinstance(made, tuple) else (made, None)
+    if not (hasattr(env, "reset_env") and hasattr(env, "step_env")):
+        raise TypeError(
+            f"the environment registered as {env_id!r} is neither a JaxEnv nor a gymnax "
+            f"Environment (got {type(env).__name__})"
+        )
+    return from_gymnax(env_id, env, params)
 
 
 def make_jax_env(env_id: str) -> JaxEnv:
     if env_id in PROBES:
         return PROBES[env_id]()
-    if env_id in GYMNAX_PORTS:
-        return _gymnax_env(env_id, GYMNAX_PORTS[env_id])
-    known = ", ".join(sorted(GYMNAX_PORTS) + sorted(PROBES))
-    raise KeyError(f"no JAX port of {env_id!r}; ported: {known}")
+    if env_id in REGISTERED:
+        return _registered(env_id)
+    if env_id in gymnax_ids():
+        return _gymnax_env(env_id)
+    raise KeyError(f"no JAX environment {env_id!r}; the fused engine trains: {fused_ids()}")

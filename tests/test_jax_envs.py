@@ -1,0 +1,155 @@
+"""Every gymnax task on the fused engine, observations of any shape, and a user's own JAX
+environment registered from a module (examples/line_walk.py)."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rlsweep import make_config
+from rlsweep.config import ConfigError
+from rlsweep.envs import JaxEnv, check_env, gymnax_ids, make_jax_env, register
+from rlsweep.envs.jax_envs import REGISTERED
+from rlsweep.experiment import engine_for, run_experiment
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = ROOT / "examples"
+NEEDS_DOWNLOAD = {"MNISTBandit-bsuite"}  # builds by downloading MNIST
+
+
+def _step_twice(env: JaxEnv, n: int = 3):
+    """Reset ``n`` copies and step them twice with random valid actions, in one jit."""
+
+    def run(key):
+        keys = jax.random.split(key, 3 * n).reshape(3, n, 2)
+        obs, state = jax.vmap(env.reset)(keys[0])
+        actions = jax.random.randint(keys[1, 0], (n,), 0, env.n_actions)
+        o1, state, r1, t1 = jax.vmap(env.step)(keys[1], state, actions)
+        o2, state, r2, t2 = jax.vmap(env.step)(keys[2], state, actions)
+        return obs, o1, o2, r1, r2, t1, t2
+
+    return jax.jit(run)(jax.random.PRNGKey(0))
+
+
+@pytest.mark.parametrize("env_id", sorted(set(gymnax_ids()) - NEEDS_DOWNLOAD))
+def test_every_gymnax_task_is_fused_or_refused_in_one_line(env_id):
+    """A task with Discrete actions builds, resets and steps as the engine needs it
+    (float32 observations flattened to ``obs_dim``, float32 rewards, bool terminations)
+    and trains on the fused engine; one with continuous actions is refused in one line."""
+    env = make_jax_env(env_id)
+    assert env.time_limit >= 1
+    if not env.discrete:
+        assert env.n_actions == 0 and env.action_shape
+        with pytest.raises(ConfigError, match=r"has a continuous \(Box\) action space") as e:
+            check_env(env_id)
+        assert "\n" not in str(e.value)
+        return
+    check_env(env_id)
+    assert engine_for(make_config("dqn", env=env_id)) == "fused"
+    # a one-hot Discrete observation (FrozenLake) or a flattened Box of any shape
+    assert env.obs_dim == int(np.prod(env.obs_shape))
+    obs, o1, o2, r1, r2, t1, t2 = _step_twice(env)
+    for o in (obs, o1, o2):
+        assert o.shape == (3, env.obs_dim) and o.dtype == jnp.float32
+        assert np.isfinite(np.asarray(o)).all()
+    for r, t in ((r1, r2), (t1, t2)):
+        assert r.shape == (3,) and t.shape == (3,)
+    assert r1.dtype == jnp.float32 and t1.dtype == jnp.bool_
+
+
+def test_a_minatar_task_trains_fused_and_evaluates_in_its_jax_environment(tmp_path):
+    """Breakout-MinAtar (10x10x4 observations, flattened to 400) trains on the fused
+    engine; Gymnasium has no such task, so the greedy evaluation runs in the JAX
+    environment, and ``evaluate_run`` on the saved folder reproduces it."""
+    from rlsweep.evaluate import evaluate_run
+    from rlsweep.run_folder import load_run
+
+    cfg = make_config(
+        "dqn", env="Breakout-MinAtar", episodes=3, seeds=2, eval_episodes=3, hidden_dim=16,
+        batch_size=8, buffer_size=200, max_steps=100,
+    )  # fmt: skip
+    r = run_experiment(cfg, tmp_path / "run")
+    assert r.summary["program"]["engine"] == "fused"
+    assert r.summary["eval"]["env"] == "jax"
+    assert r.eval_returns.shape == (2, 3)
+    assert np.isfinite(r.returns).all() and (r.lengths <= 100).all()
+    again = evaluate_run(load_run(tmp_path / "run"), episodes=3)
+    np.testing.assert_array_equal(again, r.eval_returns)
+
+
+def test_register_refuses_what_it_cannot_use_in_one_line():
+    """A registered environment that fails to build is refused with one line; a factory
+    that returns something else says what it got."""
+
+    def broken():
+        raise OSError("no data here\nsecond line")
+
+    register("rlsweep-test/Broken-v0", broken)
+    register("rlsweep-test/NotAnEnv-v0", lambda: object())
+    try:
+        with pytest.raises(ConfigError) as e:
+            check_env("rlsweep-test/Broken-v0")
+        assert "cannot be created: OSError: no data here" in str(e.value)
+        assert "\n" not in str(e.value)
+        with pytest.raises(ConfigError, match="neither a JaxEnv nor a gymnax Environment"):
+            check_env("rlsweep-test/NotAnEnv-v0")
+        with pytest.raises(TypeError, match="make must be callable"):
+            register("rlsweep-test/X-v0", 3)
+    finally:
+        REGISTERED.pop("rlsweep-test/Broken-v0", None)
+        REGISTERED.pop("rlsweep-test/NotAnEnv-v0", None)
+
+
+def test_a_users_jax_environment_trains_fused_and_its_folder_reruns_without_the_option(
+    tmp_path,
+):
+    """examples/line_walk.py, imported by ``--env-module``: DQN learns to walk right on
+    the fused engine, the run's config.toml keeps the module, and ``rlsweep eval`` in a
+    new process without the option reproduces the evaluation in the JAX environment."""
+    (tmp_path / "line_walk.py").write_text((EXAMPLES / "line_walk.py").read_text())
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    if os.environ.get("PYTHONPATH"):
+        env["PYTHONPATH"] = os.environ["PYTHONPATH"]
+    cli = [sys.executable, "-m", "rlsweep.cli"]
+    out = subprocess.run(
+        cli + ["train", "--env-module", "line_walk", "--env", "LineWalk-v0", "--algo", "dqn",
+               "--episodes", "60", "--seeds", "2", "--eval-episodes", "4", "--hidden-dim",
+               "32", "--batch-size", "16", "--buffer-size", "1000", "--quiet", "--out",
+               "runs/lw"],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert 'env_modules = [\n    "line_walk",\n]' in (tmp_path / "runs/lw/config.toml").read_text()
+    import json
+
+    summary = json.loads((tmp_path / "runs/lw/summary.json").read_text())
+    assert summary["program"]["engine"] == "fused" and summary["eval"]["env"] == "jax"
+    # the greedy walk from cell c returns 1 - 0.01 * (6 - c), c in 0..3: 0.94 to 0.97
+    assert 0.93 < summary["eval"]["mean_return"] < 0.98
+    ev = subprocess.run(
+        cli + ["eval", "runs/lw", "--episodes", "4"],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert ev.returncode == 0, ev.stderr
+    shown = float(re.search(r"all seeds: ([\d.]+) ±", ev.stdout).group(1))
+    assert shown == pytest.approx(summary["eval"]["mean_return"], abs=0.005)
+    video = subprocess.run(
+        cli + ["eval", "runs/lw", "--video", "lw.gif"],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert video.returncode == 2 and video.stderr.strip().count("\n") == 0
+    assert "no Gymnasium twin to render" in video.stderr
+
+
+def test_the_guide_shows_the_example_environment_as_it_is():
+    page = (ROOT / "docs" / "adding-an-environment.md").read_text()
+    code = re.search(r"```python\n(.*?)```", page, re.S).group(1)
+    assert code == (EXAMPLES / "line_walk.py").read_text()
