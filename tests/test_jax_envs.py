@@ -26,12 +26,16 @@ NEEDS_DOWNLOAD = {"MNISTBandit-bsuite"}  # builds by downloading MNIST
 
 
 def _step_twice(env: JaxEnv, n: int = 3):
-    """Reset ``n`` copies and step them twice with random valid actions, in one jit."""
+    """Reset ``n`` copies and step them twice with random valid actions (continuous ones
+    drawn wide, the adapter clips them), in one jit."""
 
     def run(key):
         keys = jax.random.split(key, 3 * n).reshape(3, n, 2)
         obs, state = jax.vmap(env.reset)(keys[0])
-        actions = jax.random.randint(keys[1, 0], (n,), 0, env.n_actions)
+        if env.discrete:
+            actions = jax.random.randint(keys[1, 0], (n,), 0, env.n_actions)
+        else:
+            actions = 10.0 * jax.random.normal(keys[1, 0], (n, env.action_dim))
         o1, state, r1, t1 = jax.vmap(env.step)(keys[1], state, actions)
         o2, state, r2, t2 = jax.vmap(env.step)(keys[2], state, actions)
         return obs, o1, o2, r1, r2, t1, t2
@@ -41,19 +45,21 @@ def _step_twice(env: JaxEnv, n: int = 3):
 
 @pytest.mark.parametrize("env_id", sorted(set(gymnax_ids()) - NEEDS_DOWNLOAD))
 def test_every_gymnax_task_is_fused_or_refused_in_one_line(env_id):
-    """A task with Discrete actions builds, resets and steps as the engine needs it
-    (float32 observations flattened to ``obs_dim``, float32 rewards, bool terminations)
-    and trains on the fused engine; one with continuous actions is refused in one line."""
+    """Every task builds, resets and steps as the engine needs it (float32 observations
+    flattened to ``obs_dim``, float32 rewards, bool terminations) and trains on the fused
+    engine; DQN refuses continuous actions in one line, PPO takes them."""
     env = make_jax_env(env_id)
     assert env.time_limit >= 1
-    if not env.discrete:
-        assert env.n_actions == 0 and env.action_shape
+    if env.discrete:
+        check_env(env_id, "dqn")
+        assert env.action_dim == 0
+    else:
+        assert env.n_actions == 0 and env.action_dim == int(np.prod(env.action_shape)) >= 1
         with pytest.raises(ConfigError, match=r"has a continuous \(Box\) action space") as e:
-            check_env(env_id)
-        assert "\n" not in str(e.value)
-        return
-    check_env(env_id)
-    assert engine_for(make_config("dqn", env=env_id)) == "fused"
+            check_env(env_id, "dqn")
+        assert "\n" not in str(e.value) and "'dqn' needs a Discrete one" in str(e.value)
+    check_env(env_id, "ppo")
+    assert engine_for(make_config("ppo", env=env_id)) == "fused"
     # a one-hot Discrete observation (FrozenLake) or a flattened Box of any shape
     assert env.obs_dim == int(np.prod(env.obs_shape))
     obs, o1, o2, r1, r2, t1, t2 = _step_twice(env)
@@ -153,3 +159,47 @@ def test_the_guide_shows_the_example_environment_as_it_is():
     page = (ROOT / "docs" / "adding-an-environment.md").read_text()
     code = re.search(r"```python\n(.*?)```", page, re.S).group(1)
     assert code == (EXAMPLES / "line_walk.py").read_text()
+
+
+def test_the_gaussian_policys_log_density_and_entropy():
+    """PPO's continuous policy: the summed log-density of a diagonal Gaussian and its
+    entropy, against SciPy's."""
+    from scipy import stats
+
+    from rlsweep.algos import ppo
+
+    rng = np.random.default_rng(0)
+    mean, a = rng.normal(size=(5, 3)), rng.normal(size=(5, 3))
+    log_std = rng.normal(scale=0.5, size=3)
+    got = ppo.gaussian_log_prob(jnp.asarray(mean), jnp.asarray(log_std), jnp.asarray(a))
+    want = stats.norm.logpdf(a, mean, np.exp(log_std)).sum(-1)
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5)
+    h = ppo.gaussian_entropy(jnp.asarray(log_std), (5,))
+    np.testing.assert_allclose(
+        np.asarray(h), stats.norm(0, np.exp(log_std)).entropy().sum(), rtol=1e-5
+    )
+
+
+def test_ppo_learns_pendulum_with_continuous_actions(tmp_path):
+    """PPO's Gaussian policy on gymnax's Pendulum-v1 (one torque in [-2, 2]), about
+    100,000 steps per seed with rl-baselines3-zoo's kind of settings: from about -1,200
+    per episode to better than -400 on both seeds; the greedy policy (the mean, clipped)
+    evaluates in Gymnasium's own Pendulum-v1, and ``evaluate_run`` on the saved folder
+    reproduces that."""
+    from rlsweep.evaluate import evaluate_run
+    from rlsweep.run_folder import load_run
+
+    cfg = make_config(
+        "ppo", env="Pendulum-v1", episodes=500, seeds=2, eval_episodes=5, gamma=0.9,
+        gae_lambda=0.95, num_envs=4, num_steps=256, update_epochs=10, num_minibatches=8,
+        lr=1e-3,
+    )  # fmt: skip
+    r = run_experiment(cfg, tmp_path / "run")
+    assert (
+        r.summary["program"]["engine"] == "fused" and r.summary["eval"]["env"] == "gymnasium.make"
+    )
+    assert r.returns[:, :20].mean() < -900
+    assert (r.returns[:, -20:].mean(axis=1) > -400).all()
+    assert (r.eval_returns.mean(axis=1) > -400).all()
+    again = evaluate_run(load_run(tmp_path / "run"), episodes=5)
+    np.testing.assert_allclose(again, r.eval_returns, rtol=1e-6)

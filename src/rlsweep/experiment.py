@@ -73,7 +73,7 @@ def engine_for(config: BaseConfig) -> str:
 def check_trainable(config: BaseConfig) -> None:
     """Refuse, with a one-line ConfigError, an environment the chosen engine cannot train."""
     if engine_for(config) == "fused":
-        check_env(config.env)
+        check_env(config.env, config.algo)
     else:
         check_gym_env(config.env, config.algo)
 

@@ -12,7 +12,9 @@ The agent itself is five pure JAX functions over explicit state, each for ONE me
 engines vmap them over the population):
 
 - ``init(static, key, hp) -> agent``: parameters, optimiser state, buffers;
-- ``act(static, agent, obs, key, hp) -> action`` (int32 index into the action space);
+- ``act(static, agent, obs, key, hp) -> action`` (an int32 index into a Discrete action
+  space, or float32 ``[static.action_dim]`` in a continuous one: ``action_spaces`` says
+  which the agent takes);
 - ``observe(static, agent, step, hp) -> agent``: take one ``Step`` (store a transition,
   extend a rollout or a trajectory);
 - ``learn_due(static, agent, hp) -> bool`` and ``learn(static, agent, key, hp) ->
@@ -187,6 +189,10 @@ class Algorithm:
     space: ClassVar[tuple[Param, ...]] = ()  # tune's default search space
     steps_per_chunk: ClassVar[int] = 256  # a fused chunk's first budget (environment steps)
     hints: ClassVar[EngineHints] = EngineHints()  # what it promises the engine (all optional)
+    # the action spaces it acts in: "discrete" (``act`` returns an int32 index) and/or
+    # "continuous" (a Box: ``act`` returns float32 ``[static.action_dim]``, which the
+    # engine clips to the box's bounds when it steps the environment)
+    action_spaces: ClassVar[tuple[str, ...]] = ("discrete",)
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -198,15 +204,19 @@ class Algorithm:
             )
 
     # ------------------------------------------------------------- from a configuration
-    def static(self, cfg: BaseConfig, obs_dim: int, n_actions: int) -> Static:
+    def static(self, cfg: BaseConfig, obs_dim: int, n_actions: int, action_dim: int = 0) -> Static:
         """What sets the program's shapes and structure: the static fields (not the run's)
-        and the task's dimensions. The engine passes ``cfg`` with ``max_steps`` bounded by
-        the task's time limit: the longest episode the program will see."""
+        and the task's dimensions: ``n_actions`` of a Discrete action space, or 0 and
+        ``action_dim`` (present only then) of a continuous one. The engine passes ``cfg``
+        with ``max_steps`` bounded by the task's time limit: the longest episode the
+        program will see."""
         values = {
             f.name: getattr(cfg, f.name)
             for f in dataclasses.fields(cfg)
             if f.metadata["kind"] == "static" and f.name not in RUN_FIELDS
         }
+        if action_dim:
+            values["action_dim"] = int(action_dim)
         return Static(obs_dim=obs_dim, n_actions=n_actions, **values)
 
     def hyper(self, cfg: BaseConfig) -> dict:

@@ -149,11 +149,13 @@ class Reinforce(Algorithm):
 
 
 class PPO(Algorithm):
-    """PPO, clipped surrogate, discrete actions, on the generic step program: rollouts of
-    ``num_steps`` over ``num_envs`` lanes per member, learned from when full."""
+    """PPO, clipped surrogate, discrete or continuous (Gaussian) actions, on the generic
+    step program: rollouts of ``num_steps`` over ``num_envs`` lanes per member, learned
+    from when full."""
 
     name = "ppo"
     config = PPOConfig
+    action_spaces = ("discrete", "continuous")
     metrics = (
         "losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl",
         "losses/clipfrac",

@@ -1,4 +1,4 @@
-"""PPO with the clipped surrogate (Schulman et al., 2017) for discrete actions: the maths.
+"""PPO with the clipped surrogate (Schulman et al., 2017), discrete or continuous actions.
 
 One member steps ``E`` environment copies (``num_envs``, the engine's lanes). Its agent
 stores a rollout of ``N`` steps of every copy (``num_steps``); when the rollout is full it
@@ -22,7 +22,12 @@ an episode end (terminal or not) cuts the GAE recursion.
 
 The networks are CleanRL's ``ppo.py``: separate actor and critic, ``obs -> H -> tanh ->
 H -> tanh -> out``, orthogonal initialisation (gain sqrt 2, the actor's output 0.01, the
-critic's 1), zero biases.
+critic's 1), zero biases. Discrete actions (``static.n_actions``) are drawn from the
+actor's logits; continuous ones (``static.action_dim``, a Box) as CleanRL's
+``ppo_continuous_action.py`` draws them: a diagonal Gaussian with the actor's output as
+its mean and a state-independent log standard deviation (``params["log_std"]``, starting
+at 0), the sampled action stored unclipped (the engine clips what the environment gets)
+and the greedy action the mean.
 """
 
 from __future__ import annotations
@@ -71,8 +76,14 @@ def _bf16_dot_general(x, kernel, dims, precision=None, preferred_element_type=No
     return matmul(x, kernel.T, jnp.bfloat16)
 
 
+def continuous(static) -> bool:
+    """Whether the actions are a Box (``static.action_dim``) rather than Discrete."""
+    return getattr(static, "action_dim", 0) > 0
+
+
 def actor(static) -> Torso:
-    return Torso(static.hidden_dim, static.n_actions, 0.01, _dtype(static))
+    out = static.action_dim if continuous(static) else static.n_actions
+    return Torso(static.hidden_dim, out, 0.01, _dtype(static))
 
 
 def critic(static) -> Torso:
@@ -85,7 +96,7 @@ def _dtype(static):
 
 class Rollout(NamedTuple):
     obs: jax.Array  # [N, E, obs_dim]
-    action: jax.Array  # [N, E] int32
+    action: jax.Array  # [N, E] int32, or [N, E, action_dim] float32
     reward: jax.Array  # [N, E]
     next_obs: jax.Array  # [N, E, obs_dim] the true next observation (before any reset)
     terminated: jax.Array  # [N, E] 1.0 at a terminal state
@@ -108,9 +119,14 @@ def init(static, key, hp) -> PPOState:
         "critic": critic(static).init(k_c, obs)["params"],
     }
     n, e, d = static.num_steps, static.num_envs, static.obs_dim
+    if continuous(static):
+        params["log_std"] = jnp.zeros((static.action_dim,), jnp.float32)
+        actions = jnp.zeros((n, e, static.action_dim), jnp.float32)
+    else:
+        actions = jnp.zeros((n, e), jnp.int32)
     zeros = jnp.zeros((n, e), jnp.float32)
     rollout = Rollout(
-        jnp.zeros((n, e, d), jnp.float32), jnp.zeros((n, e), jnp.int32), zeros,
+        jnp.zeros((n, e, d), jnp.float32), actions, zeros,
         jnp.zeros((n, e, d), jnp.float32), zeros, zeros,
     )  # fmt: skip
     return PPOState(params, ADAM.init(params), rollout, jnp.int32(0), jnp.int32(0))
@@ -125,12 +141,33 @@ def value_of(static, params, obs):
 
 
 def act(static, agent: PPOState, obs, key):
-    """Sample one action per lane from the policy: obs [E, d] -> [E] int32."""
-    return jax.random.categorical(key, logits_of(static, agent.params, obs)).astype(jnp.int32)
+    """Sample one action per lane from the policy: obs [E, d] -> [E] int32, or
+    [E, action_dim] float32 for continuous actions."""
+    out = logits_of(static, agent.params, obs)
+    if continuous(static):
+        noise = jax.random.normal(key, out.shape, jnp.float32)
+        return out + jnp.exp(agent.params["log_std"]) * noise
+    return jax.random.categorical(key, out).astype(jnp.int32)
 
 
 def greedy(static, params, obs):
+    if continuous(static):
+        return logits_of(static, params, obs)  # the Gaussian's mean
     return jnp.argmax(logits_of(static, params, obs), axis=-1).astype(jnp.int32)
+
+
+LOG_SQRT_2PI = 0.5 * float(np.log(2.0 * np.pi))
+
+
+def gaussian_log_prob(mean, log_std, action):
+    """Log-density of ``action`` under the diagonal Gaussian, summed over its dimensions."""
+    z = (action - mean) * jnp.exp(-log_std)
+    return (-0.5 * z * z - log_std - LOG_SQRT_2PI).sum(-1)
+
+
+def gaussian_entropy(log_std, batch_shape):
+    """The diagonal Gaussian's entropy, the same for every observation."""
+    return jnp.broadcast_to((0.5 + LOG_SQRT_2PI + log_std).sum(), batch_shape)
 
 
 def observe(agent: PPOState, step) -> PPOState:
@@ -182,15 +219,19 @@ def lr_at(hp, steps):
 def loss(static, params, batch, hp):
     obs, action, logp_old, adv, ret, v_old = batch
     logits = logits_of(static, params, obs)
-    logp_all = jax.nn.log_softmax(logits)
-    logp = jnp.take_along_axis(logp_all, action[:, None], -1)[:, 0]
+    if continuous(static):
+        logp = gaussian_log_prob(logits, params["log_std"], action)
+        entropy = gaussian_entropy(params["log_std"], logp.shape).mean()
+    else:
+        logp_all = jax.nn.log_softmax(logits)
+        logp = jnp.take_along_axis(logp_all, action[:, None], -1)[:, 0]
+        entropy = -(jnp.exp(logp_all) * logp_all).sum(-1).mean()
     log_ratio = logp - logp_old
     ratio = jnp.exp(log_ratio)
     adv = jnp.where(hp["norm_adv"] > 0, normalise(adv), adv)
     pg = clipped_surrogate(ratio, adv, hp["clip_coef"])
     v = value_of(static, params, obs)
     vl = value_loss(v, v_old, ret, hp["clip_coef"], hp["clip_vloss"])
-    entropy = -(jnp.exp(logp_all) * logp_all).sum(-1).mean()
     total = pg - hp["ent_coef"] * entropy + hp["vf_coef"] * vl
     approx_kl = ((ratio - 1.0) - log_ratio).mean()
     clipfrac = (jnp.abs(ratio - 1.0) > hp["clip_coef"]).astype(jnp.float32).mean()
@@ -212,9 +253,12 @@ def learn(static, agent: PPOState, key, hp):
     next_value = value_of(static, params, r.next_obs)
     adv, ret = gae(r.reward, value, next_value, r.terminated, r.done, hp["gamma"],
                    hp["gae_lambda"])  # fmt: skip
-    logp_old = jnp.take_along_axis(
-        jax.nn.log_softmax(logits_of(static, params, r.obs)), r.action[..., None], -1
-    )[..., 0]
+    if continuous(static):
+        logp_old = gaussian_log_prob(logits_of(static, params, r.obs), params["log_std"], r.action)
+    else:
+        logp_old = jnp.take_along_axis(
+            jax.nn.log_softmax(logits_of(static, params, r.obs)), r.action[..., None], -1
+        )[..., 0]
     flat = jax.tree.map(
         lambda x: x.reshape((n * e,) + x.shape[2:]), (r.obs, r.action, logp_old, adv, ret, value)
     )

@@ -56,19 +56,22 @@ def init_members(init, keys, hp):
     return jax.lax.map(lambda x: init(*x), (keys, hp))
 
 
-def program_for(cfg: BaseConfig, env, obs_dim: int, n_actions: int, time_limit: int | None):
+def program_for(
+    cfg: BaseConfig, env, obs_dim: int, n_actions: int, time_limit: int | None,
+    action_dim: int = 0,
+):  # fmt: skip
     """The step program of ``cfg``'s algorithm. ``env`` is the JAX environment (None for
     the host engine, which uses the program's static facts and functions, never
     ``chunk``)."""
     max_steps = min(cfg.max_steps, time_limit or cfg.max_steps)
     algo = cfg.algorithm  # it sees the episode limit the engine applies
-    static = algo.static(cfg.replace(max_steps=max_steps), obs_dim, n_actions)
+    static = algo.static(cfg.replace(max_steps=max_steps), obs_dim, n_actions, action_dim)
     return StepProgram(algo, env, static, cfg, max_steps)
 
 
 def build_program(cfg: BaseConfig):
     env = make_jax_env(cfg.env)
-    return program_for(cfg, env, env.obs_dim, env.n_actions, env.time_limit)
+    return program_for(cfg, env, env.obs_dim, env.n_actions, env.time_limit, env.action_dim)
 
 
 @dataclass
@@ -221,7 +224,7 @@ class Population(FusedLoop):
         """``pad_to``: add frozen phantom members up to this many, so that populations of
         varying size (a sweep's shape groups) reuse one compiled program."""
         check_members(configs, seeds)
-        check_env(configs[0].env)
+        check_env(configs[0].env, configs[0].algo)
         self.configs, self.seeds = list(configs), [int(s) for s in seeds]
         self.program = build_program(self.configs[0])
         self.padded_size, self.hp, self.keys = padded_members(self.program, configs, seeds, pad_to)

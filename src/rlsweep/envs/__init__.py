@@ -51,11 +51,12 @@ def task_info(env_id: str) -> TaskInfo:
     return TASKS.get(env_id, TaskInfo(None, None))
 
 
-def check_env(env_id: str) -> None:
+def check_env(env_id: str, algo: str | None = None) -> None:
     """Refuse, with a one-line ConfigError, an environment the fused engine cannot train:
     one it has no JAX environment for (every gymnax task is one, and any registered with
-    ``rlsweep.envs.register``), one that cannot be built, and continuous actions, which
-    rlsweep's agents do not take."""
+    ``rlsweep.envs.register``), one that cannot be built, and an action space the
+    algorithm ``algo`` (a registered name) does not act in (``Algorithm.action_spaces``;
+    without ``algo``, continuous actions are refused)."""
     from rlsweep.envs.jax_envs import gymnax_ids, has_jax_env, make_jax_env  # as __getattr__
 
     if has_jax_env(env_id):
@@ -63,11 +64,21 @@ def check_env(env_id: str) -> None:
             env = make_jax_env(env_id)
         except Exception as e:  # a gymnax task that downloads its data, a user's bug
             raise ConfigError(f"env={env_id!r} cannot be created: {_one_line(e)}") from None
-        if not env.discrete:
-            raise ConfigError(
-                f"env={env_id!r} has a continuous (Box) action space, shape "
-                f"{env.action_shape}; rlsweep's agents need a Discrete one"
-            )
+        kind = "discrete" if env.discrete else "continuous"
+        if algo is None:
+            takes, who = ("discrete",), "this agent"
+        else:
+            from rlsweep.algos.base import get_algorithm
+
+            takes, who = get_algorithm(algo).action_spaces, repr(algo)
+        if kind not in takes:
+            space = f"Discrete({env.n_actions})" if env.discrete else f"Box{env.action_shape}"
+            if kind == "continuous":
+                raise ConfigError(
+                    f"env={env_id!r} has a continuous (Box) action space, shape "
+                    f"{env.action_shape}; {who} needs a Discrete one (ppo takes both)"
+                )
+            raise ConfigError(f"env={env_id!r} has a {space} action space; {who} needs a Box")
         return
     import gymnasium  # Gymnasium only for an id that has no port
 

@@ -32,6 +32,14 @@ def evaluate_gymnasium(
     m, n = len(member_seeds), episodes
     envs = [[gymnasium.make(env_id) for _ in range(n)] for _ in range(m)]
     obs_dim = int(np.prod(envs[0][0].observation_space.shape))
+    space = envs[0][0].action_space
+    if isinstance(space, gymnasium.spaces.Box):  # continuous: clipped to the box
+
+        def env_action(a):
+            return np.clip(np.asarray(a, np.float32).reshape(space.shape), space.low, space.high)
+
+    else:
+        env_action = int
     obs = np.zeros((m, n, obs_dim), np.float32)
     for i, s in enumerate(member_seeds):
         for j in range(n):
@@ -47,7 +55,7 @@ def evaluate_gymnasium(
             for j in range(n):
                 if not running[i, j]:
                     continue
-                o, r, term, trunc, _ = envs[i][j].step(int(actions[i, j]))
+                o, r, term, trunc, _ = envs[i][j].step(env_action(actions[i, j]))
                 returns[i, j] += r
                 obs[i, j] = o
                 if term or trunc or (max_steps is not None and steps >= max_steps):
@@ -91,8 +99,9 @@ def evaluate_jax(
     step = jax.jit(jax.vmap(jax.vmap(env.step)))
     returns = np.zeros((m, n), np.float64)
     running = np.ones((m, n), bool)
+    dtype, shape = (np.int32, ()) if env.discrete else (np.float32, (env.action_dim,))
     for t in range(limit):
-        actions = np.asarray(policy(np.asarray(obs)), np.int32).reshape(m, n)
+        actions = np.asarray(policy(np.asarray(obs)), dtype).reshape((m, n, *shape))
         obs, state, reward, terminated = step(step_keys(k_step, t), state, actions)
         returns += np.where(running, np.asarray(reward, np.float64), 0.0)
         running &= ~np.asarray(terminated, bool)

@@ -45,6 +45,11 @@ class JaxEnv:
     def discrete(self) -> bool:
         return self.n_actions > 0
 
+    @property
+    def action_dim(self) -> int:
+        """The size of a continuous action (0 for a Discrete action space)."""
+        return 0 if self.discrete else int(math.prod(self.action_shape))
+
 
 def from_gymnax(env_id: str, env, params=None) -> JaxEnv:
     """The engine's view of a gymnax ``Environment`` (its ``default_params`` unless
@@ -72,15 +77,24 @@ def from_gymnax(env_id: str, env, params=None) -> JaxEnv:
 
     if isinstance(act_space, spaces.Discrete):
         n_actions, action_shape = int(act_space.n), ()
+
+        def as_action(a):
+            return a
+
     else:
         n_actions, action_shape = 0, tuple(int(d) for d in act_space.shape)
+        low = jnp.broadcast_to(jnp.asarray(act_space.low, jnp.float32), action_shape)
+        high = jnp.broadcast_to(jnp.asarray(act_space.high, jnp.float32), action_shape)
+
+        def as_action(a):
+            return jnp.clip(jnp.reshape(a, action_shape), low, high)
 
     def reset(key):
         obs, state = env.reset_env(key, params)
         return as_vector(obs), state
 
     def step(key, state, action):
-        obs, state, reward, terminated, _ = env.step_env(key, state, action, params)
+        obs, state, reward, terminated, _ = env.step_env(key, state, as_action(action), params)
         return as_vector(obs), state, jnp.asarray(reward, jnp.float32), terminated
 
     return JaxEnv(
