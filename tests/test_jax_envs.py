@@ -203,3 +203,33 @@ def test_ppo_learns_pendulum_with_continuous_actions(tmp_path):
     assert (r.eval_returns.mean(axis=1) > -400).all()
     again = evaluate_run(load_run(tmp_path / "run"), episodes=5)
     np.testing.assert_allclose(again, r.eval_returns, rtol=1e-6)
+
+
+@pytest.mark.parametrize("algo", ["dqn", "reinforce", "ppo"])
+def test_a_cnn_torso_convolves_the_image_for_every_algorithm(algo):
+    """``torso = "cnn"``: every network of every algorithm starts with one 3x3
+    convolution of 16 channels over MinAtar's 10x10x4 image, whose features (8x8x16 =
+    1,024) feed the dense layers; the option is part of the configuration's hash only
+    when set, so runs without it keep theirs; a flat observation is refused in one line."""
+    import flax
+
+    from rlsweep.engine.population import Population
+    from rlsweep.networks import ConvTorso
+
+    kw = dict(batch_size=8, buffer_size=100) if algo == "dqn" else {}
+    cfg = make_config(algo, env="Breakout-MinAtar", torso="cnn", hidden_dim=8, **kw)
+    plain = make_config(algo, env="Breakout-MinAtar", hidden_dim=8, **kw)
+    assert "torso" in cfg.to_dict() and "torso" not in plain.to_dict()
+    assert cfg.config_hash() != plain.config_hash()
+    pop = Population([cfg], [0])
+    assert pop.program.static.obs_shape == (10, 10, 4)
+    params = flax.traverse_util.flatten_dict(pop.program.policy_params(pop.init()), sep="/")
+    convs = {k: v.shape for k, v in params.items() if "/cnn/conv/" in k}
+    assert convs and all(s in ((1, 3, 3, 4, 16), (1, 16)) for s in convs.values())
+    dense = [v.shape for k, v in params.items() if "/cnn/" not in k and v.ndim == 3]
+    assert any(1024 in s for s in dense)  # the first dense layer reads 8x8x16 features
+    feats = ConvTorso((10, 10, 4)).init_with_output(jax.random.PRNGKey(0), jnp.ones((2, 5, 400)))[0]
+    assert feats.shape == (2, 5, 1024) and (np.asarray(feats) >= 0).all()
+    with pytest.raises(ConfigError, match="torso='cnn' needs an image-like observation") as e:
+        Population([make_config(algo, env="CartPole-v1", torso="cnn", **kw)], [0])
+    assert "\n" not in str(e.value)

@@ -150,6 +150,18 @@ class BaseConfig:
             omit_default=True,
         ),
     )
+    # Left out of config.toml and the config hash at its default, as precision.
+    torso: str = field(
+        default="mlp",
+        metadata=dict(
+            kind="static",
+            help="what the networks see first: mlp (the observation as a flat vector) or cnn "
+            "(a 3x3 convolution of 16 channels and a ReLU over an image-like observation, "
+            "H x W or H x W x C, flattened into the dense layers: MinAtar's DQN torso)",
+            choices=("mlp", "cnn"),
+            omit_default=True,
+        ),
+    )
     # Recorded, not tuned: modules imported before the environment is made, so that the run
     # folder's config.toml reruns and evaluates a user's environment without --env-module.
     # Left out of config.toml and the config hash when empty (older runs keep their hash).

@@ -98,15 +98,45 @@ class Linear(nn.Module):
         return matmul(x, weight, self.dtype) + bias
 
 
+class ConvTorso(nn.Module):
+    """``torso = "cnn"``: the flat observation ``[..., H*W*C]`` back to its image ``[H, W,
+    C]`` (``obs_shape``; C = 1 for an H x W one), one 3x3 convolution of 16 channels
+    (no padding, stride 1) and a ReLU, flattened: MinAtar's DQN torso (Young and Tian,
+    2019). In float32 at any ``precision``."""
+
+    obs_shape: tuple[int, ...]
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        h, w, c = (*self.obs_shape, 1)[:3]
+        lead = x.shape[:-1]
+        img = x.reshape((-1, h, w, c))
+        y = nn.relu(nn.Conv(16, (3, 3), padding="VALID", name="conv")(img))
+        return y.reshape((*lead, -1))
+
+
+def torso(x: jax.Array, obs_shape: tuple[int, ...] | None) -> jax.Array:
+    """What a network's dense layers see: the observation itself, or with ``obs_shape``
+    (``torso = "cnn"``) the ``ConvTorso``'s features. Call inside a compact module."""
+    return x if obs_shape is None else ConvTorso(tuple(obs_shape), name="cnn")(x)
+
+
+def cnn_shape(static) -> tuple[int, ...] | None:
+    """The image shape a network convolves over (``torso = "cnn"``), else None."""
+    return getattr(static, "obs_shape", None)
+
+
 class MLP(nn.Module):
-    """``obs -> H -> ReLU -> H -> ReLU -> out``."""
+    """``obs -> H -> ReLU -> H -> ReLU -> out`` (after ``torso`` with ``obs_shape``)."""
 
     hidden_dim: int
     out_dim: int
     dtype: Any = None
+    obs_shape: tuple[int, ...] | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
+        x = torso(x, self.obs_shape)
         x = nn.relu(Linear(self.hidden_dim, self.dtype, name="fc1")(x))
         x = nn.relu(Linear(self.hidden_dim, self.dtype, name="fc2")(x))
         return Linear(self.out_dim, self.dtype, name="out")(x)
@@ -145,11 +175,12 @@ class DuelingQNetwork(nn.Module):
     n_actions: int
     aggregation: str = "mean"  # used when the call does not give one
     dtype: Any = None  # the products' input dtype (``compute_dtype``); None: float32
+    obs_shape: tuple[int, ...] | None = None  # ``torso = "cnn"``: convolve this image first
 
     @nn.compact
     def __call__(self, obs: jax.Array, aggregation=None, return_streams: bool = False):
         dt = self.dtype
-        h = nn.relu(Linear(self.hidden_dim, dt, name="torso1")(obs))
+        h = nn.relu(Linear(self.hidden_dim, dt, name="torso1")(torso(obs, self.obs_shape)))
         h = nn.relu(Linear(self.hidden_dim, dt, name="torso2")(h))
         half = self.hidden_dim // 2
         value = Linear(1, dt, name="value_out")(nn.relu(Linear(half, dt, name="value1")(h)))
@@ -160,11 +191,11 @@ class DuelingQNetwork(nn.Module):
         return q
 
 
-def policy_network(hidden_dim: int, n_actions: int, dtype=None) -> MLP:
+def policy_network(hidden_dim: int, n_actions: int, dtype=None, obs_shape=None) -> MLP:
     """REINFORCE policy: ``obs -> H -> ReLU -> H -> ReLU -> |A|`` logits."""
-    return MLP(hidden_dim, n_actions, dtype)
+    return MLP(hidden_dim, n_actions, dtype, obs_shape)
 
 
-def value_network(hidden_dim: int, dtype=None) -> MLP:
+def value_network(hidden_dim: int, dtype=None, obs_shape=None) -> MLP:
     """Baseline V(s; phi): ``obs -> H -> ReLU -> H -> ReLU -> 1``."""
-    return MLP(hidden_dim, 1, dtype)
+    return MLP(hidden_dim, 1, dtype, obs_shape)

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rlsweep.config import BaseConfig
-from rlsweep.envs.gym_host import action_dim, action_start, env_dims
+from rlsweep.envs.gym_host import action_dim, action_start, env_dims, obs_shape
 
 
 def greedy_policy(config: BaseConfig, params: Any) -> Callable[[np.ndarray], int]:
@@ -26,7 +26,8 @@ def greedy_policy(config: BaseConfig, params: Any) -> Callable[[np.ndarray], int
     obs_dim, n_actions = env_dims(config.env)  # the JAX port's, or Gymnasium's spaces
     algo = config.algorithm
     dim = action_dim(config.env)
-    static, hp = algo.static(config, obs_dim, n_actions, dim), algo.hyper(config)
+    static = algo.static(config, obs_dim, n_actions, dim, obs_shape(config.env))
+    hp = algo.hyper(config)
     fn = jax.jit(lambda p, o: algo.greedy(static, p, o, hp))
     params = jax.tree.map(jnp.asarray, params)
     start = action_start(config.env)

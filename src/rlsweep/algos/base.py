@@ -204,12 +204,20 @@ class Algorithm:
             )
 
     # ------------------------------------------------------------- from a configuration
-    def static(self, cfg: BaseConfig, obs_dim: int, n_actions: int, action_dim: int = 0) -> Static:
+    def static(
+        self,
+        cfg: BaseConfig,
+        obs_dim: int,
+        n_actions: int,
+        action_dim: int = 0,
+        obs_shape: tuple[int, ...] | None = None,
+    ) -> Static:
         """What sets the program's shapes and structure: the static fields (not the run's)
         and the task's dimensions: ``n_actions`` of a Discrete action space, or 0 and
-        ``action_dim`` (present only then) of a continuous one. The engine passes ``cfg``
-        with ``max_steps`` bounded by the task's time limit: the longest episode the
-        program will see."""
+        ``action_dim`` (present only then) of a continuous one; ``obs_shape`` (present
+        only with ``torso = "cnn"``), the observation's own shape before the engine
+        flattens it. The engine passes ``cfg`` with ``max_steps`` bounded by the task's
+        time limit: the longest episode the program will see."""
         values = {
             f.name: getattr(cfg, f.name)
             for f in dataclasses.fields(cfg)
@@ -217,6 +225,14 @@ class Algorithm:
         }
         if action_dim:
             values["action_dim"] = int(action_dim)
+        if getattr(cfg, "torso", "mlp") == "cnn":
+            shape = tuple(int(d) for d in (obs_shape or (obs_dim,)))
+            if len(shape) not in (2, 3):
+                raise ConfigError(
+                    f"torso='cnn' needs an image-like observation (H x W or H x W x C); "
+                    f"env={cfg.env!r} gives shape {shape}"
+                )
+            values["obs_shape"] = shape
         return Static(obs_dim=obs_dim, n_actions=n_actions, **values)
 
     def hyper(self, cfg: BaseConfig) -> dict:

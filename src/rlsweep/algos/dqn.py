@@ -15,14 +15,15 @@ from flax import struct
 
 from rlsweep.algos.base import Static
 from rlsweep.algos.common import ADAM, adam_step_if_finite, crossed, tree_select_members
-from rlsweep.networks import DuelingQNetwork, compute_dtype
+from rlsweep.networks import DuelingQNetwork, cnn_shape, compute_dtype
 
 
 def network(static: Static) -> DuelingQNetwork:
     """The Q network of ``static`` (its ``hidden_dim``, ``n_actions`` and ``precision``)."""
     return DuelingQNetwork(
-        static.hidden_dim, static.n_actions, dtype=compute_dtype(static.precision)
-    )
+        static.hidden_dim, static.n_actions, dtype=compute_dtype(static.precision),
+        obs_shape=cnn_shape(static),
+    )  # fmt: skip
 
 
 class DQNState(struct.PyTreeNode):

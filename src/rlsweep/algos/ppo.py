@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from rlsweep.networks import compute_dtype, matmul
+from rlsweep.networks import cnn_shape, compute_dtype, matmul, torso
 
 ADAM = optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-5)  # CleanRL's and SB3's eps
 METRICS = (
@@ -57,6 +57,7 @@ class Torso(nn.Module):
     out_dim: int
     out_scale: float
     dtype: Any = None  # the products' input dtype (networks.compute_dtype); None: float32
+    obs_shape: tuple[int, ...] | None = None  # ``torso = "cnn"``: convolve this image first
 
     @nn.compact
     def __call__(self, x):
@@ -64,6 +65,7 @@ class Torso(nn.Module):
         dense = lambda n, s: nn.Dense(  # noqa: E731
             n, kernel_init=nn.initializers.orthogonal(s), bias_init=nn.initializers.zeros, **dot
         )
+        x = torso(x, self.obs_shape)
         x = jnp.tanh(dense(self.hidden_dim, np.sqrt(2))(x))
         x = jnp.tanh(dense(self.hidden_dim, np.sqrt(2))(x))
         return dense(self.out_dim, self.out_scale)(x)
@@ -83,11 +85,11 @@ def continuous(static) -> bool:
 
 def actor(static) -> Torso:
     out = static.action_dim if continuous(static) else static.n_actions
-    return Torso(static.hidden_dim, out, 0.01, _dtype(static))
+    return Torso(static.hidden_dim, out, 0.01, _dtype(static), cnn_shape(static))
 
 
 def critic(static) -> Torso:
-    return Torso(static.hidden_dim, 1, 1.0, _dtype(static))
+    return Torso(static.hidden_dim, 1, 1.0, _dtype(static), cnn_shape(static))
 
 
 def _dtype(static):

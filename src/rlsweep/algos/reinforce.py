@@ -16,7 +16,7 @@ from flax import struct
 
 from rlsweep.algos.base import Static
 from rlsweep.algos.common import ADAM, adam_step, all_finite, tree_select_members
-from rlsweep.networks import compute_dtype, policy_network, value_network
+from rlsweep.networks import cnn_shape, compute_dtype, policy_network, value_network
 
 ADV_EPS = 1e-8
 
@@ -32,11 +32,12 @@ def buckets(static: Static) -> tuple[int, ...]:
 
 
 def _policy(static: Static):
-    return policy_network(static.hidden_dim, static.n_actions, compute_dtype(static.precision))
+    dtype = compute_dtype(static.precision)
+    return policy_network(static.hidden_dim, static.n_actions, dtype, cnn_shape(static))
 
 
 def _value(static: Static):
-    return value_network(static.hidden_dim, compute_dtype(static.precision))
+    return value_network(static.hidden_dim, compute_dtype(static.precision), cnn_shape(static))
 
 
 def update_buckets(max_steps: int) -> tuple[int, ...]:
