@@ -152,6 +152,7 @@ def test_plot_command(run_dir, tmp_path):
         (["--algo", "dqn", "--env", "Pendulum-v1"], "has a continuous (Box) action space"),
         (["--algo", "dqn", "--env", "Taxi-v4", "--backend", "fused"], "has no JAX environment"),
         (["--algo", "dqn", "--env", "NoSuchEnv-v0", "--backend", "fused"], "is neither a gymnax"),
+        (["--algo", "ppo", "--env", "brax/no-such-task"], "is not a Brax task here"),
         (["--algo", "dqn", "--lr-policy", "0.1"], "--lr-policy does not apply to algo 'dqn'"),
         (["--algo", "reinforce", "--batch-size", "32"], "--batch-size does not apply"),
         (["--algo", "dqn", "--batch-size", "64", "--buffer-size", "10"], "batch_size=64 is larger"),

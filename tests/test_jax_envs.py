@@ -233,3 +233,27 @@ def test_a_cnn_torso_convolves_the_image_for_every_algorithm(algo):
     with pytest.raises(ConfigError, match="torso='cnn' needs an image-like observation") as e:
         Population([make_config(algo, env="CartPole-v1", torso="cnn", **kw)], [0])
     assert "\n" not in str(e.value)
+
+
+def test_a_brax_task_builds_steps_and_trains_with_ppo():
+    """With the ``brax`` extra: "brax/inverted_pendulum" on the fused engine (1-D float32
+    observations, one action in [-1, 1], Brax's 1,000-step episodes); PPO trains it, DQN
+    refuses it. Skipped where Brax is not installed (the default test extras leave it out:
+    its physics compiles for minutes on a 2-core CPU)."""
+    pytest.importorskip("brax")
+    env = make_jax_env("brax/inverted_pendulum")
+    assert (env.n_actions, env.action_dim, env.time_limit) == (0, 1, 1000)
+    obs, o1, o2, r1, r2, t1, t2 = _step_twice(env)
+    assert o1.shape == (3, env.obs_dim) and o1.dtype == jnp.float32
+    assert r1.dtype == jnp.float32 and t1.dtype == jnp.bool_
+    with pytest.raises(ConfigError, match="'dqn' needs a Discrete one"):
+        check_env("brax/inverted_pendulum", "dqn")
+    from rlsweep import train
+
+    cfg = make_config(
+        "ppo", env="brax/inverted_pendulum", episodes=4, seeds=1, eval_episodes=2,
+        max_steps=30, num_envs=2, num_steps=16,
+    )  # fmt: skip
+    r = train(cfg)
+    assert r.summary["program"]["engine"] == "fused" and r.summary["eval"]["env"] == "jax"
+    assert np.isfinite(r.returns).all() and (r.lengths <= 30).all()

@@ -61,6 +61,11 @@ def check_gym_env(env_id: str, algo: str | None = None) -> GymEnvInfo:
         get_algorithm(algo)  # a one-line error for an unknown one
     if not isinstance(env_id, str) or not env_id:
         raise ConfigError(f"env={env_id!r} is not a Gymnasium environment id")
+    if env_id.startswith("brax/"):  # no JAX environment of that name (jax_envs.brax_names)
+        raise ConfigError(
+            f"env={env_id!r} is not a Brax task here; Brax's tasks need the brax extra "
+            "(pip install 'rlsweep[brax]'), and then train as brax/<name>"
+        )
     module, name = _split_module(env_id)
     if module is not None:
         import_env_module(module, what=f"env={env_id!r}: module {module!r}")

@@ -159,6 +159,41 @@ def gymnax_ids() -> tuple[str, ...]:
     return tuple(gymnax.registered_envs)
 
 
+BRAX_PREFIX = "brax/"  # Brax's tasks, by "brax/<name>" ("brax/hopper"), with rlsweep[brax]
+BRAX_TIME_LIMIT = 1000  # brax.envs.create's default episode_length
+
+
+@functools.cache
+def brax_names() -> tuple[str, ...]:
+    """The environments Brax registers (none without the ``brax`` extra)."""
+    try:
+        from brax import envs
+    except ImportError:
+        return ()
+    return tuple(sorted(envs._envs))
+
+
+def from_brax(env_id: str, env) -> JaxEnv:
+    """The engine's view of a raw Brax environment (no episode or auto-reset wrapper):
+    ``reset`` and ``step`` on its ``State``, ``done`` as termination (Brax's raw tasks
+    end only where the body falls; the engine truncates at ``BRAX_TIME_LIMIT``, Brax's
+    default episode length), actions clipped to Brax's [-1, 1]."""
+    dim = int(env.action_size)
+
+    def reset(key):
+        state = env.reset(key)
+        return jnp.asarray(state.obs, jnp.float32), state
+
+    def step(key, state, action):
+        del key  # Brax's physics is deterministic
+        new = env.step(state, jnp.clip(jnp.reshape(action, (dim,)), -1.0, 1.0))
+        obs, reward = jnp.asarray(new.obs, jnp.float32), jnp.asarray(new.reward, jnp.float32)
+        return obs, new, reward, jnp.asarray(new.done) > 0
+
+    obs_dim = int(env.observation_size)
+    return JaxEnv(env_id, obs_dim, 0, reset, step, BRAX_TIME_LIMIT, (obs_dim,), (dim,))
+
+
 # a user's own JAX environments (``register``), by id
 REGISTERED: dict[str, Callable[[], Any]] = {}
 
@@ -178,12 +213,18 @@ def register(env_id: str, make: Callable[[], Any]) -> None:
 
 
 def fused_ids() -> list[str]:
-    """The ids the fused engine trains: gymnax's, the registered ones, the probes."""
-    return sorted(gymnax_ids()) + sorted(REGISTERED) + sorted(PROBES)
+    """The ids the fused engine trains: gymnax's, Brax's (with the extra), the registered
+    ones, the probes."""
+    brax = [BRAX_PREFIX + n for n in brax_names()]
+    return sorted(gymnax_ids()) + brax + sorted(REGISTERED) + sorted(PROBES)
+
+
+def _is_brax(env_id: str) -> bool:
+    return env_id.startswith(BRAX_PREFIX) and env_id[len(BRAX_PREFIX) :] in brax_names()
 
 
 def has_jax_env(env_id: str) -> bool:
-    return env_id in REGISTERED or env_id in PROBES or env_id in gymnax_ids()
+    return env_id in REGISTERED or env_id in PROBES or env_id in gymnax_ids() or _is_brax(env_id)
 
 
 def _registered(env_id: str) -> JaxEnv:
@@ -206,4 +247,8 @@ def make_jax_env(env_id: str) -> JaxEnv:
         return _registered(env_id)
     if env_id in gymnax_ids():
         return _gymnax_env(env_id)
+    if _is_brax(env_id):
+        from brax import envs
+
+        return from_brax(env_id, envs.get_environment(env_id[len(BRAX_PREFIX) :]))
     raise KeyError(f"no JAX environment {env_id!r}; the fused engine trains: {fused_ids()}")
