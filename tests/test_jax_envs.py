@@ -257,3 +257,29 @@ def test_a_brax_task_builds_steps_and_trains_with_ppo():
     r = train(cfg)
     assert r.summary["program"]["engine"] == "fused" and r.summary["eval"]["env"] == "jax"
     assert np.isfinite(r.returns).all() and (r.lengths <= 30).all()
+
+
+def test_sac_learns_pendulum_and_refuses_discrete_actions(tmp_path):
+    """SAC (a squashed Gaussian actor, twin critics, a learned temperature) on gymnax's
+    Pendulum-v1 with H = 64 and minibatches of 64, learning from step 1,000: from about
+    -1,200 per episode to better than -400 on both seeds within 50 episodes (10,000
+    steps); the greedy policy evaluates in Gymnasium's Pendulum-v1, and ``evaluate_run``
+    on the saved folder reproduces it. A Discrete task is refused in one line."""
+    from rlsweep.evaluate import evaluate_run
+    from rlsweep.run_folder import load_run
+
+    cfg = make_config(
+        "sac", env="Pendulum-v1", episodes=50, seeds=2, eval_episodes=5, hidden_dim=64,
+        batch_size=64, learning_starts=1000,
+    )  # fmt: skip
+    r = run_experiment(cfg, tmp_path / "run")
+    assert r.summary["program"]["engine"] == "fused"
+    assert r.returns[:, :5].mean() < -900
+    assert (r.returns[:, -10:].mean(axis=1) > -400).all()
+    assert (r.eval_returns.mean(axis=1) > -400).all()
+    assert np.isfinite(r.metrics["losses/alpha"][:, -1]).all()
+    again = evaluate_run(load_run(tmp_path / "run"), episodes=5)
+    np.testing.assert_allclose(again, r.eval_returns, rtol=1e-6)
+    with pytest.raises(ConfigError, match=r"Discrete\(2\) action space; 'sac' needs a Box") as e:
+        check_env("CartPole-v1", "sac")
+    assert "\n" not in str(e.value)

@@ -453,6 +453,40 @@ class PPOConfig(BaseConfig):
         return "PPO"
 
 
+@dataclass(frozen=True)
+class SACConfig(BaseConfig):
+    """Soft Actor-Critic for continuous actions (docs/algorithms.md), CleanRL's defaults."""
+
+    algo: ClassVar[str] = "sac"
+
+    hidden_dim: int = _f(256, "static", "hidden layer width H (actor and critics: H-H ReLU)", low=2)
+    gamma: float = _f(0.99, "traced", "discount factor", low=0.0, high=1.0, low_open=True)
+    lr_q: float = _f(
+        1e-3, "traced", "critics' (and the temperature's) Adam rate", low=0.0, low_open=True
+    )
+    lr_policy: float = _f(3e-4, "traced", "actor's Adam learning rate", low=0.0, low_open=True)
+    batch_size: int = _f(256, "static", "minibatch size", low=1)
+    buffer_size: int = _f(100_000, "static", "replay buffer capacity", low=1)
+    tau: float = _f(0.005, "traced", "Polyak step of the target critics", low=0.0, high=1.0)
+    learning_starts: int = _f(
+        5000, "traced", "environment steps of uniform random actions before learning", low=1
+    )
+    alpha: float = _f(
+        0.2, "traced", "entropy temperature (its start with autotune)", low=0.0, low_open=True
+    )
+    autotune: bool = _f(True, "traced", "learn the temperature towards entropy -action_dim")
+
+    def _validate_extra(self) -> None:
+        if self.batch_size > self.buffer_size:
+            raise ConfigError(
+                f"batch_size={self.batch_size} is larger than buffer_size={self.buffer_size}"
+            )
+
+    @property
+    def variant(self) -> str:
+        return "SAC"
+
+
 def _check_field(f: dataclasses.Field, value: Any) -> None:
     name, md = f.name, f.metadata
     ftype = field_type(f)

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rlsweep.config import BaseConfig
-from rlsweep.envs.gym_host import action_dim, action_start, env_dims, obs_shape
+from rlsweep.envs.gym_host import action_start, env_dims
 
 
 def greedy_policy(config: BaseConfig, params: Any) -> Callable[[np.ndarray], int]:
@@ -23,10 +23,15 @@ def greedy_policy(config: BaseConfig, params: Any) -> Callable[[np.ndarray], int
     action_dim]``), unclipped. Knows nothing about the population used in training.
     """
 
+    from rlsweep.envs.jax_envs import has_jax_env, make_jax_env
+
     obs_dim, n_actions = env_dims(config.env)  # the JAX port's, or Gymnasium's spaces
     algo = config.algorithm
-    dim = action_dim(config.env)
-    static = algo.static(config, obs_dim, n_actions, dim, obs_shape(config.env))
+    env = make_jax_env(config.env) if has_jax_env(config.env) else None
+    dim = env.action_dim if env is not None else 0
+    static = algo.static(
+        config, obs_dim, n_actions, dim, env and env.obs_shape, env.bounds if dim else None
+    )
     hp = algo.hyper(config)
     fn = jax.jit(lambda p, o: algo.greedy(static, p, o, hp))
     params = jax.tree.map(jnp.asarray, params)

@@ -211,10 +211,12 @@ class Algorithm:
         n_actions: int,
         action_dim: int = 0,
         obs_shape: tuple[int, ...] | None = None,
+        action_bounds: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
     ) -> Static:
         """What sets the program's shapes and structure: the static fields (not the run's)
         and the task's dimensions: ``n_actions`` of a Discrete action space, or 0 and
-        ``action_dim`` (present only then) of a continuous one; ``obs_shape`` (present
+        ``action_dim`` and ``action_low``/``action_high`` (tuples, [-1, 1] by default;
+        present only then) of a continuous one; ``obs_shape`` (present
         only with ``torso = "cnn"``), the observation's own shape before the engine
         flattens it. The engine passes ``cfg`` with ``max_steps`` bounded by the task's
         time limit: the longest episode the program will see."""
@@ -225,6 +227,8 @@ class Algorithm:
         }
         if action_dim:
             values["action_dim"] = int(action_dim)
+            low, high = action_bounds or ((-1.0,) * action_dim, (1.0,) * action_dim)
+            values["action_low"], values["action_high"] = tuple(low), tuple(high)
         if getattr(cfg, "torso", "mlp") == "cnn":
             shape = tuple(int(d) for d in (obs_shape or (obs_dim,)))
             if len(shape) not in (2, 3):

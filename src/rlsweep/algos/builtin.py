@@ -10,7 +10,7 @@ both engines (``engine.step``, ``engine.host``).
 from __future__ import annotations
 
 from rlsweep.algos.base import Algorithm, EngineHints, Param, register
-from rlsweep.config import DQNConfig, PPOConfig, ReinforceConfig
+from rlsweep.config import DQNConfig, PPOConfig, ReinforceConfig, SACConfig
 
 
 def _dqn():
@@ -29,6 +29,12 @@ def _ppo():
     from rlsweep.algos import ppo  # as _dqn
 
     return ppo
+
+
+def _sac():
+    from rlsweep.algos import sac  # as _dqn
+
+    return sac
 
 
 class DQN(Algorithm):
@@ -192,6 +198,42 @@ class PPO(Algorithm):
         return _ppo().greedy(static, params, obs)
 
 
+class SAC(Algorithm):
+    """Soft Actor-Critic, continuous actions only (``algos/sac.py``): a replay buffer per
+    member, one update per environment step from ``learning_starts`` on."""
+
+    name = "sac"
+    config = SACConfig
+    metrics = ("losses/q_loss", "losses/actor_loss", "losses/alpha", "losses/q_mean")
+    action_spaces = ("continuous",)
+    space = (
+        Param("lr_q", 1e-4, 3e-3, log=True),
+        Param("lr_policy", 1e-4, 1e-3, log=True),
+        Param("gamma", 0.95, 0.999),
+        Param("tau", 0.001, 0.02, log=True),
+        Param("batch_size", choices=(64, 128, 256)),
+    )
+
+    def init(self, static, key, hp):
+        return _sac().init(static, key, hp)
+
+    def act(self, static, agent, obs, key, hp):
+        return _sac().act(static, agent, obs, key, hp)
+
+    def observe(self, static, agent, step, hp):
+        return _sac().observe(agent, step)
+
+    def learn_due(self, static, agent, hp):
+        return agent.steps >= hp["learning_starts"]
+
+    def learn(self, static, agent, key, hp):
+        return _sac().learn(static, agent, key, hp)
+
+    def greedy(self, static, params, obs, hp):
+        return _sac().greedy(static, params, obs)
+
+
 register(DQN())
 register(Reinforce())
 register(PPO())
+register(SAC())

@@ -58,7 +58,7 @@ def init_members(init, keys, hp):
 
 def program_for(
     cfg: BaseConfig, env, obs_dim: int, n_actions: int, time_limit: int | None,
-    action_dim: int = 0, obs_shape: tuple[int, ...] | None = None,
+    action_dim: int = 0, obs_shape: tuple[int, ...] | None = None, action_bounds=None,
 ):  # fmt: skip
     """The step program of ``cfg``'s algorithm. ``env`` is the JAX environment (None for
     the host engine, which uses the program's static facts and functions, never
@@ -66,7 +66,7 @@ def program_for(
     max_steps = min(cfg.max_steps, time_limit or cfg.max_steps)
     algo = cfg.algorithm  # it sees the episode limit the engine applies
     static = algo.static(
-        cfg.replace(max_steps=max_steps), obs_dim, n_actions, action_dim, obs_shape
+        cfg.replace(max_steps=max_steps), obs_dim, n_actions, action_dim, obs_shape, action_bounds
     )
     return StepProgram(algo, env, static, cfg, max_steps)
 
@@ -74,8 +74,9 @@ def program_for(
 def build_program(cfg: BaseConfig):
     env = make_jax_env(cfg.env)
     return program_for(
-        cfg, env, env.obs_dim, env.n_actions, env.time_limit, env.action_dim, env.obs_shape
-    )
+        cfg, env, env.obs_dim, env.n_actions, env.time_limit, env.action_dim, env.obs_shape,
+        env.bounds if env.action_dim else None,
+    )  # fmt: skip
 
 
 @dataclass

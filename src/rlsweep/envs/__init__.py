@@ -76,7 +76,7 @@ def check_env(env_id: str, algo: str | None = None) -> None:
             if kind == "continuous":
                 raise ConfigError(
                     f"env={env_id!r} has a continuous (Box) action space, shape "
-                    f"{env.action_shape}; {who} needs a Discrete one (ppo takes both)"
+                    f"{env.action_shape}; {who} needs a Discrete one (ppo and sac take it)"
                 )
             raise ConfigError(f"env={env_id!r} has a {space} action space; {who} needs a Box")
         return

@@ -125,21 +125,6 @@ def env_dims(env_id: str) -> tuple[int, int]:
     return info.obs_dim, info.n_actions
 
 
-def action_dim(env_id: str) -> int:
-    """The size of a continuous action (a JAX environment's Box), 0 for Discrete actions."""
-    from rlsweep.envs.jax_envs import has_jax_env, make_jax_env  # as env_dims
-
-    return make_jax_env(env_id).action_dim if has_jax_env(env_id) else 0
-
-
-def obs_shape(env_id: str) -> tuple[int, ...] | None:
-    """A JAX environment's observation shape before flattening (None on the host engine,
-    whose observations are 1-D)."""
-    from rlsweep.envs.jax_envs import has_jax_env, make_jax_env  # as env_dims
-
-    return make_jax_env(env_id).obs_shape if has_jax_env(env_id) else None
-
-
 def action_start(env_id: str) -> int:
     """Offset from the agent's action index to the environment's action (0 almost always)."""
     from rlsweep.envs.jax_envs import has_jax_env  # as env_dims

@@ -20,6 +20,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,7 @@ class JaxEnv:
     time_limit: int  # the task's own episode limit (Gymnasium's max_episode_steps)
     obs_shape: tuple[int, ...] | None = None  # None: (obs_dim,)
     action_shape: tuple[int, ...] = ()  # a continuous action's shape
+    action_bounds: tuple[tuple[float, ...], tuple[float, ...]] | None = None  # (low, high)
 
     @property
     def discrete(self) -> bool:
@@ -49,6 +51,13 @@ class JaxEnv:
     def action_dim(self) -> int:
         """The size of a continuous action (0 for a Discrete action space)."""
         return 0 if self.discrete else int(math.prod(self.action_shape))
+
+    @property
+    def bounds(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """A continuous action's ``(low, high)``, flattened (default: [-1, 1] each)."""
+        if self.action_bounds is not None:
+            return self.action_bounds
+        return ((-1.0,) * self.action_dim, (1.0,) * self.action_dim)
 
 
 def from_gymnax(env_id: str, env, params=None) -> JaxEnv:
@@ -97,9 +106,13 @@ def from_gymnax(env_id: str, env, params=None) -> JaxEnv:
         obs, state, reward, terminated, _ = env.step_env(key, state, as_action(action), params)
         return as_vector(obs), state, jnp.asarray(reward, jnp.float32), terminated
 
+    bounds = None
+    if not n_actions:
+        bounds = tuple(tuple(float(v) for v in np.ravel(b)) for b in (low, high))
     return JaxEnv(
-        env_id, obs_dim, n_actions, reset, step, time_limit, shape or (obs_dim,), action_shape
-    )
+        env_id, obs_dim, n_actions, reset, step, time_limit, shape or (obs_dim,), action_shape,
+        bounds,
+    )  # fmt: skip
 
 
 def _gymnax_env(env_id: str) -> JaxEnv:
