@@ -283,3 +283,24 @@ def test_sac_learns_pendulum_and_refuses_discrete_actions(tmp_path):
     with pytest.raises(ConfigError, match=r"Discrete\(2\) action space; 'sac' needs a Box") as e:
         check_env("CartPole-v1", "sac")
     assert "\n" not in str(e.value)
+
+
+def test_tune_ranks_trials_on_a_task_with_no_known_best_return(tmp_path):
+    """Pendulum-v1 has no known G_max: tune's objective is the regret against 0, the
+    negated sum of each trial's training returns averaged over seeds, so it ranks
+    trials as the regret against any G_max would."""
+    import optuna
+
+    from rlsweep.cli import main
+
+    out = tmp_path / "t"
+    assert main(["tune", "--algo", "sac", "--env", "Pendulum-v1", "--trials", "2", "--seeds",
+                 "1", "--episodes", "2", "--hidden-dim", "8", "--batch-size", "8",
+                 "--learning-starts", "50", "--batch", "2", "--out", str(out), "--quiet"]) == 0  # fmt: skip
+    study = optuna.load_study(study_name=None, storage=f"sqlite:///{out / 'study.db'}")
+    done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    assert len(done) == 2
+    for t in done:
+        # 2 episodes, 1 seed: the "last 2" mean is the whole run's
+        total = 2 * t.user_attrs["mean_return_last2"]
+        assert t.value == pytest.approx(-total, rel=1e-6) and t.value > 0

@@ -148,14 +148,19 @@ def trial_config(base: BaseConfig, params: dict[str, Any]) -> BaseConfig:
     return base.replace(**params)
 
 
+def objective_g_max(env_id: str) -> float:
+    """The G_max of tune's regret: the task's best return, or 0 where none is known
+    (Pendulum-v1, MinAtar, a user's task). Every trial of a study trains the same
+    episodes, so regret against any constant ranks trials alike (it differs from the true
+    regret by ``episodes x (G_max - 0)``): minimising it is maximising the returns summed
+    over training."""
+    g_max = task_info(env_id).g_max
+    return 0.0 if g_max is None else float(g_max)
+
+
 def objective_of(run) -> tuple[float | None, dict[str, Any], str | None]:
     """(objective, user attributes, failure reason) of a finished trial run."""
-    info = task_info(run.config.env)
-    if info.g_max is None:
-        raise ConfigError(
-            f"env={run.config.env!r}: no known best return G_max, so regret is undefined for it"
-        )
-    reg = stats.regret(run.returns, info.g_max)
+    reg = stats.regret(run.returns, objective_g_max(run.config.env))
     n_last = min(100, run.config.episodes)
     last = stats.last_mean(run.returns, n_last)
     attrs = {
@@ -520,9 +525,9 @@ class _Pruning:
         for k, (t, cfg, idx) in enumerate(zip(self.trials, self.configs, self.members)):
             if k in self.pruned:
                 continue
-            every, g_max = report_interval(cfg.episodes), task_info(cfg.env).g_max
+            every, g_max = report_interval(cfg.episodes), objective_g_max(cfg.env)
             reached = int(np.min(info.episodes_done[idx]))
-            if np.any(info.diverged[idx]) or g_max is None:
+            if np.any(info.diverged[idx]):
                 continue  # a diverged trial fails at the end; nothing to report
             step = self.reported[k]
             try:
