@@ -145,6 +145,7 @@ def test_a_users_jax_environment_trains_fused_and_its_folder_reruns_without_the_
         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert ev.returncode == 0, ev.stderr
+    assert "in its JAX env 'LineWalk-v0'" in ev.stdout
     shown = float(re.search(r"all seeds: ([\d.]+) ±", ev.stdout).group(1))
     assert shown == pytest.approx(summary["eval"]["mean_return"], abs=0.005)
     video = subprocess.run(

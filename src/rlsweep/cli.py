@@ -507,9 +507,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
         )
         rows = np.atleast_2d(returns)
         seeds = run.seeds if args.seed is None else [args.seed]
+        from rlsweep.envs.gym_eval import has_gymnasium_twin
+
+        env = run.config.env
+        where = f"gymnasium.make({env!r})" if has_gymnasium_twin(env) else f"its JAX env {env!r}"
         print(
-            f"{run.config.label}: greedy return over {args.episodes} episodes per seed in "
-            f"gymnasium.make({run.config.env!r})"
+            f"{run.config.label}: greedy return over {args.episodes} episodes per seed in {where}"
         )
         for s, r in zip(seeds, rows):
             print(f"  seed {s}: {r.mean():.2f} ± {r.std():.2f}")
