@@ -409,8 +409,9 @@ class ReinforceConfig(BaseConfig):
 
 @dataclass(frozen=True)
 class PPOConfig(BaseConfig):
-    """PPO with the clipped surrogate (Schulman et al., 2017), discrete actions. The
-    defaults are rl-baselines3-zoo's CartPole-v1 settings (docs/algorithms.md)."""
+    """PPO with the clipped surrogate (Schulman et al., 2017), discrete or continuous
+    (Gaussian) actions. The defaults are rl-baselines3-zoo's CartPole-v1 settings
+    (docs/algorithms.md)."""
 
     algo: ClassVar[str] = "ppo"
 
