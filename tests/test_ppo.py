@@ -321,7 +321,7 @@ def test_the_cli_trains_ppo_with_its_own_defaults_and_says_so(capsys):
         parser.parse_args(["train", "--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert "discount factor (default: 0.99; ppo: 0.98)" in text
-    assert "(default: 128; ppo: 64)" in text
+    assert "(default: 128; ppo: 64; sac: 256)" in text
 
 
 @pytest.mark.slow  # about 90 s: the host engine steps Gymnasium from Python
