@@ -305,3 +305,28 @@ def test_tune_ranks_trials_on_a_task_with_no_known_best_return(tmp_path):
         # 2 episodes, 1 seed: the "last 2" mean is the whole run's
         total = 2 * t.user_attrs["mean_return_last2"]
         assert t.value == pytest.approx(-total, rel=1e-6) and t.value > 0
+
+
+@pytest.mark.slow
+def test_sac_reaches_minus_300_on_pendulum_within_20000_steps_on_five_seeds():
+    """SAC's bar on Pendulum-v1 as Stable-Baselines3's and CleanRL's SAC clear it: on 5
+    seeds, a mean return of at least -300 over the last 10 of 100 episodes (20,000 steps
+    per seed), here with H = 64, minibatches of 64 and learning from step 1,000."""
+    from rlsweep import train
+
+    r = train(
+        make_config(
+            "sac",
+            env="Pendulum-v1",
+            seeds=5,
+            episodes=100,
+            eval_episodes=5,
+            hidden_dim=64,
+            batch_size=64,
+            learning_starts=1000,
+        )  # fmt: skip
+    )
+    last = r.returns[:, -10:].mean(axis=1)
+    print(f"\nSAC Pendulum-v1, last 10 episodes per seed: {np.round(last, 1)}")
+    assert int(r.summary["env_steps"]) == 5 * 20_000
+    assert (last >= -300).all()
