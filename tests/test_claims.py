@@ -286,3 +286,21 @@ def test_controls_separate_the_aggregation_from_the_tuning():
     assert len(controls) == 2 and all(c["verdict"] == "inconclusive" for c in controls)
     assert all("differ in the aggregation alone" in c["note"] for c in controls)
     assert len(check_claims({k: v for k, v in runs.items() if "-on-" not in k})) == len(claims) - 2
+
+
+def test_compare_on_a_task_with_no_known_best_return_or_threshold_says_so():
+    """Pendulum-v1 has neither a known G_max nor a threshold: compare tests what is
+    defined (final performance), leaves regret and time to threshold out, and the table
+    says why, instead of failing."""
+    rng = np.random.default_rng(3)
+    cfg = make_config("sac", env="Pendulum-v1", episodes=E)
+    a = _run(cfg, _curve(rng, 150, -1500, -150, 6))
+    b = _run(cfg, _curve(rng, 300, -1500, -150, 6))
+    data = compare_runs([a, b], names=["early", "late"])
+    tests = data["pairs"][0]["tests"]
+    assert "final" in tests and "regret" not in tests and "threshold" not in tests
+    assert data["runs"][0]["regret"] is None and data["runs"][0]["threshold"]["reached"] is None
+    text = format_comparison(data)
+    assert (
+        "Pendulum-v1 has no known best return G_max (so no regret) and no known threshold" in text
+    )

@@ -67,7 +67,7 @@ class RunMetrics:
     threshold: float
     final: np.ndarray
     regret: np.ndarray | None
-    threshold_episodes: list[int | None]
+    threshold_episodes: list[int | None] | None  # None: the task has no known threshold
     instability: np.ndarray
     iqm: float
     spread: np.ndarray | None = None  # per seed, ``stats.spread``, over the task's range
@@ -79,7 +79,8 @@ class RunMetrics:
 
     def summary(self) -> dict[str, Any]:
         n = len(self.seeds)
-        reached = [t for t in self.threshold_episodes if t is not None]
+        known = self.threshold_episodes is not None
+        reached = [t for t in self.threshold_episodes or [] if t is not None]
 
         def ms(x):
             if x is None or not len(x):
@@ -102,7 +103,7 @@ class RunMetrics:
             "threshold": {
                 "value": self.threshold,
                 "window": self.window,
-                "reached": len(reached),
+                "reached": len(reached) if known else None,
                 "of": n,
                 "episodes": self.threshold_episodes,
                 "median_of_reached": float(np.median(reached)) if reached else None,
@@ -149,7 +150,9 @@ def run_metrics(run, name: str | None = None) -> RunMetrics:
         threshold=info.threshold,
         final=stats.last_mean(returns, n_last) if len(returns) else np.zeros(0),
         regret=stats.regret(returns, info.g_max) if info.g_max is not None else None,
-        threshold_episodes=[stats.threshold_episode(r, info.threshold, window) for r in returns],
+        threshold_episodes=None
+        if info.threshold is None
+        else [stats.threshold_episode(r, info.threshold, window) for r in returns],
         instability=stats.instability(returns) if len(returns) else np.zeros(0),
         iqm=stats.iqm(returns[:, -n_last:]) if len(returns) else math.nan,
         spread=stats.spread(returns) / g_range if g_range and len(returns) else None,
@@ -244,7 +247,9 @@ def compare_runs(
         tests = {}
         for key in METRICS:
             if key == "regret" and a.regret is None:
-                continue
+                continue  # no known G_max (the table says so)
+            if key == "threshold" and a.threshold_episodes is None:
+                continue  # no known threshold
             t = compare_pair(a, b, key)
             if not t.decided:
                 t.power_at(stats.ALPHA)
@@ -272,16 +277,31 @@ def format_comparison(data: dict[str, Any]) -> str:
 
     head = f"{'run':<34} {'seeds':>5} {'final ± std':>16} {'regret ± std':>20} {'threshold':>12}"
     lines += [head, "-" * len(head)]
+    first = data["runs"][0] if data["runs"] else None
+    unknown = [
+        what
+        for what, missing in (
+            ("best return G_max (so no regret)", first is not None and first["regret"] is None),
+            (
+                "threshold (so no time to it)",
+                first is not None and first["threshold"]["reached"] is None,
+            ),
+        )
+        if missing
+    ]
     for r in data["runs"]:
         fin, reg, thr = r["final"] or {}, r["regret"] or {}, r["threshold"]
+        reached = "–" if thr["reached"] is None else f"{thr['reached']}/{thr['of']} reached"
         lines.append(
             f"{r['name'][:34]:<34} {len(r['seeds']):>5} "
             f"{f(fin.get('mean')) + ' ± ' + f(fin.get('std_ddof1')):>16} "
             f"{f(reg.get('mean'), '{:,.0f}') + ' ± ' + f(reg.get('std_ddof1'), '{:,.0f}'):>20} "
-            f"{str(thr['reached']) + '/' + str(thr['of']) + ' reached':>12}"
+            f"{reached:>12}"
         )
         if r["diverged_seeds"]:
             lines.append(f"{'':<4}diverged seeds left out: {r['diverged_seeds']}")
+    if unknown:
+        lines.append(f"{data['env']} has no known " + " and no known ".join(unknown))
     for p in data["pairs"]:
         lines += ["", f"{p['a']}  vs  {p['b']}"]
         for key, t in p["tests"].items():
