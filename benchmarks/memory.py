@@ -50,6 +50,15 @@ WORKLOADS = {
         "REINFORCE+TD(0) Acrobot H256",
         dict(algo="reinforce", env="Acrobot-v1", baseline="td0", hidden_dim=256),
     ),
+    # beyond the seed's tasks: MinAtar's 10x10x4 observations in DQN's replay, SAC's buffer
+    "dqn-minatar": (
+        "DQN Breakout-MinAtar H256 B64 N10000",
+        dict(algo="dqn", env="Breakout-MinAtar", hidden_dim=256, batch_size=64, buffer_size=10_000),
+    ),
+    "sac-pendulum": (
+        "SAC Pendulum H256 B256 N100000",
+        dict(algo="sac", env="Pendulum-v1"),
+    ),
 }
 
 STATS = ("argument", "output", "alias", "temp", "peak")
@@ -60,12 +69,18 @@ def tree_bytes(tree) -> int:
 
 
 def carry_breakdown(carry) -> dict[str, int]:
-    """Bytes of the carry by part: DQN's (a ``StepCarry`` of ``dqn.Agent``) or REINFORCE's
-    (a ``StepCarry`` of ``reinforce.Agent``, whose episode's trajectory counts as
-    "replay")."""
+    """Bytes of the carry by part: DQN's (a ``StepCarry`` of ``dqn.Agent``), SAC's
+    (``sac.Agent``) or REINFORCE's (a ``StepCarry`` of ``reinforce.Agent``, whose episode's
+    trajectory counts as "replay")."""
     total = tree_bytes(carry)
     parts: dict[str, int] = {}
-    if hasattr(carry.agent, "replay"):  # DQN
+    if hasattr(carry.agent, "log_alpha"):  # SAC: actor, twin critics, their targets
+        a = carry.agent
+        parts["replay"] = tree_bytes(a.replay)
+        parts["params"] = tree_bytes(a.params)
+        parts["target"] = tree_bytes(a.target)
+        parts["optim"] = tree_bytes(a.opt) + tree_bytes(a.log_alpha)
+    elif hasattr(carry.agent, "replay"):  # DQN
         a = carry.agent.dqn
         parts["replay"] = tree_bytes(carry.agent.replay)
         parts["params"] = tree_bytes(a.params)
@@ -105,7 +120,9 @@ def measure(spec: dict, members: int) -> dict:
     parts["hp"] = tree_bytes(pop.hp)
     t0 = time.perf_counter()
     compiled = (
-        jax.jit(pop.program.chunk, donate_argnums=(0,)).lower(carry, pop.hp, jnp.int32(1)).compile()
+        jax.jit(pop.program.chunk, donate_argnums=(0,))
+        .lower(carry, pop.hp, jnp.int32(1), jnp.int32(0))
+        .compile()
     )
     parts["compile_s"] = time.perf_counter() - t0
     parts.update(memory_stats(compiled))
