@@ -508,3 +508,61 @@ def test_mountaincar_time_limit_and_reset_match_gymnasium():
     env.close()
     q = np.linspace(0.1, 0.9, 9)
     assert np.abs(np.quantile(pos, q) - np.quantile(g, q)).max() < 0.015  # 0.2-wide box
+
+
+# --- the continuous classic-control tasks ---------------------------------------------
+
+CONTINUOUS = {
+    # env id: (state fields, state box (low, high), time limit)
+    "Pendulum-v1": (("theta", "theta_dot"), ([-math.pi, -8.0], [math.pi, 8.0]), 200),
+    "MountainCarContinuous-v0": (("position", "velocity"), ([-1.2, -0.07], [0.6, 0.07]), 999),
+}
+
+
+@pytest.mark.parametrize("env_id", sorted(CONTINUOUS))
+def test_continuous_ports_step_as_gymnasium_does(env_id):
+    """Pendulum-v1 and MountainCarContinuous-v0: from 2,000 states drawn over the state
+    box, with actions drawn over the action box, the port's observation agrees within
+    1e-5, its reward within 1e-4, its termination exactly away from the goal; the time
+    limits are Gymnasium's. (gymnax's MountainCarContinuous stops a car at the goal where
+    Gymnasium stops it at the left wall; rlsweep steps it as Gymnasium does, and the
+    states at the wall here check that.) An action beyond the box acts as its bound."""
+    fields, (low, high), limit = CONTINUOUS[env_id]
+    jenv = make_jax_env(env_id)
+    assert jenv.time_limit == limit == gym.spec(env_id).max_episode_steps
+    rng = np.random.default_rng(5)
+    n = 2000
+    states = rng.uniform(low, high, size=(n, 2)).astype(np.float32)
+    bound = float(gym.make(env_id).action_space.high[0])
+    actions = rng.uniform(-bound, bound, size=(n, 1)).astype(np.float32)
+
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    u = env.unwrapped
+    g_obs, g_rew, g_term = [], [], []
+    for s, a in zip(states, actions):
+        u.state = s.astype(np.float64)
+        o, r, te, tr, _ = u.step(a)
+        g_obs.append(o), g_rew.append(r), g_term.append(te)
+    env.close()
+    g_obs, g_rew, g_term = np.array(g_obs, np.float64), np.array(g_rew), np.array(g_term)
+
+    cls = _state_class(jenv)
+    _, s0 = jenv.reset(jax.random.PRNGKey(0))
+    extra = {f: jnp.zeros(n, jnp.float32) for f in ("last_u",) if hasattr(s0, f)}
+    batch = cls(**{f: jnp.asarray(states[:, j]) for j, f in enumerate(fields)}, **extra,
+                time=jnp.zeros(n, jnp.int32))  # fmt: skip
+    keys = jax.random.split(jax.random.PRNGKey(1), n)
+    p_obs, _, p_rew, p_term = jax.jit(jax.vmap(jenv.step))(keys, batch, jnp.asarray(actions))
+    p_obs, p_rew, p_term = np.asarray(p_obs), np.asarray(p_rew), np.asarray(p_term)
+    assert p_obs.dtype == np.float32 and p_obs.shape == g_obs.shape
+    np.testing.assert_allclose(p_obs, g_obs, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(p_rew, g_rew, rtol=1e-4, atol=1e-4)
+    away = np.abs(g_obs[:, 0] - 0.45) > 1e-5 if env_id.startswith("Mountain") else slice(None)
+    np.testing.assert_array_equal(p_term[away], g_term[away])
+    if env_id.startswith("Mountain"):
+        assert 0 < int(g_term.sum()) < n  # the goal, reached from some states
+        assert int(np.isclose(g_obs[:, 0], -1.2, atol=1e-6).sum()) >= 20  # and the left wall
+    wide = jax.jit(jax.vmap(jenv.step))(keys, batch, jnp.asarray(3.0 * np.sign(actions)))
+    edge = jax.jit(jax.vmap(jenv.step))(keys, batch, jnp.asarray(bound * np.sign(actions)))
+    np.testing.assert_array_equal(np.asarray(wide[0]), np.asarray(edge[0]))

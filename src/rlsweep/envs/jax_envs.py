@@ -115,10 +115,42 @@ def from_gymnax(env_id: str, env, params=None) -> JaxEnv:
     )  # fmt: skip
 
 
+def _gymnasium_continuous_mountain_car(env):
+    """gymnax 1.0.1's MountainCarContinuous-v0 with Gymnasium's ``step``, the reference:
+    gymnax stops a car moving left at the goal, Gymnasium at the left wall
+    (``position == min_position``), which is where the car meets a wall; everything else
+    is the same (tests/test_env_equivalence.py steps both)."""
+
+    class Fixed(type(env)):
+        def step_env(self, key, state, action, params):
+            force = jnp.clip(action, params.min_action, params.max_action)
+            velocity = (
+                state.velocity + force * params.power - jnp.cos(3 * state.position) * params.gravity
+            )
+            velocity = jnp.clip(velocity, -params.max_speed, params.max_speed)
+            position = jnp.clip(state.position + velocity, params.min_position, params.max_position)
+            velocity = jnp.where((position == params.min_position) & (velocity < 0), 0.0, velocity)
+            done = (position >= params.goal_position) & (velocity >= params.goal_velocity)
+            reward = 100.0 * done - 0.1 * action**2
+            state = state.replace(
+                position=position.squeeze(), velocity=velocity.squeeze(), time=state.time + 1
+            )
+            obs = jnp.array([state.position, state.velocity]).squeeze()
+            return obs, state, reward.squeeze(), done.squeeze(), {}
+
+    return Fixed()
+
+
+# gymnax tasks whose step differs from their Gymnasium reference by accident
+_GYMNASIUM_STEP = {"MountainCarContinuous-v0": _gymnasium_continuous_mountain_car}
+
+
 def _gymnax_env(env_id: str) -> JaxEnv:
     import gymnax
 
     env, params = gymnax.make(env_id)
+    if env_id in _GYMNASIUM_STEP:
+        env = _GYMNASIUM_STEP[env_id](env)
     return from_gymnax(env_id, env, params)
 
 
