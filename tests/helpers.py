@@ -1,10 +1,11 @@
 """What several test files need: the leaves of a pytree as arrays, the command line as a
-subprocess, and the PostgreSQL server the sweep tests share (pytest's default import
+subprocess (``cli``, ``run_cli``), and the PostgreSQL server the sweep tests share (pytest's default import
 mode puts this folder on ``sys.path``: ``from helpers import ...``)."""
 
 from __future__ import annotations
 
 import os
+import subprocess
 import sys
 
 import jax
@@ -23,6 +24,17 @@ def leaves(tree) -> list[np.ndarray]:
 def cli(*args: str) -> list[str]:
     """``rlsweep ARGS`` as a subprocess command, with this interpreter."""
     return [sys.executable, "-m", "rlsweep.cli", *args]
+
+
+def run_cli(cwd, *args: str) -> subprocess.CompletedProcess:
+    """``rlsweep ARGS`` run in a fresh process from folder ``cwd`` (so a module there
+    imports as the ``rlsweep`` command finds it), its output captured; a non-empty
+    ``PYTHONPATH`` (a checkout other than the installed one) is passed on, an empty one
+    dropped."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    if os.environ.get("PYTHONPATH"):
+        env["PYTHONPATH"] = os.environ["PYTHONPATH"]
+    return subprocess.run(cli(*args), cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
 
 
 def postgres_unreachable() -> str | None:

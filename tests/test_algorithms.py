@@ -2,16 +2,14 @@
 package (examples/hill_climb.py) trained through both engines like any run."""
 
 import importlib
-import os
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import run_cli
 from test_checkpoint import train_in_pieces
 
 import rlsweep
@@ -197,30 +195,31 @@ def test_cli_trains_a_users_algorithm_and_the_run_folder_evaluates_without_the_o
     tmp_path,
 ):
     (tmp_path / "hill_climb.py").write_text((EXAMPLES / "hill_climb.py").read_text())
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    if os.environ.get("PYTHONPATH"):  # a checkout other than the installed one
-        env["PYTHONPATH"] = os.environ["PYTHONPATH"]
-    cli = [sys.executable, "-m", "rlsweep.cli"]
-    out = subprocess.run(
-        cli + ["train", "--algo-module", "hill_climb", "--algo", "hill-climb",
-               "--episodes", "20", "--seeds", "2", "--eval-episodes", "2", "--quiet",
-               "--noise", "0.3", "--out", "runs/hc"],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+    out = run_cli(
+        tmp_path,
+        *[
+            "train",
+            "--algo-module",
+            "hill_climb",
+            "--algo",
+            "hill-climb",
+            "--episodes",
+            "20",
+            "--seeds",
+            "2",
+        ],
+        *["--eval-episodes", "2", "--quiet", "--noise", "0.3", "--out", "runs/hc"],
+    )
     assert out.returncode == 0, out.stderr
     assert (
         'algo_modules = [\n    "hill_climb",\n]' in (tmp_path / "runs/hc/config.toml").read_text()
     )
-    ev = subprocess.run(
-        cli + ["eval", "runs/hc", "--episodes", "2"],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+    ev = run_cli(tmp_path, *["eval", "runs/hc", "--episodes", "2"])
     assert ev.returncode == 0, ev.stderr
     assert re.search(r"all seeds: [\d.]+ ± [\d.]+", ev.stdout)
-    bad = subprocess.run(
-        cli + ["train", "--algo-module", "hill_climb", "--algo", "hill-climb", "--noise", "-2"],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+    bad = run_cli(
+        tmp_path, *["train", "--algo-module", "hill_climb", "--algo", "hill-climb", "--noise", "-2"]
+    )
     assert bad.returncode == 2 and bad.stderr.strip().count("\n") == 0
     assert "noise=-2.0 is out of range" in bad.stderr
 

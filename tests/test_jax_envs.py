@@ -3,16 +3,14 @@ environment registered from a module (examples/line_walk.py)."""
 
 from __future__ import annotations
 
-import os
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import run_cli
 
 from rlsweep import make_config
 from rlsweep.config import ConfigError
@@ -121,17 +119,22 @@ def test_a_users_jax_environment_trains_fused_and_its_folder_reruns_without_the_
     the fused engine, the run's config.toml keeps the module, and ``rlsweep eval`` in a
     new process without the option reproduces the evaluation in the JAX environment."""
     (tmp_path / "line_walk.py").write_text((EXAMPLES / "line_walk.py").read_text())
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    if os.environ.get("PYTHONPATH"):
-        env["PYTHONPATH"] = os.environ["PYTHONPATH"]
-    cli = [sys.executable, "-m", "rlsweep.cli"]
-    out = subprocess.run(
-        cli + ["train", "--env-module", "line_walk", "--env", "LineWalk-v0", "--algo", "dqn",
-               "--episodes", "60", "--seeds", "2", "--eval-episodes", "4", "--hidden-dim",
-               "32", "--batch-size", "16", "--buffer-size", "1000", "--quiet", "--out",
-               "runs/lw"],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+    out = run_cli(
+        tmp_path,
+        *[
+            "train",
+            "--env-module",
+            "line_walk",
+            "--env",
+            "LineWalk-v0",
+            "--algo",
+            "dqn",
+            "--episodes",
+            "60",
+        ],
+        *["--seeds", "2", "--eval-episodes", "4", "--hidden-dim", "32", "--batch-size", "16"],
+        *["--buffer-size", "1000", "--quiet", "--out", "runs/lw"],
+    )
     assert out.returncode == 0, out.stderr
     assert 'env_modules = [\n    "line_walk",\n]' in (tmp_path / "runs/lw/config.toml").read_text()
     import json
@@ -140,18 +143,12 @@ def test_a_users_jax_environment_trains_fused_and_its_folder_reruns_without_the_
     assert summary["program"]["engine"] == "fused" and summary["eval"]["env"] == "jax"
     # the greedy walk from cell c returns 1 - 0.01 * (6 - c), c in 0..3: 0.94 to 0.97
     assert 0.93 < summary["eval"]["mean_return"] < 0.98
-    ev = subprocess.run(
-        cli + ["eval", "runs/lw", "--episodes", "4"],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+    ev = run_cli(tmp_path, *["eval", "runs/lw", "--episodes", "4"])
     assert ev.returncode == 0, ev.stderr
     assert "in its JAX env 'LineWalk-v0'" in ev.stdout
     shown = float(re.search(r"all seeds: ([\d.]+) ±", ev.stdout).group(1))
     assert shown == pytest.approx(summary["eval"]["mean_return"], abs=0.005)
-    video = subprocess.run(
-        cli + ["eval", "runs/lw", "--video", "lw.gif"],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+    video = run_cli(tmp_path, *["eval", "runs/lw", "--video", "lw.gif"])
     assert video.returncode == 2 and video.stderr.strip().count("\n") == 0
     assert "no Gymnasium twin to render" in video.stderr
 
