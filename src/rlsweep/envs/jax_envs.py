@@ -145,6 +145,7 @@ def _gymnasium_continuous_mountain_car(env):
 _GYMNASIUM_STEP = {"MountainCarContinuous-v0": _gymnasium_continuous_mountain_car}
 
 
+@functools.cache  # pure, and made per program and per check: Brax's takes about a second
 def _gymnax_env(env_id: str) -> JaxEnv:
     import gymnax
 
@@ -239,6 +240,13 @@ def from_brax(env_id: str, env) -> JaxEnv:
     return JaxEnv(env_id, obs_dim, 0, reset, step, BRAX_TIME_LIMIT, (obs_dim,), (dim,))
 
 
+@functools.cache  # as _gymnax_env
+def _brax_env(env_id: str) -> JaxEnv:
+    from brax import envs
+
+    return from_brax(env_id, envs.get_environment(env_id[len(BRAX_PREFIX) :]))
+
+
 # a user's own JAX environments (``register``), by id
 REGISTERED: dict[str, Callable[[], Any]] = {}
 
@@ -293,7 +301,5 @@ def make_jax_env(env_id: str) -> JaxEnv:
     if env_id in gymnax_ids():
         return _gymnax_env(env_id)
     if _is_brax(env_id):
-        from brax import envs
-
-        return from_brax(env_id, envs.get_environment(env_id[len(BRAX_PREFIX) :]))
+        return _brax_env(env_id)
     raise KeyError(f"no JAX environment {env_id!r}; the fused engine trains: {fused_ids()}")
