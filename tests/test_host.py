@@ -37,6 +37,7 @@ from rlsweep.envs.gym_eval import evaluate_gymnasium
 from rlsweep.envs.gym_host import check_gym_env, import_env_modules
 from rlsweep.evaluate import evaluate_run, gif_frame_ms, record_video
 from rlsweep.experiment import RunResult, load_run, save_run, summarise
+from rlsweep.policy import greedy_policy
 
 CARTPOLE = dict(
     baseline="td0",
@@ -319,8 +320,25 @@ def test_gif_video(cartpole_saved, tmp_path, monkeypatch):
 
 
 class ImageObsEnv(gymnasium.Env):
-    observation_space = spaces.Box(0, 255, (16, 16, 3), np.uint8)
+    """Image observations (4 x 4 x 2, uint8); reward 1 for the action that says whether the
+    top-left pixel is bright; five steps."""
+
+    observation_space = spaces.Box(0, 255, (4, 4, 2), np.uint8)
     action_space = spaces.Discrete(2)
+
+    def _obs(self):
+        self.image = self.np_random.integers(0, 256, (4, 4, 2), dtype=np.uint8)
+        return self.image
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self._obs(), {}
+
+    def step(self, action):
+        reward = float(action == int(self.image[0, 0, 0] > 127))
+        self.t += 1
+        return self._obs(), reward, self.t >= 5, False, {}
 
 
 class DictObsEnv(gymnasium.Env):
@@ -328,28 +346,48 @@ class DictObsEnv(gymnasium.Env):
     action_space = spaces.Discrete(2)
 
 
+class MultiDiscreteEnv(gymnasium.Env):
+    observation_space = spaces.Box(-1.0, 1.0, (2,))
+    action_space = spaces.MultiDiscrete([2, 3])
+
+
+class UnboundedBoxEnv(gymnasium.Env):
+    observation_space = spaces.Box(-1.0, 1.0, (2,))
+    action_space = spaces.Box(-np.inf, np.inf, (3,))
+
+
 for _id, _cls in (
     ("rlsweep-test/ImageObs-v0", ImageObsEnv),
     ("rlsweep-test/DictObs-v0", DictObsEnv),
+    ("rlsweep-test/MultiDiscrete-v0", MultiDiscreteEnv),
+    ("rlsweep-test/UnboundedBox-v0", UnboundedBoxEnv),
 ):
     if _id not in gymnasium.registry:
         gymnasium.register(_id, entry_point=_cls)
 
-NEEDS = "rlsweep's agents need a Discrete action space and a 1-D Box observation space"
+NEEDS = "rlsweep's agents need a Box observation space and a Discrete or Box action space"
 
 
 @pytest.mark.parametrize(
     "env_id, message",
     [
-        ("Pendulum-v1", f"env='Pendulum-v1' has a continuous (Box) action space; {NEEDS}"),
         (
-            "rlsweep-test/ImageObs-v0",
-            "env='rlsweep-test/ImageObs-v0' has image observations (Box of shape "
-            f"(16, 16, 3)); {NEEDS}",
+            "Pendulum-v1",
+            "env='Pendulum-v1' has a continuous (Box) action space, shape (1,); {algo} needs "
+            "a Discrete one (ppo and sac take it)",
         ),
         (
             "rlsweep-test/DictObs-v0",
             f"env='rlsweep-test/DictObs-v0' has a Dict observation space; {NEEDS}",
+        ),
+        (
+            "rlsweep-test/MultiDiscrete-v0",
+            f"env='rlsweep-test/MultiDiscrete-v0' has a MultiDiscrete action space; {NEEDS}",
+        ),
+        (
+            "rlsweep-test/UnboundedBox-v0",
+            "env='rlsweep-test/UnboundedBox-v0' has a Box action space of shape (3,) with "
+            "bounds [-inf, inf]; rlsweep's continuous agents need a bounded box",
         ),
         (
             "MountainCar-v1",
@@ -361,10 +399,33 @@ NEEDS = "rlsweep's agents need a Discrete action space and a 1-D Box observation
 def test_unusable_environments_are_refused_in_one_line(env_id, message):
     with pytest.raises(ConfigError) as e:
         check_gym_env(env_id, "dqn")
-    assert str(e.value) == message
+    assert str(e.value) == message.format(algo="'dqn'")
     with pytest.raises(ConfigError) as e:
         HostPopulation([make_config("reinforce", env=env_id, backend="host")], [0])
-    assert str(e.value) == message and "\n" not in message
+    assert str(e.value) == message.format(algo="'reinforce'") and "\n" not in message
+
+
+def test_image_observations_are_flattened_and_a_cnn_sees_their_shape():
+    info = check_gym_env("rlsweep-test/ImageObs-v0", "dqn")
+    assert (info.obs_dim, info.obs_shape, info.n_actions) == (32, (4, 4, 2), 2)
+    cfg = make_config(
+        "dqn", env="rlsweep-test/ImageObs-v0", backend="host", torso="cnn", hidden_dim=16,
+        batch_size=8, buffer_size=100, episodes=20, epsilon_decay=0.9, eval_episodes=0,
+    )  # fmt: skip
+    pop = HostPopulation([cfg], [0])
+    assert pop.program.static.obs_shape == (4, 4, 2)
+    res = pop.run()
+    assert res.complete and (res.lengths == 5).all()
+    assert "conv" in str(jax.tree.structure(res.params)).lower()
+    obs = np.random.default_rng(0).integers(0, 256, (1, 7, 32)).astype(np.float32)
+    actions = np.asarray(pop.greedy_fn()(res.params, obs))
+    assert set(np.unique(actions)) <= {0, 1}
+    # a saved policy takes one image, a batch of images, or flat observations alike
+    policy = greedy_policy(cfg, res.member_params(0))
+    images = obs[0].reshape(7, 4, 4, 2)
+    assert policy(images[3]) == actions[0, 3] and isinstance(policy(images[3]), int)
+    np.testing.assert_array_equal(policy(images), actions[0])
+    np.testing.assert_array_equal(policy(obs[0]), actions[0])
 
 
 USER_MODULE = '''
@@ -536,3 +597,33 @@ def test_a_run_folder_reruns_and_evaluates_its_own_environment_module(tmp_path, 
     )
     assert main(["eval", "run", "--episodes", "1"]) == 2
     assert (tmp_path / "run" / "episodes.csv").read_text() == first
+
+
+# --------------------------------------------------------------------------------------
+# (6) Gymnasium's MuJoCo tasks, where the mujoco extra is installed
+# --------------------------------------------------------------------------------------
+
+
+def test_ppo_learns_halfcheetah_on_the_host_engine_and_resumes_it_exactly(tmp_path):
+    """HalfCheetah-v5, PPO's Gaussian policy, 2 seeds x 40 episodes of 1,000 steps: each
+    seed's last 10 episodes beat its first 10 by 100 (the random policy scores about -300;
+    docs/benchmarks.md has 200 episodes), and a run stopped and resumed again and again
+    replays MuJoCo to the same episodes."""
+    pytest.importorskip("mujoco")
+    from test_checkpoint import train_in_pieces
+
+    info = check_gym_env("HalfCheetah-v5", "ppo")
+    assert (info.n_actions, info.action_dim, info.obs_dim) == (0, 6, 17)
+    with pytest.raises(ConfigError, match="'dqn' needs a Discrete one"):
+        check_gym_env("HalfCheetah-v5", "dqn")
+    cfg = make_config("ppo", env="HalfCheetah-v5", max_steps=1000, episodes=40, seeds=2)
+    res = HostPopulation([cfg] * 2, [0, 1]).run()
+    assert res.complete and (res.lengths == 1000).all()
+    first, last = res.returns[:, :10].mean(axis=1), res.returns[:, -10:].mean(axis=1)
+    assert (last > first + 100).all(), (first, last)
+
+    short = cfg.replace(max_steps=50, episodes=24, seeds=1, num_envs=2)
+    run, pieces = train_in_pieces(short, tmp_path / "ckpt", chunk_seconds=0.05)
+    whole = HostPopulation([short], [0]).run()
+    assert pieces > 2
+    np.testing.assert_array_equal(run.returns[0], whole.returns[0])

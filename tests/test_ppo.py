@@ -242,12 +242,52 @@ def _lane_twin_jax():
     return JaxEnv("probe/LaneTwin-v0", 1, 2, reset, step, time_limit=10_000)
 
 
+BOX_LOW, BOX_HIGH = np.array([-1.0, 0.0], np.float32), np.array([1.0, 2.0], np.float32)
+
+
+class _BoxTwin(gymnasium.Env):
+    """A continuous twin: actions in Box([-1, 0], [1, 2]); reward 1 where the first
+    coordinate is above 0.3, and the episode terminates from t = 2 on where the second is
+    above 1.5, or at t = 6. It raises on an action outside its box, or of another shape
+    or dtype, so the host engine must clip the agent's actions as the JAX twin does."""
+
+    observation_space = spaces.Box(-np.inf, np.inf, (1,), np.float32)
+    action_space = spaces.Box(BOX_LOW, BOX_HIGH, (2,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        if not (action.dtype == np.float32 and self.action_space.contains(action)):
+            raise ValueError(f"action {action!r} is not in the action space")
+        self.t += 1
+        terminated = bool(action[1] > 1.5 and self.t >= 2) or self.t >= 6
+        return np.full(1, self.t, np.float32), float(action[0] > 0.3), terminated, False, {}
+
+
+def _box_twin_jax():
+    from rlsweep.envs.jax_envs import JaxEnv
+
+    def step(key, t, action):
+        action = jnp.clip(action, BOX_LOW, BOX_HIGH)
+        t = t + 1
+        done = ((action[1] > 1.5) & (t >= 2)) | (t >= 6)
+        return jnp.full((1,), t, jnp.float32), t, (action[0] > 0.3).astype(jnp.float32), done
+
+    reset = lambda key: (jnp.zeros((1,), jnp.float32), jnp.int32(0))  # noqa: E731
+    bounds = (tuple(BOX_LOW.tolist()), tuple(BOX_HIGH.tolist()))
+    return JaxEnv("probe/BoxTwin-v0", 1, 0, reset, step, 10_000, (1,), (2,), bounds)
+
+
 @pytest.fixture
 def twins(monkeypatch):
     from rlsweep.envs import jax_envs
 
     monkeypatch.setitem(jax_envs.PROBES, "probe/LaneTwin-v0", _lane_twin_jax)
-    for name, cls in (("LaneTwin", _LaneTwin), ("OwnRandom", _OwnRandom)):
+    monkeypatch.setitem(jax_envs.PROBES, "probe/BoxTwin-v0", _box_twin_jax)
+    for name, cls in (("LaneTwin", _LaneTwin), ("OwnRandom", _OwnRandom), ("BoxTwin", _BoxTwin)):
         if f"rlsweep_test/{name}-v0" not in gymnasium.registry:
             gymnasium.register(f"rlsweep_test/{name}-v0", entry_point=cls)
 
@@ -273,6 +313,44 @@ def test_the_host_engine_steps_lanes_as_the_fused_engine_does(twins):
         np.testing.assert_allclose(host.metrics[k], fused.metrics[k], rtol=1e-4, atol=1e-6)
     for a, b in zip(leaves(host.member_params(1)), leaves(fused.member_params(1))):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_the_host_engine_carries_continuous_actions_as_the_fused_engine_does(twins, tmp_path):
+    """PPO's Gaussian policy on the continuous twins, 3 lanes: the host engine clips each
+    action to the Gymnasium box (the environment raises otherwise) and its members act,
+    log and learn as the fused engine's do; a host run stopped and resumed from its
+    checkpoints replays the continuous actions to the same results."""
+    from test_checkpoint import train_in_pieces
+
+    from rlsweep.engine.host import HostPopulation
+    from rlsweep.envs.gym_host import check_gym_env
+
+    info = check_gym_env("rlsweep_test/BoxTwin-v0", "ppo")
+    assert (info.n_actions, info.action_dim, info.bounds) == (0, 2, ((-1, 0), (1, 2)))
+    args = dict(episodes=120, seeds=2, eval_episodes=0, num_envs=3, num_steps=8,
+                hidden_dim=16, max_steps=5, lr=3e-3)  # fmt: skip
+    fused_cfg = make_config("ppo", env="probe/BoxTwin-v0", **args)
+    host_cfg = make_config("ppo", env="rlsweep_test/BoxTwin-v0", backend="host", **args)
+    fused = Population([fused_cfg] * 2, [0, 1]).run(chunk_seconds=1.0)
+    pop = HostPopulation([host_cfg] * 2, [0, 1])
+    host = pop.run(chunk_seconds=1.0)
+    assert (fused.lengths < 5).any() and (fused.lengths == 5).any()  # ends and truncations
+    assert fused.returns[:, -20:].mean() > fused.returns[:, :20].mean() + 0.5  # it learns
+    np.testing.assert_array_equal(host.returns, fused.returns)
+    np.testing.assert_array_equal(host.lengths, fused.lengths)
+    np.testing.assert_array_equal(host.end_steps, fused.end_steps)
+    for k in fused.metrics:
+        np.testing.assert_allclose(host.metrics[k], fused.metrics[k], rtol=1e-4, atol=1e-6)
+    for a, b in zip(leaves(host.member_params(1)), leaves(fused.member_params(1))):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    greedy = np.asarray(pop.greedy_fn()(host.params, np.ones((2, 4, 1), np.float32)))
+    assert greedy.shape == (2, 4, 2) and greedy.dtype == np.float32
+
+    run, pieces = train_in_pieces(host_cfg.replace(seeds=1), tmp_path / "ckpt", 0.02)
+    whole = HostPopulation([host_cfg.replace(seeds=1)], [0]).run(chunk_seconds=1.0)
+    assert pieces > 2
+    np.testing.assert_array_equal(run.returns[0], whole.returns[0])
+    np.testing.assert_array_equal(run.lengths[0], whole.lengths[0])
 
 
 def test_a_host_checkpoint_of_an_environment_that_cannot_be_replayed_is_refused(twins, tmp_path):

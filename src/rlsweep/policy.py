@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rlsweep.config import BaseConfig
-from rlsweep.envs.gym_host import action_start, env_dims
+from rlsweep.envs.gym_host import env_facts
 
 
 def greedy_policy(config: BaseConfig, params: Any) -> Callable[[np.ndarray], int]:
@@ -18,32 +18,35 @@ def greedy_policy(config: BaseConfig, params: Any) -> Callable[[np.ndarray], int
     environment's own action labels (``Discrete(n, start=s)``: the network's index + s), so
     it can be passed to ``env.step`` as it is.
 
-    Works on a single observation [obs_dim] (returns an int) or a batch [N, obs_dim]
-    (returns an int array); for continuous actions, float32 ``[action_dim]`` (``[N,
+    Works on a single observation (flat or of its own shape; returns an int) or a batch
+    with leading axes (``[..., obs_dim]`` or ``[..., *obs_shape]``; an int array of the
+    leading shape); for continuous actions, float32 ``[action_dim]`` (``[N,
     action_dim]``), unclipped. Knows nothing about the population used in training.
     """
 
-    from rlsweep.envs.jax_envs import has_jax_env, make_jax_env
-
-    obs_dim, n_actions = env_dims(config.env)  # the JAX port's, or Gymnasium's spaces
-    algo = config.algorithm
-    env = make_jax_env(config.env) if has_jax_env(config.env) else None
-    dim = env.action_dim if env is not None else 0
+    env = env_facts(config.env)  # the JAX environment's spaces, or Gymnasium's
+    algo, dim = config.algorithm, env.action_dim
     static = algo.static(
-        config, obs_dim, n_actions, dim, env and env.obs_shape, env.bounds if dim else None
+        config, env.obs_dim, env.n_actions, dim, env.obs_shape, env.bounds if dim else None
     )
     hp = algo.hyper(config)
     fn = jax.jit(lambda p, o: algo.greedy(static, p, o, hp))
     params = jax.tree.map(jnp.asarray, params)
-    start = action_start(config.env)
+    start = getattr(env, "action_start", 0)
+
+    shape = tuple(env.obs_shape or (env.obs_dim,))
 
     def policy(obs: np.ndarray):
         obs = np.asarray(obs, np.float32)
-        if dim:
-            out = np.asarray(fn(params, obs[None] if obs.ndim == 1 else obs))
-            return out[0] if obs.ndim == 1 else out
-        if obs.ndim == 1:
-            return int(fn(params, obs[None])[0]) + start
-        return np.asarray(fn(params, obs)) + start
+        one = obs.shape in (shape, (env.obs_dim,))  # one observation, flat or its own shape
+        if obs.shape[-1] != env.obs_dim or one:  # observations of their own shape: flattened
+            lead = () if one else obs.shape[: obs.ndim - len(shape)]
+            obs = obs.reshape((*lead, env.obs_dim))
+        out = np.asarray(fn(params, obs[None] if one else obs))
+        if not dim:
+            out = out + start
+        if one:
+            return out[0] if dim else int(out[0])
+        return out
 
     return policy

@@ -3,8 +3,11 @@
 ``HostPopulation(configs, seeds)`` has the public interface of
 ``rlsweep.engine.population.Population`` (``run``, ``greedy_fn``, ``configs``, ``seeds``,
 ``size``, ``compile_time_s``, ``program``) and returns the same ``PopulationResult``, for
-environments without a JAX port (any registered Gymnasium environment with a 1-D ``Box``
-observation space and a ``Discrete`` action space, see ``rlsweep.envs.gym_host``).
+environments without a JAX port (any registered Gymnasium environment with a ``Box``
+observation space, flattened for the agents, and a ``Discrete`` or bounded ``Box`` action
+space, see ``rlsweep.envs.gym_host``). A continuous action is clipped to the box before
+the environment steps, as the fused engine's JAX environments clip theirs; the agent
+keeps the action it drew.
 
 The members (configuration x seed) step together: one ``gymnasium.make`` environment per
 member (per lane), all stepped in one Python loop. This module knows no algorithm: it
@@ -87,7 +90,11 @@ def build_host_program(cfg: BaseConfig, info: GymEnvInfo):
     """The algorithm's generic step program for ``cfg``, without a JAX environment. The
     host engine uses its ``static``, ``hyper``, ``greedy``, lanes and metric names; never
     ``chunk``."""
-    return program_for(cfg, None, info.obs_dim, info.n_actions, info.time_limit)
+    bounds = info.bounds if info.action_dim else None
+    return program_for(
+        cfg, None, info.obs_dim, info.n_actions, info.time_limit, info.action_dim,
+        info.obs_shape, bounds,
+    )  # fmt: skip
 
 
 @dataclass
@@ -385,7 +392,7 @@ class HostPopulation:
                 _set_rng_state(env, r["rng"])
                 o, _ = env.reset()
             for a in r["actions"]:
-                o = env.step(a)[0]
+                o = env.step(a if self.env_info.discrete else self._env_action(a))[0]
             if not np.array_equal(_flat(o), state.obs[i, lane]):
                 raise CheckpointError(
                     f"checkpoint: {self.configs[0].env} does not replay to the saved state "
@@ -404,22 +411,35 @@ class HostPopulation:
         ``i``'s lane ``l`` is environment ``i * E + l``). Returns next_obs (the TRUE next
         observation), reward, terminated and end-of-episode, ``[M, E, ...]``
         (float32/bool), and records each action in ``state.replay``."""
-        start, e = self.env_info.action_start, self.n_lanes
+        e = self.n_lanes
         next_obs = state.obs.copy()
-        reward = np.zeros(actions.shape, np.float32)
-        terminated = np.zeros(actions.shape, np.float32)
-        ended = np.zeros(actions.shape, bool)
+        shape = actions.shape[:2]
+        reward = np.zeros(shape, np.float32)
+        terminated = np.zeros(shape, np.float32)
+        ended = np.zeros(shape, bool)
         for i in np.flatnonzero(active):
             for lane in range(e):
-                k, a = i * e + lane, int(actions[i, lane]) + start
+                k, a = i * e + lane, self._env_action(actions[i, lane])
                 o, r, term, trunc, _ = state.envs[k].step(a)
-                state.replay[k]["actions"].append(a)
+                state.replay[k]["actions"].append(a if self.env_info.discrete else a.tolist())
                 next_obs[i, lane], reward[i, lane] = _flat(o), r
                 terminated[i, lane] = float(bool(term))
                 ended[i, lane] = (
                     bool(term) or bool(trunc) or state.ep_length[i, lane] + 1 >= self.max_steps
                 )
         return next_obs, reward, terminated, ended
+
+    def _env_action(self, a: np.ndarray):
+        """The environment's action for the agent's: ``Discrete(n, start)``'s index +
+        start, or a continuous action clipped to the box, float32 in the box's shape."""
+        info = self.env_info
+        if info.discrete:
+            return int(a) + info.action_start
+        return np.clip(np.asarray(a, np.float32), *self._bounds).reshape(info.action_shape)
+
+    @functools.cached_property
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return tuple(np.asarray(b, np.float32) for b in self.env_info.bounds)
 
     def advance(self, state: HostState, budget: int | None, seconds: float) -> None:
         """One chunk: until ``budget`` population steps (if given) or ``seconds`` have
@@ -529,11 +549,12 @@ class HostPopulation:
     def greedy_fn(self):
         """``(params [M,...], obs [M, N, obs_dim]) -> actions [M, N]``, jitted.
 
-        The actions are the environment's (``Discrete(n, start)``: index + start), so the
-        function can drive ``rlsweep.envs.gym_eval.evaluate_gymnasium`` directly."""
+        The actions are the environment's (``Discrete(n, start)``: index + start; a
+        continuous action unclipped, ``[M, N, action_dim]``), so the function can drive
+        ``rlsweep.envs.gym_eval.evaluate_gymnasium`` directly."""
         greedy = jax.vmap(self.program.greedy(self.program.static))
         hp = jax.tree.map(lambda x: x[: self.size], self.hp)
-        start = self.env_info.action_start
+        start = self.env_info.action_start  # 0 for a Box
         return jax.jit(lambda params, obs: greedy(params, obs, hp) + start)
 
 

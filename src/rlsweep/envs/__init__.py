@@ -11,6 +11,7 @@ import difflib
 from dataclasses import dataclass
 
 from rlsweep.config import ConfigError, _one_line
+from rlsweep.envs.spaces import check_action_space
 
 _PORTS = ("PROBES", "JaxEnv", "fused_ids", "gymnax_ids", "has_jax_env", "make_jax_env", "register")
 
@@ -64,21 +65,7 @@ def check_env(env_id: str, algo: str | None = None) -> None:
             env = make_jax_env(env_id)
         except Exception as e:  # a gymnax task that downloads its data, a user's bug
             raise ConfigError(f"env={env_id!r} cannot be created: {_one_line(e)}") from None
-        kind = "discrete" if env.discrete else "continuous"
-        if algo is None:
-            takes, who = ("discrete",), "this agent"
-        else:
-            from rlsweep.algos.base import get_algorithm
-
-            takes, who = get_algorithm(algo).action_spaces, repr(algo)
-        if kind not in takes:
-            space = f"Discrete({env.n_actions})" if env.discrete else f"Box{env.action_shape}"
-            if kind == "continuous":
-                raise ConfigError(
-                    f"env={env_id!r} has a continuous (Box) action space, shape "
-                    f"{env.action_shape}; {who} needs a Discrete one (ppo and sac take it)"
-                )
-            raise ConfigError(f"env={env_id!r} has a {space} action space; {who} needs a Box")
+        check_action_space(env_id, env, algo)
         return
     import gymnasium  # Gymnasium only for an id that has no port
 

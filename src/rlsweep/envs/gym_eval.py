@@ -44,7 +44,7 @@ def evaluate_gymnasium(
     for i, s in enumerate(member_seeds):
         for j in range(n):
             o, _ = envs[i][j].reset(seed=eval_seed(s, j))
-            obs[i, j] = o
+            obs[i, j] = np.ravel(o)
     returns = np.zeros((m, n), np.float64)
     running = np.ones((m, n), bool)
     steps = 0
@@ -57,7 +57,7 @@ def evaluate_gymnasium(
                     continue
                 o, r, term, trunc, _ = envs[i][j].step(env_action(actions[i, j]))
                 returns[i, j] += r
-                obs[i, j] = o
+                obs[i, j] = np.ravel(o)
                 if term or trunc or (max_steps is not None and steps >= max_steps):
                     running[i, j] = False
     for row in envs:

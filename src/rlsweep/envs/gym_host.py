@@ -1,9 +1,11 @@
 """Gymnasium environments for the host engine: checks, facts, and user modules.
 
 The host engine (``rlsweep.engine.host.HostPopulation``) trains rlsweep's agents on any
-registered Gymnasium environment whose observation space is a 1-D ``Box`` and whose action
-space is ``Discrete``. ``check_gym_env`` refuses the others with a one-line
-``ConfigError`` before any work starts, and returns what the engine needs to know.
+registered Gymnasium environment whose observation space is a ``Box`` (of any shape; the
+agents see it flattened) and whose action space is ``Discrete`` or a ``Box`` (continuous
+actions, for the algorithms that take them: PPO and SAC on Gymnasium's MuJoCo tasks).
+``check_gym_env`` refuses the others with a one-line ``ConfigError`` before any work
+starts, and returns what the engine needs to know.
 
 Environments of the user's own package are registered by importing it: ``--env-module
 mypkg.envs`` (``import_env_modules``), or Gymnasium's ``"mypkg.envs:MyEnv-v0"`` id syntax,
@@ -13,25 +15,33 @@ which imports ``mypkg.envs`` first and keeps the module in the run's ``config.to
 from __future__ import annotations
 
 import difflib
+import math
 from dataclasses import dataclass
+
+import numpy as np
 
 from rlsweep.algos.base import get_algorithm
 from rlsweep.config import ConfigError, _one_line, import_env_module, import_env_modules
+from rlsweep.envs.spaces import ActionFacts, check_action_space
 
 __all__ = ["GymEnvInfo", "check_gym_env", "import_env_module", "import_env_modules"]
 
-NEEDS = "rlsweep's agents need a Discrete action space and a 1-D Box observation space"
+NEEDS = "rlsweep's agents need a Box observation space and a Discrete or Box action space"
 
 
 @dataclass(frozen=True)
-class GymEnvInfo:
-    """What the host engine needs to know about a Gymnasium environment."""
+class GymEnvInfo(ActionFacts):
+    """What the host engine needs to know about a Gymnasium environment (the action facts
+    as ``JaxEnv``'s: ``n_actions`` 0 for a ``Box`` action space)."""
 
     env_id: str
     obs_dim: int
     n_actions: int
     action_start: int  # Discrete(n, start=s): the agent's action index a is env action a + s
     time_limit: int | None  # the spec's max_episode_steps (None: no limit of its own)
+    obs_shape: tuple[int, ...] = ()
+    action_shape: tuple[int, ...] = ()  # a Box action's shape
+    action_bounds: tuple[tuple[float, ...], tuple[float, ...]] | None = None  # (low, high)
 
 
 def _split_module(env_id: str) -> tuple[str | None, str]:
@@ -50,9 +60,9 @@ def check_gym_env(env_id: str, algo: str | None = None) -> GymEnvInfo:
     """Refuse, with a one-line ConfigError, what the host engine cannot train.
 
     The environment must be registered (a did-you-mean hint otherwise), constructible, and
-    have a 1-D ``Box`` observation space and a ``Discrete`` action space. Returns its
-    ``GymEnvInfo``. ``algo`` (a registered algorithm's name) is checked when given; every
-    agent needs these spaces.
+    have a ``Box`` observation space and a ``Discrete`` or bounded ``Box`` action space.
+    Returns its ``GymEnvInfo``. ``algo`` (a registered algorithm's name), when given, must
+    act in that action space (``Algorithm.action_spaces``).
     """
     import gymnasium  # the CLI imports this module for --env-module before any
     from gymnasium import spaces  # environment is made; Gymnasium loads with the first
@@ -85,50 +95,49 @@ def check_gym_env(env_id: str, algo: str | None = None) -> GymEnvInfo:
     finally:
         env.close()
 
-    if not isinstance(act_space, spaces.Discrete):
-        kind = (
-            "a continuous (Box)"
-            if isinstance(act_space, spaces.Box)
-            else f"a {_space_name(act_space)}"
-        )
-        raise ConfigError(f"env={env_id!r} has {kind} action space; {NEEDS}")
     if not isinstance(obs_space, spaces.Box):
         raise ConfigError(
             f"env={env_id!r} has a {_space_name(obs_space)} observation space; {NEEDS}"
         )
-    if len(obs_space.shape) != 1 or obs_space.shape[0] < 1:
-        kind = "image" if len(obs_space.shape) in (2, 3) else f"{len(obs_space.shape)}-D"
-        raise ConfigError(
-            f"env={env_id!r} has {kind} observations (Box of shape {tuple(obs_space.shape)}); "
-            f"{NEEDS}"
+    obs_shape = tuple(int(d) for d in obs_space.shape)
+    if math.prod(obs_shape) < 1:
+        raise ConfigError(f"env={env_id!r} has an empty observation space {obs_shape}; {NEEDS}")
+    if isinstance(act_space, spaces.Discrete):
+        if int(act_space.n) < 1:
+            raise ConfigError(f"env={env_id!r} has an empty Discrete action space; {NEEDS}")
+        n, start, shape, bounds = int(act_space.n), int(act_space.start), (), None
+    elif isinstance(act_space, spaces.Box):
+        shape = tuple(int(d) for d in act_space.shape)
+        low, high = (
+            np.broadcast_to(b, shape).astype(np.float64) for b in (act_space.low, act_space.high)
         )
-    if int(act_space.n) < 1:
-        raise ConfigError(f"env={env_id!r} has an empty Discrete action space; {NEEDS}")
-    return GymEnvInfo(
+        if math.prod(shape) < 1 or not (np.isfinite(low).all() and np.isfinite(high).all()):
+            raise ConfigError(
+                f"env={env_id!r} has a Box action space of shape {shape} with bounds "
+                f"[{low.min()}, {high.max()}]; rlsweep's continuous agents need a bounded box"
+            )
+        n, start, bounds = 0, 0, tuple(tuple(float(v) for v in b.ravel()) for b in (low, high))
+    else:
+        raise ConfigError(f"env={env_id!r} has a {_space_name(act_space)} action space; {NEEDS}")
+    info = GymEnvInfo(
         env_id=env_id,
-        obs_dim=int(obs_space.shape[0]),
-        n_actions=int(act_space.n),
-        action_start=int(act_space.start),
+        obs_dim=math.prod(obs_shape),
+        n_actions=n,
+        action_start=start,
         time_limit=None if spec_limit is None else int(spec_limit),
+        obs_shape=obs_shape,
+        action_shape=shape,
+        action_bounds=bounds,
     )
+    if algo is not None:  # whether it acts in this action space
+        check_action_space(env_id, info, algo)
+    return info
 
 
-def env_dims(env_id: str) -> tuple[int, int]:
-    """``(obs_dim, n_actions)`` of an environment: its JAX port where there is one, else
-    the Gymnasium spaces (checked by ``check_gym_env``)."""
+def env_facts(env_id: str):
+    """The environment's spaces as the agents see them: its ``JaxEnv`` where it has a JAX
+    environment, else its ``GymEnvInfo`` (``check_gym_env``); both are ``ActionFacts``
+    with ``obs_dim`` and ``obs_shape``."""
     from rlsweep.envs.jax_envs import has_jax_env, make_jax_env  # JAX: not at --help
 
-    if has_jax_env(env_id):
-        env = make_jax_env(env_id)
-        return env.obs_dim, env.n_actions
-    info = check_gym_env(env_id)
-    return info.obs_dim, info.n_actions
-
-
-def action_start(env_id: str) -> int:
-    """Offset from the agent's action index to the environment's action (0 almost always)."""
-    from rlsweep.envs.jax_envs import has_jax_env  # as env_dims
-
-    if has_jax_env(env_id):
-        return 0
-    return check_gym_env(env_id).action_start
+    return make_jax_env(env_id) if has_jax_env(env_id) else check_gym_env(env_id)

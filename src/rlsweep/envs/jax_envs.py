@@ -22,9 +22,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rlsweep.envs.spaces import ActionFacts
+
 
 @dataclass(frozen=True)
-class JaxEnv:
+class JaxEnv(ActionFacts):
     """A pure environment: functions plus the facts the engine and the reports need.
 
     Observations reach the agents as float32 vectors of ``obs_dim``: a gymnax task's
@@ -42,22 +44,6 @@ class JaxEnv:
     obs_shape: tuple[int, ...] | None = None  # None: (obs_dim,)
     action_shape: tuple[int, ...] = ()  # a continuous action's shape
     action_bounds: tuple[tuple[float, ...], tuple[float, ...]] | None = None  # (low, high)
-
-    @property
-    def discrete(self) -> bool:
-        return self.n_actions > 0
-
-    @property
-    def action_dim(self) -> int:
-        """The size of a continuous action (0 for a Discrete action space)."""
-        return 0 if self.discrete else int(math.prod(self.action_shape))
-
-    @property
-    def bounds(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        """A continuous action's ``(low, high)``, flattened (default: [-1, 1] each)."""
-        if self.action_bounds is not None:
-            return self.action_bounds
-        return ((-1.0,) * self.action_dim, (1.0,) * self.action_dim)
 
 
 def from_gymnax(env_id: str, env, params=None) -> JaxEnv:
