@@ -15,7 +15,9 @@ which imports ``mypkg.envs`` first and keeps the module in the run's ``config.to
 from __future__ import annotations
 
 import difflib
+import functools
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,6 +58,18 @@ def _space_name(space) -> str:
     return type(space).__name__
 
 
+@functools.cache
+def _mujoco_warnings_as_python() -> None:
+    """MuJoCo's warnings (a deprecated attribute in a task's model file, say) as Python
+    warnings, each shown once, instead of a line on stdout for every environment made
+    and a MUJOCO_LOG.TXT written into the working directory."""
+    try:
+        import mujoco
+    except ImportError:  # gymnasium.make says what to install
+        return
+    mujoco.set_mju_user_warning(lambda msg: warnings.warn(f"MuJoCo: {msg.strip()}", stacklevel=2))
+
+
 def check_gym_env(env_id: str, algo: str | None = None) -> GymEnvInfo:
     """Refuse, with a one-line ConfigError, what the host engine cannot train.
 
@@ -85,6 +99,8 @@ def check_gym_env(env_id: str, algo: str | None = None) -> GymEnvInfo:
         if module is None and not hint:
             extra = "; register it with gymnasium.register in a module given to --env-module"
         raise ConfigError(f"env={env_id!r} is not a registered Gymnasium environment{extra}")
+    if "mujoco" in str(gymnasium.spec(env_id).entry_point):
+        _mujoco_warnings_as_python()
     try:
         env = gymnasium.make(env_id)
     except Exception as e:
