@@ -304,3 +304,40 @@ def test_compare_on_a_task_with_no_known_best_return_or_threshold_says_so():
     assert (
         "Pendulum-v1 has no known best return G_max (so no regret) and no known threshold" in text
     )
+    assert "; give --return-range WORST BEST and --threshold RETURN" in text
+
+
+def test_a_task_described_by_the_user_gets_regret_and_time_to_threshold(monkeypatch, tmp_path):
+    """``describe_task`` (``--return-range``, ``--threshold``) supplies what rlsweep does not
+    know of Pendulum-v1: compare then tests regret against the given G_max and the episodes
+    to the given threshold; nonsense is refused in one line; a Gymnasium task with a
+    reward threshold of its own (LunarLander-v3's 200) has it without being told."""
+    from rlsweep import envs
+    from rlsweep.cli import main
+    from rlsweep.config import ConfigError
+
+    monkeypatch.setattr(envs, "_GIVEN", {})
+    assert envs.task_info("LunarLander-v3").threshold == 200.0
+    assert envs.task_info("Breakout-MinAtar").threshold is None  # gymnax's: none known
+    rng = np.random.default_rng(3)
+    cfg = make_config("sac", env="Pendulum-v1", episodes=E)
+    runs = [_run(cfg, _curve(rng, t, -1500, -150, 6)) for t in (150, 300)]
+    for i, r in enumerate(runs):
+        save_run(r, tmp_path / f"run{i}", plot=False)
+    paths = [str(tmp_path / f"run{i}") for i in range(2)]
+    with pytest.raises(ConfigError, match=r"^--return-range 0 -1: give the worst and the best"):
+        envs.describe_task("Pendulum-v1", return_range=(0, -1))
+    assert envs.task_info("Pendulum-v1").g_max is None  # nothing kept from a refusal
+    args = ["--return-range", "-2000", "0", "--threshold", "-400", "--json"]
+    out = tmp_path / "out.json"
+    with open(out, "w") as f:
+        monkeypatch.setattr("sys.stdout", f)
+        assert main(["compare", *paths, "--names", "early", "late", *args]) == 0
+    monkeypatch.undo()
+    data = json.loads(out.read_text())
+    tests = data["pairs"][0]["tests"]
+    assert "regret" in tests and "threshold" in tests
+    regret = np.mean(stats.regret(runs[0].returns, 0.0))
+    assert data["runs"][0]["regret"]["mean"] == pytest.approx(regret)
+    assert data["runs"][0]["threshold"]["reached"] == 6
+    assert tests["regret"]["estimate"] < 0  # early's regret minus late's: early's is lower

@@ -174,6 +174,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     )
 
     cfg = _config_from_args(args)
+    _describe_task(args, cfg.env)
     wandb = _wandb_settings(args)
     out = Path(args.out) if args.out else Path("runs") / default_run_name(cfg)
     result = run_experiment(
@@ -530,6 +531,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from rlsweep.experiment import load_run  # loads JAX/SciPy/Optuna: not at --help
 
     runs = [load_run(p) for p in args.runs]
+    for env_id in {r.config.env for r in runs}:
+        _describe_task(args, env_id)
     out = Path(args.out)
     plot_runs(runs, out, title=args.title, smooth=args.smooth, x=args.x)
     print(f"wrote {out}")
@@ -554,6 +557,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if args.equivalence is not None and not 0 < args.equivalence < 1:
         raise ConfigError(f"--equivalence {args.equivalence}: give a fraction in (0, 1)")
     runs = [load_run(p, params=False) for p in args.runs]  # the tests need no parameters
+    _describe_task(args, runs[0].config.env)  # compare_runs refuses runs of two tasks
     data = compare_runs(runs, args.names, args.equivalence)
     print(json.dumps(data, indent=2, default=float) if args.json else format_comparison(data))
     return 0
@@ -665,6 +669,32 @@ def _add_algo_module_option(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_task_options(p: argparse.ArgumentParser) -> None:
+    """``--threshold`` and ``--return-range``: what rlsweep cannot know of a task."""
+    p.add_argument(
+        "--threshold",
+        type=float,
+        metavar="RETURN",
+        help="the task's 'solved' return of the 100-episode moving average, for the "
+        "episodes to threshold (known for CartPole-v1, Acrobot-v1, MountainCar-v0; "
+        "Gymnasium's reward_threshold elsewhere, where it has one)",
+    )
+    p.add_argument(
+        "--return-range",
+        type=float,
+        nargs=2,
+        metavar=("WORST", "BEST"),
+        help="the worst and best return of an episode: BEST is regret's G_max, the range "
+        "normalises the spread (known for CartPole-v1 and Acrobot-v1)",
+    )
+
+
+def _describe_task(args: argparse.Namespace, env_id: str) -> None:
+    from rlsweep.envs import describe_task
+
+    describe_task(env_id, threshold=args.threshold, return_range=args.return_range)
+
+
 def _train_parser(sub, help_algo: str | None = None) -> None:
     """``rlsweep train``: one configuration on N seeds."""
     t = sub.add_parser(
@@ -693,6 +723,7 @@ def _train_parser(sub, help_algo: str | None = None) -> None:
     _add_checkpoint_options(t)
     t.add_argument("--tensorboard", metavar="DIR", help="also write TensorBoard event files")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_task_options(t)
     _add_config_options(t, help_algo)
     t.set_defaults(func=cmd_train)
     _add_env_module_option(t)
@@ -953,6 +984,7 @@ def _compare_parser(sub) -> None:
         help="also test equivalence (TOST) of final performance and regret for every pair, "
         "margin FRACTION of the first run's mean (0.1: they differ by less than 10%%)",
     )
+    _add_task_options(cp)
     cp.set_defaults(func=cmd_compare)
 
 
@@ -992,6 +1024,7 @@ def _plot_parser(sub) -> None:
         help="x axis: episode (default) or environment steps per seed, which compares "
         "agents sample for sample (PPO against DQN)",
     )
+    _add_task_options(pl)
     pl.set_defaults(func=cmd_plot)
 
 

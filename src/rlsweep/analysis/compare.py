@@ -279,11 +279,16 @@ def format_comparison(data: dict[str, Any]) -> str:
     lines += [head, "-" * len(head)]
     first = data["runs"][0] if data["runs"] else None
     unknown = [
-        what
-        for what, missing in (
-            ("best return G_max (so no regret)", first is not None and first["regret"] is None),
+        (what, flag)
+        for what, flag, missing in (
+            (
+                "best return G_max (so no regret)",
+                "--return-range WORST BEST",
+                first is not None and first["regret"] is None,
+            ),
             (
                 "threshold (so no time to it)",
+                "--threshold RETURN",
                 first is not None and first["threshold"]["reached"] is None,
             ),
         )
@@ -301,7 +306,12 @@ def format_comparison(data: dict[str, Any]) -> str:
         if r["diverged_seeds"]:
             lines.append(f"{'':<4}diverged seeds left out: {r['diverged_seeds']}")
     if unknown:
-        lines.append(f"{data['env']} has no known " + " and no known ".join(unknown))
+        lines.append(
+            f"{data['env']} has no known "
+            + " and no known ".join(w for w, _ in unknown)
+            + "; give "
+            + " and ".join(f for _, f in unknown)
+        )
     for p in data["pairs"]:
         lines += ["", f"{p['a']}  vs  {p['b']}"]
         for key, t in p["tests"].items():

@@ -7,7 +7,10 @@ The facts about tasks (``task_info``) import no JAX, so that reading runs
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
+import functools
+import math
 from dataclasses import dataclass
 
 from rlsweep.config import ConfigError, _one_line
@@ -48,8 +51,56 @@ TASKS: dict[str, TaskInfo] = {
 }
 
 
+# What a user told this process about a task (``describe_task``), by id.
+_GIVEN: dict[str, dict[str, float]] = {}
+
+
+def describe_task(
+    env_id: str,
+    *,
+    threshold: float | None = None,
+    return_range: tuple[float, float] | None = None,
+) -> None:
+    """Tell this process what rlsweep cannot know of a task: its "solved" ``threshold``
+    (of the 100-episode moving average: episodes to threshold) and ``return_range =
+    (G_min, G_max)``, the worst and best return of an episode (regret, and the spread
+    normalised by the range). The command line's ``--threshold`` and ``--return-range``;
+    a value given here replaces rlsweep's own."""
+    given = {}
+    if threshold is not None:
+        if not math.isfinite(threshold):
+            raise ConfigError(f"--threshold {threshold}: give a finite return")
+        given["threshold"] = float(threshold)
+    if return_range is not None:
+        low, high = (float(x) for x in return_range)
+        if not (math.isfinite(low) and math.isfinite(high) and low < high):
+            raise ConfigError(
+                f"--return-range {low:g} {high:g}: give the worst and the best return of an "
+                "episode, finite, worst first"
+            )
+        given.update(g_min=low, g_max=high)
+    _GIVEN.setdefault(env_id, {}).update(given)
+
+
+@functools.cache
+def _gymnasium_threshold(env_id: str) -> float | None:
+    """The reward threshold Gymnasium's registry gives ``env_id`` (None where it gives
+    none, or has no such id)."""
+    import gymnasium
+
+    try:
+        t = gymnasium.spec(env_id).reward_threshold
+    except Exception:  # not a registered id (a gymnax task's, one of a module not imported)
+        return None
+    return None if t is None else float(t)
+
+
 def task_info(env_id: str) -> TaskInfo:
-    return TASKS.get(env_id, TaskInfo(None, None))
+    """What rlsweep knows of a task: its own table (``TASKS``), else Gymnasium's reward
+    threshold for the id; with what ``describe_task`` was told on top."""
+    info = TASKS.get(env_id) or TaskInfo(None, _gymnasium_threshold(env_id))
+    given = _GIVEN.get(env_id)
+    return dataclasses.replace(info, **given) if given else info
 
 
 def check_env(env_id: str, algo: str | None = None) -> None:
@@ -86,6 +137,7 @@ __all__ = [
     "TaskInfo",
     "TASKS",
     "check_env",
+    "describe_task",
     "fused_ids",
     "gymnax_ids",
     "has_jax_env",
