@@ -596,7 +596,16 @@ def means_power(delta: float, sa: float, sb: float, n_a: int, n_b: int, *,
     ``sb``) in which ``compare_means`` decides for the larger one: Welch's t and the
     studentised permutation test of P(A > B) both rejecting and agreeing."""
     za, zb = _normal_draws(n_a, n_b, reps)
-    a, b = delta + sa * za, sb * zb
+    p, direction = compare_means_many(delta + sa * za, sb * zb)
+    return float(((p < alpha) & (direction > 0)).mean())
+
+
+def compare_means_many(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``compare_means``'s p and direction for every row of ``a [R, n_a]`` against the same
+    row of ``b [R, n_b]`` at once (tie-free data; simulations): the larger of Welch's and
+    the studentised permutation test's two-sided p, and +1 / -1 where the difference of
+    means and P(A > B) - 1/2 agree in sign, else 0."""
+    n_a, n_b = a.shape[1], b.shape[1]
     va, vb = a.var(axis=1, ddof=1) / n_a, b.var(axis=1, ddof=1) / n_b
     est = a.mean(axis=1) - b.mean(axis=1)
     df = (va + vb) ** 2 / (va**2 / (n_a - 1) + vb**2 / (n_b - 1))
@@ -608,9 +617,9 @@ def means_power(delta: float, sa: float, sb: float, n_a: int, n_b: int, *,
         p_s = 2 * sps.t.sf(np.abs(t0), n_a + n_b - 2)
     else:
         p_s = _superiority_p_of(t0, _bm_null(n_a, n_b))
-    sup_hi = t0 > 0  # P(A > B) above 1/2 exactly when the statistic is positive
-    hit = (p_w < alpha) & (p_s < alpha) & (est > 0) & sup_hi
-    return float(hit.mean())
+    # P(A > B) is above 1/2 exactly when the statistic is positive
+    direction = np.where((est > 0) & (t0 > 0), 1, np.where((est < 0) & (t0 < 0), -1, 0))
+    return np.maximum(p_w, p_s), direction
 
 
 def means_mde(sa: float, sb: float, n_a: int, n_b: int, *, alpha: float = ALPHA,
