@@ -49,7 +49,21 @@ PPO = dict(
     vf_coef=0.5,
     max_grad_norm=0.5,
 )
+# PPO on Pendulum-v1 (continuous actions): the settings docs/guide.md gives for it
+PPO_PENDULUM = dict(
+    PPO, gamma=0.9, gae_lambda=0.95, num_envs=4, num_steps=256, update_epochs=10,
+    num_minibatches=8,
+)  # fmt: skip
 MAX_STEPS = 500  # CartPole-v1's time limit (truncation, not termination)
+# each task's own time limit (gymnax's), which every tool's episodes run to
+TIME_LIMITS = {"CartPole-v1": 500, "Breakout-MinAtar": 1000, "Pendulum-v1": 200}
+
+
+def ppo_settings(env_id: str) -> dict:
+    """PPO's hyperparameters on ``env_id``: workload C's, Pendulum-v1's own."""
+    return PPO_PENDULUM if env_id == "Pendulum-v1" else PPO
+
+
 LAST_N = 20  # the "last-20 return" column
 
 

@@ -1,6 +1,6 @@
 """rejax 0.1.3 DQN with its dueling network on gymnax's CartPole-v1, all seeds in one jit.
 
-    python rejax_dqn.py --seeds 5 --steps 50000 [--net rejax|spec]
+    python rejax_dqn.py --seeds 5 --steps 50000 [--net rejax|spec] [--env Breakout-MinAtar]
 
 One seed: ``jax.jit(algo.train)(key)``; several: ``jax.jit(jax.vmap(algo.train))(keys)``,
 the way rejax's README trains many seeds. Compiled ahead of time
@@ -106,9 +106,9 @@ class SpecDuelingQNetwork(nn.Module):
         return jnp.take_along_axis(self(obs), action[:, None], axis=1).squeeze(1)
 
 
-def make_algo(steps: int, net: str = "rejax") -> RejaxDQN:
+def make_algo(steps: int, net: str = "rejax", env_id: str = "CartPole-v1") -> RejaxDQN:
     hp = DQN
-    env, env_params = gymnax_make("CartPole-v1")
+    env, env_params = gymnax_make(env_id)
     algo = RejaxDQN.create(
         env=EpisodeStats(env),
         env_params=env_params,
@@ -167,8 +167,9 @@ def main() -> None:
         default="rejax",
         help="rejax's DuelingQNetwork, or workload A's network (128-wide streams)",
     )
+    ap.add_argument("--env", default="CartPole-v1")
     args = ap.parse_args()
-    algo = make_algo(args.steps, args.net)
+    algo = make_algo(args.steps, args.net, args.env)
     ts, compile_s, wall = train_seeds(algo, args.seeds)
     stats = jax.device_get(ts.env_state)
     recent = np.asarray(stats.recent).reshape(args.seeds, LAST_N)

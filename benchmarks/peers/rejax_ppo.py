@@ -1,6 +1,6 @@
 """rejax 0.1.3 PPO on gymnax's CartPole-v1 (workload C), all seeds in one jit.
 
-    python rejax_ppo.py --seeds 5 --steps 100000
+    python rejax_ppo.py --seeds 5 --steps 100000 [--env Breakout-MinAtar|Pendulum-v1]
 
 Workload C's rollout, epochs, minibatches and coefficients, with 64-64 tanh networks
 (rejax's ``DiscretePolicy`` and ``VNetwork``). Where rejax 0.1.3 differs and cannot be
@@ -21,7 +21,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from common import LAST_N, PPO, emit
+from common import LAST_N, emit, ppo_settings
 from flax import struct
 from gymnax import make as gymnax_make
 from rejax import PPO as RejaxPPO
@@ -49,9 +49,9 @@ class TimedStats(EpisodeStats):
         return obs, TimedStatsState(inner, state.clock + 1, ends), reward, done, info
 
 
-def make_algo(steps: int) -> RejaxPPO:
-    hp = PPO
-    env, env_params = gymnax_make("CartPole-v1")
+def make_algo(steps: int, env_id: str = "CartPole-v1") -> RejaxPPO:
+    hp = ppo_settings(env_id)
+    env, env_params = gymnax_make(env_id)
     algo = RejaxPPO.create(
         env=TimedStats(env),
         env_params=env_params,
@@ -94,10 +94,11 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--steps", type=int, default=100_000)
+    ap.add_argument("--env", default="CartPole-v1")
     args = ap.parse_args()
-    ts, compile_s, wall = train_seeds(make_algo(args.steps), args.seeds)
+    ts, compile_s, wall = train_seeds(make_algo(args.steps, args.env), args.seeds)
     stats = jax.device_get(ts.env_state)
-    per_seed = last20(stats, args.seeds, PPO["num_envs"])
+    per_seed = last20(stats, args.seeds, ppo_settings(args.env)["num_envs"])
     valid = [x for x in per_seed if x is not None]
     emit(
         dict(

@@ -3,6 +3,7 @@
     python rlsweep_runner.py --algo dqn --seeds 5 --steps 50000
     python rlsweep_runner.py --algo reinforce --seeds 5 --episodes 300
     python rlsweep_runner.py --algo ppo --seeds 5 --steps 100000
+    python rlsweep_runner.py --algo ppo --env Pendulum-v1 --seeds 5 --steps 100000
 
 The configuration is the rlsweep preset itself (cartpole-dqn-mean / cartpole-reinforce-td0)
 with ``eval_episodes=0``, driven through the Python API as benchmarks/throughput.py does:
@@ -10,8 +11,10 @@ with ``eval_episodes=0``, driven through the Python API as benchmarks/throughput
 of them one compiled executable), ``init``, ``compile`` (timed apart), then ``advance``. For
 DQN ``advance``'s budget counts environment steps of every member (the members step in
 lockstep), for PPO steps of every member's ``num_envs`` copies; REINFORCE runs until
-each member has its episodes. PPO runs rlsweep's defaults (workload C, ``common.PPO``),
-the learning rate annealed over the step budget. Prints one ``@@RESULT`` line.
+each member has its episodes. PPO runs rlsweep's defaults (workload C, ``common.PPO``;
+``common.PPO_PENDULUM`` on Pendulum-v1), the learning rate annealed over the step budget.
+``--env`` trains the same configuration on another gymnax task, its episodes running to
+the task's own time limit (``common.TIME_LIMITS``). Prints one ``@@RESULT`` line.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import time
 
 import jax
 import numpy as np
-from common import LAST_N, PPO, emit
+from common import LAST_N, TIME_LIMITS, emit, ppo_settings
 
 from rlsweep import make_config
 from rlsweep.engine.population import make_population
@@ -38,14 +41,17 @@ def main() -> None:
         "--steps", type=int, default=50_000, help="DQN or PPO environment steps per seed"
     )
     ap.add_argument("--episodes", type=int, default=300, help="REINFORCE episodes per seed")
+    ap.add_argument("--env", default="CartPole-v1", choices=sorted(TIME_LIMITS))
     args = ap.parse_args()
+    ppo = ppo_settings(args.env)
     if args.algo == "ppo":
-        fields = dict(algo="ppo", env="CartPole-v1", **PPO, anneal_steps=args.steps)
+        fields = dict(algo="ppo", **ppo, anneal_steps=args.steps)
     else:
         fields = load_preset(PRESETS[args.algo])
+    fields = dict(fields, env=args.env, max_steps=TIME_LIMITS[args.env])
     if args.algo == "ppo":
         # every population step is num_envs environment steps of each member
-        episodes, budget = args.steps, args.steps // PPO["num_envs"]
+        episodes, budget = args.steps, args.steps // ppo["num_envs"]
     elif args.algo == "dqn":
         # The episode budget only sizes the episode log and must not stop a member before
         # its step budget: no CartPole episode is shorter than one step.
