@@ -3,7 +3,7 @@ values, its decisions, Holm's step-down over a family, and a short calibration."
 
 from __future__ import annotations
 
-import sys
+import importlib.util
 from pathlib import Path
 
 import pytest
@@ -17,8 +17,18 @@ from rlsweep.analysis.sequential import (
     obf_spending,
 )
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from sequential_calibration import simulate  # noqa: E402
+
+def _calibration():
+    """benchmarks/sequential_calibration.py, loaded from its file (the benchmarks folder
+    is not put on the path: its minatar.py would shadow the minatar package)."""
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "sequential_calibration.py"
+    spec = importlib.util.spec_from_file_location("sequential_calibration", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+simulate = _calibration().simulate
 
 
 def z(levels):

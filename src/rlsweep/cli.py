@@ -558,8 +558,45 @@ def cmd_compare(args: argparse.Namespace) -> int:
         raise ConfigError(f"--equivalence {args.equivalence}: give a fraction in (0, 1)")
     runs = [load_run(p, params=False) for p in args.runs]  # the tests need no parameters
     _describe_task(args, runs[0].config.env)  # compare_runs refuses runs of two tasks
+    if args.until_decided:
+        return _compare_until_decided(args)
     data = compare_runs(runs, args.names, args.equivalence)
     print(json.dumps(data, indent=2, default=float) if args.json else format_comparison(data))
+    return 0
+
+
+def _looks(args: argparse.Namespace) -> tuple[int, ...]:
+    """The design's looks: ``--looks``, else the default ones cut at ``--max-seeds``."""
+    from rlsweep.analysis.sequential import DEFAULT_LOOKS
+
+    if args.looks:
+        looks = tuple(args.looks)
+    else:
+        top = args.max_seeds or DEFAULT_LOOKS[-1]
+        looks = tuple(n for n in DEFAULT_LOOKS if n < top) + (top,)
+    if args.max_seeds and looks[-1] > args.max_seeds:
+        raise ConfigError(f"--looks {looks}: the last look is above --max-seeds {args.max_seeds}")
+    if any(b <= a for a, b in zip(looks, looks[1:])) or looks[0] < 2:
+        raise ConfigError(f"--looks {' '.join(map(str, looks))}: give increasing seed "
+                          "counts per run, the first at least 2")  # fmt: skip
+    return looks
+
+
+def _compare_until_decided(args: argparse.Namespace) -> int:
+    stop = _StopFlag()
+    stop.install()
+    from rlsweep.analysis.sequential import Design
+    from rlsweep.analysis.until_decided import format_until_decided, until_decided
+    from rlsweep.experiment import run_experiment  # loads JAX: only where it trains
+
+    def train(cfg, out) -> bool:
+        return run_experiment(cfg, out, progress=not args.quiet, should_stop=stop).complete
+
+    design = Design(_looks(args))
+    log = (lambda line: None) if args.json else (lambda line: print(line, flush=True))
+    record = until_decided(args.runs, args.names, design, train, log=log)
+    print(json.dumps(record, indent=2, default=float) if args.json else
+          "\n" + format_until_decided(record))  # fmt: skip
     return 0
 
 
@@ -984,6 +1021,18 @@ def _compare_parser(sub) -> None:
         help="also test equivalence (TOST) of final performance and regret for every pair, "
         "margin FRACTION of the first run's mean (0.1: they differ by less than 10%%)",
     )
+    cp.add_argument(
+        "--until-decided",
+        action="store_true",
+        help="train more seeds of the runs' configurations, look by look, until every "
+        "pair's final-performance and regret comparison is decided or stopped, with a 5%% "
+        "error rate over all looks and claims (docs/statistics.md, 'Seeds until decided')",
+    )
+    cp.add_argument("--looks", type=int, nargs="+", metavar="N",
+                    help="seeds per run at each look (default 5 10 15 20 25)")  # fmt: skip
+    cp.add_argument("--max-seeds", type=int, metavar="N",
+                    help="the last look (the default looks cut at N)")  # fmt: skip
+    cp.add_argument("--quiet", action="store_true", help="no progress bars while training")
     _add_task_options(cp)
     cp.set_defaults(func=cmd_compare)
 
