@@ -74,6 +74,7 @@ def test_seeds_are_added_look_by_look_and_the_finished_runs_stay_as_they_were(tw
     assert all(look["train_s"] < 5 for look in again["looks"])
 
 
+@pytest.mark.xdist_group("until-decided")
 def test_bad_looks_are_refused_in_one_line(two_runs, capsys):
     fast, slow = str(two_runs / "fast"), str(two_runs / "slow")
     for args, message in (
@@ -83,3 +84,20 @@ def test_bad_looks_are_refused_in_one_line(two_runs, capsys):
         assert main(["compare", fast, slow, "--until-decided", *args]) == 2
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1
+
+
+@pytest.mark.xdist_group("until-decided")
+def test_a_budget_stops_before_the_look_that_would_overrun_it(two_runs, capsys):
+    """Look 2 at 20 seeds needs seeds no run has yet; its estimate (the runs' own seconds
+    per seed) is above a 1-second budget, so it is not started and the claims stay open."""
+    fast, slow = two_runs / "fast", two_runs / "slow"
+    before = {p: [e.name for e in extensions(p)] for p in (fast, slow)}
+    args = ["compare", str(fast), str(slow), "--until-decided", "--looks", "5", "20"]
+    assert main([*args, "--budget", "1", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "look 2 (20 seeds per run): training fast seeds" in out and "; about " in out
+    assert "stopping before look 2: it would take about" in out
+    assert "2 claims stay open" in out
+    assert {p: [e.name for e in extensions(p)] for p in (fast, slow)} == before
+    assert main([*args, "--budget", "0"]) == 2
+    assert "--budget 0: give a positive number of seconds" in capsys.readouterr().err

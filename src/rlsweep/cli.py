@@ -594,7 +594,9 @@ def _compare_until_decided(args: argparse.Namespace) -> int:
 
     design = Design(_looks(args))
     log = (lambda line: None) if args.json else (lambda line: print(line, flush=True))
-    record = until_decided(args.runs, args.names, design, train, log=log)
+    if args.budget is not None and args.budget <= 0:
+        raise ConfigError(f"--budget {args.budget:g}: give a positive number of seconds")
+    record = until_decided(args.runs, args.names, design, train, log=log, budget=args.budget)
     print(json.dumps(record, indent=2, default=float) if args.json else
           "\n" + format_until_decided(record))  # fmt: skip
     return 0
@@ -1032,6 +1034,10 @@ def _compare_parser(sub) -> None:
                     help="seeds per run at each look (default 5 10 15 20 25)")  # fmt: skip
     cp.add_argument("--max-seeds", type=int, metavar="N",
                     help="the last look (the default looks cut at N)")  # fmt: skip
+    cp.add_argument("--budget", type=float, metavar="SECONDS",
+                    help="do not start a look whose training would end past SECONDS from "
+                    "now (estimated from the runs' own seconds per seed); its claims stay "
+                    "open")  # fmt: skip
     cp.add_argument("--quiet", action="store_true", help="no progress bars while training")
     _add_task_options(cp)
     cp.set_defaults(func=cmd_compare)

@@ -75,6 +75,13 @@ def seeds_available(run: RunResult) -> int:
     )
 
 
+def seconds_per_seed(run: RunResult) -> float | None:
+    """What one more seed of ``run`` costs, from its own summary (its whole wall time over
+    its seeds: compilation, training and evaluation); None where it has no timing."""
+    wall = run.summary.get("wall_time_s")
+    return float(wall) / len(run.seeds) if wall and run.seeds else None
+
+
 def _append_look(path: Path, record: dict) -> None:
     out = Path(path) / "more" / "looks.json"
     out.parent.mkdir(exist_ok=True)
@@ -91,11 +98,16 @@ def until_decided(
     design: Design,
     train: Callable[[Any, Path], bool],
     log: Callable[[str], None] = print,
+    budget: float | None = None,
 ) -> dict:
     """Compare the runs at ``paths`` look by look (module docstring). ``train(config,
     out)`` trains one extension run and says whether it finished (False: the user stopped
-    it; the comparison then ends with the open claims still open). Returns a JSON-ready
-    record: the design, every look's seeds and verdicts, and each claim's outcome."""
+    it; the comparison then ends with the open claims still open). Before each look's
+    training the log says what it trains and about how long that takes (each run's own
+    seconds per seed); with ``budget`` (seconds), a look that would end past it is not
+    started, and the claims it would have tested stay open. Returns a JSON-ready record:
+    the design, every look's seeds and verdicts, and each claim's outcome."""
+    start = time.perf_counter()
     runs = [load_run(p, params=False) for p in paths]
     names = names or [Path(p).name for p in paths]
     if len(set(names)) != len(names):
@@ -110,17 +122,27 @@ def until_decided(
             i for c in open_claims for i in claims[c]["runs"]
         }  # fmt: skip
         t0 = time.perf_counter()
+        plan = []  # (run, first new seed, how many)
         for i in sorted(needed):
             have = seeds_available(runs[i])
-            if have >= n:
-                continue
-            cfg = runs[i].config
-            first = cfg.seed + have
-            new = cfg.replace(seed=first, seeds=n - have)
-            out = Path(runs[i].path) / "more" / f"seeds-{first}-{first + n - have - 1}"
-            log(f"look {k + 1} ({n} seeds per run): training {names[i]} seeds "
-                f"{first}-{first + n - have - 1} in {out}")  # fmt: skip
-            if not train(new, out):
+            if have < n:
+                plan.append((i, runs[i].config.seed + have, n - have))
+        costs = [seconds_per_seed(runs[i]) for i, _, _ in plan]
+        estimate = sum(c * m for c, (_, _, m) in zip(costs, plan)) if None not in costs else None
+        if plan:
+            what = ", ".join(f"{names[i]} seeds {a}-{a + m - 1}" for i, a, m in plan)
+            about = f"; about {estimate:.0f} s" if estimate is not None else ""
+            log(f"look {k + 1} ({n} seeds per run): training {what}{about}")
+        left = None if budget is None else budget - (time.perf_counter() - start)
+        if plan and left is not None and estimate is not None and estimate > left:
+            log(f"stopping before look {k + 1}: it would take about {estimate:.0f} s, more "
+                f"than the {max(left, 0):.0f} s left of --budget; {len(open_claims)} claims "
+                "stay open")  # fmt: skip
+            stopped = True
+            break
+        for i, first, m in plan:
+            cfg = runs[i].config.replace(seed=first, seeds=m)
+            if not train(cfg, Path(runs[i].path) / "more" / f"seeds-{first}-{first + m - 1}"):
                 stopped = True
                 break
         if stopped:
