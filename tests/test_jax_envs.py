@@ -327,3 +327,20 @@ def test_sac_reaches_minus_300_on_pendulum_within_20000_steps_on_five_seeds():
     print(f"\nSAC Pendulum-v1, last 10 episodes per seed: {np.round(last, 1)}")
     assert int(r.summary["env_steps"]) == 5 * 20_000
     assert (last >= -300).all()
+
+
+def test_train_says_where_the_default_max_steps_cuts_a_tasks_own_episodes(tmp_path, capsys):
+    """Breakout-MinAtar's episodes run to 1,000 steps; the default --max-steps is the seed
+    study's 500: train says so in one line. CartPole-v1's own limit is 500: no line."""
+    from rlsweep.cli import main
+
+    args = ["--algo", "ppo", "--episodes", "1", "--seeds", "1", "--eval-episodes", "0",
+            "--quiet"]  # fmt: skip
+    assert main(["train", "--env", "Breakout-MinAtar", *args, "--out", str(tmp_path / "b")]) == 0
+    err = capsys.readouterr().err
+    assert (
+        "rlsweep: warning: episodes end at --max-steps 500 (the default), before "
+        "Breakout-MinAtar's own limit of 1,000 steps; --max-steps 1000 runs them to it" in err
+    )
+    assert main(["train", "--env", "CartPole-v1", *args, "--out", str(tmp_path / "c")]) == 0
+    assert "max-steps" not in capsys.readouterr().err

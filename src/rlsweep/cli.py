@@ -175,6 +175,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     cfg = _config_from_args(args)
     _describe_task(args, cfg.env)
+    if args.max_steps is None and not (args.preset or args.config):
+        _max_steps_notice(cfg)
     wandb = _wandb_settings(args)
     out = Path(args.out) if args.out else Path("runs") / default_run_name(cfg)
     result = run_experiment(
@@ -216,6 +218,22 @@ def cmd_train(args: argparse.Namespace) -> int:
     if line := efficiency_line(s):
         print(f"  {line}")
     return 0 if result.complete else 130
+
+
+def _max_steps_notice(cfg) -> None:
+    """Say so where the default ``--max-steps`` (the seed study's 500) cuts the task's
+    own, longer episodes (MinAtar's and MuJoCo's 1,000 steps)."""
+    from rlsweep.envs.gym_host import env_facts  # builds the environment (cached)
+
+    try:
+        limit = getattr(env_facts(cfg.env), "time_limit", None)
+    except ConfigError:  # an environment that cannot be trained: the run says why
+        return
+    if limit is not None and limit > cfg.max_steps:
+        _warn(
+            f"episodes end at --max-steps {cfg.max_steps} (the default), before "
+            f"{cfg.env}'s own limit of {limit:,} steps; --max-steps {limit} runs them to it"
+        )
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
