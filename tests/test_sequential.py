@@ -74,13 +74,15 @@ def test_holm_passes_a_decided_claims_share_to_the_open_ones():
     # two claims at the last look: 0.02 is below the level at 0.05 / 2 (0.0225), and that
     # decision gives the second claim the whole 0.05
     out = family_step(d, 3, {"a": 0.04, "b": 0.02}, {"a": 1, "b": 1}, undecided=2)
-    assert out == {"a": "decided", "b": "decided"}
+    assert {c: v for c, (v, _) in out.items()} == {"a": "decided", "b": "decided"}
+    half, whole = Design(d.looks, 0.025, gamma=None).levels[3], d.levels[3]
+    assert out["b"][1] == pytest.approx(half) and out["a"][1] == pytest.approx(whole)
     out = family_step(d, 3, {"a": 0.03, "b": 0.024}, {"a": 1, "b": 1}, undecided=2)
-    assert out == {"a": "futile", "b": "futile"}  # 0.024 is above the level at 0.025
+    assert {c: v for c, (v, _) in out.items()} == {"a": "futile", "b": "futile"}
     # one decided earlier: the remaining claim has the whole alpha
-    assert family_step(d, 3, {"b": 0.04}, {"b": -1}, undecided=1) == {"b": "decided"}
+    assert family_step(d, 3, {"b": 0.04}, {"b": -1}, undecided=1)["b"][0] == "decided"
     # ...but not where a third claim stopped for futility keeps its share
-    assert family_step(d, 3, {"b": 0.04}, {"b": -1}, undecided=2) == {"b": "futile"}
+    assert family_step(d, 3, {"b": 0.04}, {"b": -1}, undecided=2)["b"][0] == "futile"
 
 
 @pytest.mark.parametrize("kind", ["normal", "bimodal"])

@@ -170,13 +170,16 @@ class Design:
         return "open"
 
 
-def family_step(design: Design, k: int, ps: dict, directions: dict, undecided: int) -> dict:
+def family_step(
+    design: Design, k: int, ps: dict, directions: dict, undecided: int
+) -> dict[str, tuple[str, float]]:
     """Look ``k`` for a family of claims that share ``design``: ``ps`` and ``directions``
     of the claims still open (by name); ``undecided`` counts the family's claims not
     decided at an earlier look (the open ones and those stopped for futility, which keep
     their share). Holm's step-down: the open claims in increasing order of p, the first
     tested with the design at ``design.alpha / m`` (``m = undecided``), each decision
-    passing its share on. Returns each open claim's verdict (``Design.decide``'s words)."""
+    passing its share on. Returns each open claim's verdict (``Design.decide``'s words)
+    and the nominal level it was tested at."""
     if undecided < len(ps):
         raise ValueError(f"undecided={undecided}: fewer than the {len(ps)} open claims")
     m = undecided
@@ -193,5 +196,5 @@ def family_step(design: Design, k: int, ps: dict, directions: dict, undecided: i
             verdict = "futile" if last else "open"
         else:
             stepping = False
-        out[name] = verdict
+        out[name] = (verdict, share.levels[k])
     return out

@@ -121,7 +121,6 @@ def until_decided(
         needed = set(range(len(runs))) if k == 0 else {
             i for c in open_claims for i in claims[c]["runs"]
         }  # fmt: skip
-        t0 = time.perf_counter()
         plan = []  # (run, first new seed, how many)
         for i in sorted(needed):
             have = seeds_available(runs[i])
@@ -140,6 +139,7 @@ def until_decided(
                 "stay open")  # fmt: skip
             stopped = True
             break
+        t_train = time.perf_counter()
         for i, first, m in plan:
             cfg = runs[i].config.replace(seed=first, seeds=m)
             if not train(cfg, Path(runs[i].path) / "more" / f"seeds-{first}-{first + m - 1}"):
@@ -148,6 +148,7 @@ def until_decided(
         if stopped:
             log(f"stopped during look {k + 1}; {len(open_claims)} claims stay open")
             break
+        train_s = time.perf_counter() - t_train
         merged = [combined(runs[i], n) if i in needed else None for i in range(len(runs))]
         present = [i for i in range(len(runs)) if merged[i] is not None]
         data = compare_runs([merged[i] for i in present], [names[i] for i in present])
@@ -164,17 +165,18 @@ def until_decided(
                 claims.setdefault(claim, {"runs": [ia, ib], "metric": metric, "looks": []})
                 ps[claim], dirs[claim] = t["p"], int(t["direction"])
         undecided = len(claims) - len(decided)
-        verdicts = family_step(design, k, ps, dirs, undecided)
-        for claim, verdict in verdicts.items():
+        tested = family_step(design, k, ps, dirs, undecided)
+        verdicts = {claim: verdict for claim, (verdict, _) in tested.items()}
+        for claim, (verdict, level) in tested.items():
             rec = claims[claim]
-            rec["looks"].append({"look": k + 1, "seeds": n, "p": ps[claim]})
+            rec["looks"].append({"look": k + 1, "seeds": n, "p": ps[claim], "level": level})
             rec.update(verdict=verdict, seeds=n, p=ps[claim], direction=dirs[claim],
-                       level=design.levels[k] / max(undecided, 1))  # fmt: skip
+                       level=level)  # fmt: skip
             if verdict == "decided":
                 decided.add(claim)
-        look = {"look": k + 1, "seeds": n, "level": design.levels[k],
-                "at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                "train_s": round(time.perf_counter() - t0, 1), "verdicts": verdicts}  # fmt: skip
+        look = {"look": k + 1, "seeds": n, "at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                "train_s": round(train_s, 1), "verdicts": verdicts,
+                "levels": {c: level for c, (_, level) in tested.items()}}  # fmt: skip
         looks.append(look)
         for i in sorted(needed):
             _append_look(runs[i].path, look)
