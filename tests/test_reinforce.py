@@ -352,7 +352,7 @@ def test_td0_truncation_zero_stops_the_bootstrap_at_the_time_limit(backend):
     for mode in ("bootstrap", "zero"):
         cfg = mk("reinforce", baseline="td0", hidden_dim=16, max_steps=5, episodes=1,
                  td0_truncation=mode)  # fmt: skip
-        prog = program_for(cfg, env, env.obs_dim, env.n_actions, env.time_limit)
+        prog = program_for(cfg, env, env)
         assert (prog.static.td0_truncation == "zero") == (mode == "zero")
         vals[mode] = prog
     # the engines pass "terminated" at the limit: check the TD target it implies

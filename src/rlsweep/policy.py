@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rlsweep.config import BaseConfig
+from rlsweep.engine.population import static_for
 from rlsweep.envs.gym_host import env_facts
 
 
@@ -26,9 +27,7 @@ def greedy_policy(config: BaseConfig, params: Any) -> Callable[[np.ndarray], int
 
     env = env_facts(config.env)  # the JAX environment's spaces, or Gymnasium's
     algo, dim = config.algorithm, env.action_dim
-    static = algo.static(
-        config, env.obs_dim, env.n_actions, dim, env.obs_shape, env.bounds if dim else None
-    )
+    static = static_for(config, env)
     hp = algo.hyper(config)
     fn = jax.jit(lambda p, o: algo.greedy(static, p, o, hp))
     params = jax.tree.map(jnp.asarray, params)

@@ -90,11 +90,7 @@ def build_host_program(cfg: BaseConfig, info: GymEnvInfo):
     """The algorithm's generic step program for ``cfg``, without a JAX environment. The
     host engine uses its ``static``, ``hyper``, ``greedy``, lanes and metric names; never
     ``chunk``."""
-    bounds = info.bounds if info.action_dim else None
-    return program_for(
-        cfg, None, info.obs_dim, info.n_actions, info.time_limit, info.action_dim,
-        info.obs_shape, bounds,
-    )  # fmt: skip
+    return program_for(cfg, None, info)
 
 
 @dataclass

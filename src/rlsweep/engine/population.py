@@ -56,27 +56,29 @@ def init_members(init, keys, hp):
     return jax.lax.map(lambda x: init(*x), (keys, hp))
 
 
-def program_for(
-    cfg: BaseConfig, env, obs_dim: int, n_actions: int, time_limit: int | None,
-    action_dim: int = 0, obs_shape: tuple[int, ...] | None = None, action_bounds=None,
-):  # fmt: skip
-    """The step program of ``cfg``'s algorithm. ``env`` is the JAX environment (None for
-    the host engine, which uses the program's static facts and functions, never
-    ``chunk``)."""
-    max_steps = min(cfg.max_steps, time_limit or cfg.max_steps)
-    algo = cfg.algorithm  # it sees the episode limit the engine applies
-    static = algo.static(
-        cfg.replace(max_steps=max_steps), obs_dim, n_actions, action_dim, obs_shape, action_bounds
+def static_for(cfg: BaseConfig, spaces):
+    """The static facts of ``cfg``'s algorithm on an environment's spaces: ``spaces`` is
+    a ``JaxEnv`` or the host engine's ``GymEnvInfo`` (both ``envs.spaces.ActionFacts``
+    with ``obs_dim`` and ``obs_shape``)."""
+    bounds = spaces.bounds if spaces.action_dim else None
+    return cfg.algorithm.static(
+        cfg, spaces.obs_dim, spaces.n_actions, spaces.action_dim, spaces.obs_shape, bounds
     )
-    return StepProgram(algo, env, static, cfg, max_steps)
+
+
+def program_for(cfg: BaseConfig, env, spaces):
+    """The step program of ``cfg``'s algorithm on ``spaces`` (``static_for``; their
+    ``time_limit`` caps ``max_steps``). ``env`` is the JAX environment (None for the host
+    engine, which uses the program's static facts and functions, never ``chunk``)."""
+    max_steps = min(cfg.max_steps, spaces.time_limit or cfg.max_steps)
+    # the algorithm sees the episode limit the engine applies
+    static = static_for(cfg.replace(max_steps=max_steps), spaces)
+    return StepProgram(cfg.algorithm, env, static, cfg, max_steps)
 
 
 def build_program(cfg: BaseConfig):
     env = make_jax_env(cfg.env)
-    return program_for(
-        cfg, env, env.obs_dim, env.n_actions, env.time_limit, env.action_dim, env.obs_shape,
-        env.bounds if env.action_dim else None,
-    )  # fmt: skip
+    return program_for(cfg, env, env)
 
 
 @dataclass
