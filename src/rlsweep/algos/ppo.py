@@ -172,6 +172,18 @@ def gaussian_entropy(log_std, batch_shape):
     return jnp.broadcast_to((0.5 + LOG_SQRT_2PI + log_std).sum(), batch_shape)
 
 
+def log_prob(static, params, obs, action):
+    """The log-probability of ``action`` under the policy at ``obs``, and the policy's
+    entropy there, per observation (any leading axes)."""
+    logits = logits_of(static, params, obs)
+    if continuous(static):
+        logp = gaussian_log_prob(logits, params["log_std"], action)
+        return logp, gaussian_entropy(params["log_std"], logp.shape)
+    logp_all = jax.nn.log_softmax(logits)
+    logp = jnp.take_along_axis(logp_all, action[..., None], -1)[..., 0]
+    return logp, -(jnp.exp(logp_all) * logp_all).sum(-1)
+
+
 def observe(agent: PPOState, step) -> PPOState:
     r, t = agent.rollout, agent.t
     rollout = Rollout(
@@ -220,14 +232,8 @@ def lr_at(hp, steps):
 
 def loss(static, params, batch, hp):
     obs, action, logp_old, adv, ret, v_old = batch
-    logits = logits_of(static, params, obs)
-    if continuous(static):
-        logp = gaussian_log_prob(logits, params["log_std"], action)
-        entropy = gaussian_entropy(params["log_std"], logp.shape).mean()
-    else:
-        logp_all = jax.nn.log_softmax(logits)
-        logp = jnp.take_along_axis(logp_all, action[:, None], -1)[:, 0]
-        entropy = -(jnp.exp(logp_all) * logp_all).sum(-1).mean()
+    logp, entropy = log_prob(static, params, obs, action)
+    entropy = entropy.mean()
     log_ratio = logp - logp_old
     ratio = jnp.exp(log_ratio)
     adv = jnp.where(hp["norm_adv"] > 0, normalise(adv), adv)
@@ -255,12 +261,7 @@ def learn(static, agent: PPOState, key, hp):
     next_value = value_of(static, params, r.next_obs)
     adv, ret = gae(r.reward, value, next_value, r.terminated, r.done, hp["gamma"],
                    hp["gae_lambda"])  # fmt: skip
-    if continuous(static):
-        logp_old = gaussian_log_prob(logits_of(static, params, r.obs), params["log_std"], r.action)
-    else:
-        logp_old = jnp.take_along_axis(
-            jax.nn.log_softmax(logits_of(static, params, r.obs)), r.action[..., None], -1
-        )[..., 0]
+    logp_old, _ = log_prob(static, params, r.obs, r.action)
     flat = jax.tree.map(
         lambda x: x.reshape((n * e,) + x.shape[2:]), (r.obs, r.action, logp_old, adv, ret, value)
     )
