@@ -36,7 +36,7 @@ class DQNState(struct.PyTreeNode):
 
 class Transition(NamedTuple):
     obs: jax.Array  # [..., obs_dim]
-    action: jax.Array  # [...] int32
+    action: jax.Array  # [...] int32 (DQN), or [..., action_dim] float32 (SAC)
     reward: jax.Array  # [...]
     next_obs: jax.Array  # [..., obs_dim] the TRUE next observation (never a reset one)
     terminated: jax.Array  # [...] float32, 1.0 only for a real terminal state

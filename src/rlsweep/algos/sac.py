@@ -26,6 +26,8 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from rlsweep.algos.dqn import Replay, Transition, replay_add, replay_sample
+
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 ADAM = optax.scale_by_adam()
 METRICS = ("losses/q_loss", "losses/actor_loss", "losses/alpha", "losses/q_mean")
@@ -55,22 +57,12 @@ class Critic(nn.Module):
         return nn.Dense(1)(x)[..., 0]
 
 
-class Replay(struct.PyTreeNode):
-    obs: jax.Array  # [B, obs_dim]
-    action: jax.Array  # [B, action_dim]
-    reward: jax.Array  # [B]
-    next_obs: jax.Array  # [B, obs_dim]
-    terminated: jax.Array  # [B]
-    size: jax.Array  # int32
-    ptr: jax.Array  # int32
-
-
 class Agent(struct.PyTreeNode):
     params: dict  # {"actor", "q1", "q2"}
     target: dict  # {"q1", "q2"}
     log_alpha: jax.Array
     opt: dict  # Adam states of "actor", "q" (both critics) and "alpha"
-    replay: Replay
+    replay: Replay  # DQN's uniform circular buffer, of float32 actions [action_dim]
     steps: jax.Array  # int32, environment steps observed
 
 
@@ -92,10 +84,11 @@ def init(static, key, hp) -> Agent:
     log_alpha = jnp.log(hp["alpha"])
     n, d, a = static.buffer_size, static.obs_dim, static.action_dim
     zeros = jnp.zeros((n,), jnp.float32)
-    replay = Replay(
+    data = Transition(
         jnp.zeros((n, d), jnp.float32), jnp.zeros((n, a), jnp.float32), zeros,
-        jnp.zeros((n, d), jnp.float32), zeros, jnp.int32(0), jnp.int32(0),
+        jnp.zeros((n, d), jnp.float32), zeros,
     )  # fmt: skip
+    replay = Replay(data=data, size=jnp.int32(0), ptr=jnp.int32(0))
     opt = {
         "actor": ADAM.init(params["actor"]),
         "q": ADAM.init((params["q1"], params["q2"])),
@@ -135,15 +128,8 @@ def greedy(static, params, obs):
 
 
 def observe(agent: Agent, step) -> Agent:
-    r = agent.replay
-    cap = r.reward.shape[0]
-    put = lambda buf, x: buf.at[r.ptr].set(x)  # noqa: E731
-    replay = Replay(
-        put(r.obs, step.obs), put(r.action, step.action), put(r.reward, step.reward),
-        put(r.next_obs, step.next_obs), put(r.terminated, step.terminated),
-        jnp.minimum(r.size + 1, cap), (r.ptr + 1) % cap,
-    )  # fmt: skip
-    return agent.replace(replay=replay, steps=agent.steps + 1)
+    t = Transition(step.obs, step.action, step.reward, step.next_obs, step.terminated)
+    return agent.replace(replay=replay_add(agent.replay, t), steps=agent.steps + 1)
 
 
 def _adam(params, opt, grads, lr):
@@ -155,10 +141,9 @@ def learn(static, agent: Agent, key, hp):
     """One update from a uniform minibatch: the critics, then the actor and the
     temperature on the critics' new values, then the targets' Polyak step."""
     k_idx, k_next, k_pi = jax.random.split(key, 3)
-    r = agent.replay
-    idx = jax.random.randint(k_idx, (static.batch_size,), 0, jnp.maximum(r.size, 1))
-    obs, action, reward = r.obs[idx], r.action[idx], r.reward[idx]
-    next_obs, terminated = r.next_obs[idx], r.terminated[idx]
+    obs, action, reward, next_obs, terminated = replay_sample(
+        agent.replay, k_idx, static.batch_size
+    )
     critic = Critic(static.hidden_dim)
     alpha = jnp.exp(agent.log_alpha)
     p = agent.params
