@@ -585,7 +585,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 def _looks(args: argparse.Namespace) -> tuple[int, ...]:
     """The design's looks: ``--looks``, else the default ones cut at ``--max-seeds``."""
-    from rlsweep.analysis.sequential import DEFAULT_LOOKS
+    from rlsweep.analysis.sequential import DEFAULT_LOOKS, looks_problem
 
     if args.looks:
         looks = tuple(args.looks)
@@ -594,9 +594,9 @@ def _looks(args: argparse.Namespace) -> tuple[int, ...]:
         looks = tuple(n for n in DEFAULT_LOOKS if n < top) + (top,)
     if args.max_seeds and looks[-1] > args.max_seeds:
         raise ConfigError(f"--looks {looks}: the last look is above --max-seeds {args.max_seeds}")
-    if any(b <= a for a, b in zip(looks, looks[1:])) or looks[0] < 2:
-        raise ConfigError(f"--looks {' '.join(map(str, looks))}: give increasing seed "
-                          "counts per run, the first at least 2")  # fmt: skip
+    problem = looks_problem(looks)
+    if problem:
+        raise ConfigError(f"--looks {' '.join(map(str, looks))}: {problem}")
     return looks
 
 

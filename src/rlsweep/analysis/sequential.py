@@ -34,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -113,6 +114,14 @@ def _levels(
     return tuple(levels)
 
 
+def looks_problem(looks: Sequence[int]) -> str | None:
+    """What is wrong with ``looks`` as a design's seeds per run at each look (None: they
+    will do)."""
+    if not looks or any(b <= a for a, b in zip(looks, looks[1:])) or looks[0] < 2:
+        return "give increasing seed counts per run, the first at least 2"
+    return None
+
+
 @dataclass(frozen=True)
 class Design:
     """A group-sequential design: ``looks`` are the seeds per run at each look (increasing),
@@ -127,8 +136,9 @@ class Design:
 
     def __post_init__(self):
         looks = tuple(int(n) for n in self.looks)
-        if not looks or any(b <= a for a, b in zip(looks, looks[1:])) or looks[0] < 2:
-            raise ValueError(f"looks {looks}: give increasing seed counts, the first at least 2")
+        problem = looks_problem(looks)
+        if problem:
+            raise ValueError(f"looks {looks}: {problem}")
         if not 0 < self.alpha < 1:
             raise ValueError(f"alpha {self.alpha}: give a level in (0, 1)")
         object.__setattr__(self, "looks", looks)
