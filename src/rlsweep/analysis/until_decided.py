@@ -26,7 +26,7 @@ import numpy as np
 from rlsweep.analysis.compare import compare_runs
 from rlsweep.analysis.sequential import Design, family_step
 from rlsweep.config import ConfigError
-from rlsweep.run_folder import RunResult, is_finished_run, load_run
+from rlsweep.run_folder import RunResult, is_finished_run, load_run, read_summary
 
 SEQUENTIAL_METRICS = ("final", "regret")
 WORDS = {"decided": "decided", "futile": "undecided", "open": "open"}  # as printed
@@ -70,9 +70,8 @@ def combined(run: RunResult, n: int) -> RunResult:
 
 
 def seeds_available(run: RunResult) -> int:
-    return len(run.seeds) + sum(
-        load_run(p, params=False).config.seeds for p in extensions(run.path)
-    )
+    """The run's seeds and its finished extensions' (their summaries: no episodes read)."""
+    return len(run.seeds) + sum(len(read_summary(p)["seeds"]) for p in extensions(run.path))
 
 
 def seconds_per_seed(run: RunResult) -> float | None:
