@@ -406,15 +406,34 @@ def cmd_report(args: argparse.Namespace) -> int:
     for d in args.with_sweeps or []:
         if not (Path(d) / "study.db").is_file():
             raise ConfigError(f"--with-sweeps: {d!r} is not a tune folder (no study.db)")
+    design, seeds = None, args.seeds
+    if args.until_decided:
+        design = _design(args)
+        if seeds is not None and seeds != design.looks[0]:
+            raise ConfigError(
+                f"--seeds {seeds} with --until-decided: the runs start at the first look's "
+                f"seeds ({design.looks[0]}); give --looks {seeds} ... instead"
+            )
+        seeds = design.looks[0]
+    elif args.looks or args.max_seeds or args.budget is not None:
+        raise ConfigError("--looks, --max-seeds and --budget go with --until-decided")
     experiments = report_experiments(
         args.envs,
         args.episodes,
-        args.seeds,
+        seeds,
         args.quick,
         args.eval_episodes,
         args.precision,
         controls=args.controls,
     )
+    if args.only:
+        names = [ex.name for ex in experiments]
+        unknown = [n for n in args.only if n not in names]
+        if unknown:
+            raise ConfigError(
+                f"--only: {unknown[0]!r} is not in the grid; choose from: {', '.join(names)}"
+            )
+        experiments = [ex for ex in experiments if ex.name in args.only]
     wandb = _wandb_settings(args)
     out = Path(args.out or ("reports/quick" if args.quick else "reports/seed"))
     note = _quick_note(QUICK) if args.quick else ""
@@ -429,6 +448,8 @@ def cmd_report(args: argparse.Namespace) -> int:
         checkpoint_every=args.checkpoint_every,
         fresh=args.fresh,
         wandb=wandb,
+        design=design,
+        budget=args.budget,
     )
     if page is None:
         print(
@@ -600,21 +621,33 @@ def _looks(args: argparse.Namespace) -> tuple[int, ...]:
     return looks
 
 
+def _design(args: argparse.Namespace):
+    """The group-sequential design ``--until-decided`` runs (``--looks``, ``--max-seeds``),
+    its ``--budget`` checked."""
+    from rlsweep.analysis.sequential import Design
+
+    if args.budget is not None and args.budget <= 0:
+        raise ConfigError(f"--budget {args.budget:g}: give a positive number of seconds")
+    return Design(_looks(args))
+
+
 def _compare_until_decided(args: argparse.Namespace) -> int:
     stop = _StopFlag()
     stop.install()
-    from rlsweep.analysis.sequential import Design
-    from rlsweep.analysis.until_decided import format_until_decided, until_decided
+    from rlsweep.analysis.until_decided import compare_until_decided, format_until_decided
     from rlsweep.experiment import run_experiment  # loads JAX: only where it trains
 
-    def train(cfg, out) -> bool:
-        return run_experiment(cfg, out, progress=not args.quiet, should_stop=stop).complete
+    def train(items) -> bool:
+        return all(
+            run_experiment(cfg, out, progress=not args.quiet, should_stop=stop).complete
+            for cfg, out in items
+        )
 
-    design = Design(_looks(args))
+    design = _design(args)
     log = (lambda line: None) if args.json else (lambda line: print(line, flush=True))
-    if args.budget is not None and args.budget <= 0:
-        raise ConfigError(f"--budget {args.budget:g}: give a positive number of seconds")
-    record = until_decided(args.runs, args.names, design, train, log=log, budget=args.budget)
+    record = compare_until_decided(
+        args.runs, args.names, design, train, log=log, budget=args.budget
+    )
     print(json.dumps(record, indent=2, default=float) if args.json else
           "\n" + format_until_decided(record))  # fmt: skip
     return 0
@@ -923,6 +956,14 @@ def _report_parser(sub) -> None:
         "more runs, in the presets' compiled programs), so that the aggregation's effect is "
         "tested at fixed hyperparameters as well as between the tuned presets",
     )
+    rp.add_argument(
+        "--only",
+        nargs="+",
+        metavar="NAME",
+        help="train and check only these runs of the grid (preset names, e.g. "
+        "cartpole-reinforce cartpole-reinforce-td0); the claims about other runs are left out",
+    )
+    _add_sequential_options(rp, "claim row of the seed's conclusions")
     rp.add_argument("--quiet", action="store_true", help="no progress bars")
     _add_checkpoint_options(rp)
     rp.add_argument(
@@ -1041,24 +1082,29 @@ def _compare_parser(sub) -> None:
         help="also test equivalence (TOST) of final performance and regret for every pair, "
         "margin FRACTION of the first run's mean (0.1: they differ by less than 10%%)",
     )
-    cp.add_argument(
-        "--until-decided",
-        action="store_true",
-        help="train more seeds of the runs' configurations, look by look, until every "
-        "pair's final-performance and regret comparison is decided or stopped, with a 5%% "
-        "error rate over all looks and claims (docs/statistics.md, 'Seeds until decided')",
-    )
-    cp.add_argument("--looks", type=int, nargs="+", metavar="N",
-                    help="seeds per run at each look (default 5 10 15 20 25)")  # fmt: skip
-    cp.add_argument("--max-seeds", type=int, metavar="N",
-                    help="the last look (the default looks cut at N)")  # fmt: skip
-    cp.add_argument("--budget", type=float, metavar="SECONDS",
-                    help="do not start a look whose training would end past SECONDS from "
-                    "now (estimated from the runs' own seconds per seed); its claims stay "
-                    "open")  # fmt: skip
+    _add_sequential_options(cp, "pair's final-performance and regret comparison")
     cp.add_argument("--quiet", action="store_true", help="no progress bars while training")
     _add_task_options(cp)
     cp.set_defaults(func=cmd_compare)
+
+
+def _add_sequential_options(parser, claims: str) -> None:
+    """``--until-decided`` and its design's options (compare and report)."""
+    parser.add_argument(
+        "--until-decided",
+        action="store_true",
+        help=f"train more seeds of the runs' configurations, look by look, until every {claims} "
+        "is decided or stopped, with a 5%% error rate over all looks and claims "
+        "(docs/statistics.md, 'Seeds until decided')",
+    )
+    parser.add_argument("--looks", type=int, nargs="+", metavar="N",
+                        help="seeds per run at each look (default 5 10 15 20 25)")  # fmt: skip
+    parser.add_argument("--max-seeds", type=int, metavar="N",
+                        help="the last look (the default looks cut at N)")  # fmt: skip
+    parser.add_argument("--budget", type=float, metavar="SECONDS",
+                        help="do not start a look whose training would end past SECONDS from "
+                        "now (estimated from the runs' own seconds per seed); its claims stay "
+                        "open")  # fmt: skip
 
 
 def _runs_parser(sub) -> None:

@@ -250,6 +250,17 @@ def _rows(c: Claim, metrics: dict[str, RunMetrics]) -> list[Row]:
     return out
 
 
+def claim_runs(c: Claim, env: str) -> list[str]:
+    """The runs (preset names) a claim's row on ``env`` reads ("both": every task's)."""
+    envs = c.envs if env == "both" else (env,)
+    return [_name(x, e) for e in envs for x in (c.a, c.b) if x]
+
+
+def row_key(r: Row) -> str:
+    """A row's name, the same at any seeds: the claim, its metric and its task."""
+    return f"{r.claim.text} [{r.claim.metric}, {r.env}]"
+
+
 def _verdict(test: stats.Test, sign: int, p_adj: float | None, alpha: float) -> str:
     if test.note.startswith("too few"):
         return test.note.split(":")[0]
@@ -304,6 +315,9 @@ def evaluate(
                 "claim": r.claim.text,
                 "env": r.env,
                 "kind": r.claim.kind,
+                "key": row_key(r),
+                "runs": claim_runs(r.claim, r.env),
+                "sign": r.claim.sign,
                 "metric": t.metric,
                 "test": t.test,
                 "n": list(t.n),
@@ -311,6 +325,8 @@ def evaluate(
                 "ci": t.ci,
                 "superiority": t.superiority,
                 "p": t.p,
+                # the direction a verdict may take (0 where only an override can decide)
+                "direction": 0 if r.verdict_override else t.direction,
                 "p_holm": p_adj,
                 "q_bh": q_val,
                 "verdict": verdict,
@@ -343,3 +359,53 @@ def family_summary(rows: list[dict[str, Any]], *, alpha: float = stats.ALPHA) ->
         "too_few": len(tested) - m,
         "seeds_needed": sorted(r["seeds_needed"] for r in rows if r["seeds_needed"]),
     }
+
+
+# ------------------------------------------------------------------------------------------
+# Seeds until decided (``rlsweep report --until-decided``)
+# ------------------------------------------------------------------------------------------
+
+
+def sequential_reader(claims: tuple[Claim, ...] = SEED_CLAIMS):
+    """The claims' rows as ``analysis.until_decided``'s family: each row that has a test
+    (its p, or too few seeds for it yet), named by ``row_key``, reading the runs it
+    compares; a row no seeds can test (a probe the runs lack) is left out."""
+    from rlsweep.analysis.until_decided import Reading
+
+    def read(merged: dict[str, Any]) -> dict[str, Reading]:
+        out = {}
+        for row in evaluate(claims, merged):
+            if row["p"] is None and not row["verdict"].startswith("too few"):
+                continue
+            out[row["key"]] = Reading(row["p"], row["direction"], tuple(row["runs"]),
+                                      {"row": row})  # fmt: skip
+        return out
+
+    return read
+
+
+SEQUENTIAL_VERDICTS = {"futile": "inconclusive", "open": "open"}
+
+
+def sequential_rows(record: dict, final: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The page's rows after ``report --until-decided``: each row of the family as it
+    stood at the look that closed it (its estimate and test at those seeds), its verdict
+    the design's, with its looks; ``final`` (``evaluate`` on the runs at the seeds they
+    reached) gives the order and the rows outside the family."""
+    out = []
+    for row in final:
+        rec = record["claims"].get(row["key"])
+        if rec is None:
+            out.append({**row, "p_holm": None, "q_bh": None})
+            continue
+        row = dict(rec["row"])
+        outcome = rec["verdict"]
+        if outcome == "decided":
+            row["verdict"] = "supported" if rec["direction"] == row["sign"] else "contradicted"
+            row["mde"] = row["seeds_needed"] = None
+        else:
+            row["verdict"] = SEQUENTIAL_VERDICTS[outcome]
+        row.update(p_holm=None, q_bh=None, outcome=outcome, level=rec["level"],
+                   looks=rec["looks"])  # fmt: skip
+        out.append(row)
+    return out

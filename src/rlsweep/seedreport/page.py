@@ -149,13 +149,17 @@ def write_report(
     meta: dict | None = None,
     sweeps: list[dict[str, Any]] | None = None,
     study: dict[str, Any] | None = None,
+    sequential: dict[str, Any] | None = None,
 ) -> Path:
     """Figures (PNG) and ``index.html`` from finished runs (and the sweeps' sections,
     ``rlsweep.seedreport.report.sweep_section`` of each tune folder, if given).
 
     ``study`` (``rlsweep study``): ``{"sweeps": ..., "picks": ...}`` from
     ``rlsweep.seedreport.study``; the runs then also hold each preset's pick as ``<name>-tuned``,
-    drawn in figures of their own and checked against the seed's conclusions too."""
+    drawn in figures of their own and checked against the seed's conclusions too.
+
+    ``sequential`` (``report --until-decided``): ``analysis.until_decided``'s record; the
+    runs then hold every seed trained, and the claims' rows are its verdicts."""
     out = Path(out)
     fig_dir = out / "figures"
     figures = []
@@ -197,6 +201,8 @@ def write_report(
         figures.append({"file": f"figures/{slug}.png", "caption": caption, "runs": names})
     rows = [experiment_row(ex.name, runs[ex.name]) for ex in experiments if ex.name in runs]
     claims = check_claims(runs)
+    if sequential is not None:
+        claims = claims_mod.sequential_rows(sequential, claims)
     sweep_info = list(sweeps or [])
     if study is not None:
         tuned = {n[: -len("-tuned")]: r for n, r in runs.items() if n.endswith("-tuned")}
@@ -215,6 +221,7 @@ def write_report(
         versions=package_versions(),
         machine=machine_info(),
         study_info=study,
+        sequential=sequential,
     )
     data = {
         "rows": rows,
@@ -225,6 +232,8 @@ def write_report(
         "sweeps": sweep_info,
         "meta": meta or {},
     }
+    if sequential is not None:  # the rows above carry each claim's looks
+        data["sequential"] = {k: v for k, v in sequential.items() if k != "claims"}
     if study is not None:
         data["study"] = {
             **study,
@@ -264,6 +273,48 @@ def lead_sentence(family: dict, seeds: int, training_s: float | None) -> str:
     return out + "."
 
 
+SEQUENTIAL_WORDS = {"decided": "decided", "futile": "stopped undecided", "open": "open"}
+
+
+def _look(look: dict) -> str:
+    """One look of a claim's row: '10 seeds, p 0.16 > 0.0016, stopped undecided'."""
+    if look["p"] is None:
+        out = f"{look['seeds']} seeds, too few for its test"
+    else:
+        sign = "≤" if look["verdict"] == "decided" else ">"
+        out = f"{look['seeds']} seeds, p {look['p']:.2g} {sign} {look['level']:.2g}"
+    return out + ("" if look["verdict"] == "open" else f", {SEQUENTIAL_WORDS[look['verdict']]}")
+
+
+def sequential_lead(record: dict, claims: list[dict], runs: dict, training_s) -> str:
+    """The page's first sentence after ``report --until-decided``: what the looks
+    decided, what stayed undecided, and the seeds it took against a fixed design."""
+    looks = record["design"]["looks"]
+    rows = [c for c in claims if c.get("outcome")]
+    decided = sum(c["outcome"] == "decided" for c in rows)
+    futile = sum(c["outcome"] == "futile" for c in rows)
+    still = sum(c["outcome"] == "open" for c in rows)
+    used = sum(len(r.seeds) for r in runs.values())
+    fixed = looks[-1] * len(runs)
+    out = (
+        f"{decided} of the seed's {len(rows)} claim rows are decided, with seeds added look "
+        f"by look ({', '.join(map(str, looks))} seeds per run) only to the runs an open row "
+        f"still read, and a {record['design']['alpha']:.0%} family-wise error rate over every "
+        "look and row"
+    )
+    if futile:
+        out += f"; {futile} stopped undecided (futility, or the last look)"
+    if still:
+        out += f"; {still} still open where --budget stopped the looks"
+    out += (
+        f". The runs trained {used} seeds in all, against {fixed} for a fixed "
+        f"{looks[-1]} seeds per run"
+    )
+    if training_s:
+        out += f"; training took {training_s / 60:,.1f} min"
+    return out + "."
+
+
 def _json_default(x):
     if isinstance(x, (np.floating, np.integer)):
         return x.item()
@@ -285,7 +336,7 @@ TEMPLATES = Path(__file__).parent / "templates"
 
 def render_html(
     sweeps, experiments, runs, rows, claims, figures, *, band, meta, versions, machine,
-    study_info=None,
+    study_info=None, sequential=None,
 ) -> str:  # fmt: skip
     """``index.html`` from ``templates/report.html.j2`` (Jinja2, autoescaped): the numbers
     are formatted here, the page's structure and text live in the template."""
@@ -309,8 +360,13 @@ def render_html(
             power.append(f"could detect ≥ {_num(c['mde'], '{:,.3g}')}")
         if c.get("seeds_needed") is not None:
             power.append(f"{c['seeds_needed']} seeds per run would detect the observed effect")
+        trail = "; ".join(map(_look, c.get("looks", [])))
+        if trail:
+            trail = f"looks at {trail}"
         return {
             **c,
+            "trail": trail,
+            "level": _num(c.get("level"), "{:.2g}"),
             "value": value,
             "p": _num(c["p"], "{:.3g}"),
             "p_holm": _num(c.get("p_holm"), "{:.3g}"),
@@ -380,6 +436,19 @@ def render_html(
         hyper.append({"label": ex.config.label, "name": ex.name, "settings": values})
     training = meta.get("training_time_s")
     family = claims_mod.family_summary(claims)
+    seeds = sorted({len(r.seeds) for r in runs.values()})
+    if sequential is not None:
+        lead = sequential_lead(sequential, claims, runs, training)
+    else:
+        lead = lead_sentence(family, cfg.seeds if cfg is not None else 0, training)
+    budget = ""
+    if cfg is not None:
+        n = f"{seeds[0]}" if len(seeds) == 1 else f"{seeds[0]}-{seeds[-1]}"
+        budget = (
+            f"{cfg.episodes} episodes x {n} seeds"
+            + (" (seeds until decided)" if sequential is not None else "")
+            + f" · {PRECISION_TEXT[cfg.precision]}"
+        )
     env = jinja2.Environment(
         loader=jinja2.FileSystemLoader(TEMPLATES),
         autoescape=True,
@@ -389,15 +458,14 @@ def render_html(
     )
     return env.get_template("report.html.j2").render(
         title="Dueling DQN and REINFORCE on CartPole-v1 and Acrobot-v1",
-        budget=f"{cfg.episodes} episodes x {cfg.seeds} seeds · {PRECISION_TEXT[cfg.precision]}"
-        if cfg is not None
-        else "",
+        budget=budget,
         now=datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
         note=meta.get("note") or "",
         claims=[claim(c) for c in claims],
-        lead=lead_sentence(family, cfg.seeds if cfg is not None else 0, training),
-        decidable=family["decided"] > 0,  # nothing decided: figures first, rows folded
-        few_seeds=cfg.seeds if cfg is not None and cfg.seeds < 4 else 0,
+        lead=lead,
+        sequential=sequential is not None,
+        decidable=family["decided"] > 0 or sequential is not None,  # else figures first
+        few_seeds=seeds[0] if seeds and seeds[0] < 4 else 0,
         spread="95% t interval of the mean" if band == "ci" else "± 1 std",
         figures=figures,
         rows=[row(k, r) for k, r in enumerate(rows)],

@@ -21,6 +21,8 @@ from optuna.trial import TrialState
 from rlsweep import tune
 from rlsweep.algos.base import from_dict
 from rlsweep.analysis.plots import plot_parallel_coordinates
+from rlsweep.analysis.sequential import Design
+from rlsweep.analysis.until_decided import combined, seeds_available, until_decided
 from rlsweep.config import ConfigError
 from rlsweep.experiment import (
     default_run_name,
@@ -32,6 +34,7 @@ from rlsweep.experiment import (
     train_together,
 )
 from rlsweep.presets import REPORT_GRID, load_preset
+from rlsweep.seedreport import claims as claims_mod
 from rlsweep.seedreport.page import ENV_PREFIX, Experiment, write_report
 
 QUICK = dict(episodes=100, seeds=3, hidden_cap=64, eval_episodes=5)
@@ -113,28 +116,42 @@ def run_report(
     checkpoint_every: float = 60.0,
     fresh: bool = False,
     wandb=None,
+    design: Design | None = None,
+    budget: float | None = None,
 ) -> Path | None:
     """Train what is missing, then write ``OUT/index.html``. Returns its path, or None if
     stopped before every run finished (finished runs are kept; rerun to resume).
     ``wandb``: a ``tracking.WandbSettings`` for the runs trained (reused runs are not
-    logged again)."""
-    trained = train_experiments(
-        out,
-        experiments,
-        progress=progress,
-        should_stop=should_stop,
-        log=log,
-        checkpoint_every=checkpoint_every,
-        fresh=fresh,
-        wandb=wandb,
-    )
+    logged again).
+
+    ``design`` (``report --until-decided``): the experiments hold the design's first look
+    of seeds; the claims' rows are then one family tested look by look
+    (``analysis.until_decided``), each look training more seeds only for the runs an open
+    row reads (``RUN/more/seeds-a-b``, in compiled programs as the grid's runs are), until
+    every row is decided or closed, or ``budget`` (seconds) would be overrun. The page
+    shows each row as the look that closed it saw it, with its looks."""
+    opts = dict(progress=progress, should_stop=should_stop, log=log,
+                checkpoint_every=checkpoint_every, fresh=fresh, wandb=wandb)  # fmt: skip
+    trained = train_experiments(out, experiments, **opts)
     if trained is None:
         return None
     runs, meta = trained
     meta["note"] = title_note
+    sequential = None
+    if design is not None:
+        t0 = time.perf_counter()
+        sequential = until_decided(
+            runs, claims_mod.sequential_reader(), design,
+            lambda items: train_configs(items, **opts) is not None, log=log, budget=budget,
+        )  # fmt: skip
+        if should_stop is not None and should_stop():
+            return None
+        runs = {name: combined(r, seeds_available(r)) for name, r in runs.items()}
+        meta["training_time_s"] += time.perf_counter() - t0
     fig_dir = Path(out) / "figures"
     sections = [sweep_section(Path(d), fig_dir) for d in sweeps or []]
-    return write_report(Path(out), experiments, runs, band=band, meta=meta, sweeps=sections)
+    return write_report(Path(out), experiments, runs, band=band, meta=meta, sweeps=sections,
+                        sequential=sequential)  # fmt: skip
 
 
 def train_experiments(
@@ -170,30 +187,58 @@ def train_experiments(
     for ex in todo:
         unique.setdefault(default_run_name(ex.config), []).append(ex)
     firsts = [exs[0] for exs in unique.values()]
-    groups = group_by_program([ex.config for ex in firsts])
-    if todo:
-        log(f"training {len(firsts)} run(s) in {len(groups)} compiled program(s)")
     t0 = time.perf_counter()
+    results = train_configs(
+        [(ex.config, runs_dir / name) for name, ex in zip(unique, firsts)],
+        progress=progress, should_stop=should_stop, log=log,
+        checkpoint_every=checkpoint_every, fresh=fresh, wandb=wandb, on_program=on_program,
+    )  # fmt: skip
+    if results is None:
+        return None
+    for name, r in zip(unique, results):
+        for same in unique[name]:
+            runs[same.name] = r
+    meta = {"training_time_s": time.perf_counter() - t0, "reused": len(experiments) - len(todo)}
+    return runs, meta
+
+
+def train_configs(
+    items: list[tuple[Any, Path]],
+    *,
+    progress: bool = True,
+    should_stop: Callable[[], bool] | None = None,
+    log: Callable[[str], None] = print,
+    checkpoint_every: float = 60.0,
+    fresh: bool = False,
+    wandb=None,
+    on_program: Callable[[], Callable] | None = None,
+) -> list[Any] | None:
+    """Train each ``(config, folder)``, the configurations that share their static fields
+    in one compiled program, each program checkpointed beside its first run's folder.
+    Returns the finished runs in order, or None if stopped first (the programs finished
+    are saved; rerun to resume)."""
+    if not items:
+        return []
+    groups = group_by_program([cfg for cfg, _ in items])
+    log(f"training {len(items)} run(s) in {len(groups)} compiled program(s)")
+    out: list[Any] = [None] * len(items)
     for g in groups:
-        exs = [firsts[i] for i in g]
-        first = default_run_name(exs[0].config)
+        first = items[g[0]][1]
+        checkpoint = first.with_name(f"{first.name}.checkpoint")
         results = train_together(
-            [ex.config for ex in exs],
+            [items[i][0] for i in g],
             progress=progress,
             should_stop=should_stop,
-            # one checkpoint per program, beside its runs' folders
-            checkpoint=runs_dir / f"{first}.checkpoint" if checkpoint_every > 0 else None,
+            checkpoint=checkpoint if checkpoint_every > 0 else None,
             checkpoint_every=checkpoint_every,
             fresh=fresh,
             log=log,
             wandb=wandb,
             on_chunk=on_program() if on_program is not None else None,
         )
-        for ex, r in zip(exs, results):
-            save_run(r, runs_dir / default_run_name(ex.config), plot=r.complete)
-            if r.complete:
-                for same in unique[default_run_name(ex.config)]:
-                    runs[same.name] = r
+        for i, r in zip(g, results):
+            save_run(r, items[i][1], plot=r.complete)
+            out[i] = r
         prog = results[0].summary.get("program", {})
         line = efficiency_line(results[0].summary)
         log(
@@ -204,8 +249,7 @@ def train_experiments(
             return None
         if should_stop is not None and should_stop():
             return None
-    meta = {"training_time_s": time.perf_counter() - t0, "reused": len(experiments) - len(todo)}
-    return runs, meta
+    return out
 
 
 def sweep_section(folder: Path, fig_dir: Path) -> dict[str, Any]:
