@@ -228,18 +228,22 @@ def test_a_decided_row_is_supported_or_contradicted_by_the_claims_sign():
         return {"key": key, "sign": sign, "verdict": "inconclusive", "mde": 1.0,
                 "seeds_needed": 30, "p_holm": 0.2, "q_bh": 0.2}  # fmt: skip
 
-    final = [row("a", 1), row("b", -1), row("c", 1), row("d", 1), row("e", 1)]
+    final = [row("a", 1), row("b", -1), row("c", 1), row("d", 1), row("e", 1), row("f", 1)]
     looks = [{"look": 1, "seeds": 5, "p": 0.001, "level": 0.002, "verdict": "decided"}]
 
     def rec(key, verdict, direction):
         return {"verdict": verdict, "direction": direction, "level": 0.002, "looks": looks,
                 "row": row(key, {"b": -1}.get(key, 1))}  # fmt: skip
 
+    # f: a run shorter than its claim's budget decides its test, not the claim
+    short = {**rec("f", "decided", -1), "row": {**row("f", 1), "override": "inconclusive"}}
     record = {"claims": {"a": rec("a", "decided", 1), "b": rec("b", "decided", 1),
-                         "c": rec("c", "futile", 1), "d": rec("d", "open", 1)}}  # fmt: skip
+                         "c": rec("c", "futile", 1), "d": rec("d", "open", 1),
+                         "f": short}}  # fmt: skip
     out = {r["key"]: r for r in sequential_rows(record, final)}
-    assert [out[k]["verdict"] for k in "abcde"] == [
-        "supported", "contradicted", "inconclusive", "open", "inconclusive"
+    assert [out[k]["verdict"] for k in "abcdef"] == [
+        "supported", "contradicted", "inconclusive", "open", "inconclusive", "inconclusive"
     ]  # fmt: skip
+    assert out["f"]["outcome"] == "decided"
     assert out["a"]["mde"] is None and out["c"]["mde"] == 1.0  # decided: nothing to add
     assert out["e"].get("outcome") is None and out["e"]["p_holm"] is None

@@ -325,8 +325,8 @@ def evaluate(
                 "ci": t.ci,
                 "superiority": t.superiority,
                 "p": t.p,
-                # the direction a verdict may take (0 where only an override can decide)
-                "direction": 0 if r.verdict_override else t.direction,
+                "direction": t.direction,
+                "override": r.verdict_override,
                 "p_holm": p_adj,
                 "q_bh": q_val,
                 "verdict": verdict,
@@ -400,7 +400,10 @@ def sequential_rows(record: dict, final: list[dict[str, Any]]) -> list[dict[str,
             continue
         row = dict(rec["row"])
         outcome = rec["verdict"]
-        if outcome == "decided":
+        if outcome == "decided" and row.get("override"):  # decided, but not for this claim
+            row["verdict"] = row["override"]  # (a run shorter than the claim's budget)
+            row["mde"] = row["seeds_needed"] = None
+        elif outcome == "decided":
             row["verdict"] = "supported" if rec["direction"] == row["sign"] else "contradicted"
             row["mde"] = row["seeds_needed"] = None
         else:
