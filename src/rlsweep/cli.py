@@ -885,6 +885,7 @@ def _tune_parser(sub, help_algo: str | None = None) -> None:
     )
     tn.add_argument("--quiet", action="store_true")
     _add_config_options(tn, help_algo)
+    _add_devices_option(tn)
     tn.set_defaults(func=cmd_tune)
     _add_env_module_option(tn)
     _add_wandb_options(tn, per_trial=True)
@@ -1085,6 +1086,7 @@ def _compare_parser(sub) -> None:
     _add_sequential_options(cp, "pair's final-performance and regret comparison")
     cp.add_argument("--quiet", action="store_true", help="no progress bars while training")
     _add_task_options(cp)
+    _add_devices_option(cp)
     cp.set_defaults(func=cmd_compare)
 
 
@@ -1157,7 +1159,53 @@ def _checkpoint_every(text: str) -> float:
     return v
 
 
+def _devices(value: str) -> int | None:
+    if value == "all":
+        return None
+    try:
+        n = int(value)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"give a positive count or 'all', not {value!r}")
+    return n
+
+
+def _add_devices_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--devices",
+        type=_devices,
+        default=None,
+        metavar="N|all",
+        help="local accelerators a population's members are sharded over (default all; "
+        "a CPU runs one program per member in threads instead)",
+    )
+
+
+def _with_devices(args: argparse.Namespace, run):
+    """``run()`` with ``--devices`` in force (``EngineOptions.devices``): checked against
+    the devices this process sees before anything trains."""
+    n = getattr(args, "devices", None)
+    if n is None:
+        return run()
+    import jax  # only where --devices is given
+
+    from rlsweep.engine.options import current, engine_options
+
+    backend, have = jax.default_backend(), jax.local_device_count()
+    if backend == "cpu" and n > 1:
+        raise ConfigError(
+            f"--devices {n}: on a CPU the members run as one program each, in threads over "
+            "the cores; --devices counts accelerators"
+        )
+    if n > have:
+        raise ConfigError(f"--devices {n}: this process sees {have} {backend} device(s)")
+    with engine_options(dataclasses.replace(current(), devices=n)):
+        return run()
+
+
 def _add_checkpoint_options(p: argparse.ArgumentParser) -> None:
+    _add_devices_option(p)
     p.add_argument(
         "--checkpoint-every",
         type=_checkpoint_every,
@@ -1218,7 +1266,7 @@ def main(argv: list[str] | None = None) -> int:
             from rlsweep.envs.gym_host import import_env_modules  # rlsweep.envs loads JAX
 
             import_env_modules(args.env_module)
-        return args.func(args)
+        return _with_devices(args, lambda: args.func(args))
     except ConfigError as e:
         print(f"rlsweep: error: {e}", file=sys.stderr)
         return 2

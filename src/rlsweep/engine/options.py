@@ -29,6 +29,9 @@ class EngineOptions:
     None: one per member.
     ``unrolled_threefry``: lower Threefry unrolled on a CPU, as on a GPU (the same values,
     ``engine.cpu.threefry``); False keeps JAX's rolled loop.
+    ``devices``: local devices a vmapped program's members are sharded over (a 1-D mesh
+    over the member axis, ``population.member_devices``); None: every local accelerator,
+    and on a CPU one (its shards in threads are the CPU's way to use its cores).
 
     Two more exist as the reference the tests hold the engine to, bit for bit:
     ``skip_idle`` False computes every written-out member's update every step and masks
@@ -41,12 +44,13 @@ class EngineOptions:
     unrolled_threefry: bool = True
     skip_idle: bool = True
     repack: bool = True
+    devices: int | None = None
 
     def __post_init__(self):
-        if self.shards is not None and (not isinstance(self.shards, int) or self.shards < 1):
-            raise ValueError(
-                f"EngineOptions.shards must be a positive integer, got {self.shards!r}"
-            )
+        for name in ("shards", "devices"):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, int) or value < 1):
+                raise ValueError(f"EngineOptions.{name} must be a positive integer, got {value!r}")
 
 
 _lock = threading.Lock()

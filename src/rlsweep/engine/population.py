@@ -21,6 +21,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from rlsweep.config import BaseConfig, ConfigError
 from rlsweep.engine.checkpoint import CheckpointError, leaves_dict, tree_from
@@ -54,6 +56,28 @@ def init_members(init, keys, hp):
     2-core machine, in PPO inits). One matrix at a time runs inline. Members' random draws
     are the same either way; an init runs once."""
     return jax.lax.map(lambda x: init(*x), (keys, hp))
+
+
+def member_devices() -> int:
+    """The local devices a program's members are sharded over: ``EngineOptions.devices``,
+    else every local accelerator, and on a CPU one (a CPU population runs as one program
+    per member in threads, ``cpu.cpu_shards``)."""
+    have = jax.local_device_count()
+    forced = current_options().devices
+    if forced is not None:
+        if forced > have:
+            raise ConfigError(
+                f"--devices {forced}: this process sees {have} {jax.default_backend()} "
+                f"device{'s' * (have != 1)}"
+            )
+        return forced
+    return 1 if jax.default_backend() == "cpu" else have
+
+
+def member_mesh(devices: int) -> NamedSharding:
+    """Every leaf's member axis (the first) split over the first ``devices`` local
+    devices: each device holds and trains ``members / devices`` of them."""
+    return NamedSharding(Mesh(np.array(jax.local_devices()[:devices]), ("members",)), P("members"))
 
 
 def static_for(cfg: BaseConfig, spaces):
@@ -234,8 +258,25 @@ class Population(FusedLoop):
         check_env(configs[0].env, configs[0].algo)
         self.configs, self.seeds = list(configs), [int(s) for s in seeds]
         self.program = build_program(self.configs[0])
+        # on several devices the member axis is sharded: padded with phantom members to a
+        # multiple of the devices (at most devices - 1 of them), and vmapped (a program
+        # that writes members out one by one would gather each member's rows)
+        self.devices = member_devices()
+        self.sharding = None
+        if self.devices > 1:
+            n = max(len(self.configs), pad_to or 0)
+            pad_to = -(-n // self.devices) * self.devices
+            if unroll_members(pad_to):
+                raise ConfigError(
+                    "several devices shard the vmapped program: EngineOptions(unroll=False)"
+                )
+            self.sharding = member_mesh(self.devices)
         self.padded_size, self.hp, self.keys = padded_members(self.program, configs, seeds, pad_to)
         self._phantom = jnp.arange(self.padded_size) >= len(self.configs)
+        if self.sharding is not None:  # each device builds and keeps only its own members
+            self.hp, self.keys, self._phantom = jax.device_put(
+                (self.hp, self.keys, self._phantom), self.sharding
+            )
         # Programs are cached by (algorithm, static key, members, backend, the engine
         # options that shape a program; not the count of shards, which only says how many
         # programs run side by side): a sweep that trains batch after batch of the same
@@ -246,13 +287,20 @@ class Population(FusedLoop):
             self.configs[0].static_key(),
             self.padded_size,
             jax.default_backend(),
+            self.devices,
             dataclasses.replace(current_options(), shards=None),
         )
         cached = _PROGRAMS.get(self._cache_key)
         if cached is not None:
             self.program, self._init, self._chunk = cached
         else:
-            self._init = jax.jit(functools.partial(init_members, self.program.init))
+            init = functools.partial(init_members, self.program.init)
+            if self.sharding is not None:  # every device initialises its own members
+                spec = self.sharding.spec
+                init = jax.shard_map(
+                    init, mesh=self.sharding.mesh, in_specs=(spec, spec), out_specs=spec
+                )
+            self._init = jax.jit(init)
             self._chunk = None
         self.compile_time_s = 0.0
         self.floor = 0  # a chunk stops once no more than this many members are active
@@ -276,8 +324,13 @@ class Population(FusedLoop):
         if self._chunk is None:
             t0 = time.perf_counter()
             what = f"the {self.program.algorithm.name} program ({n_members(self.padded_size)})"
+            placed = {}
+            if self.sharding is not None:  # the carry stays sharded; scalars replicated
+                one = NamedSharding(self.sharding.mesh, P())
+                placed = dict(in_shardings=(self.sharding, self.sharding, one, one),
+                              out_shardings=self.sharding)  # fmt: skip
             with compiling(what) if announce else contextlib.nullcontext(), unrolled_threefry():
-                lowered = jax.jit(self.program.chunk, donate_argnums=(0,)).lower(
+                lowered = jax.jit(self.program.chunk, donate_argnums=(0,), **placed).lower(
                     carry, self.hp, jnp.int32(1), jnp.int32(0)
                 )
             self._chunk = lowered.compile()
@@ -290,6 +343,9 @@ class Population(FusedLoop):
     def advance(self, carry, budget: int):
         """One chunk: up to ``budget`` environment steps. Consumes carry."""
         self.compile(carry)
+        if self.sharding is not None:  # a resumed or shrunk carry: placed on the mesh
+            carry = jax.device_put(carry, self.sharding)
+            return self._chunk(carry, self.hp, np.int32(budget), np.int32(self.floor))
         return self._chunk(carry, self.hp, jnp.int32(budget), jnp.int32(self.floor))
 
     def view(self, carry, elapsed: float) -> ChunkInfo:
@@ -435,6 +491,7 @@ def engine_path(pop) -> dict:
     return {
         "path": "fused, members written out one by one" if unrolled else "fused, vmapped",
         "backend": jax.default_backend(),
+        "devices": max(getattr(p, "devices", 1) for p in getattr(pop, "parts", [pop])),
         "independent_of_population": unrolled,
     }
 
@@ -524,6 +581,8 @@ class ShardedPopulation(FusedLoop):
             return False
         size = p.padded_size
         target = 1 << (max(size // 2, 1) - 1).bit_length()
+        if target % p.devices:  # a program on the mesh keeps a multiple of its devices
+            return False
         return not p.program.waits(size) or p.program.waits(target)
 
     @property
@@ -739,6 +798,13 @@ class ShardedPopulation(FusedLoop):
                 raise CheckpointError("checkpoint: a shard holds no known member")
             # phantom slots take a real member's hyperparameters: they are frozen
             slots = [int(m) if m >= 0 else int(real[0]) for m in owner]
+            devices = member_devices()
+            if len(slots) % devices:
+                raise CheckpointError(
+                    f"checkpoint: a program of {len(slots)} slots does not split over "
+                    f"{devices} devices; resume with --devices set to a divisor of "
+                    f"{len(slots)}, or pass --fresh"
+                )
             p = Population([self.configs[m] for m in slots], [self.seeds[m] for m in slots])
             template = p.init()
             carry.append(tree_from(template, d["carry"], f"checkpoint shard {k}"))
