@@ -286,7 +286,7 @@ def _look(look: dict) -> str:
     return out + ("" if look["verdict"] == "open" else f", {SEQUENTIAL_WORDS[look['verdict']]}")
 
 
-def sequential_lead(record: dict, claims: list[dict], runs: dict, training_s) -> str:
+def sequential_lead(record: dict, claims: list[dict], runs: dict) -> str:
     """The page's first sentence after ``report --until-decided``: what the looks
     decided, what stayed undecided, and the seeds it took against a fixed design."""
     looks = record["design"]["looks"]
@@ -310,8 +310,9 @@ def sequential_lead(record: dict, claims: list[dict], runs: dict, training_s) ->
         f". The runs trained {used} seeds in all, against {fixed} for a fixed "
         f"{looks[-1]} seeds per run"
     )
-    if training_s:
-        out += f"; training took {training_s / 60:,.1f} min"
+    walls = [r.summary.get("wall_time_s") for r in runs.values()]
+    if walls and None not in walls:  # the runs' own, whether trained now or reused
+        out += f"; their training took {sum(walls) / 60:,.1f} min on this machine"
     return out + "."
 
 
@@ -438,7 +439,7 @@ def render_html(
     family = claims_mod.family_summary(claims)
     seeds = sorted({len(r.seeds) for r in runs.values()})
     if sequential is not None:
-        lead = sequential_lead(sequential, claims, runs, training)
+        lead = sequential_lead(sequential, claims, runs)
     else:
         lead = lead_sentence(family, cfg.seeds if cfg is not None else 0, training)
     budget = ""
