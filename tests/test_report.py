@@ -27,6 +27,9 @@ def report(tmp_path_factory):
 @pytest.mark.xdist_group("report")  # one worker builds the module's report once
 def test_report_files_and_figures(report):
     assert (report / "index.html").is_file()
+    # the page's line says the budget the runs had, the quick note only what --quick adds
+    html = (report / "index.html").read_text()
+    assert "4 episodes x 2 seeds" in html and "quick: networks capped at 64 units" in html
     data = json.loads((report / "report.json").read_text())
     figs = data["figures"]
     assert [f["file"] for f in figs] == [

@@ -387,10 +387,9 @@ def _check_budget(args: argparse.Namespace) -> None:
 
 
 def _quick_note(quick: dict) -> str:
-    return (
-        f"quick: {quick['episodes']} episodes, {quick['seeds']} seeds, networks capped at "
-        f"{quick['hidden_cap']} units"
-    )
+    """The page's note on the quick budget (its episodes and seeds are on the page's own
+    line, as the runs had them)."""
+    return f"quick: networks capped at {quick['hidden_cap']} units"
 
 
 def cmd_report(args: argparse.Namespace) -> int:
