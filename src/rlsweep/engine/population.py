@@ -310,8 +310,11 @@ class Population(FusedLoop):
         return len(self.configs)
 
     def init(self):
-        with compiling(f"{self.program.algorithm.name}'s init ({n_members(self.padded_size)})"):
-            carry = self._init(self.keys, self.hp)  # compiled at its first call
+        what = f"{self.program.algorithm.name}'s init ({n_members(self.padded_size)})"
+        # compiled at its first call, with Threefry lowered as the chunks lower it (the
+        # same draws; about 0.6 s less compiling for DQN's init on a 2-core CPU)
+        with compiling(what), unrolled_threefry():
+            carry = self._init(self.keys, self.hp)
         # phantom members are frozen from the start (never active) and never reported
         return carry.replace(diverged=carry.diverged | self._phantom)
 
