@@ -392,6 +392,20 @@ def _quick_note(quick: dict) -> str:
     return f"quick: networks capped at {quick['hidden_cap']} units"
 
 
+def _only(experiments: list, only: list[str] | None) -> list:
+    """The grid's experiments that ``--only`` names (all without it); a name outside the
+    grid is refused."""
+    if not only:
+        return experiments
+    names = [ex.name for ex in experiments]
+    unknown = [n for n in only if n not in names]
+    if unknown:
+        raise ConfigError(
+            f"--only: {unknown[0]!r} is not in the grid; choose from: {', '.join(names)}"
+        )
+    return [ex for ex in experiments if ex.name in only]
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     stop = _StopFlag()  # first: a signal during the imports below stops at chunk one
     stop.install()
@@ -425,14 +439,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         args.precision,
         controls=args.controls,
     )
-    if args.only:
-        names = [ex.name for ex in experiments]
-        unknown = [n for n in args.only if n not in names]
-        if unknown:
-            raise ConfigError(
-                f"--only: {unknown[0]!r} is not in the grid; choose from: {', '.join(names)}"
-            )
-        experiments = [ex for ex in experiments if ex.name in args.only]
+    experiments = _only(experiments, args.only)
     wandb = _wandb_settings(args)
     out = Path(args.out or ("reports/quick" if args.quick else "reports/seed"))
     note = _quick_note(QUICK) if args.quick else ""
@@ -480,14 +487,7 @@ def cmd_study(args: argparse.Namespace) -> int:
     experiments = report_experiments(
         args.envs, args.episodes, args.seeds, args.quick, None, args.precision
     )
-    if args.only:
-        names = [ex.name for ex in experiments]
-        unknown = [n for n in args.only if n not in names]
-        if unknown:
-            raise ConfigError(
-                f"--only: {unknown[0]!r} is not in the grid; choose from: {', '.join(names)}"
-            )
-        experiments = [ex for ex in experiments if ex.name in args.only]
+    experiments = _only(experiments, args.only)
     out = Path(args.out or ("reports/study-quick" if args.quick else "reports/study"))
     storage = resolve_storage(args.storage, args.storage_file, warn=_warn)
     note = _quick_note(QUICK) + "; sweeps keep the presets' shapes" if args.quick else ""
