@@ -311,8 +311,8 @@ class Population(FusedLoop):
 
     def init(self):
         what = f"{self.program.algorithm.name}'s init ({n_members(self.padded_size)})"
-        # compiled at its first call, with Threefry lowered as the chunks lower it (the
-        # same draws; about 0.6 s less compiling for DQN's init on a 2-core CPU)
+        # compiled at its first call, with Threefry lowered as the chunks lower it: the
+        # same draws, compiled faster (docs/benchmarks.md, "Compilation")
         with compiling(what), unrolled_threefry():
             carry = self._init(self.keys, self.hp)
         # phantom members are frozen from the start (never active) and never reported
