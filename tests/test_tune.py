@@ -10,7 +10,7 @@ import pytest
 from helpers import POSTGRES, cli, postgres_unreachable
 from optuna.trial import TrialState
 
-from rlsweep import from_dict, make_config, tune
+from rlsweep import from_dict, make_config, tune, workers
 from rlsweep.cli import main
 from rlsweep.config import load_toml
 
@@ -84,7 +84,7 @@ def test_trial_of_a_worker_dead_before_its_first_heartbeat_is_retried(tmp_path):
     dead = tune.open_study(storage, name, 0, 1, 1)
     orphan = dead.ask()  # the dead worker's trial: asked, never beaten, never told
     params = {p.name: p.suggest(orphan) for p in _space(base)}
-    assert tune._beatless_running_ids(dead) == [orphan._trial_id]
+    assert workers.beatless_running_ids(dead) == [orphan._trial_id]
 
     deadline = time.monotonic() + 240
     study = tune.run_study(
@@ -272,7 +272,7 @@ def _open_at_once(storage: str, n: int = 4) -> list[tuple[int, str]]:
 
 
 def test_workers_started_together_on_a_fresh_sqlite_file_all_open_it(tmp_path):
-    """Optuna creates its tables on first opening; without tune._schema_lock one of four
+    """Optuna creates its tables on first opening; without workers._schema_lock one of four
     processes failed here in some runs ("table alembic_version already exists")."""
     import optuna
 

@@ -258,7 +258,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
         f"sqlite:///{(out / 'study.db').resolve()}"
     )
     wandb = _wandb_settings(args)
-    with tune.storage_errors(storage):
+    from rlsweep.workers import storage_errors  # loads Optuna: not at --help
+
+    with storage_errors(storage):
         return _tune(args, tune, cfg, name, out, storage, space, stop, wandb)
 
 
@@ -440,6 +442,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         controls=args.controls,
     )
     experiments = _only(experiments, args.only)
+    shared = _shared(args)
     wandb = _wandb_settings(args)
     out = Path(args.out or ("reports/quick" if args.quick else "reports/seed"))
     note = _quick_note(QUICK) if args.quick else ""
@@ -456,6 +459,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         wandb=wandb,
         design=design,
         budget=args.budget,
+        shared=shared,
     )
     if page is None:
         print(
@@ -464,8 +468,28 @@ def cmd_report(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 130
-    print(f"wrote {page}")
+    print(
+        f"wrote {page}" if shared is None or shared.last else f"done; another worker writes {page}"
+    )
     return 0
+
+
+def _shared(args: argparse.Namespace):
+    """``report --storage``: the programs shared through that storage (None: this worker
+    trains the grid alone; ``$RLSWEEP_STORAGE`` is tune's and study's default, not
+    report's)."""
+    if args.heartbeat < 1:
+        raise ConfigError(f"--heartbeat must be a positive number of seconds, got {args.heartbeat}")
+    if not (args.storage or args.storage_file):
+        return None
+    if args.until_decided:
+        raise ConfigError(
+            "--until-decided with --storage is not built: each look reads the one before, "
+            "so run the looks on one machine"
+        )
+    from rlsweep.workers import Shared  # loads Optuna: not at --help
+
+    return Shared(resolve_storage(args.storage, args.storage_file, warn=_warn), args.heartbeat)
 
 
 def _given(value, default):
@@ -475,7 +499,6 @@ def _given(value, default):
 def cmd_study(args: argparse.Namespace) -> int:
     stop = _StopFlag()  # first: a signal during the imports below stops at chunk one
     stop.install()
-    from rlsweep import tune  # as cmd_report
     from rlsweep.seedreport import study  # loads JAX/SciPy/Optuna: not at --help
     from rlsweep.seedreport.report import (  # loads JAX/SciPy/Optuna: not at --help
         QUICK,
@@ -491,7 +514,11 @@ def cmd_study(args: argparse.Namespace) -> int:
     out = Path(args.out or ("reports/study-quick" if args.quick else "reports/study"))
     storage = resolve_storage(args.storage, args.storage_file, warn=_warn)
     note = _quick_note(QUICK) + "; sweeps keep the presets' shapes" if args.quick else ""
-    with tune.storage_errors(storage or "sqlite"):
+    from rlsweep.workers import Shared, storage_errors  # as tune
+
+    # a storage given: the finals' programs are shared by the study's workers too
+    shared = Shared(storage) if storage else None
+    with storage_errors(storage or "sqlite"):
         page = study.run(
             out,
             experiments,
@@ -515,6 +542,7 @@ def cmd_study(args: argparse.Namespace) -> int:
             note=note,
             suffix="-quick" if args.quick else "",
             prefix=args.study_prefix,
+            shared=shared,
         )
     if page is None:
         print(
@@ -523,7 +551,10 @@ def cmd_study(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 130
-    print(f"wrote {page}")
+    if args.sweeps_only or shared is None or shared.last:
+        print(f"wrote {page}")
+    else:
+        print(f"done; another worker writes {page}")
     return 0
 
 
@@ -964,6 +995,23 @@ def _report_parser(sub) -> None:
         "cartpole-reinforce cartpole-reinforce-td0); the claims about other runs are left out",
     )
     _add_sequential_options(rp, "claim row of the seed's conclusions")
+    rp.add_argument(
+        "--storage",
+        metavar="URL",
+        help="share the grid's programs with every worker given the same URL, grid and --out "
+        "(an Optuna storage: postgresql://user@host/db for many machines, whose workers "
+        "must share the --out folder); each program trains once, a dead worker's is resumed "
+        "by another from its checkpoint, and the worker that finishes the last writes the page",
+    )
+    rp.add_argument("--storage-file", metavar="FILE", help="read the --storage URL from FILE")
+    rp.add_argument(
+        "--heartbeat",
+        type=int,
+        default=10,
+        metavar="S",
+        help="with --storage: a running program's heartbeat period (default 10 s); a program "
+        "silent for 3 periods (its worker died) is taken again by another worker",
+    )
     rp.add_argument("--quiet", action="store_true", help="no progress bars")
     _add_checkpoint_options(rp)
     rp.add_argument(
@@ -1016,7 +1064,8 @@ def _study_parser(sub) -> None:
     st.add_argument(
         "--sweeps-only",
         action="store_true",
-        help="stop after the sweeps (a helper worker; one worker without it trains the finals)",
+        help="stop after the sweeps (a helper worker: the workers without it train the finals, "
+        "sharing their programs where a --storage is given)",
     )
     st.add_argument(
         "--no-estimate", action="store_true", help="skip the cost estimate (and its probes)"

@@ -9,15 +9,9 @@ Storage is an Optuna RDB URL: an SQLite file by default (nothing to set up), or
 ``postgresql://...`` so that any number of workers on any number of machines run the same
 study. Every worker stops once the study holds the number of complete trials asked for.
 
-Workers that die: every running trial carries a heartbeat (Optuna's RDB heartbeat, written
-by a thread of the worker every ``heartbeat`` seconds). Any worker that finds a running
-trial whose heartbeat is older than the grace period marks it FAIL ("worker lost") and
-enqueues it once more with the same parameters, so a killed worker neither leaves the
-study waiting for a trial nobody runs nor loses that trial's configuration. A worker
-beats for a trial as soon as it has asked for it; a running trial that never beat (its
-worker died in between) is failed and enqueued the same way once another worker has seen
-it stay beat-less for the grace period, timed on that worker's own clock. A trial
-stopped by Ctrl-C / SIGTERM is likewise failed and enqueued again.
+Workers that die: a dead worker's trial is failed and enqueued once more by another worker
+(``rlsweep.workers``, its heartbeats). A trial stopped by Ctrl-C / SIGTERM is likewise
+failed and enqueued again.
 
 Trial checkpoints (``checkpoint_dir``): each program of trials saves its whole state there
 every ``checkpoint_every`` seconds and at a stop, in a file named after its members
@@ -29,13 +23,9 @@ that lands on another machine, or with other trials beside it, starts afresh.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import math
-import os
-import socket
-import threading
 import time
 import tomllib
 import warnings
@@ -46,24 +36,30 @@ from typing import Any
 import jax
 import numpy as np
 import optuna
-import sqlalchemy
-import sqlalchemy.exc
 import tomli_w
 from optuna.trial import TrialState
-from sqlalchemy import orm
 
 from rlsweep.algos.base import Param, from_dict
 from rlsweep.analysis import stats
 from rlsweep.config import BaseConfig, ConfigError, field_type
-from rlsweep.credentials import mask, redact
 from rlsweep.envs import task_info
 from rlsweep.experiment import group_by_program, member_slices, train_together
 from rlsweep.storage import atomic_write
 from rlsweep.tracking import log_trial
+from rlsweep.workers import (
+    HEARTBEAT_S,
+    WORKER,
+    Heartbeat,
+    beat,
+    experimental_ok,
+    fail_stale,
+    opening,
+    rdb_storage,
+    requeue,
+    tell,
+)
 
 TUNING_SEED_BASE = 10_000  # tuning seeds 10000, 10001, ... never overlap report seeds 0..
-HEARTBEAT_S = 10  # a running trial's heartbeat period; stale after 3 missed beats
-WORKER = f"{socket.gethostname()}:{os.getpid()}"  # recorded on every trial this process asks
 
 
 # Trials trained at once when --batch is not given (tune and study), from
@@ -189,15 +185,6 @@ def default_study_name(base: BaseConfig) -> str:
     return f"{base.algorithm.run_name(base)}-{base.env}"
 
 
-@contextlib.contextmanager
-def _experimental_ok():
-    """Optuna 4 warns that constant_liar and the RDB heartbeat are experimental: we know."""
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        yield
-
-
 def trial_seeded_tpe(seed: int, **kwargs):
     """Optuna's TPESampler, its random draws for trial n seeded with (``seed``, n).
 
@@ -231,226 +218,19 @@ def open_study(
     pruner=None,
 ):
 
-    with _experimental_ok():
+    with experimental_ok():
         # constant_liar: trials asked together (a batch, or other workers' running trials)
         # are spread out instead of all landing on the same promising point.
         sampler = trial_seeded_tpe(sampler_seed, constant_liar=batch > 1, n_startup_trials=10)
-    try:
-        rdb = _rdb_storage(storage, heartbeat)
+    with opening(storage):
         return optuna.create_study(
             study_name=name,
-            storage=rdb,
+            storage=rdb_storage(storage, heartbeat),
             sampler=sampler,
             pruner=pruner,
             direction="minimize",
             load_if_exists=True,
         )
-    except ImportError as e:
-        raise ConfigError(
-            f"storage {storage.split(':')[0]!r} needs a driver: {redact(str(e), storage)}"
-        ) from None
-    except Exception as e:  # sqlalchemy errors: unreachable server, bad URL
-        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
-        raise ConfigError(
-            f"cannot open study storage {mask(storage)!r}: {redact(msg, storage)}"
-        ) from None
-
-
-@contextlib.contextmanager
-def storage_errors(storage: str):
-    """Turn a database error raised while a study runs (a server gone away) into a one-line
-    ConfigError that names the storage with its password masked."""
-    try:
-        yield
-    except ConfigError:
-        raise
-    except Exception as e:
-        if not isinstance(
-            e, (sqlalchemy.exc.SQLAlchemyError, optuna.exceptions.StorageInternalError)
-        ):
-            raise
-        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
-        raise ConfigError(f"study storage {mask(storage)!r}: {redact(msg, storage)}") from None
-
-
-def _rdb_storage(url: str, heartbeat: int):
-    """An RDB storage whose running trials beat every ``heartbeat`` s and go stale after 3."""
-
-    kw = dict(heartbeat_interval=heartbeat, grace_period=3 * heartbeat)
-    with _experimental_ok(), _schema_lock(url):
-        try:  # Optuna >= 4.9 names the callback so; older 4.x call it failed_trial_callback
-            return optuna.storages.RDBStorage(url, heartbeat_stale_trial_callback=_retry_once, **kw)
-        except TypeError:
-            return optuna.storages.RDBStorage(url, failed_trial_callback=_retry_once, **kw)
-
-
-@contextlib.contextmanager
-def _schema_lock(url: str):
-    """Hold a lock shared by every process that opens the storage ``url`` while this one
-    opens it, so that workers started together on a fresh database do not create Optuna's
-    tables at once.
-
-    Optuna's RDBStorage checks for its tables, then creates them, then inserts its version
-    row: two processes in that window fail, one of them with PostgreSQL's
-    ``UniqueViolation`` on ``pg_type_typname_nsp_index`` or ``DuplicateTable``, or
-    SQLite's ``table alembic_version already exists`` (seen with 4 processes on a fresh
-    database, tests/test_tune.py). PostgreSQL: a session advisory lock, released when its
-    connection closes, a killed holder's too. SQLite: ``flock`` on the database's folder
-    (not the file, whose POSIX locks are SQLite's own). Other databases open unlocked."""
-
-    dialect = url.split(":", 1)[0].split("+", 1)[0]
-    if dialect == "postgresql":
-        engine = sqlalchemy.create_engine(url, poolclass=sqlalchemy.pool.NullPool)
-        try:
-            with engine.connect() as conn:
-                conn.execute(sqlalchemy.text("SELECT pg_advisory_lock(:k)"), {"k": _LOCK_KEY})
-                try:
-                    yield
-                finally:
-                    conn.execute(sqlalchemy.text("SELECT pg_advisory_unlock(:k)"), {"k": _LOCK_KEY})
-        finally:
-            engine.dispose()
-        return
-    folder = None
-    if dialect == "sqlite" and url.startswith("sqlite:///"):
-        path = url[len("sqlite:///") :].split("?", 1)[0]
-        if path and path != ":memory:":
-            folder = os.path.dirname(os.path.abspath(path))
-    if folder is None or not os.path.isdir(folder):
-        yield  # in memory, or a folder that is not there: SQLite's own error follows
-        return
-    import fcntl  # POSIX only
-
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
-        yield
-    finally:
-        os.close(fd)  # releases the lock
-
-
-_LOCK_KEY = int.from_bytes(
-    hashlib.sha256(b"rlsweep optuna schema").digest()[:8], "big", signed=True
-)
-
-
-def _retry_once(study, trial) -> None:
-    """Failed-trial callback of the storage, for a trial whose worker stopped beating
-    (a finished trial takes no more attributes: the retry says why)."""
-    _requeue(study, trial, "worker lost (no heartbeat)")
-
-
-def _requeue(study, trial, reason: str) -> None:
-    """Enqueue a failed trial's parameters once more; never a retry of a retry."""
-    if "retry_of" in trial.user_attrs:
-        return
-    study.enqueue_trial(trial.params, user_attrs={"retry_of": trial.number, "retry_reason": reason})
-
-
-def _tell(study, trial, log, *args, **kwargs) -> bool:
-    """``study.tell`` that survives the trial having been failed meanwhile by another
-    worker (this one stopped beating for longer than the grace period)."""
-
-    try:
-        study.tell(trial, *args, **kwargs)
-        return True
-    except optuna.exceptions.UpdateFinishedTrialError:
-        log(f"trial {trial.number}: already failed by another worker; result dropped")
-        return False
-
-
-def _fail_stale(study, beatless: dict[int, float], grace: float) -> None:
-    """FAIL (and enqueue again) the running trials of dead workers: those whose heartbeat
-    is older than the grace period (Optuna's rule), and those that never beat at all and
-    have stayed so for ``grace`` seconds since this worker first saw them (``beatless``
-    maps trial id -> first seen, ``time.monotonic``). Optuna skips beat-less trials; a
-    worker killed between ``ask`` and its first beat would otherwise leave every other
-    worker waiting for that trial forever. The worker's own clock, not the trial's start
-    time, so that clocks and time zones of other machines do not matter."""
-
-    with _experimental_ok():
-        optuna.storages.fail_stale_trials(study)
-    ids = set(_beatless_running_ids(study))
-    now = time.monotonic()
-    for i in list(beatless):
-        if i not in ids:
-            del beatless[i]
-    storage = study._storage
-    for i in ids:
-        if now - beatless.setdefault(i, now) < grace:
-            continue
-        del beatless[i]
-        try:
-            if not storage.set_trial_state_values(i, state=TrialState.FAIL):
-                continue
-        except optuna.exceptions.UpdateFinishedTrialError:
-            continue  # it finished, or another worker failed it first
-        _requeue(study, storage.get_trial(i), "worker lost before its first heartbeat")
-
-
-def _beatless_running_ids(study) -> list[int]:
-    """Ids of the study's running trials with no heartbeat record ([] for a storage
-    without heartbeats, or if Optuna's storage internals are not as expected)."""
-
-    storage = getattr(study._storage, "_backend", study._storage)  # Optuna's cache wraps it
-    if not isinstance(storage, optuna.storages.RDBStorage) or not storage.heartbeat_interval:
-        return []
-    try:
-        from optuna.storages._rdb import models  # no public Optuna API lists trials that never beat
-
-        session = storage.scoped_session()
-        try:
-            rows = (
-                session.query(models.TrialModel)
-                .options(orm.selectinload(models.TrialModel.heartbeats))
-                .filter(models.TrialModel.state == TrialState.RUNNING)
-                .filter(models.TrialModel.study_id == study._study_id)
-                .all()
-            )
-            ids = [t.trial_id for t in rows if not t.heartbeats]
-            session.commit()
-        finally:
-            session.close()
-        return ids
-    except Exception:  # an Optuna version with other internals: Optuna's rule only
-        return []
-
-
-def _beat(study, trial) -> None:
-    with contextlib.suppress(Exception):  # no heartbeats, or a hiccup: the thread beats again
-        if study._storage.get_heartbeat_interval():
-            study._storage.record_heartbeat(trial._trial_id)
-
-
-class _Heartbeat:
-    """Beats for a batch of running trials from a background thread (JAX releases the
-    GIL while a chunk runs, so the beats go on during training and compilation)."""
-
-    def __init__(self, study, trials, interval: float):
-        self.storage, self.ids, self.interval = (
-            study._storage,
-            [t._trial_id for t in trials],
-            interval,
-        )
-        self.done = threading.Event()
-        self.thread = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self) -> None:
-        while True:
-            for i in self.ids:
-                # a finished trial, or a storage hiccup: try again at the next beat
-                with contextlib.suppress(Exception):
-                    self.storage.record_heartbeat(i)
-            if self.done.wait(self.interval):
-                return
-
-    def __enter__(self):
-        self.thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.done.set()
-        self.thread.join()
 
 
 def _counts(study) -> tuple[int, list[int]]:
@@ -536,7 +316,7 @@ class _Pruning:
                     regret = np.mean(np.sum(g_max - info.returns[idx, :step], axis=1))
                     t.report(float(regret * cfg.episodes / step), step)
             except optuna.exceptions.UpdateFinishedTrialError:
-                self.pruned.add(k)  # failed meanwhile by another worker (_tell says so)
+                self.pruned.add(k)  # failed meanwhile by another worker (tell says so)
                 continue
             if step == self.reported[k]:
                 continue
@@ -545,7 +325,7 @@ class _Pruning:
                 self.pruned.add(k)
                 t.set_user_attr("pruned_at_episode", step)
                 t.set_user_attr("env_steps", int(np.sum(info.total_steps[idx])))
-                if _tell(self.study, t, self.log, state=TrialState.PRUNED):
+                if tell(self.study, t, self.log, state=TrialState.PRUNED):
                     self.log(f"trial {t.number}: pruned at episode {step} ({t.params})")
                 out += idx
         return out
@@ -625,16 +405,16 @@ def run_study(
             log(f"giving up after {failures} failed trial(s)")
             break
         # running trials of workers that died: FAIL, and enqueued again
-        _fail_stale(study, beatless, 3 * heartbeat)
+        fail_stale(study, beatless, 3 * heartbeat)
         done, _ = _counts(study)
         if done >= trials:
             break
-        with warnings.catch_warnings():  # the heartbeat is ours (_Heartbeat), not optimize's
+        with warnings.catch_warnings():  # the heartbeat is ours (Heartbeat), not optimize's
             warnings.filterwarnings("ignore", message="Heartbeat of storage")
             asked = []
             for _ in range(batch):
                 asked.append(study.ask())
-                _beat(study, asked[-1])  # at once: a trial that never beat is not stale
+                beat(study, asked[-1])  # at once: a trial that never beat is not stale
                 asked[-1].set_user_attr("worker", WORKER)
         wanted = []
         for t in asked:
@@ -665,7 +445,7 @@ def run_study(
             cfg = trial_config(base, params)
             configs.append(cfg)
         t0 = time.perf_counter()
-        with _Heartbeat(study, wanted, heartbeat):
+        with Heartbeat(study, wanted, heartbeat):
             failures += _train_and_tell(
                 study, wanted, configs, progress, should_stop, log, saving, wandb,
                 chunk_seconds, on_program,
@@ -726,8 +506,8 @@ def _train_and_tell(
                 continue
             if not run.complete:  # Ctrl-C / SIGTERM: restart it cleanly next time
                 t.set_user_attr("fail_reason", "stopped before the end")
-                if _tell(study, t, log, state=TrialState.FAIL):
-                    _requeue(study, study.get_trials(deepcopy=False)[t.number], "stopped")
+                if tell(study, t, log, state=TrialState.FAIL):
+                    requeue(study, study.get_trials(deepcopy=False)[t.number], "stopped")
                 continue
             value, attrs, reason = objective_of(run)
             for k, v in attrs.items():
@@ -736,9 +516,9 @@ def _train_and_tell(
             if reason is not None:
                 t.set_user_attr("fail_reason", reason)
                 failures += 1
-                if _tell(study, t, log, state=TrialState.FAIL):
+                if tell(study, t, log, state=TrialState.FAIL):
                     log(f"trial {t.number}: FAILED: {reason}")
-            elif _tell(study, t, log, value):
+            elif tell(study, t, log, value):
                 log(f"trial {t.number}: regret {value:,.0f}  {t.params}")
                 if wandb is not None:
                     log_trial(

@@ -473,7 +473,9 @@ def render_html(
         sweeps=[study(st) for sw in sweeps for st in sw["studies"]],
         hyperparameters=hyper,
         software=[(str(k), str(v)) for k, v in {**versions, **machine}.items()],
-        training_time=f"{training:.0f} s ({meta.get('reused', 0)} runs reused)"
+        training_time=f"{training:.0f} s ({meta.get('reused', 0)} runs reused"
+        + (f", {meta['workers']} workers" if meta.get("workers", 1) > 1 else "")
+        + ")"
         if training is not None
         else "",
         study=study_view,

@@ -24,6 +24,7 @@ from rlsweep.analysis.plots import plot_parallel_coordinates
 from rlsweep.analysis.sequential import Design
 from rlsweep.analysis.until_decided import combined, seeds_available, until_decided
 from rlsweep.config import ConfigError
+from rlsweep.credentials import mask
 from rlsweep.experiment import (
     default_run_name,
     efficiency_line,
@@ -36,6 +37,7 @@ from rlsweep.experiment import (
 from rlsweep.presets import REPORT_GRID, load_preset
 from rlsweep.seedreport import claims as claims_mod
 from rlsweep.seedreport.page import ENV_PREFIX, Experiment, write_report
+from rlsweep.workers import Shared, open_queue, storage_errors, work
 
 QUICK = dict(episodes=100, seeds=3, hidden_cap=64, eval_episodes=5)
 
@@ -118,6 +120,7 @@ def run_report(
     wandb=None,
     design: Design | None = None,
     budget: float | None = None,
+    shared: Shared | None = None,
 ) -> Path | None:
     """Train what is missing, then write ``OUT/index.html``. Returns its path, or None if
     stopped before every run finished (finished runs are kept; rerun to resume).
@@ -129,13 +132,27 @@ def run_report(
     (``analysis.until_decided``), each look training more seeds only for the runs an open
     row reads (``RUN/more/seeds-a-b``, in compiled programs as the grid's runs are), until
     every row is decided or closed, or ``budget`` (seconds) would be overrun. The page
-    shows each row as the look that closed it saw it, with its looks."""
+    shows each row as the look that closed it saw it, with its looks.
+
+    ``shared`` (``report --storage``): the grid's programs are a queue that every worker
+    given the same grid and ``out`` works (``train_configs``); the worker that finishes
+    the last program writes the page, and the others return its path unwritten."""
+    if shared is not None and design is not None:
+        raise ConfigError(
+            "--until-decided with --storage is not built: each look reads the one before, "
+            "so run the looks on one machine"
+        )
     opts = dict(progress=progress, should_stop=should_stop, log=log,
                 checkpoint_every=checkpoint_every, fresh=fresh, wandb=wandb)  # fmt: skip
-    trained = train_experiments(out, experiments, **opts)
+    trained = train_experiments(out, experiments, shared=shared, **opts)
     if trained is None:
         return None
     runs, meta = trained
+    if shared is not None:
+        if not shared.last:
+            log("every program is done; the worker that finished the last one writes the page")
+            return Path(out) / "index.html"
+        meta["workers"] = shared.workers
     meta["note"] = title_note
     sequential = None
     if design is not None:
@@ -165,40 +182,41 @@ def train_experiments(
     fresh: bool = False,
     wandb=None,
     on_program: Callable[[], Callable] | None = None,
+    shared: Shared | None = None,
 ) -> tuple[dict[str, Any], dict[str, Any]] | None:
     """The finished run of every experiment, by name, and the training's figures: runs
     found in ``OUT/runs/`` are reused, the others trained, one program per shape. None if
     stopped first. ``on_program()``: a fresh chunk callback for each program trained
-    (``rlsweep study``'s whole-study progress bar)."""
+    (``rlsweep study``'s whole-study progress bar). ``shared``: the programs are shared
+    with other workers (``train_configs``)."""
     out = Path(out)
     runs_dir = out / "runs"
-    runs: dict[str, Any] = {}
-    todo: list[Experiment] = []
-    for ex in experiments:
-        path = runs_dir / default_run_name(ex.config)
-        if is_finished_run(path):
-            runs[ex.name] = load_run(path)
-        else:
-            todo.append(ex)
-    if runs:
-        log(f"reusing {len(runs)} finished run(s) from {runs_dir}")
     # two experiments of one configuration (a tuned pick equal to the preset) share a run
     unique: dict[str, list[Experiment]] = {}
-    for ex in todo:
+    for ex in experiments:
         unique.setdefault(default_run_name(ex.config), []).append(ex)
-    firsts = [exs[0] for exs in unique.values()]
+    finished = {name for name in unique if is_finished_run(runs_dir / name)}
+    if finished:
+        log(f"reusing {len(finished)} finished run(s) from {runs_dir}")
+    # a queue is named after all its programs, so that every worker joins the same one
+    todo = [name for name in unique if shared is not None or name not in finished]
     t0 = time.perf_counter()
     results = train_configs(
-        [(ex.config, runs_dir / name) for name, ex in zip(unique, firsts)],
+        [(unique[name][0].config, runs_dir / name) for name in todo],
         progress=progress, should_stop=should_stop, log=log,
         checkpoint_every=checkpoint_every, fresh=fresh, wandb=wandb, on_program=on_program,
+        shared=shared,
     )  # fmt: skip
     if results is None:
         return None
-    for name, r in zip(unique, results):
-        for same in unique[name]:
-            runs[same.name] = r
-    meta = {"training_time_s": time.perf_counter() - t0, "reused": len(experiments) - len(todo)}
+    trained = dict(zip(todo, results))
+    runs: dict[str, Any] = {}
+    for name, exs in unique.items():
+        run = trained[name] if name in trained else load_run(runs_dir / name)
+        for ex in exs:
+            runs[ex.name] = run
+    reused = sum(len(unique[name]) for name in finished)
+    meta = {"training_time_s": time.perf_counter() - t0, "reused": reused}
     return runs, meta
 
 
@@ -212,44 +230,100 @@ def train_configs(
     fresh: bool = False,
     wandb=None,
     on_program: Callable[[], Callable] | None = None,
+    shared: Shared | None = None,
 ) -> list[Any] | None:
     """Train each ``(config, folder)``, the configurations that share their static fields
     in one compiled program, each program checkpointed beside its first run's folder.
     Returns the finished runs in order, or None if stopped first (the programs finished
-    are saved; rerun to resume)."""
+    are saved; rerun to resume).
+
+    ``shared``: the programs are a queue in ``shared.storage`` (``workers.work``) that
+    every worker given the same items works: each program trains once, in whichever
+    worker takes it, into the folders every worker must share; a finished folder is not
+    trained again. Every worker returns once every program is done."""
     if not items:
         return []
     groups = group_by_program([cfg for cfg, _ in items])
-    log(f"training {len(items)} run(s) in {len(groups)} compiled program(s)")
-    out: list[Any] = [None] * len(items)
-    for g in groups:
-        first = items[g[0]][1]
-        checkpoint = first.with_name(f"{first.name}.checkpoint")
-        results = train_together(
-            [items[i][0] for i in g],
-            progress=progress,
-            should_stop=should_stop,
-            checkpoint=checkpoint if checkpoint_every > 0 else None,
-            checkpoint_every=checkpoint_every,
-            fresh=fresh,
-            log=log,
-            wandb=wandb,
-            on_chunk=on_program() if on_program is not None else None,
-        )
-        for i, r in zip(g, results):
-            save_run(r, items[i][1], plot=r.complete)
-            out[i] = r
-        prog = results[0].summary.get("program", {})
-        line = efficiency_line(results[0].summary)
-        log(
-            f"  {' + '.join(prog.get('runs', []))}: {prog.get('env_steps', 0):,} env steps "
-            f"in {results[0].summary.get('train_time_s', 0):.0f} s" + (f"; {line}" if line else "")
-        )
-        if not all(r.complete for r in results):
+    log(
+        f"{'sharing' if shared else 'training'} {len(items)} run(s) in {len(groups)} compiled program(s)"
+    )
+    opts = dict(progress=progress, should_stop=should_stop, log=log,
+                checkpoint_every=checkpoint_every, fresh=fresh, wandb=wandb,
+                on_program=on_program)  # fmt: skip
+    if shared is None:
+        out: list[Any] = [None] * len(items)
+        for g in groups:
+            results = _train_program([items[i] for i in g], **opts)
+            if results is None:
+                return None
+            for i, r in zip(g, results):
+                out[i] = r
+        return out
+    tasks = ["+".join(items[i][1].name for i in g) for g in groups]
+
+    def do(task: str) -> bool:
+        todo = [items[i] for i in groups[tasks.index(task)] if not is_finished_run(items[i][1])]
+        return not todo or _train_program(todo, **opts) is not None
+
+    folder = items[0][1].parent
+    folder.mkdir(parents=True, exist_ok=True)
+    with storage_errors(shared.storage):
+        queue = open_queue(shared.storage, tasks, folder, shared.heartbeat)
+        log(f"queue {queue.study_name} in {mask(shared.storage)}")
+        last = work(queue, tasks, do, heartbeat=shared.heartbeat, should_stop=should_stop, log=log)
+        if last is None:
             return None
-        if should_stop is not None and should_stop():
-            return None
-    return out
+        shared.last = last
+        shared.workers = len(
+            {t.user_attrs.get("worker") for t in queue.get_trials(states=(TrialState.COMPLETE,))}
+        )
+    missing = [str(path) for _, path in items if not is_finished_run(path)]
+    if missing:
+        raise ConfigError(
+            f"the queue's programs are done but {missing[0]!r} is not a finished run: every "
+            "worker must write one folder they share"
+        )
+    return [load_run(path) for _, path in items]
+
+
+def _train_program(
+    items: list[tuple[Any, Path]],
+    *,
+    progress: bool,
+    should_stop: Callable[[], bool] | None,
+    log: Callable[[str], None],
+    checkpoint_every: float,
+    fresh: bool,
+    wandb,
+    on_program: Callable[[], Callable] | None,
+) -> list[Any] | None:
+    """Train one program's ``(config, folder)`` items and save each run; None if stopped."""
+    first = items[0][1]
+    checkpoint = first.with_name(f"{first.name}.checkpoint")
+    results = train_together(
+        [cfg for cfg, _ in items],
+        progress=progress,
+        should_stop=should_stop,
+        checkpoint=checkpoint if checkpoint_every > 0 else None,
+        checkpoint_every=checkpoint_every,
+        fresh=fresh,
+        log=log,
+        wandb=wandb,
+        on_chunk=on_program() if on_program is not None else None,
+    )
+    for (_, path), r in zip(items, results):
+        save_run(r, path, plot=r.complete)
+    prog = results[0].summary.get("program", {})
+    line = efficiency_line(results[0].summary)
+    log(
+        f"  {' + '.join(prog.get('runs', []))}: {prog.get('env_steps', 0):,} env steps "
+        f"in {results[0].summary.get('train_time_s', 0):.0f} s" + (f"; {line}" if line else "")
+    )
+    if not all(r.complete for r in results):
+        return None
+    if should_stop is not None and should_stop():
+        return None
+    return results
 
 
 def sweep_section(folder: Path, fig_dir: Path) -> dict[str, Any]:

@@ -52,6 +52,7 @@ from rlsweep.seedreport.page import Experiment, write_report
 from rlsweep.seedreport.report import train_experiments
 from rlsweep.storage import atomic_write
 from rlsweep.tune import padded_members
+from rlsweep.workers import Shared
 
 QUICK_STUDY = dict(trials=4, tune_seeds=2, tune_episodes=50)
 FULL_STUDY = dict(trials=16, tune_seeds=3)
@@ -665,10 +666,13 @@ def run(
     note: str = "",
     suffix: str = "",
     prefix: str | None = None,
+    shared: Shared | None = None,
 ) -> Path | None:
     """The whole study (module docstring) in ``out``; returns the report's path, ``out``
     itself after the sweeps with ``sweeps_only``, or None if stopped first (rerun to
-    resume: finished trials and runs are reused)."""
+    resume: finished trials and runs are reused). ``shared``: the final runs' programs
+    are shared by every worker of the study (``report.train_configs``); the worker that
+    finishes the last writes the page, and the others return its path unwritten."""
     if trials < 1 or tune_seeds < 1 or (batch is not None and batch < 1):
         raise ConfigError("--trials, --tune-seeds and --batch must be >= 1")
     if tune_episodes is not None and tune_episodes < 1:
@@ -710,12 +714,18 @@ def run(
         trained = train_experiments(
             out, grid, progress=False, should_stop=should_stop, log=log,
             checkpoint_every=checkpoint_every, fresh=fresh, on_program=bar.program,
+            shared=shared,
         )  # fmt: skip
     finally:
         bar.close()
     if trained is None:
         return None
     runs, meta = trained
+    if shared is not None:
+        if not shared.last:
+            log("every program is done; the worker that finished the last one writes the page")
+            return out / "index.html"
+        meta["workers"] = shared.workers
     meta["note"] = note
     info = _study_info(out, sweeps, experiments, runs, storage, trials, pruner, sampler_seed)
     return write_report(out, grid, runs, band=band, meta=meta, study=info)
