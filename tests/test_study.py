@@ -267,7 +267,7 @@ def test_a_probe_measures_and_is_cached(tmp_path):
 @pytest.mark.skipif(postgres_unreachable() is not None, reason=str(postgres_unreachable()))
 def test_two_workers_share_the_study_through_postgres(tmp_path):
     """Two `study --sweeps-only` workers on one PostgreSQL storage: each sweep ends with
-    exactly its trials, both workers ran some; a third process trains the finals."""
+    exactly its trials, both workers ran some; then two workers share the finals."""
     url = POSTGRES
     prefix = f"s{uuid.uuid4().hex[:6]}"
     args = [a for a in ARGS if a != "--quiet"]
@@ -295,12 +295,18 @@ def test_two_workers_share_the_study_through_postgres(tmp_path):
         assert len(finished) == 4, [(t.number, t.state) for t in st.trials]
         workers |= {t.user_attrs["worker"] for t in finished}
     assert len(workers) == 2, outs
-    p = subprocess.run(
-        [*cmd, "--out", str(tmp_path / "main")], env=env,
-        capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
-    assert p.returncode == 0, p.stderr
-    assert (tmp_path / "main" / "index.html").is_file()
+    # two workers share the finals' programs: one of them writes the page
+    finals = [
+        subprocess.Popen([*cmd, "--out", str(tmp_path / "main")], env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        for _ in range(2)
+    ]  # fmt: skip
+    outs = [p.communicate(timeout=600)[0] for p in finals]
+    assert [p.returncode for p in finals] == [0, 0], outs
+    page = tmp_path / "main" / "index.html"
+    said = sorted(out.strip().splitlines()[-1] for out in outs)
+    assert said == [f"done; another worker writes {page}", f"wrote {page}"], outs
+    assert page.is_file()
     for name in ONLY:
         st = optuna.load_study(study_name=f"{prefix}-{name}-quick", storage=url)
         assert sum(t.state == TrialState.COMPLETE for t in st.trials) == 4
