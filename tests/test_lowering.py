@@ -62,3 +62,20 @@ def test_unrolled_program_has_no_threefry_loop_and_the_same_numbers(algo, engine
     assert int(carries[0].total_steps.min()) > 100  # it really ran
     for a, b in zip(jax.tree.leaves(carries[0]), jax.tree.leaves(carries[1])):
         np.testing.assert_array_equal(a, b)
+
+
+def test_the_chunk_program_compiles_beside_the_init():
+    """``Population.init`` starts the chunk program's compile from the init's shapes, in a
+    thread of its own: once it is done the program is there without ``compile`` having
+    been called, and the run advances with it (the shapes lowered are the carry's)."""
+    cfg = make_config("dqn", episodes=5, eval_episodes=0, hidden_dim=24, batch_size=8)
+    P._PROGRAMS.clear()
+    pop = P.Population([cfg] * 2, [0, 1])
+    carry = pop.init()
+    P._AHEAD[pop._cache_key].result()
+    assert pop._chunk is not None and pop._cache_key in P._PROGRAMS
+    chunk = pop._chunk
+    carry = pop.advance(carry, 200)
+    assert pop._chunk is chunk and pop._cache_key not in P._AHEAD
+    assert int(np.asarray(carry.total_steps).min()) > 0  # it ran
+    P._PROGRAMS.clear()

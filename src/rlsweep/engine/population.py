@@ -43,6 +43,8 @@ def member_key(seed: int) -> jax.Array:
 
 
 _PROGRAMS: dict[tuple, tuple] = {}  # compiled programs, oldest first
+_AHEAD: dict[tuple, Any] = {}  # chunk programs compiling beside their init (futures)
+_AHEAD_POOL: list[ThreadPoolExecutor] = []
 
 
 def init_members(init, keys, hp):
@@ -311,6 +313,7 @@ class Population(FusedLoop):
 
     def init(self):
         what = f"{self.program.algorithm.name}'s init ({n_members(self.padded_size)})"
+        self._compile_ahead()
         # compiled at its first call, with Threefry lowered as the chunks lower it: the
         # same draws, compiled faster (docs/benchmarks.md, "Compilation")
         with compiling(what), unrolled_threefry():
@@ -318,10 +321,34 @@ class Population(FusedLoop):
         # phantom members are frozen from the start (never active) and never reported
         return carry.replace(diverged=carry.diverged | self._phantom)
 
+    def _compile_ahead(self) -> None:
+        """Start compiling the chunk program in a thread of its own, from the carry's
+        shapes (``jax.eval_shape`` of the init), so that it compiles while the init
+        compiles and runs: each compilation is mostly one core's work."""
+        key = self._cache_key
+        if self._chunk is not None or key in _PROGRAMS or key in _AHEAD:
+            return
+        spec = jax.eval_shape(self._init, self.keys, self.hp)
+        if not _AHEAD_POOL:
+            _AHEAD_POOL.append(ThreadPoolExecutor(1, thread_name_prefix="rlsweep-ahead"))
+        _AHEAD[key] = _AHEAD_POOL[0].submit(self._compile_now, spec, False)
+
     def compile(self, carry, announce: bool = True) -> float:
         """Compile the chunk program ahead of time; returns the seconds it took.
         ``announce``: tell a progress bar (``progress.compiling``); False for a compile in
         the background while the run trains."""
+        ahead = _AHEAD.get(self._cache_key)
+        if ahead is not None:  # compiling beside the init: wait for it (or its error)
+            what = f"the {self.program.algorithm.name} program ({n_members(self.padded_size)})"
+            waits = announce and not ahead.done()
+            try:
+                with compiling(what) if waits else contextlib.nullcontext():
+                    ahead.result()
+            finally:
+                _AHEAD.pop(self._cache_key, None)
+        return self._compile_now(carry, announce)
+
+    def _compile_now(self, carry, announce: bool) -> float:
         if self._chunk is None and self._cache_key in _PROGRAMS:  # compiled meanwhile
             self.program, self._init, self._chunk = _PROGRAMS[self._cache_key]
         if self._chunk is None:
