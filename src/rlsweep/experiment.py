@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import datetime
+import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -127,14 +128,54 @@ def train_together(
 
     ``freeze(info)``: after each chunk, the members (indices into configurations x seeds,
     in order) that stop where they are: tune's pruned trials. ``on_chunk(info)``: one more
-    callback after each chunk (the whole population's view)."""
+    callback after each chunk (the whole population's view).
+
+    A population that would not fit in memory (``engine.population.PopulationTooLarge``:
+    its carry, exact from the init's shapes, and its chunk programs' temporaries as XLA
+    reports them) trains as programs of as many members as fit, one after another
+    (``_train_in_parts``); the log says how it split them."""
     for c in configs:
         c.validate()
         check_trainable(c)
     if wandb is not None:
         wandb.check()
+    kw = dict(progress=progress, tensorboard=tensorboard, should_stop=should_stop,
+              evaluate=evaluate, chunk_seconds=chunk_seconds, description=description,
+              checkpoint=checkpoint, checkpoint_every=checkpoint_every, fresh=fresh, log=log,
+              wandb=wandb, on_chunk=on_chunk)  # fmt: skip
+    from rlsweep.engine.population import PopulationTooLarge  # as _build_population
+
+    try:
+        return _train_program(configs, pad_to=pad_to, freeze=freeze, **kw)
+    except PopulationTooLarge as too_large:
+        if pad_to is not None or freeze is not None:  # a batch of trials is one program
+            raise ConfigError(f"{too_large}: train fewer trials at once (--batch)") from None
+        return _train_in_parts(configs, too_large, **kw)
+
+
+def _train_program(
+    configs: list[BaseConfig],
+    *,
+    progress: bool,
+    tensorboard: str | Path | None,
+    should_stop: Callable[[], bool] | None,
+    evaluate: bool,
+    chunk_seconds: float,
+    description: str | None,
+    pad_to: int | None,
+    checkpoint: str | Path | None,
+    checkpoint_every: float,
+    fresh: bool,
+    log: Callable[[str], None] | None,
+    wandb: WandbSettings | None,
+    freeze: Callable[[Any], list[int]] | None,
+    on_chunk: Callable[[Any], None] | None,
+) -> list[RunResult]:
+    """``train_together`` of a population in one program."""
     t_start = time.perf_counter()
     engine, pop = _build_population(configs, pad_to)
+    if hasattr(pop, "check_memory"):  # before any writer starts: its carry's bytes
+        pop.check_memory()
     slices = member_slices(configs)
     member_seeds = [s for c in configs for s in range(c.seed, c.seed + c.seeds)]
     ckpt_kwargs: dict[str, Any] = {}
@@ -187,6 +228,122 @@ def train_together(
     for wl, r in zip(trackers, results):
         wl.finish(r.summary)
     return results
+
+
+def _train_in_parts(configs: list[BaseConfig], too_large, **kw) -> list[RunResult]:
+    """``train_together`` of a population too large for memory: its members (configurations
+    x seeds, in order) in consecutive parts of as many as fit, each part trained as a
+    population of its own (a configuration's seeds in a part are one configuration of
+    its seeds), then each configuration's parts laid end to end. Members are independent,
+    so a member trains the same in any part.
+
+    With a ``checkpoint``, each part checkpoints to ``CHECKPOINT.partK`` and a finished
+    part's runs are kept in ``CHECKPOINT.partK.runs/`` until the whole population is done,
+    so a stopped population resumes at its part. Stopped, each configuration's result
+    holds the seeds trained so far, and is not complete."""
+    fit = too_large.fit
+    if fit < 1:
+        raise ConfigError(f"{too_large}: one member does not fit")
+    members = [(i, s) for i, c in enumerate(configs) for s in range(c.seed, c.seed + c.seeds)]
+    parts = []
+    for a in range(0, len(members), fit):
+        part: list[tuple[int, BaseConfig]] = []
+        for i, s in members[a : a + fit]:
+            if part and part[-1][0] == i:
+                part[-1] = (i, part[-1][1].replace(seeds=part[-1][1].seeds + 1))
+            else:
+                part.append((i, configs[i].replace(seed=s, seeds=1)))
+        parts.append(part)
+    log = kw["log"] or _stderr
+    log(f"{too_large}: training them as {len(parts)} programs of at most {fit} members, "
+        "one after another")  # fmt: skip
+    checkpoint = kw.pop("checkpoint")
+    description = kw.pop("description") or configs[0].label
+    pieces: list[list[RunResult]] = [[] for _ in configs]
+    kept, programs = [], []
+    complete = True
+    for k, part in enumerate(parts):
+        ckpt = keep = None
+        if checkpoint is not None:
+            ckpt = Path(checkpoint).with_name(f"{Path(checkpoint).name}.part{k + 1}")
+            keep = ckpt.with_name(f"{ckpt.name}.runs")
+            kept.append(keep)
+        if keep is not None and all(is_finished_run(keep / str(j)) for j in range(len(part))):
+            results = [load_run(keep / str(j)) for j in range(len(part))]
+        else:
+            results = train_together(
+                [c for _, c in part], checkpoint=ckpt,
+                description=f"{description} (part {k + 1} of {len(parts)})", **kw,
+            )  # fmt: skip
+            if keep is not None and all(r.complete for r in results):
+                for j, r in enumerate(results):
+                    save_run(r, keep / str(j), plot=False)
+        for (i, _), r in zip(part, results):
+            pieces[i].append(r)
+        programs.append(results[0].summary.get("program", {}))
+        stop = kw["should_stop"]
+        if not all(r.complete for r in results) or (stop is not None and stop()):
+            complete = k == len(parts) - 1 and all(r.complete for r in results)
+            break
+    names = [default_run_name(c) for c in configs]
+    steps = sum(p.get("env_steps", 0) for p in programs)
+    seconds = sum(p.get("env_steps", 0) / p["env_steps_per_s"] for p in programs
+                  if p.get("env_steps_per_s"))  # fmt: skip
+    merged = []
+    for k, (c, rs) in enumerate(zip(configs, pieces)):
+        program = {
+            **(programs[0] if programs else {}),
+            "members": len(members),
+            "programs": len(parts),
+            "members_per_program": fit,
+            "runs": names,
+            "shared_with": [n for j, n in enumerate(names) if j != k],
+            "env_steps": steps,
+            "env_steps_per_s": steps / seconds if seconds else None,
+        }
+        merged.append(merge_parts(c, rs, complete, program))
+    if complete:
+        for keep in kept:
+            shutil.rmtree(keep, ignore_errors=True)
+    return merged
+
+
+def merge_parts(config: BaseConfig, parts: list[RunResult], complete: bool, program: dict):
+    """One configuration's run from its parts (``_train_in_parts``), seeds end to end;
+    ``program``: its summary's account of the programs it trained in."""
+    names = set.intersection(*(set(r.metrics) for r in parts)) if parts else set()
+
+    def cat(get, empty):
+        return np.concatenate([get(r) for r in parts]) if parts else empty
+
+    shape = (0, config.episodes)
+    evals = None
+    if parts and all(r.eval_returns is not None for r in parts):
+        evals = cat(lambda r: r.eval_returns, None)
+    r = RunResult(
+        config=config,
+        seeds=[s for p in parts for s in p.seeds],
+        returns=cat(lambda r: r.returns, np.zeros(shape, np.float32)),
+        lengths=cat(lambda r: r.lengths, np.zeros(shape, np.int32)),
+        end_steps=cat(lambda r: r.end_steps, np.zeros(shape, np.int64)),
+        metrics={k: cat(lambda r, k=k: r.metrics[k], None) for k in names},
+        params=[x for p in parts for x in p.params],
+        eval_returns=evals,
+        summary={},
+        diverged=cat(lambda r: np.asarray(r.diverged, bool), np.zeros(0, bool)),
+    )
+    rows = [row for p in parts for row in p.summary.get("per_seed", [])]
+    times = {k: sum(p.summary.get(f"{k}_s") or 0.0 for p in parts)
+             for k in ("compile_time", "train_time", "eval_time", "wall_time")}  # fmt: skip
+    r.summary = summarise(
+        r,
+        episodes_done=np.array([row["episodes_done"] for row in rows], np.int64),
+        total_steps=np.array([row["env_steps"] for row in rows], np.int64),
+        complete=complete,
+        **times,
+    )
+    r.summary["program"] = program
+    return r
 
 
 def _build_population(configs: list[BaseConfig], pad_to: int | None):

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
+import math
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -45,6 +46,54 @@ def member_key(seed: int) -> jax.Array:
 _PROGRAMS: dict[tuple, tuple] = {}  # compiled programs, oldest first
 _AHEAD: dict[tuple, Any] = {}  # chunk programs compiling beside their init (futures)
 _AHEAD_POOL: list[ThreadPoolExecutor] = []
+_SPECS: dict[tuple, Any] = {}  # carry shapes (jax.eval_shape of an init), by program
+
+
+class PopulationTooLarge(Exception):
+    """A population that needs more memory than its devices have free: ``per_member``
+    bytes a member (its carry, exact from the init's shapes, and where compiled the chunk
+    programs' temporaries as XLA reports them) against ``available`` bytes."""
+
+    def __init__(self, members: int, per_member: float, available: int, where: str):
+        self.members, self.per_member, self.available = members, per_member, available
+        super().__init__(
+            f"{members} members need {_size(members * per_member)} ({_size(per_member)} "
+            f"each), more than the {_size(available)} free on {where}"
+        )
+
+    @property
+    def fit(self) -> int:
+        """The most members a program of this shape may hold."""
+        return int(self.available // self.per_member)
+
+
+def _size(n: float) -> str:
+    return f"{n / 1e9:.2f} GB" if n >= 1e9 else f"{n / 1e6:.2f} MB"
+
+
+def tree_bytes(tree) -> int:
+    """The bytes of a tree's leaves (arrays or ``jax.ShapeDtypeStruct``)."""
+    return sum(math.prod(x.shape) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(tree))
+
+
+def available_bytes() -> tuple[int, str] | None:
+    """The memory a population may fill, and where: the free bytes of the first local
+    accelerator times the devices its members shard over (``member_devices``), or on a
+    CPU the host's available memory (``MemAvailable``); None where neither is known."""
+    dev = jax.local_devices()[0]
+    if dev.platform != "cpu":
+        stats = dev.memory_stats() or {}
+        if "bytes_limit" not in stats:
+            return None
+        n = member_devices()
+        free = int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0))
+        return free * n, f"{n} {dev.platform.upper()} device{'s' * (n > 1)}"
+    try:
+        with open("/proc/meminfo") as f:
+            kb = next(int(line.split()[1]) for line in f if line.startswith("MemAvailable:"))
+    except (OSError, StopIteration, ValueError):
+        return None
+    return kb * 1024, "this host"
 
 
 def init_members(init, keys, hp):
@@ -321,6 +370,22 @@ class Population(FusedLoop):
         # phantom members are frozen from the start (never active) and never reported
         return carry.replace(diverged=carry.diverged | self._phantom)
 
+    def carry_spec(self):
+        """The carry's shapes and dtypes (``jax.eval_shape`` of the init: nothing is
+        allocated or compiled)."""
+        spec = _SPECS.get(self._cache_key)
+        if spec is None:
+            spec = _SPECS[self._cache_key] = jax.eval_shape(self._init, self.keys, self.hp)
+            while len(_SPECS) > 16:
+                _SPECS.pop(next(iter(_SPECS)))
+        return spec
+
+    def temp_bytes(self) -> int:
+        """The compiled chunk program's temporaries (XLA's memory analysis; 0 where it
+        gives none)."""
+        analysis = self._chunk.memory_analysis() if self._chunk is not None else None
+        return int(getattr(analysis, "temp_size_in_bytes", 0) or 0)
+
     def _compile_ahead(self) -> None:
         """Start compiling the chunk program in a thread of its own, from the carry's
         shapes (``jax.eval_shape`` of the init), so that it compiles while the init
@@ -328,7 +393,7 @@ class Population(FusedLoop):
         key = self._cache_key
         if self._chunk is not None or key in _PROGRAMS or key in _AHEAD:
             return
-        spec = jax.eval_shape(self._init, self.keys, self.hp)
+        spec = self.carry_spec()
         if not _AHEAD_POOL:
             _AHEAD_POOL.append(ThreadPoolExecutor(1, thread_name_prefix="rlsweep-ahead"))
         _AHEAD[key] = _AHEAD_POOL[0].submit(self._compile_now, spec, False)
@@ -599,6 +664,7 @@ class ShardedPopulation(FusedLoop):
             p.floor = p.padded_size // 2 if self._shrinks(p) else 0
         self._background: ThreadPoolExecutor | None = None  # ahead-of-time compiles
         self._precompiling: dict[tuple, Any] = {}
+        self._temporaries_checked = False
 
     @staticmethod
     def _shrinks(p) -> bool:
@@ -623,8 +689,22 @@ class ShardedPopulation(FusedLoop):
     def compile_time_s(self) -> float:
         return self._compile_s
 
+    def check_memory(self, temporaries: bool = False) -> None:
+        """Raise ``PopulationTooLarge`` where the population would not fit in memory: its
+        carry (exact, from the init's shapes) and, with ``temporaries``, every shard's
+        compiled chunk program's temporaries (the shards run side by side)."""
+        free = available_bytes()
+        if free is None:
+            return
+        need = sum(tree_bytes(p.carry_spec()) + tree_bytes(p.hp) for p in self.parts)
+        if temporaries:
+            need += sum(p.temp_bytes() for p in self.parts)
+        if need > free[0]:
+            raise PopulationTooLarge(self.size, need / self.padded_size, *free)
+
     def init(self):
         """Every shard's members; shards of one size share one compiled init."""
+        self.check_memory()
         by_size: dict[int, Any] = {}
         for p in self.parts:
             p._init = by_size.setdefault(p.padded_size, p._init)
@@ -648,6 +728,9 @@ class ShardedPopulation(FusedLoop):
                 for p, c in zip(self.parts, carry):
                     p.compile(c)
             self._compile_s += time.perf_counter() - t0
+        if not self._temporaries_checked:  # the first chunk's programs, all compiled now
+            self._temporaries_checked = True
+            self.check_memory(temporaries=True)
         for k, (p, c) in enumerate(zip(self.parts, carry)):
             if p.floor > 0:
                 self._precompile(k, c, 1 << (p.floor - 1).bit_length())
