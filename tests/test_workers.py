@@ -183,7 +183,7 @@ def test_two_report_workers_share_the_grid_one_killed_mid_program(tmp_path):
     takes that program again from its checkpoint, writes the page, and every run is the
     run one worker alone trains."""
     shared = tmp_path / "shared"
-    args = [*GRID, "--episodes", "300", "--checkpoint-every", "0.5", "--heartbeat", "1"]
+    args = [*GRID, "--episodes", "200", "--checkpoint-every", "0.5", "--heartbeat", "1"]
     worker = [*cli("report", *args, "--out", str(shared), "--storage", POSTGRES)]
     a, b = (subprocess.Popen(worker, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
             for _ in range(2))  # fmt: skip

@@ -841,6 +841,7 @@ def _train_parser(sub, help_algo: str | None = None) -> None:
     )
     t.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
     _add_checkpoint_options(t)
+    _add_distributed_options(t)
     t.add_argument("--tensorboard", metavar="DIR", help="also write TensorBoard event files")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_task_options(t)
@@ -1252,6 +1253,39 @@ def _with_devices(args: argparse.Namespace, run):
         return run()
 
 
+def _add_distributed_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group(
+        "one population over many processes (jax.distributed; every process runs the same "
+        "command, the first writes the run folder, and --out must be a folder they share)"
+    )
+    g.add_argument(
+        "--distributed",
+        action="store_true",
+        help="join the processes JAX finds on SLURM or Open MPI",
+    )
+    g.add_argument("--coordinator", metavar="HOST:PORT", help="the first process's address")
+    g.add_argument("--processes", type=int, metavar="N", help="how many processes")
+    g.add_argument("--process-id", type=int, metavar="I", help="this process's index, 0..N-1")
+
+
+def _with_distributed(args: argparse.Namespace, run):
+    """``run()`` as one process of a population of several (``engine.distributed``), where
+    ``--distributed`` or ``--coordinator`` is given: the members vmapped in one program,
+    sharded over every process's devices."""
+    given = (getattr(args, "coordinator", None), getattr(args, "processes", None),
+             getattr(args, "process_id", None))  # fmt: skip
+    if not getattr(args, "distributed", False) and all(x is None for x in given):
+        return run()
+    if getattr(args, "devices", None) is not None:
+        raise ConfigError("--devices with --distributed: the population spans every device")
+    from rlsweep.engine import distributed  # JAX: only where it is asked for
+    from rlsweep.engine.options import current, engine_options
+
+    distributed.initialize(*given)
+    with engine_options(dataclasses.replace(current(), unroll=False, shards=1)):
+        return run()
+
+
 def _add_checkpoint_options(p: argparse.ArgumentParser) -> None:
     _add_devices_option(p)
     p.add_argument(
@@ -1314,7 +1348,7 @@ def main(argv: list[str] | None = None) -> int:
             from rlsweep.envs.gym_host import import_env_modules  # rlsweep.envs loads JAX
 
             import_env_modules(args.env_module)
-        return _with_devices(args, lambda: args.func(args))
+        return _with_distributed(args, lambda: _with_devices(args, lambda: args.func(args)))
     except ConfigError as e:
         print(f"rlsweep: error: {e}", file=sys.stderr)
         return 2

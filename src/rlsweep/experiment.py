@@ -171,9 +171,15 @@ def _train_program(
     freeze: Callable[[Any], list[int]] | None,
     on_chunk: Callable[[Any], None] | None,
 ) -> list[RunResult]:
-    """``train_together`` of a population in one program."""
+    """``train_together`` of a population in one program. Of a population of several
+    processes (``engine.distributed``), only the first shows progress, logs to TensorBoard
+    and W&B and writes the checkpoint; every process returns the whole results."""
     t_start = time.perf_counter()
     engine, pop = _build_population(configs, pad_to)
+    from rlsweep.engine.distributed import is_main  # as _build_population
+
+    if not is_main():
+        progress, tensorboard, wandb = False, None, None
     if hasattr(pop, "check_memory"):  # before any writer starts: its carry's bytes
         pop.check_memory()
     slices = member_slices(configs)
@@ -217,7 +223,7 @@ def _train_program(
         for wl in trackers:
             wl.finish(failed=True)
         raise
-    if checkpoint is not None and res.complete:
+    if checkpoint is not None and res.complete and is_main():
         Path(checkpoint).unlink(missing_ok=True)
     eval_all, eval_time = None, 0.0
     if evaluate and res.complete and max(c.eval_episodes for c in configs) > 0:
@@ -275,7 +281,7 @@ def _train_in_parts(configs: list[BaseConfig], too_large, **kw) -> list[RunResul
                 [c for _, c in part], checkpoint=ckpt,
                 description=f"{description} (part {k + 1} of {len(parts)})", **kw,
             )  # fmt: skip
-            if keep is not None and all(r.complete for r in results):
+            if keep is not None and all(r.complete for r in results) and _writes():
                 for j, r in enumerate(results):
                     save_run(r, keep / str(j), plot=False)
         for (i, _), r in zip(part, results):
@@ -302,10 +308,18 @@ def _train_in_parts(configs: list[BaseConfig], too_large, **kw) -> list[RunResul
             "env_steps_per_s": steps / seconds if seconds else None,
         }
         merged.append(merge_parts(c, rs, complete, program))
-    if complete:
+    if complete and _writes():
         for keep in kept:
             shutil.rmtree(keep, ignore_errors=True)
     return merged
+
+
+def _writes() -> bool:
+    """Whether this process writes files: the only one, or the first of a population of
+    several processes (``engine.distributed``)."""
+    from rlsweep.engine.distributed import is_main  # JAX: only where something trains
+
+    return is_main()
 
 
 def merge_parts(config: BaseConfig, parts: list[RunResult], complete: bool, program: dict):
@@ -468,15 +482,17 @@ def _split_results(configs, slices, member_seeds, res, pop, engine, eval_all, ti
 def _checkpointing(pop, path: Path, cfgs, seeds, pad_to, every: float, fresh: bool, log):
     """``Population.run`` keywords that save to ``path`` and resume from it."""
     from rlsweep.engine import checkpoint as ckpt  # as _build_population
+    from rlsweep.engine.distributed import is_main
 
     key = ckpt.population_key(cfgs, seeds, pad_to)
-    out: dict[str, Any] = {
-        "checkpoint_every": every,
-        "checkpoint": lambda carry, loop: ckpt.save(
-            path, key, {"population": pop.state_dict(carry), "loop": loop}
-        ),
-    }
-    if fresh:
+
+    def save(carry, loop) -> None:
+        state = {"population": pop.state_dict(carry), "loop": loop}  # every process: gathered
+        if is_main():
+            ckpt.save(path, key, state)
+
+    out: dict[str, Any] = {"checkpoint_every": every, "checkpoint": save}
+    if fresh and is_main():
         path.unlink(missing_ok=True)
     if path.exists():
         state = ckpt.load(path, key)
@@ -660,12 +676,13 @@ def run_experiment(
         raise ConfigError(f"--out {str(out)!r} exists and is not empty; choose another folder")
     fresh = fresh or user_overwrite
     ckpt = out / "checkpoint" if checkpoint_every > 0 else None
-    if ckpt is not None:  # a killed run's folder must say which configuration it holds
+    if ckpt is not None and _writes():  # a killed run's folder says what it holds
         atomic_write(out / "config.toml", config.to_toml())
     result = train_together(
         [config], checkpoint=ckpt, checkpoint_every=checkpoint_every, fresh=fresh, **train_kwargs
     )[0]
-    save_run(result, out, plot=result.complete)
+    if _writes():  # of several processes, the first writes the run folder
+        save_run(result, out, plot=result.complete)
     return result
 
 

@@ -27,6 +27,7 @@ from flax import serialization
 
 from rlsweep._version import __version__
 from rlsweep.config import ConfigError
+from rlsweep.engine.distributed import fetch
 from rlsweep.storage import atomic_write
 
 FORMAT = 1
@@ -52,7 +53,7 @@ def population_key(configs, seeds, pad_to: int | None) -> str:
 
 
 def leaves_dict(tree) -> dict[str, np.ndarray]:
-    return {str(i): np.asarray(x) for i, x in enumerate(jax.device_get(jax.tree.leaves(tree)))}
+    return {str(i): np.asarray(x) for i, x in enumerate(fetch(jax.tree.leaves(tree)))}
 
 
 def tree_from(template, leaves: dict[str, Any], what: str):

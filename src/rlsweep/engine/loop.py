@@ -14,6 +14,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
+from rlsweep.engine.distributed import agree
 from rlsweep.progress import ChunkInfo
 
 
@@ -96,6 +97,7 @@ def run_chunks(
             carry = pop.rebalance(carry, eff)
             budget = pop.next_budget(budget, seconds, chunk_seconds)
             due = stop or time.perf_counter() - last_save >= checkpoint_every
+            budget, stop, due = agree(budget, stop, due)  # the processes of one population
             if checkpoint is not None and due:  # a stop saves too: the rerun resumes here
                 state = {"elapsed": elapsed, "chunks": chunks, **pop.loop_state(budget, eff)}
                 checkpoint(carry, state)

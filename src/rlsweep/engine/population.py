@@ -29,6 +29,7 @@ from rlsweep.config import BaseConfig, ConfigError
 from rlsweep.engine.checkpoint import CheckpointError, leaves_dict, tree_from
 from rlsweep.engine.cpu import MAX_THREADS, cores, cpu_shards, shard_bounds, unroll_members
 from rlsweep.engine.cpu.threefry import unrolled_threefry
+from rlsweep.engine.distributed import fetch
 from rlsweep.engine.loop import run_chunks
 from rlsweep.engine.options import current as current_options
 from rlsweep.engine.step import StepProgram
@@ -79,7 +80,8 @@ def tree_bytes(tree) -> int:
 def available_bytes() -> tuple[int, str] | None:
     """The memory a population may fill, and where: the free bytes of the first local
     accelerator times the devices its members shard over (``member_devices``), or on a
-    CPU the host's available memory (``MemAvailable``); None where neither is known."""
+    CPU the host's available memory (``MemAvailable``, times the processes of a
+    population of several); None where neither is known."""
     dev = jax.local_devices()[0]
     if dev.platform != "cpu":
         stats = dev.memory_stats() or {}
@@ -93,7 +95,8 @@ def available_bytes() -> tuple[int, str] | None:
             kb = next(int(line.split()[1]) for line in f if line.startswith("MemAvailable:"))
     except (OSError, StopIteration, ValueError):
         return None
-    return kb * 1024, "this host"
+    hosts = jax.process_count()  # a population of several processes: each holds its share
+    return kb * 1024 * hosts, "this host" if hosts == 1 else f"{hosts} hosts like this one"
 
 
 def init_members(init, keys, hp):
@@ -110,9 +113,19 @@ def init_members(init, keys, hp):
 
 
 def member_devices() -> int:
-    """The local devices a program's members are sharded over: ``EngineOptions.devices``,
-    else every local accelerator, and on a CPU one (a CPU population runs as one program
-    per member in threads, ``cpu.cpu_shards``)."""
+    """The devices a program's members are sharded over: ``EngineOptions.devices``, else
+    every local accelerator, and on a CPU one (a CPU population runs as one program per
+    member in threads, ``cpu.cpu_shards``). In a population of several processes
+    (``engine.distributed``), every process's devices."""
+    if jax.process_count() > 1:
+        have = jax.device_count()
+        forced = current_options().devices
+        if forced is not None and forced != have:
+            raise ConfigError(
+                f"--devices {forced}: a population of {jax.process_count()} processes spans "
+                f"all their {have} devices"
+            )
+        return have
     have = jax.local_device_count()
     forced = current_options().devices
     if forced is not None:
@@ -127,8 +140,10 @@ def member_devices() -> int:
 
 def member_mesh(devices: int) -> NamedSharding:
     """Every leaf's member axis (the first) split over the first ``devices`` local
-    devices: each device holds and trains ``members / devices`` of them."""
-    return NamedSharding(Mesh(np.array(jax.local_devices()[:devices]), ("members",)), P("members"))
+    devices (every process's, in a population of several): each device holds and trains
+    ``members / devices`` of them."""
+    pool = jax.devices() if jax.process_count() > 1 else jax.local_devices()
+    return NamedSharding(Mesh(np.array(pool[:devices]), ("members",)), P("members"))
 
 
 def static_for(cfg: BaseConfig, spaces):
@@ -242,7 +257,7 @@ def view_leaves(carry):
 
 
 def slot_info(fetched, elapsed: float) -> ChunkInfo:
-    """Every slot's ``ChunkInfo`` from ``jax.device_get(view_leaves(carry))``."""
+    """Every slot's ``ChunkInfo`` from ``fetch(view_leaves(carry))``."""
     episode, total_steps, log, diverged = fetched
     return ChunkInfo(
         np.asarray(episode),
@@ -326,7 +341,7 @@ class Population(FusedLoop):
         self._phantom = jnp.arange(self.padded_size) >= len(self.configs)
         if self.sharding is not None:  # each device builds and keeps only its own members
             self.hp, self.keys, self._phantom = jax.device_put(
-                (self.hp, self.keys, self._phantom), self.sharding
+                fetch((self.hp, self.keys, self._phantom)), self.sharding
             )
         # Programs are cached by (algorithm, static key, members, backend, the engine
         # options that shape a program; not the count of shards, which only says how many
@@ -448,11 +463,11 @@ class Population(FusedLoop):
 
     def slot_view(self, carry, elapsed: float = 0.0) -> ChunkInfo:
         """``view`` of every slot of the program, phantoms included."""
-        return slot_info(jax.device_get(view_leaves(carry)), elapsed)
+        return slot_info(fetch(view_leaves(carry)), elapsed)
 
     def slot_steps(self, carry) -> list[np.ndarray]:
         """Environment steps of every slot, one array per program (here one)."""
-        return [np.asarray(jax.device_get(carry.total_steps))]
+        return [np.asarray(fetch(carry.total_steps))]
 
     def skips_idle(self) -> bool:
         """Whether a slot with no update due computes no update: on the member-by-member
@@ -460,7 +475,7 @@ class Population(FusedLoop):
         return _skips_idle(self)
 
     def active(self, carry) -> bool:
-        return bool(np.any(jax.device_get(self.program.active_slots(carry))))
+        return bool(np.any(fetch(self.program.active_slots(carry))))
 
     def rebalance(self, carry, eff: Efficiency):
         return carry  # one program: nothing to balance
@@ -471,7 +486,7 @@ class Population(FusedLoop):
 
     def policy_params(self, carry):
         """The real members' policy parameters, as NumPy arrays [members, ...]."""
-        params = jax.device_get(self.program.policy_params(carry))
+        params = fetch(self.program.policy_params(carry))
         return jax.tree.map(lambda x: np.asarray(x)[: self.size], params)
 
     def result(self, carry, elapsed: float, complete: bool, chunks: int) -> PopulationResult:
@@ -776,7 +791,7 @@ class ShardedPopulation(FusedLoop):
         return rows
 
     def view(self, carry, elapsed: float) -> ChunkInfo:
-        fetched = jax.device_get([view_leaves(c) for c in carry])  # one transfer
+        fetched = fetch([view_leaves(c) for c in carry])  # one transfer
         views = [slot_info(f, elapsed) for f in fetched]
         views += [r[1] for r in self.retired]
         cat = lambda xs: np.concatenate(xs)  # noqa: E731
@@ -793,14 +808,14 @@ class ShardedPopulation(FusedLoop):
         return slots.take(self._member_rows(), cores=min(len(self.parts), cores()))
 
     def slot_steps(self, carry) -> list[np.ndarray]:
-        return [np.asarray(x) for x in jax.device_get([c.total_steps for c in carry])]
+        return [np.asarray(x) for x in fetch([c.total_steps for c in carry])]
 
     def active(self, carry) -> bool:
         return any(a.any() for a in self._active_slots(carry))
 
     def _active_slots(self, carry) -> list[np.ndarray]:
         """Which slots of each shard still train, fetched in one transfer."""
-        got = jax.device_get([p.program.active_slots(c) for p, c in zip(self.parts, carry)])
+        got = fetch([p.program.active_slots(c) for p, c in zip(self.parts, carry)])
         return [np.asarray(a) for a in got]
 
     def rebalance(self, carry, eff: Efficiency):
@@ -817,7 +832,7 @@ class ShardedPopulation(FusedLoop):
         for k, (p, a) in enumerate(zip(self.parts, active)):
             if self._shrinks(p) and p.padded_size > 1 and 0 < a.sum() <= p.floor:
                 carry[k] = self._shrink(k, carry[k], a)
-                active[k] = np.asarray(jax.device_get(self.parts[k].program.active_slots(carry[k])))
+                active[k] = np.asarray(fetch(self.parts[k].program.active_slots(carry[k])))
                 eff.shrinks += 1
         # swaps only between member-by-member shards (see the class docstring)
         movable = [k for k, p in enumerate(self.parts) if p.skips_idle()]
@@ -856,7 +871,7 @@ class ShardedPopulation(FusedLoop):
         keep = np.flatnonzero(active)
         gone = np.flatnonzero(~active & (owner >= 0))
         if gone.size:
-            params = jax.tree.map(np.asarray, jax.device_get(p.program.policy_params(carry)))
+            params = jax.tree.map(np.asarray, fetch(p.program.policy_params(carry)))
             self.retired.append(
                 (
                     owner[gone],
@@ -932,7 +947,7 @@ class ShardedPopulation(FusedLoop):
             n = len(owner)
             ref = jax.tree.map(
                 lambda x: np.zeros((n,) + x.shape[1:], x.dtype),  # noqa: B023
-                jax.device_get(parts[0].program.policy_params(carry[0])),
+                fetch(parts[0].program.policy_params(carry[0])),
             )
             retired.append((owner, info, tree_from(ref, d["params"], "checkpoint retired")))
         seen = np.concatenate(owners + [r[0] for r in retired])
@@ -946,7 +961,7 @@ class ShardedPopulation(FusedLoop):
 
     def result(self, carry, elapsed: float, complete: bool, chunks: int) -> PopulationResult:
         parts = [
-            jax.tree.map(np.asarray, jax.device_get(p.program.policy_params(c)))
+            jax.tree.map(np.asarray, fetch(p.program.policy_params(c)))
             for p, c in zip(self.parts, carry)
         ] + [r[2] for r in self.retired]
         rows = self._member_rows()
@@ -989,8 +1004,7 @@ def _swap_rows(tree_a, s: int, tree_b, t: int):
     compiling at a run's first swap)."""
     leaves_a, treedef = jax.tree.flatten(tree_a)
     out_a, out_b = (
-        [np.array(x) for x in jax.device_get(leaves)]
-        for leaves in (leaves_a, jax.tree.leaves(tree_b))
+        [np.array(x) for x in fetch(leaves)] for leaves in (leaves_a, jax.tree.leaves(tree_b))
     )
     for a, b in zip(out_a, out_b):
         a[s], b[t] = b[t].copy(), a[s].copy()

@@ -1,0 +1,97 @@
+"""One population over two processes (``engine.distributed``, JAX's CPU collectives
+through Gloo): ``rlsweep train --coordinator ... --processes 2 --process-id I`` in two
+local processes trains the runs one process trains, and only the first writes."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+from helpers import cli
+
+from rlsweep.run_folder import load_run
+
+SMALL = ["--env", "CartPole-v1", "--seeds", "3", "--episodes", "15", "--hidden-dim", "16",
+         "--eval-episodes", "0", "--quiet", "--checkpoint-every", "0"]  # fmt: skip
+ARGS = {
+    "dqn": ["--algo", "dqn", "--batch-size", "8", "--buffer-size", "500"],
+    "reinforce": ["--algo", "reinforce", "--baseline", "td0"],
+    "ppo": ["--algo", "ppo"],
+    "sac": ["--algo", "sac", "--env", "Pendulum-v1", "--max-steps", "50", "--batch-size", "8"],
+}
+
+# the same run in one process, its members vmapped in one program as the two processes'
+ALONE = """
+import sys
+from rlsweep.cli import main
+from rlsweep.engine.options import EngineOptions, engine_options
+with engine_options(EngineOptions(unroll=False, shards=1)):
+    sys.exit(main(sys.argv[1:]))
+"""
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize(
+    "algo", ["dqn", *(pytest.param(a, marks=pytest.mark.slow) for a in ("reinforce", "ppo", "sac"))]
+)
+def test_two_processes_train_the_runs_one_process_trains(tmp_path, algo):
+    args = [*ARGS[algo], *(SMALL[2:] if algo == "sac" else SMALL)]  # SAC: its own task
+    port = _port()
+    procs = [
+        subprocess.Popen(
+            cli(
+                "train",
+                *args,
+                "--out",
+                str(tmp_path / f"out{i}"),
+                "--coordinator",
+                f"127.0.0.1:{port}",
+                "--processes",
+                "2",
+                "--process-id",
+                str(i),
+            ),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )  # fmt: skip
+        for i in range(2)
+    ]
+    outs = [p.communicate(timeout=300)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    assert not (tmp_path / "out1").exists()  # only the first process writes
+    two = load_run(tmp_path / "out0")
+    assert two.summary["program"]["engine_path"]["devices"] == 2
+    p = subprocess.run([sys.executable, "-c", ALONE, "train", *args, "--out", str(tmp_path / "one")],
+                       capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert p.returncode == 0, p.stdout + p.stderr
+    one = load_run(tmp_path / "one")
+    assert one.summary["program"]["engine_path"]["devices"] == 1
+    assert two.seeds == one.seeds == [0, 1, 2]
+    np.testing.assert_array_equal(two.returns, one.returns)
+    np.testing.assert_array_equal(two.lengths, one.lengths)
+    for x, y in zip(jax.tree.leaves(two.params), jax.tree.leaves(one.params)):
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-6)
+    # both processes hold the whole results: they print the same summary
+    lines = [[s for s in out.splitlines() if s.startswith("  mean return")] for out in outs]
+    assert lines[0] == lines[1] and lines[0], outs
+    assert json.loads((tmp_path / "out0" / "summary.json").read_text())["complete"]
+
+
+def test_distributed_flags_go_together(tmp_path):
+    p = subprocess.run(cli("train", *ARGS["dqn"], *SMALL, "--processes", "2"), cwd=tmp_path,
+                       capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert p.returncode == 2
+    assert p.stderr.strip() == (
+        "rlsweep: error: --coordinator, --processes and --process-id go together"
+    )
