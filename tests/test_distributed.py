@@ -41,9 +41,8 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.parametrize(
-    "algo", ["dqn", *(pytest.param(a, marks=pytest.mark.slow) for a in ("reinforce", "ppo", "sac"))]
-)
+@pytest.mark.slow  # two processes compiling side by side: a minute each on 2 cores
+@pytest.mark.parametrize("algo", ["dqn", "reinforce", "ppo", "sac"])
 def test_two_processes_train_the_runs_one_process_trains(tmp_path, algo):
     args = [*ARGS[algo], *(SMALL[2:] if algo == "sac" else SMALL)]  # SAC: its own task
     port = _port()
@@ -95,3 +94,57 @@ def test_distributed_flags_go_together(tmp_path):
     assert p.stderr.strip() == (
         "rlsweep: error: --coordinator, --processes and --process-id go together"
     )
+
+
+@pytest.mark.slow
+def test_a_stop_in_one_process_stops_both_at_one_chunk_and_they_resume(tmp_path):
+    """Ctrl-C in the second process only: both stop at the same chunk, the first writes the
+    checkpoint, and both resumed finish the run one process trains without a stop."""
+    import signal
+    import time
+
+    args = [*ARGS["dqn"], *SMALL[:-1], "0.5"]  # a checkpoint every half second
+    args[args.index("--episodes") + 1] = "40"
+    out = tmp_path / "out"
+
+    def start(port):
+        return [
+            subprocess.Popen(
+                cli(
+                    "train",
+                    *args,
+                    "--out",
+                    str(out),
+                    "--coordinator",
+                    f"127.0.0.1:{port}",
+                    "--processes",
+                    "2",
+                    "--process-id",
+                    str(i),
+                ),
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+            )  # fmt: skip
+            for i in range(2)
+        ]
+
+    procs = start(_port())
+    deadline = time.monotonic() + 240
+    while not (out / "checkpoint").is_file():
+        assert time.monotonic() < deadline and procs[0].poll() is None, procs[0].communicate()
+        time.sleep(0.05)
+    procs[1].send_signal(signal.SIGINT)
+    outs = [p.communicate(timeout=120)[0] for p in procs]
+    assert [p.returncode for p in procs] == [130, 130], outs
+    assert (out / "checkpoint").is_file()
+    procs = start(_port())
+    outs = [p.communicate(timeout=300)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    assert all("resumed from checkpoint" in o for o in outs), outs
+    p = subprocess.run([sys.executable, "-c", ALONE, "train", *args, "--out", str(tmp_path / "one")],
+                       capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert p.returncode == 0, p.stdout + p.stderr
+    two, one = load_run(out), load_run(tmp_path / "one")
+    np.testing.assert_array_equal(two.returns, one.returns)
+    np.testing.assert_array_equal(two.lengths, one.lengths)
