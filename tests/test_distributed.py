@@ -5,6 +5,7 @@ local processes trains the runs one process trains, and only the first writes.""
 from __future__ import annotations
 
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -87,13 +88,24 @@ def test_two_processes_train_the_runs_one_process_trains(tmp_path, algo):
     assert json.loads((tmp_path / "out0" / "summary.json").read_text())["complete"]
 
 
-def test_distributed_flags_go_together(tmp_path):
-    p = subprocess.run(cli("train", *ARGS["dqn"], *SMALL, "--processes", "2"), cwd=tmp_path,
-                       capture_output=True, text=True, timeout=120)  # fmt: skip
-    assert p.returncode == 2
-    assert p.stderr.strip() == (
-        "rlsweep: error: --coordinator, --processes and --process-id go together"
-    )
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--processes", "2"], "--coordinator, --processes and --process-id go together"),
+        (["--coordinator", "127.0.0.1:1", "--processes", "2", "--process-id", "2"],
+         "--process-id 2 is out of range for --processes 2"),
+        (["--distributed"], "--distributed: JAX found no SLURM or Open MPI job to join ("),
+        (["--distributed", "--devices", "1"], "--devices with --distributed: the population"),
+    ],
+)  # fmt: skip
+def test_bad_distributed_flags_are_one_line(tmp_path, flags, message):
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "OMPI_"))}
+    p = subprocess.run(cli("train", *ARGS["dqn"], *SMALL, "--out", "out", *flags), cwd=tmp_path,
+                       env=env, capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert p.returncode == 2, p.stdout + p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("rlsweep: error: " + message), p.stderr
+    assert not (tmp_path / "out").exists()
 
 
 @pytest.mark.slow

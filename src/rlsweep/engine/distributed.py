@@ -35,6 +35,11 @@ def initialize(
         jax.distributed.initialize(coordinator, processes, process_id)
     except (RuntimeError, ValueError) as e:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        if coordinator is None:
+            raise ConfigError(
+                f"--distributed: JAX found no SLURM or Open MPI job to join ({msg}); give "
+                "--coordinator HOST:PORT --processes N --process-id I instead"
+            ) from None
         raise ConfigError(f"jax.distributed.initialize: {msg}") from None
 
 
