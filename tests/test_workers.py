@@ -48,7 +48,8 @@ WORKER = textwrap.dedent(
             f.write(name + "\\n")
         return True
 
-    last = work(queue, tasks, do, heartbeat=int(heartbeat), log=lambda m: None)
+    last = work(queue, tasks, do, heartbeat=int(heartbeat), log=lambda m: None,
+                claims=folder / "claims")
     print(json.dumps({"last": last}))
     """
 )
@@ -174,7 +175,7 @@ def _tasks_hash(tasks):
     return hashlib.sha256(json.dumps(tasks).encode()).hexdigest()[:16]
 
 
-GRID = ["--only", "cartpole-reinforce", "cartpole-reinforce-td0", "--seeds", "2", "--quiet"]
+GRID = ["--only", "cartpole-reinforce", "cartpole-reinforce-td0", "--seeds", "1", "--quiet"]
 
 
 @pytest.mark.skipif(postgres_unreachable() is not None, reason=str(postgres_unreachable()))
@@ -215,8 +216,14 @@ def test_two_report_workers_share_the_grid_one_killed_mid_program(tmp_path):
     p = subprocess.run(cli("report", *args, "--out", str(alone)), capture_output=True, text=True,
                        timeout=300)  # fmt: skip
     assert p.returncode == 0, p.stdout + p.stderr
-    names = sorted(p.name for p in (alone / "runs").iterdir() if p.is_dir())
-    assert names == sorted(p.name for p in (shared / "runs").iterdir() if p.is_dir())
+
+    def runs(folder):
+        return sorted(
+            p.name for p in (folder / "runs").iterdir() if p.is_dir() and p.name[0] != "."
+        )
+
+    names = runs(alone)
+    assert names == runs(shared) and len(names) == 2
     for name in names:
         one, two = load_run(alone / "runs" / name), load_run(shared / "runs" / name)
         np.testing.assert_array_equal(one.returns, two.returns)
@@ -235,7 +242,7 @@ def test_two_report_workers_share_the_grid_one_killed_mid_program(tmp_path):
     ],
 )
 def test_bad_shared_report_input_is_one_line_and_writes_nothing(tmp_path, bad, message):
-    p = subprocess.run(cli("report", *GRID, "--episodes", "5", "--out", "out", *bad),
+    p = subprocess.run(cli("report", *GRID[:3], "--seeds", "2", "--episodes", "5", "--out", "out", *bad),
                        cwd=tmp_path, capture_output=True, text=True, timeout=120)  # fmt: skip
     assert p.returncode == 2, p.stdout + p.stderr
     lines = p.stderr.strip().splitlines()

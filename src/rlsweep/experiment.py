@@ -274,7 +274,11 @@ def _train_in_parts(configs: list[BaseConfig], too_large, **kw) -> list[RunResul
             ckpt = Path(checkpoint).with_name(f"{Path(checkpoint).name}.part{k + 1}")
             keep = ckpt.with_name(f"{ckpt.name}.runs")
             kept.append(keep)
-        if keep is not None and all(is_finished_run(keep / str(j)) for j in range(len(part))):
+        if (
+            keep is not None
+            and not kw["fresh"]  # fresh: every part trains again
+            and all(is_finished_run(keep / str(j)) for j in range(len(part)))
+        ):
             results = [load_run(keep / str(j)) for j in range(len(part))]
         else:
             results = train_together(

@@ -362,6 +362,7 @@ def work(
     heartbeat: int = HEARTBEAT_S,
     should_stop: Callable[[], bool] | None = None,
     log: Callable[[str], None] = print,
+    claims: Path | None = None,
 ) -> bool | None:
     """Take the queue's tasks one at a time and ``do(task)`` each (True: done; False:
     stopped, and the task goes back to the queue), until every task is complete; while
@@ -373,7 +374,14 @@ def work(
     Returns True if this worker completed the queue's last task, or found every task
     complete when it joined (a rerun); False if another worker completed the last one;
     None if stopped. The last task is the one with the latest completion in the storage,
-    which every worker reads alike."""
+    which every worker reads alike.
+
+    ``claims``: a folder every worker shares, where a worker claims each trial it asked
+    for by creating a file of its number (``O_EXCL``: one creator wins). Optuna's ``ask``
+    pops a waiting trial with a read, then a write, and SQLite takes no row lock in
+    between: two workers can pop the same trial (seen with two workers on one SQLite
+    file, each then training the same task). The worker that loses the claim leaves the
+    trial to the one that won it."""
     wanted = set(tasks)
     beatless: dict[int, float] = {}
     mine: set[int] = set()
@@ -425,6 +433,8 @@ def work(
             warnings.filterwarnings("ignore", message="Heartbeat of storage")
             trial = study.ask()
         beat(study, trial)  # at once: a trial that never beat is not stale
+        if claims is not None and not _claim(claims, trial.number):
+            continue  # another worker popped this trial too, and holds it
         trial.set_user_attr("worker", WORKER)
         task = trial.user_attrs.get("task")
         if task not in wanted or task in complete:  # the queue emptied meanwhile
@@ -446,3 +456,13 @@ def work(
             return None
         if tell(study, trial, log, time.perf_counter() - t0):
             mine.add(trial.number)
+
+
+def _claim(folder: Path, number: int) -> bool:
+    """Create ``folder/number`` if no worker has: whether this worker did."""
+    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        os.close(os.open(folder / str(number), os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+    except FileExistsError:
+        return False
+    return True

@@ -270,7 +270,8 @@ def train_configs(
     with storage_errors(shared.storage):
         queue = open_queue(shared.storage, tasks, folder, shared.heartbeat)
         log(f"queue {queue.study_name} in {mask(shared.storage)}")
-        last = work(queue, tasks, do, heartbeat=shared.heartbeat, should_stop=should_stop, log=log)
+        last = work(queue, tasks, do, heartbeat=shared.heartbeat, should_stop=should_stop,
+                    log=log, claims=folder / f".{queue.study_name}.claims")  # fmt: skip
         if last is None:
             return None
         shared.last = last
