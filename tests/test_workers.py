@@ -252,3 +252,15 @@ def test_bad_shared_report_input_is_one_line_and_writes_nothing(tmp_path, bad, m
     assert not (tmp_path / "out" / "runs").exists() or not any(
         (tmp_path / "out" / "runs").iterdir()
     )
+
+
+def test_telling_a_trial_another_worker_finished_drops_the_result(tmp_path):
+    from rlsweep.workers import tell
+
+    study = optuna.create_study(storage=f"sqlite:///{tmp_path / 'q.db'}")
+    trial = study.ask()
+    study.tell(trial, 1.0)  # the other worker that popped it too
+    said = []
+    assert tell(study, trial, said.append, 2.0) is False
+    assert said == [f"trial {trial.number}: already finished by another worker; result dropped"]
+    assert study.trials[0].value == 1.0

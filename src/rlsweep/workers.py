@@ -166,14 +166,20 @@ def requeue(study, trial, reason: str) -> None:
 
 
 def tell(study, trial, log, *args, **kwargs) -> bool:
-    """``study.tell`` that survives the trial having been failed meanwhile by another
-    worker (this one stopped beating for longer than the grace period)."""
+    """``study.tell`` that survives the trial having been finished meanwhile by another
+    worker: failed (this one stopped beating for longer than the grace period), or told
+    (on SQLite two workers' asks can pop one waiting trial; ``work`` claims against it)."""
 
     try:
         study.tell(trial, *args, **kwargs)
         return True
     except optuna.exceptions.UpdateFinishedTrialError:
         log(f"trial {trial.number}: already failed by another worker; result dropped")
+        return False
+    except ValueError as e:  # Optuna's "Cannot tell a COMPLETE trial." and the like
+        if not str(e).startswith("Cannot tell a"):
+            raise
+        log(f"trial {trial.number}: already finished by another worker; result dropped")
         return False
 
 
