@@ -281,9 +281,9 @@ class Heartbeat:
 #
 # A queue is an Optuna study whose trials are tasks: each task one enqueued (WAITING)
 # trial, carrying its name as the user attribute "task". A worker takes one by Optuna's
-# ask (which pops the oldest waiting trial atomically, so no two workers get the same
-# one), beats for it while it works, and tells it COMPLETE (its value: the seconds it
-# took). A dead worker's task is failed and enqueued again by the heartbeat rule above, so
+# ask (which pops the oldest waiting trial; with PostgreSQL's row lock no two workers get
+# the same one, and ``work``'s claims see to it on SQLite), beats for it while it works,
+# and tells it COMPLETE (its value: the seconds it took). A dead worker's task is failed and enqueued again by the heartbeat rule above, so
 # another worker resumes it (from its checkpoint, where the task keeps one).
 
 FILL_WAIT_S = 120  # how long a joining worker waits for the first worker to fill the queue
