@@ -404,7 +404,8 @@ class Population(FusedLoop):
     def _compile_ahead(self) -> None:
         """Start compiling the chunk program in a thread of its own, from the carry's
         shapes (``jax.eval_shape`` of the init), so that it compiles while the init
-        compiles and runs: each compilation is mostly one core's work."""
+        compiles and runs, on the cores the init's compile leaves free (docs/benchmarks.md,
+        "Compilation")."""
         key = self._cache_key
         if self._chunk is not None or key in _PROGRAMS or key in _AHEAD:
             return
