@@ -36,24 +36,16 @@ with engine_options(EngineOptions(unroll=False, shards=1)):
 """
 
 
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.mark.slow  # two processes compiling side by side: a minute each on 2 cores
-@pytest.mark.parametrize("algo", ["dqn", "reinforce", "ppo", "sac"])
-def test_two_processes_train_the_runs_one_process_trains(tmp_path, algo):
-    args = [*ARGS[algo], *(SMALL[2:] if algo == "sac" else SMALL)]  # SAC: its own task
-    port = _port()
-    procs = [
+def _two_processes(args: list[str], outs, port: int) -> list[subprocess.Popen]:
+    """``rlsweep train ARGS`` as processes 0 and 1 of one population, writing to
+    ``outs[0]`` and ``outs[1]``."""
+    return [
         subprocess.Popen(
             cli(
                 "train",
                 *args,
                 "--out",
-                str(tmp_path / f"out{i}"),
+                str(out),
                 "--coordinator",
                 f"127.0.0.1:{port}",
                 "--processes",
@@ -65,8 +57,22 @@ def test_two_processes_train_the_runs_one_process_trains(tmp_path, algo):
             stderr=subprocess.STDOUT,
             text=True,
         )  # fmt: skip
-        for i in range(2)
+        for i, out in enumerate(outs)
     ]
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow  # two processes compiling side by side: a minute each on 2 cores
+@pytest.mark.parametrize("algo", ["dqn", "reinforce", "ppo", "sac"])
+def test_two_processes_train_the_runs_one_process_trains(tmp_path, algo):
+    args = [*ARGS[algo], *(SMALL[2:] if algo == "sac" else SMALL)]  # SAC: its own task
+    port = _port()
+    procs = _two_processes(args, [tmp_path / f"out{i}" for i in range(2)], port)
     outs = [p.communicate(timeout=300)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
     assert not (tmp_path / "out1").exists()  # only the first process writes
@@ -119,29 +125,7 @@ def test_a_stop_in_one_process_stops_both_at_one_chunk_and_they_resume(tmp_path)
     args[args.index("--episodes") + 1] = "40"
     out = tmp_path / "out"
 
-    def start(port):
-        return [
-            subprocess.Popen(
-                cli(
-                    "train",
-                    *args,
-                    "--out",
-                    str(out),
-                    "--coordinator",
-                    f"127.0.0.1:{port}",
-                    "--processes",
-                    "2",
-                    "--process-id",
-                    str(i),
-                ),
-                stdout=subprocess.PIPE,
-                stderr=subprocess.STDOUT,
-                text=True,
-            )  # fmt: skip
-            for i in range(2)
-        ]
-
-    procs = start(_port())
+    procs = _two_processes(args, [out, out], _port())
     deadline = time.monotonic() + 240
     while not (out / "checkpoint").is_file():
         assert time.monotonic() < deadline and procs[0].poll() is None, procs[0].communicate()
@@ -150,7 +134,7 @@ def test_a_stop_in_one_process_stops_both_at_one_chunk_and_they_resume(tmp_path)
     outs = [p.communicate(timeout=120)[0] for p in procs]
     assert [p.returncode for p in procs] == [130, 130], outs
     assert (out / "checkpoint").is_file()
-    procs = start(_port())
+    procs = _two_processes(args, [out, out], _port())
     outs = [p.communicate(timeout=300)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
     assert all("resumed from checkpoint" in o for o in outs), outs

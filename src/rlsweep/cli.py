@@ -242,8 +242,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     from rlsweep import tune  # loads JAX/SciPy/Optuna: not at --help
 
     cfg = _config_from_args(args)
-    if args.heartbeat < 1:
-        raise ConfigError(f"--heartbeat must be a positive number of seconds, got {args.heartbeat}")
+    _check_heartbeat(args)
     if args.seed is None:  # tuning seeds are kept apart from the report's seeds 0, 1, ...
         cfg = cfg.replace(seed=tune.TUNING_SEED_BASE)
     overrides = tune.load_toml_tables(args.space) if args.space else {}
@@ -478,8 +477,7 @@ def _shared(args: argparse.Namespace):
     """``report --storage``: the programs shared through that storage (None: this worker
     trains the grid alone; ``$RLSWEEP_STORAGE`` is tune's and study's default, not
     report's)."""
-    if args.heartbeat < 1:
-        raise ConfigError(f"--heartbeat must be a positive number of seconds, got {args.heartbeat}")
+    _check_heartbeat(args)
     if not (args.storage or args.storage_file):
         return None
     if args.until_decided:
@@ -901,12 +899,9 @@ def _tune_parser(sub, help_algo: str | None = None) -> None:
     )
     tn.add_argument("--sampler-seed", type=int, default=0, help="TPE sampler seed")
     _add_trial_options(tn)
-    tn.add_argument(
-        "--heartbeat",
-        type=int,
-        default=10,
-        metavar="S",
-        help="heartbeat period of running trials (default 10 s); a trial silent for 3 periods "
+    _add_heartbeat_option(
+        tn,
+        "heartbeat period of running trials (default 10 s); a trial silent for 3 periods "
         "(its worker died) is failed and retried once by whichever worker sees it",
     )
     tn.add_argument(
@@ -1005,12 +1000,9 @@ def _report_parser(sub) -> None:
         "by another from its checkpoint, and the worker that finishes the last writes the page",
     )
     rp.add_argument("--storage-file", metavar="FILE", help="read the --storage URL from FILE")
-    rp.add_argument(
-        "--heartbeat",
-        type=int,
-        default=10,
-        metavar="S",
-        help="with --storage: a running program's heartbeat period (default 10 s); a program "
+    _add_heartbeat_option(
+        rp,
+        "with --storage: a running program's heartbeat period (default 10 s); a program "
         "silent for 3 periods (its worker died) is taken again by another worker",
     )
     rp.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -1251,6 +1243,16 @@ def _with_devices(args: argparse.Namespace, run):
         raise ConfigError(f"--devices {n}: this process sees {have} {backend} device(s)")
     with engine_options(dataclasses.replace(current(), devices=n)):
         return run()
+
+
+def _add_heartbeat_option(p: argparse.ArgumentParser, help: str) -> None:
+    """``--heartbeat S`` of the commands whose workers meet in a storage (tune, report)."""
+    p.add_argument("--heartbeat", type=int, default=10, metavar="S", help=help)
+
+
+def _check_heartbeat(args: argparse.Namespace) -> None:
+    if args.heartbeat < 1:
+        raise ConfigError(f"--heartbeat must be a positive number of seconds, got {args.heartbeat}")
 
 
 def _add_distributed_options(p: argparse.ArgumentParser) -> None:
