@@ -480,11 +480,6 @@ def _shared(args: argparse.Namespace):
     _check_heartbeat(args)
     if not (args.storage or args.storage_file):
         return None
-    if args.until_decided:
-        raise ConfigError(
-            "--until-decided with --storage is not built: each look reads the one before, "
-            "so run the looks on one machine"
-        )
     from rlsweep.workers import Shared  # loads Optuna: not at --help
 
     return Shared(resolve_storage(args.storage, args.storage_file, warn=_warn), args.heartbeat)
