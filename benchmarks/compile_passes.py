@@ -8,7 +8,9 @@ one member, the persistent cache off), in a fresh process with XLA's logging tim
 (``TF_CPP_VMODULE=hlo_pass_pipeline=1,cpu_compiler=1,fusion_compiler=1,ir_compiler=1``):
 
 - the program's lowering (JAX's trace and StableHLO) and its compile, as JAX sees them;
-- XLA's HLO passes in all and the three that take longest (``HLO pass: ... time``);
+- XLA's HLO passes in all and the three that take longest (``HLO pass: ... time``, the
+  chunk program's own pipeline only), then its code generation (``Compiling [jit_chunk]
+  for CPU using JIT``: the fusion kernels' MLIR and LLVM modules);
 - how many fusion kernels and LLVM modules the CPU backend emitted, and their summed
   compile time (they compile on several threads, so the sum exceeds their wall time).
 
@@ -98,20 +100,28 @@ def passes(algo: str) -> dict:
     text = out.stdout + out.stderr
     text = text[text.index("@@chunk-start") :]  # the chunk program's compile only
     by_pass: collections.Counter = collections.Counter()
-    total = kernels = modules = kernel_s = module_s = 0.0
+    total = codegen = kernels = modules = kernel_s = module_s = 0.0
+    module = None  # the module whose pass pipeline the log is in
     for line in text.splitlines():
-        if m := re.search(r"HLO pass: (\S+) time: ([\d.]+) (us|ms|s)\b", line):
-            by_pass[m.group(1)] += _seconds(m.group(2), m.group(3))
+        if m := re.search(r"Running HLO pass pipeline on module (\S+):", line):
+            module = m.group(1)
+        elif m := re.search(r"HLO pass: (\S+) time: ([\d.]+) (us|ms|s)\b", line):
+            if module == "jit_chunk":  # not the small programs compiled around it
+                by_pass[m.group(1)] += _seconds(m.group(2), m.group(3))
         elif m := re.search(
             r"Running HLO passes on \[jit_chunk\] for CPU time: ([\d.]+) (us|ms|s)", line
         ):
             total = _seconds(m.group(1), m.group(2))
+        elif m := re.search(r"Compiling \[jit_chunk\] for CPU using JIT time: ([\d.]+) (us|ms|s)",
+                            line):  # fmt: skip
+            codegen = _seconds(m.group(1), m.group(2))
         elif m := re.search(r"Compiled MLIR module: .* time: ([\d.]+) (us|ms|s)\b", line):
             kernels, kernel_s = kernels + 1, kernel_s + _seconds(m.group(1), m.group(2))
         elif m := re.search(r"Compiled LLVM module: .* time: ([\d.]+) (us|ms|s)\b", line):
             modules, module_s = modules + 1, module_s + _seconds(m.group(1), m.group(2))
     lower, compile_s = re.search(r"@@lower ([\d.]+) compile ([\d.]+)", text).groups()
-    return dict(lower=float(lower), compile=float(compile_s), hlo=total, top=by_pass.most_common(3),
+    return dict(lower=float(lower), compile=float(compile_s), hlo=total, codegen=codegen,
+                top=by_pass.most_common(3),
                 kernels=int(kernels), kernel_s=kernel_s, modules=int(modules), module_s=module_s)  # fmt: skip
 
 
@@ -120,12 +130,13 @@ def main() -> None:
     ap.add_argument("--algos", default="dqn,reinforce,ppo")
     args = ap.parse_args()
     print(f"{os.cpu_count()} cores")
-    print(f"{'program':<10}{'lower s':>8}{'compile s':>10}{'HLO passes s':>13}  longest passes (s)"
-          f"{'':<38}{'kernels (s)':>14}{'LLVM modules (s)':>18}")  # fmt: skip
+    print(f"{'program':<10}{'lower s':>8}{'compile s':>10}{'HLO passes s':>13}{'codegen s':>10}"
+          f"  longest passes (s){'':<38}{'kernels (s)':>14}{'LLVM modules (s)':>18}")  # fmt: skip
     for algo in args.algos.split(","):
         r = passes(algo)
         top = ", ".join(f"{n} {t:.2f}" for n, t in r["top"])
-        print(f"{algo:<10}{r['lower']:>8.2f}{r['compile']:>10.2f}{r['hlo']:>13.2f}  {top:<56}"
+        print(f"{algo:<10}{r['lower']:>8.2f}{r['compile']:>10.2f}{r['hlo']:>13.2f}"
+              f"{r['codegen']:>10.2f}  {top:<56}"
               f"{r['kernels']:>6} ({r['kernel_s']:.1f}){r['modules']:>9} ({r['module_s']:.1f})")  # fmt: skip
     print("\nDQN H256 B64's chunk program under XLA's CPU options (one chunk of 20,000 steps):")
     out = subprocess.run([sys.executable, "-c", OPTIONS_CHILD], capture_output=True, text=True)

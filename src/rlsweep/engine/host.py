@@ -53,7 +53,7 @@ import numpy as np
 
 from rlsweep.config import BaseConfig
 from rlsweep.engine.checkpoint import CheckpointError, leaves_dict, tree_from
-from rlsweep.engine.cpu.threefry import unrolled_threefry
+from rlsweep.engine.cpu.threefry import batched_on_cpu, unrolled_threefry
 from rlsweep.engine.host_step import host_functions
 from rlsweep.engine.loop import run_chunks
 from rlsweep.engine.population import (
@@ -203,7 +203,8 @@ class HostPopulation:
         t0 = time.perf_counter()
         # jit gives every output leaf its own buffer (an agent's init may return one array
         # twice, as DQN's target network is its online network), so updates can donate them
-        with compiling(f"{self.algorithm.name}'s init ({n_members(m)})"):  # at its first call
+        what = f"{self.algorithm.name}'s init ({n_members(m)})"
+        with compiling(what), unrolled_threefry():  # compiled at its first call
             agents, member_step_keys = _init_fn(self.algorithm, self.program.static)(
                 self.keys, self.hp
             )
@@ -572,7 +573,7 @@ def _init_fn(algorithm, static):
 
         return init_members(one, keys, hp)
 
-    return jax.jit(init_all)
+    return jax.jit(batched_on_cpu(init_all))
 
 
 def _rng_state(env) -> dict | None:

@@ -28,7 +28,7 @@ from jax.sharding import PartitionSpec as P
 from rlsweep.config import BaseConfig, ConfigError
 from rlsweep.engine.checkpoint import CheckpointError, leaves_dict, tree_from
 from rlsweep.engine.cpu import MAX_THREADS, cores, cpu_shards, shard_bounds, unroll_members
-from rlsweep.engine.cpu.threefry import unrolled_threefry
+from rlsweep.engine.cpu.threefry import batched_on_cpu, unrolled_threefry
 from rlsweep.engine.distributed import fetch
 from rlsweep.engine.loop import run_chunks
 from rlsweep.engine.options import current as current_options
@@ -366,6 +366,8 @@ class Population(FusedLoop):
                 init = jax.shard_map(
                     init, mesh=self.sharding.mesh, in_specs=(spec, spec), out_specs=spec
                 )
+            else:  # its random draws' hashes computed together (one device's program)
+                init = batched_on_cpu(init)
             self._init = jax.jit(init)
             self._chunk = None
         self.compile_time_s = 0.0

@@ -16,12 +16,18 @@ for its generic one only while a program of the engine is being lowered, and put
 back after, so code around rlsweep in the same process lowers as JAX chose. If a JAX
 version moves the internals this relies on, the engine falls back to JAX's lowering
 (slower, same values). ``EngineOptions(unrolled_threefry=False)`` keeps JAX's lowering.
+
+Unrolled, each hash is a kernel of about 450 operations that XLA compiles on its own, so
+a program that draws many (an init: one per weight and bias) also has its independent
+hashes computed in one call (``batched_on_cpu``, ``cpu.threefry_batch``).
 """
 
 from __future__ import annotations
 
 import contextlib
 import threading
+
+import jax
 
 from rlsweep.engine.options import current
 
@@ -47,6 +53,18 @@ def _threefry_cpu_rule():
 def available() -> bool:
     """Whether ``unrolled_threefry`` will change anything in this process."""
     return current().unrolled_threefry and _threefry_cpu_rule() is not None
+
+
+def batched_on_cpu(fn):
+    """``fn`` with its independent Threefry hashes computed together
+    (``threefry_batch.batch_threefry``) where they are lowered unrolled: on a CPU, unless
+    ``EngineOptions(unrolled_threefry=False)``. The same values; fewer kernels to compile
+    (docs/benchmarks.md, "Compilation")."""
+    if jax.default_backend() != "cpu" or not available():
+        return fn
+    from rlsweep.engine.cpu.threefry_batch import batch_threefry
+
+    return batch_threefry(fn)
 
 
 @contextlib.contextmanager

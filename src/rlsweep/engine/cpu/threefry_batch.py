@@ -1,0 +1,271 @@
+"""Fewer Threefry hashes in a program: the independent ones computed in one call.
+
+Every ``jax.random`` call (``split``, ``fold_in``, ``uniform``, ``randint``, a network's
+initialiser) lowers to its own Threefry hash, and XLA compiles each hash as its own
+kernel of about 450 operations: about a tenth of a second of a CPU's compile each. A
+DQN member's init draws a dozen of them (one per weight and bias), its step a dozen more.
+Threefry is elementwise over its four inputs (two key words, two counter words), so the
+hashes that do not depend on one another can be computed by one call over their inputs
+laid end to end, and sliced apart after: the same bits, one kernel.
+
+``batch_threefry(fn)`` traces ``fn`` and rewrites its program so:
+
+1. the key operations (``random_split``, ``random_fold_in``, ``random_bits`` on key arrays,
+   ``random_wrap``/``random_unwrap``) are expanded into the hashes JAX's own lowering
+   emits for them (``jax._src.random.prng``'s lowering rules: the same functions of the
+   same key data), nested jitted functions are inlined (XLA inlines them too);
+2. the operations are ordered so that every hash waits until no other operation can run,
+   and the hashes then ready run as one (a list schedule: as few calls as the chains of
+   hashes are long). Loops and branches (``while``, ``cond``, ``scan``) are rewritten
+   inside, each body on its own.
+
+The program computes the same values, bit for bit (integer operations, reordered only
+where nothing depends on the order; tested for every algorithm's init and chunk). Where
+JAX's internals this relies on move, ``batch_threefry`` returns ``fn`` unchanged (the
+program then compiles as JAX writes it), as ``cpu.threefry`` does for its lowering.
+The compile times it saves are in docs/benchmarks.md, "Compilation".
+"""
+
+from __future__ import annotations
+
+import functools
+import heapq
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+try:  # JAX's private tracing machinery: a moved internal turns the rewrite off
+    from jax._src import core
+    from jax._src import linear_util as lu
+    from jax._src.api_util import debug_info as _debug_info
+    from jax._src.interpreters import partial_eval as pe
+    from jax._src.random import prng
+    from jax._src.random.threefry2x32 import threefry2x32_p
+
+    _AVAILABLE = True
+except ImportError:  # pragma: no cover  (another JAX version)
+    _AVAILABLE = False
+
+_KEY_OPS = ("random_split", "random_fold_in", "random_bits")
+_LOOPS = ("while", "cond", "scan")
+
+
+def batch_threefry(fn):
+    """``fn`` with its independent Threefry hashes computed together (module docstring);
+    ``fn`` itself where JAX's internals are not as this module expects."""
+    if not _AVAILABLE:
+        return fn
+
+    @functools.wraps(fn)
+    def wrapped(*args):
+        flat, tree = jax.tree.flatten(args)
+        closed, out_shape = jax.make_jaxpr(lambda *xs: fn(*tree.unflatten(xs)),
+                                           return_shape=True)(*flat)  # fmt: skip
+        out = _scheduled(_flattened(closed), flat)
+        return jax.tree.unflatten(jax.tree.structure(out_shape), out)
+
+    return wrapped
+
+
+class _Raw:
+    """A key array held as its key data (``uint32[..., 2]`` for Threefry), so that the key
+    operations on it expand into hashes; ``impl``: its PRNG implementation."""
+
+    __slots__ = ("data", "impl")
+
+    def __init__(self, data, impl):
+        self.data, self.impl = data, impl
+
+
+def _key(x):
+    """A value as the program's own operations take it: key data wrapped back."""
+    return prng.random_wrap(x.data, impl=x.impl) if isinstance(x, _Raw) else x
+
+
+def _data(x):
+    """Key data (``_Raw``) of a key array or of a ``_Raw``."""
+    if isinstance(x, _Raw):
+        return x
+    return _Raw(prng.random_unwrap(x), x.dtype._impl)
+
+
+def _trace(f, avals) -> core.ClosedJaxpr:
+    """``f`` traced over ``avals`` (exact, weak types included) to a closed jaxpr."""
+    dbg = _debug_info("batch_threefry", f, tuple(avals), {})
+    jaxpr, _, consts = pe.trace_to_jaxpr_dynamic(lu.wrap_init(f, debug_info=dbg), avals)
+    return core.ClosedJaxpr(jaxpr, consts)
+
+
+def _rewrite(closed: core.ClosedJaxpr) -> core.ClosedJaxpr:
+    """A loop's or branch's body rewritten whole (steps 1 and 2), its signature kept."""
+    avals = [v.aval for v in closed.jaxpr.invars]
+    flat = _flattened(closed)
+    return _trace(lambda *xs: _scheduled(flat, xs), avals)
+
+
+def _flattened(closed: core.ClosedJaxpr) -> core.ClosedJaxpr:
+    """Step 1: key operations expanded, jitted calls inlined, bodies rewritten."""
+    avals = [v.aval for v in closed.jaxpr.invars]
+    return _trace(lambda *xs: _expand(closed.jaxpr, closed.consts, xs), avals)
+
+
+def _expand(jaxpr, consts, args) -> list:
+    env: dict = {}
+
+    def read(v):
+        return v.val if isinstance(v, core.Literal) else env[v]
+
+    for v, x in zip(jaxpr.constvars, consts):
+        env[v] = x
+    for v, x in zip(jaxpr.invars, args):
+        env[v] = x
+    for eqn in jaxpr.eqns:
+        ins = [read(v) for v in eqn.invars]
+        with eqn.ctx.manager:
+            outs = _expand_one(eqn, ins)
+        for v, x in zip(eqn.outvars, outs):
+            if not isinstance(v, core.DropVar):
+                env[v] = x
+    return [read(v) for v in jaxpr.outvars]
+
+
+def _expand_one(eqn, ins) -> list:
+    """One equation of step 1: its outputs (key arrays as ``_Raw`` where expanded)."""
+    name, params = eqn.primitive.name, eqn.params
+    if name == "jit":
+        return _expand(params["jaxpr"].jaxpr, params["jaxpr"].consts, ins)
+    if name == "random_wrap":
+        return [_Raw(ins[0], params["impl"])]
+    if name == "random_unwrap":
+        return [_data(ins[0]).data]
+    if name in _KEY_OPS:
+        return [_key_op(eqn, ins)]
+    if name in _LOOPS:
+        params = _rewritten_params(name, params)
+    outs = eqn.primitive.bind(*map(_key, ins), **eqn.primitive.get_bind_params(params))
+    return outs if eqn.primitive.multiple_results else [outs]
+
+
+def _key_op(eqn, ins):
+    """A key operation on key data, as JAX's lowering rule computes it
+    (``prng.random_split_lowering`` and its siblings), its nested calls inlined."""
+    name, params = eqn.primitive.name, eqn.params
+    keys = _data(ins[0])
+    impl = keys.impl
+    ndim = keys.data.ndim - len(impl.key_shape)
+    if name == "random_split":
+        shape = params["shape"]
+        f = prng.iterated_vmap_unary(ndim, lambda k: impl.split(k, shape))
+        args = [keys.data]
+    elif name == "random_fold_in":
+        msgs = ins[1]
+        f = prng.iterated_vmap_binary_bcast(eqn.invars[0].aval.shape, np.shape(msgs),
+                                            impl.fold_in)  # fmt: skip
+        args = [keys.data, msgs]
+    else:
+        width, shape = params["bit_width"], params["shape"]
+        f = prng.iterated_vmap_unary(ndim, lambda k: impl.random_bits(k, width, shape))
+        args = [keys.data]
+    avals = [jax.typeof(keys.data), *(v.aval for v in eqn.invars[1:])]
+    expansion = _trace(lambda *xs: [f(*xs)], avals)
+    (out,) = _expand(expansion.jaxpr, expansion.consts, args)
+    return out if name == "random_bits" else _Raw(out, impl)
+
+
+def _rewritten_params(name: str, params: dict) -> dict:
+    if name == "while":
+        return dict(params, cond_jaxpr=_rewrite(params["cond_jaxpr"]),
+                    body_jaxpr=_rewrite(params["body_jaxpr"]))  # fmt: skip
+    if name == "cond":
+        return dict(params, branches=tuple(_rewrite(b) for b in params["branches"]))
+    return dict(params, jaxpr=_rewrite(params["jaxpr"]))
+
+
+def _scheduled(closed: core.ClosedJaxpr, args) -> list:
+    """Step 2: ``closed`` (flattened) evaluated with its ready hashes run together."""
+    jaxpr = closed.jaxpr
+    eqns = jaxpr.eqns
+    made = {v: i for i, e in enumerate(eqns) for v in e.outvars}
+    users: list[list[int]] = [[] for _ in eqns]
+    waiting = [0] * len(eqns)
+    last_effect = None
+    for i, e in enumerate(eqns):
+        deps = {made[v] for v in e.invars if not isinstance(v, core.Literal) and v in made}
+        if e.effects:  # effects keep their order
+            if last_effect is not None:
+                deps.add(last_effect)
+            last_effect = i
+        waiting[i] = len(deps)
+        for d in deps:
+            users[d].append(i)
+    env: dict = {}
+
+    def read(v):
+        return v.val if isinstance(v, core.Literal) else env[v]
+
+    for v, x in zip(jaxpr.constvars, closed.consts):
+        env[v] = x
+    for v, x in zip(jaxpr.invars, args):
+        env[v] = x
+    ready: list[int] = []
+    hashes: list[int] = []
+
+    def release(i):
+        for j in users[i]:
+            waiting[j] -= 1
+            if waiting[j] == 0:
+                if eqns[j].primitive is threefry2x32_p:
+                    hashes.append(j)
+                else:
+                    heapq.heappush(ready, j)
+
+    for i in range(len(eqns)):
+        if waiting[i] == 0:
+            (hashes.append if eqns[i].primitive is threefry2x32_p else ready.append)(i)
+    heapq.heapify(ready)
+    while ready or hashes:
+        if ready:
+            i = heapq.heappop(ready)
+            e = eqns[i]
+            with e.ctx.manager:
+                outs = e.primitive.bind(
+                    *[read(v) for v in e.invars], **e.primitive.get_bind_params(e.params)
+                )
+            if not e.primitive.multiple_results:
+                outs = [outs]
+            for v, x in zip(e.outvars, outs):
+                env[v] = x
+            release(i)
+        else:
+            group, hashes[:] = sorted(hashes), []
+            for i, outs in zip(group, _hash_together([eqns[i] for i in group], read)):
+                for v, x in zip(eqns[i].outvars, outs):
+                    env[v] = x
+                release(i)
+    return [read(v) for v in jaxpr.outvars]
+
+
+def _hash_together(group, read) -> list:
+    """The hashes of ``group`` (threefry2x32 equations) in one call: each one's four
+    inputs broadcast to its shape and laid end to end, the outputs sliced apart."""
+    ins = [[read(v) for v in e.invars] for e in group]
+    if len(group) == 1:
+        return [threefry2x32_p.bind(*ins[0])]
+    shapes = [e.outvars[0].aval.shape for e in group]
+    flat = [
+        jnp.concatenate([jnp.ravel(jnp.broadcast_to(x[w], s)) for x, s in zip(ins, shapes)])
+        for w in range(4)
+    ]
+    # Behind a branch, so that the hash is computed once, as the branch's result: left to
+    # XLA, the hash (cheap elementwise operations) is fused into the consumer of every
+    # slice, one copy each. The predicate, ``(k | 1) != 0``, holds for every ``k``.
+    always = (flat[0][0] | np.uint32(1)) != 0
+    y1, y2 = jax.lax.cond(always, lambda f: tuple(threefry2x32_p.bind(*f)),
+                          lambda f: (jnp.zeros_like(f[0]),) * 2, flat)  # fmt: skip
+    outs, start = [], 0
+    for s in shapes:
+        n = int(np.prod(s, dtype=np.int64))
+        outs.append([y[start : start + n].reshape(s) for y in (y1, y2)])
+        start += n
+    return outs
