@@ -40,6 +40,7 @@ kw = dict(dqn=dict(hidden_dim=256, batch_size=64), reinforce=dict(baseline="td0"
           ppo={})[algo]
 pop = Population([make_config(algo, env="CartPole-v1", episodes=300, eval_episodes=0, **kw)], [0])
 carry = pop.init()
+pop.compile(carry)  # the engine's own compile, beside the init, done before the one timed
 print("@@chunk-start", flush=True)
 t0 = time.perf_counter()
 with unrolled_threefry():
@@ -63,10 +64,12 @@ variants = {
     "xla_cpu_copy_insertion_use_region_analysis": {"xla_cpu_copy_insertion_use_region_analysis": True},
     "xla_backend_optimization_level=1": {"xla_backend_optimization_level": 1},
     "xla_backend_optimization_level=0": {"xla_backend_optimization_level": 0},
+    "xla_cpu_use_fusion_emitters=false": {"xla_cpu_use_fusion_emitters": False},
 }
 cfg = make_config("dqn", env="CartPole-v1", episodes=60, eval_episodes=0, hidden_dim=256, batch_size=64)
 pop = Population([cfg], [0])
 carry = pop.init()
+pop.compile(carry)  # the engine's own compile, beside the init, done before the ones timed
 with unrolled_threefry():
     low = jax.jit(pop.program.chunk, donate_argnums=(0,)).lower(carry, pop.hp, jnp.int32(1), jnp.int32(0))
 ref = None
@@ -92,12 +95,13 @@ def _seconds(value: str, unit: str) -> float:
 
 
 def passes(algo: str) -> dict:
-    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="0", TF_CPP_MAX_VLOG_LEVEL="1",
+    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="0",
                TF_CPP_VMODULE="hlo_pass_pipeline=1,cpu_compiler=1,fusion_compiler=1,ir_compiler=1")  # fmt: skip
     out = subprocess.run(
-        [sys.executable, "-c", CHILD, algo], env=env, capture_output=True, text=True
-    )
-    text = out.stdout + out.stderr
+        [sys.executable, "-c", CHILD, algo], env=env, text=True,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT,  # one stream, in order
+    )  # fmt: skip
+    text = out.stdout
     text = text[text.index("@@chunk-start") :]  # the chunk program's compile only
     by_pass: collections.Counter = collections.Counter()
     total = codegen = kernels = modules = kernel_s = module_s = 0.0

@@ -17,6 +17,7 @@ and wraps an algorithm's act and learn from outside; the algorithms know none of
 | one program per member, each called from a thread of its own (at most ``MAX_THREADS``) | ``cpu_shards(n)`` | ``population.ShardedPopulation`` |
 | forced shards (``EngineOptions.shards``) split as evenly as they go (5 -> 3 + 2), padded only for a sweep (``pad_to``) | ``shard_bounds`` | ``population.ShardedPopulation`` |
 | Threefry lowered unrolled, as on a GPU | ``threefry.unrolled_threefry()`` | ``population.Population.compile`` |
+| an init's independent Threefry hashes computed in one call | ``threefry.batched_on_cpu`` | ``population.Population``, ``host._init_fn`` |
 
 Written out one by one, a member computes exactly what it computes alone, so its results
 do not depend on its population (tested bit for bit). The figures behind each choice are
