@@ -1,6 +1,7 @@
 """The engine lowers Threefry unrolled on a CPU (``rlsweep.engine.cpu.threefry``): same
 numbers as JAX's rolled loop, no loop left in the program, JAX's rule back afterwards."""
 
+import dataclasses
 import re
 
 import jax
@@ -81,3 +82,26 @@ def test_the_chunk_program_compiles_beside_the_init():
     assert pop._chunk is chunk and pop._cache_key not in P._AHEAD
     assert int(np.asarray(carry.total_steps).min()) > 0  # it ran
     P._PROGRAMS.clear()
+
+
+def test_a_prepared_program_is_there_when_its_population_is_made():
+    """``experiment.prepare`` compiles the programs of a later ``train_together`` in a
+    thread of its own: a population of those shapes made afterwards holds its compiled
+    chunk program from the start, and trains what an unprepared one trains; a
+    configuration the real call refuses leaves its error in the future."""
+    from rlsweep import experiment
+
+    cfg = make_config("dqn", episodes=4, eval_episodes=0, hidden_dim=20, batch_size=8, seeds=2)
+    P._PROGRAMS.clear()
+    unprepared = experiment.train_together([cfg], evaluate=False)
+    P._PROGRAMS.clear()
+    experiment.prepare([cfg]).result()
+    pop = P.make_population([cfg, cfg], [cfg.seed, cfg.seed + 1])
+    assert all(p._chunk is not None for p in pop.parts)
+    prepared = experiment.train_together([cfg], evaluate=False)
+    P._PROGRAMS.clear()
+    for a, b in zip(unprepared, prepared, strict=True):
+        np.testing.assert_array_equal(a.returns, b.returns)
+        np.testing.assert_array_equal(a.lengths, b.lengths)
+    bad = experiment.prepare([dataclasses.replace(cfg, lr=-1.0)]).exception()
+    assert bad is not None and "lr=-1.0" in str(bad)

@@ -364,6 +364,35 @@ def merge_parts(config: BaseConfig, parts: list[RunResult], complete: bool, prog
     return r
 
 
+_PREPARING: list = []  # the one thread that compiles programs ahead (``prepare``)
+
+
+def prepare(configs: list[BaseConfig]):
+    """Start compiling the programs ``train_together(configs)`` will train, in a thread of
+    its own, and return its future (None where there is nothing to compile ahead: the
+    host engine). A caller that trains several programs one after another calls it for
+    the next before training the current one, so that the next one's compile overlaps
+    this one's training (``seedreport.report.train_configs``). Nothing is announced and
+    nothing written; an error (a configuration the real call will refuse) is left in the
+    future, for the real call to raise."""
+    if not _PREPARING:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _PREPARING.append(ThreadPoolExecutor(1, thread_name_prefix="rlsweep-prepare"))
+
+    def build():
+        for c in configs:
+            c.validate()
+            check_trainable(c)
+        engine, pop = _build_population(configs, None)
+        if engine == "fused":
+            pop.prepare()
+
+    if any(engine_for(c) != "fused" for c in configs):
+        return None
+    return _PREPARING[0].submit(build)
+
+
 def _build_population(configs: list[BaseConfig], pad_to: int | None):
     """``(engine, population)`` of the members configurations x seeds, in order."""
     engines = {engine_for(c) for c in configs}

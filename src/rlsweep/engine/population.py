@@ -707,6 +707,26 @@ class ShardedPopulation(FusedLoop):
     def compile_time_s(self) -> float:
         return self._compile_s
 
+    def prepare(self) -> None:
+        """Compile this population's programs without training it and without announcing
+        it, so that a population of the same shapes made later (``Population``'s program
+        cache) starts at once: a grid compiles its next program in a background thread
+        while the current one trains (``experiment.prepare``). On a CPU the init runs once
+        for one shard (one member: its compiled call is what the later run finds); on
+        another backend, where a shard holds every member, it is compiled ahead of time
+        only (it then loads from the persistent compilation cache)."""
+        done = set()
+        for p in self.parts:
+            if p._cache_key in done or p._chunk is not None:
+                continue
+            done.add(p._cache_key)
+            with unrolled_threefry():
+                if jax.default_backend() == "cpu":
+                    jax.block_until_ready(p._init(p.keys, p.hp))
+                else:
+                    p._init.lower(p.keys, p.hp).compile()
+            p._compile_now(p.carry_spec(), announce=False)
+
     def check_memory(self, temporaries: bool = False) -> None:
         """Raise ``PopulationTooLarge`` where the population would not fit in memory: its
         carry (exact, from the init's shapes) and, with ``temporaries``, every shard's

@@ -31,6 +31,7 @@ from rlsweep.experiment import (
     group_by_program,
     is_finished_run,
     load_run,
+    prepare,
     save_run,
     train_together,
 )
@@ -233,9 +234,10 @@ def train_configs(
     shared: Shared | None = None,
 ) -> list[Any] | None:
     """Train each ``(config, folder)``, the configurations that share their static fields
-    in one compiled program, each program checkpointed beside its first run's folder.
-    Returns the finished runs in order, or None if stopped first (the programs finished
-    are saved; rerun to resume).
+    in one compiled program, each program checkpointed beside its first run's folder;
+    the next program compiles in a thread of its own while one trains
+    (``experiment.prepare``). Returns the finished runs in order, or None if stopped first
+    (the programs finished are saved; rerun to resume).
 
     ``shared``: the programs are a queue in ``shared.storage`` (``workers.work``) that
     every worker given the same items works: each program trains once, in whichever
@@ -252,7 +254,13 @@ def train_configs(
                 on_program=on_program)  # fmt: skip
     if shared is None:
         out: list[Any] = [None] * len(items)
-        for g in groups:
+        ahead = None  # the next program, compiling while this one trains
+        for k, g in enumerate(groups):
+            if ahead is not None:  # wait for it rather than compile it a second time
+                ahead.exception()
+            nxt = [items[i] for i in groups[k + 1]] if k + 1 < len(groups) else []
+            nxt = [cfg for cfg, path in nxt if not is_finished_run(path)]
+            ahead = prepare(nxt) if nxt else None
             results = _train_program([items[i] for i in g], **opts)
             if results is None:
                 return None
