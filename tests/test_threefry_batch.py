@@ -90,8 +90,10 @@ def test_loops_branches_nested_calls_and_typed_keys_keep_their_bits():
         d = jax.random.uniform(jnp.stack([keys[0], keys[2]])[1], (2,))  # keys through a stack
         e = jax.lax.scan(lambda kk, _: (jax.random.split(kk)[0], jax.random.uniform(kk)), raw,
                          None, length=3)[1]  # fmt: skip
+        f = jax.lax.fori_loop(0, 2, lambda i, kk: jax.random.fold_in(kk, i), typed)  # typed carry
+        f = jax.random.uniform(f, (2,))
         msgs = jax.vmap(jax.random.fold_in, (None, 0))(raw, jnp.arange(3, dtype=jnp.uint32))
-        return a, b, c, d, e, msgs
+        return a, b, c, d, e, f, msgs
 
     args = (jax.random.PRNGKey(11), jax.random.key(5), jnp.linspace(-1.0, 1.0, 5))
     with unrolled_threefry():

@@ -1,12 +1,13 @@
 """Fewer Threefry hashes in a program: the independent ones computed in one call.
 
 Every ``jax.random`` call (``split``, ``fold_in``, ``uniform``, ``randint``, a network's
-initialiser) lowers to its own Threefry hash, and XLA compiles each hash as its own
-kernel of about 450 operations: about a tenth of a second of a CPU's compile each. A
-DQN member's init draws a dozen of them (one per weight and bias), its step a dozen more.
-Threefry is elementwise over its four inputs (two key words, two counter words), so the
-hashes that do not depend on one another can be computed by one call over their inputs
-laid end to end, and sliced apart after: the same bits, one kernel.
+initialiser) lowers to its own Threefry hash, and unrolled (``cpu.threefry``) XLA
+compiles each hash as a kernel of about 450 operations of its own: about a tenth of a
+second of a CPU's compile each. An init draws one per weight and bias, 24 to 36 for the
+built-in algorithms, none of them depending on another. Threefry is elementwise over its
+four inputs (two key words, two counter words), so hashes that do not depend on one
+another can be computed by one call over their inputs laid end to end, and sliced apart
+after: the same bits, one kernel.
 
 ``batch_threefry(fn)`` traces ``fn`` and rewrites its program so:
 
@@ -15,15 +16,18 @@ laid end to end, and sliced apart after: the same bits, one kernel.
    emits for them (``jax._src.random.prng``'s lowering rules: the same functions of the
    same key data), nested jitted functions are inlined (XLA inlines them too);
 2. the operations are ordered so that every hash waits until no other operation can run,
-   and the hashes then ready run as one (a list schedule: as few calls as the chains of
-   hashes are long). Loops and branches (``while``, ``cond``, ``scan``) are rewritten
-   inside, each body on its own.
+   and the hashes then ready run as one call (a list schedule: as few calls as the chains
+   of hashes are long), behind a branch that is always taken, so that XLA computes it
+   once rather than fusing a copy of it into every slice's consumer. Loops and branches
+   (``while``, ``cond``, ``scan``) are rewritten inside, each body on its own.
 
 The program computes the same values, bit for bit (integer operations, reordered only
-where nothing depends on the order; tested for every algorithm's init and chunk). Where
-JAX's internals this relies on move, ``batch_threefry`` returns ``fn`` unchanged (the
-program then compiles as JAX writes it), as ``cpu.threefry`` does for its lowering.
-The compile times it saves are in docs/benchmarks.md, "Compilation".
+where nothing depends on the order; tested for every built-in algorithm's init and for
+loops, branches, nested calls and typed keys). The engine rewrites its inits
+(``threefry.batched_on_cpu``), not its chunk programs: a step's hashes mostly hang on one
+another or sit in different branches, and rewritten the chunks compiled no faster. Where
+JAX's modules this relies on are missing, ``batch_threefry`` returns ``fn`` unchanged.
+The compile times are in docs/benchmarks.md, "Compilation".
 """
 
 from __future__ import annotations
@@ -35,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-try:  # JAX's private tracing machinery: a moved internal turns the rewrite off
+try:  # JAX's private tracing machinery: a moved module turns the rewrite off
     from jax._src import core
     from jax._src import linear_util as lu
     from jax._src.api_util import debug_info as _debug_info
@@ -107,7 +111,8 @@ def _rewrite(closed: core.ClosedJaxpr) -> core.ClosedJaxpr:
 def _flattened(closed: core.ClosedJaxpr) -> core.ClosedJaxpr:
     """Step 1: key operations expanded, jitted calls inlined, bodies rewritten."""
     avals = [v.aval for v in closed.jaxpr.invars]
-    return _trace(lambda *xs: _expand(closed.jaxpr, closed.consts, xs), avals)
+    # key arrays leave it wrapped (a loop may carry typed keys)
+    return _trace(lambda *xs: [_key(x) for x in _expand(closed.jaxpr, closed.consts, xs)], avals)
 
 
 def _expand(jaxpr, consts, args) -> list:
