@@ -191,19 +191,23 @@ def test_two_report_workers_share_the_grid_one_killed_mid_program(tmp_path):
     # A's program, once it has a checkpoint: A is killed there
     host = __import__("socket").gethostname()
     deadline, taken = time.monotonic() + 240, None
+    # one storage for the polling: a storage per look opens connections faster than the
+    # garbage collector closes them, past the server's limit on a slow (cold) run
+    storage = optuna.storages.RDBStorage(POSTGRES)
     while taken is None or not (shared / "runs" / f"{taken.split('+')[0]}.checkpoint").is_file():
         assert time.monotonic() < deadline and a.poll() is None, a.communicate()[0]
         time.sleep(0.1)
         if taken is None and (shared / "runs").is_dir():
-            for name in optuna.get_all_study_names(POSTGRES):
+            for name in optuna.get_all_study_names(storage):
                 if not name.startswith("rlsweep-queue-"):
                     continue
-                for t in optuna.load_study(study_name=name, storage=POSTGRES).trials:
+                for t in optuna.load_study(study_name=name, storage=storage).trials:
                     if (
                         t.user_attrs.get("worker") == f"{host}:{a.pid}"
                         and t.state == TrialState.RUNNING
                     ):
                         taken = t.user_attrs["task"]
+    storage.engine.dispose()
     a.send_signal(signal.SIGKILL)
     a.wait()
     out_b = b.communicate(timeout=300)[0]
