@@ -369,8 +369,8 @@ _PREPARING: list = []  # the one thread that compiles programs ahead (``prepare`
 
 def prepare(configs: list[BaseConfig]):
     """Start compiling the programs ``train_together(configs)`` will train, in a thread of
-    its own, and return its future (None where there is nothing to compile ahead: the
-    host engine). A caller that trains several programs one after another calls it for
+    its own, and return its future (the host engine's compiled steps are left to the
+    real call). A caller that trains several programs one after another calls it for
     the next before training the current one, so that the next one's compile overlaps
     this one's training (``seedreport.report.train_configs``). Nothing is announced and
     nothing written; an error (a configuration the real call will refuse) is left in the
@@ -384,12 +384,9 @@ def prepare(configs: list[BaseConfig]):
         for c in configs:
             c.validate()
             check_trainable(c)
-        engine, pop = _build_population(configs, None)
-        if engine == "fused":
-            pop.prepare()
+        if all(engine_for(c) == "fused" for c in configs):
+            _build_population(configs, None)[1].prepare()
 
-    if any(engine_for(c) != "fused" for c in configs):
-        return None
     return _PREPARING[0].submit(build)
 
 

@@ -257,7 +257,7 @@ def train_configs(
         ahead = None  # the next program, compiling while this one trains
         for k, g in enumerate(groups):
             if ahead is not None:  # wait for it rather than compile it a second time
-                ahead.exception()
+                ahead.exception()  # (an error is the real call's to raise)
             nxt = [items[i] for i in groups[k + 1]] if k + 1 < len(groups) else []
             nxt = [cfg for cfg, path in nxt if not is_finished_run(path)]
             ahead = prepare(nxt) if nxt else None
