@@ -24,7 +24,7 @@ import numpy as np
 
 from rlsweep import make_config
 from rlsweep.engine.cpu.threefry import unrolled_threefry
-from rlsweep.engine.cpu.threefry_batch import _flattened, _scheduled, batch_threefry
+from rlsweep.engine.cpu.threefry_batch import batch_threefry, hash_counts
 from rlsweep.engine.population import Population, init_members
 
 CASES = {
@@ -33,18 +33,6 @@ CASES = {
     "PPO": ("ppo", "CartPole-v1", {}),
     "SAC": ("sac", "Pendulum-v1", {}),
 }
-KEY_OPS = ("random_bits", "random_split", "random_fold_in", "threefry2x32")
-
-
-def count(jaxpr, names) -> int:
-    n = 0
-    for e in jaxpr.eqns:
-        n += e.primitive.name in names
-        for p in e.params.values():
-            for q in p if isinstance(p, tuple) else (p,):
-                if hasattr(q, "jaxpr") and hasattr(q, "consts"):
-                    n += count(q.jaxpr, names)
-    return n
 
 
 def main() -> None:
@@ -75,12 +63,7 @@ def main() -> None:
                 np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
                 for x, y in zip(*(jax.tree.leaves(outs[k]) for k in times), strict=True)
             )
-            closed = jax.make_jaxpr(init)(pop.keys, pop.hp)
-            flat = _flattened(closed)
-            final = jax.make_jaxpr(lambda *xs, f=flat: _scheduled(f, xs))(
-                *jax.tree.leaves((pop.keys, pop.hp))
-            )
-            hashes = f"{count(closed.jaxpr, KEY_OPS)} -> {count(final.jaxpr, KEY_OPS)}"
+            hashes = "{} -> {}".format(*hash_counts(init, pop.keys, pop.hp))
             p, b = (float(np.median(times[k])) for k in times)
             runs = {k: ", ".join(f"{t:.2f}" for t in v) for k, v in times.items()}
             print(f"{name:<24}{m:>8}  {runs['plain']:<20}{runs['batched']:<20}{b / p:>5.2f}x"

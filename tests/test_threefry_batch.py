@@ -11,29 +11,7 @@ import pytest
 from rlsweep import make_config
 from rlsweep.engine import population as P
 from rlsweep.engine.cpu.threefry import unrolled_threefry
-from rlsweep.engine.cpu.threefry_batch import _flattened, _scheduled, batch_threefry
-
-KEY_OPS = ("random_bits", "random_split", "random_fold_in")
-
-
-def _count(jaxpr, names) -> int:
-    """Equations named ``names`` in ``jaxpr`` and every jaxpr nested in it."""
-    n = 0
-    for e in jaxpr.eqns:
-        n += e.primitive.name in names
-        for p in e.params.values():
-            for q in p if isinstance(p, tuple) else (p,):
-                if hasattr(q, "jaxpr") and hasattr(q, "consts"):
-                    n += _count(q.jaxpr, names)
-    return n
-
-
-def _hashes(fn, *args) -> tuple[int, int]:
-    """(key operations in ``fn``'s program, hashes once batched)."""
-    closed = jax.make_jaxpr(fn)(*args)
-    flat = _flattened(closed)
-    final = jax.make_jaxpr(lambda *xs: _scheduled(flat, xs))(*jax.tree.leaves(args))
-    return _count(closed.jaxpr, KEY_OPS + ("threefry2x32",)), _count(final.jaxpr, ("threefry2x32",))
+from rlsweep.engine.cpu.threefry_batch import batch_threefry, hash_counts
 
 
 def _same(a, b):
@@ -59,7 +37,7 @@ def test_an_init_draws_the_same_bits_from_fewer_hashes(algo):
         plain = jax.jit(init)(pop.keys, pop.hp)
         batched = jax.jit(batch_threefry(init))(pop.keys, pop.hp)
     _same(plain, batched)
-    ops, hashes = _hashes(init, pop.keys, pop.hp)
+    ops, hashes = hash_counts(init, pop.keys, pop.hp)
     assert ops >= 6 and hashes <= ops // 2, (ops, hashes)
 
 
@@ -99,5 +77,5 @@ def test_loops_branches_nested_calls_and_typed_keys_keep_their_bits():
     with unrolled_threefry():
         _same(jax.jit(fn)(*args), jax.jit(batch_threefry(fn))(*args))
     _same(jax.jit(fn)(*args), jax.jit(batch_threefry(fn))(*args))  # JAX's rolled lowering
-    ops, hashes = _hashes(fn, *args)
+    ops, hashes = hash_counts(fn, *args)
     assert hashes < ops, (ops, hashes)

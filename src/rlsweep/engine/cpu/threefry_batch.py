@@ -72,6 +72,29 @@ def batch_threefry(fn):
     return wrapped
 
 
+def hash_counts(fn, *args) -> tuple[int, int]:
+    """``(key operations and hashes in fn's program as JAX writes it, hashes once
+    batched)``, counted in every nested jaxpr (tests and benchmarks/init_hashes.py)."""
+    closed = jax.make_jaxpr(fn)(*args)
+    flat = _flattened(closed)
+    final = jax.make_jaxpr(lambda *xs: _scheduled(flat, xs))(*jax.tree.leaves(args))
+    return _count(closed.jaxpr, _KEY_OPS + ("threefry2x32",)), _count(
+        final.jaxpr, ("threefry2x32",)
+    )
+
+
+def _count(jaxpr, names) -> int:
+    """Equations named ``names`` in ``jaxpr`` and every jaxpr nested in it."""
+    n = 0
+    for e in jaxpr.eqns:
+        n += e.primitive.name in names
+        for p in e.params.values():
+            for q in p if isinstance(p, tuple) else (p,):
+                if isinstance(q, core.ClosedJaxpr):
+                    n += _count(q.jaxpr, names)
+    return n
+
+
 class _Raw:
     """A key array held as its key data (``uint32[..., 2]`` for Threefry), so that the key
     operations on it expand into hashes; ``impl``: its PRNG implementation."""
