@@ -1,7 +1,8 @@
 """Where the test suite's compile time goes: XLA's compiles in every test process, by test,
 by test file and by jitted function.
 
-    python benchmarks/suite_compiles.py [PYTEST ARGS ...]   (default: the suite as make test)
+    python benchmarks/suite_compiles.py [--save ROWS.json] [PYTEST ARGS ...]
+                                        (default: the suite as make test)
 
 Runs pytest with a ``sitecustomize`` module on ``PYTHONPATH`` that registers a
 ``jax.monitoring`` listener in every Python process the tests start (pytest's workers and
@@ -11,6 +12,7 @@ each lowering and each load from the persistent cache to a file. Then prints the
 and the largest rows. Set ``RLSWEEP_COMPILE_CACHE`` to a new folder for a cold run. The
 seconds are wall seconds of each compile, so compiles that ran side by side (two
 workers, a compile beside an init) add up to more than the suite's wall time.
+``--save`` writes every row (test, kind, function, seconds) to a JSON file as well.
 """
 
 from __future__ import annotations
@@ -55,7 +57,11 @@ DEFAULT = ["-q", "-n", "2", "--dist", "loadgroup", "-p", "no:cacheprovider"]
 
 
 def main() -> None:
-    args = sys.argv[1:] or DEFAULT
+    args = sys.argv[1:]
+    save = None
+    if args[:1] == ["--save"]:
+        save, args = Path(args[1]), args[2:]
+    args = args or DEFAULT
     with tempfile.TemporaryDirectory() as tmp:
         site, out = Path(tmp) / "site", Path(tmp) / "out"
         site.mkdir()
@@ -65,6 +71,8 @@ def main() -> None:
         env = dict(os.environ, PYTHONPATH=path, RLSWEEP_COMPILES_OUT=str(out))
         rc = subprocess.call([sys.executable, "-m", "pytest", *args], env=env)
         rows = [json.loads(line) for f in out.glob("*.jsonl") for line in f.open()]
+    if save:
+        save.write_text(json.dumps(rows))
     totals: collections.Counter = collections.Counter()
     by: dict[str, collections.Counter] = {k: collections.Counter() for k in ("test", "file", "fun")}
     counts: collections.Counter = collections.Counter()
@@ -77,7 +85,7 @@ def main() -> None:
             counts[fun] += 1
     print(f"\nbackend compiles {totals['compile']:.0f} s, lowerings {totals['lower']:.0f} s, "
           f"loads from the persistent cache {totals['load']:.0f} s (pytest exit {rc})")  # fmt: skip
-    for name, n in (("file", 15), ("test", 20), ("fun", 15)):
+    for name, n in (("file", 20), ("test", 40), ("fun", 15)):
         print(f"\nby {name}:")
         for key, seconds in by[name].most_common(n):
             extra = f" ({counts[key]} compiles)" if name == "fun" else ""

@@ -191,10 +191,13 @@ def test_a_stopped_run_resumes_exactly_and_logs_the_five_losses(backend, lanes, 
     kl = whole.metrics["losses/approx_kl"]
     assert (np.isfinite(kl).sum(1) >= 3).all() and (kl[np.isfinite(kl)] > -1e-6).all()
     assert np.isnan(kl[:, 0]).all()  # no update before the first rollout is full
-    # the host engine checkpoints where its members stand,
-    # so a piece advances by its two chunks only: longer chunks keep the pieces few
-    seconds = 0.05 if backend == "fused" else 0.3
-    run, pieces = train_in_pieces(cfg, tmp_path / "ckpt", chunk_seconds=seconds)
+    # a fused piece stops after its first chunk: the run's first chunk is PPO's first
+    # budget of 256 steps whatever the clock says, fewer than 100 episodes over 4 lanes
+    # take, so there are two pieces at least. The host engine checkpoints where its
+    # members stand, so a piece advances by its two chunks only: longer chunks keep the
+    # pieces few.
+    seconds, chunks = (0.05, 1) if backend == "fused" else (0.3, 2)
+    run, pieces = train_in_pieces(cfg, tmp_path / "ckpt", chunk_seconds=seconds, chunks=chunks)
     assert pieces >= 2
     np.testing.assert_array_equal(run.returns, whole.returns)
     for k in whole.metrics:
