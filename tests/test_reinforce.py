@@ -336,6 +336,36 @@ def test_gradient_variance_probe_changes_no_training_result():
         assert measured[:, [3, 7, 11]].all() and measured.sum() == 6, v
         assert (v[measured] > 0).all()
     assert "diagnostics/grad_var_baseline" not in off.metrics
+    # a run shorter than the probe's period: its program has no probe, its columns are NaN
+    short = Population([cfg.replace(grad_var_every=13)] * 2, [0, 1]).run()
+    np.testing.assert_array_equal(short.returns, off.returns)
+    for a, b in zip(jax.tree.leaves(short.params), jax.tree.leaves(off.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for k in reinforce.GRAD_VAR_METRICS:
+        assert short.metrics[k].shape == on.metrics[k].shape and np.isnan(short.metrics[k]).all()
+
+
+def test_a_run_shorter_than_the_probes_period_compiles_no_probe():
+    """The probe falls due at a member's every ``grad_var_every``-th episode: a run of
+    fewer episodes never reaches one, so its program leaves the probe out (a fifth fewer
+    kernels to compile), and keeps the probe's columns, which stay NaN (the slow
+    ``test_gradient_variance_probe_changes_no_training_result`` trains it)."""
+    cfg = make_config("reinforce", baseline="td0", hidden_dim=16, episodes=12, eval_episodes=0,
+                      grad_var_every=12, grad_var_episodes=3)  # fmt: skip
+
+    def lowered(c):
+        pop = Population([c], [0])
+        spec = pop.carry_spec()
+        text = jax.jit(pop.program.chunk).lower(spec, pop.hp, 1, 0).as_text()
+        return spec, text.count("stablehlo.while")
+
+    (due_spec, due_loops), (short_spec, short_loops) = (
+        lowered(cfg),
+        lowered(cfg.replace(grad_var_every=13)),
+    )
+    assert short_loops < due_loops  # the probe's rollout loop is gone
+    for k in reinforce.GRAD_VAR_METRICS:  # its columns are kept
+        assert short_spec.log.metrics[k].shape == due_spec.log.metrics[k].shape == (1, 12)
 
 
 @pytest.mark.parametrize("backend", ["fused", pytest.param("host", marks=pytest.mark.slow)])

@@ -231,9 +231,11 @@ class StepProgram(UnrolledSteps, LearnTogether):
 
     def _probe_if(self, pred, before: StepCarry, after: StepCarry, agents, hp):
         """``_probe`` behind a branch taken where ``pred`` holds. Only the probe's columns
-        of the log pass through the branch: a branch copies what it passes through."""
+        of the log pass through the branch: a branch copies what it passes through. A run
+        shorter than the probe's period never falls due, so its program leaves the probe
+        out (its columns stay NaN, as they would): a short run compiles faster."""
         names = self.probe_names
-        if not names:
+        if not names or self.probe_every > self.n_episodes:
             return after
 
         def probe(columns):
