@@ -20,6 +20,10 @@ import rlsweep
 from rlsweep import make_config
 from rlsweep import compile_cache
 
+if sys.argv[1:] == ["--enable-only"]:  # what training would turn on, without training
+    print(json.dumps({"enabled": compile_cache.enable(),
+                      "dir": jax.config.jax_compilation_cache_dir}))
+    sys.exit(0)
 cfg = make_config("dqn", env="CartPole-v1", episodes=6, seeds=2, hidden_dim=32,
                   batch_size=16, eval_episodes=0)
 res = rlsweep.train(cfg, evaluate=False)
@@ -32,9 +36,9 @@ print(json.dumps({
 """
 
 
-def _child(env: dict) -> dict:
+def _child(env: dict, *args: str) -> dict:
     run = subprocess.run(
-        [sys.executable, "-c", CHILD],
+        [sys.executable, "-c", CHILD, *args],
         env={**os.environ, **env},
         capture_output=True,
         text=True,
@@ -58,10 +62,11 @@ def test_a_second_process_loads_the_program_and_trains_the_same(tmp_path):
     assert second["returns"] == first["returns"] and second["metrics"] == first["metrics"]
     assert first["metrics"]  # the losses are compared too
 
-    off = _child({"RLSWEEP_COMPILE_CACHE": "0", "XDG_CACHE_HOME": str(tmp_path / "home")})
-    assert off["dir"] in (None, "") and off["hits"] == 0
+    # turned off, nothing is cached (a fresh compile, as ``first`` was, trains the same)
+    off = _child({"RLSWEEP_COMPILE_CACHE": "0", "XDG_CACHE_HOME": str(tmp_path / "home")},
+                 "--enable-only")  # fmt: skip
+    assert off["enabled"] is None and off["dir"] in (None, "")
     assert not (tmp_path / "home" / "rlsweep").exists()  # (matplotlib may cache there)
-    assert off["returns"] == first["returns"]
 
 
 def test_importing_the_engine_leaves_jax_configuration_alone(tmp_path):

@@ -37,6 +37,7 @@ def _check_collectives(row: dict) -> None:
     assert not any(found[op] for op in found if op != "all-reduce"), found
 
 
+@pytest.mark.slow  # about 90 s cold: six programs in a process of four devices
 def test_ppo_members_sharded_over_four_devices_train_as_on_one():
     out = _probe("ppo")
     assert out["local_devices"] == 4

@@ -2,7 +2,7 @@
 
 - CartPole-v1, REINFORCE + TD(0) (hidden 64, the report's CartPole learning rates
   lr_policy 0.00228 / lr_value 0.002119), 150 episodes x 4 seeds, trained once with
-  ``HostPopulation`` and once with the fused ``Population``. Tolerance: the 95% t
+  ``HostPopulation`` and once with the fused ``Population`` (slow: ``make test-slow``). Tolerance: the 95% t
   intervals (``rlsweep.analysis.stats.mean_ci``, over seeds) of the per-seed mean return of
   the last 20 episodes overlap, and both means are above 100 (a random policy scores
   about 22). The two engines draw different environment randomness (Gymnasium's
@@ -10,10 +10,9 @@
 - MountainCar-v0 on the host engine (backend host), DQN, a small budget: truncation at min(max_steps, 200)
   with the true final observation in the replay buffer, the update schedule (epsilon),
   reproducibility, progress callbacks, and a run folder written and read back.
-- A saved run's policy, its evaluation and a GIF of it; environments of the user's own
-  module (``--env-module``); the one-line refusals of unusable spaces.
-
-The whole file runs in about a minute on 2 cores.
+- A saved run's policy (20 episodes of the same configuration), its evaluation and a GIF
+  of it; environments of the user's own module (``--env-module``); the one-line refusals
+  of unusable spaces.
 """
 
 from __future__ import annotations
@@ -80,11 +79,21 @@ def as_run(cfg, res) -> RunResult:
     return r
 
 
-@pytest.fixture(scope="module")
-def cartpole_host():
-    cfg = make_config("reinforce", backend="host", **CARTPOLE)
+def _host_run(**changes):
+    cfg = make_config("reinforce", backend="host", **{**CARTPOLE, **changes})
     pop = HostPopulation([cfg] * 4, SEEDS)
     return cfg, pop, pop.run()
+
+
+@pytest.fixture(scope="module")
+def cartpole_learned():
+    return _host_run()
+
+
+@pytest.fixture(scope="module")
+def cartpole_host():
+    """A short run of the same configuration: what saving, loading and filming need."""
+    return _host_run(episodes=20)
 
 
 @pytest.fixture(scope="module")
@@ -100,9 +109,9 @@ def cartpole_saved(cartpole_host, tmp_path_factory):
 # --------------------------------------------------------------------------------------
 
 
-@pytest.mark.xdist_group("cartpole-host")  # one worker builds the fixture once
-def test_host_learns_cartpole_as_the_fused_engine_does(cartpole_host):
-    cfg, pop, host = cartpole_host
+@pytest.mark.slow  # about a minute: 150 episodes x 4 seeds on each engine
+def test_host_learns_cartpole_as_the_fused_engine_does(cartpole_learned):
+    cfg, pop, host = cartpole_learned
     fused = Population([cfg] * 4, SEEDS).run()
     for res in (host, fused):
         assert res.complete and not res.diverged.any()

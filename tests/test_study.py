@@ -264,6 +264,7 @@ def test_a_probe_measures_and_is_cached(tmp_path):
     assert again[0].steps_per_s == cost.steps_per_s
 
 
+@pytest.mark.slow  # about a minute; tune's and report's workers share PostgreSQL by default
 @pytest.mark.skipif(postgres_unreachable() is not None, reason=str(postgres_unreachable()))
 def test_two_workers_share_the_study_through_postgres(tmp_path):
     """Two `study --sweeps-only` workers on one PostgreSQL storage: each sweep ends with

@@ -178,6 +178,7 @@ def _tasks_hash(tasks):
 GRID = ["--only", "cartpole-reinforce", "cartpole-reinforce-td0", "--seeds", "1", "--quiet"]
 
 
+@pytest.mark.slow  # about 45 s; a killed worker's task is taken again by default
 @pytest.mark.skipif(postgres_unreachable() is not None, reason=str(postgres_unreachable()))
 def test_two_report_workers_share_the_grid_one_killed_mid_program(tmp_path):
     """Two `report --storage` workers on PostgreSQL: one is killed mid-program; the other
