@@ -1,6 +1,7 @@
 """Compile time against the count of members.
 
     python benchmarks/compile_members.py [--members 1,5,16,32] [--algos dqn,reinforce,ppo]
+                                         [--episodes 60]
 
 For each algorithm (DQN H256 B64, REINFORCE + TD(0) H128, PPO's defaults, on CartPole-v1)
 and each count of members, with the persistent cache off and the engine's cache of
@@ -12,6 +13,10 @@ compiled programs emptied, so every compilation is a real one:
 - ONE program holding all the members (``Population``), lowered as the engine lowers it
   (``unrolled_threefry``): the seconds spent lowering and compiling and the StableHLO's
   size in operations.
+
+``--episodes`` (default 60): the members' budget. REINFORCE + TD(0)'s program holds its
+gradient-variance probe (every 50th episode) only where the run reaches it, so 60 gives
+the program a full run compiles and 40 a short run's.
 """
 
 from __future__ import annotations
@@ -36,11 +41,13 @@ WORKLOADS = {
 }
 
 
-def engine_layout(algo: str, kw: dict, members: int) -> tuple[int, int, float, float]:
+def engine_layout(
+    algo: str, kw: dict, members: int, episodes: int
+) -> tuple[int, int, float, float]:
     """(programs, distinct programs, init seconds, chunk compile seconds) of the
     population ``make_population`` builds."""
     population._PROGRAMS.clear()
-    cfg = make_config(algo, env="CartPole-v1", episodes=20, eval_episodes=0, **kw)
+    cfg = make_config(algo, env="CartPole-v1", episodes=episodes, eval_episodes=0, **kw)
     pop = make_population([cfg] * members, list(range(members)))
     t0 = time.perf_counter()
     carry = pop.init()
@@ -50,9 +57,9 @@ def engine_layout(algo: str, kw: dict, members: int) -> tuple[int, int, float, f
     return len(parts), len({p.padded_size for p in parts}), init_s, compile_s
 
 
-def one_program(algo: str, kw: dict, members: int) -> tuple[float, float, int]:
+def one_program(algo: str, kw: dict, members: int, episodes: int) -> tuple[float, float, int]:
     population._PROGRAMS.clear()
-    cfg = make_config(algo, env="CartPole-v1", episodes=20, eval_episodes=0, **kw)
+    cfg = make_config(algo, env="CartPole-v1", episodes=episodes, eval_episodes=0, **kw)
     pop = Population([cfg] * members, list(range(members)))
     carry = pop.init()
     t0 = time.perf_counter()
@@ -71,6 +78,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--members", default="1,5,16,32")
     ap.add_argument("--algos", default="dqn,reinforce,ppo")
+    ap.add_argument("--episodes", type=int, default=60)
     args = ap.parse_args()
     jax.config.update("jax_enable_compilation_cache", False)
     counts = [int(x) for x in args.members.split(",")]
@@ -83,8 +91,8 @@ def main() -> None:
     for algo in args.algos.split(","):
         name, kw = WORKLOADS[algo]
         for m in counts:
-            n, distinct, init_s, chunk_s = engine_layout(algo, kw, m)
-            lower_s, compile_s, ops = one_program(algo, kw, m)
+            n, distinct, init_s, chunk_s = engine_layout(algo, kw, m, args.episodes)
+            lower_s, compile_s, ops = one_program(algo, kw, m, args.episodes)
             print(
                 f"{name:<26}{m:>8} | {n:>9}{distinct:>9}{init_s:>8.2f}{chunk_s:>8.2f} | "
                 f"{lower_s:>9.2f}{compile_s:>11.2f}{ops:>9}",
