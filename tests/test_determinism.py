@@ -71,6 +71,7 @@ def test_same_config_and_seeds_give_bit_identical_runs_in_fresh_processes(case, 
     assert sa["program"]["engine_path"] == {
         "path": "host" if host else "fused, members written out one by one",
         "backend": "cpu",
+        **({} if host else {"devices": 1}),  # the devices the fused members ran over
         "independent_of_population": not host,
     }
     cfg = from_dict(load_toml(a / "config.toml"))
