@@ -27,8 +27,9 @@ from rlsweep.seedreport.page import Experiment
 from rlsweep.seedreport.report import report_experiments
 
 ONLY = ["cartpole-reinforce", "cartpole-reinforce-td0"]
+# the sweeps' trials at the finals' budget: one program per experiment serves both
 ARGS = [
-    "--quick", "--only", *ONLY, "--trials", "3", "--tune-seeds", "2", "--tune-episodes", "8",
+    "--quick", "--only", *ONLY, "--trials", "3", "--tune-seeds", "2", "--tune-episodes", "10",
     "--episodes", "10", "--seeds", "3", "--no-estimate", "--quiet",
 ]  # fmt: skip
 
@@ -93,7 +94,9 @@ def test_study_sweeps_picks_finals_and_report_then_resumes(tmp_path, capsys):
     assert {n: len(s.trials) for n, s in _studies(out).items()} == counts
     # another base configuration under the same study name: refused, nothing changed
     before = (out / "report.json").read_bytes()
-    assert main(["study", *[a if a != "8" else "9" for a in ARGS], "--out", str(out)]) == 2
+    other = list(ARGS)
+    other[other.index("--tune-episodes") + 1] = "9"
+    assert main(["study", *other, "--out", str(out)]) == 2
     assert (
         "was made for another base configuration (differs in episodes)" in capsys.readouterr().err
     )
