@@ -2,10 +2,10 @@
 
 - CartPole-v1, REINFORCE + TD(0) (hidden 64, the report's CartPole learning rates
   lr_policy 0.00228 / lr_value 0.002119), 150 episodes x 4 seeds, trained once with
-  ``HostPopulation`` and once with the fused ``Population`` (slow: ``make test-slow``). Tolerance: the 95% t
-  intervals (``rlsweep.analysis.stats.mean_ci``, over seeds) of the per-seed mean return of
-  the last 20 episodes overlap, and both means are above 100 (a random policy scores
-  about 22). The two engines draw different environment randomness (Gymnasium's
+  ``HostPopulation`` and once with the fused ``Population`` (slow: ``make test-slow``).
+  Tolerance: the 95% t intervals (``rlsweep.analysis.stats.mean_ci``, over seeds) of the
+  per-seed mean return of the last 20 episodes overlap, and both means are above 100 (a
+  random policy scores about 22). The two engines draw different environment randomness (Gymnasium's
   generator against the JAX port's), so only the distributions can agree.
 - MountainCar-v0 on the host engine (backend host), DQN, a small budget: truncation at min(max_steps, 200)
   with the true final observation in the replay buffer, the update schedule (epsilon),
