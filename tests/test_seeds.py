@@ -65,8 +65,8 @@ def test_seeds_population_and_determinism(algo):
 
 
 def test_frozen_members_stop_while_others_finish():
-    short = CASES["reinforce"].replace(episodes=15)
-    pop = Population([short, short], [0, 1])
+    short = CASES["reinforce"]  # three members: the program of the tests above and below
+    pop = Population([short] * 3, [0, 1, 2])
     carry = pop.init()
     carry = pop.advance(carry, 1000)
     assert np.all(np.asarray(carry.episode) == 15)
