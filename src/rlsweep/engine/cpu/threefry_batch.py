@@ -76,8 +76,7 @@ def hash_counts(fn, *args) -> tuple[int, int]:
     """``(key operations and hashes in fn's program as JAX writes it, hashes once
     batched)``, counted in every nested jaxpr (tests and benchmarks/init_hashes.py)."""
     closed = jax.make_jaxpr(fn)(*args)
-    flat = _flattened(closed)
-    final = jax.make_jaxpr(lambda *xs: _scheduled(flat, xs))(*jax.tree.leaves(args))
+    final = _rewrite(closed)
     return _count(closed.jaxpr, _KEY_OPS + ("threefry2x32",)), _count(
         final.jaxpr, ("threefry2x32",)
     )
@@ -138,16 +137,20 @@ def _flattened(closed: core.ClosedJaxpr) -> core.ClosedJaxpr:
     return _trace(lambda *xs: [_key(x) for x in _expand(closed.jaxpr, closed.consts, xs)], avals)
 
 
-def _expand(jaxpr, consts, args) -> list:
-    env: dict = {}
+def _bound(jaxpr, consts, args):
+    """``(env, read)``: ``jaxpr``'s constants and inputs bound to values, and the reader of
+    a variable's value (a literal's own) for an evaluation of its equations."""
+    env: dict = dict(zip(jaxpr.constvars, consts))
+    env.update(zip(jaxpr.invars, args))
 
     def read(v):
         return v.val if isinstance(v, core.Literal) else env[v]
 
-    for v, x in zip(jaxpr.constvars, consts):
-        env[v] = x
-    for v, x in zip(jaxpr.invars, args):
-        env[v] = x
+    return env, read
+
+
+def _expand(jaxpr, consts, args) -> list:
+    env, read = _bound(jaxpr, consts, args)
     for eqn in jaxpr.eqns:
         ins = [read(v) for v in eqn.invars]
         with eqn.ctx.manager:
@@ -227,15 +230,7 @@ def _scheduled(closed: core.ClosedJaxpr, args) -> list:
         waiting[i] = len(deps)
         for d in deps:
             users[d].append(i)
-    env: dict = {}
-
-    def read(v):
-        return v.val if isinstance(v, core.Literal) else env[v]
-
-    for v, x in zip(jaxpr.constvars, closed.consts):
-        env[v] = x
-    for v, x in zip(jaxpr.invars, args):
-        env[v] = x
+    env, read = _bound(jaxpr, closed.consts, args)
     ready: list[int] = []
     hashes: list[int] = []
 
