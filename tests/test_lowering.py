@@ -105,3 +105,30 @@ def test_a_prepared_program_is_there_when_its_population_is_made():
         np.testing.assert_array_equal(a.lengths, b.lengths)
     bad = experiment.prepare([dataclasses.replace(cfg, lr=-1.0)]).exception()
     assert bad is not None and "lr=-1.0" in str(bad)
+
+
+def test_budgets_of_one_log_capacity_share_one_program_and_a_shorter_run_is_its_prefix():
+    """The episode budget is a number in each member's carry, not a shape: a run of 12
+    episodes trains the program a run of 40 compiled (both logs hold 64 rows) and learns
+    what the 40-episode run learned in its first 12 episodes, bit for bit. A budget past
+    the capacity is a program of its own."""
+    # test_checkpoint.py's learner: its programs are in the compile cache already
+    cfg = make_config(
+        "dqn", hidden_dim=32, batch_size=16, buffer_size=2000, episodes=40, eval_episodes=0,
+        lr=3e-3, epsilon_decay=0.9, target_update=10, seeds=2,
+    )  # fmt: skip
+    P._PROGRAMS.clear()
+    long = P.make_population([cfg] * 2, [0, 1]).run()
+    pop = P.make_population([cfg.replace(episodes=12)] * 2, [0, 1])
+    assert all(p._chunk is not None for p in pop.parts)  # compiled by the 40-episode run
+    short = pop.run()
+    assert short.returns.shape == (2, 12) and long.returns.shape == (2, 40)
+    for name in ("returns", "lengths", "end_steps"):
+        np.testing.assert_array_equal(getattr(short, name), getattr(long, name)[:, :12])
+    for k, v in short.metrics.items():
+        np.testing.assert_array_equal(v, long.metrics[k][:, :12])
+    np.testing.assert_array_equal(short.total_steps, long.end_steps[:, 11])
+    assert (short.total_steps < long.total_steps).all()
+    past = P.make_population([cfg.replace(episodes=65)] * 2, [0, 1])
+    assert all(p._chunk is None for p in past.parts)
+    P._PROGRAMS.clear()

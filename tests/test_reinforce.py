@@ -234,13 +234,13 @@ def test_engine_runs_episodes_as_the_plain_loop_of_the_algorithm_functions(unrol
             returns.append(float(sum(x[2] for x in rows)))
             lengths.append(n)
 
-        np.testing.assert_array_equal(np.asarray(carry.log.length[i]), lengths)
-        np.testing.assert_array_equal(np.asarray(carry.log.ret[i]), returns)
+        np.testing.assert_array_equal(np.asarray(carry.log.length[i, :E]), lengths)
+        np.testing.assert_array_equal(np.asarray(carry.log.ret[i, :E]), returns)
         assert int(carry.total_steps[i]) == total
         got = jax.tree.map(lambda x, i=i: np.asarray(x[i]), carry.agent.learner)
         for g_leaf, r_leaf in zip(jax.tree.leaves(got), jax.tree.leaves(agent)):
             np.testing.assert_allclose(g_leaf, np.asarray(r_leaf), rtol=1e-5, atol=1e-6)
-    lengths = np.asarray(carry.log.length)
+    lengths = np.asarray(carry.log.length)[:, :E]
     assert len(set(lengths[:, 0])) > 1 or len(set(lengths[:, 1])) > 1  # ends differ in a round
 
 
@@ -365,7 +365,7 @@ def test_a_run_shorter_than_the_probes_period_compiles_no_probe():
     )
     assert short_loops < due_loops  # the probe's rollout loop is gone
     for k in reinforce.GRAD_VAR_METRICS:  # its columns are kept
-        assert short_spec.log.metrics[k].shape == due_spec.log.metrics[k].shape == (1, 12)
+        assert short_spec.log.metrics[k].shape == due_spec.log.metrics[k].shape == (1, 64)
 
 
 @pytest.mark.parametrize("backend", ["fused", pytest.param("host", marks=pytest.mark.slow)])

@@ -163,7 +163,7 @@ class HostPopulation:
         self.program = build_host_program(self.configs[0], self.env_info)
         self.algorithm = self.configs[0].algorithm
         self.max_steps = self.program.max_steps
-        self.n_episodes = self.program.n_episodes
+        self.n_episodes = self.configs[0].episodes
         self.padded_size, self.hp, self.keys = padded_members(self.program, configs, seeds, pad_to)
         self.lanes, self.n_lanes = self.program.lanes, self.program.n_lanes
         self.lane_seeds = _env_seeds(self.keys, self.n_lanes)[: self.size].tolist()

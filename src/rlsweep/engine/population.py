@@ -166,6 +166,17 @@ def program_for(cfg: BaseConfig, env, spaces):
     return StepProgram(cfg.algorithm, env, static, cfg, max_steps)
 
 
+def program_key(cfg: BaseConfig, program) -> tuple:
+    """What fixes ``cfg``'s compiled program: its static fields, with the episode budget
+    replaced by what the budget changes in the program (``StepProgram.shape_key``: the
+    log's capacity, and whether the probe is compiled in), so that budgets of one capacity
+    share a program."""
+    return tuple(
+        ("episodes", program.shape_key) if isinstance(f, tuple) and f[0] == "episodes" else f
+        for f in cfg.static_key()
+    )
+
+
 def build_program(cfg: BaseConfig):
     env = make_jax_env(cfg.env)
     return program_for(cfg, env, env)
@@ -256,16 +267,18 @@ def view_leaves(carry):
     return carry.episode, carry.total_steps, carry.log, carry.diverged
 
 
-def slot_info(fetched, elapsed: float) -> ChunkInfo:
-    """Every slot's ``ChunkInfo`` from ``fetch(view_leaves(carry))``."""
+def slot_info(fetched, elapsed: float, episodes: int) -> ChunkInfo:
+    """Every slot's ``ChunkInfo`` from ``fetch(view_leaves(carry))``: the log's first
+    ``episodes`` rows (the members' budget; the rest of its capacity is never written)."""
     episode, total_steps, log, diverged = fetched
+    rows = lambda x: np.asarray(x)[:, :episodes]  # noqa: E731
     return ChunkInfo(
         np.asarray(episode),
         np.asarray(total_steps),
-        np.asarray(log.ret),
-        np.asarray(log.length),
-        np.asarray(log.end_step),
-        {k: np.asarray(v) for k, v in log.metrics.items()},
+        rows(log.ret),
+        rows(log.length),
+        rows(log.end_step),
+        {k: rows(v) for k, v in log.metrics.items()},
         np.asarray(diverged),
         elapsed,
     )
@@ -339,18 +352,20 @@ class Population(FusedLoop):
             self.sharding = member_mesh(self.devices)
         self.padded_size, self.hp, self.keys = padded_members(self.program, configs, seeds, pad_to)
         self._phantom = jnp.arange(self.padded_size) >= len(self.configs)
+        # members of one population share their episode budget (a static field)
+        self._budget = jnp.full((self.padded_size,), self.configs[0].episodes, jnp.int32)
         if self.sharding is not None:  # each device builds and keeps only its own members
-            self.hp, self.keys, self._phantom = jax.device_put(
-                fetch((self.hp, self.keys, self._phantom)), self.sharding
+            self.hp, self.keys, self._phantom, self._budget = jax.device_put(
+                fetch((self.hp, self.keys, self._phantom, self._budget)), self.sharding
             )
-        # Programs are cached by (algorithm, static key, members, backend, the engine
+        # Programs are cached by (algorithm, program key, members, backend, the engine
         # options that shape a program; not the count of shards, which only says how many
         # programs run side by side): a sweep that trains batch after batch of the same
         # shapes compiles once, and an algorithm registered again under its name (a
         # notebook's edited agent) compiles afresh.
         self._cache_key = (
             self.configs[0].algorithm,
-            self.configs[0].static_key(),
+            program_key(self.configs[0], self.program),
             self.padded_size,
             jax.default_backend(),
             self.devices,
@@ -384,8 +399,9 @@ class Population(FusedLoop):
         # same draws, compiled faster (docs/benchmarks.md, "Compilation")
         with compiling(what), unrolled_threefry():
             carry = self._init(self.keys, self.hp)
-        # phantom members are frozen from the start (never active) and never reported
-        return carry.replace(diverged=carry.diverged | self._phantom)
+        # phantom members are frozen from the start (never active) and never reported;
+        # the budget is set here, not compiled into the init (``programs._counters``)
+        return carry.replace(diverged=carry.diverged | self._phantom, episode_budget=self._budget)
 
     def carry_spec(self):
         """The carry's shapes and dtypes (``jax.eval_shape`` of the init: nothing is
@@ -466,7 +482,7 @@ class Population(FusedLoop):
 
     def slot_view(self, carry, elapsed: float = 0.0) -> ChunkInfo:
         """``view`` of every slot of the program, phantoms included."""
-        return slot_info(fetch(view_leaves(carry)), elapsed)
+        return slot_info(fetch(view_leaves(carry)), elapsed, self.configs[0].episodes)
 
     def slot_steps(self, carry) -> list[np.ndarray]:
         """Environment steps of every slot, one array per program (here one)."""
@@ -779,7 +795,7 @@ class ShardedPopulation(FusedLoop):
         slots) in a background thread while the shard trains, so that the shrink finds it
         in the cache instead of stalling the run (on a GPU the host compiles while the
         device trains)."""
-        key = (self.configs[0].static_key(), size)
+        key = (program_key(self.configs[0], self.program), size)
         if key in self._precompiling:
             return
         members = [int(m) for m in self.owner[k] if m >= 0][:size]
@@ -815,7 +831,7 @@ class ShardedPopulation(FusedLoop):
 
     def view(self, carry, elapsed: float) -> ChunkInfo:
         fetched = fetch([view_leaves(c) for c in carry])  # one transfer
-        views = [slot_info(f, elapsed) for f in fetched]
+        views = [slot_info(f, elapsed, self.configs[0].episodes) for f in fetched]
         views += [r[1] for r in self.retired]
         cat = lambda xs: np.concatenate(xs)  # noqa: E731
         slots = ChunkInfo(
@@ -903,7 +919,7 @@ class ShardedPopulation(FusedLoop):
                 )
             )
         size = 1 << (len(keep) - 1).bit_length()
-        pending = self._precompiling.get((self.configs[0].static_key(), size))
+        pending = self._precompiling.get((program_key(self.configs[0], self.program), size))
         if pending is not None:
             t0 = time.perf_counter()
             pending.result()  # compiled ahead of time; wait for the rest, if any

@@ -7,7 +7,9 @@ A program (``engine.step.StepProgram``, for any algorithm of the contract) expos
 returns to the host so it can report progress, save and stop between chunks.
 
 Members whose episode budget is spent (or whose training diverged) are frozen: their
-carry is selected unchanged while the others go on.
+carry is selected unchanged while the others go on. A member's budget is a number in its
+carry, not a shape: the episode log holds ``log_capacity(episodes)`` rows, so runs of 10
+and of 60 episodes train one compiled program.
 """
 
 from __future__ import annotations
@@ -19,8 +21,16 @@ import jax.numpy as jnp
 from flax import struct
 
 
+def log_capacity(episodes: int) -> int:
+    """The rows of a program's episode log for a budget of ``episodes``: the next power of
+    two, and at least 64. Every budget up to 64 shares one program, and a longer one
+    shares it with every budget up to twice its size, for a log at most twice as long."""
+    return max(64, 1 << (int(episodes) - 1).bit_length())
+
+
 class EpisodeLog(NamedTuple):
-    """Per-episode records of one member, preallocated to the episode budget E."""
+    """Per-episode records of one member, preallocated to the log's capacity (the rows
+    past the member's budget are never written)."""
 
     ret: jax.Array  # [E] float32 undiscounted return
     length: jax.Array  # [E] int32
@@ -37,7 +47,8 @@ class StepCarry(struct.PyTreeNode):
     metric_sum: jax.Array  # [K] float32, the learn metrics summed since the last episode end
     metric_count: jax.Array  # int32: updates since the last episode end
     started: jax.Array  # int32: episodes started (resets drawn), over the lanes
-    episode: jax.Array
+    episode: jax.Array  # int32: episodes recorded
+    episode_budget: jax.Array  # int32: the episodes the member trains (set by the population)
     total_steps: jax.Array  # int32: environment steps, over the lanes
     diverged: jax.Array
     step_key: jax.Array
@@ -62,9 +73,12 @@ def _log_init(
 
 def _counters(k_step, k_reset, log: EpisodeLog) -> dict:
     """The bookkeeping every program's member starts with: no episode finished, no step
-    taken, not diverged, its step and reset streams, an empty log."""
+    taken, not diverged, its step and reset streams, an empty log. Its episode budget is
+    0 (nothing to train) until the population sets it: the budget is not part of the
+    compiled init, so one init serves every budget."""
     return dict(
         episode=jnp.int32(0),
+        episode_budget=jnp.int32(0),
         total_steps=jnp.int32(0),
         diverged=jnp.bool_(False),
         step_key=k_step,

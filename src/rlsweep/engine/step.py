@@ -51,6 +51,7 @@ from rlsweep.engine.programs import (
     _log_init,
     bounded_loop,
     frozen_rollouts,
+    log_capacity,
     step_keys,
 )
 from rlsweep.engine.step_together import LearnTogether
@@ -96,12 +97,18 @@ class StepProgram(UnrolledSteps, LearnTogether):
 
     def __init__(self, algorithm, env, static, cfg, max_steps: int):
         self.algorithm, self.env, self.static = algorithm, env, static
-        self.n_episodes, self.max_steps = cfg.episodes, max_steps
+        # the episode log's rows; each member's budget is in its carry (``episode_budget``)
+        self.capacity, self.max_steps = log_capacity(cfg.episodes), max_steps
         self.learn_names = algorithm.learn_metrics(static)
         self.metric_names = self.learn_names + tuple(algorithm.episode_metrics)
         # the probe's metrics (``Algorithm.probe_plan``), with a JAX environment only
         names, self.probe_every, self.probe_rollouts = algorithm.probe_plan(static)
         self.probe_names = tuple(names) if env is not None and self.probe_every else ()
+        # A run shorter than the probe's period never falls due, so its program leaves the
+        # probe out (the probe's columns stay NaN, as they would): a short run compiles
+        # faster. What the episode budget changes in the program: ``shape_key``.
+        self.probes = bool(self.probe_names) and self.probe_every <= cfg.episodes
+        self.shape_key = (self.capacity, self.probes)
         self.lanes = algorithm.num_envs(cfg)
         self.n_lanes = self.lanes or 1
         self._act, self._observe = lane_functions(algorithm, static, self.lanes)
@@ -127,12 +134,12 @@ class StepProgram(UnrolledSteps, LearnTogether):
             metric_count=jnp.int32(0),
             started=jnp.int32(e),
             **_counters(
-                k_step, k_reset, _log_init(self.n_episodes, self.metric_names, self.probe_names)
+                k_step, k_reset, _log_init(self.capacity, self.metric_names, self.probe_names)
             ),
         )
 
     def active(self, c: StepCarry) -> jax.Array:
-        return (c.episode < self.n_episodes) & ~c.diverged
+        return (c.episode < c.episode_budget) & ~c.diverged
 
     @functools.cached_property
     def active_slots(self):
@@ -231,11 +238,11 @@ class StepProgram(UnrolledSteps, LearnTogether):
 
     def _probe_if(self, pred, before: StepCarry, after: StepCarry, agents, hp):
         """``_probe`` behind a branch taken where ``pred`` holds. Only the probe's columns
-        of the log pass through the branch: a branch copies what it passes through. A run
-        shorter than the probe's period never falls due, so its program leaves the probe
-        out (its columns stay NaN, as they would): a short run compiles faster."""
+        of the log pass through the branch: a branch copies what it passes through. A
+        program without the probe (``probes``: a run shorter than its period) returns
+        ``after``."""
         names = self.probe_names
-        if not names or self.probe_every > self.n_episodes:
+        if not self.probes:
             return after
 
         def probe(columns):
@@ -304,11 +311,11 @@ class StepProgram(UnrolledSteps, LearnTogether):
         s = self._stepped(c, next_obs, env_state, reward, values, learned)
         rank = jnp.cumsum(done.astype(jnp.int32)) - 1  # of each ending lane, this step
         index = c.episode + rank
-        record = done & active & ~bad & (index < self.n_episodes)
+        record = done & active & ~bad & (index < c.episode_budget)
         count = s.metric_count
         mean = jnp.where(count > 0, s.metric_sum / jnp.maximum(count, 1), jnp.nan)
         mean = jnp.concatenate([mean, at_end])
-        log = _log_write_lanes(c.log, jnp.where(record, index, self.n_episodes), s.ep_return,
+        log = _log_write_lanes(c.log, jnp.where(record, index, self.capacity), s.ep_return,
                                s.ep_length, s.total_steps, dict(zip(self.metric_names, mean)))  # fmt: skip
         reset_obs, reset_state = self._resets(c, done) if resets is None else resets
         ended = jnp.any(record)

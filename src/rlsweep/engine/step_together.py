@@ -68,32 +68,32 @@ class LearnTogether:
         out = jax.vmap(self._learned)(c.replace(agent=agent), rows, values, learned, bad, at_end)
         # the probe's ``before``: the episode count of the members that learned as it was
         # before the episodes of the step they fell due on
-        n = jnp.sum(rows < self.n_episodes, axis=1).astype(c.episode.dtype)
+        n = jnp.sum(rows < self.capacity, axis=1).astype(c.episode.dtype)
         before = out.replace(episode=out.episode - jnp.where(learned, n, 0))
         return self._probe_if(jnp.any(learned), before, out, agent, hp)
 
     def _rows(self, c: StepCarry) -> jax.Array:
         """``[E]`` the log rows of the episodes that ended on a member's last step (the
-        log's size where none): the last ``E`` rows whose end step is its step count."""
+        log's capacity where none): the last ``E`` rows whose end step is its step count."""
         rows = c.episode - self.n_lanes + jnp.arange(self.n_lanes)
         ok = (rows >= 0) & (c.log.end_step[jnp.maximum(rows, 0)] == c.total_steps)
-        return jnp.where(ok & (c.total_steps > 0), rows, self.n_episodes)
+        return jnp.where(ok & (c.total_steps > 0), rows, self.capacity)
 
     def _learned(self, c: StepCarry, rows, values, learned, bad, at_end) -> StepCarry:
         """One member's bookkeeping after an update it waited for (``_learn_together``;
         ``rows``: ``_rows``)."""
-        recorded = rows < self.n_episodes
+        recorded = rows < self.capacity
         ended = jnp.any(recorded)
         s = c.metric_sum + jnp.where(learned, values, 0.0)
         count = c.metric_count + learned.astype(jnp.int32)
         mean = jnp.where(count > 0, s / jnp.maximum(count, 1), jnp.nan)
         mean = jnp.concatenate([mean, at_end])
-        write = jnp.where(learned & recorded, rows, self.n_episodes)
+        write = jnp.where(learned & recorded, rows, self.capacity)
         log = c.log
         metrics = dict(log.metrics)
         for j, name in enumerate(self.metric_names):
             metrics[name] = metrics[name].at[write].set(mean[j], mode="drop")
-        clear = jnp.where(bad & recorded, rows, self.n_episodes)  # back to ``_log_init``'s
+        clear = jnp.where(bad & recorded, rows, self.capacity)  # back to ``_log_init``'s
         log = EpisodeLog(
             log.ret.at[clear].set(0.0, mode="drop"),
             log.length.at[clear].set(0, mode="drop"),
