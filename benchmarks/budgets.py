@@ -48,7 +48,9 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:
             cells = []
             for k, b in enumerate(budgets):
-                wall, compile_s = train(algo, b, args.seeds, Path(tmp) / "cache", Path(tmp) / str(k))
+                wall, compile_s = train(
+                    algo, b, args.seeds, Path(tmp) / "cache", Path(tmp) / str(k)
+                )
                 cells.append(f"{wall:.1f}, {compile_s:.1f}")
             print(f"| {algo} | " + " | ".join(cells) + " |", flush=True)
 
