@@ -32,10 +32,10 @@ class EpisodeLog(NamedTuple):
     """Per-episode records of one member, preallocated to the log's capacity (the rows
     past the member's budget are never written)."""
 
-    ret: jax.Array  # [E] float32 undiscounted return
-    length: jax.Array  # [E] int32
-    end_step: jax.Array  # [E] int32 member's environment step at which it ended
-    metrics: dict  # name -> [E] float32, e.g. losses/td_loss (mean over the episode)
+    ret: jax.Array  # [C] float32 undiscounted return (C: the capacity)
+    length: jax.Array  # [C] int32
+    end_step: jax.Array  # [C] int32 member's environment step at which it ended
+    metrics: dict  # name -> [C] float32, e.g. losses/td_loss (mean over the episode)
 
 
 class StepCarry(struct.PyTreeNode):
