@@ -9,7 +9,8 @@ returns to the host so it can report progress, save and stop between chunks.
 Members whose episode budget is spent (or whose training diverged) are frozen: their
 carry is selected unchanged while the others go on. A member's budget is a number in its
 carry, not a shape: the episode log holds ``log_capacity(episodes)`` rows, so runs of 10
-and of 60 episodes train one compiled program.
+and of 40 episodes train one compiled program (where both reach a probe, or neither:
+``StepProgram.shape_key``).
 """
 
 from __future__ import annotations
