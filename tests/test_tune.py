@@ -10,7 +10,7 @@ import pytest
 from helpers import POSTGRES, cli, postgres_unreachable
 from optuna.trial import TrialState
 
-from rlsweep import from_dict, make_config, tune, workers
+from rlsweep import experiment, from_dict, make_config, tune, workers
 from rlsweep.cli import main
 from rlsweep.config import load_toml
 
@@ -130,6 +130,39 @@ def test_batched_and_sequential_trials_agree(tmp_path):
     assert set(out[1]) == set(out[3]) and len(out[1]) == 3
     for k in out[1]:
         assert out[1][k] == pytest.approx(out[3][k], rel=1e-6)
+
+
+def test_a_batch_of_two_shapes_compiles_the_second_while_the_first_trains(tmp_path, monkeypatch):
+    """A batch whose trials fall into two shape groups trains them one program after the
+    other; the second group's program is handed to ``experiment.prepare`` (with the
+    members it is padded to) before the first trains, and the trials score what they
+    score without it."""
+    base = make_config("reinforce", hidden_dim=32, **BASE)
+    space = tune.search_space(base, {"hidden_dim": {"choices": [32, 16]}})
+    points = [
+        {"hidden_dim": h, "lr_policy": lp, "lr_value": 1e-3}
+        for h, lp in [(32, 1e-3), (16, 3e-3), (32, 5e-4)]
+    ]
+    calls = []
+
+    def spy(cfgs, pad_to=None):
+        calls.append(([c.hidden_dim for c in cfgs], pad_to))
+        calls.append(experiment.prepare(cfgs, pad_to))
+        return calls[-1]
+
+    out = {}
+    for name, prepare in (("ahead", spy), ("not", lambda cfgs, pad_to=None: None)):
+        monkeypatch.setattr(tune, "prepare", prepare)
+        study = tune.run_study(
+            base, trials=3, batch=3, storage=f"sqlite:///{tmp_path}/{name}.db", space=space,
+            enqueue=points, log=lambda s: None,
+        )  # fmt: skip
+        done = study.get_trials(states=(TrialState.COMPLETE,))
+        assert [t.user_attrs["group_size"] for t in done] == [2, 1, 2]
+        out[name] = [(t.params["hidden_dim"], t.params["lr_policy"], t.value) for t in done]
+    assert calls[0] == ([16], 2)  # the second group: one trial of 2 seeds
+    assert len(calls) == 2 and calls[1].exception() is None
+    assert out["ahead"] == out["not"]
 
 
 def test_diverging_trial_is_failed_with_reason(tmp_path):

@@ -367,14 +367,15 @@ def merge_parts(config: BaseConfig, parts: list[RunResult], complete: bool, prog
 _PREPARING: list = []  # the one thread that compiles programs ahead (``prepare``)
 
 
-def prepare(configs: list[BaseConfig]):
-    """Start compiling the programs ``train_together(configs)`` will train, in a thread of
-    its own, and return its future (the host engine's compiled steps are left to the
-    real call). A caller that trains several programs one after another calls it for
-    the next before training the current one, so that the next one's compile overlaps
-    this one's training (``seedreport.report.train_configs``). Nothing is announced and
-    nothing written; an error (a configuration the real call will refuse) is left in the
-    future, for the real call to raise."""
+def prepare(configs: list[BaseConfig], pad_to: int | None = None):
+    """Start compiling the programs ``train_together(configs, pad_to=pad_to)`` will train,
+    in a thread of its own, and return its future (the host engine's compiled steps are
+    left to the real call). A caller that trains several programs one after another calls
+    it for the next before training the current one, so that the next one's compile
+    overlaps this one's training (``seedreport.report.train_configs``, and a sweep's batch
+    of several shapes, ``tune``). Nothing is announced and nothing written; an error (a
+    configuration the real call will refuse) is left in the future, for the real call to
+    raise."""
     if not _PREPARING:
         from concurrent.futures import ThreadPoolExecutor
 
@@ -385,7 +386,7 @@ def prepare(configs: list[BaseConfig]):
             c.validate()
             check_trainable(c)
         if all(engine_for(c) == "fused" for c in configs):
-            _build_population(configs, None)[1].prepare()
+            _build_population(configs, pad_to)[1].prepare()
 
     return _PREPARING[0].submit(build)
 

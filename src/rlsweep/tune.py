@@ -2,7 +2,8 @@
 
 A *batch* of K trials is asked from Optuna at once (ask-and-tell), grouped by their
 shape-setting hyperparameters (hidden_dim, batch_size), and every group trains in ONE
-compiled, vmapped program whose members are trials x seeds; each trial is then told its
+compiled, vmapped program whose members are trials x seeds (the next group's program
+compiling in a thread of its own while one trains); each trial is then told its
 objective: the regret ``sum_e (G_max - G_e)`` averaged over seeds (docs/guide.md, "Tune").
 
 Storage is an Optuna RDB URL: an SQLite file by default (nothing to set up), or
@@ -43,7 +44,7 @@ from rlsweep.algos.base import Param, from_dict
 from rlsweep.analysis import stats
 from rlsweep.config import BaseConfig, ConfigError, field_type
 from rlsweep.envs import task_info
-from rlsweep.experiment import group_by_program, member_slices, train_together
+from rlsweep.experiment import group_by_program, member_slices, prepare, train_together
 from rlsweep.storage import atomic_write
 from rlsweep.tracking import log_trial
 from rlsweep.workers import (
@@ -472,13 +473,23 @@ def _train_and_tell(
     study, wanted, configs, progress, should_stop, log, saving=None, wandb=None, chunk_s=1.0,
     on_program=None,
 ) -> int:  # fmt: skip
-    """Train the wanted trials (one program per shape group) and tell each its result;
-    returns how many failed. ``saving``: ``{"dir", "every"}`` for trial checkpoints."""
+    """Train the wanted trials (one program per shape group, the next group's compiling
+    in a thread of its own while one trains: ``experiment.prepare``) and tell each its
+    result; returns how many failed. ``saving``: ``{"dir", "every"}`` for trial
+    checkpoints."""
+
+    def members(group):
+        cfgs = [configs[i] for i in group]
+        return cfgs, padded_members(sum(c.seeds for c in cfgs))
 
     failures = 0
-    for group in group_by_program(configs):
-        pad_to = padded_members(sum(configs[i].seeds for i in group))
-        cfgs = [configs[i] for i in group]
+    groups = group_by_program(configs)
+    ahead = None
+    for k, group in enumerate(groups):
+        if ahead is not None:  # wait for it rather than compile it a second time
+            ahead.exception()  # (an error is the real call's to raise)
+        ahead = prepare(*members(groups[k + 1])) if k + 1 < len(groups) else None
+        cfgs, pad_to = members(group)
         ckpt = {}
         if saving is not None:
             ckpt = dict(
