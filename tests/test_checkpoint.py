@@ -216,16 +216,18 @@ def test_sigkill_at_random_moments_then_rerun_gives_the_uninterrupted_files(tmp_
 
 
 def _kill_after_a_checkpoint(cmd, folder, pattern, delay):
-    """Start ``cmd``, wait for its first checkpoint in ``folder``, then SIGKILL it."""
+    """Start ``cmd``, wait for its first checkpoint in ``folder``, then SIGKILL it; the
+    checkpoint must still be there (the run had not finished)."""
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     t0 = time.monotonic()
     while not list(folder.glob(pattern)) and proc.poll() is None:
-        time.sleep(0.05)
+        time.sleep(0.02)
         assert time.monotonic() - t0 < 300
     assert proc.poll() is None, "it finished before it could be killed"
     time.sleep(delay)
     proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    assert proc.wait() == -signal.SIGKILL, "it exited before the kill"
+    assert list(folder.glob(pattern)), "its run finished before the kill: nothing to resume"
 
 
 @pytest.mark.slow  # about a minute: three processes' start-up and compile
@@ -236,14 +238,15 @@ def test_a_tune_worker_killed_mid_trial_resumes_the_trial_from_its_checkpoint(tm
     import optuna
 
     cmd = cli("tune", "--algo", "reinforce", "--baseline")
-    cmd += ["td0", "--episodes", "400", "--seeds", "2", "--trials", "1", "--heartbeat", "1"]
+    # 600 episodes: the checkpoint lives about 1.5 s before the trial ends (400: 0.5-1 s)
+    cmd += ["td0", "--episodes", "600", "--seeds", "2", "--trials", "1", "--heartbeat", "1"]
     cmd += ["--checkpoint-every", "0.5", "--quiet"]
     space = tmp_path / "space.toml"
     space.write_text("hidden_dim = 32\n")
     cmd += ["--space", str(space)]
     killed, whole = tmp_path / "killed", tmp_path / "whole"
     folder = killed / "checkpoints"
-    _kill_after_a_checkpoint(cmd + ["--out", str(killed)], folder, "*.ckpt", 0.7)
+    _kill_after_a_checkpoint(cmd + ["--out", str(killed)], folder, "*.ckpt", 0.0)
     again = subprocess.run(
         [c for c in cmd if c != "--quiet"] + ["--out", str(killed)], capture_output=True, text=True
     )
@@ -260,7 +263,7 @@ def test_a_tune_worker_killed_mid_trial_resumes_the_trial_from_its_checkpoint(tm
     from rlsweep import make_config, tune
 
     base = make_config(
-        "reinforce", baseline="td0", episodes=400, seeds=2, seed=tune.TUNING_SEED_BASE,
+        "reinforce", baseline="td0", episodes=600, seeds=2, seed=tune.TUNING_SEED_BASE,
         hidden_dim=32,
     )  # fmt: skip
     ref = tune.run_study(
