@@ -165,6 +165,43 @@ def test_a_batch_of_two_shapes_compiles_the_second_while_the_first_trains(tmp_pa
     assert out["ahead"] == out["not"]
 
 
+def test_a_stop_while_the_first_group_trains_leaves_the_next_untrained_and_queued_again(
+    tmp_path, monkeypatch
+):
+    """Stopped (Ctrl-C) while the first of two shape groups trains, the worker compiles
+    and trains no later group: its trial fails as stopped and is queued again, as a
+    stopped trial is, and the next run trains it."""
+    base = make_config("reinforce", hidden_dim=32, **BASE)
+    space = tune.search_space(base, {"hidden_dim": {"choices": [32, 16]}})
+    points = [{"hidden_dim": h, "lr_policy": 1e-3, "lr_value": 1e-3} for h in (32, 16)]
+    trained, real = [], tune.train_together
+
+    def spy(cfgs, **kw):
+        trained.append([c.hidden_dim for c in cfgs])
+        return real(cfgs, **kw)
+
+    monkeypatch.setattr(tune, "train_together", spy)
+    storage = f"sqlite:///{tmp_path}/s.db"
+    calls = {"n": 0}
+
+    def stop_in_the_first_chunk():  # run_study asks once, then once per chunk
+        calls["n"] += 1
+        return calls["n"] >= 2
+
+    kw = dict(trials=2, batch=2, storage=storage, space=space, log=lambda s: None)
+    study = tune.run_study(base, enqueue=points, should_stop=stop_in_the_first_chunk, **kw)
+    assert trained == [[32]]
+    second = study.trials[1]
+    assert second.params["hidden_dim"] == 16 and second.state == TrialState.FAIL
+    assert second.user_attrs["fail_reason"] == "stopped before the end"
+    (retry,) = [t for t in study.trials if t.user_attrs.get("retry_of") == 1]
+    assert retry.state == TrialState.WAITING
+    study = tune.run_study(base, **kw)
+    assert [16] in trained[1:]
+    done = study.trials[retry.number]
+    assert done.state == TrialState.COMPLETE and done.params == second.params
+
+
 def test_diverging_trial_is_failed_with_reason(tmp_path):
     base = make_config("dqn", hidden_dim=16, batch_size=8, episodes=5, seeds=1, eval_episodes=0)
     space = tune.search_space(base, {"hidden_dim": 16, "batch_size": 8, "lr": {"choices": [1e8]}})

@@ -482,13 +482,24 @@ def _train_and_tell(
         cfgs = [configs[i] for i in group]
         return cfgs, padded_members(sum(c.seeds for c in cfgs))
 
+    def stopped(t):  # Ctrl-C / SIGTERM: restart it cleanly next time
+        t.set_user_attr("fail_reason", "stopped before the end")
+        if tell(study, t, log, state=TrialState.FAIL):
+            requeue(study, study.get_trials(deepcopy=False)[t.number], "stopped")
+
     failures = 0
     groups = group_by_program(configs)
     ahead = None
-    for k, group in enumerate(groups):
+    for g, group in enumerate(groups):
         if ahead is not None:  # wait for it rather than compile it a second time
             ahead.exception()  # (an error is the real call's to raise)
-        ahead = prepare(*members(groups[k + 1])) if k + 1 < len(groups) else None
+            ahead = None
+        if g > 0 and should_stop is not None and should_stop():
+            for i in group:  # a group not started: nothing to compile, train or save
+                stopped(wanted[i])
+            continue
+        if g + 1 < len(groups):
+            ahead = prepare(*members(groups[g + 1]))
         cfgs, pad_to = members(group)
         ckpt = {}
         if saving is not None:
@@ -515,10 +526,8 @@ def _train_and_tell(
             t = wanted[i]
             if k in pruning.pruned:  # told PRUNED when it was stopped
                 continue
-            if not run.complete:  # Ctrl-C / SIGTERM: restart it cleanly next time
-                t.set_user_attr("fail_reason", "stopped before the end")
-                if tell(study, t, log, state=TrialState.FAIL):
-                    requeue(study, study.get_trials(deepcopy=False)[t.number], "stopped")
+            if not run.complete:
+                stopped(t)
                 continue
             value, attrs, reason = objective_of(run)
             for k, v in attrs.items():
