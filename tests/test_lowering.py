@@ -91,7 +91,7 @@ def test_a_prepared_program_is_there_when_its_population_is_made():
     configuration the real call refuses leaves its error in the future."""
     from rlsweep import experiment
 
-    cfg = make_config("dqn", episodes=4, eval_episodes=0, hidden_dim=20, batch_size=8, seeds=2)
+    cfg = make_config("dqn", episodes=4, eval_episodes=0, hidden_dim=16, batch_size=8, seeds=2)
     P._PROGRAMS.clear()
     unprepared = experiment.train_together([cfg], evaluate=False)
     P._PROGRAMS.clear()

@@ -19,6 +19,7 @@ CASES = {
         "dqn",
         hidden_dim=32,
         batch_size=16,
+        buffer_size=2000,  # test_checkpoint.py's and test_rebalance.py's learner's shapes
         episodes=12,
         eval_episodes=0,
         lr=3e-3,

@@ -163,7 +163,7 @@ def two_runs(tracked, tmp_path_factory):
     import shutil
 
     shutil.copytree(tracked / "run", root / "a" / "reinforce")
-    dqn = ["train", "--algo", "dqn", *TINY, "--hidden-dim", "16", "--quiet"]
+    dqn = ["train", "--algo", "dqn", *TINY, "--hidden-dim", "16", "--batch-size", "8", "--quiet"]
     assert main([*dqn, "--out", str(root / "b" / "deeper" / "dqn")]) == 0
     shutil.copytree(tracked / "run", root / "a" / "killed")
     (root / "a" / "killed" / "summary.json").unlink()
