@@ -143,16 +143,16 @@ def test_a_batch_of_two_shapes_compiles_the_second_while_the_first_trains(tmp_pa
         {"hidden_dim": h, "lr_policy": lp, "lr_value": 1e-3}
         for h, lp in [(32, 1e-3), (16, 3e-3), (32, 5e-4)]
     ]
-    calls = []
+    calls, futures, real = [], [], experiment.prepare
 
     def spy(cfgs, pad_to=None):
         calls.append(([c.hidden_dim for c in cfgs], pad_to))
-        calls.append(experiment.prepare(cfgs, pad_to))
-        return calls[-1]
+        futures.append(real(cfgs, pad_to))
+        return futures[-1]
 
     out = {}
     for name, prepare in (("ahead", spy), ("not", lambda cfgs, pad_to=None: None)):
-        monkeypatch.setattr(tune, "prepare", prepare)
+        monkeypatch.setattr(experiment, "prepare", prepare)
         study = tune.run_study(
             base, trials=3, batch=3, storage=f"sqlite:///{tmp_path}/{name}.db", space=space,
             enqueue=points, log=lambda s: None,
@@ -160,8 +160,8 @@ def test_a_batch_of_two_shapes_compiles_the_second_while_the_first_trains(tmp_pa
         done = study.get_trials(states=(TrialState.COMPLETE,))
         assert [t.user_attrs["group_size"] for t in done] == [2, 1, 2]
         out[name] = [(t.params["hidden_dim"], t.params["lr_policy"], t.value) for t in done]
-    assert calls[0] == ([16], 2)  # the second group: one trial of 2 seeds
-    assert len(calls) == 2 and calls[1].exception() is None
+    assert calls == [([16], 2)]  # the second group: one trial of 2 seeds
+    assert futures[0].exception() is None
     assert out["ahead"] == out["not"]
 
 

@@ -391,6 +391,21 @@ def prepare(configs: list[BaseConfig], pad_to: int | None = None):
     return _PREPARING[0].submit(build)
 
 
+def in_turn(groups: list, next_of: Callable[[Any], tuple | None]):
+    """Yield ``(k, group)`` for each of ``groups``, one after the other, the next group's
+    programs compiling in a thread of its own while the caller trains this one: before it
+    yields group ``k`` it waits for the compile started for it (rather than compile it a
+    second time; an error is the real call's to raise) and starts ``prepare(*next_of(
+    groups[k + 1]))``, nothing where ``next_of`` gives None (nothing left to train)."""
+    ahead = None
+    for k, group in enumerate(groups):
+        if ahead is not None:
+            ahead.exception()
+        nxt = next_of(groups[k + 1]) if k + 1 < len(groups) else None
+        ahead = prepare(*nxt) if nxt else None
+        yield k, group
+
+
 def _build_population(configs: list[BaseConfig], pad_to: int | None):
     """``(engine, population)`` of the members configurations x seeds, in order."""
     engines = {engine_for(c) for c in configs}

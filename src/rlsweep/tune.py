@@ -44,7 +44,7 @@ from rlsweep.algos.base import Param, from_dict
 from rlsweep.analysis import stats
 from rlsweep.config import BaseConfig, ConfigError, field_type
 from rlsweep.envs import task_info
-from rlsweep.experiment import group_by_program, member_slices, prepare, train_together
+from rlsweep.experiment import group_by_program, in_turn, member_slices, train_together
 from rlsweep.storage import atomic_write
 from rlsweep.tracking import log_trial
 from rlsweep.workers import (
@@ -474,7 +474,7 @@ def _train_and_tell(
     on_program=None,
 ) -> int:  # fmt: skip
     """Train the wanted trials (one program per shape group, the next group's compiling
-    in a thread of its own while one trains: ``experiment.prepare``) and tell each its
+    in a thread of its own while one trains: ``experiment.in_turn``) and tell each its
     result; returns how many failed. ``saving``: ``{"dir", "every"}`` for trial
     checkpoints."""
 
@@ -487,19 +487,16 @@ def _train_and_tell(
         if tell(study, t, log, state=TrialState.FAIL):
             requeue(study, study.get_trials(deepcopy=False)[t.number], "stopped")
 
+    def stopping() -> bool:
+        return should_stop is not None and should_stop()
+
     failures = 0
     groups = group_by_program(configs)
-    ahead = None
-    for g, group in enumerate(groups):
-        if ahead is not None:  # wait for it rather than compile it a second time
-            ahead.exception()  # (an error is the real call's to raise)
-            ahead = None
-        if g > 0 and should_stop is not None and should_stop():
+    for g, group in in_turn(groups, lambda nxt: None if stopping() else members(nxt)):
+        if g > 0 and stopping():
             for i in group:  # a group not started: nothing to compile, train or save
                 stopped(wanted[i])
             continue
-        if g + 1 < len(groups):
-            ahead = prepare(*members(groups[g + 1]))
         cfgs, pad_to = members(group)
         ckpt = {}
         if saving is not None:

@@ -29,9 +29,9 @@ from rlsweep.experiment import (
     default_run_name,
     efficiency_line,
     group_by_program,
+    in_turn,
     is_finished_run,
     load_run,
-    prepare,
     save_run,
     train_together,
 )
@@ -236,7 +236,7 @@ def train_configs(
     """Train each ``(config, folder)``, the configurations that share their static fields
     in one compiled program, each program checkpointed beside its first run's folder;
     the next program compiles in a thread of its own while one trains
-    (``experiment.prepare``). Returns the finished runs in order, or None if stopped first
+    (``experiment.in_turn``). Returns the finished runs in order, or None if stopped first
     (the programs finished are saved; rerun to resume).
 
     ``shared``: the programs are a queue in ``shared.storage`` (``workers.work``) that
@@ -254,13 +254,12 @@ def train_configs(
                 on_program=on_program)  # fmt: skip
     if shared is None:
         out: list[Any] = [None] * len(items)
-        ahead = None  # the next program, compiling while this one trains
-        for k, g in enumerate(groups):
-            if ahead is not None:  # wait for it rather than compile it a second time
-                ahead.exception()  # (an error is the real call's to raise)
-            nxt = [items[i] for i in groups[k + 1]] if k + 1 < len(groups) else []
-            nxt = [cfg for cfg, path in nxt if not is_finished_run(path)]
-            ahead = prepare(nxt) if nxt else None
+
+        def unfinished(g):  # the next program's configurations still to train
+            cfgs = [cfg for cfg, path in (items[i] for i in g) if not is_finished_run(path)]
+            return (cfgs,) if cfgs else None
+
+        for _, g in in_turn(groups, unfinished):
             results = _train_program([items[i] for i in g], **opts)
             if results is None:
                 return None
