@@ -7,9 +7,10 @@ BIN := $(VENV)/bin
 
 # Python caches the bytecode of what it imports, even where the environment says not to
 # (PYTHONDONTWRITEBYTECODE): every rlsweep process imports about 2,000 modules (JAX, SciPy,
-# gymnax, Optuna, ...), and compiling them from source again costs each process 6-7 s
-# (docs/benchmarks.md, "The test suite"). uv installs without compiling them; the first
-# process writes them, into the virtual environment and the source tree's __pycache__.
+# gymnax, Optuna, ...), and compiling them from source again costs each process 6-9 s
+# (benchmarks/imports.py; docs/benchmarks.md, "The test suite"). uv installs without
+# compiling them; the first process writes them, into the virtual environment and the
+# source tree's __pycache__.
 unexport PYTHONDONTWRITEBYTECODE
 
 # Install into a virtual environment and run the main job: the seed report's grid on a
