@@ -263,7 +263,7 @@ def test_population_update_equals_per_member_update(do_update):
     ]
     pop = Population(cfgs, [0, 1, 2])
     static = pop.program.static
-    agents = pop.init().agent.dqn
+    agents = pop.init(compile_chunk=False).agent.dqn  # no chunk program: none runs here
     batches = jax.vmap(lambda k: _batch(k, 4))(jax.random.split(jax.random.PRNGKey(4), 3))
     mask = jnp.array(do_update)
     pop_update = jax.jit(lambda a, b, h, m: dqn.update_population(static, a, b, h, m))

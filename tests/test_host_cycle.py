@@ -38,9 +38,10 @@ def test_a_host_step_computes_the_same_in_one_call_or_two():
     from rlsweep import make_config
     from rlsweep.engine.host import HostPopulation
 
+    # test_checkpoint.py's host learner (its programs are in the compile cache already)
     cfg = make_config(
-        "dqn", env="CartPole-v1", backend="host", hidden_dim=16, batch_size=16,
-        buffer_size=500, episodes=8, seeds=2, eval_episodes=0,
+        "dqn", env="CartPole-v1", backend="host", hidden_dim=32, batch_size=16,
+        buffer_size=2000, episodes=8, seeds=3, eval_episodes=0,
     )  # fmt: skip
 
     class Forced(HostPopulation):
@@ -50,9 +51,9 @@ def test_a_host_step_computes_the_same_in_one_call_or_two():
             state.learn_streak = 2 if self.one_call else 0
             super()._step(state)
 
-    runs = [HostPopulation([cfg] * 2, [0, 1]).run()]
+    runs = [HostPopulation([cfg] * 3, [0, 1, 2]).run()]
     for one_call in (True, False):
-        pop = Forced([cfg] * 2, [0, 1])
+        pop = Forced([cfg] * 3, [0, 1, 2])
         pop.one_call = one_call
         runs.append(pop.run())
     for res in runs[1:]:

@@ -221,7 +221,8 @@ def test_a_cnn_torso_convolves_the_image_for_every_algorithm(algo):
     assert cfg.config_hash() != plain.config_hash()
     pop = Population([cfg], [0])
     assert pop.program.static.obs_shape == (10, 10, 4)
-    params = flax.traverse_util.flatten_dict(pop.program.policy_params(pop.init()), sep="/")
+    init = pop.init(compile_chunk=False)  # its parameters only: no chunk program to compile
+    params = flax.traverse_util.flatten_dict(pop.program.policy_params(init), sep="/")
     convs = {k: v.shape for k, v in params.items() if "/cnn/conv/" in k}
     assert convs and all(s in ((1, 3, 3, 4, 16), (1, 16)) for s in convs.values())
     dense = [v.shape for k, v in params.items() if "/cnn/" not in k and v.ndim == 3]

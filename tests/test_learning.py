@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from rlsweep import make_config
-from rlsweep.engine.population import Population
+from rlsweep.engine.population import Population, make_population
 
 THRESHOLD = 150.0
 
@@ -55,5 +55,5 @@ def test_reinforce_td0_learns_cartpole():
 def test_untrained_policy_is_far_below_threshold():
     # the same measure, with one episode: what the threshold is compared with
     cfg = make_config("reinforce", hidden_dim=64, episodes=20, eval_episodes=0)
-    res = Population([cfg] * 2, [0, 1]).run()
+    res = make_population([cfg] * 2, [0, 1]).run()  # test_report.py's program
     assert np.mean(res.returns) < 60

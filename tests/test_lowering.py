@@ -70,9 +70,13 @@ def test_unrolled_program_has_no_threefry_loop_and_the_same_numbers(algo, engine
 def test_the_chunk_program_compiles_beside_the_init():
     """``Population.init`` starts the chunk program's compile from the init's shapes, in a
     thread of its own: once it is done the program is there without ``compile`` having
-    been called, and the run advances with it (the shapes lowered are the carry's)."""
+    been called, and the run advances with it (the shapes lowered are the carry's).
+    ``init(compile_chunk=False)`` starts none."""
     cfg = make_config("dqn", episodes=5, eval_episodes=0, hidden_dim=24, batch_size=8)
     P._PROGRAMS.clear()
+    look = P.Population([cfg] * 2, [0, 1])  # an initial state only: no compile starts
+    look.init(compile_chunk=False)
+    assert look._cache_key not in P._AHEAD and look._chunk is None
     pop = P.Population([cfg] * 2, [0, 1])
     carry = pop.init()
     P._AHEAD[pop._cache_key].result()

@@ -131,7 +131,7 @@ def test_run_killed_between_its_files_is_retrained(tmp_path):
         "--algo",
         "reinforce",
         "--hidden-dim",
-        "16",
+        "32",  # a program test_tune.py and test_until_decided.py train too
         "--episodes",
         "4",
         "--seeds",

@@ -469,7 +469,8 @@ def test_a_stopped_trial_resumes_from_its_checkpoint_when_retried(tmp_path):
     [
         ("dqn", dict(hidden_dim=16, batch_size=8, env="CartPole-v1")),
         pytest.param("reinforce", dict(hidden_dim=16, env="CartPole-v1"), marks=pytest.mark.slow),
-        ("reinforce", dict(hidden_dim=16, env="CartPole-v1", backend="host")),
+        # test_host.py's learner: its host programs are in the compile cache already
+        ("reinforce", dict(hidden_dim=64, baseline="td0", env="CartPole-v1", backend="host")),
     ],
     ids=["dqn-fused", "reinforce-fused", "reinforce-host"],
 )

@@ -392,9 +392,14 @@ class Population(FusedLoop):
     def size(self) -> int:
         return len(self.configs)
 
-    def init(self):
+    def init(self, compile_chunk: bool = True):
+        """The members' initial carry. ``compile_chunk``: start compiling the chunk program
+        beside the init, for the training that follows (``_compile_ahead``); False where
+        only the initial state is wanted (a look at the parameters), which then costs the
+        init's compile alone."""
         what = f"{self.program.algorithm.name}'s init ({n_members(self.padded_size)})"
-        self._compile_ahead()
+        if compile_chunk:
+            self._compile_ahead()
         # compiled at its first call, with Threefry lowered as the chunks lower it: the
         # same draws, compiled faster (docs/benchmarks.md, "Compilation")
         with compiling(what), unrolled_threefry():
@@ -756,13 +761,14 @@ class ShardedPopulation(FusedLoop):
         if need > free[0]:
             raise PopulationTooLarge(self.size, need / self.padded_size, *free)
 
-    def init(self):
-        """Every shard's members; shards of one size share one compiled init."""
+    def init(self, compile_chunk: bool = True):
+        """Every shard's members; shards of one size share one compiled init
+        (``compile_chunk``: as ``Population.init``)."""
         self.check_memory()
         by_size: dict[int, Any] = {}
         for p in self.parts:
             p._init = by_size.setdefault(p.padded_size, p._init)
-        return [p.init() for p in self.parts]
+        return [p.init(compile_chunk) for p in self.parts]
 
     def compile(self, carry) -> float:
         """Compile each distinct shard program once, side by side in the shard threads
