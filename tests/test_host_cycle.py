@@ -38,7 +38,7 @@ def test_a_host_step_computes_the_same_in_one_call_or_two():
     from rlsweep import make_config
     from rlsweep.engine.host import HostPopulation
 
-    # test_checkpoint.py's host learner (its programs are in the compile cache already)
+    # the shapes of test_checkpoint.py's host learner: one compile serves both tests
     cfg = make_config(
         "dqn", env="CartPole-v1", backend="host", hidden_dim=32, batch_size=16,
         buffer_size=2000, episodes=8, seeds=3, eval_episodes=0,

@@ -168,9 +168,9 @@ def test_a_batch_of_two_shapes_compiles_the_second_while_the_first_trains(tmp_pa
 def test_a_stop_while_the_first_group_trains_leaves_the_next_untrained_and_queued_again(
     tmp_path, monkeypatch
 ):
-    """Stopped (Ctrl-C) while the first of two shape groups trains, the worker compiles
-    and trains no later group: its trial fails as stopped and is queued again, as a
-    stopped trial is, and the next run trains it."""
+    """Stopped (Ctrl-C) while the first of two shape groups trains, the worker trains no
+    later group: its trial fails as stopped and is queued again, as a stopped trial is,
+    and the next run trains it."""
     base = make_config("reinforce", hidden_dim=32, **BASE)
     space = tune.search_space(base, {"hidden_dim": {"choices": [32, 16]}})
     points = [{"hidden_dim": h, "lr_policy": 1e-3, "lr_value": 1e-3} for h in (32, 16)]
@@ -469,7 +469,7 @@ def test_a_stopped_trial_resumes_from_its_checkpoint_when_retried(tmp_path):
     [
         ("dqn", dict(hidden_dim=16, batch_size=8, env="CartPole-v1")),
         pytest.param("reinforce", dict(hidden_dim=16, env="CartPole-v1"), marks=pytest.mark.slow),
-        # test_host.py's learner: its host programs are in the compile cache already
+        # the host programs of test_host.py's learner: one compile serves both tests
         ("reinforce", dict(hidden_dim=64, baseline="td0", env="CartPole-v1", backend="host")),
     ],
     ids=["dqn-fused", "reinforce-fused", "reinforce-host"],
