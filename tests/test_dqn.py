@@ -7,7 +7,7 @@ import pytest
 
 from rlsweep import make_config
 from rlsweep.algos import dqn
-from rlsweep.engine.population import Population
+from rlsweep.engine.population import Population, make_population
 
 CFG = make_config("dqn", hidden_dim=16, batch_size=5, buffer_size=20)
 STATIC = CFG.algorithm.static(CFG, obs_dim=3, n_actions=2)
@@ -226,7 +226,7 @@ def _train_probe(env, aggregation="mean", episodes=600, **kw):
         gamma=0.9,
         **kw,
     )
-    pop = Population([cfg] * 2, [0, 1])
+    pop = make_population([cfg] * 2, [0, 1])  # one member's program, trained twice
     res = pop.run()
     net = dqn.network(pop.program.static)
     return lambda obs: np.asarray(

@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 from rlsweep import make_config
-from rlsweep.engine.population import Population, make_population
+from rlsweep.engine.population import make_population
 
 THRESHOLD = 150.0
 
 
 def _last20(cfg):
-    res = Population([cfg] * 2, [0, 1]).run()
+    res = make_population([cfg] * 2, [0, 1]).run()  # one member's program, trained twice
     assert res.complete and not res.diverged.any()
     return res.returns[:, -20:].mean()
 

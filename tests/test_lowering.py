@@ -56,7 +56,7 @@ def test_unrolled_program_has_no_threefry_loop_and_the_same_numbers(algo, engine
     for rolled in ("1", "0"):
         engine(unrolled_threefry=rolled == "0")
         P._PROGRAMS.clear()  # compile afresh under each lowering
-        pop = P.Population([cfg] * 2, [0, 1])
+        pop = P.Population([cfg], [0])  # the suite's most shared DQN shape, unrolled
         carry = pop.advance(pop.init(), budget)
         loops.append(_threefry_loops(pop))
         carries.append(jax.tree.map(np.asarray, carry))
@@ -74,10 +74,10 @@ def test_the_chunk_program_compiles_beside_the_init():
     ``init(compile_chunk=False)`` starts none."""
     cfg = make_config("dqn", episodes=5, eval_episodes=0, hidden_dim=24, batch_size=8)
     P._PROGRAMS.clear()
-    look = P.Population([cfg] * 2, [0, 1])  # an initial state only: no compile starts
+    look = P.Population([cfg], [0])  # an initial state only: no compile starts
     look.init(compile_chunk=False)
     assert look._cache_key not in P._AHEAD and look._chunk is None
-    pop = P.Population([cfg] * 2, [0, 1])
+    pop = P.Population([cfg], [0])
     carry = pop.init()
     P._AHEAD[pop._cache_key].result()
     assert pop._chunk is not None and pop._cache_key in P._PROGRAMS

@@ -14,7 +14,7 @@ from helpers import leaves
 from rlsweep import make_config
 from rlsweep.algos import ppo
 from rlsweep.config import ConfigError
-from rlsweep.engine.population import Population
+from rlsweep.engine.population import Population, make_population
 
 
 def test_gae_by_hand_through_a_termination_and_a_truncation():
@@ -74,7 +74,7 @@ def test_value_clipping_takes_the_larger_loss():
 def _train(env, episodes, seeds=(0, 1), **kw):
     args = dict(env=env, episodes=episodes, seeds=len(seeds), eval_episodes=0, hidden_dim=16)
     cfg = make_config("ppo", **{**args, **kw})
-    pop = Population([cfg] * len(seeds), list(seeds))
+    pop = make_population([cfg] * len(seeds), list(seeds))  # one member's program
     return pop, pop.run(chunk_seconds=1.0)
 
 

@@ -121,11 +121,14 @@ def _run(env, baseline, episodes, seeds=(0, 1), **kw):
         eval_episodes=0,
         **kw,
     )
-    pop = Population([cfg] * len(seeds), list(seeds))
-    carry = pop.init()
-    while bool(jnp.any(jax.vmap(pop.program.active)(carry))):
-        carry = pop.advance(carry, 50)
-    return pop, carry
+    carries = []
+    for seed in seeds:  # one member's program (the engine's CPU layout), trained per seed
+        pop = Population([cfg], [seed])
+        carry = pop.init()
+        while bool(jnp.any(jax.vmap(pop.program.active)(carry))):
+            carry = pop.advance(carry, 50)
+        carries.append(carry)
+    return pop, jax.tree.map(lambda *x: jnp.concatenate(x), *carries)
 
 
 def test_value_updated_every_step_policy_once_per_episode():
@@ -143,9 +146,10 @@ def test_value_updated_every_step_policy_once_per_episode():
 
 @pytest.mark.parametrize("baseline", [pytest.param("none", marks=pytest.mark.slow), "td0"])
 def test_probe_prefers_rewarded_action(baseline):
-    pop, carry = _run(
-        "probe/ActionReward-v0", baseline, episodes=300, lr_policy=1e-2, lr_value=1e-2
-    )
+    pop, carry = _run(  # no gradient-variance probe: the test reads none
+        "probe/ActionReward-v0", baseline, episodes=300, lr_policy=1e-2, lr_value=1e-2,
+        grad_var_every=0,
+    )  # fmt: skip
     logits = jax.vmap(lambda p: reinforce._policy(pop.program.static).apply(p, jnp.zeros((1, 1))))(
         carry.agent.learner.policy_params
     )
@@ -159,7 +163,9 @@ def test_probe_prefers_rewarded_action(baseline):
 
 
 def test_probe_two_step_value_learns_discounting():
-    pop, carry = _run("probe/TwoStepDiscount-v0", "td0", episodes=400, lr_value=1e-2, gamma=0.9)
+    pop, carry = _run(  # no gradient-variance probe: the test reads none
+        "probe/TwoStepDiscount-v0", "td0", episodes=400, lr_value=1e-2, gamma=0.9, grad_var_every=0
+    )
     v = jax.vmap(
         lambda p: reinforce._value(pop.program.static).apply(p, jnp.array([[0.0], [1.0]]))
     )(carry.agent.learner.value_params)
