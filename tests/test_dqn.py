@@ -364,7 +364,7 @@ def test_both_engines_train_dqn_on_the_generic_cycle_and_log_no_loss_before_an_u
         "dqn", hidden_dim=16, batch_size=64, buffer_size=1000, episodes=12, eval_episodes=0,
         epsilon_decay=0.9, target_update=10, lr=3e-3,
     )  # fmt: skip
-    fused = Population([cfg] * 2, [0, 1])
+    fused = make_population([cfg] * 2, [0, 1])  # one member's program per seed
     host = HostPopulation([cfg.replace(backend="host")] * 2, [0, 1])
     assert isinstance(fused.program, StepProgram) and isinstance(host.program, StepProgram)
     for res in (fused.run(), host.run()):

@@ -335,8 +335,9 @@ def test_train_says_where_the_default_max_steps_cuts_a_tasks_own_episodes(tmp_pa
     study's 500: train says so in one line. CartPole-v1's own limit is 500: no line."""
     from rlsweep.cli import main
 
-    args = ["--algo", "ppo", "--episodes", "1", "--seeds", "1", "--eval-episodes", "0",
-            "--quiet"]  # fmt: skip
+    # the suite's most shared DQN shape: CartPole-v1's program is compiled already
+    args = ["--algo", "dqn", "--hidden-dim", "16", "--batch-size", "8", "--episodes", "1",
+            "--seeds", "1", "--eval-episodes", "0", "--quiet"]  # fmt: skip
     assert main(["train", "--env", "Breakout-MinAtar", *args, "--out", str(tmp_path / "b")]) == 0
     err = capsys.readouterr().err
     assert (

@@ -304,7 +304,7 @@ def test_the_host_engine_steps_lanes_as_the_fused_engine_does(twins):
                 hidden_dim=16, max_steps=5, lr=3e-3)  # fmt: skip
     fused_cfg = make_config("ppo", env="probe/LaneTwin-v0", **args)
     host_cfg = make_config("ppo", env="rlsweep_test/LaneTwin-v0", backend="host", **args)
-    fused = Population([fused_cfg] * 2, [0, 1]).run(chunk_seconds=1.0)
+    fused = make_population([fused_cfg] * 2, [0, 1]).run(chunk_seconds=1.0)
     host = HostPopulation([host_cfg] * 2, [0, 1]).run(chunk_seconds=1.0)
     assert (fused.lengths < 5).any() and (fused.lengths == 5).any()  # ends and truncations
     assert fused.returns[:, -20:].mean() > fused.returns[:, :20].mean() + 1  # it learns
@@ -334,7 +334,7 @@ def test_the_host_engine_carries_continuous_actions_as_the_fused_engine_does(twi
                 hidden_dim=16, max_steps=5, lr=3e-3)  # fmt: skip
     fused_cfg = make_config("ppo", env="probe/BoxTwin-v0", **args)
     host_cfg = make_config("ppo", env="rlsweep_test/BoxTwin-v0", backend="host", **args)
-    fused = Population([fused_cfg] * 2, [0, 1]).run(chunk_seconds=1.0)
+    fused = make_population([fused_cfg] * 2, [0, 1]).run(chunk_seconds=1.0)
     pop = HostPopulation([host_cfg] * 2, [0, 1])
     host = pop.run(chunk_seconds=1.0)
     assert (fused.lengths < 5).any() and (fused.lengths == 5).any()  # ends and truncations

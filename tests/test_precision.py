@@ -121,6 +121,7 @@ def test_bf16_on_the_host_engine_and_in_tune(tmp_path):
         base,
         trials=1,
         storage=f"sqlite:///{tmp_path / 'study.db'}",
+        space=tune.search_space(base, {"hidden_dim": 8}),  # the static-key test's bf16 program
         log=lambda s: None,
         checkpoint_dir=None,
     )

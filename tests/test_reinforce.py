@@ -7,7 +7,7 @@ import pytest
 
 from rlsweep import make_config
 from rlsweep.algos import reinforce
-from rlsweep.engine.population import Population
+from rlsweep.engine.population import Population, make_population
 
 CFG = make_config("reinforce", hidden_dim=16, baseline="td0", grad_var_every=0)
 STATIC = CFG.algorithm.static(CFG, obs_dim=3, n_actions=2)
@@ -419,23 +419,23 @@ def test_td0_truncation_zero_stops_the_bootstrap_at_the_time_limit(backend):
 
 
 def _learned_apart_and_together(cfgs, seeds, engine):
-    """The same population with its members written out one by one (each member's
-    update on its own episode) and vmapped (members that learn together,
-    ``StepProgram.waits``)."""
-    out = {}
-    for unroll in ("1", "0"):
-        engine(unroll=unroll == "1")
-        pop = Population(cfgs, seeds)
-        assert pop.program.waits(len(seeds)) == (unroll == "0")
-        out[unroll] = pop.run(chunk_seconds=0.2)
-    return out["1"], out["0"]
+    """The same members each in a program of its own (the engine's CPU layout: each
+    member's update on its own episode) and vmapped in one program (members that learn
+    together, ``StepProgram.waits``)."""
+    apart = make_population(cfgs, seeds)
+    assert not any(p.program.waits(p.padded_size) for p in apart.parts)
+    apart = apart.run(chunk_seconds=0.2)
+    engine(unroll=False)
+    pop = Population(cfgs, seeds)
+    assert pop.program.waits(len(seeds))
+    return apart, pop.run(chunk_seconds=0.2)
 
 
 def test_members_that_learn_together_log_what_members_learning_apart_log(engine):
     """Vmapped, a REINFORCE member whose episode has ended waits, without stepping, until
     every active member's has, and then they all make their policy updates in one batch
-    (``EngineHints.learns_together``). It plays the same episodes as a member written out
-    on its own; each update's metrics land on the episode it learned from, the
+    (``EngineHints.learns_together``). It plays the same episodes as a member in a program
+    of its own; each update's metrics land on the episode it learned from, the
     gradient-variance probe measures the updated policy at the same episodes, the last
     episode's update is made, and a member whose update diverges is frozen with the same
     record. Where they differ is rounding: a batched update pads every episode to the

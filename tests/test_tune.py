@@ -433,19 +433,20 @@ def test_report_with_sweeps(tmp_path):
 
 
 def test_a_stopped_trial_resumes_from_its_checkpoint_when_retried(tmp_path):
-    base = make_config("reinforce", hidden_dim=32, **{**BASE, "episodes": 120})
+    # 48 episodes: no gradient-variance probe, so the programs other tests train
+    base = make_config("reinforce", hidden_dim=32, **{**BASE, "episodes": 48})
     space = _space(base)
     calls = {"n": 0}
 
-    def stop_in_the_second_chunk():  # run_study asks once, then once per chunk
-        calls["n"] += 1
-        return calls["n"] >= 3
+    def stop_after_the_first_chunk():  # run_study asks once, then once per chunk
+        calls["n"] += 1  # (its 256 steps end a few of the 48 episodes, never all)
+        return calls["n"] >= 2
 
     storage = f"sqlite:///{tmp_path / 's.db'}"
     folder = tmp_path / "checkpoints"
     kw = dict(storage=storage, space=space, checkpoint_dir=folder, checkpoint_every=1e9)
     logs = []
-    tune.run_study(base, trials=1, should_stop=stop_in_the_second_chunk, log=logs.append, **kw)
+    tune.run_study(base, trials=1, should_stop=stop_after_the_first_chunk, log=logs.append, **kw)
     assert len(list(folder.glob("*.ckpt"))) == 1  # a stop saves the trial's program
     study = tune.run_study(base, trials=1, log=logs.append, **kw)
     first, retry = study.trials[0], study.trials[-1]

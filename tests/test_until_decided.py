@@ -13,7 +13,9 @@ from rlsweep.analysis.until_decided import combined, extensions
 from rlsweep.cli import main
 from rlsweep.experiment import load_run, run_experiment
 
-BASE = dict(env="CartPole-v1", episodes=60, hidden_dim=32, eval_episodes=0, seeds=5)
+# 48 episodes: below the gradient-variance probe's period, so both runs train programs
+# other tests train too (a run shorter than the period compiles no probe)
+BASE = dict(env="CartPole-v1", episodes=48, hidden_dim=32, eval_episodes=0, seeds=5)
 
 
 @pytest.fixture(scope="module")
@@ -39,8 +41,8 @@ def test_seeds_are_added_look_by_look_and_the_finished_runs_stay_as_they_were(tw
     claims = record["claims"]
     assert set(claims) == {"fast vs slow: final", "fast vs slow: regret"}
     assert record["design"]["looks"] == [5, 10, 15]
-    # 5 and 10 seeds cannot decide it (p 0.08, then 0.029 against Holm's 0.017 / 2); at 15
-    # both claims are (p 0.0085: the first below the level at 0.025, the second at 0.05)
+    # 5 and 10 seeds cannot decide it (p 0.16 against a level of 0.0037, then 0.065 against
+    # 0.0083); at 15 both claims are (p 0.0093, below levels of 0.019 and 0.039)
     assert {c: (r["verdict"], r["seeds"]) for c, r in claims.items()} == {
         c: ("decided", 15) for c in claims
     }
