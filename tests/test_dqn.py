@@ -279,7 +279,8 @@ def test_population_update_equals_per_member_update(do_update):
     assert np.asarray(agents.n_updates).tolist() == [3 * int(m) for m in do_update]
 
 
-@pytest.mark.parametrize("unroll", ["0", pytest.param("1", marks=pytest.mark.slow)])
+# the CPU's layout in the default suite (the vmapped one equals it: test_seeds.py)
+@pytest.mark.parametrize("unroll", ["1", pytest.param("0", marks=pytest.mark.slow)])
 def test_engine_steps_as_the_plain_loop_of_the_algorithm_functions(unroll, engine):
     """The fused engine (which chooses each action at the end of the previous step, right
     after the update, and carries it) against the textbook loop written here from the
@@ -292,9 +293,9 @@ def test_engine_steps_as_the_plain_loop_of_the_algorithm_functions(unroll, engin
     engine(unroll=unroll == "1")
     cfg = make_config(
         "dqn",
-        hidden_dim=16,
-        batch_size=8,
-        buffer_size=400,
+        hidden_dim=16,  # with batch 8, buffer 10000 and 64 log rows: the suite's most
+        batch_size=8,  # shared DQN program
+        episodes=40,  # longer than the 300 steps compared
         epsilon_decay=0.97,  # greedy actions from about step 60 on
         target_update=5,
         lr=1e-2,
