@@ -17,6 +17,13 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
+    from rlsweep.engine import population as P
+
+    # as in a fresh `rlsweep train` process, the program compiles or loads (other tests in
+    # this process may hold it in memory, a run that then records no compile time)
+    for ahead in list(P._AHEAD.values()):  # a chunk compiling beside another test's init
+        ahead.result()
+    P._PROGRAMS.clear()
     root = tmp_path_factory.mktemp("runs")
     out, tb = root / "run", root / "tb"
     code = main(

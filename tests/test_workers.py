@@ -94,12 +94,13 @@ def test_a_killed_workers_task_is_taken_again_by_the_other(tmp_path):
     storage = f"sqlite:///{tmp_path / 'q.db'}"
     dead = _worker(storage, tmp_path, "dead", hang=True)
     deadline = time.monotonic() + 60
-    while not (tmp_path / "took-dead").is_file():
+    took = tmp_path / "took-dead"
+    while not (took.is_file() and took.read_text()):  # created, then written: wait for both
         assert time.monotonic() < deadline and dead.poll() is None, dead.communicate()
         time.sleep(0.05)
     os.kill(dead.pid, signal.SIGKILL)
     dead.wait()
-    taken = (tmp_path / "took-dead").read_text()
+    taken = took.read_text()
     alive = _worker(storage, tmp_path, "alive")
     out, err = alive.communicate(timeout=120)
     assert alive.returncode == 0, err
