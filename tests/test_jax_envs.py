@@ -4,6 +4,8 @@ environment registered from a module (examples/line_walk.py)."""
 from __future__ import annotations
 
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import jax
@@ -346,3 +348,31 @@ def test_train_says_where_the_default_max_steps_cuts_a_tasks_own_episodes(tmp_pa
     )
     assert main(["train", "--env", "CartPole-v1", *args, "--out", str(tmp_path / "c")]) == 0
     assert "max-steps" not in capsys.readouterr().err
+
+
+START = """
+import sys
+import rlsweep.experiment
+from rlsweep.envs import check_env, make_jax_env
+check_env("CartPole-v1", "dqn")
+make_jax_env("CartPole-v1")
+loaded = [n for n in ("scipy.stats", "seaborn", "pandas", "matplotlib.pyplot")
+          if type(sys.modules.get(n)).__name__ == "module"]
+assert not loaded, loaded
+import seaborn
+import matplotlib.pyplot as plt
+import gymnax.environments.misc.pong as pong
+assert type(sys.modules["seaborn"]).__name__ == "_Deferred", "an import statement loaded it"
+assert pong.sns.color_palette is seaborn.color_palette  # the first read loads the real one
+assert type(sys.modules["seaborn"]).__name__ == "module" and "scipy.stats" in sys.modules
+plt.close(plt.figure())
+assert sys.modules["matplotlib.pyplot"].figure is plt.figure
+"""
+
+
+def test_a_training_process_starts_without_the_plotting_and_statistics_libraries():
+    """gymnax's environment modules import seaborn and pyplot for their ``render``; they,
+    and SciPy's stats, load at their first use, not before a run's first progress line;
+    then the real modules serve every reader, gymnax's own included."""
+    out = subprocess.run([sys.executable, "-c", START], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-3000:]

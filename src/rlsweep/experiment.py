@@ -16,8 +16,6 @@ import numpy as np
 
 from rlsweep import run_folder
 from rlsweep.algos.base import from_dict
-from rlsweep.analysis import stats
-from rlsweep.analysis.plots import plot_runs
 from rlsweep.config import BaseConfig, ConfigError, load_toml
 from rlsweep.envs import check_env, has_jax_env, task_info
 from rlsweep.envs.gym_eval import evaluate, has_gymnasium_twin
@@ -596,6 +594,9 @@ def summarise(
     wall_time: float,
     complete: bool,
 ) -> dict[str, Any]:
+    # SciPy's stats (a second of import) load with the first summary, after the training
+    from rlsweep.analysis import stats
+
     cfg = r.config
     info = task_info(cfg.env)
     n_last = min(100, cfg.episodes)
@@ -681,6 +682,8 @@ def save_run(r: RunResult, out: str | Path, *, plot: bool = True) -> Path:
 
 
 def _curve(r: RunResult, path: Path) -> None:
+    from rlsweep.analysis.plots import plot_runs  # as ``summarise``'s stats
+
     plot_runs([r], path, title=r.config.label)
 
 

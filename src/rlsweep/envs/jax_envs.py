@@ -13,7 +13,12 @@ The engine needs three things from an environment, all pure and jittable:
 from __future__ import annotations
 
 import functools
+import importlib.machinery
+import importlib.util
 import math
+import sys
+import threading
+import types
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -51,7 +56,7 @@ def from_gymnax(env_id: str, env, params=None) -> JaxEnv:
     ``params`` is given): ``reset_env`` and ``step_env``, which neither reset nor truncate
     (gymnax 1.0 reports the time limit apart, as ``is_truncated``; the engine applies its
     own at ``time_limit``), observations flattened to float32 (``JaxEnv``)."""
-    from gymnax.environments import spaces
+    spaces = _gymnax().environments.spaces
 
     params = env.default_params if params is None else params
     time_limit = int(params.max_steps_in_episode)
@@ -131,9 +136,56 @@ def _gymnasium_continuous_mountain_car(env):
 _GYMNASIUM_STEP = {"MountainCarContinuous-v0": _gymnasium_continuous_mountain_car}
 
 
+# what gymnax's environment modules import at their top for their ``render`` functions
+_RENDERING = ("seaborn", "matplotlib.pyplot")
+
+
+def _gymnax():
+    """The gymnax package, imported with its rendering libraries left to load at their
+    first use. Its Pong and Catch modules import seaborn (and with it SciPy's stats and
+    pandas) and pyplot at the top for their ``render`` functions, which costs a process
+    that trains and draws nothing about 1.5 s of its start (docs/benchmarks.md, "The
+    first lines of a cold `rlsweep train`"). Each stands in ``sys.modules`` as a
+    ``_Deferred`` module until an attribute is read from it, which imports the real one:
+    gymnax's ``render`` and rlsweep's own figures get the real modules."""
+    if "gymnax" not in sys.modules:
+        for name in _RENDERING:
+            if name not in sys.modules and importlib.util.find_spec(name) is not None:
+                _Deferred(name)
+    import gymnax
+
+    return gymnax
+
+
+class _Deferred(types.ModuleType):
+    """A module's stand-in in ``sys.modules`` until an attribute is read from it: the read
+    imports the real module, which takes its place there, and every later read through
+    the stand-in is the real module's. (Python's ``importlib.util.LazyLoader`` loads its
+    module at the next ``import`` statement of it, which reads ``__spec__``; the stand-in
+    holds a spec of its own.)"""
+
+    _lock = threading.RLock()
+
+    def __init__(self, name: str):
+        super().__init__(name)
+        self.__spec__ = importlib.machinery.ModuleSpec(name, None)
+        sys.modules[name] = self
+        parent, _, child = name.rpartition(".")
+        if parent:  # as an import sets it: ``matplotlib.pyplot`` read from ``matplotlib``
+            setattr(sys.modules[parent], child, self)
+
+    def __getattr__(self, attr: str):  # only for what the stand-in itself does not hold
+        name = self.__name__
+        with _Deferred._lock:
+            if sys.modules.get(name) is self:
+                del sys.modules[name]
+                importlib.import_module(name)
+        return getattr(sys.modules[name], attr)
+
+
 @functools.cache  # pure, and made per program and per check: Brax's takes about a second
 def _gymnax_env(env_id: str) -> JaxEnv:
-    import gymnax
+    gymnax = _gymnax()
 
     env, params = gymnax.make(env_id)
     if env_id in _GYMNASIUM_STEP:
@@ -186,9 +238,7 @@ def gymnax_ids() -> tuple[str, ...]:
     """Every environment gymnax registers, by its gymnax id (the classic-control tasks
     share Gymnasium's: CartPole-v1, Acrobot-v1, MountainCar-v0, Pendulum-v1, ...).
     Importing gymnax takes seconds, so it happens at the first question."""
-    import gymnax
-
-    return tuple(gymnax.registered_envs)
+    return tuple(_gymnax().registered_envs)
 
 
 BRAX_PREFIX = "brax/"  # Brax's tasks, by "brax/<name>" ("brax/hopper"), with rlsweep[brax]
