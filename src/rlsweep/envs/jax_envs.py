@@ -150,11 +150,18 @@ def _gymnax():
     gymnax's ``render`` and rlsweep's own figures get the real modules."""
     if "gymnax" not in sys.modules:
         for name in _RENDERING:
-            if name not in sys.modules and importlib.util.find_spec(name) is not None:
+            if name not in sys.modules and _installed(name):
                 _Deferred(name)
     import gymnax
 
     return gymnax
+
+
+def _installed(name: str) -> bool:
+    try:  # a submodule's spec imports its package
+        return importlib.util.find_spec(name) is not None
+    except ImportError:
+        return False
 
 
 class _Deferred(types.ModuleType):
