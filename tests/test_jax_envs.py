@@ -376,3 +376,17 @@ def test_a_training_process_starts_without_the_plotting_and_statistics_libraries
     then the real modules serve every reader, gymnax's own included."""
     out = subprocess.run([sys.executable, "-c", START], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr[-3000:]
+
+
+def test_a_deferred_module_whose_import_fails_says_so_at_every_read():
+    from rlsweep.envs.jax_envs import _Deferred
+
+    name = "rlsweep_test_no_such_module"
+    stand_in = _Deferred(name)
+    try:
+        for _ in range(2):
+            with pytest.raises(ImportError, match=name):
+                _ = stand_in.anything
+        assert sys.modules[name] is stand_in
+    finally:
+        sys.modules.pop(name, None)

@@ -186,7 +186,11 @@ class _Deferred(types.ModuleType):
         with _Deferred._lock:
             if sys.modules.get(name) is self:
                 del sys.modules[name]
-                importlib.import_module(name)
+                try:
+                    importlib.import_module(name)
+                except BaseException:  # a later read tries again (and says why again)
+                    sys.modules[name] = self
+                    raise
         return getattr(sys.modules[name], attr)
 
 
