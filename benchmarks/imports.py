@@ -14,7 +14,11 @@ process is read:
   the modules and writes their bytecode;
 - *cached*: the folder the writing process filled: every later process.
 
-Prints the wall seconds of each round side by side, and the medians' ratios.
+Prints the wall seconds of each round side by side, and the medians' ratios. Then, in
+fresh processes reading the cached bytecode that have imported JAX, Flax, Optax and
+Gymnasium, the seconds of gymnax's import as such (``import gymnax``: its Pong and Catch
+modules import seaborn, SciPy's stats, pandas and pyplot) and as rlsweep imports it
+(``envs.jax_envs._gymnax``: those deferred to their first use), alternated.
 """
 
 from __future__ import annotations
@@ -28,6 +32,10 @@ import tempfile
 import time
 
 CODE = "import jax, flax, optax, scipy.stats, gymnax, optuna, rlsweep.experiment"
+GYMNAX = {
+    "import gymnax": "import gymnax",
+    "rlsweep's _gymnax()": "from rlsweep.envs.jax_envs import _gymnax; _gymnax()",
+}
 
 
 def timed(prefix: str, write: bool) -> float:
@@ -38,6 +46,16 @@ def timed(prefix: str, write: bool) -> float:
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-c", CODE], env=env, check=True)
     return time.perf_counter() - t0
+
+
+def gymnax_seconds(prefix: str, how: str) -> float:
+    """Seconds of ``how`` (an entry of ``GYMNAX``) in a fresh process, its stack imported."""
+    env = dict(os.environ, PYTHONPYCACHEPREFIX=prefix, PYTHONDONTWRITEBYTECODE="1")
+    code = ("import time, jax, flax.linen, optax, gymnasium\n"
+            f"t0 = time.perf_counter()\n{GYMNAX[how]}\nprint(time.perf_counter() - t0)")  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], env=env, check=True,
+                         capture_output=True, text=True)  # fmt: skip
+    return float(out.stdout.split()[-1])
 
 
 def main() -> None:
@@ -56,6 +74,18 @@ def main() -> None:
     for name, xs in rows.items():
         cells = ", ".join(f"{x:.2f}" for x in xs)
         print(f"| {name} | {cells} | {statistics.median(xs) / base:.2f}x |")
+    with tempfile.TemporaryDirectory() as cache:
+        timed(cache, write=True)  # the bytecode every process below reads
+        ways: dict[str, list[float]] = {how: [] for how in GYMNAX}
+        for _ in range(args.rounds):
+            for how in ways:
+                ways[how].append(gymnax_seconds(cache, how))
+    first = statistics.median(next(iter(ways.values())))
+    print("\n| gymnax, the stack imported | seconds, round by round | median / import gymnax |")
+    print("|---|---|---:|")
+    for how, xs in ways.items():
+        cells = ", ".join(f"{x:.2f}" for x in xs)
+        print(f"| {how} | {cells} | {statistics.median(xs) / first:.2f}x |")
 
 
 if __name__ == "__main__":
