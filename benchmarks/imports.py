@@ -38,22 +38,26 @@ GYMNAX = {
 }
 
 
-def timed(prefix: str, write: bool) -> float:
+def _env(prefix: str, write: bool) -> dict:
+    """This environment with bytecode read from ``prefix``, written there if ``write``."""
     env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
     env["PYTHONPYCACHEPREFIX"] = prefix
     if not write:
         env["PYTHONDONTWRITEBYTECODE"] = "1"
+    return env
+
+
+def timed(prefix: str, write: bool) -> float:
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-c", CODE], env=env, check=True)
+    subprocess.run([sys.executable, "-c", CODE], env=_env(prefix, write), check=True)
     return time.perf_counter() - t0
 
 
 def gymnax_seconds(prefix: str, how: str) -> float:
     """Seconds of ``how`` (an entry of ``GYMNAX``) in a fresh process, its stack imported."""
-    env = dict(os.environ, PYTHONPYCACHEPREFIX=prefix, PYTHONDONTWRITEBYTECODE="1")
     code = ("import time, jax, flax.linen, optax, gymnasium\n"
             f"t0 = time.perf_counter()\n{GYMNAX[how]}\nprint(time.perf_counter() - t0)")  # fmt: skip
-    out = subprocess.run([sys.executable, "-c", code], env=env, check=True,
+    out = subprocess.run([sys.executable, "-c", code], env=_env(prefix, False), check=True,
                          capture_output=True, text=True)  # fmt: skip
     return float(out.stdout.split()[-1])
 

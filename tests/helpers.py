@@ -1,5 +1,6 @@
 """What several test files need: the leaves of a pytree as arrays, the command line as a
-subprocess (``cli``, ``run_cli``), and the PostgreSQL server the sweep tests share (pytest's default import
+subprocess (``cli``, ``run_cli``), a wait for the chunk programs compiling in the
+background (``finish_compiles_ahead``), and the PostgreSQL server the sweep tests share (pytest's default import
 mode puts this folder on ``sys.path``: ``from helpers import ...``)."""
 
 from __future__ import annotations
@@ -19,6 +20,16 @@ POSTGRES = os.environ.get(
 def leaves(tree) -> list[np.ndarray]:
     """Every leaf of ``tree`` as a NumPy array, in JAX's order."""
     return [np.asarray(x) for x in jax.tree.leaves(tree)]
+
+
+def finish_compiles_ahead() -> None:
+    """Wait for every chunk program compiling beside an earlier test's init
+    (``engine.population._AHEAD``), so that nothing lowers or compiles in the background
+    while a test looks at the process's lowering rules or compile cache."""
+    from rlsweep.engine import population
+
+    for ahead in list(population._AHEAD.values()):
+        ahead.result()
 
 
 def cli(*args: str) -> list[str]:

@@ -6,7 +6,7 @@ import subprocess
 
 import numpy as np
 import pytest
-from helpers import cli
+from helpers import cli, finish_compiles_ahead
 
 from rlsweep.cli import main
 from rlsweep.experiment import load_run
@@ -21,8 +21,7 @@ def run_dir(tmp_path_factory):
 
     # as in a fresh `rlsweep train` process, the program compiles or loads (other tests in
     # this process may hold it in memory, a run that then records no compile time)
-    for ahead in list(P._AHEAD.values()):  # a chunk compiling beside another test's init
-        ahead.result()
+    finish_compiles_ahead()
     P._PROGRAMS.clear()
     root = tmp_path_factory.mktemp("runs")
     out, tb = root / "run", root / "tb"

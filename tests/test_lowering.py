@@ -7,6 +7,7 @@ import re
 import jax
 import numpy as np
 import pytest
+from helpers import finish_compiles_ahead
 
 from rlsweep import make_config
 from rlsweep.engine import population as P
@@ -31,8 +32,7 @@ def _threefry_loops(pop) -> int:
 
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="the CPU lowering only")
 def test_the_rule_is_swapped_only_inside_the_block_and_nests():
-    for ahead in list(P._AHEAD.values()):  # an earlier test's chunk, compiling beside its init
-        ahead.result()
+    finish_compiles_ahead()
     assert lowering.available()
     assert _split_is_rolled()  # JAX's own CPU rule
     with lowering.unrolled_threefry():
