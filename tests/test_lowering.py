@@ -67,6 +67,39 @@ def test_unrolled_program_has_no_threefry_loop_and_the_same_numbers(algo, engine
         np.testing.assert_array_equal(a, b)
 
 
+def _draws(jaxpr) -> list[tuple]:
+    """``(primitive, shape)`` of every Threefry hash and every draw of random bits in
+    ``jaxpr`` and the jaxprs nested in it."""
+    out = []
+    for e in jaxpr.eqns:
+        if e.primitive.name in ("threefry2x32", "random_bits"):
+            out.append((e.primitive.name, e.outvars[0].aval.shape))
+        for p in e.params.values():
+            for q in p if isinstance(p, tuple) else (p,):
+                if isinstance(q, jax.extend.core.ClosedJaxpr):
+                    out += _draws(q.jaxpr)
+    return out
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the CPU lowering only")
+@pytest.mark.parametrize("unrolled", [True, False])
+def test_a_written_out_members_minibatch_draws_are_hashed_in_one_call(unrolled, engine):
+    """DQN's minibatch indices (``randint``: a key split, then two draws of ``batch_size``
+    bits) are hashed in one call of ``2 * batch_size`` in the written-out chunk program
+    where the engine lowers Threefry unrolled, and are JAX's two draws where it does not
+    (``EngineOptions(unrolled_threefry=False)``). Bit for bit the same numbers:
+    ``test_unrolled_program_has_no_threefry_loop_and_the_same_numbers``."""
+    engine(unrolled_threefry=unrolled)
+    cfg = make_config("dqn", episodes=40, eval_episodes=0, hidden_dim=16, batch_size=8)
+    pop = P.Population([cfg], [0])
+    carry = pop.init(compile_chunk=False)
+    with lowering.unrolled_threefry():
+        closed = jax.make_jaxpr(pop.program.chunk)(carry, pop.hp, 1, 0)
+    draws = _draws(closed.jaxpr)
+    assert (("threefry2x32", (16,)) in draws) == unrolled
+    assert draws.count(("random_bits", (8,))) == (0 if unrolled else 2)
+
+
 def test_the_chunk_program_compiles_beside_the_init():
     """``Population.init`` starts the chunk program's compile from the init's shapes, in a
     thread of its own: once it is done the program is there without ``compile`` having

@@ -7,6 +7,7 @@ and ``hp`` the dict of its traced fields as arrays (``hp["aggregation"]``: 0 = m
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -85,7 +86,11 @@ def replay_sample(buf: Replay, key: jax.Array, batch_size: int) -> Transition:
     return jax.tree.map(lambda arr: arr[idx], buf.data)
 
 
+@functools.partial(jax.jit, static_argnums=0)
 def q_values(static: Static, params, obs: jax.Array, aggregation) -> jax.Array:
+    """The Q network's forward pass. A chunk program calls it in several places (acting,
+    the target, the online pass under its gradient, Double DQN's choice); jitted, JAX
+    traces and lowers it once per shape, and XLA inlines the calls (the same program)."""
     return network(static).apply(params, obs, aggregation)
 
 

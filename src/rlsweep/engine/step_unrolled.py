@@ -10,6 +10,7 @@ import jax.numpy as jnp
 
 from rlsweep.algos.common import tree_select
 from rlsweep.engine.cpu import one_by_one
+from rlsweep.engine.cpu.threefry import batched_on_cpu
 from rlsweep.engine.cycle import episode_values, learn_member
 from rlsweep.engine.options import current as current_options
 from rlsweep.engine.programs import StepCarry, step_keys
@@ -48,6 +49,11 @@ class UnrolledSteps:
         )
         obs_after = jnp.where(done[..., None], resets[0], next_obs)
         k_next = jax.vmap(step_keys)(c.step_key, c.total_steps + self.n_lanes)[0]
+        # the update's independent random draws hashed together, each group computed once
+        # (DQN's minibatch indices: XLA fuses the key split and both draws of ``randint``
+        # into one kernel otherwise, the chunk program's slowest to compile; the same
+        # values, docs/benchmarks.md, "Where a chunk program's compile goes")
+        learn = batched_on_cpu(lambda a, k, h: learn_member(algo, static, a, k, h))
 
         def member(i, agent, h):
             s = jax.tree.map(lambda x: x[i], step)
@@ -59,26 +65,29 @@ class UnrolledSteps:
                 )
             due = active[i] & algo.learn_due(static, agent, h)
 
-            def act(agent):
-                return self._act(agent, obs_after[i], k_next[i], h)
+            def run(agent):
+                new, values, finite = learn(agent, k_learn[i], h)
+                return new, values, finite, ~finite
 
-            def run(agent):  # learn, then choose the next action (a frozen member's unused)
-                new, values, finite = learn_member(algo, static, agent, k_learn[i], h)
-                return new, values, finite, ~finite, act(new)
-
-            def skip(agent):  # only a member still active needs its next action
-                nxt = jax.lax.cond(active[i], act, lambda a: action[i], agent)
-                return agent, jnp.zeros((len(names),), jnp.float32), False, False, nxt
+            def skip(agent):
+                return agent, jnp.zeros((len(names),), jnp.float32), False, False
 
             if current_options().skip_idle:
-                agent, values, learned, bad, nxt = jax.lax.cond(due, run, skip, agent)
+                agent, values, learned, bad = jax.lax.cond(due, run, skip, agent)
             else:  # every slot's update computed, kept where due: the tests' reference
                 # in a branch taken every step (a traced True), as the skipping path's,
                 # so XLA fuses and rounds the update alike: the same values bit for bit
-                new, values, finite, _, nxt = jax.lax.cond(due | ~due, run, skip, agent)
+                new, values, finite, _ = jax.lax.cond(due | ~due, run, skip, agent)
                 agent = tree_select(due, new, agent)
                 learned, bad = due & finite, due & ~finite
-                nxt = jnp.where(due, nxt, skip(agent)[-1])
+            # the next action, right after the update (its parameters still in cache); a
+            # frozen member keeps the one it has
+            nxt = jax.lax.cond(
+                active[i],
+                lambda a: self._act(a, obs_after[i], k_next[i], h),
+                lambda a: action[i],
+                agent,
+            )
             return agent, values, learned, bad, episode_values(algo, static, agent, h), nxt
 
         outs = one_by_one(member, n, agents, hps, chain=True)

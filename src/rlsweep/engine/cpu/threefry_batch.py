@@ -24,10 +24,14 @@ after: the same bits, one kernel.
 The program computes the same values, bit for bit (integer operations, reordered only
 where nothing depends on the order; tested for every built-in algorithm's init and for
 loops, branches, nested calls and typed keys). The engine rewrites its inits
-(``threefry.batched_on_cpu``), not its chunk programs: a step's hashes mostly hang on one
-another or sit in different branches, and rewritten the chunks compiled no faster. Where
-JAX's modules this relies on are missing, ``batch_threefry`` returns ``fn`` unchanged.
-The compile times are in docs/benchmarks.md, "Compilation".
+(``threefry.batched_on_cpu``) and, in a chunk program written out member by member, each
+member's ``learn`` (``StepProgram.unrolled_step``): there DQN's minibatch draw
+(``randint``: a key split, then two draws) is otherwise fused by XLA into one kernel that
+computes all three hashes per index, the program's slowest kernel to compile. Not the
+rest of a step: its other hashes hang on one another or sit in different branches, and
+the whole step rewritten compiled no faster. Where JAX's modules this relies on are
+missing, ``batch_threefry`` returns ``fn`` unchanged. The compile times are in
+docs/benchmarks.md, "Compilation".
 """
 
 from __future__ import annotations
