@@ -38,8 +38,9 @@ WORKER = textwrap.dedent(
     (folder / f"joined-{name}").touch()
 
     def do(task):
-        if hang == "1":
-            (folder / f"took-{name}").write_text(task)
+        if hang == "1":  # announced whole: written aside, then renamed into place
+            (folder / f"took-{name}.part").write_text(task)
+            (folder / f"took-{name}.part").rename(folder / f"took-{name}")
             time.sleep(600)
         while len(list(folder.glob("joined-*"))) < 2:  # both workers in before any task ends
             time.sleep(0.05)
@@ -95,7 +96,7 @@ def test_a_killed_workers_task_is_taken_again_by_the_other(tmp_path):
     dead = _worker(storage, tmp_path, "dead", hang=True)
     deadline = time.monotonic() + 60
     took = tmp_path / "took-dead"
-    while not (took.is_file() and took.read_text()):  # created, then written: wait for both
+    while not took.is_file():
         assert time.monotonic() < deadline and dead.poll() is None, dead.communicate()
         time.sleep(0.05)
     os.kill(dead.pid, signal.SIGKILL)
