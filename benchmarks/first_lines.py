@@ -14,6 +14,7 @@ and the medians side by side.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import statistics
 import subprocess
@@ -40,9 +41,9 @@ def timed(algo: str, src: Path) -> tuple[float, float, float]:
         while chunk := p.stderr.read1(4096):
             now = time.perf_counter() - t0
             seen += chunk
-            if first != first and b"|" in seen:  # the bar's first line
+            if math.isnan(first) and b"|" in seen:  # the bar's first line
                 first = now
-            if compiling != compiling and b"compiling" in seen:
+            if math.isnan(compiling) and b"compiling" in seen:
                 compiling = now
         if p.wait() != 0:
             raise SystemExit(f"{algo} at {src} failed:\n{seen.decode(errors='replace')[-2000:]}")

@@ -12,6 +12,7 @@ from helpers import finish_compiles_ahead
 from rlsweep import make_config
 from rlsweep.engine import population as P
 from rlsweep.engine.cpu import threefry as lowering
+from rlsweep.engine.cpu.threefry_batch import equations
 
 
 def _split_is_rolled() -> bool:
@@ -70,15 +71,11 @@ def test_unrolled_program_has_no_threefry_loop_and_the_same_numbers(algo, engine
 def _draws(jaxpr) -> list[tuple]:
     """``(primitive, shape)`` of every Threefry hash and every draw of random bits in
     ``jaxpr`` and the jaxprs nested in it."""
-    out = []
-    for e in jaxpr.eqns:
-        if e.primitive.name in ("threefry2x32", "random_bits"):
-            out.append((e.primitive.name, e.outvars[0].aval.shape))
-        for p in e.params.values():
-            for q in p if isinstance(p, tuple) else (p,):
-                if isinstance(q, jax.extend.core.ClosedJaxpr):
-                    out += _draws(q.jaxpr)
-    return out
+    return [
+        (e.primitive.name, e.outvars[0].aval.shape)
+        for e in equations(jaxpr)
+        if e.primitive.name in ("threefry2x32", "random_bits")
+    ]
 
 
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="the CPU lowering only")

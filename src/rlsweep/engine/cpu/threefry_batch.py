@@ -86,16 +86,20 @@ def hash_counts(fn, *args) -> tuple[int, int]:
     )
 
 
-def _count(jaxpr, names) -> int:
-    """Equations named ``names`` in ``jaxpr`` and every jaxpr nested in it."""
-    n = 0
+def equations(jaxpr):
+    """Every equation of ``jaxpr`` and of every jaxpr nested in it (loop and branch
+    bodies, nested calls)."""
     for e in jaxpr.eqns:
-        n += e.primitive.name in names
+        yield e
         for p in e.params.values():
             for q in p if isinstance(p, tuple) else (p,):
                 if isinstance(q, core.ClosedJaxpr):
-                    n += _count(q.jaxpr, names)
-    return n
+                    yield from equations(q.jaxpr)
+
+
+def _count(jaxpr, names) -> int:
+    """Equations named ``names`` in ``jaxpr`` and every jaxpr nested in it."""
+    return sum(e.primitive.name in names for e in equations(jaxpr))
 
 
 class _Raw:
