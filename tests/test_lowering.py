@@ -82,8 +82,10 @@ def _draws(jaxpr) -> list[tuple]:
 @pytest.mark.parametrize("unrolled", [True, False])
 def test_a_written_out_members_minibatch_draws_are_hashed_in_one_call(unrolled, engine):
     """DQN's minibatch indices (``randint``: a key split, then two draws of ``batch_size``
-    bits) are hashed in one call of ``2 * batch_size`` in the written-out chunk program
-    where the engine lowers Threefry unrolled, and are JAX's two draws where it does not
+    bits) are hashed in one call in the written-out chunk program where the engine lowers
+    Threefry unrolled (``4 * batch_size``: the two draws' counters, hashed twice so that
+    both of the hash's output words come from one kernel), and are JAX's two draws where it
+    does not
     (``EngineOptions(unrolled_threefry=False)``). Bit for bit the same numbers:
     ``test_unrolled_program_has_no_threefry_loop_and_the_same_numbers``."""
     engine(unrolled_threefry=unrolled)
@@ -93,7 +95,7 @@ def test_a_written_out_members_minibatch_draws_are_hashed_in_one_call(unrolled, 
     with lowering.unrolled_threefry():
         closed = jax.make_jaxpr(pop.program.chunk)(carry, pop.hp, 1, 0)
     draws = _draws(closed.jaxpr)
-    assert (("threefry2x32", (16,)) in draws) == unrolled
+    assert (("threefry2x32", (32,)) in draws) == unrolled
     assert draws.count(("random_bits", (8,))) == (0 if unrolled else 2)
 
 

@@ -7,11 +7,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax._src.interpreters import partial_eval as pe
 
 from rlsweep import make_config
 from rlsweep.engine import population as P
+from rlsweep.engine.cpu import threefry_batch as tb
 from rlsweep.engine.cpu.threefry import unrolled_threefry
-from rlsweep.engine.cpu.threefry_batch import batch_threefry, hash_counts
+from rlsweep.engine.cpu.threefry_batch import batch_threefry, equations, hash_counts
 
 
 def _same(a, b):
@@ -79,3 +81,41 @@ def test_loops_branches_nested_calls_and_typed_keys_keep_their_bits():
     _same(jax.jit(fn)(*args), jax.jit(batch_threefry(fn))(*args))  # JAX's rolled lowering
     ops, hashes = hash_counts(fn, *args)
     assert hashes < ops, (ops, hashes)
+
+
+def _live(jaxpr):
+    """``jaxpr``'s equations that its outputs depend on (dead code dropped, as XLA drops it)."""
+    return pe.dce_jaxpr(jaxpr, [True] * len(jaxpr.outvars))[0].eqns
+
+
+def test_draws_from_one_key_are_hashed_on_counters_made_in_the_call():
+    """The hashes of ``random_bits`` and ``split`` (one key, the row-major counters of
+    ``iota_2x32_shape``) get their counters and keys generated inside the batched call, so
+    that laying them out costs the program no kernels: no ``iota_2x32_shape`` is left
+    outside it. The same bits, also where a call holds more such hashes than one generated
+    run of counters (``_SEGMENTS``) and beside a hash of other counters (``fold_in``), and
+    one hash per call, whose one result carries both of the hash's output words."""
+    assert tb._SEGMENTS < 40
+
+    def fn(key):
+        keys = jax.random.split(key, 40)
+        draws = [jax.random.uniform(k, (i % 5 + 1, 3)) for i, k in enumerate(keys)]
+        return draws, jax.random.fold_in(key, 3), jax.random.split(keys[0], (2, 3))
+
+    args = (jax.random.PRNGKey(2),)
+    with unrolled_threefry():
+        _same(jax.jit(fn)(*args), jax.jit(batch_threefry(fn))(*args))
+    plain = jax.make_jaxpr(fn)(*args).jaxpr
+    jaxpr = jax.make_jaxpr(batch_threefry(fn))(*args).jaxpr
+    assert not [e for e in _live(jaxpr) if e.primitive.name == "iota_2x32_shape"]
+    calls = [e for e in _live(jaxpr) if e.primitive.name == "cond"]
+    assert len(calls) == 2  # the first split beside the fold_in; then the 41 draws of keys
+    for c in calls:
+        (result,) = c.outvars  # both output words in one array
+        hashes = [e for e in equations(c.params["branches"][1].jaxpr)
+                  if e.primitive.name == "threefry2x32"]  # fmt: skip
+        assert len(hashes) == 1 and hashes[0].outvars[0].aval.shape == result.aval.shape
+    assert (
+        len([e for e in equations(plain) if e.primitive.name in ("random_bits", "random_split")])
+        > 40
+    )

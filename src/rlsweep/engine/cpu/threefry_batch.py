@@ -20,6 +20,13 @@ after: the same bits, one kernel.
    of hashes are long), behind a branch that is always taken, so that XLA computes it
    once rather than fusing a copy of it into every slice's consumer. Loops and branches
    (``while``, ``cond``, ``scan``) are rewritten inside, each body on its own.
+3. inside the call, the hashes that draw from one key with the row-major counters
+   (every ``random_bits`` and ``random_split``) get their counters and keys generated from
+   one iota, instead of laid end to end from arrays the program would compute first (a
+   small kernel each); the call returns both of the hash's output words as one array,
+   hashing its inputs twice, so that XLA compiles one kernel for it, not one per word
+   with every round written out in each. DQN H256 B64's init has 78 fusion kernels
+   instead of 95 (docs/benchmarks.md, "Compilation").
 
 The program computes the same values, bit for bit (integer operations, reordered only
 where nothing depends on the order; tested for every built-in algorithm's init and for
@@ -38,6 +45,7 @@ from __future__ import annotations
 
 import functools
 import heapq
+import math
 
 import jax
 import jax.numpy as jnp
@@ -239,6 +247,8 @@ def _scheduled(closed: core.ClosedJaxpr, args) -> list:
         for d in deps:
             users[d].append(i)
     env, read = _bound(jaxpr, closed.consts, args)
+    counters = {v: (w, e.params["shape"]) for e in eqns if e.primitive.name == "iota_2x32_shape"
+                for w, v in enumerate(e.outvars)}  # fmt: skip
     ready: list[int] = []
     hashes: list[int] = []
 
@@ -270,33 +280,100 @@ def _scheduled(closed: core.ClosedJaxpr, args) -> list:
             release(i)
         else:
             group, hashes[:] = sorted(hashes), []
-            for i, outs in zip(group, _hash_together([eqns[i] for i in group], read)):
+            for i, outs in zip(group, _hash_together([eqns[i] for i in group], read, counters)):
                 for v, x in zip(eqns[i].outvars, outs):
                     env[v] = x
                 release(i)
     return [read(v) for v in jaxpr.outvars]
 
 
-def _hash_together(group, read) -> list:
-    """The hashes of ``group`` (threefry2x32 equations) in one call: each one's four
-    inputs broadcast to its shape and laid end to end, the outputs sliced apart."""
-    ins = [[read(v) for v in e.invars] for e in group]
+def _counted(e, counters) -> bool:
+    """Whether hash ``e`` draws from one key (two scalar words) with the counters
+    ``iota_2x32_shape`` of its own shape: the row-major index of each element, as every
+    ``random_bits`` and ``random_split`` draws. Such a hash's inputs are generated inside
+    the batched call (``_hash_together``) instead of laid end to end outside it."""
+    k1, k2, hi, lo = e.invars
+    shape = e.outvars[0].aval.shape
+    return (
+        all(isinstance(v, core.Var) for v in e.invars)
+        and k1.aval.shape == () == k2.aval.shape
+        and counters.get(hi) == (0, shape)
+        and counters.get(lo) == (1, shape)
+        and 0 < math.prod(shape) < 2**32
+    )
+
+
+_SEGMENTS = 32  # counted hashes per generated run of counters (a select chain each)
+
+
+def _generated(keys, sizes):
+    """The four input words of counted hashes laid end to end, from one iota: element
+    ``p`` of hash ``j`` (starting at ``off_j``) has key ``keys[2 j : 2 j + 2]`` and counter ``(0, p - off_j)``, the row-major index
+    ``iota_2x32_shape`` gives it. Elementwise, so XLA computes it inside the hash's own
+    kernel."""
+    words: list[list] = [[], [], [], []]
+    for c in range(0, len(sizes), _SEGMENTS):
+        ns = sizes[c : c + _SEGMENTS]
+        p = jax.lax.iota(jnp.uint32, sum(ns))
+        k1, k2, lo = (
+            jnp.broadcast_to(keys[2 * c], p.shape),
+            jnp.broadcast_to(keys[2 * c + 1], p.shape),
+            p,
+        )
+        off = 0
+        for j, n_prev in enumerate(ns[:-1], c + 1):
+            off += n_prev
+            inside = p >= np.uint32(off)
+            k1, k2 = jnp.where(inside, keys[2 * j], k1), jnp.where(inside, keys[2 * j + 1], k2)
+            lo = jnp.where(inside, p - np.uint32(off), lo)
+        for w, x in zip(words, (k1, k2, jnp.zeros_like(p), lo)):
+            w.append(x)
+    return [jnp.concatenate(w) if len(w) > 1 else w[0] for w in words]
+
+
+def _hash_together(group, read, counters) -> list:
+    """The hashes of ``group`` (threefry2x32 equations) in one call, their outputs sliced
+    apart. The counted ones (``_counted``) come first, their inputs generated inside the
+    call (``_generated``); the others' four inputs are broadcast to their shapes and laid
+    end to end after them."""
     if len(group) == 1:
-        return [threefry2x32_p.bind(*ins[0])]
-    shapes = [e.outvars[0].aval.shape for e in group]
-    flat = [
-        jnp.concatenate([jnp.ravel(jnp.broadcast_to(x[w], s)) for x, s in zip(ins, shapes)])
+        return [threefry2x32_p.bind(*[read(v) for v in group[0].invars])]
+    counted = [e for e in group if _counted(e, counters)]
+    rest = [e for e in group if not _counted(e, counters)]
+    shape_of = {id(e): e.outvars[0].aval.shape for e in group}
+    # the counted hashes' keys as one table, ``[k1, k2]`` per hash: one small kernel
+    keys = jnp.stack([read(v) for e in counted for v in e.invars[:2]]) if counted else None
+    sizes = [math.prod(shape_of[id(e)]) for e in counted]
+    laid = [
+        jnp.concatenate([jnp.ravel(jnp.broadcast_to(read(e.invars[w]), shape_of[id(e)]))
+                         for e in rest])  # fmt: skip
         for w in range(4)
-    ]
+    ] if rest else []  # fmt: skip
+
+    total = sum(sizes) + sum(math.prod(shape_of[id(e)]) for e in rest)
+
+    def hashed(keys, laid):
+        words = _generated(keys, sizes) if keys is not None else []
+        if laid:
+            words = [jnp.concatenate([g, x]) for g, x in zip(words, laid)] if words else laid
+        # Both output words as one array, the hash run twice over its inputs: the first
+        # copy keeps the first word, the second the second. One result is one kernel; two
+        # results are two, each with every round of the hash written out.
+        y1, y2 = threefry2x32_p.bind(*[jnp.concatenate([w, w]) for w in words])
+        return jnp.where(jax.lax.iota(jnp.uint32, 2 * total) >= np.uint32(total), y2, y1)
+
+    def unused(keys, laid):
+        return jnp.zeros(2 * total, jnp.uint32)
+
     # Behind a branch, so that the hash is computed once, as the branch's result: left to
     # XLA, the hash (cheap elementwise operations) is fused into the consumer of every
     # slice, one copy each. The predicate, ``(k | 1) != 0``, holds for every ``k``.
-    always = (flat[0][0] | np.uint32(1)) != 0
-    y1, y2 = jax.lax.cond(always, lambda f: tuple(threefry2x32_p.bind(*f)),
-                          lambda f: (jnp.zeros_like(f[0]),) * 2, flat)  # fmt: skip
-    outs, start = [], 0
-    for s in shapes:
-        n = int(np.prod(s, dtype=np.int64))
-        outs.append([y[start : start + n].reshape(s) for y in (y1, y2)])
+    first = keys[0] if keys is not None else laid[0][0]
+    both = jax.lax.cond((first | np.uint32(1)) != 0, hashed, unused, keys, laid)
+    outs, start = {}, 0
+    for e in counted + rest:
+        s = shape_of[id(e)]
+        n = math.prod(s)
+        outs[id(e)] = [both[a : a + n].reshape(s) for a in (start, total + start)]
         start += n
-    return outs
+    return [outs[id(e)] for e in group]
