@@ -85,8 +85,7 @@ def test_a_written_out_members_minibatch_draws_are_hashed_in_one_call(unrolled, 
     bits) are hashed in one call in the written-out chunk program where the engine lowers
     Threefry unrolled (``4 * batch_size``: the two draws' counters, hashed twice so that
     both of the hash's output words come from one kernel), and are JAX's two draws where it
-    does not
-    (``EngineOptions(unrolled_threefry=False)``). Bit for bit the same numbers:
+    does not (``EngineOptions(unrolled_threefry=False)``). Bit for bit the same numbers:
     ``test_unrolled_program_has_no_threefry_loop_and_the_same_numbers``."""
     engine(unrolled_threefry=unrolled)
     cfg = make_config("dqn", episodes=40, eval_episodes=0, hidden_dim=16, batch_size=8)

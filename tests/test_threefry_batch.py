@@ -115,7 +115,5 @@ def test_draws_from_one_key_are_hashed_on_counters_made_in_the_call():
         hashes = [e for e in equations(c.params["branches"][1].jaxpr)
                   if e.primitive.name == "threefry2x32"]  # fmt: skip
         assert len(hashes) == 1 and hashes[0].outvars[0].aval.shape == result.aval.shape
-    assert (
-        len([e for e in equations(plain) if e.primitive.name in ("random_bits", "random_split")])
-        > 40
-    )
+    draws = [e for e in equations(plain) if e.primitive.name in ("random_bits", "random_split")]
+    assert len(draws) == 42  # in JAX's program, a hash of its own for each of the 42

@@ -308,9 +308,9 @@ _SEGMENTS = 32  # counted hashes per generated run of counters (a select chain e
 
 def _generated(keys, sizes):
     """The four input words of counted hashes laid end to end, from one iota: element
-    ``p`` of hash ``j`` (starting at ``off_j``) has key ``keys[2 j : 2 j + 2]`` and counter ``(0, p - off_j)``, the row-major index
-    ``iota_2x32_shape`` gives it. Elementwise, so XLA computes it inside the hash's own
-    kernel."""
+    ``p`` of hash ``j`` (starting at ``off_j``) has key ``keys[2 j : 2 j + 2]`` and counter
+    ``(0, p - off_j)``, the row-major index ``iota_2x32_shape`` gives it. Elementwise, so
+    XLA computes it inside the hash's own kernel."""
     words: list[list] = [[], [], [], []]
     for c in range(0, len(sizes), _SEGMENTS):
         ns = sizes[c : c + _SEGMENTS]
@@ -338,8 +338,9 @@ def _hash_together(group, read, counters) -> list:
     end to end after them."""
     if len(group) == 1:
         return [threefry2x32_p.bind(*[read(v) for v in group[0].invars])]
-    counted = [e for e in group if _counted(e, counters)]
-    rest = [e for e in group if not _counted(e, counters)]
+    flags = [_counted(e, counters) for e in group]
+    counted = [e for e, f in zip(group, flags) if f]
+    rest = [e for e, f in zip(group, flags) if not f]
     shape_of = {id(e): e.outvars[0].aval.shape for e in group}
     # the counted hashes' keys as one table, ``[k1, k2]`` per hash: one small kernel
     keys = jnp.stack([read(v) for e in counted for v in e.invars[:2]]) if counted else None
