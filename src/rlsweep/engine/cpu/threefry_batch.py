@@ -25,8 +25,8 @@ after: the same bits, one kernel.
    one iota, instead of laid end to end from arrays the program would compute first (a
    small kernel each); the call returns both of the hash's output words as one array,
    hashing its inputs twice, so that XLA compiles one kernel for it, not one per word
-   with every round written out in each. DQN H256 B64's init has 78 fusion kernels
-   instead of 95 (docs/benchmarks.md, "Compilation").
+   with every round written out in each (the kernel counts and compile times:
+   docs/benchmarks.md, "Compilation").
 
 The program computes the same values, bit for bit (integer operations, reordered only
 where nothing depends on the order; tested for every built-in algorithm's init and for
@@ -351,7 +351,7 @@ def _hash_together(group, read, counters) -> list:
         for w in range(4)
     ] if rest else []  # fmt: skip
 
-    total = sum(sizes) + sum(math.prod(shape_of[id(e)]) for e in rest)
+    total = sum(math.prod(s) for s in shape_of.values())
 
     def hashed(keys, laid):
         words = _generated(keys, sizes) if keys is not None else []
