@@ -119,6 +119,33 @@ def test_the_chunk_program_compiles_beside_the_init():
     P._PROGRAMS.clear()
 
 
+def test_a_population_of_another_size_is_made_without_a_compile():
+    """A population's inputs (the members' stacked hyperparameters, their keys, the phantom
+    flags and the budget) are NumPy arrays placed on the device, the keys from one compiled
+    call per seed: once one population is made, one of another member count, padded, with
+    other seeds, compiles nothing before its init. Its keys are ``member_key``'s."""
+    from jax._src import monitoring
+
+    cfg = make_config("reinforce", episodes=5, eval_episodes=0, hidden_dim=8)
+    P.Population([cfg], [0])
+    compiles = []
+
+    def listen(event, duration, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    monitoring.register_event_duration_secs_listener(listen)
+    try:
+        pop = P.Population([cfg] * 3, [4, 5, 6], pad_to=4)
+    finally:
+        monitoring.unregister_event_duration_listener(listen)
+    assert compiles == []
+    assert pop.padded_size == 4 and pop.hp["lr_policy"].shape == (4,)
+    keys = np.stack([np.asarray(P.member_key(s)) for s in (4, 5, 6, 6)])
+    np.testing.assert_array_equal(np.asarray(pop.keys), keys)
+    assert np.asarray(pop._phantom).tolist() == [False, False, False, True]
+
+
 def test_a_prepared_program_is_there_when_its_population_is_made():
     """``experiment.prepare`` compiles the programs of a later ``train_together`` in a
     thread of its own: a population of those shapes made afterwards holds its compiled

@@ -240,11 +240,13 @@ class Algorithm:
         return Static(obs_dim=obs_dim, n_actions=n_actions, **values)
 
     def hyper(self, cfg: BaseConfig) -> dict:
-        """The traced fields as arrays (int32 for ints, flags and choices, else float32)."""
-        import jax.numpy as jnp  # JAX loads when a program is built, not at `import`
+        """The traced fields as NumPy arrays (int32 for ints, flags and choices, else
+        float32): the engine stacks the members' on the host and places them on the
+        device, where JAX arrays made here would compile small programs of their own."""
+        import numpy as np  # NumPy and JAX load when a program is built, not at `import`
 
         return {
-            k: jnp.asarray(v, jnp.int32 if isinstance(v, int) else jnp.float32)
+            k: np.asarray(v, np.int32 if isinstance(v, int) else np.float32)
             for k, v in cfg.traced_values().items()
         }
 
@@ -278,7 +280,7 @@ class Algorithm:
         return agent
 
     def learn_due(self, static: Static, agent, hp):
-        import jax.numpy as jnp  # as hyper
+        import jax.numpy as jnp  # JAX loads when a program is built, not at `import`
 
         return jnp.bool_(True)
 

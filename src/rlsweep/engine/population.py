@@ -44,6 +44,26 @@ def member_key(seed: int) -> jax.Array:
     return jax.random.fold_in(jax.random.PRNGKey(ROOT_SEED), seed)
 
 
+@functools.cache
+def _member_key_call():
+    return jax.jit(member_key)
+
+
+def member_keys(seeds) -> jax.Array:
+    """``member_key`` of each seed, stacked (``uint32[n, 2]``): each seed a call of one
+    compiled program, where JAX's eager operations compile a program for each operation
+    and each member count, which a process's first population waits for."""
+    call = _member_key_call()
+    return jax.device_put(np.stack(jax.device_get([call(np.uint32(s)) for s in seeds])))
+
+
+def stacked_hyper(program, configs) -> dict:
+    """The configurations' traced hyperparameters (``Algorithm.hyper``), stacked along a
+    leading member axis on the host, then placed on the device: no compile."""
+    hps = [program.hyper(c) for c in configs]
+    return jax.device_put(jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *hps))
+
+
 _PROGRAMS: dict[tuple, tuple] = {}  # compiled programs, oldest first
 _AHEAD: dict[tuple, Any] = {}  # chunk programs compiling beside their init (futures)
 _AHEAD_POOL: list[ThreadPoolExecutor] = []
@@ -258,8 +278,7 @@ def padded_members(program, configs, seeds, pad_to: int | None):
     n_phantom = max(0, (pad_to or 0) - len(configs))
     all_cfgs = list(configs) + [configs[-1]] * n_phantom
     all_seeds = [int(s) for s in seeds] + [int(seeds[-1])] * n_phantom
-    hp = jax.tree.map(lambda *xs: jnp.stack(xs), *(program.hyper(c) for c in all_cfgs))
-    return len(all_cfgs), hp, jnp.stack([member_key(s) for s in all_seeds])
+    return len(all_cfgs), stacked_hyper(program, all_cfgs), member_keys(all_seeds)
 
 
 def view_leaves(carry):
@@ -351,9 +370,13 @@ class Population(FusedLoop):
                 )
             self.sharding = member_mesh(self.devices)
         self.padded_size, self.hp, self.keys = padded_members(self.program, configs, seeds, pad_to)
-        self._phantom = jnp.arange(self.padded_size) >= len(self.configs)
+        phantom = np.arange(self.padded_size) >= len(self.configs)
+        self._has_phantoms = bool(phantom.any())
+        self._phantom = jax.device_put(phantom)
         # members of one population share their episode budget (a static field)
-        self._budget = jnp.full((self.padded_size,), self.configs[0].episodes, jnp.int32)
+        self._budget = jax.device_put(
+            np.full((self.padded_size,), self.configs[0].episodes, np.int32)
+        )
         if self.sharding is not None:  # each device builds and keeps only its own members
             self.hp, self.keys, self._phantom, self._budget = jax.device_put(
                 fetch((self.hp, self.keys, self._phantom, self._budget)), self.sharding
@@ -406,7 +429,8 @@ class Population(FusedLoop):
             carry = self._init(self.keys, self.hp)
         # phantom members are frozen from the start (never active) and never reported;
         # the budget is set here, not compiled into the init (``programs._counters``)
-        return carry.replace(diverged=carry.diverged | self._phantom, episode_budget=self._budget)
+        diverged = carry.diverged | self._phantom if self._has_phantoms else carry.diverged
+        return carry.replace(diverged=diverged, episode_budget=self._budget)
 
     def carry_spec(self):
         """The carry's shapes and dtypes (``jax.eval_shape`` of the init: nothing is
@@ -465,7 +489,7 @@ class Population(FusedLoop):
                               out_shardings=self.sharding)  # fmt: skip
             with compiling(what) if announce else contextlib.nullcontext(), unrolled_threefry():
                 lowered = jax.jit(self.program.chunk, donate_argnums=(0,), **placed).lower(
-                    carry, self.hp, jnp.int32(1), jnp.int32(0)
+                    carry, self.hp, np.int32(1), np.int32(0)
                 )
             self._chunk = lowered.compile()
             self.compile_time_s = time.perf_counter() - t0
@@ -480,7 +504,7 @@ class Population(FusedLoop):
         if self.sharding is not None:  # a resumed or shrunk carry: placed on the mesh
             carry = jax.device_put(carry, self.sharding)
             return self._chunk(carry, self.hp, np.int32(budget), np.int32(self.floor))
-        return self._chunk(carry, self.hp, jnp.int32(budget), jnp.int32(self.floor))
+        return self._chunk(carry, self.hp, np.int32(budget), np.int32(self.floor))
 
     def view(self, carry, elapsed: float) -> ChunkInfo:
         return self.slot_view(carry, elapsed).take(np.arange(self.size))
@@ -1015,8 +1039,7 @@ class ShardedPopulation(FusedLoop):
         return _result(self, info, params, complete, chunks, {"shards": len(self.parts)})
 
     def greedy_fn(self):
-        hp = jax.tree.map(lambda *xs: jnp.stack(xs), *(self.program.hyper(c) for c in self.configs))
-        return self.parts[0].greedy_fn_for(hp)
+        return self.parts[0].greedy_fn_for(stacked_hyper(self.program, self.configs))
 
 
 def plan_swaps(active: list[np.ndarray]) -> list[tuple[tuple[int, int], tuple[int, int]]]:
