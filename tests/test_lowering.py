@@ -124,21 +124,22 @@ def test_a_population_of_another_size_is_made_without_a_compile():
     flags and the budget) are NumPy arrays placed on the device, the keys from one compiled
     call per seed: once one population is made, one of another member count, padded, with
     other seeds, compiles nothing before its init. Its keys are ``member_key``'s."""
-    from jax._src import monitoring
+    import threading
 
     cfg = make_config("reinforce", episodes=5, eval_episodes=0, hidden_dim=8)
     P.Population([cfg], [0])
-    compiles = []
+    finish_compiles_ahead()
+    compiles, me = [], threading.get_ident()
 
-    def listen(event, duration, **kwargs):
-        if event == "/jax/core/compile/backend_compile_duration":
+    def listen(event, duration, **kwargs):  # this thread's compiles, not a background one's
+        if event == "/jax/core/compile/backend_compile_duration" and threading.get_ident() == me:
             compiles.append(duration)
 
-    monitoring.register_event_duration_secs_listener(listen)
+    jax.monitoring.register_event_duration_secs_listener(listen)
     try:
         pop = P.Population([cfg] * 3, [4, 5, 6], pad_to=4)
     finally:
-        monitoring.unregister_event_duration_listener(listen)
+        jax.monitoring.unregister_event_duration_listener(listen)
     assert compiles == []
     assert pop.padded_size == 4 and pop.hp["lr_policy"].shape == (4,)
     keys = np.stack([np.asarray(P.member_key(s)) for s in (4, 5, 6, 6)])
