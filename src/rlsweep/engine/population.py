@@ -427,10 +427,15 @@ class Population(FusedLoop):
         # same draws, compiled faster (docs/benchmarks.md, "Compilation")
         with compiling(what), unrolled_threefry():
             carry = self._init(self.keys, self.hp)
-        # phantom members are frozen from the start (never active) and never reported;
         # the budget is set here, not compiled into the init (``programs._counters``)
-        diverged = carry.diverged | self._phantom if self._has_phantoms else carry.diverged
-        return carry.replace(diverged=diverged, episode_budget=self._budget)
+        return self.phantoms_frozen(carry).replace(episode_budget=self._budget)
+
+    def phantoms_frozen(self, carry):
+        """``carry`` with this population's phantom members frozen (never active, never
+        reported); ``carry`` itself where it has none."""
+        if not self._has_phantoms:
+            return carry
+        return carry.replace(diverged=carry.diverged | self._phantom)
 
     def carry_spec(self):
         """The carry's shapes and dtypes (``jax.eval_shape`` of the init: nothing is
@@ -960,7 +965,7 @@ class ShardedPopulation(FusedLoop):
         )
         rows = jnp.asarray(np.concatenate([keep, np.full(size - len(keep), keep[-1])]))
         carry = jax.tree.map(lambda x: x[rows], carry)
-        carry = carry.replace(diverged=carry.diverged | new._phantom)  # phantoms frozen
+        carry = new.phantoms_frozen(carry)
         new.floor = size // 2 if self._shrinks(new) else 0
         self.parts[k] = new
         self.owner[k] = np.concatenate([members, np.full(size - len(keep), -1)])
